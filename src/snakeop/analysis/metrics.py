@@ -1,0 +1,811 @@
+"""Traversal metrics: every metric of the paper's evaluation, defined once.
+
+The reference input is a **traversal log** written by the closed loop at the control
+rate (80 Hz), T samples, as ``dict[str, np.ndarray]``:
+
+=================  ===========  ==========================================================
+key                shape        meaning (SI units)
+=================  ===========  ==========================================================
+``t``              (T,)         time, s (strictly increasing; t[0] is the run's start)
+``head_s``         (T,)         head progress along the passage centreline from its start, m
+``head_lat``       (T,)         head lateral offset from the centreline (left +), m
+``head_xy``        (T, 2)       head position in the world, m
+``q``              (T, nj)      true joint angles, rad (joints indexed from the head)
+``q_cmd``          (T, nj)      commanded joint angles, rad
+``tau``            (T, nj)      joint torque, N m
+``qd``             (T, nj)      joint velocity, rad/s
+``current``        (T, nj)      true motor current, A
+``elec_power``     (T,)         electrical input power Σ i²R(T) + Σ max(τ·qd, 0), W
+``slip_speed``     (T, n_links) transverse floor slip speed of each link, m/s (ground truth)
+``wall_force``     (T, n_links) normal wall-contact force per link, N
+``pressure``       (T, n_strips) true strip loads, N, ordered as ``SnakeSpec.strip_names``
+``amp_corr``       (T, nj)      applied amplitude correction (zeros for the fixed gait)
+``phase_corr``     (T, nj)      applied phase correction, rad
+``stiff_corr``     (T, nj)      applied stiffness correction
+``sat_active``     (T, nj)      bool, smooth saturation active
+``proj_active``    (T,)         bool, the OSQP projection changed the command
+``current_limit``  (T,)         bool, supervisor current-limit trigger active
+``step_time``      (T,)         wall time of the control step, s
+``time_<name>``    (T,)         optional: wall time of one step component (e.g.
+                                ``time_fields``, ``time_inference``, ``time_projection``), s
+=================  ===========  ==========================================================
+
+and a ``meta`` dict of scalars: ``total_mass_kg``, ``g`` (m/s²), ``exit_s`` (m, the
+centreline distance the head must travel), ``time_limit_s``, ``jam_window_s``,
+``jam_eps_m``, ``fixture``, ``clearance``, ``friction``, ``disturbances`` (list of
+dicts ``{"kind", "t" or "start_s", ...}``), ``abort`` (None or ``"current_limit"``),
+``n_links``, ``link_length_m``; optionally ``strip_names`` (else the spec's).
+
+Only ``t`` and ``head_s`` are required; a metric whose inputs are absent is NaN.
+
+Definitions (t0 = t[0]; all times relative to it):
+
+* **Exit time** t_exit: first time head_s reaches ``exit_s`` (linear interpolation
+  between samples).
+* **Jam**: with P(t) = max_{t'≤t} head_s(t') the farthest point reached, the run is
+  jammed at the first sample t ≥ t0 + W (W = ``jam_window_s``) where
+  P(t) − P(t − W) < ``jam_eps_m``: the head has not advanced its best progress by eps
+  in the last W seconds (oscillating in place, or backing up, is no progress).
+* **Outcome** (the first event wins): success if t_exit − t0 ≤ ``time_limit_s`` and no
+  jam before t_exit; else ``jam`` if a jam is detected within the time limit; else
+  ``current_limit_abort`` if ``meta["abort"] == "current_limit"`` (the log ends at the
+  abort); else ``low_traction`` if the run reached its time limit still moving (not
+  jammed) but short of the exit; else ``timeout``: the log ended before the time limit
+  with no exit, jam or abort (the run was cut off by its harness).
+* **Evaluation horizon** t_eval: t_exit (success), the jam time (jam), the log end
+  (abort, timeout), t0 + time limit (low traction). Every integral and count below is
+  over [t0, t_eval].
+* **Distance** = head_s(t_eval) (= exit_s on success). **Completion time** =
+  t_exit − t0 (NaN on failure). **Speed** = distance ÷ (t_eval − t0) (so a failure's
+  speed is distance ÷ elapsed).
+* **Normalised transport cost** = ∫ elec_power dt ÷ (m g · distance) (dimensionless);
+  NaN when distance < ``min_distance_m``.
+* **Slip event**: a maximal run of consecutive samples in which one link's
+  ``slip_speed`` exceeds ``slip_speed_threshold_m_s``, lasting at least
+  ``slip_min_duration_s`` (a run of n samples lasts n·dt). Counted over all links;
+  **slip events per metre** = count ÷ distance (NaN when distance < ``min_distance_m``).
+  **Slip fraction** = share of link-samples above the threshold.
+* **Current-limit triggers**: rising edges of ``current_limit`` (a run that starts
+  active counts one); ``current_limit_any`` = 1.0 if there was any.
+* **Wave coherence** ∈ [1/nj, 1]: with Z the analytic signal (Hilbert transform along
+  time) of the per-joint de-meaned q, the fraction of its energy captured by the
+  best single travelling wave: σ₁² ÷ Σσₖ² of the complex SVD of Z (T × nj). A pure
+  travelling (or standing) wave of fixed body shape gives 1; independent joints give
+  about 1/nj. The first and last ``edge_trim_frac`` of the window are dropped (Hilbert
+  edge effects).
+* **Contact balance** ∈ [0, 1]: with L(t), R(t) the summed left and right strip loads
+  over the body, the mean over samples with L + R > ``contact_threshold_n`` of
+  1 − |L − R| ÷ (L + R). **Pressure imbalance** = 1 − contact balance. NaN without
+  contact.
+* **Phase smoothness** ∈ [0, 1]: θᵢ(t) the unwrapped phase of joint i's analytic
+  signal, ω̂ the median over joints of its mean rate, h the stride of
+  ``phase_stride_frac`` of the measured gait period; smoothness =
+  1 − clip(RMS_{i,t}(θᵢ(t+h) − 2θᵢ(t) + θᵢ(t−h)) ÷ (ω̂ h), 0, 1): 1 for a wave whose
+  phase advances uniformly, 0 when the phase advance per stride fluctuates by as much
+  as the advance itself. NaN without oscillation.
+* **Disturbance recovery** ∈ [0, 1], for each physical disturbance (kinds in
+  ``recovery_kinds``) at t_d: clip(v_after ÷ v_before, 0, 1), v_before/after the mean
+  head_s speed over [t_d − Wr, t_d] and [t_d, t_d + Wr], Wr = ``recovery_window_s``;
+  mean over disturbances; NaN if none (or v_before ≤ 0).
+* **Recovery distance**: e(t) the centred moving average of head_lat over one gait
+  period P (removes the gait's own head swing), e_ref the mean head_lat over
+  [t_d − P, t_d]; recovery is the first t ≥ t_d from which |e − e_ref| ≤
+  ``recovery_band_m`` for ``recovery_hold_s``; the distance is head_s(t_r) −
+  head_s(t_d) (≥ 0). Mean over recovered disturbances; ``n_recovered`` counts them.
+  (The log carries no heading, so the band is on the lateral offset.)
+* **Pressure concentration** of a body region (head / middle / tail thirds of s,
+  strips assigned by their link's centre): the mean over time of the largest strip
+  load in the region ÷ ``max_safe_skin_load_n`` (1 = at the safe skin load).
+* **Endpoint error**: |head_lat(t_exit)| (successful runs; NaN otherwise);
+  ``endpoint_lat_m`` keeps the sign for the spread across repeats.
+* **Latency**: ``step_time`` after ``warmup_steps``: mean, p50, p99, max (ms), deadline
+  misses (steps longer than 1 / ``control_hz``) and their fraction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.signal import hilbert
+
+from snakeop.dynamics.spec import SnakeSpec
+
+__all__ = [
+    "FAILURE_MODES",
+    "GAIT_QUALITY_KEYS",
+    "MetricConfig",
+    "Outcome",
+    "validate_log",
+    "traversal_outcome",
+    "transport_cost",
+    "slip_events",
+    "current_limit_triggers",
+    "wave_coherence",
+    "contact_balance",
+    "phase_smoothness",
+    "disturbance_recovery",
+    "recovery_distances",
+    "pressure_concentration",
+    "endpoint_error",
+    "latency_stats",
+    "summarise",
+]
+
+FAILURE_MODES = ("jam", "low_traction", "current_limit_abort", "timeout")
+# The six normalised gait-quality indicators of the radar (Fig. 5a), each in [0, 1].
+GAIT_QUALITY_KEYS = (
+    "wave_coherence",
+    "contact_balance",
+    "phase_smoothness",
+    "disturbance_recovery",
+    "load_margin",
+    "slip_free",
+)
+_ABORTS = {"current_limit": "current_limit_abort"}
+_REQUIRED_META = ("total_mass_kg", "g", "exit_s", "time_limit_s", "jam_window_s", "jam_eps_m")
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    """Thresholds of the metric definitions (see the module docstring).
+
+    Attributes:
+        slip_speed_threshold_m_s: link slip speed above which a link slips (m/s).
+        slip_min_duration_s: minimum duration of a slip event (s).
+        min_distance_m: below this distance, per-metre metrics are NaN (m).
+        contact_threshold_n: summed strip load that counts as contact (N).
+        edge_trim_frac: share of the window dropped at each end for Hilbert phases.
+        phase_stride_frac: stride of the phase second difference, in gait periods.
+        recovery_window_s: window for the speed before/after a disturbance (s).
+        recovery_band_m: lateral band of the recovery distance (m).
+        recovery_hold_s: time the lateral offset must stay in the band (s).
+        gait_period_s: gait period for the lateral moving average (s); None: the
+            spec's default gait period.
+        recovery_kinds: disturbance kinds that count for recovery metrics.
+        warmup_steps: control steps excluded from latency statistics.
+        control_hz: control rate whose period is the step deadline (Hz).
+    """
+
+    slip_speed_threshold_m_s: float = 0.03
+    slip_min_duration_s: float = 0.1
+    min_distance_m: float = 0.05
+    contact_threshold_n: float = 0.5
+    edge_trim_frac: float = 0.1
+    phase_stride_frac: float = 0.125
+    recovery_window_s: float = 2.0
+    recovery_band_m: float = 0.01
+    recovery_hold_s: float = 0.5
+    gait_period_s: float | None = None
+    recovery_kinds: tuple[str, ...] = ("yaw_impulse", "load_push")
+    warmup_steps: int = 10
+    control_hz: float = 80.0
+
+    def __post_init__(self) -> None:
+        def chk(name: str, lo: float, hi: float, *, lo_open: bool = True) -> None:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise ValueError(f"MetricConfig.{name} must be a finite number, got {v!r}")
+            if (v <= lo if lo_open else v < lo) or v > hi:
+                raise ValueError(
+                    f"MetricConfig.{name}={v!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]"
+                )
+
+        chk("slip_speed_threshold_m_s", 0.0, 10.0)
+        chk("slip_min_duration_s", 0.0, 60.0, lo_open=False)
+        chk("min_distance_m", 0.0, 100.0)
+        chk("contact_threshold_n", 0.0, 1e4, lo_open=False)
+        chk("edge_trim_frac", 0.0, 0.4, lo_open=False)
+        chk("phase_stride_frac", 0.0, 1.0)
+        chk("recovery_window_s", 0.0, 600.0)
+        chk("recovery_band_m", 0.0, 10.0)
+        chk("recovery_hold_s", 0.0, 600.0, lo_open=False)
+        if self.gait_period_s is not None:
+            chk("gait_period_s", 0.0, 600.0)
+        chk("control_hz", 0.0, 1e5)
+        if not isinstance(self.warmup_steps, int) or isinstance(self.warmup_steps, bool) or self.warmup_steps < 0:
+            raise ValueError(f"MetricConfig.warmup_steps must be a non-negative integer, got {self.warmup_steps!r}")
+        if not isinstance(self.recovery_kinds, tuple) or not all(isinstance(k, str) for k in self.recovery_kinds):
+            raise ValueError(f"MetricConfig.recovery_kinds must be a tuple of str, got {self.recovery_kinds!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "MetricConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown MetricConfig key(s): {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
+        kw = dict(d)
+        if "recovery_kinds" in kw:
+            kw["recovery_kinds"] = tuple(kw["recovery_kinds"])
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How a traversal ended.
+
+    Attributes:
+        success: the head passed the exit within the time limit, without jam or abort.
+        failure_mode: "" on success, else one of ``FAILURE_MODES``.
+        t_eval: evaluation horizon (absolute log time, s).
+        elapsed_s: t_eval − t0 (s).
+        distance_m: head_s at t_eval (m).
+        completion_time_s: t_exit − t0 on success, else NaN (s).
+        t_exit: absolute exit time, or NaN if the exit was never reached.
+    """
+
+    success: bool
+    failure_mode: str
+    t_eval: float
+    elapsed_s: float
+    distance_m: float
+    completion_time_s: float
+    t_exit: float
+
+    @property
+    def speed_m_s(self) -> float:
+        return self.distance_m / self.elapsed_s if self.elapsed_s > 0 else math.nan
+
+
+# ---------------------------------------------------------------------------------------
+# log access
+# ---------------------------------------------------------------------------------------
+def validate_log(log: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> int:
+    """Check a traversal log's keys and shapes against the reference format.
+
+    Args:
+        log: the traversal log (see the module docstring).
+        meta: its scalar metadata.
+
+    Returns:
+        T, the number of samples.
+
+    Raises:
+        ValueError: a required key is missing, a shape disagrees, or ``t`` is not
+            strictly increasing.
+    """
+    for k in ("t", "head_s"):
+        if k not in log:
+            raise ValueError(f"traversal log is missing required key {k!r}")
+    t = np.asarray(log["t"], dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"log['t'] must be a 1-D array of at least 2 samples, got shape {t.shape}")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise ValueError("log['t'] must be finite and strictly increasing")
+    T = t.size
+    vec = ("head_s", "head_lat", "elec_power", "proj_active", "current_limit", "step_time")
+    for k, a in log.items():
+        a = np.asarray(a)
+        if a.shape[:1] != (T,):
+            raise ValueError(f"log[{k!r}] has {a.shape[:1] or 'no'} samples along axis 0, expected {T}")
+        if (k in vec or k.startswith("time_")) and a.ndim != 1:
+            raise ValueError(f"log[{k!r}] must have shape (T,), got {a.shape}")
+        if k == "head_xy" and a.shape != (T, 2):
+            raise ValueError(f"log['head_xy'] must have shape (T, 2), got {a.shape}")
+    nj = {np.asarray(log[k]).shape[1] for k in ("q", "q_cmd", "tau", "qd", "current", "amp_corr",
+                                                 "phase_corr", "stiff_corr", "sat_active") if k in log}
+    if len(nj) > 1:
+        raise ValueError(f"per-joint log arrays disagree on the number of joints: {sorted(nj)}")
+    for k in _REQUIRED_META:
+        if k not in meta:
+            raise ValueError(f"traversal meta is missing required key {k!r}")
+        v = meta[k]
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise ValueError(f"meta[{k!r}] must be a finite number, got {v!r}")
+    for k in ("total_mass_kg", "g", "exit_s", "time_limit_s", "jam_window_s"):
+        if meta[k] <= 0:
+            raise ValueError(f"meta[{k!r}]={meta[k]!r} must be > 0")
+    if meta["jam_eps_m"] < 0:
+        raise ValueError(f"meta['jam_eps_m']={meta['jam_eps_m']!r} must be >= 0")
+    abort = meta.get("abort")
+    if abort is not None and abort not in _ABORTS:
+        raise ValueError(f"meta['abort']={abort!r} must be None or one of {', '.join(_ABORTS)}")
+    return T
+
+
+def _arr(log: Mapping[str, np.ndarray], key: str) -> np.ndarray | None:
+    a = log.get(key)
+    return None if a is None else np.asarray(a, dtype=float)
+
+
+def _dt(t: np.ndarray) -> float:
+    return float(np.median(np.diff(t)))
+
+
+def _integrate_to(t: np.ndarray, y: np.ndarray, t_end: float) -> float:
+    """∫ y dt over [t[0], t_end] with trapezoids and a partial last interval."""
+    k = int(np.searchsorted(t, t_end, side="right"))
+    total = float(np.trapezoid(y[:k], t[:k])) if k >= 2 else 0.0
+    if 1 <= k < t.size and t_end > t[k - 1]:
+        y_end = np.interp(t_end, t, y)
+        total += 0.5 * (y[k - 1] + y_end) * (t_end - t[k - 1])
+    return total
+
+
+def _window(t: np.ndarray, t_eval: float) -> np.ndarray:
+    """Boolean mask of the samples within [t0, t_eval]."""
+    return t <= t_eval + 1e-9 * max(1.0, abs(t_eval))
+
+
+# ---------------------------------------------------------------------------------------
+# outcome, speed, cost
+# ---------------------------------------------------------------------------------------
+def traversal_outcome(log: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Outcome:
+    """Success, failure mode and evaluation horizon of one traversal.
+
+    Args:
+        log: traversal log (needs ``t``, ``head_s``).
+        meta: needs ``exit_s``, ``time_limit_s``, ``jam_window_s``, ``jam_eps_m``,
+            optionally ``abort``.
+
+    Returns:
+        The `Outcome` (definitions in the module docstring).
+    """
+    validate_log(log, meta)
+    t = np.asarray(log["t"], dtype=float)
+    s = np.asarray(log["head_s"], dtype=float)
+    t0, t_end = float(t[0]), float(t[-1])
+    exit_s, limit = float(meta["exit_s"]), float(meta["time_limit_s"])
+    win, eps = float(meta["jam_window_s"]), float(meta["jam_eps_m"])
+
+    t_exit = math.nan
+    hit = np.nonzero(s >= exit_s)[0]
+    if hit.size:
+        k = int(hit[0])
+        if k == 0:
+            t_exit = t0
+        else:
+            frac = (exit_s - s[k - 1]) / (s[k] - s[k - 1])
+            t_exit = float(t[k - 1] + frac * (t[k] - t[k - 1]))
+
+    best = np.maximum.accumulate(s)
+    t_jam = math.nan
+    cand = np.nonzero(t - t0 >= win - 1e-9)[0]
+    if cand.size:
+        back = np.interp(t[cand] - win, t, best)
+        stalled = cand[best[cand] - back < eps]
+        if stalled.size:
+            t_jam = float(t[stalled[0]])
+
+    tol = 1e-9 * max(1.0, limit)
+    if not math.isnan(t_exit) and t_exit - t0 <= limit + tol and not (t_jam < t_exit):
+        return Outcome(True, "", t_exit, t_exit - t0, exit_s, t_exit - t0, t_exit)
+    if not math.isnan(t_jam) and t_jam - t0 <= limit + tol:
+        mode, t_eval = "jam", t_jam
+    elif meta.get("abort") is not None:
+        mode, t_eval = _ABORTS[meta["abort"]], t_end
+    elif t_end - t0 >= limit - 0.5 * _dt(t):
+        mode, t_eval = "low_traction", min(t_end, t0 + limit)
+    else:
+        mode, t_eval = "timeout", t_end
+    dist = float(np.interp(t_eval, t, s))
+    return Outcome(False, mode, t_eval, t_eval - t0, dist, math.nan, t_exit)
+
+
+def transport_cost(log: Mapping[str, np.ndarray], meta: Mapping[str, Any], outcome: Outcome, *,
+                   min_distance_m: float = 0.05) -> tuple[float, float]:
+    """Electrical energy and normalised transport cost over the evaluation horizon.
+
+    Args:
+        log: needs ``elec_power`` (W).
+        meta: needs ``total_mass_kg``, ``g``.
+        outcome: from `traversal_outcome`.
+        min_distance_m: below this distance the cost is NaN.
+
+    Returns:
+        (energy_j, cost): ∫ elec_power dt (J) and energy ÷ (m g distance); NaN if absent.
+    """
+    p = _arr(log, "elec_power")
+    if p is None:
+        return math.nan, math.nan
+    t = np.asarray(log["t"], dtype=float)
+    energy = _integrate_to(t, p, outcome.t_eval)
+    if outcome.distance_m < min_distance_m:
+        return energy, math.nan
+    return energy, energy / (float(meta["total_mass_kg"]) * float(meta["g"]) * outcome.distance_m)
+
+
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start indices and lengths of the runs of True in a 1-D bool array."""
+    m = np.concatenate(([False], mask.astype(bool), [False]))
+    d = np.diff(m.astype(np.int8))
+    starts = np.nonzero(d == 1)[0]
+    ends = np.nonzero(d == -1)[0]
+    return starts, ends - starts
+
+
+def slip_events(slip_speed: np.ndarray, dt: float, *, threshold_m_s: float = 0.03,
+                min_duration_s: float = 0.1) -> int:
+    """Count slip events: per link, runs above the threshold lasting ≥ the minimum.
+
+    Args:
+        slip_speed: (T, n_links) transverse slip speed (m/s).
+        dt: sample period (s); a run of n samples lasts n·dt.
+        threshold_m_s: slip speed threshold (m/s).
+        min_duration_s: minimum event duration (s).
+
+    Returns:
+        Total number of events over all links.
+    """
+    v = np.asarray(slip_speed, dtype=float)
+    if v.ndim == 1:
+        v = v[:, None]
+    n_min = min_duration_s / dt - 1e-9
+    count = 0
+    for j in range(v.shape[1]):
+        _, lengths = _runs(v[:, j] > threshold_m_s)
+        count += int(np.sum(lengths >= n_min))
+    return count
+
+
+def current_limit_triggers(active: np.ndarray) -> int:
+    """Rising edges of the supervisor's current-limit flag (an initial True counts)."""
+    starts, _ = _runs(np.asarray(active, dtype=bool))
+    return int(starts.size)
+
+
+# ---------------------------------------------------------------------------------------
+# gait quality
+# ---------------------------------------------------------------------------------------
+def _analytic(q: np.ndarray, trim_frac: float) -> np.ndarray:
+    z = hilbert(q - q.mean(axis=0), axis=0)
+    n = int(trim_frac * q.shape[0])
+    return z[n: q.shape[0] - n] if q.shape[0] - 2 * n >= 4 else z
+
+
+def wave_coherence(q: np.ndarray, *, edge_trim_frac: float = 0.1) -> float:
+    """Fraction of the joint-wave energy explained by one travelling wave.
+
+    Args:
+        q: (T, nj) joint angles (rad).
+        edge_trim_frac: share of samples dropped at each end after the Hilbert transform.
+
+    Returns:
+        σ₁² ÷ Σσₖ² of the analytic signal's SVD, in [1/nj, 1]; NaN if q is constant.
+    """
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 2 or q.shape[0] < 8:
+        return math.nan
+    z = _analytic(q, edge_trim_frac)
+    sv = np.linalg.svd(z, compute_uv=False)
+    tot = float(np.sum(sv**2))
+    return float(sv[0] ** 2 / tot) if tot > 1e-24 else math.nan
+
+
+def phase_smoothness(q: np.ndarray, dt: float, *, edge_trim_frac: float = 0.1,
+                     stride_frac: float = 0.125) -> float:
+    """Uniformity of the measured wave's phase advance (see the module docstring).
+
+    Args:
+        q: (T, nj) joint angles (rad).
+        dt: sample period (s).
+        edge_trim_frac: share of samples dropped at each end.
+        stride_frac: stride h of the second difference, in measured gait periods.
+
+    Returns:
+        1 − clip(RMS(Δ²_h θ) ÷ (ω̂ h), 0, 1) in [0, 1]; NaN without oscillation.
+    """
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 2 or q.shape[0] < 8:
+        return math.nan
+    z = _analytic(q, edge_trim_frac)
+    amp = np.abs(z)
+    keep = np.median(amp, axis=0) > 1e-9
+    if not np.any(keep):
+        return math.nan
+    theta = np.unwrap(np.angle(z[:, keep]), axis=0)
+    dur = (theta.shape[0] - 1) * dt
+    omega = float(np.median(np.abs(theta[-1] - theta[0]) / dur))
+    if omega <= 1e-9:
+        return math.nan
+    h = max(1, int(round(stride_frac * 2 * math.pi / omega / dt)))
+    if theta.shape[0] <= 2 * h:
+        return math.nan
+    d2 = theta[2 * h:] - 2 * theta[h:-h] + theta[: -2 * h]
+    rough = float(np.sqrt(np.mean(d2**2))) / (omega * h * dt)
+    return 1.0 - min(max(rough, 0.0), 1.0)
+
+
+def strip_layout(meta: Mapping[str, Any], spec: SnakeSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Link index and side (+1 left, −1 right) of each pressure strip.
+
+    Uses ``meta["strip_names"]`` if present (names ``strip<link>_<side>``), else the spec's.
+    """
+    names = meta.get("strip_names") or spec.strip_names
+    links, sides = [], []
+    for nm in names:
+        try:
+            head, side = str(nm).split("_")
+            links.append(int(head.removeprefix("strip")))
+        except ValueError as exc:
+            raise ValueError(f"strip name {nm!r} is not of the form 'strip<link>_<left|right>'") from exc
+        if side not in ("left", "right"):
+            raise ValueError(f"strip name {nm!r}: side must be 'left' or 'right'")
+        sides.append(1 if side == "left" else -1)
+    return np.asarray(links, dtype=int), np.asarray(sides, dtype=int)
+
+
+def contact_balance(pressure: np.ndarray, sides: np.ndarray, *, contact_threshold_n: float = 0.5) -> float:
+    """Time-averaged left/right balance 1 − |L − R| ÷ (L + R) over contact samples.
+
+    Args:
+        pressure: (T, n_strips) strip loads (N).
+        sides: (n_strips,) +1 left, −1 right.
+        contact_threshold_n: minimum L + R for a sample to count (N).
+
+    Returns:
+        Balance in [0, 1]; NaN if no sample is in contact.
+    """
+    p = np.clip(np.asarray(pressure, dtype=float), 0.0, None)
+    left = p[:, sides > 0].sum(axis=1)
+    right = p[:, sides < 0].sum(axis=1)
+    tot = left + right
+    on = tot > max(contact_threshold_n, 1e-12)
+    if not np.any(on):
+        return math.nan
+    return float(np.mean(1.0 - np.abs(left[on] - right[on]) / tot[on]))
+
+
+def pressure_concentration(pressure: np.ndarray, links: np.ndarray, n_links: int,
+                           max_safe_load_n: float) -> dict[str, float]:
+    """Mean over time of each body third's largest strip load ÷ the safe skin load.
+
+    Args:
+        pressure: (T, n_strips) strip loads (N).
+        links: (n_strips,) link index of each strip.
+        n_links: number of links (region by link centre s = (k + 0.5) / n_links).
+        max_safe_load_n: safe skin load (N).
+
+    Returns:
+        ``{"head": c, "middle": c, "tail": c}`` (NaN for a region without strips).
+    """
+    p = np.clip(np.asarray(pressure, dtype=float), 0.0, None)
+    s = (np.asarray(links) + 0.5) / n_links
+    region = np.minimum((s * 3).astype(int), 2)
+    out = {}
+    for r, name in enumerate(("head", "middle", "tail")):
+        cols = region == r
+        out[name] = float(np.mean(p[:, cols].max(axis=1)) / max_safe_load_n) if np.any(cols) else math.nan
+    return out
+
+
+def _disturbance_times(meta: Mapping[str, Any], kinds: tuple[str, ...]) -> list[tuple[str, float]]:
+    out = []
+    for d in meta.get("disturbances") or []:
+        kind = d.get("kind")
+        td = d.get("t", d.get("start_s"))
+        if kind in kinds and td is not None:
+            out.append((str(kind), float(td)))
+    return out
+
+
+def disturbance_recovery(t: np.ndarray, head_s: np.ndarray, times: list[float], *, window_s: float) -> float:
+    """Mean of clip(v_after ÷ v_before, 0, 1) over disturbance times (module docstring)."""
+    ratios = []
+    t0, t1 = float(t[0]), float(t[-1])
+    for td in times:
+        a, b = max(t0, td - window_s), min(t1, td + window_s)
+        if td - a <= 0 or b - td <= 0:
+            continue
+        v_before = (np.interp(td, t, head_s) - np.interp(a, t, head_s)) / (td - a)
+        v_after = (np.interp(b, t, head_s) - np.interp(td, t, head_s)) / (b - td)
+        if v_before > 1e-9:
+            ratios.append(min(max(v_after / v_before, 0.0), 1.0))
+    return float(np.mean(ratios)) if ratios else math.nan
+
+
+def recovery_distances(t: np.ndarray, head_s: np.ndarray, head_lat: np.ndarray, times: list[float], *,
+                       period_s: float, band_m: float, hold_s: float) -> list[float]:
+    """Centreline distance from each disturbance until the lateral offset settles.
+
+    Args:
+        t, head_s, head_lat: (T,) time (s), progress (m), lateral offset (m).
+        times: disturbance times (s).
+        period_s: gait period of the centred moving average (s).
+        band_m: settling band (m).
+        hold_s: time the offset must stay within the band (s).
+
+    Returns:
+        One distance (m) per disturbance, NaN where it never settled within the log.
+    """
+    dt = _dt(t)
+    half = max(1, int(round(period_s / (2 * dt))))
+    n = 2 * half + 1
+    if t.size < n:
+        return [math.nan] * len(times)
+    kern = np.ones(n) / n
+    e = np.full(t.size, np.nan)
+    e[half: t.size - half] = np.convolve(head_lat, kern, mode="valid")
+    n_hold = int(math.ceil(hold_s / dt - 1e-9))
+    out = []
+    for td in times:
+        pre = (t >= td - period_s) & (t <= td)
+        if not np.any(pre):
+            out.append(math.nan)
+            continue
+        dev = np.abs(e - float(np.mean(head_lat[pre])))
+        inside = dev <= band_m  # NaN compares False: the edges never count as settled
+        k0 = int(np.searchsorted(t, td, side="left"))
+        found = math.nan
+        for k in range(k0, t.size - n_hold):
+            if inside[k] and np.all(inside[k: k + n_hold + 1]):
+                found = max(0.0, float(head_s[k] - np.interp(td, t, head_s)))
+                break
+        out.append(found)
+    return out
+
+
+def endpoint_error(t: np.ndarray, head_lat: np.ndarray, outcome: Outcome) -> float:
+    """Signed lateral head offset at the exit (m), NaN if the run failed."""
+    if not outcome.success:
+        return math.nan
+    return float(np.interp(outcome.t_exit, t, head_lat))
+
+
+def latency_stats(step_time: np.ndarray, *, warmup_steps: int = 10, control_hz: float = 80.0) -> dict[str, float]:
+    """Control-step latency after warm-up: mean/p50/p99/max (ms) and deadline misses.
+
+    Args:
+        step_time: (T,) step wall times (s).
+        warmup_steps: leading steps excluded.
+        control_hz: control rate; a step longer than its period misses the deadline.
+
+    Returns:
+        keys ``latency_mean_ms``, ``latency_p50_ms``, ``latency_p99_ms``,
+        ``latency_max_ms``, ``deadline_misses``, ``deadline_miss_frac``.
+    """
+    x = np.asarray(step_time, dtype=float)
+    x = x[warmup_steps:] if x.size > warmup_steps else x
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {k: math.nan for k in ("latency_mean_ms", "latency_p50_ms", "latency_p99_ms", "latency_max_ms",
+                                       "deadline_misses", "deadline_miss_frac")}
+    ms = 1e3 * x
+    misses = int(np.sum(x > 1.0 / control_hz))
+    return {
+        "latency_mean_ms": float(ms.mean()),
+        "latency_p50_ms": float(np.percentile(ms, 50)),
+        "latency_p99_ms": float(np.percentile(ms, 99)),
+        "latency_max_ms": float(ms.max()),
+        "deadline_misses": float(misses),
+        "deadline_miss_frac": misses / x.size,
+    }
+
+
+# ---------------------------------------------------------------------------------------
+# the results-store row
+# ---------------------------------------------------------------------------------------
+def summarise(log: Mapping[str, np.ndarray], meta: Mapping[str, Any], *, spec: SnakeSpec | None = None,
+              config: MetricConfig | None = None) -> dict[str, float | str]:
+    """All metrics of one traversal: the row for the results store.
+
+    Args:
+        log: traversal log (module docstring).
+        meta: its metadata.
+        spec: the robot (strip layout, safe skin load, gait period); default `SnakeSpec()`.
+        config: metric thresholds; default `MetricConfig()`.
+
+    Returns:
+        Flat dict of floats (NaN where undefined) and the string ``failure_mode``
+        ("" on success). Booleans are 0.0 / 1.0.
+    """
+    spec = spec or SnakeSpec()
+    cfg = config or MetricConfig()
+    validate_log(log, meta)
+    t = np.asarray(log["t"], dtype=float)
+    s = np.asarray(log["head_s"], dtype=float)
+    dt = _dt(t)
+    out_ = traversal_outcome(log, meta)
+    w = _window(t, out_.t_eval)
+    nan = math.nan
+    row: dict[str, float | str] = {
+        "success": 1.0 if out_.success else 0.0,
+        "failure_mode": out_.failure_mode,
+        "distance_m": out_.distance_m,
+        "progress_frac": out_.distance_m / float(meta["exit_s"]),
+        "elapsed_s": out_.elapsed_s,
+        "completion_time_s": out_.completion_time_s,
+        "speed_m_s": out_.speed_m_s,
+    }
+    energy, cost = transport_cost(log, meta, out_, min_distance_m=cfg.min_distance_m)
+    row["energy_j"], row["cost"] = energy, cost
+
+    v = _arr(log, "slip_speed")
+    if v is not None:
+        n_ev = slip_events(v[w], dt, threshold_m_s=cfg.slip_speed_threshold_m_s,
+                           min_duration_s=cfg.slip_min_duration_s)
+        row["slip_events"] = float(n_ev)
+        row["slip_events_per_m"] = n_ev / out_.distance_m if out_.distance_m >= cfg.min_distance_m else nan
+        slip_frac = float(np.mean(v[w] > cfg.slip_speed_threshold_m_s))
+        row["slip_fraction"] = slip_frac
+        row["slip_free"] = 1.0 - slip_frac
+    else:
+        row.update(slip_events=nan, slip_events_per_m=nan, slip_fraction=nan, slip_free=nan)
+
+    cl = log.get("current_limit")
+    if cl is not None:
+        n_cl = current_limit_triggers(np.asarray(cl, dtype=bool)[w])
+        row["current_limit_triggers"] = float(n_cl)
+        row["current_limit_any"] = 1.0 if n_cl > 0 else 0.0
+    else:
+        row["current_limit_triggers"] = row["current_limit_any"] = nan
+
+    q = _arr(log, "q")
+    if q is not None and q.ndim == 2:
+        row["wave_coherence"] = wave_coherence(q[w], edge_trim_frac=cfg.edge_trim_frac)
+        row["phase_smoothness"] = phase_smoothness(q[w], dt, edge_trim_frac=cfg.edge_trim_frac,
+                                                   stride_frac=cfg.phase_stride_frac)
+    else:
+        row["wave_coherence"] = row["phase_smoothness"] = nan
+
+    p = _arr(log, "pressure")
+    if p is not None and p.ndim == 2:
+        links, sides = strip_layout(meta, spec)
+        if p.shape[1] != links.size:
+            raise ValueError(f"log['pressure'] has {p.shape[1]} strips, the layout has {links.size}")
+        bal = contact_balance(p[w], sides, contact_threshold_n=cfg.contact_threshold_n)
+        row["contact_balance"] = bal
+        row["pressure_imbalance"] = 1.0 - bal
+        conc = pressure_concentration(p[w], links, int(meta.get("n_links", spec.n_links)),
+                                      spec.sensors.max_safe_skin_load_n)
+        for k, c in conc.items():
+            row[f"pressure_conc_{k}"] = c
+        row["load_margin"] = 1.0 - min(max(np.nanmax(list(conc.values())), 0.0), 1.0)
+    else:
+        row.update(contact_balance=nan, pressure_imbalance=nan, pressure_conc_head=nan,
+                   pressure_conc_middle=nan, pressure_conc_tail=nan, load_margin=nan)
+
+    wf = _arr(log, "wall_force")
+    row["wall_force_mean_n"] = float(np.mean(wf[w].sum(axis=1))) if wf is not None else nan
+    row["wall_force_peak_n"] = float(np.max(wf[w])) if wf is not None else nan
+
+    dist_times = _disturbance_times(meta, cfg.recovery_kinds)
+    row["n_disturbances"] = float(len(dist_times))
+    row["disturbance_recovery"] = disturbance_recovery(t, s, [x for _, x in dist_times],
+                                                       window_s=cfg.recovery_window_s)
+    lat = _arr(log, "head_lat")
+    if lat is not None and dist_times:
+        period = cfg.gait_period_s or 1.0 / spec.gait.frequency_hz
+        rd = recovery_distances(t, s, lat, [x for _, x in dist_times], period_s=period,
+                                band_m=cfg.recovery_band_m, hold_s=cfg.recovery_hold_s)
+        ok = [x for x in rd if not math.isnan(x)]
+        row["recovery_distance_m"] = float(np.mean(ok)) if ok else nan
+        row["n_recovered"] = float(len(ok))
+        row["disturbance_kind"] = ",".join(sorted({k for k, _ in dist_times}))
+    else:
+        row["recovery_distance_m"] = nan
+        row["n_recovered"] = 0.0 if dist_times else nan
+        row["disturbance_kind"] = ",".join(sorted({k for k, _ in dist_times}))
+    if lat is not None:
+        e = endpoint_error(t, lat, out_)
+        row["endpoint_lat_m"] = e
+        row["endpoint_error_m"] = abs(e)
+    else:
+        row["endpoint_lat_m"] = row["endpoint_error_m"] = nan
+
+    for key, name in (("sat_active", "sat_fraction"), ("proj_active", "proj_fraction")):
+        a = log.get(key)
+        if a is None:
+            row[name] = nan
+            continue
+        a = np.asarray(a, dtype=bool)[w]
+        row[name] = float(np.mean(a.any(axis=1) if a.ndim == 2 else a))
+    for key in ("amp_corr", "phase_corr", "stiff_corr"):
+        a = _arr(log, key)
+        row[f"{key}_mean_abs"] = float(np.mean(np.abs(a[w]))) if a is not None else nan
+
+    st = _arr(log, "step_time")
+    if st is not None:
+        row.update(latency_stats(st, warmup_steps=cfg.warmup_steps, control_hz=cfg.control_hz))
+    else:
+        row.update(latency_stats(np.zeros(0)))
+    for key in sorted(log):
+        if key.startswith("time_"):
+            x = np.asarray(log[key], dtype=float)[cfg.warmup_steps:]
+            row[f"timing_{key[5:]}_ms"] = float(np.nanmean(x) * 1e3) if x.size else nan
+    return row

@@ -1,0 +1,188 @@
+"""The closed loop at the spec's control rate (80 Hz): rig, controller and referee.
+
+`run_traversal` joins a `Rig` and a `Controller`, times every control step (and the
+parts a controller reports: field update, inference, projection), logs commands,
+sensors and ground truth into preallocated arrays, and referees the trial with the
+DESIGN.md definitions:
+
+* success: the head passes the exit (centreline distance ``exit_s`` from its start)
+  within ``time_limit_s``, without a jam or a safety abort;
+* jam: the head gains less than ``jam_eps_m`` along the centreline over
+  ``jam_window_s``;
+* a safety abort ends the trial when the controller's supervisor reports one.
+
+The log is the reference format of `snakeop.analysis.metrics` (keys documented there).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from snakeop.control.base import Command, Controller, SceneInfo
+from snakeop.dynamics.rig import Rig
+
+__all__ = ["LoopConfig", "Traversal", "run_traversal"]
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Referee and logging settings of one traversal.
+
+    Attributes:
+        time_limit_s: trial time limit (s).
+        jam_window_s: window over which no progress means a jam (s).
+        jam_eps_m: progress below which the window counts as a jam (m).
+        forward_speed_m_s: the low-rate task command sent to every controller.
+        log_sensors: also log the raw sensor streams the controller saw.
+    """
+
+    time_limit_s: float = 60.0
+    jam_window_s: float = 10.0
+    jam_eps_m: float = 0.02
+    forward_speed_m_s: float = 0.05
+    log_sensors: bool = True
+
+    def __post_init__(self) -> None:
+        for nm in ("time_limit_s", "jam_window_s", "jam_eps_m"):
+            v = getattr(self, nm)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{nm}={v!r} must be a positive finite number")
+
+
+@dataclass
+class Traversal:
+    """The outcome of one trial: the log arrays, scalar metadata and supervisor events."""
+
+    log: dict[str, np.ndarray]
+    meta: dict[str, Any]
+    events: list[dict[str, Any]]
+
+    @property
+    def success(self) -> bool:
+        return bool(self.meta["success"])
+
+
+def run_traversal(rig: Rig, controller: Controller, *, config: LoopConfig = LoopConfig(), seed: int = 0,
+                  privileged: bool = False, progress: Callable[[float], None] | None = None) -> Traversal:
+    """Run one traversal from the rig's initial state until success, jam, abort or timeout."""
+    sp = rig.spec
+    obs = rig.reset(seed=seed)
+    info = SceneInfo(spec=sp, forward_speed_m_s=config.forward_speed_m_s,
+                     privileged=rig.scene if privileged else None)
+    controller.reset(info, seed=seed)
+    dt = sp.control_period_s
+    n_max = int(round(config.time_limit_s / dt))
+    nj, nl, ns = sp.n_joints, sp.n_links, len(sp.strip_names)
+    log = _alloc(n_max, nj, nl, ns, config.log_sensors)
+    exit_s = rig.exit_distance_m
+    win = int(round(config.jam_window_s / dt))
+    outcome = "timeout"
+    n = 0
+    events: list[dict[str, Any]] = []
+    for n in range(n_max):
+        t0 = time.perf_counter()
+        cmd = controller.step(obs)
+        t_ctrl = time.perf_counter() - t0
+        rig.apply(cmd)
+        obs_next = rig.observe()
+        tr = rig.truth()
+        _record(log, n, tr, cmd, rig, obs if config.log_sensors else None, t_ctrl, controller.timing())
+        obs = obs_next
+        if progress is not None and n % 80 == 0:
+            progress(tr["t"])
+        if cmd.info.get("abort"):
+            outcome = "abort"
+            events.append({"t": tr["t"], "cause": cmd.info.get("abort"), "action": "abort"})
+            break
+        if tr["head_s"] >= exit_s:
+            outcome = "success"
+            break
+        if n >= win and log["head_s"][n] - log["head_s"][n - win] < config.jam_eps_m:
+            outcome = "jam"
+            break
+    T = n + 1
+    log = {k: v[:T] for k, v in log.items()}
+    sup = getattr(controller, "supervisor", None)
+    if sup is not None:
+        events.extend(getattr(sup, "events", []))
+    meta = {
+        "outcome": outcome,
+        "success": outcome == "success",
+        "controller": getattr(controller, "name", type(controller).__name__),
+        "exit_s": exit_s,
+        "time_limit_s": config.time_limit_s,
+        "jam_window_s": config.jam_window_s,
+        "jam_eps_m": config.jam_eps_m,
+        "total_mass_kg": float(rig.model.body_subtreemass[rig.link_body_ids[0]]),
+        "g": float(-rig.model.opt.gravity[2]),
+        "n_links": sp.n_links,
+        "link_length_m": sp.link_length_m,
+        "control_hz": sp.control_hz,
+        "abort": events[-1]["cause"] if outcome == "abort" else None,
+        "disturbances": [d.to_dict() for d in rig.disturbances],
+        "seed": seed,
+        "loop": asdict(config),
+        "energy_j": rig.energy_j,
+        **{k: v for k, v in rig.scene.params.to_dict().items()},
+        "width_m": rig.scene.width_m,
+    }
+    return Traversal(log=log, meta=meta, events=events)
+
+
+def _alloc(n: int, nj: int, nl: int, ns: int, sensors: bool) -> dict[str, np.ndarray]:
+    f = lambda *shape: np.zeros((n, *shape))  # noqa: E731
+    log = {
+        "t": f(), "head_s": f(), "head_lat": f(), "head_xy": f(2), "heading_err": f(), "z": f(),
+        "q": f(nj), "qd": f(nj), "q_cmd": f(nj), "stiffness": f(nj), "tau": f(nj), "current": f(nj),
+        "elec_power": f(), "slip_speed": f(nl), "wall_force": f(nl), "pressure": f(ns), "temp_c": f(nj),
+        "link_pose": f(nl, 3),
+        "amp_corr": f(nj), "phase_corr": f(nj), "stiff_corr": f(nj),
+        "sat_active": np.zeros((n, nj), dtype=bool), "proj_active": np.zeros(n, dtype=bool),
+        "current_limit": np.zeros(n, dtype=bool), "step_time": f(),
+        "t_field": f(), "t_infer": f(), "t_project": f(),
+    }
+    if sensors:
+        log.update({"obs_q": f(nj), "obs_qd": f(nj), "obs_current": f(nj), "obs_accel": f(nl, 3),
+                    "obs_pressure": f(ns)})
+    return log
+
+
+def _record(log: dict, n: int, tr: dict, cmd: Command, rig: Rig, obs, t_ctrl: float, timing: dict) -> None:
+    log["t"][n] = tr["t"]
+    log["head_s"][n] = tr["head_s"]
+    log["head_lat"][n] = tr["head_lat"]
+    log["head_xy"][n] = tr["head_xy"]
+    log["heading_err"][n] = tr["head_heading_err"]
+    log["z"][n] = tr["z"]
+    log["q"][n] = tr["q"]
+    log["qd"][n] = tr["qd"]
+    log["q_cmd"][n] = rig.commanded
+    log["stiffness"][n] = rig._k
+    log["tau"][n] = tr["tau"]
+    log["current"][n] = tr["current"]
+    log["elec_power"][n] = tr["elec_power"]
+    log["slip_speed"][n] = tr["slip_speed"]
+    log["wall_force"][n] = tr["wall_force"]
+    log["pressure"][n] = tr["pressure"]
+    log["temp_c"][n] = tr["temp_c"]
+    log["link_pose"][n] = rig.link_poses()
+    info = cmd.info
+    for key in ("amp_corr", "phase_corr", "stiff_corr", "sat_active"):
+        if key in info:
+            log[key][n] = info[key]
+    log["proj_active"][n] = bool(info.get("proj_active", False))
+    log["current_limit"][n] = bool(info.get("current_limit", False))
+    log["step_time"][n] = t_ctrl
+    log["t_field"][n] = timing.get("field", 0.0)
+    log["t_infer"][n] = timing.get("inference", 0.0)
+    log["t_project"][n] = timing.get("projection", 0.0)
+    if obs is not None:
+        log["obs_q"][n] = obs.q
+        log["obs_qd"][n] = obs.qd
+        log["obs_current"][n] = obs.current
+        log["obs_accel"][n] = obs.accel
+        log["obs_pressure"][n] = obs.pressure

@@ -1,0 +1,261 @@
+"""The simulated plant: a compiled scene with the robot's actuators, sensors and ground truth.
+
+`Rig` owns one `mujoco.MjModel`/`MjData` pair built from a `Scene`. Each control tick:
+
+1. `apply(command)`: the impedance servos get their target angles and gains (written
+   into the model's actuator parameters, so the servo law tau = k (q* - q) - c qd acts
+   at every physics substep), the torque limit follows the motor's temperature, the
+   disturbances act, and ``spec.substeps`` physics steps run in one C call;
+2. `observe()`: the sensor models turn the simulator state into an `Observation`
+   (what a controller may read);
+3. `truth()`: ground truth (pose, progress, slip, wall forces, energy), logged
+   separately and never handed to a controller.
+
+Sensor models: encoders are quantised (``encoder_bits``) with a slow per-joint drift;
+velocity and current carry white noise; current follows the torque through
+`MotorModel` (no-load current, heating); accelerometers are MuJoCo's site
+accelerometers (link frame, including gravity) plus noise; pressure strips are MuJoCo
+touch sensors over the strip's patch (normal contact force) plus a calibratable
+offset, noise, and saturation at the maximum safe skin load.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import mujoco
+import numpy as np
+
+from snakeop.control.base import Command, Observation
+from snakeop.dynamics.actuator import MotorModel
+from snakeop.dynamics.disturbances import Disturbance
+from snakeop.dynamics.scene import Scene
+
+__all__ = ["Rig"]
+
+
+class Rig:
+    """One simulated traversal rig.
+
+    Args:
+        scene: the built scene (its MJCF is compiled here).
+        seed: seeds sensor noise, drift and offsets and the disturbances.
+        disturbances: composable `Disturbance` objects.
+        sensor_noise: False gives ideal sensors (quantisation and saturation stay).
+    """
+
+    def __init__(self, scene: Scene, *, seed: int = 0, disturbances: Sequence[Disturbance] = (),
+                 sensor_noise: bool = True) -> None:
+        self.scene = scene
+        self.spec = scene.snake
+        self.model = scene.compile()
+        self.data = mujoco.MjData(self.model)
+        self.disturbances = tuple(disturbances)
+        self.sensor_noise = sensor_noise
+        self.seed = int(seed)
+        self.motor = MotorModel(self.spec.actuator, self.spec.n_joints)
+        self.fault_state: dict = {}
+        self._index()
+        self.reset(seed=self.seed)
+
+    # ---- set-up ------------------------------------------------------------------
+    def _index(self) -> None:
+        m, sp = self.model, self.spec
+        jid = [m.joint(n).id for n in sp.joint_names]
+        self.joint_qadr = m.jnt_qposadr[jid].copy()
+        self.joint_dadr = m.jnt_dofadr[jid].copy()
+        self.root_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in ("root_x", "root_y", "root_z", "root_yaw")])
+        self.link_body_ids = np.array([m.body(f"link{k}").id for k in range(sp.n_links)])
+        self.link_geom_ids = np.array([m.geom(f"capsule{k}").id for k in range(sp.n_links)])
+        self.geom_link = np.full(m.ngeom, -1, dtype=np.int64)
+        self.geom_link[self.link_geom_ids] = np.arange(sp.n_links)
+        self.geom_is_obstacle = (m.geom_priority > 0) & (m.geom_type != mujoco.mjtGeom.mjGEOM_PLANE)
+        self.head_site = m.site("head_tip").id
+        acc0 = m.sensor("acc0").id
+        self.acc_slice = slice(m.sensor_adr[acc0], m.sensor_adr[acc0] + 3 * sp.n_links)
+        if sp.strip_names:
+            s0 = m.sensor(sp.strip_names[0]).id
+            self.touch_slice = slice(m.sensor_adr[s0], m.sensor_adr[s0] + len(sp.strip_names))
+        else:
+            self.touch_slice = slice(0, 0)
+        self.link_mass = m.body_mass[self.link_body_ids].copy()
+        self._root_body = int(m.body_rootid[self.link_body_ids[0]])
+        self._k = np.empty(sp.n_joints)
+        self._c = np.empty(sp.n_joints)
+
+    def reset(self, *, seed: int | None = None) -> Observation:
+        """Back to the initial state; re-seed noise, drift, offsets and disturbances."""
+        if seed is not None:
+            self.seed = int(seed)
+        sp = self.spec
+        self.rng = np.random.default_rng(self.seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.motor.reset()
+        self.motor.extra_heat_w[:] = 0.0
+        self.fault_state.clear()
+        self.t = 0.0
+        self.n_ticks = 0
+        s = sp.sensors
+        self.enc_drift = self.rng.uniform(-1, 1, sp.n_joints) * s.encoder_drift_rad_per_s
+        self.strip_offset = self.rng.uniform(0.5, 1.0, len(sp.strip_names)) * s.pressure_offset_n
+        self.energy_j = 0.0
+        act = sp.actuator
+        self.set_gains(np.full(sp.n_joints, act.stiffness_nm_per_rad), np.full(sp.n_joints, act.damping_nms_per_rad))
+        self.data.ctrl[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        self._last_cmd = np.zeros(sp.n_joints)
+        return self.observe()
+
+    # ---- actuation ---------------------------------------------------------------
+    def set_gains(self, stiffness: np.ndarray, damping: np.ndarray) -> None:
+        act = self.spec.actuator
+        np.clip(stiffness, *act.stiffness_range_nm_per_rad, out=self._k)
+        np.clip(damping, *act.damping_range_nms_per_rad, out=self._c)
+        m = self.model
+        m.actuator_gainprm[:, 0] = self._k
+        m.actuator_biasprm[:, 1] = -self._k
+        m.actuator_biasprm[:, 2] = -self._c
+
+    def apply(self, command: Command) -> None:
+        """Send one command and advance the physics by one control period.
+
+        The servo hardware enforces its own limits whatever it is sent: target angles
+        are clipped to the joint range (NaN holds the last target), gains to their
+        ranges, torque to the motor's current limit.
+        """
+        sp = self.spec
+        lim = sp.joint_limit_rad
+        q_t = np.array(command.q_target, dtype=float, copy=True).reshape(sp.n_joints)
+        bad = ~np.isfinite(q_t)
+        q_t[bad] = self._last_cmd[bad]
+        np.clip(q_t, -lim, lim, out=q_t)
+        k = np.array(command.stiffness, dtype=float, copy=True).reshape(sp.n_joints)
+        k[~np.isfinite(k)] = sp.actuator.stiffness_nm_per_rad
+        c = np.array(command.damping, dtype=float, copy=True).reshape(sp.n_joints)
+        c[~np.isfinite(c)] = sp.actuator.damping_nms_per_rad
+        for dist in self.disturbances:
+            dist.command(q_t, k, self, self.t)
+        self.set_gains(k, c)
+        tl = self.motor.torque_limit()
+        self.model.actuator_forcerange[:, 0] = -tl
+        self.model.actuator_forcerange[:, 1] = tl
+        self.data.ctrl[:] = q_t
+        self._last_cmd = q_t
+        if self.disturbances:
+            self.data.xfrc_applied[:] = 0.0
+            for dist in self.disturbances:
+                dist.physics(self, self.t)
+        mujoco.mj_step(self.model, self.data, nstep=sp.substeps)
+        self.n_ticks += 1
+        self.t = self.n_ticks * sp.control_period_s
+        # drive electrics and heating at the control rate
+        tau = self.data.actuator_force
+        qd = self.data.qvel[self.joint_dadr]
+        power, i = self.motor.electrical_power(tau, qd)
+        self.energy_j += float(power.sum()) * sp.control_period_s
+        self._current = i
+        self._elec_power = float(power.sum())
+        self.motor.advance(i, sp.control_period_s)
+
+    @property
+    def commanded(self) -> np.ndarray:
+        """The joint targets actually applied at the last tick (after the servo's clipping)."""
+        return self._last_cmd
+
+    # ---- sensing -----------------------------------------------------------------
+    def observe(self) -> Observation:
+        """The sensor streams at the current tick (never ground truth)."""
+        sp, d, s = self.spec, self.data, self.spec.sensors
+        rng = self.rng
+        q_true = d.qpos[self.joint_qadr]
+        qd_true = d.qvel[self.joint_dadr]
+        quantum = 2 * math.pi / 2**s.encoder_bits
+        q = np.round((q_true + self.enc_drift * self.t) / quantum) * quantum
+        tau = d.actuator_force
+        current = self.motor.current(tau, qd_true)
+        accel = d.sensordata[self.acc_slice].reshape(sp.n_links, 3).copy()
+        pressure = d.sensordata[self.touch_slice] + self.strip_offset
+        if self.sensor_noise:
+            qd = qd_true + rng.normal(0.0, s.velocity_noise_rad_s, sp.n_joints)
+            current = current + rng.normal(0.0, s.current_noise_a, sp.n_joints)
+            accel += rng.normal(0.0, s.accel_noise_m_s2, accel.shape)
+            pressure = pressure + rng.normal(0.0, s.pressure_noise_n, pressure.shape)
+        else:
+            qd = qd_true.copy()
+        pressure = np.clip(pressure, 0.0, s.max_safe_skin_load_n)
+        obs = Observation(t=self.t, q=q, qd=qd, current=current, accel=accel, pressure=pressure,
+                          module_ok=np.ones(sp.n_links, dtype=bool))
+        for dist in self.disturbances:
+            dist.sensors(obs, sp, self.t, rng)
+        return obs
+
+    # ---- ground truth --------------------------------------------------------------
+    def link_poses(self) -> np.ndarray:
+        """(n_links, 3) world x, y of each link's front joint and its heading (rad)."""
+        d, ids = self.data, self.link_body_ids
+        R = d.xmat[ids]
+        return np.column_stack([d.xpos[ids, 0], d.xpos[ids, 1], np.arctan2(R[:, 3], R[:, 0])])
+
+    def slip_speed(self) -> np.ndarray:
+        """Transverse floor slip speed of every link centre (m/s), ground truth."""
+        d, ids = self.data, self.link_body_ids
+        cv = d.cvel[ids]
+        r = d.xipos[ids] - d.subtree_com[self._root_body]
+        # planar: the angular velocity is about z only, so v = v0 + w_z e_z x r
+        vx = cv[:, 3] - cv[:, 2] * r[:, 1]
+        vy = cv[:, 4] + cv[:, 2] * r[:, 0]
+        R = d.xmat[ids]
+        return np.abs(vx * R[:, 1] + vy * R[:, 4])
+
+    def wall_forces(self) -> np.ndarray:
+        """Normal force (N) on every link from walls, supports and blocks, ground truth."""
+        d, n = self.data, self.spec.n_links
+        out = np.zeros(n)
+        if d.ncon == 0:
+            return out
+        g = d.contact.geom
+        adr = d.contact.efc_address
+        l1, l2 = self.geom_link[g[:, 0]], self.geom_link[g[:, 1]]
+        ob1, ob2 = self.geom_is_obstacle[g[:, 0]], self.geom_is_obstacle[g[:, 1]]
+        link = np.where(l1 >= 0, l1, l2)
+        sel = (link >= 0) & (ob1 | ob2) & (adr >= 0)
+        if sel.any():
+            np.add.at(out, link[sel], d.efc_force[adr[sel]])
+        return out
+
+    def truth(self) -> dict[str, np.ndarray | float]:
+        """Ground truth at the current tick (for logs and referees only)."""
+        d = self.data
+        head = d.site_xpos[self.head_site, :2].copy()
+        s, lat, heading = self.scene.centreline.project_point(head[0], head[1])
+        R0 = d.xmat[self.link_body_ids[0]]
+        tau = d.actuator_force.copy()
+        qd = d.qvel[self.joint_dadr].copy()
+        cur = getattr(self, "_current", np.zeros(self.spec.n_joints))
+        return {
+            "t": self.t,
+            "head_xy": head,
+            "head_s": float(s) - self.scene.centreline.s_start_head,
+            "head_lat": float(lat),
+            "head_heading_err": _wrap(math.atan2(R0[3], R0[0]) - heading),
+            "q": d.qpos[self.joint_qadr].copy(),
+            "qd": qd,
+            "tau": tau,
+            "current": np.asarray(cur).copy(),
+            "elec_power": getattr(self, "_elec_power", 0.0),
+            "slip_speed": self.slip_speed(),
+            "wall_force": self.wall_forces(),
+            "pressure": d.sensordata[self.touch_slice].copy(),
+            "temp_c": self.motor.temp_c.copy(),
+            "z": float(d.qpos[self.root_qadr[2]]),
+        }
+
+    @property
+    def exit_distance_m(self) -> float:
+        c = self.scene.centreline
+        return c.s_exit - c.s_start_head
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi

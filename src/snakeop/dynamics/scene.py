@@ -1,0 +1,542 @@
+"""Scene parameters and the confined-space fixtures, as pure functions to `mujoco.MjSpec`.
+
+A scene is a fixture (straight pipe, 90° elbow, rubble slot, cable tray) built from
+its parameters, with the snake of a `SnakeSpec` placed in its entry straight. The
+planar rig: the snake's head link carries x, y, z (vertical, so the floor carries the
+weight) and yaw; each further link hangs from its predecessor by an actuated yaw
+hinge. Contacts:
+
+* snake ↔ floor: one explicit ``<pair>`` per link capsule with anisotropic friction
+  (along the capsule: ``mu / anisotropy``; across it: ``mu``). MuJoCo's capsule–plane
+  collider orients the contact frame along the capsule axis, so the two tangential
+  coefficients act along and across the body (checked by a test).
+* snake ↔ walls, snake ↔ loose blocks: default collisions with the wall/block geoms
+  given a higher ``priority``, so the friction in effect is the liner's, not the skin's.
+* snake ↔ snake: enabled (non-adjacent links can touch in a tight bend).
+
+Every length is in metres; angles in radians (the compiler's ``degree`` is off).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from snakeop.dynamics.spec import SnakeSpec, SpecError
+
+__all__ = [
+    "FIXTURES",
+    "CLEARANCE_LEVELS",
+    "FRICTION_LEVELS",
+    "SceneParams",
+    "Centreline",
+    "Scene",
+    "build_scene",
+    "mjcf_hash",
+]
+
+FIXTURES = ("straight", "elbow", "rubble", "tray")
+CLEARANCE_LEVELS = (1.05, 1.10, 1.20, 1.40, 1.60, 1.80)
+FRICTION_LEVELS = (0.24, 0.32, 0.45, 0.56, 0.68)
+
+# collision bitmasks
+_SNAKE, _WALL, _FLOOR, _BLOCK = 1, 2, 4, 8
+_WALL_HEIGHT_FACTOR = 1.6  # wall height in body diameters
+_WALL_THICKNESS_M = 0.02
+_LEAD_IN_M = 0.06  # centreline distance ahead of the head at the start
+
+
+@dataclass(frozen=True)
+class SceneParams:
+    """Parameters of one scene. `build_scene` is a pure function of these and a spec.
+
+    Attributes:
+        fixture: one of ``FIXTURES``.
+        clearance: κ = passage width ÷ body diameter (> 1). In the tray, κ is the
+            narrowest width (between the supports); in the rubble slot, the nominal
+            width between the block faces.
+        friction: the liner's friction coefficient, on walls and floor.
+        length_m: centreline distance the head must travel to pass the exit.
+        bend_radius_m: elbow centreline radius (elbow only).
+        payload_kg: extra mass carried by link ``payload_link``.
+        payload_offset_m: lateral offset of the payload from the link axis.
+        seed: seeds everything random in the scene (rubble layout, loose blocks).
+        loose_fraction: share of rubble-slot blocks that are loose bodies.
+        support_pitch_m: cable-tray support spacing.
+        isotropic_floor: make floor friction isotropic (physics validation only).
+        walls: False gives open ground (physics validation only).
+    """
+
+    fixture: str = "straight"
+    clearance: float = 1.4
+    friction: float = 0.45
+    length_m: float = 1.0
+    bend_radius_m: float = 0.5
+    payload_kg: float = 0.0
+    payload_link: int = 8
+    payload_offset_m: float = 0.0
+    seed: int = 0
+    loose_fraction: float = 0.3
+    support_pitch_m: float = 0.16
+    isotropic_floor: bool = False
+    walls: bool = True
+
+    def __post_init__(self) -> None:
+        if self.fixture not in FIXTURES:
+            raise SpecError(f"unknown fixture {self.fixture!r}: valid fixtures are {', '.join(FIXTURES)}")
+        _num("clearance", self.clearance, 1.0, 20.0, lo_open=True)
+        _num("friction", self.friction, 0.0, 2.0, lo_open=True)
+        _num("length_m", self.length_m, 0.1, 20.0)
+        _num("bend_radius_m", self.bend_radius_m, 0.15, 5.0)
+        _num("payload_kg", self.payload_kg, 0.0, 5.0)
+        _num("payload_offset_m", self.payload_offset_m, -0.1, 0.1)
+        _num("loose_fraction", self.loose_fraction, 0.0, 1.0)
+        _num("support_pitch_m", self.support_pitch_m, 0.05, 1.0)
+        if not isinstance(self.payload_link, int) or isinstance(self.payload_link, bool) or self.payload_link < 0:
+            raise SpecError(f"payload_link must be a non-negative integer, got {self.payload_link!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise SpecError(f"seed must be a non-negative integer, got {self.seed!r}")
+
+    def width_m(self, spec: SnakeSpec) -> float:
+        return self.clearance * spec.diameter_m
+
+    def with_(self, **kw: Any) -> "SceneParams":
+        return replace(self, **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SceneParams":
+        names = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise SpecError(f"unknown scene parameter(s): {', '.join(unknown)}")
+        return cls(**d)
+
+
+def _num(name: str, v: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+        raise SpecError(f"{name} must be a finite number, got {v!r}")
+    if (v <= lo if lo_open else v < lo) or v > hi:
+        raise SpecError(f"{name}={v!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class Centreline:
+    """The passage centreline as a dense polyline with arc length (metres).
+
+    ``project`` maps world (x, y) points to arc length s, lateral offset (left
+    positive) and the local tangent heading.
+    """
+
+    points: np.ndarray  # (N, 2)
+    s: np.ndarray  # (N,)
+    s_start_head: float
+    s_exit: float
+
+    @staticmethod
+    def from_points(points: np.ndarray, s_start_head: float, s_exit: float) -> "Centreline":
+        seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        return Centreline(points, np.concatenate([[0.0], np.cumsum(seg)]), s_start_head, s_exit)
+
+    def project_point(self, x: float, y: float) -> tuple[float, float, float]:
+        """`project` for one point, without array overhead (used every control tick)."""
+        a, d = self.points[:-1], np.diff(self.points, axis=0)
+        rx, ry = x - a[:, 0], y - a[:, 1]
+        L2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+        t = np.clip((rx * d[:, 0] + ry * d[:, 1]) / L2, 0.0, 1.0)
+        ex, ey = rx - t * d[:, 0], ry - t * d[:, 1]
+        k = int(np.argmin(ex * ex + ey * ey))
+        L = math.sqrt(L2[k])
+        tx, ty = d[k, 0] / L, d[k, 1] / L
+        return float(self.s[k] + t[k] * L), float(tx * ey[k] - ty * ex[k]), math.atan2(ty, tx)
+
+    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arc length, signed lateral offset and tangent heading of points ``xy`` (..., 2)."""
+        xy = np.asarray(xy, dtype=float)
+        flat = xy.reshape(-1, 2)
+        a = self.points[:-1]
+        d = np.diff(self.points, axis=0)
+        L2 = np.einsum("ij,ij->i", d, d)
+        rel = flat[:, None, :] - a[None]
+        t = np.clip(np.einsum("nij,ij->ni", rel, d) / L2, 0.0, 1.0)
+        proj = a[None] + t[..., None] * d[None]
+        dist2 = np.sum((flat[:, None, :] - proj) ** 2, axis=-1)
+        k = np.argmin(dist2, axis=1)
+        n = np.arange(flat.shape[0])
+        seg_len = np.sqrt(L2[k])
+        s = self.s[k] + t[n, k] * seg_len
+        tan = d[k] / seg_len[:, None]
+        r = flat - proj[n, k]
+        lat = tan[:, 0] * r[:, 1] - tan[:, 1] * r[:, 0]
+        head = np.arctan2(tan[:, 1], tan[:, 0])
+        shp = xy.shape[:-1]
+        return s.reshape(shp), lat.reshape(shp), head.reshape(shp)
+
+    def point_at(self, s: float) -> tuple[np.ndarray, float]:
+        """World (x, y) and tangent heading at arc length s."""
+        s = float(np.clip(s, 0.0, self.s[-1]))
+        k = int(np.clip(np.searchsorted(self.s, s) - 1, 0, len(self.s) - 2))
+        d = self.points[k + 1] - self.points[k]
+        L = float(np.linalg.norm(d))
+        t = (s - self.s[k]) / L
+        return self.points[k] + t * d, math.atan2(d[1], d[0])
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A built scene: the `MjSpec`, its parameters and the privileged geometry.
+
+    ``walls`` lists every wall and support as oriented boxes (cx, cy, heading, half
+    length, half thickness) for the teacher's signed distances; ``loose`` marks which
+    rubble blocks are free bodies. Ground truth only: never handed to a controller.
+    """
+
+    spec: mujoco.MjSpec
+    params: SceneParams
+    snake: SnakeSpec
+    centreline: Centreline
+    walls: np.ndarray  # (M, 5)
+    loose: np.ndarray  # (M,) bool
+    xml: str = field(repr=False, default="")
+
+    @property
+    def width_m(self) -> float:
+        return self.params.width_m(self.snake)
+
+    def compile(self) -> mujoco.MjModel:
+        return self.spec.compile()
+
+
+def mjcf_hash(xml: str) -> str:
+    return hashlib.sha256(xml.encode()).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------------
+# the snake
+# ---------------------------------------------------------------------------------
+
+
+def _add_snake(spec: mujoco.MjSpec, snake: SnakeSpec, params: SceneParams, x0: float, y0: float, yaw0: float) -> None:
+    r, ell = snake.radius_m, snake.link_length_m
+    act = snake.actuator
+    ixx, iyy, izz = snake.link_inertia_kgm2
+    parent = spec.worldbody
+    for k in range(snake.n_links):
+        if k == 0:
+            body = parent.add_body(name="link0", pos=[x0, y0, r], quat=_yaw_quat(yaw0))
+            body.add_joint(name="root_x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0])
+            body.add_joint(name="root_y", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0])
+            body.add_joint(name="root_z", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1])
+            body.add_joint(name="root_yaw", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
+        else:
+            body = parent.add_body(name=f"link{k}", pos=[-ell, 0, 0])
+            body.add_joint(
+                name=f"joint{k - 1}",
+                type=mujoco.mjtJoint.mjJNT_HINGE,
+                axis=[0, 0, 1],
+                range=[-snake.joint_limit_rad, snake.joint_limit_rad],
+                limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+                armature=act.joint_armature_kgm2,
+                frictionloss=act.joint_friction_nm,
+            )
+        # body frame origin at the link's front joint; the link extends along -x.
+        body.mass = snake.link_mass_kg
+        body.ipos = [-0.5 * ell, 0, 0]
+        body.inertia = [ixx, iyy, izz]
+        body.explicitinertial = True
+        body.add_geom(
+            name=f"capsule{k}",
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+            fromto=[0, 0, 0, -ell, 0, 0],
+            size=[r, 0, 0],
+            contype=_SNAKE,
+            conaffinity=_SNAKE | _WALL | _BLOCK,
+            condim=3,
+            friction=[0.1, 0.005, 0.0001],
+            priority=0,
+            rgba=[0.85, 0.45, 0.1, 1] if k else [0.9, 0.2, 0.1, 1],
+            group=1,
+        )
+        body.add_site(name=f"imu{k}", pos=[-0.5 * ell, 0, 0], size=[0.005, 0, 0])
+        if k in snake.instrumented_links:
+            half_len = 0.5 * snake.sensors.pressure_strip_length_m
+            for side in snake.sensors.pressure_strip_sides:
+                sgn = 1.0 if side == "left" else -1.0
+                body.add_site(
+                    name=f"strip{k}_{side}",
+                    type=mujoco.mjtGeom.mjGEOM_BOX,
+                    pos=[-0.5 * ell, sgn * 0.9 * r, 0],
+                    size=[half_len, 0.45 * r, 0.6 * r],
+                    rgba=[0.1, 0.6, 0.9, 0.3],
+                )
+        if k == params.payload_link and params.payload_kg > 0:
+            body.add_geom(
+                name="payload",
+                type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                size=[0.4 * r, 0, 0],
+                pos=[-0.5 * ell, params.payload_offset_m, 0],
+                mass=params.payload_kg,
+                contype=0,
+                conaffinity=0,
+                rgba=[0.3, 0.3, 0.3, 1],
+            )
+        parent = body
+    # the head carries a site at its tip for progress/endpoint measurement
+    spec.body("link0").add_site(name="head_tip", pos=[r, 0, 0], size=[0.004, 0, 0])
+
+    # impedance servos: tau = k (q* - q) - c qdot, gains rewritten each control step
+    for j in range(snake.n_joints):
+        a = spec.add_actuator(
+            name=f"servo{j}",
+            target=f"joint{j}",
+            trntype=mujoco.mjtTrn.mjTRN_JOINT,
+        )
+        a.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+        a.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+        a.gainprm[0] = act.stiffness_nm_per_rad
+        a.biasprm[0] = 0.0
+        a.biasprm[1] = -act.stiffness_nm_per_rad
+        a.biasprm[2] = -act.damping_nms_per_rad
+        a.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        a.ctrlrange = [-snake.joint_limit_rad, snake.joint_limit_rad]
+        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        a.forcerange = [-act.peak_torque_nm, act.peak_torque_nm]
+
+    # floor pairs: anisotropic friction along/across each capsule
+    mu = params.friction
+    along = mu if params.isotropic_floor else mu / snake.friction_anisotropy
+    for k in range(snake.n_links):
+        spec.add_pair(
+            name=f"floor{k}",
+            geomname1="floor",
+            geomname2=f"capsule{k}",
+            condim=3,
+            friction=[along, mu, 0.0001, 0.0001, 0.0001],
+        )
+
+    # sensors a controller may read (encoders, current come from qpos / actuator force)
+    for k in range(snake.n_links):
+        spec.add_sensor(name=f"acc{k}", type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
+                        objtype=mujoco.mjtObj.mjOBJ_SITE, objname=f"imu{k}")
+    for name in snake.strip_names:
+        spec.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_TOUCH,
+                        objtype=mujoco.mjtObj.mjOBJ_SITE, objname=name)
+
+
+def _yaw_quat(yaw: float) -> list[float]:
+    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+# ---------------------------------------------------------------------------------
+# fixtures
+# ---------------------------------------------------------------------------------
+
+
+def _wall_box(spec: mujoco.MjSpec, name: str, cx: float, cy: float, heading: float, half_len: float,
+              half_thick: float, height: float, mu: float, rgba: list[float], walls: list) -> None:
+    spec.worldbody.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=[cx, cy, 0.5 * height],
+        quat=_yaw_quat(heading),
+        size=[half_len, half_thick, 0.5 * height],
+        contype=_WALL,
+        conaffinity=0,
+        condim=3,
+        friction=[mu, 0.005, 0.0001],
+        priority=1,
+        rgba=rgba,
+    )
+    walls.append((cx, cy, heading, half_len, half_thick))
+
+
+def _side_walls_along(spec, centre_pts: np.ndarray, half_width: float, params: SceneParams, height: float,
+                      walls: list, tag: str, rgba: list[float]) -> None:
+    """Two walls (left, right) along a polyline, inner faces at ±half_width."""
+    ht = 0.5 * _WALL_THICKNESS_M
+    for i in range(len(centre_pts) - 1):
+        a, b = centre_pts[i], centre_pts[i + 1]
+        d = b - a
+        L = float(np.linalg.norm(d))
+        if L < 1e-9:
+            continue
+        h = math.atan2(d[1], d[0])
+        nrm = np.array([-d[1], d[0]]) / L
+        mid = 0.5 * (a + b)
+        for sgn, side in ((1, "L"), (-1, "R")):
+            # a short overlap hides the seams of polygonal arcs
+            c = mid + sgn * nrm * (half_width + ht)
+            _wall_box(spec, f"{tag}{side}{i}", c[0], c[1], h, 0.5 * L + 0.6 * ht, ht, height,
+                      params.friction, rgba, walls)
+
+
+def _straight_centreline(total: float) -> np.ndarray:
+    return np.array([[0.0, 0.0], [total, 0.0]])
+
+
+def _elbow_centreline(entry: float, radius: float, exit_len: float, n_arc: int = 48) -> np.ndarray:
+    pts = [[0.0, 0.0], [entry, 0.0]]
+    for j in range(1, n_arc + 1):
+        th = 0.5 * math.pi * j / n_arc
+        pts.append([entry + radius * math.sin(th), radius * (1 - math.cos(th))])
+    pts.append([entry + radius, radius + exit_len])
+    return np.array(pts)
+
+
+def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
+    """Build the `MjSpec` of a scene: a pure function of ``params`` and ``snake``.
+
+    Raises:
+        SpecError: the scene cannot be built (e.g. an elbow too tight for the links).
+    """
+    snake = snake or SnakeSpec()
+    if params.payload_link >= snake.n_links:
+        raise SpecError(f"payload_link={params.payload_link} is outside its valid range [0, {snake.n_links - 1}]")
+    width = params.width_m(snake)
+    half_w = 0.5 * width
+    height = _WALL_HEIGHT_FACTOR * snake.diameter_m
+    rng = np.random.default_rng(params.seed)
+    body_len = snake.body_length_m
+    s_head0 = body_len + _LEAD_IN_M
+    s_exit = s_head0 + params.length_m
+
+    spec = mujoco.MjSpec()
+    spec.modelname = f"snakeop_{params.fixture}"
+    spec.compiler.degree = False
+    spec.compiler.autolimits = True
+    opt = spec.option
+    opt.timestep = snake.physics_dt_s
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    opt.iterations = 40
+    opt.ls_iterations = 20
+    opt.tolerance = 1e-8
+    spec.stat.extent = 2.0
+    spec.visual.global_.offwidth = 640
+    spec.visual.global_.offheight = 480
+    tc, dr = snake.contact_timeconst_s, snake.contact_dampratio
+
+    spec.worldbody.add_geom(
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[0, 0, 0.05],
+        contype=_FLOOR,
+        conaffinity=0,
+        condim=3,
+        friction=[params.friction, 0.005, 0.0001],
+        priority=1,
+        rgba=[0.8, 0.8, 0.75, 1],
+    )
+    spec.worldbody.add_light(pos=[0, 0, 3], dir=[0, 0, -1])
+
+    walls: list = []
+    loose: list = []
+    fx = params.fixture
+    wall_rgba = [0.55, 0.7, 0.8, 0.9]
+    if fx == "elbow":
+        # a link's chord must fit in the bend: sagitta of a link + body ≤ half the gap
+        r_inner = params.bend_radius_m - half_w
+        if r_inner <= snake.radius_m:
+            raise SpecError(
+                f"bend_radius_m={params.bend_radius_m} is too small for clearance {params.clearance}: "
+                f"the inner wall radius must exceed the body radius {snake.radius_m} m"
+            )
+        exit_len = max(0.0, params.length_m - _LEAD_IN_M - 0.5 * math.pi * params.bend_radius_m) + body_len + 0.3
+        pts = _elbow_centreline(s_head0, params.bend_radius_m, exit_len)
+        s_exit = s_head0 + params.length_m
+        arc_len = s_head0 + 0.5 * math.pi * params.bend_radius_m
+        if s_exit < arc_len + 0.05:
+            raise SpecError(
+                f"length_m={params.length_m} is outside its valid range for the elbow: the exit must lie past "
+                f"the bend (length_m ≥ {arc_len + 0.05 - s_head0:.3f} for bend_radius_m={params.bend_radius_m})"
+            )
+    else:
+        pts = _straight_centreline(s_exit + 0.4)
+    centre = Centreline.from_points(pts, s_head0, s_exit)
+
+    if params.walls:
+        if fx in ("straight", "elbow"):
+            _side_walls_along(spec, pts, half_w, params, height, walls, "wall", wall_rgba)
+            loose = [False] * len(walls)
+        elif fx == "tray":
+            setback = 0.15 * snake.diameter_m
+            _side_walls_along(spec, pts, half_w + setback, params, height, walls, "rail", wall_rgba)
+            loose = [False] * len(walls)
+            x = 0.5 * params.support_pitch_m
+            i = 0
+            ht = 0.5 * _WALL_THICKNESS_M
+            post_half = 0.5 * (setback + 2 * ht)
+            while x < pts[-1, 0]:
+                for sgn, side in ((1, "L"), (-1, "R")):
+                    _wall_box(spec, f"post{side}{i}", x, sgn * (half_w + post_half), 0.0, 0.012, post_half,
+                              height, params.friction, [0.4, 0.5, 0.6, 1], walls)
+                    loose.append(False)
+                x += params.support_pitch_m
+                i += 1
+        elif fx == "rubble":
+            x = 0.0
+            i = 0
+            ht = 0.5 * _WALL_THICKNESS_M
+            total = pts[-1, 0]
+            while x < total:
+                seg = float(rng.uniform(0.10, 0.22))
+                for sgn, side in ((1, "L"), (-1, "R")):
+                    gap = float(rng.uniform(0.02, 0.07))
+                    L = max(0.04, seg - gap)
+                    cx = x + 0.5 * L
+                    jitter = float(rng.uniform(0.0, 0.01)) * snake.diameter_m  # faces set back, never inward
+                    cy = sgn * (half_w + ht + jitter)
+                    heading = float(rng.uniform(-0.03, 0.03))
+                    is_loose = bool(rng.random() < params.loose_fraction) and x > 0.1
+                    if is_loose:
+                        blk = spec.worldbody.add_body(name=f"block{side}{i}", pos=[cx, cy, 0.5 * height],
+                                                      quat=_yaw_quat(heading))
+                        blk.add_freejoint(name=f"block{side}{i}_free")
+                        blk.add_geom(
+                            name=f"blockgeom{side}{i}",
+                            type=mujoco.mjtGeom.mjGEOM_BOX,
+                            size=[0.5 * L, ht, 0.5 * height],
+                            density=600.0,
+                            contype=_BLOCK,
+                            conaffinity=_FLOOR | _WALL | _BLOCK,
+                            condim=3,
+                            friction=[params.friction, 0.005, 0.0001],
+                            priority=1,
+                            rgba=[0.6, 0.5, 0.35, 1],
+                        )
+                        walls.append((cx, cy, heading, 0.5 * L, ht))
+                    else:
+                        _wall_box(spec, f"rock{side}{i}", cx, cy, heading, 0.5 * L, ht, height,
+                                  params.friction, [0.5, 0.45, 0.4, 1], walls)
+                    loose.append(is_loose)
+                x += seg
+                i += 1
+
+    # snake: straight, head at s_head0, tail towards the entrance
+    head_xy, head_yaw = centre.point_at(s_head0)
+    tip = head_xy - snake.radius_m * np.array([math.cos(head_yaw), math.sin(head_yaw)])
+    _add_snake(spec, snake, params, float(tip[0]), float(tip[1]), head_yaw)
+
+    # every contact uses the spec's contact time constant (solref) for stability
+    for g in spec.geoms:
+        g.solref = [tc, dr]
+    for p in spec.pairs:
+        p.solref = [tc, dr]
+
+    xml = spec.to_xml()
+    return Scene(
+        spec=spec,
+        params=params,
+        snake=snake,
+        centreline=centre,
+        walls=np.asarray(walls, dtype=float).reshape(-1, 5),
+        loose=np.asarray(loose, dtype=bool),
+        xml=xml,
+    )
