@@ -49,6 +49,15 @@ def env_task(task: dict) -> dict:
     }
 
 
+def marker_task(task: dict) -> dict:
+    """Leave a file saying the task started, then take a while."""
+    import time
+
+    open(os.path.join(task["dir"], f"started_{task['task_id']}"), "w").close()
+    time.sleep(0.3)
+    return {"task_id": task["task_id"]}
+
+
 def _tasks(n: int = 8) -> list[dict]:
     return [{"task_id": i, "seed": 100 + i, "n": 5 + i} for i in range(n)]
 
@@ -146,6 +155,31 @@ def test_closing_the_iterator_early_cancels_the_rest():
     first = next(it)
     it.close()
     assert first["task_id"] == 0 and calls == [1]
+
+
+def test_keyboard_interrupt_cancels_pending_tasks(tmp_path):
+    backend = LocalBackend(workers=2)
+    pool = backend._executor()
+    tasks = [{"task_id": i, "dir": str(tmp_path)} for i in range(20)]
+
+    def interrupt(done, total):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        list(backend.map_unordered(marker_task, tasks, progress=interrupt))
+    assert backend._pool is None  # dropped, the next call starts a fresh pool
+    pool.shutdown(wait=True)  # let already dispatched tasks finish; cancelled ones never start
+    started = len(list(tmp_path.glob("started_*")))
+    # 2 running + at most a few already handed to the workers' call queue, never all 20
+    assert 2 <= started <= 6
+    assert [r["task_id"] for r in backend.map_unordered(failing_task, [{"task_id": 0}])] == [0]
+    backend.close()
+
+
+def test_forkserver_start_method():
+    with LocalBackend(workers=2, start_method="forkserver") as backend:
+        got = {r["task_id"]: r["sumsq"] for r in backend.map_unordered(square_task, _tasks(3))}
+    assert got == pytest.approx(_reference(_tasks(3)), rel=1e-12)
 
 
 def test_text_progress_eta_extrapolates_mean_task_time():

@@ -18,6 +18,8 @@ The contract for tasks (the whole point of this module being small):
   strings — in particular MuJoCo models travel as MJCF strings (``Scene.xml`` /
   ``MjSpec.to_xml()``), never as ``MjModel``/``MjData`` objects. A worker rebuilds its model
   from the MJCF string (``mujoco.MjModel.from_xml_string``) and sends back arrays only.
+* With ``spawn``/``forkserver`` a script that starts a pool must guard its entry point
+  with ``if __name__ == "__main__":`` (workers re-import the main module).
 * Results arrive in completion order, not submission order: ``fn`` should echo whatever
   identifies its task (a seed, a chunk id) in its result.
 * Workers run single-threaded numerics (``OMP_NUM_THREADS=1`` and friends, torch threads 1):

@@ -38,6 +38,8 @@ class LoopConfig:
         jam_eps_m: progress below which the window counts as a jam (m).
         forward_speed_m_s: the low-rate task command sent to every controller.
         log_sensors: also log the raw sensor streams the controller saw.
+        stop_at_exit: end the trial when the head passes the exit (False for
+            fixed-duration experiments, e.g. speed measurements on open ground).
     """
 
     time_limit_s: float = 60.0
@@ -45,6 +47,7 @@ class LoopConfig:
     jam_eps_m: float = 0.02
     forward_speed_m_s: float = 0.05
     log_sensors: bool = True
+    stop_at_exit: bool = True
 
     def __post_init__(self) -> None:
         for nm in ("time_limit_s", "jam_window_s", "jam_eps_m"):
@@ -98,13 +101,15 @@ def run_traversal(rig: Rig, controller: Controller, *, config: LoopConfig = Loop
             outcome = "abort"
             events.append({"t": tr["t"], "cause": cmd.info.get("abort"), "action": "abort"})
             break
-        if tr["head_s"] >= exit_s:
+        if tr["head_s"] >= exit_s and config.stop_at_exit:
             outcome = "success"
             break
         if n >= win and log["head_s"][n] - log["head_s"][n - win] < config.jam_eps_m:
             outcome = "jam"
             break
     T = n + 1
+    if outcome == "timeout" and log["head_s"][n] >= exit_s:
+        outcome = "success"
     log = {k: v[:T] for k, v in log.items()}
     sup = getattr(controller, "supervisor", None)
     if sup is not None:

@@ -211,7 +211,10 @@ class Scene:
         return self.params.width_m(self.snake)
 
     def compile(self) -> mujoco.MjModel:
-        return self.spec.compile()
+        """Compile the saved MJCF (not the live `MjSpec`), so that every simulation is
+        exactly what the MJCF stored beside its result reproduces: MJCF text keeps about
+        six significant digits, and contact dynamics would amplify the difference."""
+        return mujoco.MjModel.from_xml_string(self.xml)
 
 
 def mjcf_hash(xml: str) -> str:
@@ -390,6 +393,16 @@ def _elbow_centreline(entry: float, radius: float, exit_len: float, n_arc: int =
     return np.array(pts)
 
 
+def _min_bend_radius(snake: SnakeSpec, half_w: float) -> float:
+    r, half_l = snake.radius_m, 0.5 * snake.link_length_m
+    lo, hi = half_w + r, 20.0
+    for _ in range(60):
+        R = 0.5 * (lo + hi)
+        ok = math.sqrt(max(0.0, (R + half_w - r) ** 2 - half_l**2)) >= R - half_w + r
+        lo, hi = (lo, R) if ok else (R, hi)
+    return hi
+
+
 def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
     """Build the `MjSpec` of a scene: a pure function of ``params`` and ``snake``.
 
@@ -441,12 +454,16 @@ def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
     fx = params.fixture
     wall_rgba = [0.55, 0.7, 0.8, 0.9]
     if fx == "elbow":
-        # a link's chord must fit in the bend: sagitta of a link + body ≤ half the gap
-        r_inner = params.bend_radius_m - half_w
-        if r_inner <= snake.radius_m:
+        # a rigid link (segment of length l, radius r) must fit in the annulus: with its
+        # ends on the outer wall, its middle must clear the inner wall
+        r, half_l = snake.radius_m, 0.5 * snake.link_length_m
+        r_out, r_in = params.bend_radius_m + half_w, params.bend_radius_m - half_w
+        mid = math.sqrt(max(0.0, (r_out - r) ** 2 - half_l**2))
+        if r_in <= r or mid < r_in + r:
             raise SpecError(
-                f"bend_radius_m={params.bend_radius_m} is too small for clearance {params.clearance}: "
-                f"the inner wall radius must exceed the body radius {snake.radius_m} m"
+                f"bend_radius_m={params.bend_radius_m} is outside its valid range for clearance "
+                f"{params.clearance}: a {snake.link_length_m} m link of diameter {snake.diameter_m} m "
+                f"does not fit the bend (needs bend_radius_m >= {_min_bend_radius(snake, half_w):.3f})"
             )
         exit_len = max(0.0, params.length_m - _LEAD_IN_M - 0.5 * math.pi * params.bend_radius_m) + body_len + 0.3
         pts = _elbow_centreline(s_head0, params.bend_radius_m, exit_len)

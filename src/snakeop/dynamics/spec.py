@@ -128,7 +128,9 @@ class SensorSpec:
     accel_noise_m_s2: float = 0.08
     pressure_strip_every: int = 2
     pressure_strip_sides: tuple[str, ...] = ("left", "right")
-    pressure_strip_length_m: float = 0.05
+    # the strip covers the whole module, rounded ends included (contacts with a straight
+    # wall sit near the joints, where neighbouring links meet)
+    pressure_strip_length_m: float = 0.14
     pressure_offset_n: float = 0.4
     pressure_noise_n: float = 0.05
     max_safe_skin_load_n: float = 25.0

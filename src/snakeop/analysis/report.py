@@ -1,0 +1,382 @@
+"""Table 1, the figures and ``report.md`` from a results store.
+
+``write_report(store_path, out_dir)`` writes::
+
+    out_dir/table1.md, table1.csv     Table 1 with bootstrap 95% CIs (and the paper's numbers)
+    out_dir/figures/<name>.png        the figures of `snakeop.analysis.figures`
+    out_dir/report.md                 the table, paired CIs, breakdowns, "where GANO loses",
+                                      and the figures with their notes
+
+Table 1 columns, per controller (definitions in `snakeop.analysis.metrics`):
+
+* success (%): mean of ``success`` over all its traversals;
+* speed (cm/s): mean ``speed_m_s`` over all traversals (a failure's speed is its
+  distance ÷ elapsed time);
+* cost: mean normalised transport cost over *successful* traversals (full distance,
+  so runs are comparable; a run that went nowhere has no finite cost);
+* slip events/m: mean ``slip_events_per_m`` over successful traversals;
+* latency (ms): mean of each run's mean control-step time.
+
+CIs are per-controller bootstrap percentile intervals of the mean; comparisons between
+controllers use the paired bootstrap of `snakeop.analysis.stats` (pairs: same
+scenario id and seed).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from snakeop.analysis.figures import (
+    CONTROLLER_LABELS,
+    PAPER_CONTROLLERS,
+    FigureResult,
+    canonical_controller,
+    make_all_figures,
+    order_controllers,
+)
+from snakeop.analysis.stats import BREAKDOWN_KEYS, bootstrap_mean_ci, group_rows, paired_bootstrap
+from snakeop.analysis.store import ResultsStore
+
+__all__ = ["PAPER_TABLE1", "PAPER_CLAIMS", "TABLE1_METRICS", "ReportResult", "table1", "write_table1", "write_report"]
+
+# The paper's Table 1: success %, speed cm/s, cost, slip events/m, latency ms.
+PAPER_TABLE1: dict[str, dict[str, float]] = {
+    "fixed": dict(success_pct=71.4, speed_cm_s=3.18, cost=0.51, slip_per_m=0.42, latency_ms=1.8),
+    "impedance": dict(success_pct=82.6, speed_cm_s=3.74, cost=0.39, slip_per_m=0.29, latency_ms=3.4),
+    "recurrent": dict(success_pct=86.1, speed_cm_s=4.05, cost=0.36, slip_per_m=0.25, latency_ms=13.9),
+    "gano": dict(success_pct=94.8, speed_cm_s=4.62, cost=0.31, slip_per_m=0.18, latency_ms=7.6),
+    "gano_no_pressure": dict(success_pct=88.2, speed_cm_s=4.11, cost=0.37, slip_per_m=0.27, latency_ms=6.9),
+}
+# Further numbers the paper states (for the text's side-by-side comparisons).
+PAPER_CLAIMS: dict[str, Any] = {
+    "success_at_k110_pct": {"fixed": 58.3, "impedance": 76.7, "recurrent": 81.7, "gano": 91.7},
+    "current_limit_runs_pct": {"fixed": 18.6, "impedance": 11.9, "recurrent": 9.8, "gano": 5.1},
+    "gano_vs_recurrent_success_pp": (8.7, 5.1, 12.6),
+    "gano_cost_change_pct": {"fixed": -18.9, "impedance": -10.4},
+    "gano_slip_change_pct": -39.7,
+}
+# (column, source metric, scale, rows used)
+TABLE1_METRICS = (
+    ("success_pct", "success", 100.0, "all"),
+    ("speed_cm_s", "speed_m_s", 100.0, "all"),
+    ("cost", "cost", 1.0, "success"),
+    ("slip_per_m", "slip_events_per_m", 1.0, "success"),
+    ("latency_ms", "latency_mean_ms", 1.0, "all"),
+)
+_HEAD = {"success_pct": "Success (%)", "speed_cm_s": "Speed (cm/s)", "cost": "Cost",
+         "slip_per_m": "Slip events/m", "latency_ms": "Latency (ms)"}
+
+
+@dataclass(frozen=True)
+class ReportResult:
+    """Paths written by `write_report` and the figures' outcomes."""
+
+    report_md: Path
+    table_md: Path
+    table_csv: Path
+    figures: tuple[FigureResult, ...]
+    table: tuple[dict[str, Any], ...]
+
+
+def _f(v: Any) -> float:
+    if v is None or isinstance(v, str):
+        return math.nan
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _is_success(r: Mapping[str, Any]) -> bool:
+    return _f(r.get("success")) == 1.0
+
+
+def table1(rows: Sequence[Mapping[str, Any]], *, n_boot: int = 2000, seed: int = 0,
+           paper_reference: bool = True) -> list[dict[str, Any]]:
+    """Table 1 rows, one per controller (paper order first).
+
+    Returns:
+        dicts with ``controller``, ``label``, ``n``, ``n_success``, for each column of
+        `TABLE1_METRICS` its mean and ``<col>_lo`` / ``<col>_hi`` (95% CI), plus
+        ``current_limit_pct`` (runs with any current-limit trigger), ``latency_p99_ms``
+        (mean of per-run p99), and ``paper_<col>`` where the paper has the controller.
+    """
+    out = []
+    for c in order_controllers({str(r["controller"]) for r in rows}):
+        rc = [r for r in rows if str(r["controller"]) == c]
+        rs = [r for r in rc if _is_success(r)]
+        d: dict[str, Any] = dict(controller=c, label=CONTROLLER_LABELS.get(canonical_controller(c), c),
+                                 n=len(rc), n_success=len(rs))
+        for col, metric, scale, which in TABLE1_METRICS:
+            src = rc if which == "all" else rs
+            m, lo, hi, _ = bootstrap_mean_ci([_f(r.get(metric)) * scale for r in src], n_boot=n_boot, seed=seed)
+            d[col], d[f"{col}_lo"], d[f"{col}_hi"] = m, lo, hi
+        cl = [_f(r.get("current_limit_any")) for r in rc]
+        cl = [x for x in cl if math.isfinite(x)]
+        d["current_limit_pct"] = 100 * float(np.mean(cl)) if cl else math.nan
+        p99 = [_f(r.get("latency_p99_ms")) for r in rc]
+        p99 = [x for x in p99 if math.isfinite(x)]
+        d["latency_p99_ms"] = float(np.mean(p99)) if p99 else math.nan
+        paper = PAPER_TABLE1.get(canonical_controller(c)) if paper_reference else None
+        for col, *_ in TABLE1_METRICS:
+            d[f"paper_{col}"] = paper[col] if paper else math.nan
+        out.append(d)
+    return out
+
+
+def _fmt(v: float, nd: int) -> str:
+    return "–" if not math.isfinite(v) else f"{v:.{nd}f}"
+
+
+_NDIG = {"success_pct": 1, "speed_cm_s": 2, "cost": 2, "slip_per_m": 2, "latency_ms": 1}
+
+
+def _table_md(tab: Sequence[Mapping[str, Any]], paper_reference: bool) -> str:
+    head = ["Controller", "n"] + [_HEAD[c] for c, *_ in TABLE1_METRICS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for d in tab:
+        cells = [d["label"], str(d["n"])]
+        for col, *_ in TABLE1_METRICS:
+            nd = _NDIG[col]
+            s = f"{_fmt(d[col], nd)} [{_fmt(d[col + '_lo'], nd)}, {_fmt(d[col + '_hi'], nd)}]"
+            if paper_reference and math.isfinite(d[f"paper_{col}"]):
+                s += f" (paper {d[f'paper_{col}']:g})"
+            cells.append(s)
+        lines.append("| " + " | ".join(cells) + " |")
+    if paper_reference:
+        shown = {canonical_controller(d["controller"]) for d in tab}
+        for k in PAPER_CONTROLLERS:
+            if k not in shown:
+                p = PAPER_TABLE1[k]
+                lines.append("| " + " | ".join([f"{CONTROLLER_LABELS[k]} (paper only)", "–"]
+                                               + [f"(paper {p[c]:g})" for c, *_ in TABLE1_METRICS]) + " |")
+    lines.append("")
+    lines.append("Mean [bootstrap 95% CI]. Success and speed over all traversals (a failure's speed is "
+                 "distance ÷ elapsed); cost and slip events/m over successful traversals; latency: mean "
+                 "control-step time.")
+    return "\n".join(lines) + "\n"
+
+
+def write_table1(tab: Sequence[Mapping[str, Any]], out_dir: str | Path, *, paper_reference: bool = True) -> tuple[Path, Path]:
+    """Write ``table1.md`` and ``table1.csv`` into ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md = out_dir / "table1.md"
+    md.write_text("# Table 1 — aggregate performance\n\n" + _table_md(tab, paper_reference))
+    cols = ["controller", "label", "n", "n_success"]
+    for col, *_ in TABLE1_METRICS:
+        cols += [col, f"{col}_lo", f"{col}_hi"]
+    cols += ["current_limit_pct", "latency_p99_ms"]
+    if paper_reference:
+        cols += [f"paper_{c}" for c, *_ in TABLE1_METRICS]
+    path = out_dir / "table1.csv"
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for d in tab:
+            w.writerow(["" if isinstance(d[c], float) and math.isnan(d[c]) else
+                        (repr(d[c]) if isinstance(d[c], float) else d[c]) for c in cols])
+    return md, path
+
+
+# ---------------------------------------------------------------------------------------
+def _pp(ci) -> str:
+    return f"{100 * ci.point:+.1f} pp [{100 * ci.lo:+.1f}, {100 * ci.hi:+.1f}]"
+
+
+def _rel(ci) -> str:
+    return f"{100 * ci.point:+.1f}% [{100 * ci.lo:+.1f}, {100 * ci.hi:+.1f}]"
+
+
+def _comparisons(rows, focus: str, others: Sequence[str], n_boot: int, seed: int) -> list[str]:
+    lines = [f"## Paired comparisons: {CONTROLLER_LABELS.get(canonical_controller(focus), focus)} vs baselines", "",
+             "Paired bootstrap over traversals with the same scenario and seed; success as a difference in "
+             "percentage points, the others as relative change of the mean (cost and slip over pairs where "
+             "both succeeded).", "",
+             "| vs | pairs | Δ success | Δ speed | Δ cost | Δ slip/m |", "|---|---|---|---|---|---|"]
+    for b in others:
+        s = paired_bootstrap(rows, "success", focus, b, n_boot=n_boot, seed=seed)
+        v = paired_bootstrap(rows, "speed_m_s", focus, b, n_boot=n_boot, seed=seed, relative=True)
+        both = _both_succeeded(rows, focus, b)
+        c = paired_bootstrap(both, "cost", focus, b, n_boot=n_boot, seed=seed, relative=True)
+        sl = paired_bootstrap(both, "slip_events_per_m", focus, b, n_boot=n_boot, seed=seed, relative=True)
+        cells = [_pp(s) if s.n_pairs else "–", _rel(v) if v.n_pairs else "–",
+                 _rel(c) if c.n_pairs else "–", _rel(sl) if sl.n_pairs else "–"]
+        lines.append(f"| {CONTROLLER_LABELS.get(canonical_controller(b), b)} | {s.n_pairs} | " + " | ".join(cells) + " |")
+    lines.append("")
+    return lines
+
+
+def _both_succeeded(rows, a: str, b: str) -> list[Mapping[str, Any]]:
+    ok: dict[tuple, set[str]] = {}
+    for r in rows:
+        if r["controller"] in (a, b) and _is_success(r):
+            ok.setdefault((r.get("scenario_id"), r.get("seed")), set()).add(r["controller"])
+    keep = {k for k, v in ok.items() if v == {a, b}}
+    return [r for r in rows if (r.get("scenario_id"), r.get("seed")) in keep and _is_success(r)]
+
+
+def _breakdowns(rows, ctrls: Sequence[str]) -> list[str]:
+    lines = ["## Success (%) by scenario factor", ""]
+    any_factor = False
+    for key in BREAKDOWN_KEYS:
+        groups = group_rows(rows, key)
+        if len(groups) < 1:
+            continue
+        any_factor = True
+        lines += [f"**{key}**", "", "| controller | " + " | ".join(f"{g}" for g in groups) + " |",
+                  "|---|" + "---|" * len(groups)]
+        for c in ctrls:
+            cells = []
+            for grp in groups.values():
+                x = [_f(r.get("success")) for r in grp if r["controller"] == c]
+                x = [v for v in x if math.isfinite(v)]
+                cells.append(f"{100 * np.mean(x):.1f} (n={len(x)})" if x else "–")
+            lines.append(f"| {CONTROLLER_LABELS.get(canonical_controller(c), c)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    if not any_factor:
+        lines += ["No scenario factors recorded.", ""]
+    return lines
+
+
+def _where_focus_loses(rows, focus: str, others: Sequence[str], n_boot: int, seed: int) -> list[str]:
+    name = CONTROLLER_LABELS.get(canonical_controller(focus), focus)
+    lines = [f"## Where {name} loses", "",
+             f"Scenario cells (one factor level at a time) where {name}'s paired mean success or speed is below "
+             "a baseline's; * marks a paired 95% CI that excludes zero.", ""]
+    found = []
+    for key in BREAKDOWN_KEYS:
+        for level, grp in group_rows(rows, key).items():
+            for b in others:
+                for metric, rel in (("success", False), ("speed_m_s", True)):
+                    ci = paired_bootstrap(grp, metric, focus, b, n_boot=n_boot, seed=seed, relative=rel)
+                    if ci.n_pairs and math.isfinite(ci.point) and ci.point < 0:
+                        found.append((key, level, b, metric, ci))
+    if not found:
+        lines += [f"No cell where {name}'s paired mean success or speed is below a baseline's.", ""]
+        return lines
+    found.sort(key=lambda x: (not x[4].excludes_zero, x[4].point))
+    lines += ["| factor | level | vs | metric | Δ (paired 95% CI) | pairs |", "|---|---|---|---|---|---|"]
+    for key, level, b, metric, ci in found[:25]:
+        val = _pp(ci) if metric == "success" else _rel(ci)
+        star = " *" if ci.excludes_zero else ""
+        lines.append(f"| {key} | {level} | {CONTROLLER_LABELS.get(canonical_controller(b), b)} | {metric} | "
+                     f"{val}{star} | {ci.n_pairs} |")
+    if len(found) > 25:
+        lines.append(f"\n({len(found) - 25} more cells not shown.)")
+    lines.append("")
+    return lines
+
+
+def _paper_lines(rows, tab, ctrls) -> list[str]:
+    lines = ["## Beside the paper's other numbers", ""]
+    by = {canonical_controller(d["controller"]): d for d in tab}
+    cl = [f"{CONTROLLER_LABELS[k]} {by[k]['current_limit_pct']:.1f}% (paper {v}%)"
+          for k, v in PAPER_CLAIMS["current_limit_runs_pct"].items() if k in by and math.isfinite(by[k]["current_limit_pct"])]
+    if cl:
+        lines.append("- Runs with a current-limit trigger: " + "; ".join(cl) + ".")
+    k110 = [r for r in rows if abs(_f(r.get("clearance")) - 1.10) < 1e-6]
+    if k110:
+        parts = []
+        for c in ctrls:
+            x = [_f(r.get("success")) for r in k110 if r["controller"] == c]
+            x = [v for v in x if math.isfinite(v)]
+            p = PAPER_CLAIMS["success_at_k110_pct"].get(canonical_controller(c))
+            if x:
+                parts.append(f"{CONTROLLER_LABELS.get(canonical_controller(c), c)} {100 * np.mean(x):.1f}%"
+                             + (f" (paper {p}%)" if p is not None else ""))
+        lines.append("- Success at κ = 1.10: " + "; ".join(parts) + ".")
+    lines.append("")
+    return lines
+
+
+def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference: bool = True,
+                 campaign: str | None = None, focus: str | None = None, n_boot: int = 2000,
+                 seed: int = 0) -> ReportResult:
+    """Write Table 1, the figures and ``report.md`` for a results store.
+
+    Args:
+        store_path: the SQLite results store.
+        out_dir: output folder (created).
+        paper_reference: set the paper's numbers beside ours.
+        campaign: only this campaign's rows (default: all).
+        focus: the controller compared against the others (default: the one whose
+            canonical name is ``gano``).
+        n_boot: bootstrap resamples.
+        seed: bootstrap seed.
+
+    Returns:
+        The `ReportResult`.
+
+    Raises:
+        ValueError: the store holds no traversals (for the campaign).
+    """
+    store_path, out_dir = Path(store_path), Path(out_dir)
+    if not store_path.exists():
+        raise ValueError(f"store_path {store_path} does not exist")
+    with ResultsStore(store_path) as st:
+        rows = st.rows(campaign=campaign)
+        limits = st.physical_limits()
+    if not rows:
+        raise ValueError(f"the store {store_path} holds no traversals" + (f" for campaign {campaign!r}" if campaign else ""))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ctrls = order_controllers({str(r["controller"]) for r in rows})
+    if focus is None:
+        cand = [c for c in ctrls if canonical_controller(c) == "gano"]
+        focus = cand[0] if cand else None
+    elif focus not in ctrls:
+        raise ValueError(f"focus={focus!r} is not a controller in the store (have {ctrls})")
+    tab = table1(rows, n_boot=n_boot, seed=seed, paper_reference=paper_reference)
+    table_md, table_csv = write_table1(tab, out_dir, paper_reference=paper_reference)
+    figs = make_all_figures(rows, out_dir / "figures", physical_limits=limits, heatmap_controller=focus)
+
+    campaigns = sorted({str(r["campaign"]) for r in rows})
+    versions = sorted({str(r.get("code_version")) for r in rows})
+    lines = [
+        "# snakeop results report", "",
+        f"Store `{store_path}`; campaign(s) {', '.join(campaigns)}; {len(rows)} traversals; "
+        f"controllers {', '.join(ctrls)}; code {', '.join(versions)}; "
+        f"generated {datetime.now(timezone.utc).isoformat(timespec='seconds')}.", "",
+        "## Table 1", "", _table_md(tab, paper_reference),
+    ]
+    for d in tab:
+        lines.append(f"- {d['label']}: {d['n_success']}/{d['n']} successful traversals, success "
+                     f"{_fmt(d['success_pct'], 1)}%, speed {_fmt(d['speed_cm_s'], 2)} cm/s, cost "
+                     f"{_fmt(d['cost'], 2)}, slip {_fmt(d['slip_per_m'], 2)} events/m, latency "
+                     f"{_fmt(d['latency_ms'], 2)} ms (p99 {_fmt(d['latency_p99_ms'], 2)} ms).")
+    lines.append("")
+    others = [c for c in ctrls if c != focus]
+    if focus is not None and others:
+        lines += _comparisons(rows, focus, others, n_boot, seed)
+        if paper_reference:
+            a, lo, hi = PAPER_CLAIMS["gano_vs_recurrent_success_pp"]
+            lines += [f"Paper: vs the recurrent policy +{a} pp [{lo}, {hi}]; cost "
+                      f"{PAPER_CLAIMS['gano_cost_change_pct']['fixed']}% vs fixed and "
+                      f"{PAPER_CLAIMS['gano_cost_change_pct']['impedance']}% vs impedance-only; slip "
+                      f"{PAPER_CLAIMS['gano_slip_change_pct']}%.", ""]
+        lines += _where_focus_loses(rows, focus, others, max(200, n_boot // 4), seed)
+    else:
+        lines += ["## Paired comparisons", "",
+                  "No operator controller (canonical name `gano`) in the store, or no baseline: comparisons skipped.", ""]
+    if paper_reference:
+        lines += _paper_lines(rows, tab, ctrls)
+    lines += _breakdowns(rows, ctrls)
+    lines += ["## Figures", ""]
+    for fr in figs:
+        if fr.path is not None:
+            lines += [f"### {fr.name}", "", f"![{fr.name}](figures/{fr.path.name})", ""]
+            if fr.note:
+                lines += [f"_{fr.note}_", ""]
+        else:
+            lines += [f"- **{fr.name}**: {fr.note}"]
+    lines.append("")
+    report = out_dir / "report.md"
+    report.write_text("\n".join(lines))
+    return ReportResult(report, table_md, table_csv, tuple(figs), tuple(tab))

@@ -1,0 +1,245 @@
+"""Paired bootstrap statistics over results-store rows.
+
+Rows are the dicts of `snakeop.analysis.store.ResultsStore.rows`. Two controllers are
+compared on **pairs**: traversals with the same ``scenario_id`` and ``seed`` (the same
+scene, liner, payload, disturbance and random draw). If a controller has several rows
+for one pair key (e.g. repeated campaigns) their values are averaged, so each pair
+counts once. A pair where either value is NaN (e.g. a cost of a traversal that went
+nowhere) is dropped for that metric.
+
+The bootstrap resamples pairs with replacement (``n_boot`` times, a seeded
+``numpy.random.Generator``) and reports the percentile interval. The statistic is the
+difference of means ``mean(a) − mean(b)`` or, with ``relative=True``, the relative
+change ``mean(a) / mean(b) − 1``. Success is a 0/1 metric, so its mean is the success
+rate and the difference is in rate units (×100 for percentage points).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+__all__ = [
+    "BREAKDOWN_KEYS",
+    "COMPARE_METRICS",
+    "PairedCI",
+    "pair_values",
+    "paired_bootstrap",
+    "bootstrap_mean_ci",
+    "compare_controllers",
+    "group_rows",
+    "breakdown",
+    "paired_breakdown",
+    "fit_slope",
+]
+
+BREAKDOWN_KEYS = ("fixture", "clearance", "friction", "payload_kg", "sensor_condition")
+COMPARE_METRICS = ("success", "speed_m_s", "cost", "slip_events_per_m")
+_PAIR_KEYS = ("scenario_id", "seed")
+_MAX_BOOT_CELLS = 4_000_000  # resampled values held in memory at once
+
+
+@dataclass(frozen=True)
+class PairedCI:
+    """A paired comparison of controller a against b on one metric.
+
+    Attributes:
+        metric, a, b: the metric and the two controllers.
+        point: mean(a) − mean(b), or mean(a)/mean(b) − 1 when ``relative``.
+        lo, hi: the bootstrap percentile interval.
+        n_pairs: pairs used (both values finite).
+        relative: whether the statistic is the relative change.
+        ci: the interval's nominal coverage.
+    """
+
+    metric: str
+    a: str
+    b: str
+    point: float
+    lo: float
+    hi: float
+    n_pairs: int
+    relative: bool = False
+    ci: float = 0.95
+
+    @property
+    def excludes_zero(self) -> bool:
+        return self.n_pairs > 0 and (self.lo > 0 or self.hi < 0)
+
+
+def _check_boot(n_boot: int, ci: float) -> None:
+    if not isinstance(n_boot, int) or isinstance(n_boot, bool) or not 1 <= n_boot <= 10**6:
+        raise ValueError(f"n_boot={n_boot!r} is outside its valid range [1, 1000000]")
+    if not (isinstance(ci, float) and 0.0 < ci < 1.0):
+        raise ValueError(f"ci={ci!r} is outside its valid range (0, 1)")
+
+
+def _num(v: Any) -> float:
+    if v is None or isinstance(v, str):
+        return math.nan
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _per_key(rows: Iterable[Mapping[str, Any]], controller: str, metric: str) -> dict[tuple, float]:
+    acc: dict[tuple, list[float]] = defaultdict(list)
+    for r in rows:
+        if r.get("controller") == controller:
+            acc[tuple(r.get(k) for k in _PAIR_KEYS)].append(_num(r.get(metric)))
+    return {k: float(np.mean(v)) for k, v in acc.items()}
+
+
+def pair_values(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: str) -> tuple[np.ndarray, np.ndarray, list[tuple]]:
+    """Matched values of a metric for controllers a and b.
+
+    Returns:
+        (xa, xb, keys): arrays of equal length over the pair keys (scenario_id, seed)
+        present for both controllers with finite values, in sorted key order.
+    """
+    va, vb = _per_key(rows, a, metric), _per_key(rows, b, metric)
+    keys = sorted((k for k in va.keys() & vb.keys() if math.isfinite(va[k]) and math.isfinite(vb[k])), key=str)
+    return (np.array([va[k] for k in keys], dtype=float), np.array([vb[k] for k in keys], dtype=float), keys)
+
+
+def _boot_means(x: np.ndarray, idx_chunks: Iterable[np.ndarray]) -> np.ndarray:
+    return np.concatenate([x[idx].mean(axis=1) for idx in idx_chunks])
+
+
+def _indices(rng: np.random.Generator, n: int, n_boot: int) -> list[np.ndarray]:
+    per = max(1, _MAX_BOOT_CELLS // max(n, 1))
+    out, left = [], n_boot
+    while left > 0:
+        m = min(per, left)
+        out.append(rng.integers(0, n, size=(m, n)))
+        left -= m
+    return out
+
+
+def paired_bootstrap(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: str, *, n_boot: int = 2000,
+                     ci: float = 0.95, seed: int = 0, relative: bool = False) -> PairedCI:
+    """Paired bootstrap CI of controller a minus controller b on one metric.
+
+    Args:
+        rows: results-store rows.
+        metric: a numeric metric key (e.g. ``success``, ``speed_m_s``).
+        a, b: controller names.
+        n_boot: bootstrap resamples.
+        ci: interval coverage in (0, 1).
+        seed: RNG seed (same seed, same interval).
+        relative: report mean(a)/mean(b) − 1 instead of the difference.
+
+    Returns:
+        The `PairedCI` (NaN point and interval when there are no pairs).
+    """
+    _check_boot(n_boot, ci)
+    xa, xb, _ = pair_values(rows, metric, a, b)
+    n = xa.size
+    if n == 0:
+        return PairedCI(metric, a, b, math.nan, math.nan, math.nan, 0, relative, ci)
+    rng = np.random.default_rng(seed)
+    idx = _indices(rng, n, n_boot)
+    if relative:
+        ma, mb = _boot_means(xa, idx), _boot_means(xb, idx)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            boot = ma / mb - 1.0
+        point = xa.mean() / xb.mean() - 1.0 if xb.mean() != 0 else math.nan
+    else:
+        boot = _boot_means(xa - xb, idx)
+        point = float(xa.mean() - xb.mean())
+    boot = boot[np.isfinite(boot)]
+    if boot.size == 0:
+        return PairedCI(metric, a, b, float(point), math.nan, math.nan, n, relative, ci)
+    lo, hi = np.percentile(boot, [50 * (1 - ci), 50 * (1 + ci)])
+    return PairedCI(metric, a, b, float(point), float(lo), float(hi), n, relative, ci)
+
+
+def bootstrap_mean_ci(values: Iterable[float], *, n_boot: int = 2000, ci: float = 0.95,
+                      seed: int = 0) -> tuple[float, float, float, int]:
+    """Mean of the finite values and its bootstrap percentile interval.
+
+    Returns:
+        (mean, lo, hi, n); NaNs when no value is finite.
+    """
+    _check_boot(n_boot, ci)
+    x = np.asarray([_num(v) for v in values], dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return math.nan, math.nan, math.nan, 0
+    rng = np.random.default_rng(seed)
+    boot = _boot_means(x, _indices(rng, x.size, n_boot))
+    lo, hi = np.percentile(boot, [50 * (1 - ci), 50 * (1 + ci)])
+    return float(x.mean()), float(lo), float(hi), int(x.size)
+
+
+def compare_controllers(rows: Sequence[Mapping[str, Any]], a: str, b: str, *,
+                        metrics: Sequence[str] = COMPARE_METRICS, n_boot: int = 2000, seed: int = 0,
+                        ci: float = 0.95) -> dict[str, PairedCI]:
+    """Paired CIs of a vs b: success as a rate difference, the others as relative changes."""
+    return {m: paired_bootstrap(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci, relative=(m != "success"))
+            for m in metrics}
+
+
+def group_rows(rows: Iterable[Mapping[str, Any]], key: str) -> dict[Any, list[Mapping[str, Any]]]:
+    """Rows grouped by the value of ``key`` (rows without it, or NaN, are left out)."""
+    out: dict[Any, list[Mapping[str, Any]]] = defaultdict(list)
+    for r in rows:
+        v = r.get(key)
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            continue
+        out[v].append(r)
+    return dict(sorted(out.items(), key=lambda kv: (isinstance(kv[0], str), kv[0])))
+
+
+def breakdown(rows: Sequence[Mapping[str, Any]], metric: str, by: str, *, controllers: Sequence[str] | None = None,
+              n_boot: int = 1000, seed: int = 0, ci: float = 0.95) -> list[dict[str, Any]]:
+    """Per-controller mean of a metric at each level of a scenario factor, with CIs.
+
+    Args:
+        rows: results-store rows.
+        metric: numeric metric key.
+        by: scenario factor (e.g. one of `BREAKDOWN_KEYS`).
+        controllers: controllers to include (default: all, sorted).
+
+    Returns:
+        One dict per (controller, level): controller, level, n, mean, lo, hi.
+    """
+    ctrls = controllers if controllers is not None else sorted({str(r.get("controller")) for r in rows})
+    out = []
+    for level, grp in group_rows(rows, by).items():
+        for c in ctrls:
+            vals = [r.get(metric) for r in grp if r.get("controller") == c]
+            if not vals:
+                continue
+            m, lo, hi, n = bootstrap_mean_ci(vals, n_boot=n_boot, seed=seed, ci=ci)
+            out.append(dict(controller=c, level=level, n=n, mean=m, lo=lo, hi=hi))
+    return out
+
+
+def paired_breakdown(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: str, by: str, *,
+                     n_boot: int = 1000, seed: int = 0, ci: float = 0.95,
+                     relative: bool = False) -> dict[Any, PairedCI]:
+    """`paired_bootstrap` of a vs b within each level of a scenario factor."""
+    return {level: paired_bootstrap(grp, metric, a, b, n_boot=n_boot, seed=seed, ci=ci, relative=relative)
+            for level, grp in group_rows(rows, by).items()}
+
+
+def fit_slope(x: Iterable[float], y: Iterable[float]) -> tuple[float, float, int]:
+    """Least-squares line y = slope·x + intercept over the finite pairs.
+
+    Returns:
+        (slope, intercept, n); NaNs when fewer than 2 distinct x values.
+    """
+    xa, ya = np.asarray(list(x), dtype=float), np.asarray(list(y), dtype=float)
+    ok = np.isfinite(xa) & np.isfinite(ya)
+    xa, ya = xa[ok], ya[ok]
+    if xa.size < 2 or np.ptp(xa) == 0:
+        return math.nan, math.nan, int(xa.size)
+    xm, ym = xa.mean(), ya.mean()
+    slope = float(np.sum((xa - xm) * (ya - ym)) / np.sum((xa - xm) ** 2))
+    return slope, float(ym - slope * xm), int(xa.size)

@@ -1,0 +1,330 @@
+"""The safety supervisor: current saturation, pressure concentration and lack of progress.
+
+Each control tick it reads proprioceptive summaries only. When a limit is exceeded for
+long enough it intervenes as the paper describes: it ramps the wave amplitude down
+(a global scale factor) and raises local compliance (a stiffness scale < 1 around the
+offending joints), then resumes adaptation with hysteresis.
+
+Causes and their rules (thresholds in `SupervisorConfig`):
+
+* ``current``: max_i |i_i| / i_peak above ``current_enter`` for ``current_time_s``;
+  released once below ``current_exit`` for ``min_hold_s``.
+* ``pressure``: the most loaded strip above ``pressure_enter`` x max safe skin load, or
+  (when it carries at least ``share_min_load`` of it) a share of the total pressure
+  above ``share_enter``, for ``pressure_time_s``; released once below both exit levels
+  for ``min_hold_s``.
+* ``progress``: a progress estimate (dimensionless, ~ estimated speed / desired speed;
+  the controller supplies it from proprioception) below ``progress_enter`` for
+  ``progress_time_s``; the intervention is a timed unjamming attempt that lasts
+  ``progress_hold_s`` and then resumes; its timer restarts, so it can fire again only
+  after another ``progress_time_s`` without progress.
+
+Every cause stays engaged at least ``min_hold_s``. The output ramps with a smoothstep
+of an intensity that moves at most dt / ``ramp_s`` per tick, so the supervisor never
+makes the gait jump. Missing inputs (None or NaN) neither advance nor reset a timer.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from snakeop.dynamics.spec import SnakeSpec
+
+__all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "pressure_concentration", "CAUSES"]
+
+CAUSES = ("current", "pressure", "progress")
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Thresholds, times and action sizes of the safety supervisor.
+
+    Attributes (times in s, signals dimensionless):
+        current_enter, current_exit: normalised current |i| / i_peak enter / exit levels.
+        current_time_s: how long the current must stay above ``current_enter``.
+        pressure_enter, pressure_exit: strip load / max safe skin load enter / exit levels.
+        share_enter, share_exit: most loaded strip's share of the total pressure.
+        share_min_load: the share rule applies only when the top strip carries at least
+            this fraction of the max safe load (a light touch is no concentration).
+        pressure_time_s: how long a pressure condition must hold (rejects single spikes).
+        progress_enter: progress estimate below which there is no progress.
+        progress_time_s: how long progress must be missing (w).
+        progress_hold_s: duration of a no-progress intervention.
+        min_hold_s: minimum engaged time of any cause, and how long its exit condition
+            must hold before it releases.
+        ramp_s: time for the action to ramp fully in or out.
+        amp_floor: amplitude scale at full intervention, in [0, 1).
+        stiffness_floor: stiffness scale at the offending joints at full intervention, in (0, 1).
+        neighbourhood_joints: compliance spreads to joints within this distance of an
+            offending joint (raised-cosine weights), >= 0.
+    """
+
+    current_enter: float = 0.95
+    current_exit: float = 0.80
+    current_time_s: float = 0.25
+    pressure_enter: float = 0.90
+    pressure_exit: float = 0.70
+    share_enter: float = 0.60
+    share_exit: float = 0.45
+    share_min_load: float = 0.40
+    pressure_time_s: float = 0.025
+    progress_enter: float = 0.10
+    progress_time_s: float = 4.0
+    progress_hold_s: float = 2.0
+    min_hold_s: float = 1.0
+    ramp_s: float = 0.5
+    amp_floor: float = 0.5
+    stiffness_floor: float = 0.4
+    neighbourhood_joints: int = 2
+
+    def __post_init__(self) -> None:
+        def chk(nm: str, lo: float, hi: float, *, lo_open: bool = False) -> None:
+            v = getattr(self, nm)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = ok and (v > lo if lo_open else v >= lo) and v <= hi
+            if not ok:
+                raise ValueError(f"{nm}={v!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]")
+        chk("current_enter", 0.0, 10.0, lo_open=True)
+        chk("current_exit", 0.0, self.current_enter)
+        chk("pressure_enter", 0.0, 100.0, lo_open=True)
+        chk("pressure_exit", 0.0, self.pressure_enter)
+        chk("share_enter", 0.0, 1.0, lo_open=True)
+        chk("share_exit", 0.0, self.share_enter)
+        chk("share_min_load", 0.0, 100.0)
+        chk("progress_enter", -10.0, 10.0)
+        for nm in ("current_time_s", "pressure_time_s", "min_hold_s"):
+            chk(nm, 0.0, 1e4)
+        for nm in ("progress_time_s", "progress_hold_s", "ramp_s"):
+            chk(nm, 0.0, 1e4, lo_open=True)
+        chk("amp_floor", 0.0, 1.0)
+        if self.amp_floor >= 1.0:
+            raise ValueError(f"amp_floor={self.amp_floor!r} is outside its valid range [0, 1)")
+        chk("stiffness_floor", 0.0, 1.0, lo_open=True)
+        if self.stiffness_floor >= 1.0:
+            raise ValueError(f"stiffness_floor={self.stiffness_floor!r} is outside its valid range (0, 1)")
+        if not isinstance(self.neighbourhood_joints, int) or not 0 <= self.neighbourhood_joints <= 64:
+            raise ValueError(f"neighbourhood_joints={self.neighbourhood_joints!r} is outside its valid range [0, 64]")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "SupervisorConfig":
+        """Build from a mapping; unknown keys are errors."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown key(s) in SupervisorConfig: {', '.join(unknown)} (valid: {sorted(names)})")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class SupervisorAction:
+    """What the supervisor asks of the gait this tick.
+
+    Attributes:
+        amp_scale: (n_joints,) multiplier of the wave amplitude, in [amp_floor, 1].
+        stiffness_scale: (n_joints,) multiplier of the servo stiffness, in [stiffness_floor, 1].
+        active: True while any cause is engaged (the ramp-out after release is not active).
+    """
+
+    amp_scale: np.ndarray
+    stiffness_scale: np.ndarray
+    active: bool
+
+
+def pressure_concentration(pressure_norm: np.ndarray) -> tuple[float, float, int]:
+    """Concentration of a strip pressure vector normalised by the max safe skin load.
+
+    Args:
+        pressure_norm: (n_strips,) strip load / max safe skin load; NaN strips are ignored,
+            negative values count as 0.
+
+    Returns:
+        (max ratio, share of the total on the most loaded strip, index of that strip);
+        (nan, nan, -1) when no strip is finite. The share is 0 when the total is 0.
+    """
+    p = np.asarray(pressure_norm, dtype=float)
+    ok = np.isfinite(p)
+    if not ok.any():
+        return math.nan, math.nan, -1
+    p = np.where(ok, np.maximum(p, 0.0), 0.0)
+    k = int(np.argmax(p))
+    tot = float(p.sum())
+    return float(p[k]), (float(p[k]) / tot if tot > 0.0 else 0.0), k
+
+
+class SafetySupervisor:
+    """Watches current, pressure and progress; ramps amplitude down and compliance up.
+
+    Args:
+        spec: the robot (n_joints, strip layout, control period).
+        config: thresholds and action sizes.
+
+    Attributes:
+        events: list of {t, cause, joints, action} dicts, one per intervention
+            (action "intervene") and per release (action "resume").
+        current_limit_triggers: number of current-limit interventions since reset.
+    """
+
+    def __init__(self, spec: SnakeSpec, config: SupervisorConfig = SupervisorConfig()) -> None:
+        self.spec = spec
+        self.config = config
+        self.n = spec.n_joints
+        nj = self.n
+        # strip -> link -> the joints at its two ends (link k sits between joints k-1 and k).
+        sides = len(spec.sensors.pressure_strip_sides)
+        links = np.repeat(np.asarray(spec.instrumented_links, dtype=int), sides)
+        self._strip_joints = [sorted({j for j in (k - 1, k) if 0 <= j < nj}) for k in links]
+        r = config.neighbourhood_joints
+        d = np.abs(np.arange(nj)[:, None] - np.arange(nj)[None, :]).astype(float)
+        self._kernel = 0.5 * (1.0 + np.cos(np.pi * d / (r + 1))) * (d <= r)  # (joint, offender)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state and events."""
+        self.t: float | None = None
+        self.events: list[dict[str, Any]] = []
+        self.current_limit_triggers = 0
+        self._enter_s = {c: 0.0 for c in CAUSES}
+        self._exit_s = {c: 0.0 for c in CAUSES}
+        self._since = {c: 0.0 for c in CAUSES}
+        self._engaged = {c: False for c in CAUSES}
+        self._joints = {c: np.zeros(self.n, dtype=bool) for c in CAUSES}
+        self._intensity = 0.0
+        self._weights = np.zeros(self.n)
+
+    @property
+    def active(self) -> bool:
+        return any(self._engaged.values())
+
+    @property
+    def engaged_causes(self) -> tuple[str, ...]:
+        return tuple(c for c in CAUSES if self._engaged[c])
+
+    def _log(self, t: float, cause: str, action: str) -> None:
+        joints = [int(j) for j in np.flatnonzero(self._joints[cause])]
+        self.events.append({"t": float(t), "cause": cause, "joints": joints, "action": action})
+
+    def _update(self, cause: str, dt: float, enter: bool | None, exit_ok: bool | None,
+                offenders: np.ndarray | None, t: float) -> None:
+        """One cause's state machine; enter/exit None = signal missing (timers hold)."""
+        c = self.config
+        if not self._engaged[cause]:
+            if enter is None:
+                return
+            if not enter:
+                self._enter_s[cause] = 0.0
+                if cause != "progress":
+                    self._joints[cause][:] = False
+                return
+            self._enter_s[cause] += dt
+            if offenders is not None:
+                self._joints[cause] |= offenders
+            need = {"current": c.current_time_s, "pressure": c.pressure_time_s, "progress": c.progress_time_s}[cause]
+            if self._enter_s[cause] >= need - 1e-12:
+                self._engaged[cause] = True
+                self._since[cause] = 0.0
+                self._exit_s[cause] = 0.0
+                if cause == "progress":
+                    self._joints[cause][:] = True
+                if cause == "current":
+                    self.current_limit_triggers += 1
+                self._log(t, cause, "intervene")
+            return
+        self._since[cause] += dt
+        if cause == "progress":
+            if self._since[cause] >= c.progress_hold_s - 1e-12:
+                self._release(cause, t)
+            return
+        if offenders is not None and enter:
+            self._joints[cause] |= offenders
+        if exit_ok is None:
+            return
+        self._exit_s[cause] = self._exit_s[cause] + dt if exit_ok else 0.0
+        if self._since[cause] >= c.min_hold_s - 1e-12 and self._exit_s[cause] >= c.min_hold_s - 1e-12:
+            self._release(cause, t)
+
+    def _release(self, cause: str, t: float) -> None:
+        self._log(t, cause, "resume")
+        self._engaged[cause] = False
+        self._enter_s[cause] = 0.0
+        self._exit_s[cause] = 0.0
+        self._joints[cause][:] = False
+
+    def step(self, t: float, *, current_norm: np.ndarray | None = None, pressure_norm: np.ndarray | None = None,
+             progress: float | None = None) -> SupervisorAction:
+        """One control tick.
+
+        Args:
+            t: controller time (s); NaN = previous t + control period.
+            current_norm: (n_joints,) |i| / peak current per joint; NaN joints ignored.
+            pressure_norm: (n_strips,) strip load / max safe skin load, ordered as
+                ``spec.strip_names``; NaN strips ignored.
+            progress: progress estimate (dimensionless, ~ speed / desired speed), None/NaN
+                = unknown.
+
+        Returns:
+            The action (finite arrays).
+        """
+        c = self.config
+        t = float(t) if t is not None and math.isfinite(t) else (
+            (self.t if self.t is not None else 0.0) + self.spec.control_period_s)
+        dt = self.spec.control_period_s if self.t is None else max(0.0, t - self.t)
+        self.t = t
+
+        # current
+        enter = exit_ok = None
+        offenders = None
+        if current_norm is not None:
+            cur = np.abs(np.asarray(current_norm, dtype=float).reshape(-1))
+            if cur.shape != (self.n,):
+                raise ValueError(f"current_norm must have shape ({self.n},), got {cur.shape}")
+            ok = np.isfinite(cur)
+            if ok.any():
+                m = float(np.max(cur[ok]))
+                enter, exit_ok = m > c.current_enter, m < c.current_exit
+                offenders = ok & (np.where(ok, cur, 0.0) > c.current_enter)
+        self._update("current", dt, enter, exit_ok, offenders, t)
+
+        # pressure
+        enter = exit_ok = None
+        offenders = None
+        if pressure_norm is not None:
+            p = np.asarray(pressure_norm, dtype=float).reshape(-1)
+            if p.shape != (len(self._strip_joints),):
+                raise ValueError(f"pressure_norm must have shape ({len(self._strip_joints)},), got {p.shape}")
+            pmax, share, k = pressure_concentration(p)
+            if k >= 0:
+                enter = pmax > c.pressure_enter or (pmax >= c.share_min_load and share > c.share_enter)
+                exit_ok = pmax < c.pressure_exit and (share < c.share_exit or pmax < c.share_min_load)
+                offenders = np.zeros(self.n, dtype=bool)
+                pp = np.where(np.isfinite(p), p, 0.0)
+                hot = np.flatnonzero(pp > c.pressure_enter)
+                for s_idx in (hot if hot.size else [k]):
+                    offenders[self._strip_joints[s_idx]] = True
+        self._update("pressure", dt, enter, exit_ok, offenders, t)
+
+        # progress
+        pr = None if progress is None or not math.isfinite(float(progress)) else float(progress)
+        self._update("progress", dt, None if pr is None else pr < c.progress_enter, None, None, t)
+
+        # action: intensity ramps; local weights persist until the ramp-out ends
+        active = self.active
+        step = dt / c.ramp_s
+        self._intensity = min(1.0, self._intensity + step) if active else max(0.0, self._intensity - step)
+        if active:
+            off = np.zeros(self.n, dtype=bool)
+            for cause in CAUSES:
+                if self._engaged[cause]:
+                    off |= self._joints[cause]
+            w = self._kernel[:, off].max(axis=1) if off.any() else np.zeros(self.n)
+            self._weights = np.maximum(self._weights, w)
+        elif self._intensity == 0.0:
+            self._weights[:] = 0.0
+        g = self._intensity
+        sm = g * g * (3.0 - 2.0 * g)
+        amp = np.full(self.n, 1.0 - (1.0 - c.amp_floor) * sm)
+        stiff = 1.0 - (1.0 - c.stiffness_floor) * sm * self._weights
+        return SupervisorAction(amp_scale=amp, stiffness_scale=stiff, active=active)

@@ -1,0 +1,662 @@
+"""The OSQP command projection: the last numerical layer before the servos.
+
+Each 12.5 ms control tick, a controller's desired joint command ``q_des`` is replaced
+by the closest command (in the weighted norm ``W``) that the robot can safely execute::
+
+    min_{x, sigma}  1/2 |x - q_des|_W^2 + rho * 1^T sigma
+    s.t.  -q_lim <= x <= q_lim                                   angle limits
+          |x - q_prev| <= r = speed_limit * control_period      rate limits
+          |k (x - q) - c qd| <= tau_max                          servo torque
+          |y_j(q) + J_j(q) (x - q)| <= h + sigma_j, sigma >= 0    clearance (j = 0..n_links)
+
+``y_j`` is the lateral offset of link end ``j`` (the head's front, the joints, the
+tail's end) from the body's own mean axis, linearised about the measured shape ``q``
+(see `lateral_offsets`); ``h = max((w_est - diameter) / 2 - margin, 0)`` is the
+clearance half-width a centreline point may use inside an estimated passage of width
+``w_est``. A straight link's ``|y|`` is largest at one of its ends, so bounding the
+ends bounds the whole capsule. The slack is L1-penalised (an exact penalty for
+``rho`` above the multipliers), so the QP is always feasible.
+
+**Priority of the boxes.** Angle, rate and torque bounds are all intervals per joint.
+Angle and rate limits are hard: their intersection ``H`` is never empty because the
+previous command is first clipped into the angle limits. The torque interval ``T`` is
+intersected with ``H`` when that is non-empty; otherwise the joint is pinned to the
+point of ``H`` nearest ``T`` (the least torque-violating hard-feasible command). The
+result is one box ``B = [clip(T_lo, H), clip(T_hi, H)]``; the clearance rows are soft.
+
+**Input repair.** Non-finite entries are replaced element-wise: ``q_prev`` by the last
+returned command (else the measured ``q``, else 0), ``q`` and ``q_des`` by ``q_prev``,
+``qd`` by 0, stiffness and damping by the spec's nominal gains; a NaN/inf/None
+``w_est`` disables the clearance rows. Magnitudes are clipped to large physical
+ranges (`_MAX_ANGLE_RAD` etc.) so nothing overflows. Wrong shapes are programming
+errors and raise ValueError. The returned command is always finite and in ``B``.
+
+**Solver use.** OSQP is set up once with a fixed sparsity pattern (the clearance rows
+are always present and relaxed to +-inf when there is no width estimate); each tick
+updates only ``q``, ``l``, ``u`` and the clearance values of ``A``, warm-started. If
+the box-clipped ``q_des`` already meets the (linearised) clearance rows it is the
+exact optimum (it solves a relaxation and is feasible), so the solve is skipped
+(``closed_form_shortcut``). Any OSQP outcome other than solved (or solved-inaccurate
+within ``inaccurate_tol``) falls back to ``clip(q_des, B)``: counted in
+``n_fallbacks``, recorded in ``events`` and logged at DEBUG.
+
+OSQP row layout (``m = n + 3 p`` rows, ``p = n_links + 1`` link ends) over
+``z = [x (n), sigma (p)]``: rows ``[0, n)`` the box ``B`` on ``x``; ``[n, n+p)``
+``J x - sigma <= h - y0 + J q``; ``[n+p, n+2p)`` ``J x + sigma >= -h - y0 + J q``;
+``[n+2p, n+3p)`` ``sigma >= 0``. OSQP's duals ``y`` follow its convention:
+``P z + q + A^T y = 0``, ``y_i > 0`` only at an active upper bound, ``< 0`` at a lower.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from snakeop.dynamics.spec import SnakeSpec
+
+__all__ = [
+    "ProjectionConfig",
+    "ProjectionResult",
+    "CommandProjector",
+    "lateral_offsets",
+    "box_bounds",
+]
+
+logger = logging.getLogger(__name__)
+
+# Magnitude caps applied to finite inputs so that no product or quotient overflows.
+# They are far outside anything physical, so they never change a real command.
+_MAX_ANGLE_RAD = 1.0e3
+_MAX_RATE_RAD_S = 1.0e6
+_MAX_GAIN = 1.0e6  # N m/rad for stiffness, N m s/rad for damping
+_MAX_WIDTH_M = 1.0e3
+# Below this stiffness (N m/rad) the servo torque no longer depends on the command, so
+# a torque bound cannot be enforced through the position command and is not imposed.
+_MIN_STIFFNESS_NM_PER_RAD = 1.0e-9
+_OSQP_INF = 1.0e30  # OSQP treats |bound| >= 1e30 as infinite
+
+_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+_SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+_STATUS_NAMES = {int(s): s.name.removeprefix("OSQP_").lower() for s in osqp.SolverStatus}
+
+
+def _check_number(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number in {'(' if lo_open else '['}{lo}, {hi}], got {value!r}")
+    if not ((value > lo if lo_open else value >= lo) and value <= hi):
+        raise ValueError(f"{name}={value!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]")
+
+
+def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+@dataclass(frozen=True)
+class ProjectionConfig:
+    """Settings of the command projection (validated; unknown keys are errors).
+
+    Attributes:
+        joint_weights: diagonal of W (n_joints positive weights, 1/rad^2), or None for
+            the identity.
+        torque_margin_frac: tau_max = peak_torque * (1 - margin), in [0, 0.9].
+        rate_margin_frac: r = speed_limit * period * (1 - margin), in [0, 0.9].
+        clearance_margin_m: extra lateral margin subtracted from h (m), in [0, 1].
+        slack_penalty: rho, cost per metre of clearance violation, in (0, 1e8].
+        closed_form_shortcut: skip OSQP when clip(q_des, B) meets the clearance rows
+            (exact: that point is then the optimum).
+        eps_abs, eps_rel: OSQP tolerances.
+        max_iter: OSQP iteration cap.
+        polish: OSQP solution polishing (an active-set refinement).
+        check_termination: OSQP checks convergence every this many iterations.
+        scaling: OSQP Ruiz scaling iterations (0 = off).
+        rho_admm: OSQP's initial ADMM step size.
+        adaptive_rho: OSQP adapts its step size.
+        time_limit_s: OSQP wall-clock limit per solve (s); 0 = none.
+        inaccurate_tol: accept "solved inaccurate" when both OSQP residuals are below it.
+        max_events: how many fallback events `CommandProjector.events` keeps (the count
+            `n_fallbacks` is always exact).
+    """
+
+    joint_weights: tuple[float, ...] | None = None
+    torque_margin_frac: float = 0.0
+    rate_margin_frac: float = 0.0
+    clearance_margin_m: float = 0.0
+    slack_penalty: float = 1.0e3
+    closed_form_shortcut: bool = True
+    eps_abs: float = 1.0e-6
+    eps_rel: float = 1.0e-6
+    max_iter: int = 400
+    polish: bool = True
+    check_termination: int = 5
+    scaling: int = 0
+    rho_admm: float = 0.1
+    adaptive_rho: bool = True
+    time_limit_s: float = 0.0
+    inaccurate_tol: float = 1.0e-4
+    max_events: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.joint_weights is not None:
+            w = tuple(self.joint_weights)
+            if not w:
+                raise ValueError("joint_weights must be None or a non-empty tuple of positive numbers")
+            for i, wi in enumerate(w):
+                _check_number(f"joint_weights[{i}]", wi, 0.0, 1.0e6, lo_open=True)
+            object.__setattr__(self, "joint_weights", tuple(float(x) for x in w))
+        _check_number("torque_margin_frac", self.torque_margin_frac, 0.0, 0.9)
+        _check_number("rate_margin_frac", self.rate_margin_frac, 0.0, 0.9)
+        _check_number("clearance_margin_m", self.clearance_margin_m, 0.0, 1.0)
+        _check_number("slack_penalty", self.slack_penalty, 0.0, 1.0e8, lo_open=True)
+        for nm in ("closed_form_shortcut", "polish", "adaptive_rho"):
+            if not isinstance(getattr(self, nm), bool):
+                raise ValueError(f"{nm} must be a bool, got {getattr(self, nm)!r}")
+        _check_number("eps_abs", self.eps_abs, 0.0, 1.0e-2, lo_open=True)
+        _check_number("eps_rel", self.eps_rel, 0.0, 1.0e-2)
+        _check_int("max_iter", self.max_iter, 1, 1_000_000)
+        _check_int("check_termination", self.check_termination, 1, 1000)
+        _check_int("scaling", self.scaling, 0, 100)
+        _check_number("rho_admm", self.rho_admm, 0.0, 1.0e6, lo_open=True)
+        _check_number("time_limit_s", self.time_limit_s, 0.0, 10.0)
+        _check_number("inaccurate_tol", self.inaccurate_tol, 0.0, 1.0)
+        _check_int("max_events", self.max_events, 0, 10_000_000)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ProjectionConfig":
+        """Build from a mapping; unknown keys raise ValueError listing the valid ones."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown ProjectionConfig key(s) {unknown}; valid: {sorted(names)}")
+        kw = dict(data)
+        if isinstance(kw.get("joint_weights"), list):
+            kw["joint_weights"] = tuple(kw["joint_weights"])
+        return cls(**kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class ProjectionResult:
+    """One tick's projected command and how it was obtained.
+
+    Attributes:
+        q_cmd: the command to send (n_joints,) rad; finite and inside [box_lo, box_hi].
+        source: "closed_form" (clip was optimal), "osqp" or "fallback".
+        status: OSQP's status name ("solved", "max_iter_reached", ...), or
+            "closed_form", or "error" when OSQP raised.
+        iterations: OSQP iterations (0 when OSQP was not run).
+        slack: clearance slack sigma (n_links + 1,) m; zeros when no violation.
+        half_width_m: clearance half-width h (m), or None when no constraint.
+        lateral_m: linearised lateral offsets y0 + J (q_cmd - q) (n_links + 1,) m, or
+            None when no clearance constraint.
+        box_lo, box_hi: the combined box B (n_joints,) rad.
+        hard_lo, hard_hi: angle-and-rate interval H (n_joints,) rad.
+        torque_lo, torque_hi: torque interval T (n_joints,) rad (+-inf where not imposed).
+        duals: OSQP duals (m,) in the module's row layout, or None when OSQP's answer
+            was not used.
+        repaired: True when any input had non-finite entries that were replaced.
+        angle_limit_rad: q_lim used for this tick (rad).
+    """
+
+    q_cmd: np.ndarray
+    source: str
+    status: str
+    iterations: int
+    slack: np.ndarray
+    half_width_m: float | None
+    lateral_m: np.ndarray | None
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+    hard_lo: np.ndarray
+    hard_hi: np.ndarray
+    torque_lo: np.ndarray
+    torque_hi: np.ndarray
+    duals: np.ndarray | None
+    repaired: bool
+    angle_limit_rad: float
+
+    def active_sets(self, *, tol: float = 1e-7) -> dict[str, np.ndarray]:
+        """Which bounds bind at ``q_cmd`` (boolean masks).
+
+        Returns:
+            dict with "angle", "rate", "torque" (n_joints,) masks: the joint sits on a
+            bound of that kind (a joint pinned by a torque/hard conflict counts as
+            torque-limited too); "clearance" (n_links + 1,) mask: |y_j| >= h - tol.
+        """
+        x = self.q_cmd
+        at_lo = x <= self.box_lo + tol
+        at_hi = x >= self.box_hi - tol
+        on_hard_lo = np.abs(self.box_lo - self.hard_lo) <= tol
+        on_hard_hi = np.abs(self.box_hi - self.hard_hi) <= tol
+        ang_lo = np.abs(self.hard_lo + self.angle_limit_rad) <= tol
+        ang_hi = np.abs(self.hard_hi - self.angle_limit_rad) <= tol
+        angle = (at_lo & on_hard_lo & ang_lo) | (at_hi & on_hard_hi & ang_hi)
+        rate = (at_lo & on_hard_lo & ~ang_lo) | (at_hi & on_hard_hi & ~ang_hi)
+        torque = (at_lo & ~on_hard_lo) | (at_hi & ~on_hard_hi) | (self.torque_lo > self.hard_hi) | (
+            self.torque_hi < self.hard_lo
+        )
+        if self.lateral_m is None or self.half_width_m is None:
+            clearance = np.zeros_like(self.slack, dtype=bool)
+        else:
+            clearance = np.abs(self.lateral_m) >= self.half_width_m - tol
+        return {"angle": angle, "rate": rate, "torque": torque, "clearance": clearance}
+
+
+def box_bounds(
+    *,
+    q: np.ndarray,
+    qd: np.ndarray,
+    q_prev: np.ndarray,
+    stiffness: np.ndarray,
+    damping: np.ndarray,
+    angle_limit_rad: float,
+    rate_step_rad: float,
+    torque_max_nm: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The per-joint intervals H (angle and rate), T (torque) and the combined box B.
+
+    Assumes finite inputs, ``|q_prev| <= angle_limit_rad`` and stiffness >= 0.
+
+    Args:
+        q, qd: measured angles (rad) and velocities (rad/s), (n,).
+        q_prev: previous command (rad), (n,).
+        stiffness, damping: servo gains k (N m/rad), c (N m s/rad), (n,).
+        angle_limit_rad: q_lim. rate_step_rad: largest change per tick r (rad).
+        torque_max_nm: tau_max.
+
+    Returns:
+        (B_lo, B_hi, H_lo, H_hi, T_lo, T_hi), each (n,) rad. T is +-inf where the
+        stiffness is below ``_MIN_STIFFNESS_NM_PER_RAD``.
+    """
+    h_lo = np.maximum(q_prev - rate_step_rad, -angle_limit_rad)
+    h_hi = np.minimum(q_prev + rate_step_rad, angle_limit_rad)
+    ok = stiffness > _MIN_STIFFNESS_NM_PER_RAD
+    inv_k = 1.0 / np.maximum(stiffness, _MIN_STIFFNESS_NM_PER_RAD)
+    centre = q + damping * qd * inv_k
+    half = torque_max_nm * inv_k
+    t_lo = np.where(ok, centre - half, -np.inf)
+    t_hi = np.where(ok, centre + half, np.inf)
+    b_lo = np.minimum(np.maximum(t_lo, h_lo), h_hi)
+    b_hi = np.minimum(np.maximum(t_hi, h_lo), h_hi)
+    return b_lo, b_hi, h_lo, h_hi, t_lo, t_hi
+
+
+def lateral_offsets(
+    q: np.ndarray, link_length_m: float, *, gap_floor: float = 1e-3, _mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral offsets of the link ends from the body's mean axis, and their Jacobian.
+
+    Planar forward kinematics, head frame: the head's front end is at the origin and
+    link 0 points along -x (as in the MuJoCo scene, where each link hangs at
+    (-l, 0, 0) from the previous one and joint i turns link i+1 about z by q_i).
+    The mean axis passes through the centroid of the ``n + 2`` link ends along their
+    principal (largest-variance) direction, oriented tail -> head; the lateral axis is
+    that direction turned +90 degrees. Both the centroid and the axis move with the
+    shape, so ``y`` is invariant to rigid motions of the body.
+
+    Args:
+        q: joint angles (n,) rad, head first.
+        link_length_m: joint-to-joint length l (m).
+        gap_floor: the axis rotation divides by the eigenvalue gap lambda1 - lambda2;
+            it is floored at ``gap_floor * (lambda1 + lambda2)`` so that a nearly
+            isotropic (coiled) shape, whose axis is ill-defined, gets a bounded
+            Jacobian instead of an exploding one. Exact whenever the gap is larger.
+
+    Returns:
+        y: (n + 2,) lateral offsets (m), head end first.
+        J: (n + 2, n) dy/dq (m/rad).
+    """
+    q = np.asarray(q, dtype=float)
+    n = q.shape[0]
+    npts = n + 2
+    theta = np.empty(n + 1)
+    theta[0] = 0.0
+    np.cumsum(q, out=theta[1:])
+    px = np.empty(npts)
+    py = np.empty(npts)
+    px[0] = py[0] = 0.0
+    np.cumsum(np.cos(theta), out=px[1:])
+    np.cumsum(np.sin(theta), out=py[1:])
+    px *= -link_length_m
+    py *= -link_length_m
+    dx = px - px.mean()
+    dy = py - py.mean()
+    sxx = dx @ dx
+    syy = dy @ dy
+    sxy = dx @ dy
+    alpha = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    if ca * (px[0] - px[-1]) + sa * (py[0] - py[-1]) < 0.0:
+        ca, sa = -ca, -sa
+    u = ca * dx + sa * dy  # along the axis
+    v = ca * dy - sa * dx  # lateral
+    lam1 = (u @ u) / npts
+    lam2 = (v @ v) / npts
+    gap = max(lam1 - lam2, gap_floor * (lam1 + lam2), 1e-300)
+    mask = _mask if _mask is not None else _downstream_mask(n)
+    # Joint i sits at link end i + 1 and turns every end j >= i + 2 about it:
+    # d(u_j, v_j)/dq_i = (-(v_j - v_{i+1}), u_j - u_{i+1}).
+    du = (v[1 : n + 1][None, :] - v[:, None]) * mask
+    dv = (u[:, None] - u[1 : n + 1][None, :]) * mask
+    # Axis rotation: d alpha = d S_uv / (lambda1 - lambda2); centroid terms cancel.
+    dalpha = (v @ du + u @ dv) / (npts * gap)
+    dv -= dv.mean(axis=0)
+    jac = dv - np.outer(u, dalpha)
+    return v, jac
+
+
+def _downstream_mask(n: int) -> np.ndarray:
+    j = np.arange(n + 2)[:, None]
+    i = np.arange(n)[None, :]
+    return (j >= i + 2).astype(float)
+
+
+class CommandProjector:
+    """Projects desired joint commands onto the robot's safe set, once per tick.
+
+    Args:
+        spec: the robot (joint limit, actuator peak torque and speed limit, link length,
+            diameter, control rate).
+        config: solver and margin settings.
+
+    Attributes:
+        n_fallbacks: ticks whose OSQP answer was rejected (clip fallback used).
+        n_ticks, n_solves, n_repaired: ticks projected, OSQP solves run, ticks with
+            repaired (non-finite) inputs.
+        events: dicts describing fallbacks and input repairs (at most
+            ``config.max_events``).
+    """
+
+    def __init__(self, spec: SnakeSpec, *, config: ProjectionConfig = ProjectionConfig()) -> None:
+        if not isinstance(spec, SnakeSpec):
+            raise ValueError(f"spec must be a SnakeSpec, got {type(spec).__name__}")
+        if not isinstance(config, ProjectionConfig):
+            raise ValueError(f"config must be a ProjectionConfig, got {type(config).__name__}")
+        n = spec.n_joints
+        if config.joint_weights is not None and len(config.joint_weights) != n:
+            raise ValueError(
+                f"config.joint_weights has {len(config.joint_weights)} entries; the robot has {n} joints"
+            )
+        self.spec = spec
+        self.config = config
+        self.n = n
+        self.p = n + 2
+        self.angle_limit_rad = float(spec.joint_limit_rad)
+        self.rate_step_rad = spec.actuator.speed_limit_rad_s * spec.control_period_s * (1 - config.rate_margin_frac)
+        self.torque_max_nm = spec.actuator.peak_torque_nm * (1 - config.torque_margin_frac)
+        self._link = float(spec.link_length_m)
+        self._mask = _downstream_mask(n)
+        self._w = np.ones(n) if config.joint_weights is None else np.asarray(config.joint_weights, float)
+        self._k_nom = float(spec.actuator.stiffness_nm_per_rad)
+        self._c_nom = float(spec.actuator.damping_nms_per_rad)
+        self._setup_solver()
+        self.reset()
+
+    # ---- setup ------------------------------------------------------------------
+    def _setup_solver(self) -> None:
+        n, p, cfg = self.n, self.p, self.config
+        m = n + 3 * p
+        nz = n + p
+        # Pattern of A; data = running ids so the CSC order of each entry is known.
+        rows, cols, tags = [], [], []
+        for i in range(n):  # box rows
+            rows.append(i), cols.append(i), tags.append(("c", 1.0))
+        for r0, s_sign in ((n, -1.0), (n + p, 1.0)):  # clearance rows
+            for j in range(p):
+                for i in range(n):
+                    rows.append(r0 + j), cols.append(i), tags.append(("J", j * n + i))
+                rows.append(r0 + j), cols.append(n + j), tags.append(("c", s_sign))
+        for j in range(p):  # sigma >= 0
+            rows.append(n + 2 * p + j), cols.append(n + j), tags.append(("c", 1.0))
+        ids = np.arange(1, len(rows) + 1, dtype=float)
+        a = sp.csc_matrix((ids, (rows, cols)), shape=(m, nz))
+        a.sort_indices()
+        order = a.data.astype(int) - 1  # CSC position k holds entry order[k]
+        self._ax = np.empty(a.nnz)
+        self._ax_j = np.empty(a.nnz, dtype=int)  # CSC positions of J entries ...
+        self._ax_jsrc = np.empty(a.nnz, dtype=int)  # ... and which J.ravel() entry goes there
+        nj = 0
+        for k, e in enumerate(order):
+            kind, val = tags[e]
+            if kind == "c":
+                self._ax[k] = val
+            else:
+                self._ax[k] = 0.0
+                self._ax_j[nj] = k
+                self._ax_jsrc[nj] = val
+                nj += 1
+        self._ax_j = self._ax_j[:nj].copy()
+        self._ax_jsrc = self._ax_jsrc[:nj].copy()
+        y0, jac = lateral_offsets(np.zeros(n), self._link, _mask=self._mask)
+        self._ax[self._ax_j] = jac.ravel()[self._ax_jsrc]
+        a.data[:] = self._ax
+        pm = sp.csc_matrix((self._w.copy(), (np.arange(n), np.arange(n))), shape=(nz, nz))
+        self._qvec = np.zeros(nz)
+        self._qvec[n:] = cfg.slack_penalty
+        self._l = np.full(m, -_OSQP_INF)
+        self._u = np.full(m, _OSQP_INF)
+        self._l[:n] = -self.angle_limit_rad
+        self._u[:n] = self.angle_limit_rad
+        self._l[n + 2 * p :] = 0.0
+        self.m = m
+        self._solver = osqp.OSQP()
+        settings = dict(
+            verbose=False,
+            eps_abs=cfg.eps_abs,
+            eps_rel=cfg.eps_rel,
+            max_iter=cfg.max_iter,
+            polishing=cfg.polish,
+            check_termination=cfg.check_termination,
+            scaling=cfg.scaling,
+            rho=cfg.rho_admm,
+            adaptive_rho=cfg.adaptive_rho,
+            warm_starting=True,
+        )
+        if cfg.time_limit_s > 0:
+            settings["time_limit"] = cfg.time_limit_s
+        self._solver.setup(pm, self._qvec, a, self._l, self._u, **settings)
+        self._zero_y = np.zeros(m)
+
+    def reset(self) -> None:
+        """Forget the last command, the warm start and the counters (new episode)."""
+        self._last_cmd: np.ndarray | None = None
+        self._clearance_on = False
+        self.n_ticks = 0
+        self.n_solves = 0
+        self.n_fallbacks = 0
+        self.n_repaired = 0
+        self.events: list[dict[str, Any]] = []
+        self._solver.warm_start(x=np.zeros(self.n + self.p), y=self._zero_y)
+
+    # ---- the hot path -------------------------------------------------------------
+    def project(
+        self,
+        *,
+        q_des: np.ndarray,
+        q: np.ndarray,
+        qd: np.ndarray,
+        q_prev: np.ndarray,
+        stiffness: np.ndarray,
+        damping: np.ndarray,
+        w_est: float | None = None,
+    ) -> ProjectionResult:
+        """Project one tick's desired command.
+
+        Args:
+            q_des: desired next joint command (n_joints,) rad.
+            q: measured joint angles (n_joints,) rad.
+            qd: measured joint velocities (n_joints,) rad/s.
+            q_prev: the previous command (n_joints,) rad (the rate limit is about it).
+            stiffness: servo stiffness k (n_joints,) N m/rad (>= 0).
+            damping: servo damping c (n_joints,) N m s/rad.
+            w_est: estimated passage width (m), or None for no clearance constraint.
+
+        Returns:
+            ProjectionResult; ``q_cmd`` is always finite and inside the box B.
+
+        Raises:
+            ValueError: an array does not have shape (n_joints,).
+        """
+        self.n_ticks += 1
+        lim = self.angle_limit_rad
+        repaired = False
+        # q_prev first: everything else falls back on it.
+        qp, bad = self._arr("q_prev", q_prev)
+        if bad is not None:
+            repaired = True
+            if self._last_cmd is not None:
+                alt = self._last_cmd
+            else:
+                qm = np.asarray(q, dtype=float).reshape(-1)
+                alt = np.where(np.isfinite(qm), qm, 0.0) if qm.shape == (self.n,) else np.zeros(self.n)
+            qp = np.where(bad, alt, qp)
+        qp = np.minimum(np.maximum(qp, -lim), lim)
+        qm, bad = self._arr("q", q)
+        if bad is not None:
+            repaired = True
+            qm = np.where(bad, qp, qm)
+        qm = np.minimum(np.maximum(qm, -_MAX_ANGLE_RAD), _MAX_ANGLE_RAD)
+        qdes, bad = self._arr("q_des", q_des)
+        if bad is not None:
+            repaired = True
+            qdes = np.where(bad, qp, qdes)
+        qdes = np.minimum(np.maximum(qdes, -_MAX_ANGLE_RAD), _MAX_ANGLE_RAD)
+        qdm, bad = self._arr("qd", qd)
+        if bad is not None:
+            repaired = True
+            qdm = np.where(bad, 0.0, qdm)
+        qdm = np.minimum(np.maximum(qdm, -_MAX_RATE_RAD_S), _MAX_RATE_RAD_S)
+        k, bad = self._arr("stiffness", stiffness)
+        if bad is not None:
+            repaired = True
+            k = np.where(bad, self._k_nom, k)
+        k = np.minimum(np.maximum(k, 0.0), _MAX_GAIN)
+        c, bad = self._arr("damping", damping)
+        if bad is not None:
+            repaired = True
+            c = np.where(bad, self._c_nom, c)
+        c = np.minimum(np.maximum(c, -_MAX_GAIN), _MAX_GAIN)
+        h = None
+        if w_est is not None:
+            try:
+                wf = float(w_est)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"w_est must be a number (m) or None, got {w_est!r}") from exc
+            if math.isfinite(wf):
+                wf = min(wf, _MAX_WIDTH_M)
+                h = max(0.5 * (wf - self.spec.diameter_m) - self.config.clearance_margin_m, 0.0)
+            else:
+                repaired = True
+        if repaired:
+            self.n_repaired += 1
+            self._event({"kind": "input_repaired", "tick": self.n_ticks})
+            logger.debug("projection tick %d: non-finite inputs repaired", self.n_ticks)
+
+        b_lo, b_hi, h_lo, h_hi, t_lo, t_hi = box_bounds(
+            q=qm, qd=qdm, q_prev=qp, stiffness=k, damping=c,
+            angle_limit_rad=lim, rate_step_rad=self.rate_step_rad, torque_max_nm=self.torque_max_nm,
+        )  # fmt: skip
+        x_clip = np.minimum(np.maximum(qdes, b_lo), b_hi)
+        y0 = jac = None
+        if h is not None:
+            y0, jac = lateral_offsets(qm, self._link, _mask=self._mask)
+            lat = y0 + jac @ (x_clip - qm)
+            if self.config.closed_form_shortcut and np.max(np.abs(lat)) <= h:
+                return self._finish(x_clip, "closed_form", "closed_form", 0, None, h, lat, b_lo, b_hi,
+                                    h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
+        elif self.config.closed_form_shortcut:
+            # Without clearance rows the QP is separable: the clip is its exact solution.
+            return self._finish(x_clip, "closed_form", "closed_form", 0, None, None, None, b_lo, b_hi,
+                                h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
+        return self._solve(qdes, qm, x_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, repaired)
+
+    def _solve(self, qdes, qm, x_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, repaired):
+        n, p = self.n, self.p
+        lvec, uvec = self._l, self._u
+        lvec[:n] = b_lo
+        uvec[:n] = b_hi
+        self._qvec[:n] = -self._w * qdes
+        kw: dict[str, Any] = {}
+        if h is not None:
+            base = jac @ qm - y0
+            uvec[n : n + p] = base + h
+            lvec[n + p : n + 2 * p] = base - h
+            self._ax[self._ax_j] = jac.ravel()[self._ax_jsrc]
+            kw["Ax"] = self._ax
+            self._clearance_on = True
+        elif self._clearance_on:
+            uvec[n : n + p] = _OSQP_INF
+            lvec[n + p : n + 2 * p] = -_OSQP_INF
+            self._clearance_on = False
+        self.n_solves += 1
+        try:
+            self._solver.update(q=self._qvec, l=lvec, u=uvec, **kw)
+            res = self._solver.solve(raise_error=False)
+            info = res.info
+            status = int(info.status_val)
+            iters = int(info.iter)
+            z = res.x
+            ok = status == _SOLVED or (
+                status == _SOLVED_INACCURATE
+                and info.prim_res <= self.config.inaccurate_tol
+                and info.dual_res <= self.config.inaccurate_tol
+            )
+            ok = ok and bool(np.isfinite(z).all())
+            status_name = _STATUS_NAMES.get(status, str(status))
+        except Exception as exc:  # noqa: BLE001 - any solver failure must still give a command
+            ok, status_name, iters, z, res = False, "error", 0, None, None
+            logger.debug("projection tick %d: OSQP raised %r", self.n_ticks, exc)
+        if ok:
+            x = np.minimum(np.maximum(z[:n], b_lo), b_hi)
+            slack = np.maximum(z[n:], 0.0)
+            lat = None if h is None else y0 + jac @ (x - qm)
+            return self._finish(x, "osqp", status_name, iters, slack, h, lat, b_lo, b_hi,
+                                h_lo, h_hi, t_lo, t_hi, res.y.copy(), repaired)  # fmt: skip
+        self.n_fallbacks += 1
+        self._event({"kind": "fallback", "tick": self.n_ticks, "status": status_name, "iterations": iters,
+                     "clearance": h is not None})  # fmt: skip
+        logger.debug("projection tick %d: OSQP status %s after %d iterations; clipped fallback",
+                     self.n_ticks, status_name, iters)  # fmt: skip
+        # Never warm-start from a failed iterate.
+        try:
+            ws = np.zeros(n + p)
+            ws[:n] = x_clip
+            self._solver.warm_start(x=ws, y=self._zero_y)
+        except Exception:  # noqa: BLE001
+            pass
+        lat = None if h is None else y0 + jac @ (x_clip - qm)
+        return self._finish(x_clip, "fallback", status_name, iters, None, h, lat, b_lo, b_hi,
+                            h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
+
+    def _finish(self, x, source, status, iters, slack, h, lat, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, duals, repaired):
+        if slack is None:
+            slack = np.zeros(self.p) if lat is None else np.maximum(np.abs(lat) - h, 0.0)
+        self._last_cmd = x
+        res = ProjectionResult(
+            q_cmd=x, source=source, status=status, iterations=iters, slack=slack, half_width_m=h,
+            lateral_m=lat, box_lo=b_lo, box_hi=b_hi, hard_lo=h_lo, hard_hi=h_hi, torque_lo=t_lo,
+            torque_hi=t_hi, duals=duals, repaired=repaired, angle_limit_rad=self.angle_limit_rad,
+        )  # fmt: skip
+        return res
+
+    def _arr(self, name: str, value: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        a = np.asarray(value, dtype=float)
+        if a.shape != (self.n,):
+            raise ValueError(f"{name} must have shape ({self.n},), got {a.shape}")
+        fin = np.isfinite(a)
+        if fin.all():
+            return a, None
+        return a, ~fin
+
+    def _event(self, ev: dict[str, Any]) -> None:
+        if len(self.events) < self.config.max_events:
+            self.events.append(ev)

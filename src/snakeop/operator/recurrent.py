@@ -1,0 +1,114 @@
+"""Recurrent-policy baseline: a GRU over the flattened proprioceptive vector.
+
+The baseline deliberately has no body structure: each tick's field column (C, S) is
+flattened into one global vector, a GRU integrates it over time, and a linear head
+gives 3 × n_joints bounded corrections (ΔA, Δφ, Δk per joint), with the same smooth
+``bound · tanh`` saturation and zero-initialised head as the operator, so an
+untrained policy is the pure serpenoid.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from snakeop.operator.fields import N_CHANNELS, body_grid, interpolation_matrix
+
+__all__ = ["RecurrentConfig", "RecurrentPolicy", "grid_to_joints"]
+
+
+def grid_to_joints(n_s: int, n_joints: int) -> np.ndarray:
+    """Linear interpolation (n_joints, n_s) from the body grid to joint i at s = (i+1)/(n_joints+1)."""
+    joint_s = (np.arange(n_joints) + 1.0) / (n_joints + 1.0)
+    return interpolation_matrix(body_grid(n_s), joint_s)
+
+
+@dataclass(frozen=True)
+class RecurrentConfig:
+    """Architecture of `RecurrentPolicy`.
+
+    Attributes:
+        n_channels: field channels C. n_s: grid points S. window: ticks T per sample.
+        n_joints: joints (outputs are 3 × n_joints). hidden: GRU width. n_layers: GRU layers.
+        max_delta_*: output bounds, as in `OperatorConfig`.
+    """
+
+    n_channels: int = N_CHANNELS
+    n_s: int = 32
+    window: int = 20
+    n_joints: int = 15
+    hidden: int = 64
+    n_layers: int = 1
+    max_delta_amplitude_rad: float = 0.35
+    max_delta_phase_rad: float = 0.4
+    max_delta_impedance: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (("n_channels", 1, 1024), ("n_s", 4, 4096), ("window", 1, 10_000),
+                             ("n_joints", 1, 1024), ("hidden", 1, 4096), ("n_layers", 1, 16)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ValueError(f"{name}={v!r} must be an integer in [{lo}, {hi}]")
+        for name in ("max_delta_amplitude_rad", "max_delta_phase_rad", "max_delta_impedance"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0 < v <= 10:
+                raise ValueError(f"{name}={v!r} must be a number in (0, 10]")
+
+    @property
+    def bounds(self) -> tuple[float, float, float]:
+        return (float(self.max_delta_amplitude_rad), float(self.max_delta_phase_rad), float(self.max_delta_impedance))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "RecurrentConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown key(s) in RecurrentConfig: {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
+        return cls(**data)
+
+
+class RecurrentPolicy(nn.Module):
+    """GRU policy: window (B, C, S, T) → corrections at the joints (B, 3, n_joints)."""
+
+    def __init__(self, config: RecurrentConfig) -> None:
+        super().__init__()
+        if not isinstance(config, RecurrentConfig):
+            raise ValueError("config must be a RecurrentConfig")
+        self.config = config
+        c = config
+        self.gru = nn.GRU(c.n_channels * c.n_s, c.hidden, num_layers=c.n_layers, batch_first=True)
+        self.head = nn.Linear(c.hidden, 3 * c.n_joints)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+        self.register_buffer("bounds", torch.tensor(c.bounds, dtype=torch.float32), persistent=False)
+
+    def _out(self, h_last: torch.Tensor) -> torch.Tensor:
+        z = self.head(h_last).reshape(-1, 3, self.config.n_joints)
+        return torch.tanh(z) * self.bounds[None, :, None]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Args: x (B, C, S, T), run from a zero hidden state. Returns (B, 3, n_joints)."""
+        c = self.config
+        if x.dim() != 4 or x.shape[1] != c.n_channels or x.shape[2] != c.n_s:
+            raise ValueError(f"x must be (B, {c.n_channels}, {c.n_s}, T), got {tuple(x.shape)}")
+        b, _, _, t = x.shape
+        seq = x.permute(0, 3, 1, 2).reshape(b, t, -1)
+        y, _ = self.gru(seq)
+        return self._out(y[:, -1])
+
+    def init_state(self, batch: int = 1) -> torch.Tensor:
+        p = next(self.parameters())
+        return torch.zeros(self.config.n_layers, batch, self.config.hidden, dtype=p.dtype, device=p.device)
+
+    def step(self, x_t: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Streaming tick with carried hidden state: x_t (B, C, S) → (u (B, 3, n_joints), h)."""
+        y, h = self.gru(x_t.reshape(x_t.shape[0], 1, -1), h)
+        return self._out(y[:, -1]), h

@@ -1,0 +1,251 @@
+"""The real-time inference path: one field window or column in, one correction out.
+
+`OperatorRuntime` wraps a checkpoint for the 80 Hz loop with three interchangeable
+backends, all float32 and single-threaded, all with preallocated outputs:
+
+- ``"torch"``: the torch model under ``torch.inference_mode``;
+- ``"fast"``: the same operator as precomposed numpy matrix products (`FastOperator`:
+  the spectral transforms and per-mode weights are fixed real matrices; the temporal
+  convolutions run on a per-layer ring buffer, so a streaming tick does one tap of
+  work per layer);
+- ``"onnx"``: onnxruntime on an exported graph (full window every tick).
+
+`infer(window)` evaluates a whole (C, S, T) window; `step(column)` consumes only the
+newest column (C, S) and carries state, and equals `infer` on the last T columns.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.special import expit
+
+from snakeop.operator.checkpoint import Checkpoint, load_checkpoint
+from snakeop.operator.model import GaitOperator
+from snakeop.operator.recurrent import grid_to_joints
+
+__all__ = ["OperatorRuntime", "FastOperator", "BACKENDS"]
+
+BACKENDS = ("torch", "fast", "onnx")
+
+
+def _act_np(name: str):
+    if name == "silu":
+        return lambda x: x * expit(x)
+    c = np.float32(np.sqrt(2.0 / np.pi))
+    return lambda x: 0.5 * x * (1.0 + np.tanh(c * (x + np.float32(0.044715) * x * x * x)))
+
+
+class FastOperator:
+    """Numpy float32 implementation of a `GaitOperator` (no autograd, no dispatch).
+
+    Args:
+        model: the torch operator whose weights are copied (once).
+        n_s: the body-grid size it will be fed (the config's by default).
+    """
+
+    def __init__(self, model: GaitOperator, *, n_s: int | None = None) -> None:
+        cfg = model.config
+        self.config = cfg
+        self.n_s = cfg.n_s if n_s is None else n_s
+        f32 = np.float32
+        self.act = _act_np(cfg.activation)
+        k = cfg.temporal_kernel
+        self.kernel = k
+        self.dilations = cfg.temporal_dilations
+        self.rf = cfg.receptive_field
+        self.conv_w, self.conv_b = [], []
+        for conv in model.temporal.convs:
+            w = conv.weight.detach().numpy().astype(f32)  # (C_out, C_in, k)
+            # taps ordered oldest -> newest, each tap's C_in inputs contiguous
+            self.conv_w.append(np.ascontiguousarray(w.transpose(2, 1, 0).reshape(k * w.shape[1], w.shape[0])))
+            self.conv_b.append(conv.bias.detach().numpy().astype(f32))
+        lin = lambda m: (np.ascontiguousarray(m.weight.detach().numpy().T.astype(f32)), m.bias.detach().numpy().astype(f32))
+        self.lift_w, self.lift_b = lin(model.lift)
+        self.layers = []
+        for spec_layer, pw in zip(model.spectral, model.pointwise):
+            from snakeop.operator.model import spectral_basis
+
+            fm, g = spectral_basis(self.n_s, cfg.n_modes)
+            wcat = torch.cat([spec_layer.weight_re, spec_layer.weight_im], dim=2).detach().numpy().astype(f32)
+            m = cfg.n_modes
+            self.layers.append((fm.astype(f32), np.ascontiguousarray(g[:, :m].astype(f32)),
+                                np.ascontiguousarray(g[:, m:].astype(f32)), np.ascontiguousarray(wcat), *lin(pw)))
+        self.q1_w, self.q1_b = lin(model.proj1)
+        self.q2_w, self.q2_b = lin(model.proj2)
+        self.bounds = np.asarray(cfg.bounds, f32)
+        self.width = cfg.width
+        self._init_rings()
+        self.reset()
+
+    # ---- temporal encoder -----------------------------------------------------------
+    def _init_rings(self) -> None:
+        s = self.n_s
+        self.ring_len = [(self.kernel - 1) * d + 1 for d in self.dilations]
+        chans = [self.config.n_channels] + [self.config.temporal_width] * len(self.dilations)
+        self.rings = [np.zeros((s, n, c), np.float32) for n, c in zip(self.ring_len, chans)]
+        self.ptr = 0
+        # fixed point of an all-zero input history (the same as GaitOperator.init_state)
+        self.rest = []
+        h = np.zeros(chans[0], np.float32)
+        for w, b in zip(self.conv_w, self.conv_b):
+            self.rest.append(h.copy())
+            h = self.act(np.tile(h, self.kernel) @ w + b).astype(np.float32)
+        # gather indices per layer and per ring position are precomputed
+        self._taps = []
+        for n, d in zip(self.ring_len, self.dilations):
+            table = np.array([[(p - (self.kernel - 1 - m) * d) % n for m in range(self.kernel)] for p in range(n)])
+            self._taps.append(table)
+
+    def reset(self) -> None:
+        """Forget the streaming history (back to an all-zero / all-missing input history)."""
+        for r, rest in zip(self.rings, self.rest):
+            r[...] = rest
+        self.ptr = 0
+
+    def step(self, column: np.ndarray) -> np.ndarray:
+        """Streaming tick: newest field column (C, S) → correction field (3, S) float32."""
+        h = np.asarray(column, np.float32).T  # (S, C)
+        t = self.ptr
+        for ring, n, taps, w, b in zip(self.rings, self.ring_len, self._taps, self.conv_w, self.conv_b):
+            p = t % n
+            ring[:, p, :] = h
+            x = ring[:, taps[p], :].reshape(self.n_s, -1)  # (S, k*C) oldest tap first
+            h = self.act(x @ w + b)
+        self.ptr = t + 1
+        return self.head(h)
+
+    def temporal_window(self, window: np.ndarray) -> np.ndarray:
+        """Temporal features of the newest tick from a (C, S, T) window → (S, F)."""
+        x = np.asarray(window, np.float32)[:, :, -self.rf:].transpose(1, 2, 0)  # (S, R, C)
+        k = self.kernel
+        for w, b, d in zip(self.conv_w, self.conv_b, self.dilations):
+            pad = (k - 1) * d
+            s, r, c = x.shape
+            xp = np.zeros((s, r + pad, c), np.float32)
+            xp[:, pad:] = x
+            cols = np.concatenate([xp[:, m * d:m * d + r] for m in range(k)], axis=2)  # (S, R, k*C)
+            x = self.act(cols @ w + b)
+        return x[:, -1, :]
+
+    def infer(self, window: np.ndarray) -> np.ndarray:
+        """Full window (C, S, T) → correction field (3, S) float32 (stateless)."""
+        return self.head(self.temporal_window(window))
+
+    # ---- spatial part ---------------------------------------------------------------------
+    def head(self, feat: np.ndarray) -> np.ndarray:
+        """Per-point features (S, F) → bounded corrections (3, S)."""
+        act = self.act
+        w_ = self.width
+        h = feat @ self.lift_w + self.lift_b
+        for fm, gr, gi, wcat, pw_w, pw_b in self.layers:
+            c = fm @ h                                 # (M, W)
+            y = np.matmul(c[:, None, :], wcat)[:, 0]  # (M, 2W): per-mode complex weights
+            h = act(gr @ y[:, :w_] + gi @ y[:, w_:] + h @ pw_w + pw_b)
+        z = act(h @ self.q1_w + self.q1_b) @ self.q2_w + self.q2_b
+        return (np.tanh(z) * self.bounds).T
+
+
+class OperatorRuntime:
+    """Real-time inference for a checkpoint.
+
+    Args:
+        checkpoint: a `Checkpoint`, or the path of a checkpoint directory.
+        backend: "torch", "fast" (operator only) or "onnx".
+        onnx_path: an exported model (onnx backend); exported to a temp file if None.
+        n_threads: torch / onnxruntime intra-op threads (1 for the control loop).
+    """
+
+    def __init__(self, checkpoint: Checkpoint | str | Path, *, backend: str = "torch",
+                 onnx_path: str | Path | None = None, n_threads: int = 1) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend={backend!r} must be one of {BACKENDS}")
+        ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+        self.ckpt = ckpt
+        self.backend = backend
+        self.kind = ckpt.kind
+        cfg = ckpt.config
+        self.config = cfg
+        torch.set_num_threads(n_threads)
+        self.model = ckpt.model.eval().float()
+        self.n_out = cfg.n_s if self.kind == "operator" else cfg.n_joints
+        self._out = np.zeros((3, self.n_out), np.float32)
+        self._joints = grid_to_joints(cfg.n_s, len(ckpt.joint_names)).astype(np.float32)
+        if self.kind == "operator":
+            self._joint_out = np.zeros((3, len(ckpt.joint_names)), np.float32)
+        if backend == "fast":
+            if self.kind != "operator":
+                raise ValueError("backend='fast' supports the operator only (kind='operator')")
+            self.fast = FastOperator(self.model)
+        elif backend == "onnx":
+            import onnxruntime as ort
+
+            from snakeop.operator.export import INPUT_NAME, OUTPUT_NAME, export_onnx
+
+            if onnx_path is None:
+                self._tmp = tempfile.TemporaryDirectory()
+                onnx_path = export_onnx(ckpt, Path(self._tmp.name) / "model.onnx", dynamic_batch=False)
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = n_threads
+            opts.inter_op_num_threads = 1
+            opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+            self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+            self._in_name, self._out_name = INPUT_NAME, OUTPUT_NAME
+        # streaming window for backends that evaluate whole windows (onnx, recurrent torch)
+        c, s, t = cfg.n_channels, cfg.n_s, cfg.window
+        self._ring = np.zeros((c, s, 2 * t), np.float32)
+        self._x = np.zeros((1, c, s, t), np.float32)
+        self._xt = torch.from_numpy(self._x)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new traversal (streaming history all-missing)."""
+        self._ring[...] = 0.0
+        self._rpos = 0
+        if self.backend == "fast":
+            self.fast.reset()
+        if self.kind == "operator" and self.backend == "torch":
+            self._state = self.model.init_state(1)
+
+    def infer(self, window: np.ndarray) -> np.ndarray:
+        """One full field window (C, S, T) → corrections (3, S) (operator) or (3, n_joints).
+
+        Returns a preallocated array overwritten by the next call.
+        """
+        if self.backend == "fast":
+            np.copyto(self._out, self.fast.infer(window))
+            return self._out
+        np.copyto(self._x[0], window)
+        if self.backend == "torch":
+            with torch.inference_mode():
+                np.copyto(self._out, self.model(self._xt)[0].numpy())
+        else:
+            np.copyto(self._out, self.session.run([self._out_name], {self._in_name: self._x})[0][0])
+        return self._out
+
+    def step(self, column: np.ndarray) -> np.ndarray:
+        """One tick with only the newest field column (C, S); equals `infer` on the last T columns."""
+        if self.backend == "fast":
+            np.copyto(self._out, self.fast.step(column))
+            return self._out
+        if self.backend == "torch" and self.kind == "operator":
+            with torch.inference_mode():
+                u, self._state = self.model.step(torch.from_numpy(np.asarray(column, np.float32))[None], self._state)
+                np.copyto(self._out, u[0].numpy())
+            return self._out
+        t = self.config.window
+        p = self._rpos
+        self._ring[:, :, p] = column
+        self._ring[:, :, p + t] = column
+        self._rpos = (p + 1) % t
+        return self.infer(self._ring[:, :, self._rpos:self._rpos + t])
+
+    def at_joints(self, u: np.ndarray) -> np.ndarray:
+        """Sample a correction field (3, S) at the joints → (3, n_joints) (identity for the recurrent kind)."""
+        if self.kind != "operator":
+            return u
+        np.matmul(u, self._joints.T, out=self._joint_out)
+        return self._joint_out

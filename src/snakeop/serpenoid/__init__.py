@@ -1,0 +1,65 @@
+"""The serpenoid gait: Eq. 1, the corrected gait of Eq. 3, offsets, impedance and gait design.
+
+Public API (modules are split one concept each and re-exported here):
+
+* `gait`: `SerpenoidParams`, `joint_angles` (Eq. 1), `body_curve`, `envelope_width`,
+  `mean_axis_angle`, `waves_on_body`, `heading_amplitude`, `axial_projection_factor`,
+  `no_slip_speed`.
+* `corrected`: `CorrectedGait` (Eq. 3 with a phase accumulator), `SaturationLimits`,
+  `sat`, `sat_derivative`, `sample_field`, `FieldSampler`, `OffsetAdapter(Config)`.
+* `impedance`: `ImpedanceMap`, `ImpedanceConfig`, `joint_inertia_kgm2`.
+* `task`: `TaskCommand`, `WaveFamily`, `choose_nominal_gait`.
+"""
+
+from snakeop.serpenoid.corrected import (
+    CorrectedGait,
+    FieldSampler,
+    OffsetAdapter,
+    OffsetAdapterConfig,
+    SaturationLimits,
+    sample_field,
+    sat,
+    sat_derivative,
+)
+from snakeop.serpenoid.gait import (
+    BESSEL_J0_FIRST_ZERO,
+    SerpenoidParams,
+    axial_projection_factor,
+    body_curve,
+    envelope_width,
+    heading_amplitude,
+    joint_angles,
+    mean_axis_angle,
+    no_slip_speed,
+    waves_on_body,
+)
+from snakeop.serpenoid.impedance import ImpedanceConfig, ImpedanceMap, joint_inertia_kgm2
+from snakeop.serpenoid.task import DESIGN_HEADING_AMPLITUDE_RAD, TaskCommand, WaveFamily, choose_nominal_gait
+
+__all__ = [
+    "BESSEL_J0_FIRST_ZERO",
+    "DESIGN_HEADING_AMPLITUDE_RAD",
+    "CorrectedGait",
+    "FieldSampler",
+    "ImpedanceConfig",
+    "ImpedanceMap",
+    "OffsetAdapter",
+    "OffsetAdapterConfig",
+    "SaturationLimits",
+    "SerpenoidParams",
+    "TaskCommand",
+    "WaveFamily",
+    "axial_projection_factor",
+    "body_curve",
+    "choose_nominal_gait",
+    "envelope_width",
+    "heading_amplitude",
+    "joint_angles",
+    "joint_inertia_kgm2",
+    "mean_axis_angle",
+    "no_slip_speed",
+    "sample_field",
+    "sat",
+    "sat_derivative",
+    "waves_on_body",
+]

@@ -1,0 +1,201 @@
+"""Checkpoints (safetensors + JSON), ONNX export and the runtime backends."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from snakeop.dynamics.spec import SnakeSpec
+from snakeop.operator.checkpoint import (
+    CONFIG_FILE, WEIGHTS_FILE, Checkpoint, CheckpointError, load_checkpoint, save_checkpoint,
+)
+from snakeop.operator.fields import CHANNELS, normalisation_constants
+from snakeop.operator.model import GaitOperator, OperatorConfig
+from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy
+from snakeop.operator.runtime import FastOperator, OperatorRuntime
+
+torch.set_num_threads(1)
+SPEC = SnakeSpec()
+
+
+def _trained_like(cfg, seed=0):
+    torch.manual_seed(seed)
+    m = GaitOperator(cfg)
+    with torch.no_grad():
+        m.proj2.weight.normal_(0, 0.5)
+        m.proj2.bias.normal_(0, 0.1)
+    return m.eval()
+
+
+def _window(rng, cfg, n=None):
+    x = rng.normal(size=(cfg.n_channels, cfg.n_s, cfg.window if n is None else n)).astype(np.float32)
+    x[cfg.n_channels // 2:] = rng.integers(0, 2, size=x[cfg.n_channels // 2:].shape)
+    return x
+
+
+@pytest.fixture(scope="module")
+def ckpt_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ck")
+    save_checkpoint(_trained_like(OperatorConfig(width=24)), d / "op", spec=SPEC, extra={"note": "test"})
+    return d / "op"
+
+
+def test_checkpoint_round_trip(ckpt_dir):
+    ck = load_checkpoint(ckpt_dir, spec=SPEC, expect_config=OperatorConfig(width=24), expect_kind="operator")
+    ref = _trained_like(OperatorConfig(width=24))
+    x = torch.randn(2, 12, 32, 20)
+    torch.testing.assert_close(ck.model(x), ref(x), rtol=0, atol=0)
+    assert ck.channels == CHANNELS
+    assert ck.joint_names == SPEC.joint_names
+    assert ck.normalisation == normalisation_constants(SPEC)
+    assert ck.meta["extra"] == {"note": "test"}
+    doc = json.loads((ckpt_dir / CONFIG_FILE).read_text())
+    assert doc["config"]["width"] == 24 and doc["spec_hash"] == SPEC.hash()
+    assert b"pickle" not in (ckpt_dir / WEIGHTS_FILE).read_bytes()[:200]
+
+
+def test_checkpoint_mismatches_are_named(ckpt_dir, tmp_path):
+    with pytest.raises(CheckpointError, match="config mismatch: width: stored 24, expected 48"):
+        load_checkpoint(ckpt_dir, expect_config=OperatorConfig(width=48))
+    with pytest.raises(CheckpointError, match="spec mismatch"):
+        load_checkpoint(ckpt_dir, spec=SnakeSpec(link_length_m=0.075))
+    with pytest.raises(CheckpointError, match="kind mismatch"):
+        load_checkpoint(ckpt_dir, expect_kind="recurrent")
+    with pytest.raises(CheckpointError, match="channel list mismatch"):
+        load_checkpoint(ckpt_dir, channels=CHANNELS[::-1])
+    # config edited so its shapes no longer fit the stored tensors
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / WEIGHTS_FILE).write_bytes((ckpt_dir / WEIGHTS_FILE).read_bytes())
+    doc = json.loads((ckpt_dir / CONFIG_FILE).read_text())
+    doc["config"]["width"] = 32
+    (bad / CONFIG_FILE).write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match=r"shape mismatch for tensor 'lift.weight'.*\(24, 16\).*\(32, 16\)"):
+        load_checkpoint(bad)
+    doc["config"]["width"] = 24
+    doc["config"]["n_layers"] = 3
+    (bad / CONFIG_FILE).write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="unexpected.*spectral.3"):
+        load_checkpoint(bad)
+    doc["config"]["bogus"] = 1
+    (bad / CONFIG_FILE).write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="invalid config: unknown key"):
+        load_checkpoint(bad)
+
+
+def test_corrupt_files_raise_clear_errors(ckpt_dir, tmp_path):
+    raw = (ckpt_dir / WEIGHTS_FILE).read_bytes()
+    cfg = (ckpt_dir / CONFIG_FILE).read_text()
+    d = tmp_path / "c"
+    d.mkdir()
+    (d / CONFIG_FILE).write_text(cfg)
+    (d / WEIGHTS_FILE).write_bytes(raw[: len(raw) // 2])  # truncated
+    with pytest.raises(CheckpointError, match="corrupt weights.safetensors"):
+        load_checkpoint(d)
+    flipped = bytearray(raw)
+    flipped[-5] ^= 0xFF  # one flipped bit inside a tensor: parses, but the hash catches it
+    (d / WEIGHTS_FILE).write_bytes(bytes(flipped))
+    with pytest.raises(CheckpointError, match="is corrupt"):
+        load_checkpoint(d)
+    (d / WEIGHTS_FILE).write_bytes(raw)
+    (d / CONFIG_FILE).write_text(cfg[:40])
+    with pytest.raises(CheckpointError, match="corrupt config.json"):
+        load_checkpoint(d)
+    with pytest.raises(CheckpointError, match="missing file"):
+        load_checkpoint(tmp_path / "nothing")
+
+
+def test_recurrent_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(1)
+    m = RecurrentPolicy(RecurrentConfig(hidden=16))
+    save_checkpoint(m, tmp_path / "rec", spec=SPEC)
+    ck = load_checkpoint(tmp_path / "rec", spec=SPEC)
+    assert ck.kind == "recurrent" and isinstance(ck.model, RecurrentPolicy)
+    x = torch.randn(2, 12, 32, 20)
+    torch.testing.assert_close(ck.model(x), m(x))
+
+
+def test_onnx_export_matches_torch_and_carries_metadata(ckpt_dir, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from snakeop.operator.export import export_onnx, read_onnx_metadata, verify_onnx
+
+    ck = load_checkpoint(ckpt_dir)
+    path = export_onnx(ck, tmp_path / "op.onnx")
+    assert verify_onnx(ck.model, path, atol=1e-5) <= 1e-5
+    meta = read_onnx_metadata(path)
+    assert meta["joint_names"] == list(SPEC.joint_names)
+    assert meta["channels"] == list(CHANNELS)
+    assert meta["normalisation"] == normalisation_constants(SPEC)
+    assert OperatorConfig.from_dict(meta["config"]) == ck.config
+    assert meta["kind"] == "operator"
+    import onnx
+
+    assert max(o.version for o in onnx.load(str(path)).opset_import if o.domain in ("", "ai.onnx")) >= 17
+
+
+def test_onnx_recurrent_export(tmp_path):
+    pytest.importorskip("onnxruntime")
+    from snakeop.operator.export import export_onnx
+
+    torch.manual_seed(2)
+    m = RecurrentPolicy(RecurrentConfig(hidden=8))
+    with torch.no_grad():
+        m.head.weight.normal_(0, 0.3)
+    ck = Checkpoint(m.eval(), "recurrent", m.config, CHANNELS, normalisation_constants(SPEC), SPEC.joint_names,
+                    SPEC.hash())
+    export_onnx(ck, tmp_path / "rec.onnx")  # verify=True raises on a mismatch
+
+
+@pytest.mark.parametrize("width", [24, 64])
+def test_fast_path_equals_torch(width):
+    cfg = OperatorConfig(width=width, activation="gelu" if width == 64 else "silu")
+    m = _trained_like(cfg, seed=width)
+    fast = FastOperator(m)
+    rng = np.random.default_rng(0)
+    seq = _window(rng, cfg, n=45)
+    state = m.init_state(1)
+    with torch.inference_mode():
+        for t in range(45):
+            u_fast = fast.step(seq[:, :, t])
+            u_t, state = m.step(torch.from_numpy(seq[None, :, :, t]), state)
+            np.testing.assert_allclose(u_fast, u_t[0].numpy(), atol=2e-5)
+            if t + 1 >= cfg.window:
+                win = seq[:, :, t + 1 - cfg.window:t + 1]
+                ref = m(torch.from_numpy(win[None]))[0].numpy()
+                np.testing.assert_allclose(fast.infer(win), ref, atol=2e-5)
+                np.testing.assert_allclose(u_fast, ref, atol=2e-5)
+
+
+@pytest.mark.parametrize("backend", ["torch", "fast", "onnx"])
+def test_runtime_backends_agree(ckpt_dir, backend):
+    if backend == "onnx":
+        pytest.importorskip("onnxruntime")
+    rt = OperatorRuntime(ckpt_dir, backend=backend)
+    ref_model = load_checkpoint(ckpt_dir).model
+    rng = np.random.default_rng(7)
+    cfg = rt.config
+    seq = _window(rng, cfg, n=30)
+    for t in range(30):
+        u = rt.step(seq[:, :, t]).copy()
+    win = seq[:, :, -cfg.window:]
+    with torch.inference_mode():
+        ref = ref_model(torch.from_numpy(win[None]))[0].numpy()
+    np.testing.assert_allclose(u, ref, atol=2e-5)
+    np.testing.assert_allclose(rt.infer(win), ref, atol=2e-5)
+    uj = rt.at_joints(ref)
+    assert uj.shape == (3, SPEC.n_joints)
+    for c in range(3):
+        np.testing.assert_allclose(uj[c], np.interp(SPEC.joint_s, np.linspace(0, 1, 32), ref[c]), atol=1e-6)
+    rt.reset()
+    # after reset the streaming state is the all-missing history again
+    u0 = rt.step(seq[:, :, 0]).copy()
+    pad = np.zeros_like(win)
+    pad[:, :, -1] = seq[:, :, 0]
+    with torch.inference_mode():
+        np.testing.assert_allclose(u0, ref_model(torch.from_numpy(pad[None]))[0].numpy(), atol=2e-5)
+
+
+def test_runtime_rejects_unknown_backend(ckpt_dir):
+    with pytest.raises(ValueError, match="backend"):
+        OperatorRuntime(ckpt_dir, backend="cuda")

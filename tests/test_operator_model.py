@@ -1,0 +1,153 @@
+"""The operator network (Eq. 2): spectral layer vs numpy.fft, streaming, bounds, invariance."""
+
+import numpy as np
+import pytest
+import torch
+
+from snakeop.operator.model import GaitOperator, OperatorConfig, SpectralConv, spectral_basis
+
+torch.set_num_threads(1)
+
+
+def _fft_reference(h, wr, wi, n_modes):
+    """FNO layer on the even extension, with numpy.fft: h (B, S, W) -> (B, S, W)."""
+    s = h.shape[1]
+    ext = np.concatenate([h, h[:, -2:0:-1]], axis=1)  # N = 2(S-1), even about s=0 and s=1
+    n = ext.shape[1]
+    x = np.fft.rfft(ext, axis=1)
+    y = np.zeros_like(x)
+    y[:, :n_modes] = np.einsum("bki,kio->bko", x[:, :n_modes], wr + 1j * wi)
+    return np.fft.irfft(y, n=n, axis=1)[:, :s]
+
+
+@pytest.mark.parametrize("n_s,n_modes,width", [(32, 12, 8), (17, 16, 5), (40, 1, 3)])
+def test_spectral_layer_matches_numpy_fft(n_s, n_modes, width):
+    rng = np.random.default_rng(0)
+    layer = SpectralConv(width, n_modes, n_s).double()
+    wr = rng.normal(size=(n_modes, width, width))
+    wi = rng.normal(size=(n_modes, width, width))
+    with torch.no_grad():
+        layer.weight_re.copy_(torch.tensor(wr))
+        layer.weight_im.copy_(torch.tensor(wi))
+    f, g = spectral_basis(n_s, n_modes)  # float64 basis, so the comparison is at 1e-10
+    layer.basis_fwd = torch.tensor(f)
+    layer.basis_inv = torch.tensor(g)
+    h = rng.normal(size=(3, n_s, width))
+    got = layer(torch.tensor(h)).detach().numpy()
+    ref = _fft_reference(h, wr, wi, n_modes)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+
+
+def test_spectral_layer_float32_matches_reference():
+    rng = np.random.default_rng(1)
+    layer = SpectralConv(6, 10, 32)
+    h = rng.normal(size=(2, 32, 6)).astype(np.float32)
+    got = layer(torch.tensor(h)).detach().numpy()
+    ref = _fft_reference(h.astype(float), layer.weight_re.detach().double().numpy(),
+                         layer.weight_im.detach().double().numpy(), 10)
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
+def test_basis_rejects_too_many_modes():
+    with pytest.raises(ValueError, match="n_modes"):
+        spectral_basis(8, 8)
+
+
+def _random_model(cfg, seed=0, scale=0.5):
+    torch.manual_seed(seed)
+    m = GaitOperator(cfg)
+    with torch.no_grad():
+        m.proj2.weight.normal_(0, scale)
+        m.proj2.bias.normal_(0, scale)
+    return m.eval()
+
+
+def test_zero_init_gives_exactly_zero_correction():
+    m = GaitOperator(OperatorConfig(width=24))
+    x = torch.randn(4, 12, 32, 20) * 3
+    u = m(x)
+    assert u.shape == (4, 3, 32)
+    assert torch.count_nonzero(u) == 0
+
+
+def test_output_shape_and_bounds():
+    cfg = OperatorConfig(width=24, max_delta_amplitude_rad=0.2, max_delta_phase_rad=0.3, max_delta_impedance=0.7)
+    m = _random_model(cfg, scale=50.0)
+    u = m(torch.randn(5, 12, 32, 20) * 10).detach()
+    assert u.shape == (5, 3, 32)
+    b = torch.tensor(cfg.bounds)[None, :, None]
+    assert torch.all(u.abs() <= b)
+    # large pre-activations actually reach the bounds (the bound is not just loose)
+    assert torch.all(u.abs().amax(dim=(0, 2)) > 0.99 * b[0, :, 0])
+    np.testing.assert_allclose(m(torch.zeros(1, 12, 32, 20)).shape, (1, 3, 32))
+
+
+@pytest.mark.parametrize("width", [24, 48])
+def test_streaming_equals_full_window(width):
+    cfg = OperatorConfig(width=width, window=20)
+    m = _random_model(cfg, seed=3)
+    rng = np.random.default_rng(4)
+    seq = torch.tensor(rng.normal(size=(2, 12, 32, 47)), dtype=torch.float32)
+    state = m.init_state(batch=2)
+    with torch.no_grad():
+        for t in range(seq.shape[-1]):
+            u, state = m.step(seq[..., t], state)
+            if t + 1 >= cfg.window:
+                ref = m(seq[..., t + 1 - cfg.window:t + 1])
+                torch.testing.assert_close(u, ref, atol=2e-6, rtol=1e-5)
+            elif t + 1 == 7:  # before the window fills, streaming == zero-padded window
+                pad = torch.zeros(2, 12, 32, cfg.window)
+                pad[..., -7:] = seq[..., :7]
+                torch.testing.assert_close(u, m(pad), atol=2e-6, rtol=1e-5)
+
+
+def test_causal_temporal_encoder_ignores_nothing_in_receptive_field_and_nothing_outside():
+    cfg = OperatorConfig(width=8, window=20, temporal_dilations=(1, 2, 4), temporal_kernel=3)
+    m = _random_model(cfg)
+    x = torch.randn(1, 12, 32, 20)
+    base = m(x)
+    rf = cfg.receptive_field  # 15
+    x2 = x.clone()
+    x2[..., : 20 - rf] += 5.0  # older than the receptive field: no effect
+    torch.testing.assert_close(m(x2), base)
+    x3 = x.clone()
+    x3[..., 20 - rf] += 5.0  # oldest tick inside it: an effect
+    assert (m(x3) - base).abs().max() > 1e-4
+
+
+def test_discretisation_invariance():
+    # model defined with a continuous basis: the same smooth field on S=33 and S=65
+    cfg = OperatorConfig(width=16, n_s=33, n_modes=8)
+    m = _random_model(cfg, scale=0.3)
+    rng = np.random.default_rng(5)
+    coef = rng.normal(size=(12, 4, 20))
+
+    def field(n):
+        s = np.linspace(0, 1, n)
+        basis = np.stack([np.cos(np.pi * k * s) for k in range(4)])  # (4, S)
+        return torch.tensor(np.einsum("ckt,ks->cst", coef, basis)[None], dtype=torch.float32)
+
+    with torch.no_grad():
+        u33 = m(field(33))[0].numpy()
+        u65 = m(field(65))[0].numpy()
+    err = np.abs(u33 - u65[:, ::2]).max()
+    assert err < 0.02 * np.abs(u33).max()
+    # and it is not trivially so: a coarser grid S=9 deviates more
+    with torch.no_grad():
+        u9 = m(field(9))[0].numpy()
+    assert np.abs(u9 - u65[:, ::8]).max() > err
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="receptive field"):
+        OperatorConfig(window=10, temporal_dilations=(1, 2, 4))
+    with pytest.raises(ValueError, match="n_modes"):
+        OperatorConfig(n_s=8, n_modes=8)
+    with pytest.raises(ValueError, match="activation"):
+        OperatorConfig(activation="relu")
+    with pytest.raises(ValueError, match="unknown key"):
+        OperatorConfig.from_dict({"widht": 3})
+    with pytest.raises(ValueError, match="max_delta_phase_rad"):
+        OperatorConfig(max_delta_phase_rad=0.0)
+    cfg = OperatorConfig(width=64, temporal_dilations=(1, 2))
+    assert OperatorConfig.from_dict(cfg.to_dict()) == cfg

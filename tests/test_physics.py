@@ -1,0 +1,81 @@
+"""Physics validation: the rig does what real snakes do, and not what they cannot.
+
+Numbers measured here are reported in full by ``benchmarks/physics_validation.py``.
+"""
+
+import numpy as np
+import pytest
+
+from snakeop.control.fixed import FixedSerpenoid
+from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.dynamics.spec import SnakeSpec
+from snakeop.dynamics.validation import energy_balance, fit_speed_exponents, open_ground_speed, passage_table
+
+
+@pytest.mark.parametrize("amp", [0.12, 0.18])
+def test_isotropic_friction_gives_no_propulsion(amp):
+    """Liljebäck et al. (TAC 2011): with isotropic friction a planar snake cannot propel itself.
+
+    Tolerance: below 5 % of the anisotropic speed of the same gait and below 5 mm/s.
+    (Coulomb friction and inertia leave a small residual drift that grows with amplitude:
+    ~3-4 % at these amplitudes, ~15 % at the nominal 0.5 rad.)
+    """
+    v_iso = open_ground_speed(amp, 0.5, isotropic=True)
+    v_aniso = open_ground_speed(amp, 0.5)
+    assert v_aniso > 0.02
+    assert abs(v_iso) < 0.05 * v_aniso
+    assert abs(v_iso) < 0.005
+
+
+def test_wave_direction_sets_travel_direction():
+    assert open_ground_speed(0.15, 0.5, phase_lag_rad=-0.6) > 0.02
+    assert open_ground_speed(0.15, 0.5, phase_lag_rad=+0.6) < -0.02
+
+
+def test_speed_grows_with_amplitude_and_frequency():
+    """Averaged model (viscous friction): v ∝ A² ω. With Coulomb friction the amplitude
+    dependence is steeper (measured ≈ 3) because the transverse force saturates at μN;
+    the frequency exponent stays ≈ 1 (speed per cycle depends only on the wave shape)."""
+    fit = fit_speed_exponents(amplitudes=(0.08, 0.12, 0.18), frequencies_hz=(0.4, 0.8))
+    assert fit["r2"] > 0.98
+    assert 0.85 < fit["frequency_exponent"] < 1.15
+    assert 1.8 < fit["amplitude_exponent"] < 3.5
+
+
+def test_pipe_walls_are_touched_and_forces_fall_with_clearance():
+    rows = passage_table(clearances=(1.1, 1.4, 1.8), amplitudes=(0.5,), cycles=2)
+    force = [r["mean_wall_force_n"] for r in rows if r["clearance"] is not None]
+    strips = [r["mean_strip_load_n"] for r in rows if r["clearance"] is not None]
+    assert force[0] > force[1] > force[2] > 0.1
+    assert strips[0] > strips[2] > 0.0  # the pressure strips read the wall contact
+    open_ground = [r for r in rows if r["clearance"] is None][0]
+    assert open_ground["mean_wall_force_n"] == 0.0
+    # the open-space gait that is fast on open ground stalls or backs up in the narrow pipe
+    narrow = [r for r in rows if r["clearance"] == 1.1][0]
+    assert open_ground["speed_m_s"] > 0.1
+    assert narrow["speed_m_s"] < 0.1 * open_ground["speed_m_s"]
+
+
+def test_energy_balance_closes():
+    eb = energy_balance(duration_s=3.0)
+    assert eb["actuator_work_j"] > 1.0
+    assert eb["relative_error"] < 0.01
+
+
+def test_halving_the_timestep_keeps_the_speed():
+    v = open_ground_speed(0.3, 0.5, cycles=3)
+    v_fine = open_ground_speed(0.3, 0.5, cycles=3, spec=SnakeSpec(physics_dt_s=0.0015625))
+    assert v_fine == pytest.approx(v, rel=0.03)
+
+
+def test_same_seed_same_trajectory_bit_for_bit():
+    def run(seed):
+        rig = Rig(build_scene(SceneParams(fixture="rubble", clearance=1.2, seed=5)), seed=seed)
+        return run_traversal(rig, FixedSerpenoid(), config=LoopConfig(time_limit_s=2.0), seed=seed).log
+
+    a, b, c = run(1), run(1), run(2)
+    for key in ("q", "obs_q", "obs_current", "obs_pressure", "head_xy"):
+        assert np.array_equal(a[key], b[key]), key
+    assert not np.array_equal(a["obs_current"], c["obs_current"])  # noise is seeded

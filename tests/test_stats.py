@@ -1,0 +1,116 @@
+"""Paired bootstrap statistics: exact cases, independent re-computation, coverage."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from snakeop.analysis import stats as S
+
+
+def rows_for(values_by_ctrl, *, extra=None):
+    rows = []
+    for ctrl, vals in values_by_ctrl.items():
+        for i, v in enumerate(vals):
+            r = dict(controller=ctrl, scenario_id=f"sc{i // 3}", seed=i % 3, speed_m_s=float(v),
+                     success=float(v > 0.5), fixture="straight" if i % 2 else "elbow")
+            if extra:
+                r.update(extra(i))
+            rows.append(r)
+    return rows
+
+
+def test_identical_controllers_give_zero():
+    x = np.random.default_rng(0).normal(0.04, 0.01, 60)
+    res = S.paired_bootstrap(rows_for({"a": x, "b": x}), "speed_m_s", "a", "b", n_boot=500)
+    assert res.point == 0.0 and res.lo == 0.0 and res.hi == 0.0 and res.n_pairs == 60
+    assert not res.excludes_zero
+
+
+def test_constant_shift_is_exact():
+    x = np.random.default_rng(1).normal(0.04, 0.01, 60)
+    res = S.paired_bootstrap(rows_for({"a": x + 0.01, "b": x}), "speed_m_s", "a", "b", n_boot=500)
+    assert res.point == pytest.approx(0.01, abs=1e-12)
+    assert res.lo == pytest.approx(0.01, abs=1e-12) and res.hi == pytest.approx(0.01, abs=1e-12)
+    rel = S.paired_bootstrap(rows_for({"a": 1.2 * x, "b": x}), "speed_m_s", "a", "b", n_boot=500, relative=True)
+    assert rel.point == pytest.approx(0.2, abs=1e-12) and rel.lo == pytest.approx(0.2, abs=1e-12)
+
+
+def test_matches_independent_bootstrap_loop():
+    rng = np.random.default_rng(2)
+    xb = rng.normal(0.0, 1.0, 30)
+    xa = xb + rng.normal(0.3, 0.5, 30)
+    rows = rows_for({"a": xa, "b": xb})
+    res = S.paired_bootstrap(rows, "speed_m_s", "a", "b", n_boot=300, seed=7)
+    # same pairs in the same (sorted-key) order, same generator draws, plain loop
+    xa2, xb2, keys = S.pair_values(rows, "speed_m_s", "a", "b")
+    g = np.random.default_rng(7)
+    idx = g.integers(0, 30, size=(300, 30))
+    boot = [np.mean(xa2[i] - xb2[i]) for i in idx]
+    assert res.lo == pytest.approx(np.percentile(boot, 2.5)) and res.hi == pytest.approx(np.percentile(boot, 97.5))
+    assert res.point == pytest.approx(np.mean(xa - xb))
+
+
+def test_pairing_by_scenario_and_seed_and_nan_dropped():
+    rows = [
+        dict(controller="a", scenario_id="s1", seed=0, cost=1.0),
+        dict(controller="a", scenario_id="s1", seed=1, cost=2.0),
+        dict(controller="a", scenario_id="s2", seed=0, cost=math.nan),
+        dict(controller="a", scenario_id="s3", seed=0, cost=5.0),  # no partner
+        dict(controller="b", scenario_id="s1", seed=1, cost=1.0),
+        dict(controller="b", scenario_id="s1", seed=0, cost=0.5),
+        dict(controller="b", scenario_id="s2", seed=0, cost=1.0),
+        # a repeat of one pair in another campaign: averaged
+        dict(controller="b", scenario_id="s1", seed=0, cost=1.5),
+    ]
+    xa, xb, keys = S.pair_values(rows, "cost", "a", "b")
+    assert keys == [("s1", 0), ("s1", 1)]
+    assert list(xa) == [1.0, 2.0] and list(xb) == [1.0, 1.0]
+    assert S.paired_bootstrap(rows, "cost", "a", "b", n_boot=200).point == pytest.approx(0.5)
+    empty = S.paired_bootstrap(rows, "cost", "a", "zzz")
+    assert empty.n_pairs == 0 and math.isnan(empty.point)
+
+
+def test_coverage_sanity():
+    # 300 synthetic experiments with a known mean difference; the 95% interval must
+    # cover it in roughly 95% of them (percentile bootstrap, n = 50 pairs).
+    rng = np.random.default_rng(3)
+    true = 0.3
+    hits = 0
+    n_exp = 300
+    for e in range(n_exp):
+        base = rng.normal(0, 1, 50)
+        rows = rows_for({"a": base + true + rng.normal(0, 0.6, 50), "b": base})
+        r = S.paired_bootstrap(rows, "speed_m_s", "a", "b", n_boot=400, seed=e)
+        hits += r.lo <= true <= r.hi
+    assert 0.88 <= hits / n_exp <= 0.985
+
+
+def test_breakdown_and_seed_reproducibility():
+    x = np.arange(12) / 12
+    rows = rows_for({"a": x, "b": x[::-1]})
+    out = S.breakdown(rows, "speed_m_s", "fixture", n_boot=200)
+    by = {(d["controller"], d["level"]): d for d in out}
+    assert by[("a", "elbow")]["mean"] == pytest.approx(np.mean(x[::2]))
+    assert by[("a", "straight")]["n"] == 6
+    pb = S.paired_breakdown(rows, "speed_m_s", "a", "b", "fixture", n_boot=200)
+    assert set(pb) == {"elbow", "straight"}
+    r1 = S.paired_bootstrap(rows, "speed_m_s", "a", "b", n_boot=300, seed=5)
+    r2 = S.paired_bootstrap(rows, "speed_m_s", "a", "b", n_boot=300, seed=5)
+    assert r1 == r2
+    cmp = S.compare_controllers(rows, "a", "b", metrics=("success", "speed_m_s"), n_boot=100)
+    assert not cmp["success"].relative and cmp["speed_m_s"].relative
+
+
+def test_bootstrap_mean_ci_and_slope():
+    m, lo, hi, n = S.bootstrap_mean_ci([1.0, 2.0, math.nan, 3.0], n_boot=500)
+    assert m == 2.0 and n == 3 and 1.0 <= lo <= 2.0 <= hi <= 3.0
+    slope, icpt, n = S.fit_slope([0, 1, 2, 3, math.nan], [1, 3, 5, 7, 100])
+    assert slope == pytest.approx(2.0) and icpt == pytest.approx(1.0) and n == 4
+    assert math.isnan(S.fit_slope([1, 1], [0, 2])[0])
+    with pytest.raises(ValueError, match="n_boot"):
+        S.bootstrap_mean_ci([1.0], n_boot=0)
+    with pytest.raises(ValueError, match="ci"):
+        S.bootstrap_mean_ci([1.0], ci=1.5)
