@@ -12,4 +12,4 @@ fi
 python -m pip install -q --upgrade pip >/dev/null
 python -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null \
   || python -m pip install -q torch==2.13.0
-python -m pip install -q -e ".[onnx,dev]"
+python -m pip install -q -e ".[onnx,dev,ray]"

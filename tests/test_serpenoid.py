@@ -29,6 +29,7 @@ from snakeop.serpenoid import (
     envelope_width,
     heading_amplitude,
     joint_angles,
+    joint_imbalance,
     joint_inertia_kgm2,
     mean_axis_angle,
     no_slip_speed,
@@ -171,7 +172,8 @@ def test_axial_projection_factor_is_bessel_j0():
     a = np.linspace(0.0, 2.5, 26)
     assert np.allclose(axial_projection_factor(a), scipy.special.j0(a), atol=1e-14)
     small = 0.05
-    assert axial_projection_factor(small) == pytest.approx(1 - small**2 / 4 + small**4 / 64 - small**6 / 2304, abs=1e-14)
+    series = 1 - small**2 / 4 + small**4 / 64 - small**6 / 2304
+    assert axial_projection_factor(small) == pytest.approx(series, abs=1e-14)
 
 
 def test_no_slip_speed_closed_form_and_numerical_integration():
@@ -213,7 +215,8 @@ def test_task_command_validation():
         WaveFamily(amplitude_range_rad=(0.8, 0.2))
     with pytest.raises(ValueError, match="frequency_range_hz"):
         WaveFamily(frequency_range_hz=(0.0, 1.0))
-    fam = WaveFamily.around_spec(SPEC)
+    fam = TaskCommand.from_spec(SPEC, 0.05).wave_family
+    assert fam == WaveFamily.around_spec(SPEC)
     assert fam.amplitude_range_rad[0] < SPEC.gait.amplitude_rad < fam.amplitude_range_rad[1]
     assert fam.phase_lag_range_rad[0] < SPEC.gait.phase_lag_rad < fam.phase_lag_range_rad[1]
 
@@ -463,6 +466,25 @@ def test_offset_adapter_hysteresis():
     assert np.array_equal(ad.offsets, held)
     with pytest.raises(ValueError, match="exit_threshold"):
         OffsetAdapterConfig(enter_threshold=0.2, exit_threshold=0.3)
+
+
+def test_joint_imbalance_from_strips():
+    names = SPEC.strip_names
+    p = np.zeros(len(names))
+    p[names.index("strip6_left")] = 9.0
+    p[names.index("strip6_right")] = 3.0  # link 6: m = 0.5
+    p[names.index("strip10_right")] = 0.5  # below the contact threshold: ignored
+    m = joint_imbalance(p, SPEC)
+    link_s = np.asarray(SPEC.link_s)[list(SPEC.instrumented_links)]
+    link_m = np.zeros(len(link_s))
+    link_m[3] = 0.5
+    assert np.allclose(m, np.interp(SPEC.joint_s, link_s, link_m))
+    # joints 5 (s = 6/16) and 6 (s = 7/16) lie 1/4 strip spacing (2/16) from link 6's centre 6.5/16
+    assert m[5] == pytest.approx(0.375) and m[6] == pytest.approx(0.375) and m[0] == 0.0
+    p[0] = np.nan
+    assert np.all(np.isfinite(joint_imbalance(p, SPEC)))
+    with pytest.raises(ValueError, match="pressure_n"):
+        joint_imbalance(p[:-1], SPEC)
 
 
 # ---- impedance ------------------------------------------------------------------------------

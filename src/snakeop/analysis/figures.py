@@ -32,6 +32,7 @@ __all__ = [
     "FigureResult",
     "canonical_controller",
     "order_controllers",
+    "is_reference",
     "fig_success_vs_clearance",
     "fig_completion_time_by_fixture",
     "fig_speed_vs_friction",
@@ -86,6 +87,12 @@ def canonical_controller(name: str) -> str:
     """The paper's controller key for a store controller name (else the name itself)."""
     key = str(name).strip().lower().replace("-", "_").replace(" ", "_")
     return key if key in PAPER_CONTROLLERS else _ALIASES.get(key, str(name))
+
+
+def is_reference(name: str) -> bool:
+    """Whether a controller is a privileged reference (the MPC), not a competitor."""
+    key = canonical_controller(name).lower()
+    return key.startswith("mpc") or "privileged" in key
 
 
 def order_controllers(names: Iterable[str]) -> list[str]:
@@ -473,6 +480,12 @@ def fig_timing_components(rows: Sequence[Mapping[str, Any]], path: str | Path) -
         v = np.nan_to_num([_mean(r.get(k) for r in rows if r["controller"] == c) for c in ctrls])
         ax.bar(range(len(ctrls)), v, bottom=bottom, label=k.removeprefix("timing_").removesuffix("_ms"))
         bottom += v
+    if comps != ["latency_mean_ms"]:
+        # the part of the whole step the components do not account for
+        total = np.array([_mean(r.get("latency_mean_ms") for r in rows if r["controller"] == c) for c in ctrls])
+        rest = np.where(np.isfinite(total), np.clip(total - bottom, 0.0, None), 0.0)
+        if np.any(rest > 0):
+            ax.bar(range(len(ctrls)), rest, bottom=bottom, label="other", color="0.7")
     ax.axhline(_DEADLINE_MS, color="k", ls="--", lw=1, label="80 Hz deadline")
     ax.set_xticks(range(len(ctrls)), [_label(c).replace(" ", "\n", 1) for c in ctrls], fontsize=7)
     ax.set_ylabel("time per control step (ms)")

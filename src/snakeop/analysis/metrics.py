@@ -278,6 +278,8 @@ def validate_log(log: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> int:
     if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
         raise ValueError("log['t'] must be finite and strictly increasing")
     T = t.size
+    if not np.all(np.isfinite(np.asarray(log["head_s"], dtype=float))):
+        raise ValueError("log['head_s'] must be finite")
     vec = ("head_s", "head_lat", "elec_power", "proj_active", "current_limit", "step_time")
     for k, a in log.items():
         a = np.asarray(a)

@@ -38,6 +38,7 @@ from snakeop.analysis.figures import (
     PAPER_CONTROLLERS,
     FigureResult,
     canonical_controller,
+    is_reference,
     make_all_figures,
     order_controllers,
 )
@@ -70,6 +71,7 @@ TABLE1_METRICS = (
     ("slip_per_m", "slip_events_per_m", 1.0, "success"),
     ("latency_ms", "latency_mean_ms", 1.0, "all"),
 )
+_FIXTURE_ORDER = ("straight", "elbow", "rubble", "tray")
 _HEAD = {"success_pct": "Success (%)", "speed_cm_s": "Speed (cm/s)", "cost": "Cost",
          "slip_per_m": "Slip events/m", "latency_ms": "Latency (ms)"}
 
@@ -209,7 +211,10 @@ def _comparisons(rows, focus: str, others: Sequence[str], n_boot: int, seed: int
         sl = paired_bootstrap(both, "slip_events_per_m", focus, b, n_boot=n_boot, seed=seed, relative=True)
         cells = [_pp(s) if s.n_pairs else "–", _rel(v) if v.n_pairs else "–",
                  _rel(c) if c.n_pairs else "–", _rel(sl) if sl.n_pairs else "–"]
-        lines.append(f"| {CONTROLLER_LABELS.get(canonical_controller(b), b)} | {s.n_pairs} | " + " | ".join(cells) + " |")
+        lab = CONTROLLER_LABELS.get(canonical_controller(b), b)
+        ref = " (reference)" if is_reference(b) and "reference" not in lab.lower() else ""
+        lines.append(f"| {lab}{ref} | {s.n_pairs} | "
+                     + " | ".join(cells) + " |")
     lines.append("")
     return lines
 
@@ -230,6 +235,9 @@ def _breakdowns(rows, ctrls: Sequence[str]) -> list[str]:
         groups = group_rows(rows, key)
         if len(groups) < 1:
             continue
+        if key == "fixture":
+            order = {f: i for i, f in enumerate(_FIXTURE_ORDER)}
+            groups = dict(sorted(groups.items(), key=lambda kv: (order.get(kv[0], len(order)), str(kv[0]))))
         any_factor = True
         lines += [f"**{key}**", "", "| controller | " + " | ".join(f"{g}" for g in groups) + " |",
                   "|---|" + "---|" * len(groups)]
@@ -248,9 +256,11 @@ def _breakdowns(rows, ctrls: Sequence[str]) -> list[str]:
 
 def _where_focus_loses(rows, focus: str, others: Sequence[str], n_boot: int, seed: int) -> list[str]:
     name = CONTROLLER_LABELS.get(canonical_controller(focus), focus)
+    others = [b for b in others if not is_reference(b)]
     lines = [f"## Where {name} loses", "",
              f"Scenario cells (one factor level at a time) where {name}'s paired mean success or speed is below "
-             "a baseline's; * marks a paired 95% CI that excludes zero.", ""]
+             "a competing controller's (privileged references excluded); * marks a paired 95% CI that excludes "
+             "zero.", ""]
     found = []
     for key in BREAKDOWN_KEYS:
         for level, grp in group_rows(rows, key).items():

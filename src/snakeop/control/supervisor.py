@@ -200,6 +200,11 @@ class SafetySupervisor:
         return any(self._engaged.values())
 
     @property
+    def current_limit_active(self) -> bool:
+        """True while the current-limit protection is engaged (for the loop's log)."""
+        return self._engaged["current"]
+
+    @property
     def engaged_causes(self) -> tuple[str, ...]:
         return tuple(c for c in CAUSES if self._engaged[c])
 

@@ -289,7 +289,7 @@ def wall_force(points, velocities, walls, *, radius: float, mu_wall: float,
     With clearance d and normal n from `wall_sdf`, penetration δ = −d (m) and its rate
     δ̇ = −v·n (m/s), the normal force is
 
-        F_n = sp_f( k·sp_s(δ) + c·δ̇·σ(δ/s) ),   sp_w(x) = w·log(1 + e^{x/w}),
+        F_n = σ(δ/s) · sp_f( k·sp_s(δ) + c·δ̇·σ(δ/s) ),   sp_w(x) = w·log(1 + e^{x/w}),
 
     (s = smoothing_m, f = force_smoothing_n, σ the logistic), and the liner friction
     −μ_wall F_n v_t/sqrt(v_t² + ε²) acts along the wall tangent t = (−n_y, n_x).
@@ -317,8 +317,10 @@ def wall_force(points, velocities, walls, *, radius: float, mu_wall: float,
     pen = -d
     pen_rate = -(vx * nx + vy * ny)
     s = params.smoothing_m
-    raw = params.stiffness_n_per_m * softplus(pen, s) + params.damping_ns_per_m * pen_rate * _sigmoid(pen, s)
-    fn = softplus(raw, params.force_smoothing_n)
+    gate = _sigmoid(pen, s)
+    raw = params.stiffness_n_per_m * softplus(pen, s) + params.damping_ns_per_m * pen_rate * gate
+    # the gate also removes the clamp's offset (f·log 2 at raw = 0) away from contact
+    fn = gate * softplus(raw, params.force_smoothing_n)
     vt = -vx * ny + vy * nx  # along t = (−n_y, n_x)
     ft = -mu_wall * fn * vt / xp.sqrt(vt * vt + params.slip_eps_m_s ** 2)
     fx = fn * nx - ft * ny

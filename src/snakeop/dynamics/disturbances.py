@@ -181,16 +181,17 @@ class ActuatorHeating(Disturbance):
 
 @dataclass(frozen=True)
 class YawImpulse(Disturbance):
-    """A yaw impulse about the body's centre of mass, sized to turn a free body ``angle_deg``.
+    """An impulsive yaw kick about the body's centre of mass, sized to turn it ``angle_deg``.
 
-    Over ``duration_s`` every link gets the force and torque of a rigid-body angular
-    acceleration alpha = (angle / 0.5 s) / duration about the CoM: on open ground the
-    heading would change by ``angle_deg`` in 0.5 s; friction and walls reduce it.
+    At ``start_s`` the body gets, instantaneously, the rigid-body angular velocity
+    omega0 about its CoM that transverse ground friction (liner mu, link weights) brakes
+    to rest after turning ``angle_deg`` on open ground: omega0 = sqrt(2 theta a_f),
+    a_f = mu g sum(m |r|) / sum(m r^2). Walls and the servos take part of it.
     """
 
     kind: ClassVar[str] = "yaw_impulse"
     start_s: float = 5.0
-    end_s: float = 5.1
+    end_s: float = 5.5
     angle_deg: float = 12.0
 
     def __post_init__(self) -> None:
@@ -199,16 +200,22 @@ class YawImpulse(Disturbance):
             raise SpecError("yaw impulse needs end_s > start_s")
 
     def physics(self, rig, t):
-        if not self.active(t):
+        key = ("yaw_impulse", self.start_s)
+        if not self.active(t) or key in rig.fault_state:
             return
-        d, ids = rig.data, rig.link_body_ids
-        alpha = math.radians(self.angle_deg) / 0.5 / (self.end_s - self.start_s)
+        rig.fault_state[key] = True
+        d, m, ids = rig.data, rig.model, rig.link_body_ids
         com = d.subtree_com[ids[0]][:2]
         r = d.xipos[ids, :2] - com
-        m = rig.model.body_mass[ids]
-        d.xfrc_applied[ids, 0] += -m * alpha * r[:, 1]
-        d.xfrc_applied[ids, 1] += m * alpha * r[:, 0]
-        d.xfrc_applied[ids, 5] += rig.model.body_inertia[ids, 2] * alpha
+        mass = m.body_mass[ids]
+        rn = np.hypot(r[:, 0], r[:, 1])
+        a_f = rig.scene.params.friction * (-m.opt.gravity[2]) * np.sum(mass * rn) / np.sum(mass * rn * rn)
+        w0 = math.copysign(math.sqrt(2.0 * math.radians(abs(self.angle_deg)) * a_f), self.angle_deg)
+        p0 = d.xpos[ids[0], :2] - com
+        qx, qy, _, qyaw = (m.jnt_dofadr[m.joint(n).id] for n in ("root_x", "root_y", "root_z", "root_yaw"))
+        d.qvel[qx] += -w0 * p0[1]
+        d.qvel[qy] += w0 * p0[0]
+        d.qvel[qyaw] += w0
 
 
 @dataclass(frozen=True)
@@ -234,8 +241,8 @@ class LoadPush(Disturbance):
 
 @dataclass(frozen=True)
 class DisabledModule(Disturbance):
-    """A failed module: ``mode='locked'`` holds its joint at its angle when the fault
-    starts; ``mode='dead_sensor'`` reports NaN on all of its sensors and ``module_ok``
+    """A failed module: ``mode='locked'`` jams its joint at the angle it had when the fault
+    started (the joint's range collapses onto it, as a seized gearbox would); ``mode='dead_sensor'`` reports NaN on all of its sensors and ``module_ok``
     False (the controller is told, as a real bus would)."""
 
     kind: ClassVar[str] = "disabled_module"
@@ -254,9 +261,12 @@ class DisabledModule(Disturbance):
         j = min(self.link, rig.spec.n_joints - 1)
         key = ("locked_angle", self.link)
         if key not in rig.fault_state:
-            rig.fault_state[key] = float(rig.data.qpos[rig.joint_qadr[j]])
+            # a jammed gearbox: the joint's range collapses onto its current angle
+            a = float(rig.data.qpos[rig.joint_qadr[j]])
+            rig.fault_state[key] = a
+            jid = rig.joint_ids[j]
+            rig.model.jnt_range[jid] = (a - 1e-4, a + 1e-4)
         q_target[j] = rig.fault_state[key]
-        stiffness[j] = rig.spec.actuator.stiffness_range_nm_per_rad[1]
 
     def sensors(self, obs, spec, t, rng):
         if self.mode != "dead_sensor" or not self.active(t):

@@ -63,6 +63,8 @@ class Rig:
     def _index(self) -> None:
         m, sp = self.model, self.spec
         jid = [m.joint(n).id for n in sp.joint_names]
+        self.joint_ids = np.array(jid)
+        self._jnt_range0 = m.jnt_range.copy()
         self.joint_qadr = m.jnt_qposadr[jid].copy()
         self.joint_dadr = m.jnt_dofadr[jid].copy()
         self.root_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in ("root_x", "root_y", "root_z", "root_yaw")])
@@ -91,6 +93,7 @@ class Rig:
         sp = self.spec
         self.rng = np.random.default_rng(self.seed)
         mujoco.mj_resetData(self.model, self.data)
+        self.model.jnt_range[:] = self._jnt_range0
         self.motor.reset()
         self.motor.extra_heat_w[:] = 0.0
         self.fault_state.clear()

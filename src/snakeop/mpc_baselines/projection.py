@@ -3,19 +3,25 @@
 Each 12.5 ms control tick, a controller's desired joint command ``q_des`` is replaced
 by the closest command (in the weighted norm ``W``) that the robot can safely execute::
 
-    min_{x, sigma}  1/2 |x - q_des|_W^2 + rho * 1^T sigma
+    min_{x, s}  1/2 |x - q_des|_W^2 + rho/2 |s|^2
     s.t.  -q_lim <= x <= q_lim                                   angle limits
           |x - q_prev| <= r = speed_limit * control_period      rate limits
           |k (x - q) - c qd| <= tau_max                          servo torque
-          |y_j(q) + J_j(q) (x - q)| <= h + sigma_j, sigma >= 0    clearance (j = 0..n_links)
+          |y_j(q) + J_j(q) (x - q) - s_j| <= h                   clearance (j = 0..n_links)
 
 ``y_j`` is the lateral offset of link end ``j`` (the head's front, the joints, the
 tail's end) from the body's own mean axis, linearised about the measured shape ``q``
 (see `lateral_offsets`); ``h = max((w_est - diameter) / 2 - margin, 0)`` is the
 clearance half-width a centreline point may use inside an estimated passage of width
 ``w_est``. A straight link's ``|y|`` is largest at one of its ends, so bounding the
-ends bounds the whole capsule. The slack is L1-penalised (an exact penalty for
-``rho`` above the multipliers), so the QP is always feasible.
+ends bounds the whole capsule. ``|s_j|`` is the clearance violation (the slack).
+
+**Why a quadratic slack penalty.** An L1 penalty ``rho 1^T sigma, sigma >= 0`` is
+exact but makes every tick whose clearance cannot be met an LP-like, degenerate
+problem: measured on this robot, OSQP then needed 1,000-4,000 ADMM iterations (most
+ticks hit ``max_iter``) against 30-100 with the quadratic penalty, which keeps the
+QP strongly convex. With ``rho = 1e4 / m^2`` the violation of a satisfiable active
+clearance row is ``lambda / rho``, well below a millimetre; the QP is always feasible.
 
 **Priority of the boxes.** Angle, rate and torque bounds are all intervals per joint.
 Angle and rate limits are hard: their intersection ``H`` is never empty because the
@@ -28,8 +34,9 @@ result is one box ``B = [clip(T_lo, H), clip(T_hi, H)]``; the clearance rows are
 returned command (else the measured ``q``, else 0), ``q`` and ``q_des`` by ``q_prev``,
 ``qd`` by 0, stiffness and damping by the spec's nominal gains; a NaN/inf/None
 ``w_est`` disables the clearance rows. Magnitudes are clipped to large physical
-ranges (`_MAX_ANGLE_RAD` etc.) so nothing overflows. Wrong shapes are programming
-errors and raise ValueError. The returned command is always finite and in ``B``.
+ranges (`_MAX_ANGLE_RAD` etc.) so nothing overflows; negative stiffness counts as 0
+(no torque bound through the command). Wrong shapes are programming errors and raise
+ValueError. The returned command is always finite and inside ``B``.
 
 **Solver use.** OSQP is set up once with a fixed sparsity pattern (the clearance rows
 are always present and relaxed to +-inf when there is no width estimate); each tick
@@ -40,11 +47,15 @@ exact optimum (it solves a relaxation and is feasible), so the solve is skipped
 within ``inaccurate_tol``) falls back to ``clip(q_des, B)``: counted in
 ``n_fallbacks``, recorded in ``events`` and logged at DEBUG.
 
-OSQP row layout (``m = n + 3 p`` rows, ``p = n_links + 1`` link ends) over
-``z = [x (n), sigma (p)]``: rows ``[0, n)`` the box ``B`` on ``x``; ``[n, n+p)``
-``J x - sigma <= h - y0 + J q``; ``[n+p, n+2p)`` ``J x + sigma >= -h - y0 + J q``;
-``[n+2p, n+3p)`` ``sigma >= 0``. OSQP's duals ``y`` follow its convention:
-``P z + q + A^T y = 0``, ``y_i > 0`` only at an active upper bound, ``< 0`` at a lower.
+OSQP layout: ``z = [x (n), s (p)]``, ``p = n_links + 1`` link ends, ``m = n + p``
+rows; rows ``[0, n)`` are the box ``B`` on ``x``, rows ``[n, n + p)`` are
+``-h - y0 + J q <= J x - s <= h - y0 + J q``. OSQP's duals ``y`` follow its
+convention: ``P z + q + A^T y = 0``, ``y_i > 0`` only at an active upper bound,
+``y_i < 0`` only at an active lower bound.
+
+OSQP prints "Polishing not needed" to stdout (even with verbose off) when polishing
+finds no active constraint; with the shortcut on, OSQP only runs when a clearance
+row must be active, so this does not happen in normal use.
 """
 
 from __future__ import annotations
@@ -109,17 +120,18 @@ class ProjectionConfig:
         torque_margin_frac: tau_max = peak_torque * (1 - margin), in [0, 0.9].
         rate_margin_frac: r = speed_limit * period * (1 - margin), in [0, 0.9].
         clearance_margin_m: extra lateral margin subtracted from h (m), in [0, 1].
-        slack_penalty: rho, cost per metre of clearance violation, in (0, 1e8].
+        slack_penalty: rho (1/m^2), weight of the squared clearance violation, in (0, 1e9].
         closed_form_shortcut: skip OSQP when clip(q_des, B) meets the clearance rows
             (exact: that point is then the optimum).
-        eps_abs, eps_rel: OSQP tolerances.
+        eps_abs, eps_rel: OSQP's ADMM tolerances; polishing then refines an active-set
+            solution to ~1e-9 (if polishing fails the ADMM iterate, accurate to about
+            eps, is used).
         max_iter: OSQP iteration cap.
         polish: OSQP solution polishing (an active-set refinement).
         check_termination: OSQP checks convergence every this many iterations.
         scaling: OSQP Ruiz scaling iterations (0 = off).
         rho_admm: OSQP's initial ADMM step size.
         adaptive_rho: OSQP adapts its step size.
-        time_limit_s: OSQP wall-clock limit per solve (s); 0 = none.
         inaccurate_tol: accept "solved inaccurate" when both OSQP residuals are below it.
         max_events: how many fallback events `CommandProjector.events` keeps (the count
             `n_fallbacks` is always exact).
@@ -129,17 +141,16 @@ class ProjectionConfig:
     torque_margin_frac: float = 0.0
     rate_margin_frac: float = 0.0
     clearance_margin_m: float = 0.0
-    slack_penalty: float = 1.0e3
+    slack_penalty: float = 1.0e4
     closed_form_shortcut: bool = True
-    eps_abs: float = 1.0e-6
-    eps_rel: float = 1.0e-6
-    max_iter: int = 400
+    eps_abs: float = 1.0e-5
+    eps_rel: float = 1.0e-5
+    max_iter: int = 250
     polish: bool = True
     check_termination: int = 5
-    scaling: int = 0
+    scaling: int = 10
     rho_admm: float = 0.1
     adaptive_rho: bool = True
-    time_limit_s: float = 0.0
     inaccurate_tol: float = 1.0e-4
     max_events: int = 1000
 
@@ -154,7 +165,7 @@ class ProjectionConfig:
         _check_number("torque_margin_frac", self.torque_margin_frac, 0.0, 0.9)
         _check_number("rate_margin_frac", self.rate_margin_frac, 0.0, 0.9)
         _check_number("clearance_margin_m", self.clearance_margin_m, 0.0, 1.0)
-        _check_number("slack_penalty", self.slack_penalty, 0.0, 1.0e8, lo_open=True)
+        _check_number("slack_penalty", self.slack_penalty, 0.0, 1.0e9, lo_open=True)
         for nm in ("closed_form_shortcut", "polish", "adaptive_rho"):
             if not isinstance(getattr(self, nm), bool):
                 raise ValueError(f"{nm} must be a bool, got {getattr(self, nm)!r}")
@@ -164,7 +175,6 @@ class ProjectionConfig:
         _check_int("check_termination", self.check_termination, 1, 1000)
         _check_int("scaling", self.scaling, 0, 100)
         _check_number("rho_admm", self.rho_admm, 0.0, 1.0e6, lo_open=True)
-        _check_number("time_limit_s", self.time_limit_s, 0.0, 10.0)
         _check_number("inaccurate_tol", self.inaccurate_tol, 0.0, 1.0)
         _check_int("max_events", self.max_events, 0, 10_000_000)
 
@@ -194,7 +204,7 @@ class ProjectionResult:
         status: OSQP's status name ("solved", "max_iter_reached", ...), or
             "closed_form", or "error" when OSQP raised.
         iterations: OSQP iterations (0 when OSQP was not run).
-        slack: clearance slack sigma (n_links + 1,) m; zeros when no violation.
+        slack: clearance violation |s| (n_links + 1,) m; zeros when none.
         half_width_m: clearance half-width h (m), or None when no constraint.
         lateral_m: linearised lateral offsets y0 + J (q_cmd - q) (n_links + 1,) m, or
             None when no clearance constraint.
@@ -244,7 +254,7 @@ class ProjectionResult:
         torque = (at_lo & ~on_hard_lo) | (at_hi & ~on_hard_hi) | (self.torque_lo > self.hard_hi) | (
             self.torque_hi < self.hard_lo
         )
-        if self.lateral_m is None or self.half_width_m is None:
+        if self.lateral_m is None or self.half_width_m is None:  # no clearance rows
             clearance = np.zeros_like(self.slack, dtype=bool)
         else:
             clearance = np.abs(self.lateral_m) >= self.half_width_m - tol
@@ -404,66 +414,51 @@ class CommandProjector:
     # ---- setup ------------------------------------------------------------------
     def _setup_solver(self) -> None:
         n, p, cfg = self.n, self.p, self.config
-        m = n + 3 * p
+        m = n + p
         nz = n + p
-        # Pattern of A; data = running ids so the CSC order of each entry is known.
-        rows, cols, tags = [], [], []
-        for i in range(n):  # box rows
-            rows.append(i), cols.append(i), tags.append(("c", 1.0))
-        for r0, s_sign in ((n, -1.0), (n + p, 1.0)):  # clearance rows
-            for j in range(p):
-                for i in range(n):
-                    rows.append(r0 + j), cols.append(i), tags.append(("J", j * n + i))
-                rows.append(r0 + j), cols.append(n + j), tags.append(("c", s_sign))
-        for j in range(p):  # sigma >= 0
-            rows.append(n + 2 * p + j), cols.append(n + j), tags.append(("c", 1.0))
+        # Pattern of A (fixed for the solver's life): identity box rows on x, then the
+        # clearance rows [J, -I]. Running ids as data reveal each entry's CSC position.
+        rows = list(range(n))
+        cols = list(range(n))
+        for j in range(p):
+            rows += [n + j] * (n + 1)
+            cols += list(range(n)) + [n + j]
         ids = np.arange(1, len(rows) + 1, dtype=float)
         a = sp.csc_matrix((ids, (rows, cols)), shape=(m, nz))
         a.sort_indices()
-        order = a.data.astype(int) - 1  # CSC position k holds entry order[k]
+        order = a.data.astype(int) - 1  # CSC position k holds entry number order[k]
         self._ax = np.empty(a.nnz)
-        self._ax_j = np.empty(a.nnz, dtype=int)  # CSC positions of J entries ...
-        self._ax_jsrc = np.empty(a.nnz, dtype=int)  # ... and which J.ravel() entry goes there
-        nj = 0
+        jpos, jsrc = [], []
         for k, e in enumerate(order):
-            kind, val = tags[e]
-            if kind == "c":
-                self._ax[k] = val
+            if e < n:
+                self._ax[k] = 1.0
             else:
-                self._ax[k] = 0.0
-                self._ax_j[nj] = k
-                self._ax_jsrc[nj] = val
-                nj += 1
-        self._ax_j = self._ax_j[:nj].copy()
-        self._ax_jsrc = self._ax_jsrc[:nj].copy()
-        y0, jac = lateral_offsets(np.zeros(n), self._link, _mask=self._mask)
+                j, i = divmod(e - n, n + 1)
+                if i == n:
+                    self._ax[k] = -1.0
+                else:
+                    jpos.append(k)
+                    jsrc.append(j * n + i)
+        self._ax_j = np.asarray(jpos, dtype=np.intp)  # CSC positions of J entries ...
+        self._ax_jsrc = np.asarray(jsrc, dtype=np.intp)  # ... and their index in J.ravel()
+        _, jac = lateral_offsets(np.zeros(n), self._link, _mask=self._mask)
         self._ax[self._ax_j] = jac.ravel()[self._ax_jsrc]
         a.data[:] = self._ax
-        pm = sp.csc_matrix((self._w.copy(), (np.arange(n), np.arange(n))), shape=(nz, nz))
+        pdiag = np.concatenate([self._w, np.full(p, cfg.slack_penalty)])
+        pm = sp.csc_matrix((pdiag, (np.arange(nz), np.arange(nz))), shape=(nz, nz))
         self._qvec = np.zeros(nz)
-        self._qvec[n:] = cfg.slack_penalty
         self._l = np.full(m, -_OSQP_INF)
         self._u = np.full(m, _OSQP_INF)
         self._l[:n] = -self.angle_limit_rad
         self._u[:n] = self.angle_limit_rad
-        self._l[n + 2 * p :] = 0.0
         self.m = m
         self._solver = osqp.OSQP()
-        settings = dict(
-            verbose=False,
-            eps_abs=cfg.eps_abs,
-            eps_rel=cfg.eps_rel,
-            max_iter=cfg.max_iter,
-            polishing=cfg.polish,
-            check_termination=cfg.check_termination,
-            scaling=cfg.scaling,
-            rho=cfg.rho_admm,
-            adaptive_rho=cfg.adaptive_rho,
-            warm_starting=True,
-        )
-        if cfg.time_limit_s > 0:
-            settings["time_limit"] = cfg.time_limit_s
-        self._solver.setup(pm, self._qvec, a, self._l, self._u, **settings)
+        self._solver.setup(
+            pm, self._qvec, a, self._l, self._u,
+            verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
+            polishing=cfg.polish, check_termination=cfg.check_termination, scaling=cfg.scaling,
+            rho=cfg.rho_admm, adaptive_rho=cfg.adaptive_rho, warm_starting=True,
+        )  # fmt: skip
         self._zero_y = np.zeros(m)
 
     def reset(self) -> None:
@@ -588,14 +583,14 @@ class CommandProjector:
         kw: dict[str, Any] = {}
         if h is not None:
             base = jac @ qm - y0
-            uvec[n : n + p] = base + h
-            lvec[n + p : n + 2 * p] = base - h
+            uvec[n:] = base + h
+            lvec[n:] = base - h
             self._ax[self._ax_j] = jac.ravel()[self._ax_jsrc]
             kw["Ax"] = self._ax
             self._clearance_on = True
         elif self._clearance_on:
-            uvec[n : n + p] = _OSQP_INF
-            lvec[n + p : n + 2 * p] = -_OSQP_INF
+            uvec[n:] = _OSQP_INF
+            lvec[n:] = -_OSQP_INF
             self._clearance_on = False
         self.n_solves += 1
         try:
@@ -617,7 +612,7 @@ class CommandProjector:
             logger.debug("projection tick %d: OSQP raised %r", self.n_ticks, exc)
         if ok:
             x = np.minimum(np.maximum(z[:n], b_lo), b_hi)
-            slack = np.maximum(z[n:], 0.0)
+            slack = np.abs(z[n:])
             lat = None if h is None else y0 + jac @ (x - qm)
             return self._finish(x, "osqp", status_name, iters, slack, h, lat, b_lo, b_hi,
                                 h_lo, h_hi, t_lo, t_hi, res.y.copy(), repaired)  # fmt: skip

@@ -6,7 +6,8 @@ Public API (modules are split one concept each and re-exported here):
   `mean_axis_angle`, `waves_on_body`, `heading_amplitude`, `axial_projection_factor`,
   `no_slip_speed`.
 * `corrected`: `CorrectedGait` (Eq. 3 with a phase accumulator), `SaturationLimits`,
-  `sat`, `sat_derivative`, `sample_field`, `FieldSampler`, `OffsetAdapter(Config)`.
+  `sat`, `sat_derivative`, `sample_field`, `FieldSampler`, `OffsetAdapter(Config)`,
+  `joint_imbalance`.
 * `impedance`: `ImpedanceMap`, `ImpedanceConfig`, `joint_inertia_kgm2`.
 * `task`: `TaskCommand`, `WaveFamily`, `choose_nominal_gait`.
 """
@@ -17,6 +18,7 @@ from snakeop.serpenoid.corrected import (
     OffsetAdapter,
     OffsetAdapterConfig,
     SaturationLimits,
+    joint_imbalance,
     sample_field,
     sat,
     sat_derivative,
@@ -55,6 +57,7 @@ __all__ = [
     "envelope_width",
     "heading_amplitude",
     "joint_angles",
+    "joint_imbalance",
     "joint_inertia_kgm2",
     "mean_axis_angle",
     "no_slip_speed",

@@ -41,6 +41,7 @@ __all__ = [
     "CorrectedGait",
     "OffsetAdapterConfig",
     "OffsetAdapter",
+    "joint_imbalance",
 ]
 
 _TWO_PI = 2.0 * math.pi
@@ -221,7 +222,7 @@ class CorrectedGait:
     """
 
     def __init__(self, spec: SnakeSpec, params: SerpenoidParams, *, max_amp_rate: float = 0.5,
-                 max_phase_rate: float = 1.0, max_offset_rate: float = 0.05, max_delta_amp: float = 0.4,
+                 max_phase_rate: float = 2.0, max_offset_rate: float = 0.05, max_delta_amp: float = 0.4,
                  max_delta_phase: float = 0.5, max_amplitude_rad: float | None = None,
                  limits: SaturationLimits | None = None) -> None:
         for nm, v in (("max_amp_rate", max_amp_rate), ("max_phase_rate", max_phase_rate),
@@ -436,7 +437,7 @@ class OffsetAdapter:
         same = above & (sgn == self._sign)
         self.persist_s = np.where(same, self.persist_s + dt, np.where(above, dt, 0.0))
         self._sign = np.where(above, sgn, 0.0)
-        newly = ~self.engaged & (self.persist_s >= 0.1 * period_s)
+        newly = ~self.engaged & (self.persist_s >= c.min_duration_cycles * period_s)
         self._engaged_sign = np.where(newly, sgn, self._engaged_sign)
         self.engaged |= newly
         self.engaged &= (np.abs(f) >= c.exit_threshold) & (sgn == self._engaged_sign)
@@ -449,3 +450,34 @@ class OffsetAdapter:
             rate = np.where(self.engaged, rate, 0.0)
         self.offsets = np.clip(self.offsets + rate * dt, -c.max_offset_rad, c.max_offset_rad)
         return self.offsets.copy()
+
+
+def joint_imbalance(pressure_n: np.ndarray, spec: SnakeSpec, *, min_total_n: float = 1.0) -> np.ndarray:
+    """Per-joint left-right contact imbalance from the pressure strips, for `OffsetAdapter`.
+
+    At each instrumented link, m = (p_left - p_right) / (p_left + p_right), or 0 when the
+    pair carries less than ``min_total_n`` (no contact); the link values are then
+    interpolated linearly in s to the joints (``spec.joint_s`` from ``spec.link_s``).
+
+    Args:
+        pressure_n: (n_strips,) calibrated strip loads (N), ordered as ``spec.strip_names``;
+            NaN strips count as 0, negative loads as 0.
+        spec: the robot; needs both "left" and "right" strips.
+        min_total_n: contact threshold of a strip pair (N), >= 0.
+
+    Returns:
+        (n_joints,) imbalance in [-1, 1]; positive = more load on the left.
+    """
+    sides = tuple(spec.sensors.pressure_strip_sides)
+    if "left" not in sides or "right" not in sides:
+        raise ValueError(f"joint_imbalance needs left and right strips, spec has {sides}")
+    p = np.asarray(pressure_n, dtype=float)
+    n_links = len(spec.instrumented_links)
+    if p.shape != (n_links * len(sides),):
+        raise ValueError(f"pressure_n must have shape ({n_links * len(sides)},), got {p.shape}")
+    p = np.maximum(np.where(np.isfinite(p), p, 0.0), 0.0).reshape(n_links, len(sides))
+    left, right = p[:, sides.index("left")], p[:, sides.index("right")]
+    tot = left + right
+    m = np.where(tot >= max(min_total_n, 1e-12), (left - right) / np.maximum(tot, 1e-12), 0.0)
+    ls = np.asarray(spec.link_s)[list(spec.instrumented_links)]
+    return np.interp(np.asarray(spec.joint_s), ls, m)

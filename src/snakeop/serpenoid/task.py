@@ -56,7 +56,8 @@ class WaveFamily:
     frequency_range_hz: tuple[float, float] = (0.1, 1.5)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "amplitude_range_rad", _range("amplitude_range_rad", self.amplitude_range_rad, 0.0, _MAX_A))
+        amp = _range("amplitude_range_rad", self.amplitude_range_rad, 0.0, _MAX_A)
+        object.__setattr__(self, "amplitude_range_rad", amp)
         ph = _range("phase_lag_range_rad", self.phase_lag_range_rad, -math.pi, math.pi)
         if ph[0] <= 0.0 <= ph[1]:
             raise ValueError(f"phase_lag_range_rad={self.phase_lag_range_rad!r} must not contain 0 "
@@ -73,7 +74,7 @@ class WaveFamily:
         g = spec.gait
         a = (g.amplitude_rad * (1 - rel), min(spec.joint_limit_rad, g.amplitude_rad * (1 + rel)))
         p = sorted((g.phase_lag_rad * (1 - rel), max(-math.pi, min(math.pi, g.phase_lag_rad * (1 + rel)))))
-        f = (g.frequency_hz * (1 - rel) if rel < 1 else 1e-3, min(5.0, g.frequency_hz * (1 + rel)))
+        f = (g.frequency_hz * (1 - rel), min(5.0, g.frequency_hz * (1 + rel)))
         return cls(amplitude_range_rad=a, phase_lag_range_rad=(p[0], p[1]), frequency_range_hz=f)
 
 
@@ -95,6 +96,11 @@ class TaskCommand:
             raise ValueError(f"forward_speed_m_s={v!r} is outside its valid range (0, 2]")
         if not isinstance(self.wave_family, WaveFamily):
             raise ValueError(f"wave_family must be a WaveFamily, got {type(self.wave_family).__name__}")
+
+    @classmethod
+    def from_spec(cls, spec: SnakeSpec, forward_speed_m_s: float, *, rel: float = 0.5) -> "TaskCommand":
+        """The desired speed (e.g. ``SceneInfo.forward_speed_m_s``) with `WaveFamily.around_spec`."""
+        return cls(forward_speed_m_s=forward_speed_m_s, wave_family=WaveFamily.around_spec(spec, rel=rel))
 
 
 def _bisect_last_true(pred, lo: float, hi: float, tol: float) -> float:

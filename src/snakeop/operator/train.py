@@ -1,0 +1,642 @@
+"""Supervised training of the operator on teacher fields (paper Eq. 4).
+
+    L = λ_fit ‖u − u*‖² + λ_r ‖∂_s u‖² + λ_p L_prog + λ_s L_slip + λ_e L_energy
+
+- ``λ_fit ‖u − u*‖²``: the supervised term against the teacher's target field u*;
+- ``λ_r ‖∂_s u‖²``: spatial roughness, ∫_0^1 (∂_s u)² ds by finite differences;
+- progress / slip / energy: pluggable per-sample differentiable proxies
+  (`Surrogate`). The built-in ones are first-order: if the dataset's ``aux`` holds the
+  teacher's sensitivity g = ∂J/∂u (N, 3, S) of a criterion J at its field u*, the
+  proxy is the linearised change of J, mean_s g·(u − u*), with the sign that makes
+  lower better (−1 for progress, +1 for slip and energy). A term whose sensitivity
+  is not supplied is off; by default only the progress term has a nonzero weight.
+
+All terms are computed on u ÷ bounds (each channel in [−1, 1]) so that amplitude,
+phase and impedance corrections weigh alike. Training applies random whole-channel
+dropout of the pressure and inertial channels (values and masks set to "missing"),
+holds out a validation split by fixture parameters (whole scenes / clearance levels,
+never random samples), is seeded (torch + numpy), uses Adam with a cosine learning
+rate, stops early on the validation objective, logs one CSV row per epoch and shows a
+tqdm bar only when asked. DAgger is driven from outside with `merge_datasets`.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from snakeop.dynamics.spec import SnakeSpec
+from snakeop.operator.checkpoint import save_checkpoint
+from snakeop.operator.fields import INERTIAL_CHANNELS, PRESSURE_CHANNELS
+from snakeop.operator.model import GaitOperator, OperatorConfig
+from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy, grid_to_joints
+
+__all__ = [
+    "CONTEXT_KEYS",
+    "OperatorDataset",
+    "merge_datasets",
+    "TrainConfig",
+    "TrainResult",
+    "Surrogate",
+    "linear_sensitivity",
+    "default_surrogates",
+    "split_by_fixture",
+    "apply_sensor_dropout",
+    "roughness",
+    "composite_loss",
+    "train_operator",
+    "train_recurrent",
+]
+
+#: The per-sample context a dataset is expected to carry (only ``split_by`` keys are required).
+CONTEXT_KEYS = ("fixture_id", "clearance", "friction", "bend_radius_m", "payload_offset_m", "scene_id")
+
+
+# ---------------------------------------------------------------------------------
+# Dataset
+# ---------------------------------------------------------------------------------
+@dataclass
+class OperatorDataset:
+    """Training samples.
+
+    Attributes:
+        X: (N, C, S, T) float32 field windows (newest tick last).
+        U: (N, 3, S) float32 teacher target fields (ΔA rad, Δφ rad, Δk).
+        context: per-sample arrays (N,), e.g. `CONTEXT_KEYS` (fixture id, clearance,
+            friction, bend radius, payload offset, scene id).
+        weights: optional (N,) non-negative sample weights.
+        aux: optional per-sample arrays for surrogates, e.g. ``progress_sensitivity``
+            (N, 3, S) = ∂progress/∂u at u*.
+    """
+
+    X: np.ndarray
+    U: np.ndarray
+    context: dict[str, np.ndarray] = field(default_factory=dict)
+    weights: np.ndarray | None = None
+    aux: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.X = np.ascontiguousarray(self.X, dtype=np.float32)
+        self.U = np.ascontiguousarray(self.U, dtype=np.float32)
+        if self.X.ndim != 4:
+            raise ValueError(f"X must be (N, C, S, T), got shape {self.X.shape}")
+        n, _, s, _ = self.X.shape
+        if self.U.shape != (n, 3, s):
+            raise ValueError(f"U must be (N, 3, S) = {(n, 3, s)}, got {self.U.shape}")
+        if not np.all(np.isfinite(self.X)) or not np.all(np.isfinite(self.U)):
+            raise ValueError("X and U must be finite (fields mark missing samples by masks, not NaN)")
+        ctx = {}
+        for k, v in self.context.items():
+            v = np.asarray(v)
+            if v.shape != (n,):
+                raise ValueError(f"context[{k!r}] must have shape ({n},), got {v.shape}")
+            ctx[k] = v
+        self.context = ctx
+        if self.weights is not None:
+            w = np.asarray(self.weights, dtype=np.float32)
+            if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise ValueError(f"weights must be finite, >= 0, shape ({n},)")
+            self.weights = w
+        aux = {}
+        for k, v in self.aux.items():
+            v = np.asarray(v, dtype=np.float32)
+            if v.shape[:1] != (n,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"aux[{k!r}] must be finite with leading dimension {n}")
+            aux[k] = v
+        self.aux = aux
+
+    def __len__(self) -> int:
+        return self.X.shape[0]
+
+    def subset(self, idx: np.ndarray) -> "OperatorDataset":
+        """The samples ``idx`` (a new dataset)."""
+        return OperatorDataset(self.X[idx], self.U[idx], {k: v[idx] for k, v in self.context.items()},
+                               None if self.weights is None else self.weights[idx],
+                               {k: v[idx] for k, v in self.aux.items()})
+
+    def save(self, path: str | Path) -> Path:
+        """Write as a compressed .npz (no pickled objects)."""
+        arrays = {"X": self.X, "U": self.U}
+        if self.weights is not None:
+            arrays["weights"] = self.weights
+        for k, v in self.context.items():
+            if v.dtype == object:
+                raise ValueError(f"context[{k!r}] has dtype object: use numbers or fixed-width strings")
+            arrays[f"context__{k}"] = v
+        arrays.update({f"aux__{k}": v for k, v in self.aux.items()})
+        path = Path(path)
+        np.savez_compressed(path, **arrays)
+        return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "OperatorDataset":
+        """Read a dataset written by `save`."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                d = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"cannot read dataset {path}: {exc}") from exc
+        if "X" not in d or "U" not in d:
+            raise ValueError(f"dataset {path} lacks X or U")
+        return cls(d["X"], d["U"], {k[9:]: v for k, v in d.items() if k.startswith("context__")},
+                   d.get("weights"), {k[5:]: v for k, v in d.items() if k.startswith("aux__")})
+
+
+def merge_datasets(*datasets: OperatorDataset) -> OperatorDataset:
+    """Concatenate datasets (e.g. DAgger rounds); context and aux keys must agree.
+
+    Missing weights count as 1.
+    """
+    if not datasets:
+        raise ValueError("merge_datasets needs at least one dataset")
+    first = datasets[0]
+    for i, d in enumerate(datasets[1:], 1):
+        if d.X.shape[1:] != first.X.shape[1:]:
+            raise ValueError(f"dataset {i} has field shape {d.X.shape[1:]}, dataset 0 has {first.X.shape[1:]}")
+        if set(d.context) != set(first.context):
+            raise ValueError(f"dataset {i} context keys {sorted(d.context)} differ from {sorted(first.context)}")
+        if set(d.aux) != set(first.aux):
+            raise ValueError(f"dataset {i} aux keys {sorted(d.aux)} differ from {sorted(first.aux)}")
+    any_w = any(d.weights is not None for d in datasets)
+    return OperatorDataset(
+        np.concatenate([d.X for d in datasets]),
+        np.concatenate([d.U for d in datasets]),
+        {k: np.concatenate([d.context[k] for d in datasets]) for k in first.context},
+        np.concatenate([d.weights if d.weights is not None else np.ones(len(d), np.float32) for d in datasets])
+        if any_w else None,
+        {k: np.concatenate([d.aux[k] for d in datasets]) for k in first.aux},
+    )
+
+
+# ---------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------
+def _num(name: str, v: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    ok = ok and (v > lo if lo_open else v >= lo) and v <= hi
+    if not ok:
+        raise ValueError(f"{name}={v!r} must be a number in {'(' if lo_open else '['}{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training hyper-parameters (shared by the operator and the recurrent baseline).
+
+    Attributes:
+        epochs: maximum epochs. batch_size: samples per step.
+        lr: Adam learning rate; cosine-annealed to ``lr * lr_min_ratio`` over ``epochs``.
+        weight_decay: Adam L2 weight decay.
+        lambda_fit, lambda_r, lambda_p, lambda_s, lambda_e: Eq. 4 weights (fit,
+            roughness, progress, slip, energy); surrogate terms need their aux data.
+        dropout_pressure_p, dropout_inertial_p: per-sample probability of dropping the
+            pressure / inertial channels (values and masks) in a training batch.
+        split_by: context key(s) whose value combination defines a fixture group.
+        val_groups: held-out group values (scalars for one key, tuples for several);
+            empty: ``val_fraction`` of the groups, drawn with the seed.
+        patience: epochs without a validation improvement > ``min_delta`` before stopping.
+        grad_clip: gradient-norm clip (0 = off). num_threads: torch CPU threads.
+    """
+
+    epochs: int = 60
+    batch_size: int = 64
+    lr: float = 2e-3
+    lr_min_ratio: float = 0.05
+    weight_decay: float = 0.0
+    lambda_fit: float = 1.0
+    lambda_r: float = 1e-3
+    lambda_p: float = 0.1
+    lambda_s: float = 0.0
+    lambda_e: float = 0.0
+    dropout_pressure_p: float = 0.15
+    dropout_inertial_p: float = 0.15
+    split_by: tuple[str, ...] = ("scene_id",)
+    val_groups: tuple = ()
+    val_fraction: float = 0.2
+    patience: int = 10
+    min_delta: float = 0.0
+    grad_clip: float = 1.0
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (("epochs", 1, 100_000), ("batch_size", 1, 1 << 20), ("patience", 1, 100_000),
+                             ("num_threads", 1, 1024)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ValueError(f"{name}={v!r} must be an integer in [{lo}, {hi}]")
+        _num("lr", self.lr, 0.0, 10.0)
+        _num("lr_min_ratio", self.lr_min_ratio, 0.0, 1.0)
+        _num("weight_decay", self.weight_decay, 0.0, 10.0)
+        for name in ("lambda_fit", "lambda_r", "lambda_p", "lambda_s", "lambda_e"):
+            _num(name, getattr(self, name), 0.0, 1e6)
+        _num("dropout_pressure_p", self.dropout_pressure_p, 0.0, 1.0)
+        _num("dropout_inertial_p", self.dropout_inertial_p, 0.0, 1.0)
+        _num("val_fraction", self.val_fraction, 0.0, 1.0, lo_open=True)
+        _num("min_delta", self.min_delta, 0.0, 1e6)
+        _num("grad_clip", self.grad_clip, 0.0, 1e6)
+        sb = (self.split_by,) if isinstance(self.split_by, str) else tuple(self.split_by)
+        if not sb or not all(isinstance(k, str) for k in sb):
+            raise ValueError(f"split_by={self.split_by!r} must be a context key or a tuple of keys")
+        object.__setattr__(self, "split_by", sb)
+        object.__setattr__(self, "val_groups", tuple(self.val_groups))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["split_by"] = list(self.split_by)
+        d["val_groups"] = [list(g) if isinstance(g, tuple) else g for g in self.val_groups]
+        return _jsonable(d)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "TrainConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown key(s) in TrainConfig: {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
+        d = dict(data)
+        if "val_groups" in d:
+            d["val_groups"] = tuple(tuple(g) if isinstance(g, list) else g for g in d["val_groups"])
+        return cls(**d)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+# ---------------------------------------------------------------------------------
+# Loss
+# ---------------------------------------------------------------------------------
+#: A surrogate maps (u (B, 3, S') physical units, u* (B, 3, S'), aux batch) to a per-sample loss (B,).
+Surrogate = Callable[[torch.Tensor, torch.Tensor, Mapping[str, torch.Tensor]], torch.Tensor]
+
+
+def linear_sensitivity(key: str, sign: float) -> Surrogate:
+    """First-order proxy sign · mean_s ⟨g, u − u*⟩ with g = aux[key] (B, 3, S')."""
+
+    def term(u: torch.Tensor, target: torch.Tensor, aux: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        g = aux[key]
+        return sign * (g * (u - target)).mean(dim=(1, 2))
+
+    term.aux_key = key  # type: ignore[attr-defined]
+    return term
+
+
+def default_surrogates(tc: TrainConfig) -> dict[str, tuple[float, Surrogate]]:
+    """The built-in Eq. 4 proxies: progress (maximised), slip and energy (minimised)."""
+    return {
+        "progress": (tc.lambda_p, linear_sensitivity("progress_sensitivity", -1.0)),
+        "slip": (tc.lambda_s, linear_sensitivity("slip_sensitivity", +1.0)),
+        "energy": (tc.lambda_e, linear_sensitivity("energy_sensitivity", +1.0)),
+    }
+
+
+def roughness(u_n: torch.Tensor, ds: float) -> torch.Tensor:
+    """Per-sample ∫ (∂_s u)² ds averaged over channels: u_n (B, 3, S') on spacing ds → (B,)."""
+    d = u_n[:, :, 1:] - u_n[:, :, :-1]
+    return (d * d).sum(dim=2).mean(dim=1) / ds
+
+
+def composite_loss(
+    u: torch.Tensor,
+    target: torch.Tensor,
+    bounds: torch.Tensor,
+    *,
+    ds: float,
+    tc: TrainConfig,
+    aux: Mapping[str, torch.Tensor] | None = None,
+    weights: torch.Tensor | None = None,
+    surrogates: Mapping[str, tuple[float, Surrogate]] | None = None,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The Eq. 4 objective for one batch.
+
+    Args:
+        u, target: (B, 3, S') prediction and teacher field, physical units.
+        bounds: (3,) output bounds (the terms use u / bounds).
+        ds: body-coordinate spacing of the S' points.
+        tc: the loss weights.
+        aux: per-sample surrogate inputs; a surrogate whose ``aux_key`` is absent is off.
+        weights: (B,) sample weights.
+        surrogates: name → (λ, term); `default_surrogates(tc)` if None.
+
+    Returns:
+        (scalar loss, {term: batch value}).
+    """
+    aux = aux or {}
+    b = bounds[None, :, None]
+    un, tn = u / b, target / b
+    per = {"fit": ((un - tn) ** 2).mean(dim=(1, 2)), "rough": roughness(un, ds)}
+    total = tc.lambda_fit * per["fit"] + tc.lambda_r * per["rough"]
+    for name, (lam, fn) in (default_surrogates(tc) if surrogates is None else surrogates).items():
+        key = getattr(fn, "aux_key", None)
+        if lam == 0 or (key is not None and key not in aux):
+            continue
+        per[name] = fn(u, target, aux)
+        total = total + lam * per[name]
+    if weights is None:
+        wsum = float(u.shape[0])
+        red = lambda v: v.sum() / wsum
+    else:
+        wsum = weights.sum().clamp_min(1e-12)
+        red = lambda v: (v * weights).sum() / wsum
+    loss = red(total)
+    return loss, {k: float(red(v).detach()) for k, v in per.items()} | {"loss": float(loss.detach())}
+
+
+# ---------------------------------------------------------------------------------
+# Split and dropout
+# ---------------------------------------------------------------------------------
+def split_by_fixture(context: Mapping[str, np.ndarray], tc: TrainConfig, *, seed: int) -> tuple[np.ndarray, np.ndarray, list]:
+    """Train / validation indices holding out whole fixture groups.
+
+    A group is one combination of the ``tc.split_by`` context values; the held-out
+    groups are ``tc.val_groups`` or a seeded ``tc.val_fraction`` of the groups.
+
+    Returns:
+        (train indices, validation indices, held-out groups).
+    """
+    for k in tc.split_by:
+        if k not in context:
+            raise ValueError(f"split_by key {k!r} is not in the dataset context (have: {sorted(context)})")
+    cols = [np.asarray(context[k]) for k in tc.split_by]
+    n = cols[0].shape[0]
+    keys = [tuple(c[i].item() if hasattr(c[i], "item") else c[i] for c in cols) for i in range(n)]
+    groups = sorted(set(keys), key=repr)
+    if len(groups) < 2:
+        raise ValueError(f"need at least 2 distinct values of {tc.split_by} to hold out by fixture, got {groups}")
+    if tc.val_groups:
+        val = [g if isinstance(g, tuple) else (g,) for g in tc.val_groups]
+        unknown = [g for g in val if g not in set(groups)]
+        if unknown:
+            raise ValueError(f"val_groups {unknown} do not occur in context {tc.split_by}")
+    else:
+        rng = np.random.default_rng(seed)
+        n_val = min(len(groups) - 1, max(1, int(round(tc.val_fraction * len(groups)))))
+        pick = rng.choice(len(groups), size=n_val, replace=False)
+        val = [groups[i] for i in sorted(pick)]
+    vset = set(val)
+    is_val = np.array([k in vset for k in keys])
+    if is_val.all():
+        raise ValueError("the validation groups cover every sample: nothing left to train on")
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val), [g[0] if len(g) == 1 else g for g in val]
+
+
+def apply_sensor_dropout(x: torch.Tensor, p_pressure: float, p_inertial: float, generator: torch.Generator) -> torch.Tensor:
+    """Per sample, set the pressure / inertial channels (values and masks) to missing (0).
+
+    Args:
+        x: (B, C, S, T) batch (not modified). p_pressure, p_inertial: probabilities.
+
+    Returns:
+        The batch with dropped channels zeroed (a new tensor if anything dropped).
+    """
+    b = x.shape[0]
+    out = x
+    for chans, p in ((PRESSURE_CHANNELS, p_pressure), (INERTIAL_CHANNELS, p_inertial)):
+        if p <= 0:
+            continue
+        drop = torch.rand(b, generator=generator) < p
+        if drop.any():
+            if out is x:
+                out = x.clone()
+            idx = torch.tensor(chans)
+            sel = out[:, idx]
+            sel[drop] = 0.0
+            out[:, idx] = sel
+    return out
+
+
+# ---------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------
+@dataclass
+class TrainResult:
+    """Outcome of a training run.
+
+    Attributes:
+        model: the best (lowest validation objective) model, eval mode.
+        history: one dict per epoch (the CSV rows).
+        best_epoch: 1-based epoch of the best model. best_val: its validation objective.
+        checkpoint_dir: where the best model was saved. log_path: the CSV log.
+        val_groups: the held-out fixture groups. stopped_early: patience ran out.
+    """
+
+    model: nn.Module
+    history: list[dict[str, float]]
+    best_epoch: int
+    best_val: float
+    checkpoint_dir: Path
+    log_path: Path
+    val_groups: list
+    stopped_early: bool
+
+
+def _progress(progress: Any, epochs: int):
+    if progress is None or progress is False:
+        return None, None
+    if callable(progress) and not isinstance(progress, (bool, str)):
+        return None, progress
+    if progress is True or progress == "tqdm":
+        from tqdm.auto import tqdm
+
+        return tqdm(total=epochs, desc="train", unit="epoch"), None
+    raise ValueError(f"progress={progress!r} must be None, False, True, 'tqdm' or a callable(epoch, metrics)")
+
+
+def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig, *, seed: int, out_dir: Path,
+         spec: SnakeSpec, progress: Any, surrogates, target_map: np.ndarray | None, ds: float) -> TrainResult:
+    torch.set_num_threads(tc.num_threads)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tr_idx, va_idx, val_groups = split_by_fixture(dataset.context, tc, seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    x_all = torch.from_numpy(dataset.X)
+    u_all = torch.from_numpy(dataset.U)
+    aux_all = {k: torch.from_numpy(v) for k, v in dataset.aux.items()}
+    w_all = None if dataset.weights is None else torch.from_numpy(dataset.weights)
+    if target_map is not None:  # the recurrent baseline predicts at the joints
+        jm = torch.from_numpy(target_map.astype(np.float32))
+        u_all = u_all @ jm.T
+        aux_all = {k: (v @ jm.T if v.dim() == 3 and v.shape[-1] == jm.shape[1] else v) for k, v in aux_all.items()}
+    bounds = model.bounds
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=tc.epochs, eta_min=tc.lr * tc.lr_min_ratio)
+
+    def batch(idx: torch.Tensor):
+        aux = {k: v[idx] for k, v in aux_all.items()}
+        return x_all[idx], u_all[idx], aux, None if w_all is None else w_all[idx]
+
+    def evaluate(idx: np.ndarray) -> dict[str, float]:
+        model.eval()
+        sums: dict[str, float] = {}
+        wtot = 0.0
+        with torch.no_grad():
+            for start in range(0, len(idx), 1024):
+                ii = torch.from_numpy(idx[start:start + 1024])
+                x, u_t, aux, w = batch(ii)
+                u = model(x)
+                _, terms = composite_loss(u, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w, surrogates=surrogates)
+                bw = float(len(ii) if w is None else w.sum())
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + v * bw
+                rm = ((u - u_t) ** 2).mean(dim=2)  # (B, 3) unweighted
+                for c, nm in enumerate(("rmse_dA", "rmse_dphi", "rmse_dk")):
+                    sums["_" + nm] = sums.get("_" + nm, 0.0) + float(rm[:, c].sum())
+                wtot += bw
+        out = {k: v / max(wtot, 1e-12) for k, v in sums.items() if not k.startswith("_")}
+        for nm in ("rmse_dA", "rmse_dphi", "rmse_dk"):
+            out[nm] = math.sqrt(sums["_" + nm] / len(idx))
+        return out
+
+    log_path = out_dir / f"train_log_{kind}.csv"
+    history: list[dict[str, float]] = []
+    best = (math.inf, 0, copy.deepcopy(model.state_dict()))
+    bar, callback = _progress(progress, tc.epochs)
+    stale = 0
+    stopped = False
+    writer = None
+    tr_t = torch.from_numpy(tr_idx)
+    with open(log_path, "w", newline="") as fh:
+        for epoch in range(1, tc.epochs + 1):
+            t0 = time.perf_counter()
+            model.train()
+            perm = tr_t[torch.randperm(len(tr_t), generator=gen)]
+            sums: dict[str, float] = {}
+            nb = 0
+            for start in range(0, len(perm), tc.batch_size):
+                x, u_t, aux, w = batch(perm[start:start + tc.batch_size])
+                x = apply_sensor_dropout(x, tc.dropout_pressure_p, tc.dropout_inertial_p, gen)
+                loss, terms = composite_loss(model(x), u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
+                                             surrogates=surrogates)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if tc.grad_clip > 0:
+                    nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+                opt.step()
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                nb += 1
+            lr = opt.param_groups[0]["lr"]
+            sched.step()
+            val = evaluate(va_idx)
+            row = {"epoch": epoch, "lr": lr}
+            row |= {f"train_{k}": v / max(nb, 1) for k, v in sums.items()}
+            row |= {f"val_{k}": v for k, v in val.items()}
+            row["time_s"] = time.perf_counter() - t0
+            history.append(row)
+            if writer is None:
+                writer = csv.DictWriter(fh, fieldnames=list(row))
+                writer.writeheader()
+            writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
+            fh.flush()
+            if val["loss"] < best[0] - tc.min_delta:
+                best = (val["loss"], epoch, copy.deepcopy(model.state_dict()))
+                stale = 0
+            else:
+                stale += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(val=f"{val['loss']:.4g}")
+            if callback is not None:
+                callback(epoch, row)
+            if stale >= tc.patience:
+                stopped = True
+                break
+    if bar is not None:
+        bar.close()
+    model.load_state_dict(best[2])
+    model.eval()
+    ck = save_checkpoint(model, out_dir / kind, spec=spec, extra={
+        "train_config": tc.to_dict(), "seed": seed, "best_epoch": best[1], "best_val_loss": best[0],
+        "val_groups": _jsonable(val_groups), "n_train": int(len(tr_idx)), "n_val": int(len(va_idx)),
+    })
+    return TrainResult(model, history, best[1], best[0], ck, log_path, val_groups, stopped)
+
+
+def _seed_all(seed: int) -> None:
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed={seed!r} must be a non-negative integer")
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2**32))
+
+
+def train_operator(
+    dataset: OperatorDataset,
+    config: OperatorConfig,
+    *,
+    seed: int,
+    out_dir: str | Path,
+    train: TrainConfig | None = None,
+    spec: SnakeSpec | None = None,
+    progress: Any = None,
+    surrogates: Mapping[str, tuple[float, Surrogate]] | None = None,
+) -> TrainResult:
+    """Train a `GaitOperator` on teacher fields with the Eq. 4 objective.
+
+    Args:
+        dataset: fields X (N, C, S, T), targets U (N, 3, S), context with the
+            ``train.split_by`` keys; C, S, T must match ``config``.
+        config: the operator architecture.
+        seed: seeds the initialisation, the split, batching and dropout.
+        out_dir: receives ``operator/`` (checkpoint) and ``train_log_operator.csv``.
+        train: hyper-parameters (`TrainConfig()` if None).
+        spec: the robot, recorded in the checkpoint (`SnakeSpec()` if None).
+        progress: None/False (quiet), True/"tqdm", or a callable(epoch, metrics).
+        surrogates: name → (λ, term), replacing the built-in progress/slip/energy proxies.
+
+    Returns:
+        `TrainResult` with the best-validation model.
+    """
+    tc = train or TrainConfig()
+    _check_data(dataset, config.n_channels, config.n_s, config.window)
+    _seed_all(seed)
+    model = GaitOperator(config)
+    return _fit(model, "operator", dataset, tc, seed=seed, out_dir=Path(out_dir), spec=spec or SnakeSpec(),
+                progress=progress, surrogates=surrogates, target_map=None, ds=1.0 / (config.n_s - 1))
+
+
+def train_recurrent(
+    dataset: OperatorDataset,
+    config: RecurrentConfig | None = None,
+    *,
+    seed: int,
+    out_dir: str | Path,
+    train: TrainConfig | None = None,
+    spec: SnakeSpec | None = None,
+    progress: Any = None,
+    surrogates: Mapping[str, tuple[float, Surrogate]] | None = None,
+) -> TrainResult:
+    """Train the recurrent baseline on the same data, split, objective and budget.
+
+    Targets (and grid-shaped surrogate sensitivities) are sampled at the joints by
+    linear interpolation; roughness uses the joint spacing.
+    """
+    tc = train or TrainConfig()
+    spec = spec or SnakeSpec()
+    n, c, s, t = dataset.X.shape
+    config = config or RecurrentConfig(n_channels=c, n_s=s, window=t, n_joints=spec.n_joints)
+    _check_data(dataset, config.n_channels, config.n_s, config.window)
+    _seed_all(seed)
+    model = RecurrentPolicy(config)
+    jm = grid_to_joints(config.n_s, config.n_joints)
+    return _fit(model, "recurrent", dataset, tc, seed=seed, out_dir=Path(out_dir), spec=spec, progress=progress,
+                surrogates=surrogates, target_map=jm, ds=1.0 / (config.n_joints + 1))
+
+
+def _check_data(ds: OperatorDataset, c: int, s: int, t: int) -> None:
+    if not isinstance(ds, OperatorDataset):
+        raise ValueError("dataset must be an OperatorDataset")
+    if ds.X.shape[1:] != (c, s, t):
+        raise ValueError(f"dataset fields have shape (C, S, T) = {ds.X.shape[1:]}, the config needs {(c, s, t)}")

@@ -1,0 +1,199 @@
+"""Training (Eq. 4): objective terms, fixture split, dropout, determinism, logs, baselines."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from snakeop.operator.checkpoint import load_checkpoint
+from snakeop.operator.fields import CHANNELS, INERTIAL_CHANNELS, PRESSURE_CHANNELS
+from snakeop.operator.model import OperatorConfig
+from snakeop.operator.train import (
+    OperatorDataset, TrainConfig, apply_sensor_dropout, composite_loss, linear_sensitivity, merge_datasets,
+    roughness, split_by_fixture, train_operator, train_recurrent,
+)
+
+torch.set_num_threads(1)
+CFG = OperatorConfig(n_s=16, window=8, width=8, n_modes=6, n_layers=2, temporal_width=8, temporal_dilations=(1, 2),
+                     projection_width=8)
+
+
+def make_dataset(n=192, seed=0):
+    rng = np.random.default_rng(seed)
+    s = np.linspace(0, 1, 16)
+    X = np.zeros((n, 12, 16, 8), np.float32)
+    coef = rng.normal(size=(n, 6, 3, 8))
+    for k in range(3):
+        X[:, :6] += (coef[:, :, k, None, :] * np.cos(np.pi * k * s)[None, None, :, None])
+    X[:, 6:] = 1.0
+    U = np.zeros((n, 3, 16), np.float32)
+    U[:, 0] = 0.3 * np.tanh(X[:, 0, :, -1])            # amplitude follows curvature (always available)
+    U[:, 1] = 0.2 * np.tanh(X[:, 2, :, -1] + 0.5 * X[:, 2, :, -2])  # phase follows the recent current
+    ctx = {"scene_id": np.arange(n) % 8, "clearance": np.array([1.05, 1.1, 1.2, 1.4, 1.6, 1.8])[np.arange(n) % 6],
+           "fixture_id": np.arange(n) % 4}
+    return OperatorDataset(X, U, ctx)
+
+
+FAST = TrainConfig(epochs=25, batch_size=32, lr=1e-2, patience=25, dropout_pressure_p=0.2, dropout_inertial_p=0.2)
+
+
+def test_training_learns_teacher_field_and_writes_logs_and_checkpoint(tmp_path):
+    ds = make_dataset()
+    calls = []
+    res = train_operator(ds, CFG, seed=1, out_dir=tmp_path, train=FAST, progress=lambda e, m: calls.append(e))
+    zero_fit = float(np.mean((ds.U[res_val(ds, res)] / np.array(CFG.bounds)[None, :, None]) ** 2))
+    best = res.history[res.best_epoch - 1]
+    assert best["val_fit"] < 0.3 * zero_fit
+    assert calls == list(range(1, len(res.history) + 1))
+    rows = list(csv.DictReader(open(res.log_path)))
+    assert len(rows) == len(res.history)
+    assert float(rows[res.best_epoch - 1]["val_loss"]) == pytest.approx(res.best_val)
+    ck = load_checkpoint(res.checkpoint_dir, expect_config=CFG)
+    x = torch.from_numpy(ds.X[:4])
+    torch.testing.assert_close(ck.model(x), res.model(x))
+    assert ck.meta["extra"]["best_epoch"] == res.best_epoch
+    assert ck.channels == CHANNELS
+
+
+def res_val(ds, res):
+    return np.isin(ds.context["scene_id"], res.val_groups)
+
+
+def test_same_seed_same_run_different_seed_different_run(tmp_path):
+    ds = make_dataset(n=96)
+    tc = TrainConfig(epochs=3, batch_size=16, lr=5e-3)
+    a = train_operator(ds, CFG, seed=3, out_dir=tmp_path / "a", train=tc)
+    b = train_operator(ds, CFG, seed=3, out_dir=tmp_path / "b", train=tc)
+    c = train_operator(ds, CFG, seed=4, out_dir=tmp_path / "c", train=tc)
+    key = ["train_loss", "val_loss"]
+    assert [[h[k] for k in key] for h in a.history] == [[h[k] for k in key] for h in b.history]
+    assert [h["train_loss"] for h in a.history] != [h["train_loss"] for h in c.history]
+
+
+def test_validation_holds_out_whole_fixture_groups():
+    ds = make_dataset()
+    tr, va, groups = split_by_fixture(ds.context, TrainConfig(), seed=0)
+    assert set(ds.context["scene_id"][tr]).isdisjoint(ds.context["scene_id"][va])
+    assert set(ds.context["scene_id"][va]) == set(groups) and len(groups) == 2  # 20 % of 8 scenes
+    tr, va, groups = split_by_fixture(ds.context, TrainConfig(split_by="clearance", val_groups=(1.05,)), seed=0)
+    assert np.all(ds.context["clearance"][va] == 1.05) and np.all(ds.context["clearance"][tr] != 1.05)
+    tr, va, groups = split_by_fixture(ds.context, TrainConfig(split_by=("fixture_id", "clearance"),
+                                                              val_groups=((0, 1.05),)), seed=0)
+    assert len(va) > 0 and np.all(ds.context["fixture_id"][va] == 0) and np.all(ds.context["clearance"][va] == 1.05)
+    with pytest.raises(ValueError, match="not in the dataset context"):
+        split_by_fixture(ds.context, TrainConfig(split_by="liner"), seed=0)
+    with pytest.raises(ValueError, match="do not occur"):
+        split_by_fixture(ds.context, TrainConfig(split_by="clearance", val_groups=(2.0,)), seed=0)
+    with pytest.raises(ValueError, match="at least 2 distinct"):
+        split_by_fixture({"scene_id": np.zeros(5)}, TrainConfig(), seed=0)
+
+
+def test_early_stopping(tmp_path):
+    ds = make_dataset(n=64)
+    res = train_operator(ds, CFG, seed=0, out_dir=tmp_path, train=TrainConfig(epochs=50, lr=0.0, patience=3))
+    # with lr = 0 nothing improves after the first epoch
+    assert res.stopped_early and len(res.history) == 4 and res.best_epoch == 1
+
+
+def test_roughness_and_fit_terms_against_closed_forms():
+    s = torch.linspace(0, 1, 33)
+    bounds = torch.tensor([0.35, 0.4, 1.0])
+    slopes = torch.tensor([0.1, -0.2, 0.5])
+    u = (slopes[:, None] * s[None, :])[None].repeat(2, 1, 1)
+    # ∫ (∂_s (u/b))² ds = (a/b)² per channel, averaged over channels
+    exact = float(((slopes / bounds) ** 2).mean())
+    np.testing.assert_allclose(roughness(u / bounds[None, :, None], 1 / 32).numpy(), exact, rtol=1e-5)
+    tc = TrainConfig(lambda_fit=2.0, lambda_r=0.5, lambda_p=0.3)
+    target = torch.zeros_like(u)
+    g = torch.randn(2, 3, 33)
+    loss, terms = composite_loss(u, target, bounds, ds=1 / 32, tc=tc, aux={"progress_sensitivity": g})
+    fit = float(((u / bounds[None, :, None]) ** 2).mean())
+    prog = float(-(g * u).mean())
+    assert terms["fit"] == pytest.approx(fit, rel=1e-5)
+    assert terms["progress"] == pytest.approx(prog, rel=1e-5, abs=1e-7)
+    assert float(loss) == pytest.approx(2.0 * fit + 0.5 * exact + 0.3 * prog, rel=1e-5)
+    # without the sensitivity the progress term is off
+    _, t2 = composite_loss(u, target, bounds, ds=1 / 32, tc=tc)
+    assert "progress" not in t2
+    # sample weights: a zero weight removes a sample
+    u2 = torch.cat([u[:1], 10 * u[:1]])
+    l_w, _ = composite_loss(u2, target, bounds, ds=1 / 32, tc=tc, weights=torch.tensor([1.0, 0.0]))
+    l_1, _ = composite_loss(u2[:1], target[:1], bounds, ds=1 / 32, tc=tc)
+    assert float(l_w) == pytest.approx(float(l_1), rel=1e-6)
+    # a custom surrogate plugs in
+    custom = {"slip": (1.0, lambda uu, tt, aux: (uu ** 2).sum(dim=(1, 2)))}
+    _, t3 = composite_loss(u, target, bounds, ds=1 / 32, tc=tc, surrogates=custom)
+    assert t3["slip"] == pytest.approx(float((u[0] ** 2).sum()), rel=1e-5)
+
+
+def test_progress_sensitivity_pulls_the_prediction_along_the_gradient(tmp_path):
+    ds = make_dataset(n=96)
+    g = np.zeros_like(ds.U)
+    g[:, 2] = 1.0  # more impedance correction = more progress, everywhere
+    ds_g = OperatorDataset(ds.X, ds.U, ds.context, aux={"progress_sensitivity": g})
+    tc = TrainConfig(epochs=8, batch_size=32, lr=1e-2, lambda_p=0.5, patience=50)
+    res = train_operator(ds_g, CFG, seed=0, out_dir=tmp_path, train=tc)
+    with torch.no_grad():
+        u = res.model(torch.from_numpy(ds.X)).numpy()
+    # minimiser of (u/b)^2 - 0.5 u  (per point) is u = 0.25 b^2 = 0.25 for b = 1
+    assert 0.1 < u[:, 2].mean() < 0.4
+    assert "val_progress" in res.history[-1]
+
+
+def test_sensor_dropout_drops_exactly_pressure_and_inertial_channels():
+    x = torch.ones(400, 12, 4, 3)
+    gen = torch.Generator().manual_seed(0)
+    y = apply_sensor_dropout(x, 1.0, 0.0, gen)
+    assert torch.all(y[:, list(PRESSURE_CHANNELS)] == 0)
+    others = [c for c in range(12) if c not in PRESSURE_CHANNELS]
+    assert torch.all(y[:, others] == 1) and torch.all(x == 1)
+    y = apply_sensor_dropout(x, 0.0, 0.5, gen)
+    dropped = (y[:, INERTIAL_CHANNELS[0]] == 0).all(dim=(1, 2))
+    assert 150 < int(dropped.sum()) < 250
+    assert torch.all(y[dropped][:, list(INERTIAL_CHANNELS)] == 0)
+    assert apply_sensor_dropout(x, 0.0, 0.0, gen) is x
+
+
+def test_merge_and_save_load(tmp_path):
+    a, b = make_dataset(n=10, seed=1), make_dataset(n=6, seed=2)
+    b.weights = np.full(6, 2.0, np.float32)
+    m = merge_datasets(a, b)
+    assert len(m) == 16
+    np.testing.assert_array_equal(m.weights, [1.0] * 10 + [2.0] * 6)
+    np.testing.assert_array_equal(m.X[10:], b.X)
+    p = m.save(tmp_path / "d.npz")
+    r = OperatorDataset.load(p)
+    np.testing.assert_array_equal(r.X, m.X)
+    np.testing.assert_array_equal(r.context["clearance"], m.context["clearance"])
+    c = make_dataset(n=4)
+    c.context.pop("fixture_id")
+    with pytest.raises(ValueError, match="context keys"):
+        merge_datasets(a, c)
+    with pytest.raises(ValueError, match="U must be"):
+        OperatorDataset(a.X, a.U[:, :2], a.context)
+    with pytest.raises(ValueError, match="finite"):
+        OperatorDataset(a.X * np.nan, a.U, a.context)
+
+
+def test_train_recurrent_same_data_and_budget(tmp_path):
+    from snakeop.operator.recurrent import RecurrentConfig
+
+    ds = make_dataset()
+    cfg = RecurrentConfig(n_s=16, window=8, hidden=32)
+    res = train_recurrent(ds, cfg, seed=1, out_dir=tmp_path, train=FAST)
+    out = res.model(torch.from_numpy(ds.X[:3]))
+    assert out.shape == (3, 3, 15)
+    assert res.history[res.best_epoch - 1]["val_fit"] < res.history[0]["val_fit"]
+    assert load_checkpoint(res.checkpoint_dir).kind == "recurrent"
+
+
+def test_config_and_data_validation(tmp_path):
+    with pytest.raises(ValueError, match="dropout_pressure_p"):
+        TrainConfig(dropout_pressure_p=1.5)
+    with pytest.raises(ValueError, match="unknown key"):
+        TrainConfig.from_dict({"epoch": 3})
+    tc = TrainConfig(split_by=("fixture_id", "clearance"), val_groups=((0, 1.05),))
+    assert TrainConfig.from_dict(tc.to_dict()) == tc
+    with pytest.raises(ValueError, match="config needs"):
+        train_operator(make_dataset(n=8), OperatorConfig(), seed=0, out_dir=tmp_path)

@@ -1,0 +1,227 @@
+"""Report on a synthetic store: files exist, Table 1 matches a hand computation, figures degrade."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from snakeop.analysis import figures as F
+from snakeop.analysis.report import PAPER_TABLE1, table1, write_report
+from snakeop.analysis.store import ResultsStore, TrialRecord
+
+FIXTURES = ("straight", "elbow", "rubble", "tray")
+CLEAR = (1.05, 1.10, 1.40)
+FRIC = (0.24, 0.45)
+# controller -> (success probability, speed m/s, cost)
+CTRL = {"fixed": (0.6, 0.03, 0.5), "impedance": (0.75, 0.035, 0.4), "gano": (0.9, 0.045, 0.3), "mpc": (0.95, 0.05, 0.3)}
+
+
+def _metrics(rng, ctrl, fixture, clearance):
+    p, v, c = CTRL[ctrl]
+    ok = rng.random() < p
+    m = {
+        "success": 1.0 if ok else 0.0,
+        "failure_mode": "" if ok else str(rng.choice(["jam", "low_traction", "current_limit_abort"])),
+        "speed_m_s": float(v * rng.uniform(0.5, 1.5) * (1.0 if ok else 0.3)),
+        "completion_time_s": float(rng.uniform(20, 40)) if ok else math.nan,
+        "cost": float(c * rng.uniform(0.8, 1.2)) if ok else (float(c * 3) if rng.random() < 0.5 else math.nan),
+        "slip_events_per_m": float(rng.uniform(0, 0.5)),
+        "pressure_imbalance": float(rng.uniform(0, 0.6)),
+        "current_limit_any": float(rng.random() < 0.2),
+        "latency_mean_ms": float({"fixed": 1.0, "impedance": 2.0, "gano": 5.0, "mpc": 11.0}[ctrl] + rng.uniform(0, 0.5)),
+        "latency_p99_ms": 12.0,
+        "endpoint_error_m": float(rng.uniform(0.02, 0.1)) if ok else math.nan,
+        "endpoint_lat_m": float(rng.uniform(-0.1, 0.1)) if ok else math.nan,
+        "recovery_distance_m": float(rng.uniform(0.2, 0.8)),
+        "disturbance_kind": "yaw_impulse" if rng.random() < 0.5 else "load_push",
+        "pressure_conc_head": 0.3, "pressure_conc_middle": 0.2, "pressure_conc_tail": 0.1,
+        "timing_fields_ms": 1.0, "timing_inference_ms": 2.0,
+    }
+    for k in ("wave_coherence", "contact_balance", "phase_smoothness", "disturbance_recovery", "load_margin", "slip_free"):
+        m[k] = float(rng.uniform(0.5, 1.0))
+    return m
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rep") / "res.sqlite"
+    rng = np.random.default_rng(0)
+    recs = []
+    for fx in FIXTURES:
+        for k in CLEAR:
+            for mu in FRIC:
+                sid = f"{fx}-k{k}-mu{mu}"
+                for seed in range(2):
+                    for c in CTRL:
+                        recs.append(TrialRecord(
+                            campaign="main", controller=c, scenario_id=sid, seed=seed,
+                            scenario=dict(fixture=fx, clearance=k, friction=mu, width_m=0.06 * k, payload_kg=0.0,
+                                          sensor_condition="nominal" if seed == 0 else "noisy"),
+                            metrics=_metrics(rng, c, fx, k), code_version="test", mjcf_hash="h"))
+    with ResultsStore(path) as st:
+        st.insert_many(recs)
+    return path
+
+
+def _hand_table(rows):
+    out = {}
+    for c in CTRL:
+        rc = [r for r in rows if r["controller"] == c]
+        rs = [r for r in rc if r["success"] == 1.0]
+        out[c] = dict(
+            n=len(rc),
+            success_pct=100 * sum(r["success"] for r in rc) / len(rc),
+            speed_cm_s=100 * sum(r["speed_m_s"] for r in rc) / len(rc),
+            cost=sum(r["cost"] for r in rs) / len(rs),
+            slip_per_m=sum(r["slip_events_per_m"] for r in rs) / len(rs),
+            latency_ms=sum(r["latency_mean_ms"] for r in rc) / len(rc),
+        )
+    return out
+
+
+def test_report_files_and_table_values(store, tmp_path):
+    res = write_report(store, tmp_path / "out", n_boot=300)
+    assert res.report_md.exists() and res.table_md.exists() and res.table_csv.exists()
+    with ResultsStore(store) as st:
+        rows = st.rows()
+    hand = _hand_table(rows)
+    with res.table_csv.open() as fh:
+        got = {r["controller"]: r for r in csv.DictReader(fh)}
+    assert list(got) == ["fixed", "impedance", "gano", "mpc"]  # paper order, then the others
+    for c, h in hand.items():
+        assert int(got[c]["n"]) == h["n"] == len(FIXTURES) * len(CLEAR) * len(FRIC) * 2
+        for col, v in h.items():
+            if col == "n":
+                continue
+            assert float(got[c][col]) == pytest.approx(v, rel=1e-12), (c, col)
+            assert float(got[c][f"{col}_lo"]) <= v <= float(got[c][f"{col}_hi"])
+    assert float(got["gano"]["paper_success_pct"]) == PAPER_TABLE1["gano"]["success_pct"]
+    assert got["mpc"]["paper_success_pct"] == ""
+
+    md = res.report_md.read_text()
+    assert "Table 1" in md and "Where Proposed neural operator loses" in md
+    assert "Recurrent policy (paper only)" in md  # the paper row without our data
+    assert f"{hand['gano']['success_pct']:.1f}" in res.table_md.read_text()
+
+    made = {f.name: f for f in res.figures}
+    expect = {"success_vs_clearance", "completion_time_by_fixture", "speed_vs_friction", "slip_vs_imbalance",
+              "gait_quality_radar", "cost_by_fixture", "ablation_success", "success_heatmap", "recovery_distance",
+              "endpoint_error", "pressure_by_region", "timing_components", "failure_modes"}
+    for name in expect:
+        assert made[name].path is not None and made[name].path.stat().st_size > 1000, (name, made[name].note)
+        assert f"figures/{name}.png" in md
+    assert made["speed_vs_physical_limit"].path is None and "physical_limit" in made["speed_vs_physical_limit"].note
+    assert not any(f.note.startswith("failed") for f in res.figures)
+
+
+def test_physical_limit_figure_and_slope_note(store, tmp_path):
+    with ResultsStore(store) as st:
+        for fx in FIXTURES:
+            for k in CLEAR:
+                st.set_physical_limit(fx, k, 0.06)
+        rows = st.rows()
+        limits = st.physical_limits()
+    r = F.fig_speed_vs_physical_limit(rows, tmp_path / "pl.png", limits)
+    assert r.path is not None and r.path.exists()
+    s = F.fig_slip_vs_imbalance(rows, tmp_path / "slip.png")
+    from snakeop.analysis.stats import fit_slope
+
+    g = [x for x in rows if x["controller"] == "gano"]
+    slope = fit_slope([x["pressure_imbalance"] for x in g], [x["slip_events_per_m"] for x in g])[0]
+    assert f"gano: {slope:.3f}" in s.note
+
+
+def test_figures_degrade_gracefully(tmp_path):
+    rows = [dict(controller="fixed", scenario_id="a", seed=0, success=1.0)]
+    out = F.make_all_figures(rows, tmp_path)
+    by = {f.name: f for f in out}
+    assert by["ablation_success"].path is not None  # only success is needed
+    assert by["completion_time_by_fixture"].path is None and by["completion_time_by_fixture"].note.startswith("skipped")
+    assert by["gait_quality_radar"].path is None
+    assert not any(f.note.startswith("failed") for f in out)
+
+
+def test_table1_ignores_nan_costs_and_orders_aliases():
+    rows = [
+        dict(controller="fixed_serpenoid", scenario_id="a", seed=0, success=1.0, speed_m_s=0.02, cost=0.4,
+             slip_events_per_m=0.1, latency_mean_ms=1.0),
+        dict(controller="fixed_serpenoid", scenario_id="b", seed=0, success=0.0, speed_m_s=0.0, cost=math.nan,
+             slip_events_per_m=math.nan, latency_mean_ms=3.0),
+        dict(controller="GANO", scenario_id="a", seed=0, success=1.0, speed_m_s=0.05, cost=0.2,
+             slip_events_per_m=0.0, latency_mean_ms=5.0),
+    ]
+    tab = table1(rows, n_boot=50)
+    assert [d["controller"] for d in tab] == ["fixed_serpenoid", "GANO"]
+    fx = tab[0]
+    assert fx["success_pct"] == 50.0 and fx["speed_cm_s"] == pytest.approx(1.0)
+    assert fx["cost"] == 0.4 and fx["latency_ms"] == 2.0 and fx["paper_cost"] == 0.51
+    assert tab[1]["paper_success_pct"] == 94.8
+
+
+def test_array_figures(tmp_path):
+    t = np.linspace(0, 10, 200)
+    s = np.linspace(0, 1, 15)
+    a = 0.1 * np.sin(t[:, None]) * s[None, :]
+    assert F.plot_correction_contour(t, s, a, tmp_path / "c.png").path.exists()
+    with pytest.raises(ValueError, match="amp_corr"):
+        F.plot_correction_contour(t, s, a.T, tmp_path / "bad.png")
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=500)
+    assert F.plot_residuals(r, rng.uniform(0, 6.3, 500), rng.choice(["free", "wall"], 500), tmp_path / "r.png").path.exists()
+    with pytest.raises(ValueError, match="equal lengths"):
+        F.plot_residuals(r, r[:10], r, tmp_path / "x.png")
+
+
+def test_write_report_errors(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        write_report(tmp_path / "nope.sqlite", tmp_path / "o")
+    ResultsStore(tmp_path / "empty.sqlite").close()
+    with pytest.raises(ValueError, match="no traversals"):
+        write_report(tmp_path / "empty.sqlite", tmp_path / "o")
+
+
+def test_where_focus_loses_lists_competitor_cells_only(tmp_path):
+    recs = []
+    for i in range(8):
+        fx = "elbow" if i < 4 else "straight"
+        win_fixed = fx == "elbow"  # the operator loses every elbow pair to the fixed gait
+        for c, ok in (("fixed", win_fixed), ("gano", not win_fixed), ("mpc", True)):
+            recs.append(TrialRecord(campaign="m", controller=c, scenario_id=f"s{i}", seed=0, scenario={"fixture": fx},
+                                    metrics={"success": float(ok), "speed_m_s": 0.04 if ok else 0.01},
+                                    code_version="t"))
+    with ResultsStore(tmp_path / "w.sqlite") as st:
+        st.insert_many(recs)
+    md = write_report(tmp_path / "w.sqlite", tmp_path / "o", n_boot=200).report_md.read_text()
+    loses = md.split("## Where Proposed neural operator loses")[1].split("\n## ")[0]
+    assert "| fixture | elbow | Fixed serpenoid | success | -100.0 pp [-100.0, -100.0] * | 4 |" in loses
+    assert "straight" not in loses and "MPC" not in loses
+    assert "| Privileged MPC (reference) | 8 |" in md  # still compared in the paired table
+
+
+def test_end_to_end_from_logs(tmp_path):
+    """summarise() rows stored and reported: the report reads the keys the metrics write."""
+    import sys
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from test_metrics import full_log, make_meta
+
+    from snakeop.analysis.metrics import summarise
+
+    with ResultsStore(tmp_path / "e.sqlite") as st:
+        for c, v in (("fixed", 0.03), ("gano", 0.05)):
+            for seed in range(2):
+                row = summarise(full_log(duration_s=40.0, v=v), make_meta(disturbances=[{"kind": "load_push", "start_s": 5.0}]))
+                st.insert(TrialRecord(campaign="e", controller=c, scenario_id="straight-1.4", seed=seed,
+                                      scenario={"fixture": "straight", "clearance": 1.4, "friction": 0.45},
+                                      metrics=row, code_version="t"))
+    res = write_report(tmp_path / "e.sqlite", tmp_path / "o", n_boot=100)
+    tab = {d["controller"]: d for d in res.table}
+    assert tab["gano"]["speed_cm_s"] == pytest.approx(5.0) and tab["fixed"]["speed_cm_s"] == pytest.approx(3.0)
+    assert tab["gano"]["cost"] == pytest.approx(5.0 * 20 / (4.8 * 9.81))
+    made = {f.name: f for f in res.figures}
+    for name in ("success_vs_clearance", "gait_quality_radar", "pressure_by_region", "timing_components",
+                 "endpoint_error", "recovery_distance"):
+        assert made[name].path is not None, (name, made[name].note)
