@@ -3,7 +3,8 @@
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/dynamics.py``
 
 Per-call times (µs) include the Python call overhead; ``*_mapped_us`` divide a single call
-of ``fn.map(B)`` over B states by B, i.e. the evaluation cost without Python in the loop.
+of ``fn.map(B)`` over B states (DM inputs) by B, i.e. the evaluation cost without Python
+in the loop. The casadi Python wrapper costs ~60 µs per call, which dominates per-call times.
 Generated C is built with the system gcc (-O2), cached under ~/.cache/snakeop/casadi.
 """
 
@@ -44,6 +45,7 @@ def _time_us(fn, *args, repeat: int = 2000) -> float:
 
 def _mapped_us(fn: ca.Function, args: list[np.ndarray]) -> float:
     fm = fn.map(BATCH)
+    args = [ca.DM(x) for x in args]  # time the evaluation, not numpy -> DM conversion
     fm(*args)
     t0 = time.perf_counter()
     for _ in range(5):

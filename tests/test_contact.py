@@ -346,3 +346,18 @@ def test_bad_parameters_raise():
         ct.wall_sdf(np.zeros((1, 2)), np.zeros((0, 5)), radius=R)
     with pytest.raises(ValueError, match="speeds_m_s"):
         ct.identify_wall_contact(SPEC, speeds_m_s=(0.1,))
+
+
+def test_contact_effective_mass():
+    n = 3 + SPEC.n_joints
+    q = np.zeros(n)
+    q[2] = 0.9
+    axis = (math.cos(0.9), math.sin(0.9))
+    # an axial push on a straight snake moves it as one rigid body
+    for link in (0, 7, 15):
+        m_ax = ct.contact_effective_mass(q, (link, -0.03, 0.0), axis, SPEC)
+        assert m_ax == pytest.approx(SPEC.total_mass_kg, rel=1e-12)
+        m_lat = ct.contact_effective_mass(q, (link, -0.04, 0.0), (-axis[1], axis[0]), SPEC)
+        assert 0.0 < m_lat < SPEC.total_mass_kg
+    with pytest.raises(ValueError, match="direction"):
+        ct.contact_effective_mass(q, (0, 0.0, 0.0), (0.0, 0.0), SPEC)

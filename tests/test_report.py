@@ -106,6 +106,13 @@ def test_report_files_and_table_values(store, tmp_path):
     assert "Recurrent policy (paper only)" in md  # the paper row without our data
     assert f"{hand['gano']['success_pct']:.1f}" in res.table_md.read_text()
 
+    fails = [r for r in rows if r["controller"] == "fixed" and r["success"] == 0.0]
+    share = 100 * sum(r["failure_mode"] == "jam" for r in fails) / len(fails)
+    assert f"| jam share of failures (%) | Fixed serpenoid | {share:.2f} | 24.1 |" in md
+    k110 = [r["success"] for r in rows if r["controller"] == "gano" and r["clearance"] == 1.10]
+    assert f"| success at κ = 1.10 (%) | Proposed neural operator | {100 * np.mean(k110):.2f} | 91.7 |" in md
+    assert "| runs with a current-limit trigger (%) | Recurrent policy | – | 9.8 |" in md
+
     made = {f.name: f for f in res.figures}
     expect = {"success_vs_clearance", "completion_time_by_fixture", "speed_vs_friction", "slip_vs_imbalance",
               "gait_quality_radar", "cost_by_fixture", "ablation_success", "success_heatmap", "recovery_distance",

@@ -42,7 +42,7 @@ from snakeop.analysis.figures import (
     make_all_figures,
     order_controllers,
 )
-from snakeop.analysis.stats import BREAKDOWN_KEYS, bootstrap_mean_ci, group_rows, paired_bootstrap
+from snakeop.analysis.stats import BREAKDOWN_KEYS, bootstrap_mean_ci, fit_slope, group_rows, paired_bootstrap
 from snakeop.analysis.store import ResultsStore
 
 __all__ = ["PAPER_TABLE1", "PAPER_CLAIMS", "TABLE1_METRICS", "ReportResult", "table1", "write_table1", "write_report"]
@@ -62,6 +62,18 @@ PAPER_CLAIMS: dict[str, Any] = {
     "gano_vs_recurrent_success_pp": (8.7, 5.1, 12.6),
     "gano_cost_change_pct": {"fixed": -18.9, "impedance": -10.4},
     "gano_slip_change_pct": -39.7,
+    "elbow_median_completion_s": {"fixed": 46.2, "recurrent": 38.5, "gano": 33.8},
+    "elbow_completion_iqr_s": {"fixed": 11.4, "gano": 5.9},
+    "gano_gait_quality": {"wave_coherence": 0.91, "contact_balance": 0.88, "phase_smoothness": 0.84,
+                          "disturbance_recovery": 0.86},
+    "cost_by_fixture": {("gano", "straight"): 0.29, ("gano", "elbow"): 0.33, ("gano", "rubble"): 0.35,
+                        ("gano", "tray"): 0.28, ("recurrent", "rubble"): 0.47},
+    "gano_endpoint_error_cm": {"straight": 6.4, "elbow": 9.1, "rubble": 11.8, "tray": 7.2},
+    "pressure_concentration": {("gano", "head"): 0.31, ("gano", "middle"): 0.27, ("gano", "tail"): 0.25,
+                               ("fixed", "head"): 0.48, ("fixed", "middle"): 0.19, ("fixed", "tail"): 0.16},
+    "jam_share_of_failures_pct": {"gano": 8.3, "fixed": 24.1, "impedance": 15.4},
+    "yaw_recovery_distance_m": {"gano": 0.42, "recurrent": 0.63},
+    "slip_imbalance_slope": {"gano": 0.41, "impedance": 0.73},
 }
 # (column, source metric, scale, rows used)
 TABLE1_METRICS = (
@@ -285,24 +297,88 @@ def _where_focus_loses(rows, focus: str, others: Sequence[str], n_boot: int, see
     return lines
 
 
-def _paper_lines(rows, tab, ctrls) -> list[str]:
-    lines = ["## Beside the paper's other numbers", ""]
-    by = {canonical_controller(d["controller"]): d for d in tab}
-    cl = [f"{CONTROLLER_LABELS[k]} {by[k]['current_limit_pct']:.1f}% (paper {v}%)"
-          for k, v in PAPER_CLAIMS["current_limit_runs_pct"].items() if k in by and math.isfinite(by[k]["current_limit_pct"])]
-    if cl:
-        lines.append("- Runs with a current-limit trigger: " + "; ".join(cl) + ".")
-    k110 = [r for r in rows if abs(_f(r.get("clearance")) - 1.10) < 1e-6]
-    if k110:
-        parts = []
-        for c in ctrls:
-            x = [_f(r.get("success")) for r in k110 if r["controller"] == c]
-            x = [v for v in x if math.isfinite(v)]
-            p = PAPER_CLAIMS["success_at_k110_pct"].get(canonical_controller(c))
-            if x:
-                parts.append(f"{CONTROLLER_LABELS.get(canonical_controller(c), c)} {100 * np.mean(x):.1f}%"
-                             + (f" (paper {p}%)" if p is not None else ""))
-        lines.append("- Success at κ = 1.10: " + "; ".join(parts) + ".")
+def _ctrl_rows(rows, key: str) -> dict[str, list[Mapping[str, Any]]]:
+    """Rows of the store controller whose canonical name is ``key`` (first match)."""
+    names = order_controllers({str(r["controller"]) for r in rows})
+    hit = [c for c in names if canonical_controller(c) == key]
+    return {hit[0]: [r for r in rows if str(r["controller"]) == hit[0]]} if hit else {}
+
+
+def _finite(vals) -> list[float]:
+    return [x for x in (_f(v) for v in vals) if math.isfinite(x)]
+
+
+def _ours(rows, key: str, fn) -> float:
+    got = _ctrl_rows(rows, key)
+    return fn(next(iter(got.values()))) if got else math.nan
+
+
+def _mean_of(metric: str, *, where=None, scale: float = 1.0, success_only: bool = False):
+    def fn(rc):
+        x = _finite(scale * _f(r.get(metric)) for r in rc
+                    if (where is None or where(r)) and (not success_only or _is_success(r)))
+        return float(np.mean(x)) if x else math.nan
+    return fn
+
+
+def _paper_quantities(rows) -> list[tuple[str, str, float, float]]:
+    """(quantity, controller key, ours, paper) for the paper's in-text numbers."""
+    q: list[tuple[str, str, float, float]] = []
+    for k, v in PAPER_CLAIMS["current_limit_runs_pct"].items():
+        q.append(("runs with a current-limit trigger (%)", k, _ours(rows, k, _mean_of("current_limit_any", scale=100)), v))
+    for k, v in PAPER_CLAIMS["success_at_k110_pct"].items():
+        q.append(("success at κ = 1.10 (%)", k, _ours(rows, k, _mean_of(
+            "success", scale=100, where=lambda r: abs(_f(r.get("clearance")) - 1.10) < 1e-6)), v))
+    elbow = lambda r: r.get("fixture") == "elbow"  # noqa: E731
+
+    def median_ct(rc):
+        x = _finite(r.get("completion_time_s") for r in rc if elbow(r) and _is_success(r))
+        return float(np.median(x)) if x else math.nan
+
+    def iqr_ct(rc):
+        x = _finite(r.get("completion_time_s") for r in rc if elbow(r) and _is_success(r))
+        return float(np.subtract(*np.percentile(x, [75, 25]))) if len(x) > 1 else math.nan
+
+    for k, v in PAPER_CLAIMS["elbow_median_completion_s"].items():
+        q.append(("elbow median completion time (s)", k, _ours(rows, k, median_ct), v))
+    for k, v in PAPER_CLAIMS["elbow_completion_iqr_s"].items():
+        q.append(("elbow completion-time IQR (s)", k, _ours(rows, k, iqr_ct), v))
+    for metric, v in PAPER_CLAIMS["gano_gait_quality"].items():
+        q.append((f"{metric.replace('_', ' ')}", "gano", _ours(rows, "gano", _mean_of(metric)), v))
+    for (k, fx), v in PAPER_CLAIMS["cost_by_fixture"].items():
+        q.append((f"cost, {fx}", k, _ours(rows, k, _mean_of("cost", success_only=True,
+                                                          where=lambda r, fx=fx: r.get("fixture") == fx)), v))
+    for fx, v in PAPER_CLAIMS["gano_endpoint_error_cm"].items():
+        q.append((f"endpoint error, {fx} (cm)", "gano", _ours(rows, "gano", _mean_of(
+            "endpoint_error_m", scale=100, where=lambda r, fx=fx: r.get("fixture") == fx)), v))
+    for (k, region), v in PAPER_CLAIMS["pressure_concentration"].items():
+        q.append((f"pressure concentration, {region}", k, _ours(rows, k, _mean_of(f"pressure_conc_{region}")), v))
+
+    def jam_share(rc):
+        fails = [r for r in rc if _f(r.get("success")) == 0.0]
+        return 100 * sum(r.get("failure_mode") == "jam" for r in fails) / len(fails) if fails else math.nan
+
+    for k, v in PAPER_CLAIMS["jam_share_of_failures_pct"].items():
+        q.append(("jam share of failures (%)", k, _ours(rows, k, jam_share), v))
+    for k, v in PAPER_CLAIMS["yaw_recovery_distance_m"].items():
+        q.append(("recovery distance after a yaw impulse (m)", k, _ours(rows, k, _mean_of(
+            "recovery_distance_m", where=lambda r: "yaw" in str(r.get("disturbance_kind") or r.get("disturbance")))), v))
+
+    def slope(rc):
+        return fit_slope([_f(r.get("pressure_imbalance")) for r in rc], [_f(r.get("slip_events_per_m")) for r in rc])[0]
+
+    for k, v in PAPER_CLAIMS["slip_imbalance_slope"].items():
+        q.append(("slip density vs imbalance slope (events/m per unit)", k, _ours(rows, k, slope), v))
+    return q
+
+
+def _paper_lines(rows) -> list[str]:
+    lines = ["## Beside the paper's other numbers", "",
+             "Quantities the paper states in its text, with ours where the store has the data "
+             "(– where it has not).", "",
+             "| quantity | controller | ours | paper |", "|---|---|---|---|"]
+    for name, k, ours, paper in _paper_quantities(rows):
+        lines.append(f"| {name} | {CONTROLLER_LABELS[k]} | {_fmt(ours, 2)} | {paper:g} |")
     lines.append("")
     return lines
 
@@ -376,7 +452,7 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
         lines += ["## Paired comparisons", "",
                   "No operator controller (canonical name `gano`) in the store, or no baseline: comparisons skipped.", ""]
     if paper_reference:
-        lines += _paper_lines(rows, tab, ctrls)
+        lines += _paper_lines(rows)
     lines += _breakdowns(rows, ctrls)
     lines += ["## Figures", ""]
     for fr in figs:

@@ -44,6 +44,7 @@ __all__ = [
     "select_walls",
     "snake_contact_tau",
     "identify_wall_contact",
+    "contact_effective_mass",
 ]
 
 GRAVITY_M_S2 = 9.81  # (m/s²), as MuJoCo's default
@@ -421,6 +422,31 @@ def snake_contact_tau(q, v, spec: SnakeSpec | None = None, *, mu_floor: float, w
         Fw, _, _ = wall_force(P, V, walls, radius=spec.radius_m, mu_wall=mu_wall or mu_floor, params=wall_params)
         F = F + Fw
     return cd.generalized_force(q, pts, F, spec)
+
+
+def contact_effective_mass(q, point: tuple[int, float, float], direction, spec: SnakeSpec | None = None) -> float:
+    """Effective mass 1/(dᵀ J M⁻¹ Jᵀ d) of the snake at a body point along a world direction.
+
+    MuJoCo's soft contact is a spring-damper scaled by this mass (k ∝ m_eff, c ∝ m_eff; see
+    `identify_wall_contact`), so it converts a fitted single-link law to a point on the snake.
+
+    Args:
+        q: (nq,) numpy positions.
+        point: (link, px m, py m) in the link's frame.
+        direction: (2,) world direction (normalised here).
+        spec: the robot.
+
+    Returns:
+        m_eff (kg).
+    """
+    spec = spec or SnakeSpec()
+    dvec = np.asarray(direction, dtype=float).reshape(2)
+    nrm = float(np.linalg.norm(dvec))
+    if not nrm > 0:
+        raise ValueError(f"direction must be a non-zero 2-vector, got {direction!r}")
+    jt = cd.generalized_force(np.asarray(q, dtype=float), (point,), (dvec / nrm)[None, :], spec)
+    M = cd.mass_matrix(np.asarray(q, dtype=float), spec)
+    return float(1.0 / (jt @ np.linalg.solve(M, jt)))
 
 
 # ---------------------------------------------------------------------------------
