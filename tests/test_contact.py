@@ -361,3 +361,10 @@ def test_contact_effective_mass():
         assert 0.0 < m_lat < SPEC.total_mass_kg
     with pytest.raises(ValueError, match="direction"):
         ct.contact_effective_mass(q, (0, 0.0, 0.0), (0.0, 0.0), SPEC)
+
+
+def test_wall_params_from_dict_rejects_unknown_keys():
+    p = ct.WallContactParams.from_dict({"stiffness_n_per_m": 9000.0})
+    assert p.stiffness_n_per_m == 9000.0 and p.damping_ns_per_m == ct.WallContactParams().damping_ns_per_m
+    with pytest.raises(ValueError, match="stiffnes"):
+        ct.WallContactParams.from_dict({"stiffnes": 1.0})

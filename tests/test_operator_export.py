@@ -23,6 +23,8 @@ def _trained_like(cfg, seed=0):
     torch.manual_seed(seed)
     m = GaitOperator(cfg)
     with torch.no_grad():
+        m.proj1.weight.normal_(0, 0.3)  # Q's hidden layer starts at zero: make it a generic net
+        m.proj1.bias.normal_(0, 0.1)
         m.proj2.weight.normal_(0, 0.5)
         m.proj2.bias.normal_(0, 0.1)
     return m.eval()

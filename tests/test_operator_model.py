@@ -57,6 +57,8 @@ def _random_model(cfg, seed=0, scale=0.5):
     torch.manual_seed(seed)
     m = GaitOperator(cfg)
     with torch.no_grad():
+        m.proj1.weight.normal_(0, 0.3)  # Q's hidden layer starts at zero: make it a generic net
+        m.proj1.bias.normal_(0, 0.1)
         m.proj2.weight.normal_(0, scale)
         m.proj2.bias.normal_(0, scale)
     return m.eval()

@@ -35,21 +35,23 @@ def make_dataset(n=192, seed=0):
     return OperatorDataset(X, U, ctx)
 
 
-FAST = TrainConfig(epochs=25, batch_size=32, lr=1e-2, patience=25, dropout_pressure_p=0.2, dropout_inertial_p=0.2)
+CFG_L = OperatorConfig(n_s=16, window=8, width=24, n_modes=6, n_layers=2, temporal_width=16,
+                       temporal_dilations=(1, 2), projection_width=32)
+FAST = TrainConfig(epochs=30, batch_size=32, lr=1e-2, patience=25, dropout_pressure_p=0.2, dropout_inertial_p=0.2)
 
 
 def test_training_learns_teacher_field_and_writes_logs_and_checkpoint(tmp_path):
     ds = make_dataset()
     calls = []
-    res = train_operator(ds, CFG, seed=1, out_dir=tmp_path, train=FAST, progress=lambda e, m: calls.append(e))
+    res = train_operator(ds, CFG_L, seed=1, out_dir=tmp_path, train=FAST, progress=lambda e, m: calls.append(e))
     zero_fit = float(np.mean((ds.U[res_val(ds, res)] / np.array(CFG.bounds)[None, :, None]) ** 2))
     best = res.history[res.best_epoch - 1]
-    assert best["val_fit"] < 0.3 * zero_fit
+    assert best["val_fit"] < 0.1 * zero_fit  # the zero-initialised operator predicts 0 (zero_fit)
     assert calls == list(range(1, len(res.history) + 1))
     rows = list(csv.DictReader(open(res.log_path)))
     assert len(rows) == len(res.history)
     assert float(rows[res.best_epoch - 1]["val_loss"]) == pytest.approx(res.best_val)
-    ck = load_checkpoint(res.checkpoint_dir, expect_config=CFG)
+    ck = load_checkpoint(res.checkpoint_dir, expect_config=CFG_L)
     x = torch.from_numpy(ds.X[:4])
     torch.testing.assert_close(ck.model(x), res.model(x))
     assert ck.meta["extra"]["best_epoch"] == res.best_epoch

@@ -6,7 +6,7 @@ Numbers measured here are reported in full by ``benchmarks/physics_validation.py
 import numpy as np
 import pytest
 
-from snakeop.control.fixed import FixedSerpenoid
+from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
@@ -73,7 +73,7 @@ def test_halving_the_timestep_keeps_the_speed():
 def test_same_seed_same_trajectory_bit_for_bit():
     def run(seed):
         rig = Rig(build_scene(SceneParams(fixture="rubble", clearance=1.2, seed=5)), seed=seed)
-        return run_traversal(rig, FixedSerpenoid(), config=LoopConfig(time_limit_s=2.0), seed=seed).log
+        return run_traversal(rig, OpenLoopSerpenoid(), config=LoopConfig(time_limit_s=2.0), seed=seed).log
 
     a, b, c = run(1), run(1), run(2)
     for key in ("q", "obs_q", "obs_current", "obs_pressure", "head_xy"):

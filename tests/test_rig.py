@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from snakeop.control.base import Command
-from snakeop.control.fixed import FixedSerpenoid
+from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.disturbances import (
     ActuatorHeating, BiasDrift, ChannelDropout, DisabledModule, LoadPush, SensorNoise, Spikes, YawImpulse,
@@ -154,7 +154,7 @@ def test_noise_disturbance_scales_noise():
 def test_locked_module_holds_its_angle():
     spec = SnakeSpec()
     rig = Rig(build_scene(SceneParams(walls=False), spec), disturbances=[DisabledModule(link=5, mode="locked", start_s=0.5)])
-    tr = run_traversal(rig, FixedSerpenoid(), config=LoopConfig(time_limit_s=3.0))
+    tr = run_traversal(rig, OpenLoopSerpenoid(), config=LoopConfig(time_limit_s=3.0))
     q5 = tr.log["q"][tr.log["t"] > 1.0, 5]
     assert np.ptp(q5) < 0.02
     assert np.ptp(tr.log["q"][tr.log["t"] > 1.0, 6]) > 0.3
@@ -164,13 +164,13 @@ def test_yaw_impulse_and_load_push_move_the_body():
     spec = SnakeSpec()
     def heading_change(dists):
         rig = Rig(build_scene(SceneParams(walls=False), spec), disturbances=dists, sensor_noise=False)
-        tr = run_traversal(rig, FixedSerpenoid(amplitude_rad=0.0), config=LoopConfig(time_limit_s=2.0))
+        tr = run_traversal(rig, OpenLoopSerpenoid(amplitude_rad=0.0), config=LoopConfig(time_limit_s=2.0))
         return np.degrees(np.mean(tr.log["link_pose"][-1, :, 2] - tr.log["link_pose"][0, :, 2]))
     assert abs(heading_change([])) < 0.01
     dh = heading_change([YawImpulse(start_s=0.5, end_s=1.0, angle_deg=12.0)])
     assert 6.0 < dh < 18.0
     rig = Rig(build_scene(SceneParams(walls=False), spec), disturbances=[LoadPush(start_s=0.2, end_s=0.7, link=8, force_n=30.0)])
-    tr = run_traversal(rig, FixedSerpenoid(amplitude_rad=0.0), config=LoopConfig(time_limit_s=1.5))
+    tr = run_traversal(rig, OpenLoopSerpenoid(amplitude_rad=0.0), config=LoopConfig(time_limit_s=1.5))
     assert abs(tr.log["link_pose"][-1, 8, 1] - tr.log["link_pose"][0, 8, 1]) > 0.005
 
 

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from snakeop.control.fixed import FixedSerpenoid
+from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import FIXTURES, SceneParams, build_scene, mjcf_hash
@@ -37,7 +37,7 @@ def test_fixture_conformance(fixture):
     assert np.array_equal(d1.qpos, d2.qpos)
     # a short closed-loop rollout stays finite, on the floor, inside the walls
     rig = Rig(scene, seed=1)
-    tr = run_traversal(rig, FixedSerpenoid(amplitude_rad=0.2), config=LoopConfig(time_limit_s=3.0))
+    tr = run_traversal(rig, OpenLoopSerpenoid(amplitude_rad=0.2), config=LoopConfig(time_limit_s=3.0))
     for key in ("q", "head_xy", "tau", "wall_force", "pressure", "slip_speed"):
         assert np.all(np.isfinite(tr.log[key])), key
     assert np.max(np.abs(tr.log["z"])) < 1e-3  # no hopping: < 1 mm vertical excursion

@@ -145,3 +145,15 @@ def test_validation(tmp_path):
         with pytest.raises(ValueError, match="best_speed"):
             st.set_physical_limit("straight", 1.2, -1.0)
         assert st.pending(["a", "b", "a"]) == ["a", "b"]
+
+
+def test_two_concurrent_writers_no_duplicates(tmp_path):
+    db = tmp_path / "r.sqlite"
+    ResultsStore(db).close()  # schema first, so both workers only insert
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    procs = [subprocess.Popen([sys.executable, "-c", WORKER, str(db), str(N_TRIALS), "0.0", "rows"],
+                              stdout=subprocess.PIPE, text=True, env=env) for _ in range(2)]
+    for p in procs:
+        p.communicate(timeout=120)
+        assert p.returncode == 0
+    _check_complete(db)

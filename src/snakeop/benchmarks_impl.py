@@ -23,7 +23,7 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
     """
     import mujoco
 
-    from snakeop.control.fixed import FixedSerpenoid
+    from snakeop.control.fixed import OpenLoopSerpenoid
     from snakeop.control.loop import LoopConfig, run_traversal
     from snakeop.dynamics.rig import Rig
     from snakeop.dynamics.scene import SceneParams, build_scene
@@ -36,9 +36,9 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
         scene = build_scene(SceneParams(fixture=fx, clearance=clearance, length_m=5.0))
         rig = Rig(scene, seed=0)
         # warm-up: one short run so imports and caches do not count
-        run_traversal(rig, FixedSerpenoid(), config=LoopConfig(time_limit_s=0.5, jam_window_s=1.0))
+        run_traversal(rig, OpenLoopSerpenoid(), config=LoopConfig(time_limit_s=0.5, jam_window_s=1.0))
         t0 = time.perf_counter()
-        tr = run_traversal(rig, FixedSerpenoid(), config=cfg)
+        tr = run_traversal(rig, OpenLoopSerpenoid(), config=cfg)
         loop_s = time.perf_counter() - t0
         sim_s = float(tr.log["t"][-1])
         ctrl = tr.log["q_cmd"]

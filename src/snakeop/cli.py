@@ -49,11 +49,11 @@ def cmd_scene(args) -> int:
     if args.png:
         print(f"wrote {save_scene_png(scene, args.png)}")
     if args.gif:
-        from snakeop.control.fixed import FixedSerpenoid
+        from snakeop.control.fixed import OpenLoopSerpenoid
         from snakeop.control.loop import LoopConfig, run_traversal
         from snakeop.dynamics.rig import Rig
 
-        tr = run_traversal(Rig(scene, seed=args.seed), FixedSerpenoid(),
+        tr = run_traversal(Rig(scene, seed=args.seed), OpenLoopSerpenoid(),
                            config=LoopConfig(time_limit_s=args.duration, jam_window_s=args.duration + 1))
         print(f"wrote {save_traversal_gif(scene, tr.log['link_pose'], args.gif, t=tr.log['t'])} "
               f"(nominal gait, {tr.log['t'][-1]:.1f} s, progress {tr.log['head_s'][-1]:+.3f} m)")

@@ -159,6 +159,17 @@ def _save(fig: Figure, path: str | Path, name: str, note: str = "") -> FigureRes
     return FigureResult(name, path, note)
 
 
+def _legend(ax, *, pct: bool = False) -> None:
+    """Legend in a band added above the data, so it never hides bars or lines."""
+    if pct:
+        ax.set_ylim(-2, 135)
+        ax.set_yticks(range(0, 101, 20))
+    else:
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(lo, hi + 0.35 * (hi - lo))
+    ax.legend(fontsize=7, ncol=2, loc="upper left")
+
+
 def _grouped_bars(ax, groups: list[Any], ctrls: list[str], value: Callable[[str, Any], float],
                   err: Callable[[str, Any], float] | None = None) -> None:
     width = 0.8 / max(len(ctrls), 1)
@@ -189,7 +200,7 @@ def fig_success_vs_clearance(rows: Sequence[Mapping[str, Any]], path: str | Path
     ax.set_ylabel("traversal success (%)")
     ax.set_ylim(-2, 102)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax, pct=True)
     return _save(fig, path, name)
 
 
@@ -219,7 +230,7 @@ def fig_completion_time_by_fixture(rows: Sequence[Mapping[str, Any]], path: str 
             ax.plot([], [], color=colour, lw=6, alpha=0.6, label=_label(c))
     ax.set_xticks(range(len(fixtures)), fixtures)
     ax.set_ylabel("completion time (s)")
-    ax.legend(fontsize=7)
+    _legend(ax)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path, name)
 
@@ -244,7 +255,7 @@ def fig_speed_vs_friction(rows: Sequence[Mapping[str, Any]], path: str | Path) -
     ax.set_xlabel("friction contrast" if xkey == "friction_contrast" else "liner friction coefficient μ")
     ax.set_ylabel("mean speed (cm/s)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax)
     note = "" if xkey == "friction_contrast" else "x axis: liner friction (no friction_contrast column)"
     return _save(fig, path, name, note)
 
@@ -271,7 +282,7 @@ def fig_slip_vs_imbalance(rows: Sequence[Mapping[str, Any]], path: str | Path) -
     ax.set_xlabel("pressure imbalance (1 − contact balance)")
     ax.set_ylabel("slip events per metre")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax)
     return _save(fig, path, name, "fitted slopes (events/m per unit imbalance): " + ", ".join(slopes))
 
 
@@ -311,7 +322,7 @@ def fig_cost_by_fixture(rows: Sequence[Mapping[str, Any]], path: str | Path) -> 
     _grouped_bars(ax, fixtures, ctrls,
                   lambda c, g: _mean(r["cost"] for r in rows if r["controller"] == c and r["fixture"] == g))
     ax.set_ylabel("normalised transport cost")
-    ax.legend(fontsize=7)
+    _legend(ax)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path, name)
 
@@ -408,7 +419,7 @@ def fig_recovery_distance(rows: Sequence[Mapping[str, Any]], path: str | Path) -
     _grouped_bars(ax, kinds, ctrls, lambda c, g: _mean(
         r["recovery_distance_m"] for r in rows if r["controller"] == c and _disturbance_of(r) == g))
     ax.set_ylabel("recovery distance (m)")
-    ax.legend(fontsize=7)
+    _legend(ax)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path, name)
 
@@ -437,7 +448,7 @@ def fig_endpoint_error(rows: Sequence[Mapping[str, Any]], path: str | Path) -> F
     ax = fig.subplots()
     _grouped_bars(ax, fixtures, ctrls, lambda c, g: 100 * _mean(r["endpoint_error_m"] for r in sel(c, g)), spread)
     ax.set_ylabel("endpoint error (cm)")
-    ax.legend(fontsize=7)
+    _legend(ax)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path, name)
 
@@ -456,7 +467,7 @@ def fig_pressure_by_region(rows: Sequence[Mapping[str, Any]], path: str | Path) 
     _grouped_bars(ax, list(regions), ctrls,
                   lambda c, g: _mean(r[f"pressure_conc_{g}"] for r in rows if r["controller"] == c))
     ax.set_ylabel("pressure concentration (peak load / safe load)")
-    ax.legend(fontsize=7)
+    _legend(ax)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path, name)
 
@@ -489,7 +500,7 @@ def fig_timing_components(rows: Sequence[Mapping[str, Any]], path: str | Path) -
     ax.axhline(_DEADLINE_MS, color="k", ls="--", lw=1, label="80 Hz deadline")
     ax.set_xticks(range(len(ctrls)), [_label(c).replace(" ", "\n", 1) for c in ctrls], fontsize=7)
     ax.set_ylabel("time per control step (ms)")
-    ax.legend(fontsize=7)
+    _legend(ax)
     return _save(fig, path, name, note)
 
 
@@ -514,7 +525,7 @@ def fig_failure_modes(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Fi
     ax.set_xticks(range(len(ctrls)), [f"{_label(c)}\n(n={sum(counts[c].values())})".replace(" ", "\n", 1)
                                       for c in ctrls], fontsize=7)
     ax.set_ylabel("share of failures (%)")
-    ax.legend(fontsize=7)
+    _legend(ax, pct=True)
     return _save(fig, path, name)
 
 
@@ -546,7 +557,7 @@ def fig_speed_vs_physical_limit(rows: Sequence[Mapping[str, Any]], path: str | P
     ax.set_xlabel("clearance ratio κ")
     ax.set_ylabel("speed / physical-limit speed")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax)
     return _save(fig, path, name)
 
 

@@ -50,8 +50,11 @@ Definitions (t0 = t[0]; all times relative to it):
   jam before t_exit; else ``jam`` if a jam is detected within the time limit; else
   ``current_limit_abort`` if ``meta["abort"] == "current_limit"`` (the log ends at the
   abort); else ``low_traction`` if the run reached its time limit still moving (not
-  jammed) but short of the exit; else ``timeout``: the log ended before the time limit
-  with no exit, jam or abort (the run was cut off by its harness).
+  jammed) but short of the exit (a log ending within 1.5 control periods of the limit
+  reached it); else, if the log ended early with net progress head_s(t_end) −
+  head_s(t_end − W) < eps (the loop stopped on its own jam test), ``jam``; else
+  ``timeout``: the log ended before the time limit with no exit, jam or abort (the run
+  was cut off by its harness).
 * **Evaluation horizon** t_eval: t_exit (success), the jam time (jam), the log end
   (abort, timeout), t0 + time limit (low traction). Every integral and count below is
   over [t0, t_eval].
@@ -145,6 +148,8 @@ GAIT_QUALITY_KEYS = (
     "slip_free",
 )
 _ABORTS = {"current_limit": "current_limit_abort"}
+# a log that ends within this many control periods of the time limit reached it
+_LIMIT_SLACK_STEPS = 1.5
 _REQUIRED_META = ("total_mass_kg", "g", "exit_s", "time_limit_s", "jam_window_s", "jam_eps_m")
 
 
@@ -381,8 +386,11 @@ def traversal_outcome(log: Mapping[str, np.ndarray], meta: Mapping[str, Any]) ->
         mode, t_eval = "jam", t_jam
     elif meta.get("abort") is not None:
         mode, t_eval = _ABORTS[meta["abort"]], t_end
-    elif t_end - t0 >= limit - 0.5 * _dt(t):
+    elif t_end - t0 >= limit - _LIMIT_SLACK_STEPS * _dt(t):
         mode, t_eval = "low_traction", min(t_end, t0 + limit)
+    elif t_end - t0 >= win and float(s[-1] - np.interp(t_end - win, t, s)) < eps:
+        # the loop stopped the run early on its own jam test (net progress over the last window)
+        mode, t_eval = "jam", t_end
     else:
         mode, t_eval = "timeout", t_end
     dist = float(np.interp(t_eval, t, s))

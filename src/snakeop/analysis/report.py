@@ -466,3 +466,26 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
     report = out_dir / "report.md"
     report.write_text("\n".join(lines))
     return ReportResult(report, table_md, table_csv, tuple(figs), tuple(tab))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m snakeop.analysis.report STORE OUT_DIR [--campaign C] [--no-paper]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m snakeop.analysis.report", description=main.__doc__)
+    ap.add_argument("store", type=Path)
+    ap.add_argument("out_dir", type=Path)
+    ap.add_argument("--campaign", default=None)
+    ap.add_argument("--focus", default=None)
+    ap.add_argument("--n-boot", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-paper", action="store_true", help="leave the paper's numbers out")
+    a = ap.parse_args(argv)
+    res = write_report(a.store, a.out_dir, paper_reference=not a.no_paper, campaign=a.campaign, focus=a.focus,
+                       n_boot=a.n_boot, seed=a.seed)
+    print(res.report_md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,15 +1,22 @@
-"""Fixed serpenoid baseline: the spec's open-space default gait (Eq. 1), never adapted."""
+"""Fixed serpenoid gaits: the paper's fixed baseline, and a raw open-loop gait for experiments.
+
+* `FixedSerpenoid` — the campaign baseline: the spec's open-space default gait (Eq. 1),
+  never adapted, through the same supervisor and projection as every controller.
+* `OpenLoopSerpenoid` — Eq. 1 sent straight to the servos (no supervisor, no
+  projection), with any (A, f, φ): physics validation, gait sweeps, limit searches.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
 from snakeop.control.base import Command, Controller, Observation, SceneInfo
+from snakeop.control.gait_controller import GaitController
 
-__all__ = ["FixedSerpenoid"]
+__all__ = ["OpenLoopSerpenoid", "FixedSerpenoid"]
 
 
-class FixedSerpenoid(Controller):
+class OpenLoopSerpenoid(Controller):
     """q_i(t) = A sin(omega t + i phi), with the amplitude ramped in over ``ramp_s``.
 
     Args:
@@ -18,7 +25,7 @@ class FixedSerpenoid(Controller):
         ramp_s: amplitude ramp at the start, so the first command does not jump.
     """
 
-    name = "fixed"
+    name = "open_loop"
 
     def __init__(self, *, amplitude_rad: float | None = None, frequency_hz: float | None = None,
                  phase_lag_rad: float | None = None, ramp_s: float = 1.0) -> None:
@@ -44,3 +51,9 @@ class FixedSerpenoid(Controller):
         q = ramp * self.A * np.sin(self.omega * t + self._i * self.phi)
         self._t += self.spec.control_period_s
         return Command(q_target=q, stiffness=self._k, damping=self._c)
+
+
+class FixedSerpenoid(GaitController):
+    """The fixed serpenoid baseline: zero corrections, the shared safety pipeline."""
+
+    name = "fixed"

@@ -93,6 +93,14 @@ class WallContactParams:
         _pos("corner_m", self.corner_m, 0.1)
         _pos("slip_eps_m_s", self.slip_eps_m_s, 10.0)
 
+    @classmethod
+    def from_dict(cls, d: dict[str, float]) -> "WallContactParams":
+        """Build from a mapping; unknown keys are errors (ValueError)."""
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown wall contact parameter(s): {', '.join(unknown)}")
+        return cls(**d)
+
 
 # ---------------------------------------------------------------------------------
 # backend

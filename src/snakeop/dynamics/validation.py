@@ -21,7 +21,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-from snakeop.control.fixed import FixedSerpenoid
+from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
@@ -48,7 +48,7 @@ def open_ground_speed(amplitude_rad: float, frequency_hz: float, *, phase_lag_ra
     scene = build_scene(SceneParams(walls=False, isotropic_floor=isotropic, friction=friction), spec)
     per = 1.0 / frequency_hz
     cfg = LoopConfig(time_limit_s=(cycles + 2) * per + 0.05, jam_window_s=1e3, log_sensors=False, stop_at_exit=False)
-    tr = run_traversal(Rig(scene, sensor_noise=False), FixedSerpenoid(
+    tr = run_traversal(Rig(scene, sensor_noise=False), OpenLoopSerpenoid(
         amplitude_rad=amplitude_rad, frequency_hz=frequency_hz, phase_lag_rad=phase_lag_rad, ramp_s=per), config=cfg)
     x = tr.log["link_pose"][:, :, 0].mean(axis=1)
     return cycle_speed(tr.log["t"], x, per)
@@ -80,7 +80,7 @@ def passage_table(clearances: Sequence[float] = (1.1, 1.4, 1.8), amplitudes: Seq
             params = SceneParams(fixture="straight", clearance=kappa or 1.4, walls=kappa is not None,
                                  friction=friction)
             rig = Rig(build_scene(params, spec), sensor_noise=False)
-            tr = run_traversal(rig, FixedSerpenoid(amplitude_rad=A, frequency_hz=frequency_hz,
+            tr = run_traversal(rig, OpenLoopSerpenoid(amplitude_rad=A, frequency_hz=frequency_hz,
                                                    phase_lag_rad=phase_lag_rad, ramp_s=per), config=cfg)
             t = tr.log["t"]
             x = tr.log["link_pose"][:, :, 0].mean(axis=1)

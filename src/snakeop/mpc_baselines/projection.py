@@ -17,11 +17,14 @@ clearance half-width a centreline point may use inside an estimated passage of w
 ends bounds the whole capsule. ``|s_j|`` is the clearance violation (the slack).
 
 **Why a quadratic slack penalty.** An L1 penalty ``rho 1^T sigma, sigma >= 0`` is
-exact but makes every tick whose clearance cannot be met an LP-like, degenerate
+exact but turns every tick whose clearance cannot be met into an LP-like, degenerate
 problem: measured on this robot, OSQP then needed 1,000-4,000 ADMM iterations (most
-ticks hit ``max_iter``) against 30-100 with the quadratic penalty, which keeps the
-QP strongly convex. With ``rho = 1e4 / m^2`` the violation of a satisfiable active
-clearance row is ``lambda / rho``, well below a millimetre; the QP is always feasible.
+ticks hit ``max_iter``). The quadratic penalty keeps the QP strongly convex; its
+stiffness trades accuracy for speed: a satisfiable active clearance row is exceeded
+by ``lambda / rho`` (about 0.1-0.5 mm at the default ``rho = 1e3 / m^2``; add
+``clearance_margin_m`` to absorb it), and the median OSQP solve takes about 30-45
+iterations in closed loop (75 on uncorrelated random ticks; 130 at ``rho = 1e4``).
+The QP is always feasible.
 
 **Priority of the boxes.** Angle, rate and torque bounds are all intervals per joint.
 Angle and rate limits are hard: their intersection ``H`` is never empty because the
@@ -54,8 +57,9 @@ convention: ``P z + q + A^T y = 0``, ``y_i > 0`` only at an active upper bound,
 ``y_i < 0`` only at an active lower bound.
 
 OSQP prints "Polishing not needed" to stdout (even with verbose off) when polishing
-finds no active constraint; with the shortcut on, OSQP only runs when a clearance
-row must be active, so this does not happen in normal use.
+finds no active constraint. Polishing is therefore switched on only while clearance
+rows are present; with the shortcut on, OSQP then runs only when a clearance row must
+be active, so the message does not appear in normal use.
 """
 
 from __future__ import annotations
@@ -141,15 +145,15 @@ class ProjectionConfig:
     torque_margin_frac: float = 0.0
     rate_margin_frac: float = 0.0
     clearance_margin_m: float = 0.0
-    slack_penalty: float = 1.0e4
+    slack_penalty: float = 1.0e3
     closed_form_shortcut: bool = True
     eps_abs: float = 1.0e-5
     eps_rel: float = 1.0e-5
-    max_iter: int = 250
+    max_iter: int = 400
     polish: bool = True
     check_termination: int = 5
     scaling: int = 10
-    rho_admm: float = 0.1
+    rho_admm: float = 1.0
     adaptive_rho: bool = True
     inaccurate_tol: float = 1.0e-4
     max_events: int = 1000
@@ -211,8 +215,9 @@ class ProjectionResult:
         box_lo, box_hi: the combined box B (n_joints,) rad.
         hard_lo, hard_hi: angle-and-rate interval H (n_joints,) rad.
         torque_lo, torque_hi: torque interval T (n_joints,) rad (+-inf where not imposed).
-        duals: OSQP duals (m,) in the module's row layout, or None when OSQP's answer
+        duals: OSQP duals y (m,) in the module's row layout, or None when OSQP's answer
             was not used.
+        primal: OSQP's primal z = [x, s] (n + p,) before the final clip into B, or None.
         repaired: True when any input had non-finite entries that were replaced.
         angle_limit_rad: q_lim used for this tick (rad).
     """
@@ -231,6 +236,7 @@ class ProjectionResult:
     torque_lo: np.ndarray
     torque_hi: np.ndarray
     duals: np.ndarray | None
+    primal: np.ndarray | None
     repaired: bool
     angle_limit_rad: float
 
@@ -456,15 +462,17 @@ class CommandProjector:
         self._solver.setup(
             pm, self._qvec, a, self._l, self._u,
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-            polishing=cfg.polish, check_termination=cfg.check_termination, scaling=cfg.scaling,
+            polishing=False, check_termination=cfg.check_termination, scaling=cfg.scaling,
             rho=cfg.rho_admm, adaptive_rho=cfg.adaptive_rho, warm_starting=True,
         )  # fmt: skip
         self._zero_y = np.zeros(m)
+        self._polish_on = False
 
     def reset(self) -> None:
         """Forget the last command, the warm start and the counters (new episode)."""
         self._last_cmd: np.ndarray | None = None
         self._clearance_on = False
+        self._set_polish(False)
         self.n_ticks = 0
         self.n_solves = 0
         self.n_fallbacks = 0
@@ -587,11 +595,16 @@ class CommandProjector:
             lvec[n:] = base - h
             self._ax[self._ax_j] = jac.ravel()[self._ax_jsrc]
             kw["Ax"] = self._ax
-            self._clearance_on = True
+            if not self._clearance_on:
+                self._clearance_on = True
+                self._set_polish(self.config.polish)
         elif self._clearance_on:
             uvec[n:] = _OSQP_INF
             lvec[n:] = -_OSQP_INF
             self._clearance_on = False
+            # Without clearance rows there may be no active constraint, and OSQP's
+            # polisher then prints to stdout; the box-only QP needs no polishing.
+            self._set_polish(False)
         self.n_solves += 1
         try:
             self._solver.update(q=self._qvec, l=lvec, u=uvec, **kw)
@@ -615,33 +628,41 @@ class CommandProjector:
             slack = np.abs(z[n:])
             lat = None if h is None else y0 + jac @ (x - qm)
             return self._finish(x, "osqp", status_name, iters, slack, h, lat, b_lo, b_hi,
-                                h_lo, h_hi, t_lo, t_hi, res.y.copy(), repaired)  # fmt: skip
+                                h_lo, h_hi, t_lo, t_hi, res.y, repaired, primal=z)  # fmt: skip
         self.n_fallbacks += 1
         self._event({"kind": "fallback", "tick": self.n_ticks, "status": status_name, "iterations": iters,
                      "clearance": h is not None})  # fmt: skip
         logger.debug("projection tick %d: OSQP status %s after %d iterations; clipped fallback",
                      self.n_ticks, status_name, iters)  # fmt: skip
-        # Never warm-start from a failed iterate.
-        try:
-            ws = np.zeros(n + p)
-            ws[:n] = x_clip
-            self._solver.warm_start(x=ws, y=self._zero_y)
-        except Exception:  # noqa: BLE001
-            pass
+        if z is None or not np.isfinite(z).all():
+            # Never warm-start from a non-finite iterate (a finite one is kept: it is
+            # usually close, and the next tick's problem is similar).
+            try:
+                ws = np.zeros(n + p)
+                ws[:n] = x_clip
+                self._solver.warm_start(x=ws, y=self._zero_y)
+            except Exception:  # noqa: BLE001
+                pass
         lat = None if h is None else y0 + jac @ (x_clip - qm)
         return self._finish(x_clip, "fallback", status_name, iters, None, h, lat, b_lo, b_hi,
                             h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
 
-    def _finish(self, x, source, status, iters, slack, h, lat, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, duals, repaired):
+    def _finish(self, x, source, status, iters, slack, h, lat, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, duals, repaired,
+                primal=None):  # fmt: skip
         if slack is None:
             slack = np.zeros(self.p) if lat is None else np.maximum(np.abs(lat) - h, 0.0)
-        self._last_cmd = x
+        self._last_cmd = x.copy()  # the caller may modify the returned array
         res = ProjectionResult(
             q_cmd=x, source=source, status=status, iterations=iters, slack=slack, half_width_m=h,
             lateral_m=lat, box_lo=b_lo, box_hi=b_hi, hard_lo=h_lo, hard_hi=h_hi, torque_lo=t_lo,
-            torque_hi=t_hi, duals=duals, repaired=repaired, angle_limit_rad=self.angle_limit_rad,
+            torque_hi=t_hi, duals=duals, primal=primal, repaired=repaired, angle_limit_rad=self.angle_limit_rad,
         )  # fmt: skip
         return res
+
+    def _set_polish(self, on: bool) -> None:
+        if on != self._polish_on:
+            self._solver.update_settings(polishing=on)
+            self._polish_on = on
 
     def _arr(self, name: str, value: Any) -> tuple[np.ndarray, np.ndarray | None]:
         a = np.asarray(value, dtype=float)

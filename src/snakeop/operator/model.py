@@ -14,7 +14,8 @@ Data flow for a field window x of shape (B, C, S, T):
    spectral integral kernel along s (`SpectralConv`).
 4. Q: pointwise projection (linear, σ, linear) to three channels, smoothly bounded as
    ``bound · tanh(·)``: ΔA (rad), Δφ (rad), Δk (dimensionless impedance correction).
-   Q's last layer starts at zero, so an untrained operator gives the pure serpenoid.
+   Q starts with a zero hidden layer, so an untrained operator outputs exactly zero:
+   the pure serpenoid.
 
 The spectral kernel is built for a non-periodic body: the field on s ∈ [0, 1] is
 evenly extended to a period-2 signal (continuous at head and tail, so no Gibbs jump),
@@ -294,7 +295,13 @@ class GaitOperator(nn.Module):
         self.pointwise = nn.ModuleList(nn.Linear(c.width, c.width) for _ in range(c.n_layers))
         self.proj1 = nn.Linear(c.width, c.projection_width)
         self.proj2 = nn.Linear(c.projection_width, len(OUTPUT_CHANNELS))
-        nn.init.zeros_(self.proj2.weight)
+        # Exact zero output at initialisation (pure serpenoid): Q's hidden layer starts at
+        # zero, σ(0) = 0 for SiLU and GELU, and the last bias is zero. The last weight
+        # stays random, so each output channel receives its own gradient from the first
+        # step (a zero last weight instead lets one channel capture the shared features
+        # first and stalls the others on a plateau).
+        nn.init.zeros_(self.proj1.weight)
+        nn.init.zeros_(self.proj1.bias)
         nn.init.zeros_(self.proj2.bias)
         self.register_buffer("bounds", torch.tensor(c.bounds, dtype=torch.float32), persistent=False)
 
