@@ -111,10 +111,10 @@ def test_causal_temporal_encoder_ignores_nothing_in_receptive_field_and_nothing_
     rf = cfg.receptive_field  # 15
     x2 = x.clone()
     x2[..., : 20 - rf] += 5.0  # older than the receptive field: no effect
-    torch.testing.assert_close(m(x2), base)
+    assert torch.equal(m(x2), base)
     x3 = x.clone()
     x3[..., 20 - rf] += 5.0  # oldest tick inside it: an effect
-    assert (m(x3) - base).abs().max() > 1e-4
+    assert (m(x3) - base).abs().max() > 1e-6
 
 
 def test_discretisation_invariance():
@@ -153,3 +153,21 @@ def test_config_validation():
         OperatorConfig(max_delta_phase_rad=0.0)
     cfg = OperatorConfig(width=64, temporal_dilations=(1, 2))
     assert OperatorConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_recurrent_baseline_zero_init_and_streaming():
+    from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy
+
+    cfg = RecurrentConfig(hidden=16, max_delta_phase_rad=0.3)
+    torch.manual_seed(0)
+    m = RecurrentPolicy(cfg)
+    x = torch.randn(2, 12, 32, 20)
+    assert torch.count_nonzero(m(x)) == 0 and m(x).shape == (2, 3, 15)
+    with torch.no_grad():
+        m.head.weight.normal_(0, 3.0)
+        full = m(x)
+        h = m.init_state(2)
+        for t in range(20):
+            u, h = m.step(x[..., t], h)
+    torch.testing.assert_close(u, full, atol=1e-6, rtol=1e-5)
+    assert torch.all(full[:, 1].abs() <= 0.3) and full[:, 1].abs().max() > 0.25

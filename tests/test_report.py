@@ -232,3 +232,11 @@ def test_end_to_end_from_logs(tmp_path):
     for name in ("success_vs_clearance", "gait_quality_radar", "pressure_by_region", "timing_components",
                  "endpoint_error", "recovery_distance"):
         assert made[name].path is not None, (name, made[name].note)
+
+
+def test_cli_main(store, tmp_path, capsys):
+    from snakeop.analysis.report import main
+
+    assert main([str(store), str(tmp_path / "cli"), "--n-boot", "50", "--no-paper"]) == 0
+    assert (tmp_path / "cli" / "report.md").exists()
+    assert "paper" not in (tmp_path / "cli" / "table1.md").read_text()

@@ -148,7 +148,7 @@ def _alloc(n: int, nj: int, nl: int, ns: int, sensors: bool) -> dict[str, np.nda
         "amp_corr": f(nj), "phase_corr": f(nj), "stiff_corr": f(nj),
         "sat_active": np.zeros((n, nj), dtype=bool), "proj_active": np.zeros(n, dtype=bool),
         "current_limit": np.zeros(n, dtype=bool), "step_time": f(),
-        "t_field": f(), "t_infer": f(), "t_project": f(),
+        "time_field": f(), "time_inference": f(), "time_projection": f(),
     }
     if sensors:
         log.update({"obs_q": f(nj), "obs_qd": f(nj), "obs_current": f(nj), "obs_accel": f(nl, 3),
@@ -182,9 +182,9 @@ def _record(log: dict, n: int, tr: dict, cmd: Command, rig: Rig, obs, t_ctrl: fl
     log["proj_active"][n] = bool(info.get("proj_active", False))
     log["current_limit"][n] = bool(info.get("current_limit", False))
     log["step_time"][n] = t_ctrl
-    log["t_field"][n] = timing.get("field", 0.0)
-    log["t_infer"][n] = timing.get("inference", 0.0)
-    log["t_project"][n] = timing.get("projection", 0.0)
+    log["time_field"][n] = timing.get("field", 0.0)
+    log["time_inference"][n] = timing.get("inference", 0.0)
+    log["time_projection"][n] = timing.get("projection", 0.0)
     if obs is not None:
         log["obs_q"][n] = obs.q
         log["obs_qd"][n] = obs.qd
