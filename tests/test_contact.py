@@ -368,3 +368,60 @@ def test_wall_params_from_dict_rejects_unknown_keys():
     assert p.stiffness_n_per_m == 9000.0 and p.damping_ns_per_m == ct.WallContactParams().damping_ns_per_m
     with pytest.raises(ValueError, match="stiffnes"):
         ct.WallContactParams.from_dict({"stiffnes": 1.0})
+
+
+def _model_gait_speed(law: str, t_end: float = 3.0) -> float:
+    """Open-floor default gait under the smooth model (servo PD + floor friction), m/s over 1..t_end s."""
+    from scipy.integrate import solve_ivp
+
+    from snakeop.dynamics import casadi_dynamics as cd
+
+    n, g, act = 3 + SPEC.n_joints, SPEC.gait, SPEC.actuator
+    qs, vs = ca.SX.sym("q", n), ca.SX.sym("v", n)
+    rhs_fn = ca.Function("c", [qs, vs], [ct.snake_contact_tau(qs, vs, SPEC, mu_floor=MU, eps_m_s=0.01, law=law)
+                                         - cd.rnea(qs, vs, ca.SX.zeros(n), SPEC), cd.mass_matrix(qs, SPEC)])
+    lags = np.arange(SPEC.n_joints) * g.phase_lag_rad
+
+    def rhs(t, x):
+        q, v = x[:n], x[n:]
+        tau = np.zeros(n)
+        target = g.amplitude_rad * np.sin(g.omega_rad_s * t + lags)
+        tau[3:] = np.clip(act.stiffness_nm_per_rad * (target - q[3:]) - act.damping_nms_per_rad * v[3:],
+                          -act.peak_torque_nm, act.peak_torque_nm)
+        f, M = rhs_fn(q, v)
+        return np.r_[v, np.linalg.solve(np.array(M), tau + np.array(f).ravel())]
+
+    sol = solve_ivp(rhs, (0.0, t_end), np.zeros(2 * n), method="LSODA", rtol=1e-6, atol=1e-8, t_eval=[1.0, t_end])
+    return float(sol.y[0, 1] - sol.y[0, 0]) / (t_end - 1.0)
+
+
+def _rig_gait_speed(t_end: float = 3.0) -> float:
+    scene = build_scene(SceneParams(walls=False, friction=MU), SPEC)
+    m = scene.compile()
+    d = mujoco.MjData(m)
+    g = SPEC.gait
+    lags = np.arange(SPEC.n_joints) * g.phase_lag_rad
+    x1 = None
+    while d.time < t_end:
+        d.ctrl[:] = g.amplitude_rad * np.sin(g.omega_rad_s * d.time + lags)
+        mujoco.mj_step(m, d)
+        if x1 is None and d.time >= 1.0:
+            x1 = float(d.qpos[0])
+    return (float(d.qpos[0]) - x1) / (t_end - 1.0)
+
+
+@pytest.mark.slow
+def test_open_floor_gait_speed_model_vs_rig():
+    """The default gait on open floor: smooth model (N = m g per link) vs the MuJoCo rig.
+
+    Measured (CPU, this spec): rig 0.26 m/s, elliptic model 0.21 m/s, componentwise 0.10 m/s.
+    The rig's floor contacts chatter (its sliding contacts lift: ~2/3 of steps have no floor
+    contact, normal-force peaks ~4 weights), which redistributes the weight along the body;
+    a 30 % band records today's agreement and flags any drift of the rig or the model.
+    """
+    rig = _rig_gait_speed()
+    ell = _model_gait_speed("elliptic")
+    comp = _model_gait_speed("componentwise")
+    assert rig > 0.05 and ell > 0.05  # both move head first
+    assert abs(ell - rig) <= 0.3 * rig
+    assert abs(ell - rig) < abs(comp - rig)

@@ -76,9 +76,9 @@ def test_checkpoint_mismatches_are_named(ckpt_dir, tmp_path):
     with pytest.raises(CheckpointError, match=r"shape mismatch for tensor 'lift.weight'.*\(24, 16\).*\(32, 16\)"):
         load_checkpoint(bad)
     doc["config"]["width"] = 24
-    doc["config"]["n_layers"] = 3
+    doc["config"]["n_layers"] = OperatorConfig().n_layers - 1
     (bad / CONFIG_FILE).write_text(json.dumps(doc))
-    with pytest.raises(CheckpointError, match="unexpected.*spectral.3"):
+    with pytest.raises(CheckpointError, match=rf"unexpected.*spectral.{OperatorConfig().n_layers - 1}"):
         load_checkpoint(bad)
     doc["config"]["bogus"] = 1
     (bad / CONFIG_FILE).write_text(json.dumps(doc))

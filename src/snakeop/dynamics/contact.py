@@ -11,10 +11,13 @@ differentiable) are the same maths.
   otherwise). Positive = clear of the wall, minus the capsule radius.
 * `wall_force`: softplus spring + gated damping on the penetration, smoothly clamped
   non-negative, along the wall normal; plus smooth Coulomb friction with the liner's μ.
-* `ground_friction`: smooth anisotropic Coulomb friction in the link frame,
-  F = −N (μ_t v_t t̂ + μ_n v_n n̂) / sqrt(|v|² + ε²), μ_t = μ/anisotropy (along the
-  link), μ_n = μ (across it), as the rig's floor pairs set them.
+* `ground_friction`: smooth anisotropic Coulomb friction in the link frame with
+  μ_t = μ/anisotropy along the link and μ_n = μ across it (as the rig's floor pairs set
+  them): the "componentwise" law F = −N (μ_t v_t t̂ + μ_n v_n n̂)/sqrt(|v|² + ε²), or the
+  default "elliptic" (maximum-dissipation) law, which is what MuJoCo's elliptic cone does
+  for oblique slip.
 * `snake_contact_tau`: all of it as a generalised force on the snake's coordinates.
+* `contact_effective_mass`: the mass MuJoCo's soft contact scales its spring/damper by.
 * `identify_wall_contact`: fit the wall spring/damper to MuJoCo's soft contact.
 
 Units: m, m/s, N, N s/m, N/m, rad. Forces are world-frame forces ON the snake.
@@ -186,6 +189,18 @@ def _box_sdf(px, py, walls, s, xp):
     return d, c * gu - sn * gw, sn * gu + c * gw
 
 
+def _blend(d_i, nx_i, ny_i, blend_m, xp):
+    """Softmax-weighted mean over walls of the distances and normals (normal renormalised).
+
+    The shift by the minimum only guards exp against overflow: the weights do not depend on it.
+    """
+    e = xp.exp(-(d_i - xp.wmin(d_i)) / blend_m)
+    z = xp.wsum(e)
+    d, nx, ny = xp.wsum(e * d_i) / z, xp.wsum(e * nx_i) / z, xp.wsum(e * ny_i) / z
+    nn = xp.sqrt(nx * nx + ny * ny + 1e-30)
+    return d, nx / nn, ny / nn
+
+
 def wall_sdf(points, walls, *, radius: float, blend_m: float = 3e-4, corner_m: float = 1e-4):
     """Signed distance of capsule-axis points to the nearest wall, and the wall normal.
 
@@ -213,13 +228,8 @@ def wall_sdf(points, walls, *, radius: float, blend_m: float = 3e-4, corner_m: f
         P = np.asarray(points, dtype=float)
         if P.shape[-1:] != (2,):
             raise ValueError(f"points must have last axis of length 2, got shape {P.shape}")
-        d_i, nx_i, ny_i = _box_sdf(P[..., 0:1], P[..., 1:2], walls, corner_m, xp)
-        e = np.exp(-(d_i - xp.wmin(d_i)) / blend_m)
-        wgt = e / np.sum(e, axis=-1, keepdims=True)
-        d = np.sum(wgt * d_i, axis=-1) - radius
-        nx, ny = np.sum(wgt * nx_i, axis=-1), np.sum(wgt * ny_i, axis=-1)
-        nn = np.sqrt(nx * nx + ny * ny + 1e-30)
-        return d, np.stack([nx / nn, ny / nn], axis=-1)
+        d, nx, ny = _blend(*_box_sdf(P[..., 0:1], P[..., 1:2], walls, corner_m, xp), blend_m, xp)
+        return d - radius, np.stack([nx, ny], axis=-1)
     if not isinstance(walls, (ca.SX, ca.MX)):
         walls = np.asarray(walls, dtype=float).reshape(-1, 5)
     if walls.shape[0] == 0 or walls.shape[1] != 5:
@@ -231,13 +241,9 @@ def wall_sdf(points, walls, *, radius: float, blend_m: float = 3e-4, corner_m: f
         raise ValueError(f"points must be (P, 2), got shape {pts.shape}")
     ds, ns = [], []
     for i in range(pts.shape[0]):
-        d_i, nx_i, ny_i = _box_sdf(pts[i, 0], pts[i, 1], walls, corner_m, xp)
-        e = ca.exp(-(d_i - ca.mmin(d_i)) / blend_m)
-        wgt = e / ca.sum1(e)
-        nx, ny = ca.dot(wgt, nx_i), ca.dot(wgt, ny_i)
-        nn = ca.sqrt(nx * nx + ny * ny + 1e-30)
-        ds.append(ca.dot(wgt, d_i) - radius)
-        ns.append(ca.horzcat(nx / nn, ny / nn))
+        d, nx, ny = _blend(*_box_sdf(pts[i, 0], pts[i, 1], walls, corner_m, xp), blend_m, xp)
+        ds.append(d - radius)
+        ns.append(ca.horzcat(nx, ny))
     return ca.vertcat(*ds), ca.vertcat(*ns)
 
 

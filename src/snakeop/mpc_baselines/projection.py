@@ -307,7 +307,11 @@ def box_bounds(
 
 
 def lateral_offsets(
-    q: np.ndarray, link_length_m: float, *, gap_floor: float = 1e-3, _mask: np.ndarray | None = None
+    q: np.ndarray,
+    link_length_m: float,
+    *,
+    gap_floor: float = 1e-3,
+    _mask: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lateral offsets of the link ends from the body's mean axis, and their Jacobian.
 
@@ -334,6 +338,7 @@ def lateral_offsets(
     q = np.asarray(q, dtype=float)
     n = q.shape[0]
     npts = n + 2
+    inv_n = 1.0 / npts
     theta = np.empty(n + 1)
     theta[0] = 0.0
     np.cumsum(q, out=theta[1:])
@@ -344,8 +349,8 @@ def lateral_offsets(
     np.cumsum(np.sin(theta), out=py[1:])
     px *= -link_length_m
     py *= -link_length_m
-    dx = px - px.mean()
-    dy = py - py.mean()
+    dx = px - px.sum() * inv_n
+    dy = py - py.sum() * inv_n
     sxx = dx @ dx
     syy = dy @ dy
     sxy = dx @ dy
@@ -355,25 +360,32 @@ def lateral_offsets(
         ca, sa = -ca, -sa
     u = ca * dx + sa * dy  # along the axis
     v = ca * dy - sa * dx  # lateral
-    lam1 = (u @ u) / npts
-    lam2 = (v @ v) / npts
+    lam1 = (u @ u) * inv_n
+    lam2 = (v @ v) * inv_n
     gap = max(lam1 - lam2, gap_floor * (lam1 + lam2), 1e-300)
-    mask = _mask if _mask is not None else _downstream_mask(n)
+    mask, mask_colsum = _mask if _mask is not None else _downstream_mask(n)
     # Joint i sits at link end i + 1 and turns every end j >= i + 2 about it:
-    # d(u_j, v_j)/dq_i = (-(v_j - v_{i+1}), u_j - u_{i+1}).
-    du = (v[1 : n + 1][None, :] - v[:, None]) * mask
-    dv = (u[:, None] - u[1 : n + 1][None, :]) * mask
-    # Axis rotation: d alpha = d S_uv / (lambda1 - lambda2); centroid terms cancel.
-    dalpha = (v @ du + u @ dv) / (npts * gap)
-    dv -= dv.mean(axis=0)
-    jac = dv - np.outer(u, dalpha)
+    # d(u_j, v_j)/dq_i = (-(v_j - v_{i+1}), u_j - u_{i+1}) * mask[j, i].
+    # Axis rotation: d alpha = d S_uv / (lambda1 - lambda2) with
+    # N d S_uv = sum_j (du_j v_j + u_j dv_j); the centroid terms cancel. Written with
+    # the column sums S_f = f^T mask so that one small matmul does the reductions.
+    uj = u[1 : n + 1]
+    vj = v[1 : n + 1]
+    su, sv, suu, svv = np.vstack((u, v, u * u, v * v)) @ mask
+    dalpha = (vj * sv - svv + suu - uj * su) * (inv_n / gap)
+    dv_mean = (su - uj * mask_colsum) * inv_n  # centroid motion, lateral component
+    jac = (u[:, None] - uj) * mask
+    jac -= dv_mean
+    jac -= np.outer(u, dalpha)
     return v, jac
 
 
-def _downstream_mask(n: int) -> np.ndarray:
+def _downstream_mask(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """mask[j, i] = 1 where link end j lies downstream of joint i (j >= i + 2); its column sums."""
     j = np.arange(n + 2)[:, None]
     i = np.arange(n)[None, :]
-    return (j >= i + 2).astype(float)
+    mask = (j >= i + 2).astype(float)
+    return mask, mask.sum(axis=0)
 
 
 class CommandProjector:

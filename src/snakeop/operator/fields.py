@@ -419,6 +419,22 @@ class FieldBuilder:
 
         # Ring buffer of length 2T: every column is written twice (at p and p + T), so the
         # last T columns are always one contiguous slice and `update` never copies the window.
+        # cached facts and preallocated node buffers for the per-tick path
+        self._shape_links = (spec.n_links,)
+        self._shape_joints = (spec.n_joints,)
+        self._shape_accel = (spec.n_links, 3)
+        self._shape_strips = (len(spec.strip_names),)
+        self._inv_qlim = 1.0 / spec.joint_limit_rad
+        self._inv_qdlim = 1.0 / spec.actuator.speed_limit_rad_s
+        self._inv_icont = 1.0 / self.norm["current_scale_a"]
+        self._inv_g = 1.0 / self.norm["accel_scale_m_s2"]
+        self._inv_pmax = 1.0 / self.norm["pressure_scale_n"]
+        self._jv = np.zeros((spec.n_joints, 3))
+        self._jm = np.zeros((spec.n_joints, 3), bool)
+        self._lv = np.zeros((spec.n_links, 1))
+        self._lm = np.zeros((spec.n_links, 1), bool)
+        self._sv = np.zeros((len(inst), 2))
+        self._sm = np.zeros((len(inst), 2), bool)
         self._buf = np.zeros((N_CHANNELS, n_s, 2 * window), np.float32)
         self._pos = 0
         self._col = np.zeros((N_CHANNELS, n_s), np.float64)
@@ -456,72 +472,82 @@ class FieldBuilder:
             (C, S, T) float32 window, oldest sample first, newest at index T − 1; a view
             into a preallocated buffer that the next `update` overwrites (copy to keep it).
         """
-        spec = self.spec
-        nrm = self.norm
-        col = self._col
         ok = np.asarray(obs.module_ok, bool)
-        if ok.shape != (spec.n_links,):
-            raise ValueError(f"observation.module_ok has shape {ok.shape}, expected {(spec.n_links,)}")
         q = np.asarray(obs.q, float)
         qd = np.asarray(obs.qd, float)
         cur = np.asarray(obs.current, float)
         acc = np.asarray(obs.accel, float)
         prs = np.asarray(obs.pressure, float)
-        if q.shape != (spec.n_joints,) or qd.shape != q.shape or cur.shape != q.shape:
-            raise ValueError(f"observation q/qd/current must have shape {(spec.n_joints,)}")
-        if acc.shape != (spec.n_links, 3):
-            raise ValueError(f"observation.accel has shape {acc.shape}, expected {(spec.n_links, 3)}")
-        if prs.shape != (len(spec.strip_names),):
-            raise ValueError(f"observation.pressure has shape {prs.shape}, expected {(len(spec.strip_names),)}")
-        jok = ok[1:]
-
+        if ok.shape != self._shape_links:
+            raise ValueError(f"observation.module_ok has shape {ok.shape}, expected {self._shape_links}")
+        if q.shape != self._shape_joints or qd.shape != q.shape or cur.shape != q.shape:
+            raise ValueError(f"observation q/qd/current must have shape {self._shape_joints}")
+        if acc.shape != self._shape_accel:
+            raise ValueError(f"observation.accel has shape {acc.shape}, expected {self._shape_accel}")
+        if prs.shape != self._shape_strips:
+            raise ValueError(f"observation.pressure has shape {prs.shape}, expected {self._shape_strips}")
+        jv, jm = self._jv, self._jm
         with np.errstate(invalid="ignore", over="ignore"):
-            # joints: curvature, curvature rate, current
-            m = jok & np.isfinite(q)
-            v = np.where(m, (q - self._q0), 0.0) / spec.joint_limit_rad
-            self._interp(0, v, m, self._w_joint)
-            m = jok & np.isfinite(qd)
-            v = np.where(m, qd, 0.0) / spec.actuator.speed_limit_rad_s
-            self._interp(1, v, m, self._w_joint)
-            m = jok & np.isfinite(cur)
-            cs = np.where(m, cur, 0.0)
-            v = np.sign(cs) * np.maximum(np.abs(cs) - self._i0, 0.0) / nrm["current_scale_a"]
-            self._interp(2, v, m, self._w_joint)
+            # joints: curvature, curvature rate, dead-banded current
+            np.subtract(q, self._q0, out=jv[:, 0])
+            jv[:, 0] *= self._inv_qlim
+            np.multiply(qd, self._inv_qdlim, out=jv[:, 1])
+            a = np.abs(cur)
+            a -= self._i0
+            np.maximum(a, 0.0, out=a)
+            a *= np.sign(cur)
+            np.multiply(a, self._inv_icont, out=jv[:, 2])
+            np.isfinite(jv, out=jm)
+            jm &= ok[1:, None]
+            self._interp(0, jv, jm, self._w_joint)
 
             # links: dynamic acceleration magnitude of the low-passed accelerometer
-            valid3 = ok[:, None] & np.isfinite(acc)
+            valid3 = np.isfinite(acc)
+            valid3 &= ok[:, None]
             y = self._lp.step(acc, valid3)
-            m = valid3.all(axis=1) & self._lp.started.all(axis=1)
-            dyn = np.where(m[:, None], y - self._a0, 0.0)
-            v = np.sqrt((dyn * dyn).sum(axis=1)) / nrm["accel_scale_m_s2"]
-            self._interp(3, v, m, self._w_link)
+            dyn = y - self._a0
+            lv = self._lv
+            lv[:, 0] = np.sqrt(np.einsum("ij,ij->i", dyn, dyn)) * self._inv_g
+            lm = self._lm
+            np.logical_and(valid3.all(axis=1), self._lp.started.all(axis=1), out=lm[:, 0])
+            lm &= np.isfinite(lv)
+            self._interp(3, lv, lm, self._w_link)
 
             # strips: total and left-right imbalance per instrumented link
             p = (prs - self._p0).reshape(-1, self._n_sides)
-            pf = np.isfinite(p) & ok[self._strip_link][:, None]
+            pf = np.isfinite(p)
+            pf &= ok[self._strip_link][:, None]
             m = pf.all(axis=1)
-            v = np.where(m, np.where(pf, p, 0.0).sum(axis=1), 0.0) / nrm["pressure_scale_n"]
-            self._interp(4, v, m, self._w_strip)
+            np.copyto(p, 0.0, where=~pf)
+            sv, sm = self._sv, self._sm
+            np.multiply(p.sum(axis=1), self._inv_pmax, out=sv[:, 0])
+            sm[:, 0] = m
             if self._has_lr:
-                d = np.where(pf, p, 0.0)
-                v = np.where(m, d[:, self._left] - d[:, self._right], 0.0) / nrm["pressure_scale_n"]
-                self._interp(5, v, m, self._w_strip)
+                np.multiply(p[:, self._left] - p[:, self._right], self._inv_pmax, out=sv[:, 1])
+                sm[:, 1] = m
             else:
-                col[5] = 0.0
-                col[5 + _NV] = 0.0
+                sv[:, 1] = 0.0
+                sm[:, 1] = False
+            sm &= np.isfinite(sv)
+            self._interp(4, sv, sm, self._w_strip)
 
-        np.nan_to_num(col, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-        p = self._pos
-        self._buf[:, :, p] = col
-        self._buf[:, :, p + self.window] = col
-        self._pos = (p + 1) % self.window
+        pos = self._pos
+        self._buf[:, :, pos] = self._col
+        self._buf[:, :, pos + self.window] = self._col
+        self._pos = (pos + 1) % self.window
         self.n_updates += 1
-        return self.window_view()
+        return self._buf[:, :, self._pos:self._pos + self.window]
 
-    def _interp(self, ch: int, values: np.ndarray, mask: np.ndarray, w: np.ndarray) -> None:
-        """Mask-weighted interpolation of node values to the grid into the current column."""
+    def _interp(self, ch0: int, values: np.ndarray, mask: np.ndarray, w: np.ndarray) -> None:
+        """Mask-weighted interpolation of node values (n, k) to the grid, channels ch0..ch0+k−1.
+
+        Invalid nodes carry no weight; a grid point with no valid neighbour is 0 with mask 0.
+        """
+        k = values.shape[1]
         mf = mask.astype(float)
-        den = w @ mf
-        num = w @ (values * mf)
-        self._col[ch] = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
-        self._col[ch + _NV] = den
+        den = w @ mf                                  # (S, k) interpolated validity
+        num = w @ np.where(mask, values, 0.0)
+        col = self._col
+        np.divide(num.T, np.maximum(den.T, 1e-12), out=col[ch0:ch0 + k])
+        col[ch0:ch0 + k][den.T <= 1e-12] = 0.0
+        col[ch0 + _NV:ch0 + _NV + k] = den.T

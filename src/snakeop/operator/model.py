@@ -82,7 +82,7 @@ class OperatorConfig:
     n_s: int = 32
     width: int = 48
     n_modes: int = 12
-    n_layers: int = 4
+    n_layers: int = 3
     temporal_width: int = 16
     temporal_kernel: int = 3
     temporal_dilations: tuple[int, ...] = (1, 2, 4)

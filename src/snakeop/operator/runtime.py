@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.special import expit
 
 from snakeop.operator.checkpoint import Checkpoint, load_checkpoint
 from snakeop.operator.model import GaitOperator
@@ -32,9 +31,18 @@ __all__ = ["OperatorRuntime", "FastOperator", "BACKENDS"]
 BACKENDS = ("torch", "fast", "onnx")
 
 
+def _silu(x: np.ndarray) -> np.ndarray:
+    # x / (1 + e^{-x}): one exp and one divide (faster than x * expit(x)); for x < -88
+    # e^{-x} overflows to inf in float32 and the result is the correct -0 (callers run
+    # under np.errstate(over="ignore")).
+    e = np.exp(-x)
+    e += np.float32(1.0)
+    return np.divide(x, e, out=e)
+
+
 def _act_np(name: str):
     if name == "silu":
-        return lambda x: x * expit(x)
+        return _silu
     c = np.float32(np.sqrt(2.0 / np.pi))
     return lambda x: 0.5 * x * (1.0 + np.tanh(c * (x + np.float32(0.044715) * x * x * x)))
 
@@ -72,8 +80,11 @@ class FastOperator:
             fm, g = spectral_basis(self.n_s, cfg.n_modes)
             wcat = torch.cat([spec_layer.weight_re, spec_layer.weight_im], dim=2).detach().numpy().astype(f32)
             m = cfg.n_modes
-            self.layers.append((fm.astype(f32), np.ascontiguousarray(g[:, :m].astype(f32)),
-                                np.ascontiguousarray(g[:, m:].astype(f32)), np.ascontiguousarray(wcat), *lin(pw)))
+            # interleave G's columns as (k, re), (k, im), ... so that the per-mode product
+            # (M, 1, 2W) reshaped to (2M, W) multiplies it without a copy
+            g_int = np.stack([g[:, :m], g[:, m:]], axis=2).reshape(self.n_s, 2 * m)
+            self.layers.append((fm.astype(f32), np.ascontiguousarray(g_int.astype(f32)),
+                                np.ascontiguousarray(wcat), *lin(pw)))
         self.q1_w, self.q1_b = lin(model.proj1)
         self.q2_w, self.q2_b = lin(model.proj2)
         self.bounds = np.asarray(cfg.bounds, f32)
@@ -93,7 +104,8 @@ class FastOperator:
         h = np.zeros(chans[0], np.float32)
         for w, b in zip(self.conv_w, self.conv_b):
             self.rest.append(h.copy())
-            h = self.act(np.tile(h, self.kernel) @ w + b).astype(np.float32)
+            with np.errstate(over="ignore"):
+                h = self.act(np.tile(h, self.kernel) @ w + b).astype(np.float32)
         # gather indices per layer and per ring position are precomputed
         self._taps = []
         for n, d in zip(self.ring_len, self.dilations):
@@ -110,13 +122,16 @@ class FastOperator:
         """Streaming tick: newest field column (C, S) → correction field (3, S) float32."""
         h = np.asarray(column, np.float32).T  # (S, C)
         t = self.ptr
-        for ring, n, taps, w, b in zip(self.rings, self.ring_len, self._taps, self.conv_w, self.conv_b):
-            p = t % n
-            ring[:, p, :] = h
-            x = ring[:, taps[p], :].reshape(self.n_s, -1)  # (S, k*C) oldest tap first
-            h = self.act(x @ w + b)
-        self.ptr = t + 1
-        return self.head(h)
+        act = self.act
+        with np.errstate(over="ignore"):
+            for ring, n, taps, w, b in zip(self.rings, self.ring_len, self._taps, self.conv_w, self.conv_b):
+                p = t % n
+                ring[:, p, :] = h
+                z = ring[:, taps[p], :].reshape(self.n_s, -1) @ w  # (S, k*C) taps, oldest first
+                z += b
+                h = act(z)
+            self.ptr = t + 1
+            return self._head(h)
 
     def temporal_window(self, window: np.ndarray) -> np.ndarray:
         """Temporal features of the newest tick from a (C, S, T) window → (S, F)."""
@@ -128,7 +143,8 @@ class FastOperator:
             xp = np.zeros((s, r + pad, c), np.float32)
             xp[:, pad:] = x
             cols = np.concatenate([xp[:, m * d:m * d + r] for m in range(k)], axis=2)  # (S, R, k*C)
-            x = self.act(cols @ w + b)
+            with np.errstate(over="ignore"):
+                x = self.act(cols @ w + b)
         return x[:, -1, :]
 
     def infer(self, window: np.ndarray) -> np.ndarray:
@@ -138,15 +154,29 @@ class FastOperator:
     # ---- spatial part ---------------------------------------------------------------------
     def head(self, feat: np.ndarray) -> np.ndarray:
         """Per-point features (S, F) → bounded corrections (3, S)."""
+        with np.errstate(over="ignore"):
+            return self._head(feat)
+
+    def _head(self, feat: np.ndarray) -> np.ndarray:
+        """`head` without the errstate guard (the caller holds it)."""
         act = self.act
         w_ = self.width
-        h = feat @ self.lift_w + self.lift_b
-        for fm, gr, gi, wcat, pw_w, pw_b in self.layers:
-            c = fm @ h                                 # (M, W)
-            y = np.matmul(c[:, None, :], wcat)[:, 0]  # (M, 2W): per-mode complex weights
-            h = act(gr @ y[:, :w_] + gi @ y[:, w_:] + h @ pw_w + pw_b)
-        z = act(h @ self.q1_w + self.q1_b) @ self.q2_w + self.q2_b
-        return (np.tanh(z) * self.bounds).T
+        h = feat @ self.lift_w
+        h += self.lift_b
+        for fm, g_int, wcat, pw_w, pw_b in self.layers:
+            c = fm @ h                                      # (M, W) even-extension coefficients
+            y = np.matmul(c[:, None, :], wcat)              # (M, 1, 2W): [Re | Im] per mode
+            z = g_int @ y.reshape(-1, w_)                    # (S, W) back on the grid
+            z += h @ pw_w
+            z += pw_b
+            h = act(z)
+        z = h @ self.q1_w
+        z += self.q1_b
+        z = act(z) @ self.q2_w
+        z += self.q2_b
+        np.tanh(z, out=z)
+        z *= self.bounds
+        return z.T
 
 
 class OperatorRuntime:

@@ -324,7 +324,10 @@ class CorrectedGait:
         self.amp += np.clip(a_target - self.amp, -step_a, step_a)
         psi_target = self._i * (p.phase_lag_rad + dp)
         step_p = self.max_phase_rate * dt
-        self.psi += np.clip(psi_target - self.psi, -step_p, step_p)
+        # only psi mod 2 pi matters: move each joint's phase along the shorter way round,
+        # so a lag change reaches the tail (i * dphi, many radians) in at most pi / rate
+        err = (psi_target - self.psi + math.pi) % _TWO_PI - math.pi
+        self.psi += np.clip(err, -step_p, step_p)
         if offsets is None:
             b_target = self._b_nominal
         else:

@@ -1,0 +1,157 @@
+"""Latency of the OSQP command projection; prints ONE JSON object.
+
+A random-walk closed loop of ``--ticks`` control ticks (after ``--warmup`` ticks):
+the desired command is a serpenoid whose amplitude loosely follows what a random-walk
+passage width allows (so the clearance binds on a fraction of ticks), with joint
+noise and occasional spikes; the measured angles lag the command like an impedance
+servo; the gains random-walk inside the spec's ranges; 5 % of ticks have no width
+estimate. The inputs are generated first and replayed, so only ``project`` is timed
+(``time.perf_counter_ns``, single thread, garbage collector paused while timing).
+
+Reported (microseconds): p50, p99, max and mean over all ticks, the same over the
+ticks OSQP actually ran, OSQP iteration percentiles, how ticks were solved, and the
+fallback count; then the same loop with the closed-form shortcut off (every tick
+through OSQP). Goal: p99 <= 100 us.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/projection.py [--ticks 5000] [--warmup 500] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import dataclasses
+import gc
+import json
+import platform
+import time
+
+import numpy as np
+import osqp
+
+from snakeop.dynamics.spec import SnakeSpec
+from snakeop.mpc_baselines import CommandProjector, ProjectionConfig, lateral_offsets
+
+GOAL_P99_US = 100.0
+
+
+def make_ticks(spec: SnakeSpec, n_ticks: int, seed: int) -> list[dict]:
+    """Pre-generate the closed-loop inputs (the loop uses the unconstrained clip as its plant command)."""
+    rng = np.random.default_rng(seed)
+    n, dt = spec.n_joints, spec.control_period_s
+    lim = spec.joint_limit_rad
+    i = np.arange(n)
+    omega, lag = spec.gait.omega_rad_s, spec.gait.phase_lag_rad
+    k_lo, k_hi = spec.actuator.stiffness_range_nm_per_rad
+    c_lo, c_hi = spec.actuator.damping_range_nms_per_rad
+    kappa = 3.0  # passage width / diameter, random-walks in [1.4, 4.5]
+    amp = spec.gait.amplitude_rad
+    k = np.full(n, spec.actuator.stiffness_nm_per_rad)
+    c = np.full(n, spec.actuator.damping_nms_per_rad)
+    q = np.zeros(n)
+    q_cmd = np.zeros(n)
+    ticks = []
+    for t in range(n_ticks):
+        kappa = float(np.clip(kappa + rng.normal(0, 0.03), 1.4, 4.5))
+        w = kappa * spec.diameter_m
+        # The "controller" aims for the amplitude whose envelope roughly fits, with error.
+        shape = np.sin(omega * t * dt + lag * i)
+        half = lateral_offsets(shape, spec.link_length_m)[0]
+        fit = (w - spec.diameter_m) / (2 * max(np.abs(half).max(), 1e-6))
+        amp = float(np.clip(0.9 * amp + 0.1 * fit * rng.uniform(0.8, 1.25), 0.05, 0.9))
+        q_des = np.clip(amp * shape + rng.normal(0, 0.01, n), -1.5, 1.5)
+        if rng.random() < 0.02:
+            q_des[rng.integers(n)] += rng.normal(0, 0.4)  # spike
+        k = np.clip(k + rng.normal(0, 0.2, n), k_lo, k_hi)
+        c = np.clip(c + rng.normal(0, 0.004, n), c_lo, c_hi)
+        q_old = q
+        q = np.clip(q + 0.5 * (q_cmd - q) + rng.normal(0, 0.003, n), -lim - 0.05, lim + 0.05)
+        qd = (q - q_old) / dt
+        ticks.append(dict(q_des=q_des, q=q, qd=qd, q_prev=q_cmd, stiffness=k, damping=c,
+                          w_est=None if rng.random() < 0.05 else w))  # fmt: skip
+        rate = spec.actuator.speed_limit_rad_s * dt
+        q_cmd = np.clip(np.clip(q_des, q_cmd - rate, q_cmd + rate), -lim, lim)
+    return ticks
+
+
+def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int) -> dict:
+    pr = CommandProjector(spec, config=cfg)
+    for tk in ticks[:warmup]:
+        pr.project(**tk)
+    pr.reset()
+    timed = ticks[warmup:]
+    dts = np.empty(len(timed))
+    sources, iters = [], []
+    clock = time.perf_counter_ns
+    gc.collect()
+    gc.disable()
+    try:
+        for j, tk in enumerate(timed):
+            t0 = clock()
+            res = pr.project(**tk)
+            dts[j] = clock() - t0
+            sources.append(res.source)
+            iters.append(res.iterations)
+    finally:
+        gc.enable()
+    us = dts / 1e3
+    src = np.asarray(sources)
+    it = np.asarray(iters)
+    ran = src != "closed_form"
+
+    def stats(a: np.ndarray) -> dict:
+        if a.size == 0:
+            return {}
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+                "mean": float(a.mean()), "n": int(a.size)}  # fmt: skip
+
+    return {
+        **{k: v for k, v in stats(us).items() if k != "n"},
+        "n_fallbacks": int(pr.n_fallbacks),
+        "sources": {s: int((src == s).sum()) for s in ("closed_form", "osqp", "fallback")},
+        "osqp_ticks_us": stats(us[ran]),
+        "closed_form_ticks_us": stats(us[~ran]),
+        "osqp_iterations": {"p50": float(np.percentile(it[ran], 50)), "p99": float(np.percentile(it[ran], 99)),
+                            "max": int(it[ran].max())} if ran.any() else {},  # fmt: skip
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=5000)
+    ap.add_argument("--warmup", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    spec = SnakeSpec()
+    ticks = make_ticks(spec, args.ticks + args.warmup, args.seed)
+    cfg = ProjectionConfig()
+    main_run = run(spec, cfg, ticks, args.warmup)
+    off = run(spec, dataclasses.replace(cfg, closed_form_shortcut=False), ticks, args.warmup)
+    out = {
+        "benchmark": "projection",
+        "unit": "us",
+        "ticks": args.ticks,
+        "warmup": args.warmup,
+        "seed": args.seed,
+        **main_run,
+        "goal_p99_us": GOAL_P99_US,
+        "meets_goal": bool(main_run["p99"] <= GOAL_P99_US),
+        "shortcut_off": off,
+        "config": cfg.to_dict(),
+        "osqp": osqp.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "load_avg_1min": os.getloadavg()[0],
+        "threads": 1,
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
