@@ -10,8 +10,9 @@ estimate. The inputs are generated first and replayed, so only ``project`` is ti
 
 Reported (microseconds): p50, p99, max and mean over all ticks, the same over the
 ticks OSQP actually ran, OSQP iteration percentiles, how ticks were solved, and the
-fallback count; then the same loop with the closed-form shortcut off (every tick
-through OSQP). Goal: p99 <= 100 us.
+fallback count, and the largest deviation from the same QPs solved to 1e-9; then the
+same loop with the closed-form shortcut off (every tick through OSQP). Goal: p99 <=
+100 us.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/projection.py [--ticks 5000] [--warmup 500] [--seed 0]
 """
@@ -55,15 +56,17 @@ def make_ticks(spec: SnakeSpec, n_ticks: int, seed: int) -> list[dict]:
     c = np.full(n, spec.actuator.damping_nms_per_rad)
     q = np.zeros(n)
     q_cmd = np.zeros(n)
+    jac0 = lateral_offsets(np.zeros(n), spec.link_length_m)[1]
     ticks = []
     for t in range(n_ticks):
         kappa = float(np.clip(kappa + rng.normal(0, 0.03), 1.4, 4.5))
         w = kappa * spec.diameter_m
-        # The "controller" aims for the amplitude whose envelope roughly fits, with error.
+        # The "controller" aims for the amplitude whose (linearised) envelope fits the
+        # passage, with a +-25 % error, so the clearance binds on a fraction of ticks.
         shape = np.sin(omega * t * dt + lag * i)
-        half = lateral_offsets(shape, spec.link_length_m)[0]
-        fit = (w - spec.diameter_m) / (2 * max(np.abs(half).max(), 1e-6))
-        amp = float(np.clip(0.9 * amp + 0.1 * fit * rng.uniform(0.8, 1.25), 0.05, 0.9))
+        half = np.abs(jac0 @ shape).max()
+        fit = (w - spec.diameter_m) / (2 * max(half, 1e-6))
+        amp = float(np.clip(0.8 * amp + 0.2 * fit * rng.uniform(0.75, 1.25), 0.05, 0.9))
         q_des = np.clip(amp * shape + rng.normal(0, 0.01, n), -1.5, 1.5)
         if rng.random() < 0.02:
             q_des[rng.integers(n)] += rng.normal(0, 0.4)  # spike
@@ -79,14 +82,15 @@ def make_ticks(spec: SnakeSpec, n_ticks: int, seed: int) -> list[dict]:
     return ticks
 
 
-def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int) -> dict:
+def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
+        reference: list[np.ndarray] | None = None) -> dict:  # fmt: skip
     pr = CommandProjector(spec, config=cfg)
     for tk in ticks[:warmup]:
         pr.project(**tk)
     pr.reset()
     timed = ticks[warmup:]
     dts = np.empty(len(timed))
-    sources, iters = [], []
+    sources, iters, cmds = [], [], []
     clock = time.perf_counter_ns
     gc.collect()
     gc.disable()
@@ -97,6 +101,7 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int) 
             dts[j] = clock() - t0
             sources.append(res.source)
             iters.append(res.iterations)
+            cmds.append(res.q_cmd)
     finally:
         gc.enable()
     us = dts / 1e3
@@ -110,8 +115,13 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int) 
         return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
                 "mean": float(a.mean()), "n": int(a.size)}  # fmt: skip
 
+    err = {}
+    if reference is not None:
+        e = np.array([np.abs(a - b).max() for a, b in zip(cmds, reference)])
+        err = {"max_abs_err_vs_tight_rad": float(e.max()), "p99_abs_err_vs_tight_rad": float(np.percentile(e, 99))}
     return {
         **{k: v for k, v in stats(us).items() if k != "n"},
+        **err,
         "n_fallbacks": int(pr.n_fallbacks),
         "sources": {s: int((src == s).sum()) for s in ("closed_form", "osqp", "fallback")},
         "osqp_ticks_us": stats(us[ran]),
@@ -130,8 +140,14 @@ def main() -> None:
     spec = SnakeSpec()
     ticks = make_ticks(spec, args.ticks + args.warmup, args.seed)
     cfg = ProjectionConfig()
-    main_run = run(spec, cfg, ticks, args.warmup)
-    off = run(spec, dataclasses.replace(cfg, closed_form_shortcut=False), ticks, args.warmup)
+    # Accuracy reference: the same projector solved to 1e-9 (untimed).
+    tight = CommandProjector(spec, config=dataclasses.replace(cfg, eps_abs=1e-9, eps_rel=1e-9, max_iter=100_000))
+    for tk in ticks[: args.warmup]:
+        tight.project(**tk)
+    tight.reset()
+    reference = [tight.project(**tk).q_cmd for tk in ticks[args.warmup :]]
+    main_run = run(spec, cfg, ticks, args.warmup, reference)
+    off = run(spec, dataclasses.replace(cfg, closed_form_shortcut=False), ticks, args.warmup, reference)
     out = {
         "benchmark": "projection",
         "unit": "us",

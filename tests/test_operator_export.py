@@ -133,7 +133,9 @@ def test_onnx_export_matches_torch_and_carries_metadata(ckpt_dir, tmp_path):
     assert meta["kind"] == "operator"
     import onnx
 
-    assert max(o.version for o in onnx.load(str(path)).opset_import if o.domain in ("", "ai.onnx")) >= 17
+    proto = onnx.load(str(path))
+    assert max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    assert not [n.op_type for n in proto.graph.node if "DFT" in n.op_type or "FFT" in n.op_type]
 
 
 def test_onnx_recurrent_export(tmp_path):

@@ -257,3 +257,55 @@ def test_wrong_shapes_are_rejected():
         FieldBuilder(SPEC, window=0)
     with pytest.raises(ValueError, match="cutoff_hz"):
         FieldBuilder(SPEC, accel_cutoff_hz=50.0)
+
+
+def test_one_sided_strips_have_no_imbalance_channel():
+    from snakeop.dynamics.spec import SensorSpec
+
+    spec = SnakeSpec(sensors=SensorSpec(pressure_strip_sides=("left",)))
+    fb = FieldBuilder(spec, n_s=33)
+    p = np.full(len(spec.strip_names), spec.sensors.pressure_offset_n)
+    p[2] += 5.0  # strip on link 4
+    o = obs(pressure=p)
+    w = fb.update(o)
+    assert w[CH["pressure"], 9, -1] == pytest.approx(5.0 / spec.sensors.max_safe_skin_load_n, rel=1e-6)
+    assert not w[CH["pressure_imbalance"]].any() and not w[CH["pressure_imbalance_mask"]].any()
+
+
+def test_fields_equal_np_interp_of_node_values():
+    rng = np.random.default_rng(9)
+    o = random_obs(rng, 0)
+    fb = FieldBuilder(SPEC)
+    w = fb.update(o)
+    g = fb.grid_s
+    np.testing.assert_allclose(w[CH["curvature"], :, -1], np.interp(g, SPEC.joint_s, o.q / SPEC.joint_limit_rad),
+                               rtol=1e-5, atol=1e-6)
+    inst = list(SPEC.instrumented_links)
+    p = (o.pressure - SPEC.sensors.pressure_offset_n).reshape(-1, 2)
+    ref = np.interp(g, np.asarray(SPEC.link_s)[inst], p.sum(1) / SPEC.sensors.max_safe_skin_load_n)
+    np.testing.assert_allclose(w[CH["pressure"], :, -1], ref, rtol=1e-5, atol=1e-6)
+    ref = np.interp(g, np.asarray(SPEC.link_s)[inst], (p[:, 0] - p[:, 1]) / SPEC.sensors.max_safe_skin_load_n)
+    np.testing.assert_allclose(w[CH["pressure_imbalance"], :, -1], ref, rtol=1e-5, atol=1e-6)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), frac=st.floats(0.0, 1.0), dead=st.lists(st.integers(0, NL - 1), max_size=4))
+def test_any_pattern_of_nan_inf_and_dead_modules_gives_finite_fields(seed, frac, dead):
+    rng = np.random.default_rng(seed)
+    fb = FieldBuilder(SPEC)
+    for t in range(6):
+        o = random_obs(rng, t)
+        for name in ("q", "qd", "current", "accel", "pressure"):
+            a = getattr(o, name)
+            bad = rng.random(a.shape) < frac
+            a[bad] = rng.choice([np.nan, np.inf, -np.inf, 1e308], size=int(bad.sum()))
+        o.module_ok[dead] = False
+        w = fb.update(o)
+        assert np.all(np.isfinite(w))
+        masks = w[len(VALUE_CHANNELS):]
+        assert np.all((masks >= 0) & (masks <= 1 + 1e-6))
+        # where a mask is 0 its value is 0 (nothing leaks from missing samples)
+        assert np.all(w[:len(VALUE_CHANNELS)][masks == 0] == 0)

@@ -171,3 +171,10 @@ def test_recurrent_baseline_zero_init_and_streaming():
             u, h = m.step(x[..., t], h)
     torch.testing.assert_close(u, full, atol=1e-6, rtol=1e-5)
     assert torch.all(full[:, 1].abs() <= 0.3) and full[:, 1].abs().max() > 0.25
+
+
+def test_raw_is_the_pre_saturation_output():
+    m = _random_model(OperatorConfig(width=8), scale=5.0)
+    x = torch.randn(2, 12, 32, 20)
+    b = torch.tensor(m.config.bounds)[None, :, None]
+    torch.testing.assert_close(m(x), torch.tanh(m.raw(x)) * b)

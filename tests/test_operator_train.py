@@ -10,7 +10,7 @@ from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import CHANNELS, INERTIAL_CHANNELS, PRESSURE_CHANNELS
 from snakeop.operator.model import OperatorConfig
 from snakeop.operator.train import (
-    OperatorDataset, TrainConfig, apply_sensor_dropout, composite_loss, linear_sensitivity, merge_datasets,
+    OperatorDataset, TrainConfig, apply_sensor_dropout, composite_loss, linear_sensitivity, merge_training_sets,
     roughness, split_by_fixture, train_operator, train_recurrent,
 )
 
@@ -91,6 +91,16 @@ def test_validation_holds_out_whole_fixture_groups():
         split_by_fixture({"scene_id": np.zeros(5)}, TrainConfig(), seed=0)
 
 
+def test_tqdm_progress_is_opt_in(tmp_path, capsys):
+    ds = make_dataset(n=32)
+    train_operator(ds, CFG, seed=0, out_dir=tmp_path / "q", train=TrainConfig(epochs=1))
+    assert capsys.readouterr().err == ""  # quiet by default
+    train_operator(ds, CFG, seed=0, out_dir=tmp_path / "t", train=TrainConfig(epochs=1), progress=True)
+    assert "epoch" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="progress"):
+        train_operator(ds, CFG, seed=0, out_dir=tmp_path / "x", train=TrainConfig(epochs=1), progress="bar")
+
+
 def test_early_stopping(tmp_path):
     ds = make_dataset(n=64)
     res = train_operator(ds, CFG, seed=0, out_dir=tmp_path, train=TrainConfig(epochs=50, lr=0.0, patience=3))
@@ -160,7 +170,7 @@ def test_sensor_dropout_drops_exactly_pressure_and_inertial_channels():
 def test_merge_and_save_load(tmp_path):
     a, b = make_dataset(n=10, seed=1), make_dataset(n=6, seed=2)
     b.weights = np.full(6, 2.0, np.float32)
-    m = merge_datasets(a, b)
+    m = merge_training_sets(a, b)
     assert len(m) == 16
     np.testing.assert_array_equal(m.weights, [1.0] * 10 + [2.0] * 6)
     np.testing.assert_array_equal(m.X[10:], b.X)
@@ -171,7 +181,7 @@ def test_merge_and_save_load(tmp_path):
     c = make_dataset(n=4)
     c.context.pop("fixture_id")
     with pytest.raises(ValueError, match="context keys"):
-        merge_datasets(a, c)
+        merge_training_sets(a, c)
     with pytest.raises(ValueError, match="U must be"):
         OperatorDataset(a.X, a.U[:, :2], a.context)
     with pytest.raises(ValueError, match="finite"):
@@ -199,3 +209,56 @@ def test_config_and_data_validation(tmp_path):
     assert TrainConfig.from_dict(tc.to_dict()) == tc
     with pytest.raises(ValueError, match="config needs"):
         train_operator(make_dataset(n=8), OperatorConfig(), seed=0, out_dir=tmp_path)
+
+
+def _raw_arrays(n, w, rng):
+    from snakeop.dynamics.spec import SnakeSpec
+
+    spec = SnakeSpec()
+    nj, nl, ns = spec.n_joints, spec.n_links, len(spec.strip_names)
+    return spec, {
+        "obs_t": np.tile(np.arange(w) / 80.0, (n, 1)),
+        "obs_q": rng.normal(0, 0.3, (n, w, nj)).astype(np.float32),
+        "obs_qd": rng.normal(0, 1, (n, w, nj)).astype(np.float32),
+        "obs_current": rng.normal(0, 0.3, (n, w, nj)).astype(np.float32),
+        "obs_accel": (rng.normal(0, 1, (n, w, nl, 3)) + [0, 0, 9.8]).astype(np.float32),
+        "obs_pressure": rng.uniform(0, 4, (n, w, ns)).astype(np.float32),
+        "obs_module_ok": np.ones((n, w, nl), bool),
+        "ctx_fixture": np.array([b"straight_pipe", b"elbow", b"elbow"], dtype="S16")[:n],
+        "ctx_clearance": np.array([1.05, 1.2, 1.8])[:n],
+        "ctx_scene_hash": np.array([b"aa", b"bb", b"cc"], dtype="S64")[:n],
+    }
+
+
+def test_training_set_from_raw_arrays_streams_a_field_builder():
+    from snakeop.control.base import Observation
+    from snakeop.operator.fields import FieldBuilder
+    from snakeop.operator.train import training_set_from_arrays
+
+    rng = np.random.default_rng(0)
+    spec, arr = _raw_arrays(3, 24, rng)
+    s_t = np.linspace(0, 1, 9)
+    slope = rng.normal(size=(3, 3, 1))
+    arr["target_u"] = (0.1 * slope * s_t[None, None, :]).astype(np.float32)  # linear in s
+    ds = training_set_from_arrays(arr, spec, s_grid=s_t, n_s=32, window=20)
+    assert ds.X.shape == (3, 12, 32, 20) and ds.U.shape == (3, 3, 32)
+    fb = FieldBuilder(spec)
+    for k in range(24):
+        win = fb.update(Observation(k / 80, *(arr[f][1, k] for f in ("obs_q", "obs_qd", "obs_current", "obs_accel",
+                                                                    "obs_pressure", "obs_module_ok"))))
+    np.testing.assert_array_equal(ds.X[1], win)
+    np.testing.assert_allclose(ds.U, 0.1 * slope * np.linspace(0, 1, 32)[None, None, :], atol=1e-6)
+    assert list(ds.context["fixture_id"]) == ["straight_pipe", "elbow", "elbow"]
+    assert list(ds.context["scene_id"]) == ["aa", "bb", "cc"]
+
+
+def test_training_set_keys_exist_in_the_target_dataset_schema():
+    dsm = pytest.importorskip("snakeop.operator.dataset")
+    from snakeop.dynamics.spec import SnakeSpec
+    from snakeop.operator.train import _CTX_FROM_ARRAYS
+
+    schema = dsm.target_field_schema(SnakeSpec(), window_ticks=20, s_grid=np.linspace(0, 1, 32))
+    names = set(schema.names() if callable(schema.names) else schema.names)
+    need = {"obs_t", "obs_q", "obs_qd", "obs_current", "obs_accel", "obs_pressure", "obs_module_ok", "target_u"}
+    assert need <= names
+    assert set(_CTX_FROM_ARRAYS) <= names

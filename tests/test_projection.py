@@ -348,7 +348,8 @@ def test_fallback_on_iteration_limit_is_counted_and_logged(caplog):
 
 @pytest.mark.parametrize("failure", ["status", "nan", "raise"])
 def test_fallback_on_injected_failures(failure, monkeypatch):
-    pr = CommandProjector(SPEC, config=OSQP_ONLY)
+    # Inject through the public wrapper's solve(), which this mode calls.
+    pr = CommandProjector(SPEC, config=dataclasses.replace(OSQP_ONLY, direct_bindings=False))
     prob = random_problem(np.random.default_rng(12))
 
     def fake_solve(raise_error=False):
@@ -365,6 +366,19 @@ def test_fallback_on_injected_failures(failure, monkeypatch):
     np.testing.assert_allclose(res.q_cmd, np.clip(prob["q_des"], lo, hi), atol=1e-12)
     monkeypatch.undo()
     assert pr.project(**prob).source == "osqp"  # the solver recovers on the next tick
+
+
+def test_direct_bindings_and_wrapper_agree():
+    rng = np.random.default_rng(13)
+    direct = CommandProjector(SPEC, config=OSQP_ONLY)
+    wrapped = CommandProjector(SPEC, config=dataclasses.replace(OSQP_ONLY, direct_bindings=False))
+    assert direct._direct is not None and wrapped._direct is None
+    for _ in range(6):
+        prob = random_problem(rng, squeeze=ACTIVE)
+        a, b = direct.project(**prob), wrapped.project(**prob)
+        assert a.status == b.status and a.iterations == b.iterations
+        np.testing.assert_array_equal(a.q_cmd, b.q_cmd)
+        np.testing.assert_array_equal(a.duals, b.duals)
 
 
 def test_nan_inputs_are_repaired_as_documented():

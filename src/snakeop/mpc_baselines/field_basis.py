@@ -68,13 +68,17 @@ class PlantState:
     mj_state: np.ndarray  # mjSTATE_FULLPHYSICS
     gait: CorrectedGait
     t: float
+    warmstart: np.ndarray | None = None  # the solver's qacc_warmstart
+    torque_limit_nm: np.ndarray | None = None  # the drives' (temperature-derated) limits
 
     @staticmethod
     def capture(rig, gait: CorrectedGait) -> "PlantState":
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         st = np.empty(mujoco.mj_stateSize(rig.model, spec))
         mujoco.mj_getState(rig.model, rig.data, st, spec)
-        return PlantState(mj_state=st, gait=copy.deepcopy(gait), t=rig.t)
+        return PlantState(mj_state=st, gait=copy.deepcopy(gait), t=rig.t,
+                          warmstart=rig.data.qacc_warmstart.copy(),
+                          torque_limit_nm=rig.model.actuator_forcerange[:, 1].copy())
 
 
 class FieldEvaluator:
@@ -99,6 +103,8 @@ class FieldEvaluator:
         self._p0 = base.body_pos[base.body("link0").id][:2].copy()
         q0 = base.body_quat[base.body("link0").id]
         self._h0 = 2 * math.atan2(q0[3], q0[0])
+        # FULLPHYSICS state = [time, qpos, qvel, ...]; loose blocks may precede the snake in qpos
+        self._root = [1 + int(base.jnt_qposadr[base.joint(n).id]) for n in ("root_x", "root_y", "root_yaw")]
 
     def joint_corrections(self, coefs: np.ndarray) -> np.ndarray:
         """(..., 3, n_joints) corrections at the joints."""
@@ -118,7 +124,8 @@ class FieldEvaluator:
     def head_progress(self, state_traj: np.ndarray) -> np.ndarray:
         """(B, T) head centreline coordinate from rollout states (FULLPHYSICS layout)."""
         sp = self.spec
-        X, Y, yaw = state_traj[..., 1], state_traj[..., 2], state_traj[..., 4]
+        ix, iy, iyaw = self._root
+        X, Y, yaw = state_traj[..., ix], state_traj[..., iy], state_traj[..., iyaw]
         hx = self._p0[0] + X + sp.radius_m * np.cos(self._h0 + yaw)
         hy = self._p0[1] + Y + sp.radius_m * np.sin(self._h0 + yaw)
         s, _, _ = self.scene.centreline.project(np.stack([hx, hy], axis=-1))
@@ -140,8 +147,12 @@ class FieldEvaluator:
             m.actuator_gainprm[:, 0] = k
             m.actuator_biasprm[:, 1] = -k
             m.actuator_biasprm[:, 2] = -c
+            if state.torque_limit_nm is not None:
+                m.actuator_forcerange[:, 0] = -state.torque_limit_nm
+                m.actuator_forcerange[:, 1] = state.torque_limit_nm
         init = np.tile(state.mj_state, (B, 1))
-        traj, _ = rollout.rollout(models, self.datas, init, ctrl)
+        warm = None if state.warmstart is None else np.tile(state.warmstart, (B, 1))
+        traj, _ = rollout.rollout(models, self.datas, init, ctrl, initial_warmstart=warm)
         sub = sp.substeps
         s_head = self.head_progress(traj[:, sub - 1::sub])
         s_start = float(self.head_progress(state.mj_state[None, None, :])[0, 0])
@@ -150,6 +161,5 @@ class FieldEvaluator:
         s_ref = s_start if i0 == 0 else s_head[:, i0]
         span = t[-1] - (0.0 if i0 == 0 else t[i0])
         progress = s_head[:, -1] - s_ref
-        tau_est = None
         return {"progress_m": progress, "speed_m_s": progress / span, "final_s": s_head[:, -1],
-                "qpos_final": traj[:, -1, 1:1 + self.models[0].nq], "torque_est": tau_est}
+                "qpos_final": traj[:, -1, 1:1 + self.models[0].nq]}

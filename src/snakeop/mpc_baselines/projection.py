@@ -57,9 +57,9 @@ convention: ``P z + q + A^T y = 0``, ``y_i > 0`` only at an active upper bound,
 ``y_i < 0`` only at an active lower bound.
 
 OSQP prints "Polishing not needed" to stdout (even with verbose off) when polishing
-finds no active constraint. Polishing is therefore switched on only while clearance
-rows are present; with the shortcut on, OSQP then runs only when a clearance row must
-be active, so the message does not appear in normal use.
+finds no active constraint. Polishing is therefore switched on only for ticks whose
+clipped command violates a clearance row, where some clearance row must be active at
+the optimum (with the shortcut on, those are the only ticks OSQP sees).
 """
 
 from __future__ import annotations
@@ -96,6 +96,7 @@ _MAX_WIDTH_M = 1.0e3
 # a torque bound cannot be enforced through the position command and is not imposed.
 _MIN_STIFFNESS_NM_PER_RAD = 1.0e-9
 _OSQP_INF = 1.0e30  # OSQP treats |bound| >= 1e30 as infinite
+_POLISH_MIN_EXCESS_M = 1.0e-4  # clearance excess of the clip above which OSQP polishes
 
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 _SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
@@ -136,6 +137,9 @@ class ProjectionConfig:
         scaling: OSQP Ruiz scaling iterations (0 = off).
         rho_admm: OSQP's initial ADMM step size.
         adaptive_rho: OSQP adapts its step size.
+        direct_bindings: call the compiled OSQP solver object behind ``osqp.OSQP``
+            (its ``update_data_vec``/``update_data_mat``/``solve``) instead of the
+            wrapper's ``update``/``solve``; falls back to the wrapper if absent.
         inaccurate_tol: accept "solved inaccurate" when both OSQP residuals are below it.
         max_events: how many fallback events `CommandProjector.events` keeps (the count
             `n_fallbacks` is always exact).
@@ -155,6 +159,7 @@ class ProjectionConfig:
     scaling: int = 10
     rho_admm: float = 1.0
     adaptive_rho: bool = True
+    direct_bindings: bool = True
     inaccurate_tol: float = 1.0e-4
     max_events: int = 1000
 
@@ -170,7 +175,7 @@ class ProjectionConfig:
         _check_number("rate_margin_frac", self.rate_margin_frac, 0.0, 0.9)
         _check_number("clearance_margin_m", self.clearance_margin_m, 0.0, 1.0)
         _check_number("slack_penalty", self.slack_penalty, 0.0, 1.0e9, lo_open=True)
-        for nm in ("closed_form_shortcut", "polish", "adaptive_rho"):
+        for nm in ("closed_form_shortcut", "polish", "adaptive_rho", "direct_bindings"):
             if not isinstance(getattr(self, nm), bool):
                 raise ValueError(f"{nm} must be a bool, got {getattr(self, nm)!r}")
         _check_number("eps_abs", self.eps_abs, 0.0, 1.0e-2, lo_open=True)
@@ -311,7 +316,7 @@ def lateral_offsets(
     link_length_m: float,
     *,
     gap_floor: float = 1e-3,
-    _mask: tuple[np.ndarray, np.ndarray] | None = None,
+    _mask: tuple[np.ndarray, ...] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lateral offsets of the link ends from the body's mean axis, and their Jacobian.
 
@@ -339,53 +344,53 @@ def lateral_offsets(
     n = q.shape[0]
     npts = n + 2
     inv_n = 1.0 / npts
-    theta = np.empty(n + 1)
-    theta[0] = 0.0
-    np.cumsum(q, out=theta[1:])
-    px = np.empty(npts)
-    py = np.empty(npts)
-    px[0] = py[0] = 0.0
-    np.cumsum(np.cos(theta), out=px[1:])
-    np.cumsum(np.sin(theta), out=py[1:])
-    px *= -link_length_m
-    py *= -link_length_m
-    dx = px - px.sum() * inv_n
-    dy = py - py.sum() * inv_n
-    sxx = dx @ dx
-    syy = dy @ dy
-    sxy = dx @ dy
-    alpha = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    if ca * (px[0] - px[-1]) + sa * (py[0] - py[-1]) < 0.0:
-        ca, sa = -ca, -sa
-    u = ca * dx + sa * dy  # along the axis
-    v = ca * dy - sa * dx  # lateral
-    lam1 = (u @ u) * inv_n
-    lam2 = (v @ v) * inv_n
-    gap = max(lam1 - lam2, gap_floor * (lam1 + lam2), 1e-300)
-    mask, mask_colsum = _mask if _mask is not None else _downstream_mask(n)
+    mask, mask_c, colsum, lq, lp = _mask if _mask is not None else _kinematics_tables(n)
+    # Positions as complex numbers x + i y: p_j = -l sum_{k<j} exp(i theta_k), with
+    # theta_k = sum_{i<k} q_i the heading of link k.
+    p = (lp @ np.exp(1j * (lq @ q))) * (-link_length_m)
+    d = p - p.sum() * inv_n
+    # sum_j d_j^2 = (Sxx - Syy) + 2i Sxy: its half-angle is the principal axis, and its
+    # modulus is N (lambda1 - lambda2).
+    z2 = d @ d
+    alpha = 0.5 * math.atan2(z2.imag, z2.real)
+    rot = complex(math.cos(alpha), -math.sin(alpha))
+    if ((p[0] - p[-1]) * rot).real < 0.0:  # orient the axis tail -> head
+        rot = -rot
+    w = d * rot
+    u = w.real  # along the axis
+    v = w.imag  # lateral
+    gap = max(abs(z2) * inv_n, gap_floor * np.vdot(d, d).real * inv_n, 1e-300)
     # Joint i sits at link end i + 1 and turns every end j >= i + 2 about it:
     # d(u_j, v_j)/dq_i = (-(v_j - v_{i+1}), u_j - u_{i+1}) * mask[j, i].
     # Axis rotation: d alpha = d S_uv / (lambda1 - lambda2) with
-    # N d S_uv = sum_j (du_j v_j + u_j dv_j); the centroid terms cancel. Written with
-    # the column sums S_f = f^T mask so that one small matmul does the reductions.
+    # N dS_uv = sum_j (du_j v_j + u_j dv_j) = Re[(w^2)^T mask - w_{i+1} (w^T mask)];
+    # the centroid terms cancel.
+    wj = w[1 : n + 1]
     uj = u[1 : n + 1]
-    vj = v[1 : n + 1]
-    su, sv, suu, svv = np.vstack((u, v, u * u, v * v)) @ mask
-    dalpha = (vj * sv - svv + suu - uj * su) * (inv_n / gap)
-    dv_mean = (su - uj * mask_colsum) * inv_n  # centroid motion, lateral component
-    jac = (u[:, None] - uj) * mask
+    sw = w @ mask_c
+    dalpha = ((w * w) @ mask_c - wj * sw).real * (inv_n / gap)
+    dv_mean = (sw.real - uj * colsum) * inv_n  # lateral motion of the centroid
+    jac = np.subtract.outer(u, uj)
+    jac *= mask
     jac -= dv_mean
     jac -= np.outer(u, dalpha)
-    return v, jac
+    return v.copy(), jac
 
 
-def _downstream_mask(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """mask[j, i] = 1 where link end j lies downstream of joint i (j >= i + 2); its column sums."""
+def _kinematics_tables(n: int) -> tuple[np.ndarray, ...]:
+    """Constant tables of the chain with n joints.
+
+    Returns:
+        mask (n + 2, n): 1 where link end j is downstream of joint i (j >= i + 2);
+        the same as complex; its column sums (n,); lq (n + 1, n): heading of link k is
+        lq @ q; lp (n + 2, n + 1): link end j sums the directions of links k < j.
+    """
     j = np.arange(n + 2)[:, None]
     i = np.arange(n)[None, :]
     mask = (j >= i + 2).astype(float)
-    return mask, mask.sum(axis=0)
+    lq = np.tril(np.ones((n + 1, n)), -1)
+    lp = np.tril(np.ones((n + 2, n + 1)), -1)
+    return mask, mask.astype(complex), mask.sum(axis=0), lq, lp
 
 
 class CommandProjector:
@@ -422,10 +427,17 @@ class CommandProjector:
         self.rate_step_rad = spec.actuator.speed_limit_rad_s * spec.control_period_s * (1 - config.rate_margin_frac)
         self.torque_max_nm = spec.actuator.peak_torque_nm * (1 - config.torque_margin_frac)
         self._link = float(spec.link_length_m)
-        self._mask = _downstream_mask(n)
+        self._mask = _kinematics_tables(n)
         self._w = np.ones(n) if config.joint_weights is None else np.asarray(config.joint_weights, float)
         self._k_nom = float(spec.actuator.stiffness_nm_per_rad)
         self._c_nom = float(spec.actuator.damping_nms_per_rad)
+        # Input buffer (rows: q_prev, q, q_des, qd, stiffness, damping) and the magnitude
+        # caps applied to each row after repair.
+        self._in = np.empty((6, n))
+        caps_lo = (-self.angle_limit_rad, -_MAX_ANGLE_RAD, -_MAX_ANGLE_RAD, -_MAX_RATE_RAD_S, 0.0, -_MAX_GAIN)
+        caps_hi = (self.angle_limit_rad, _MAX_ANGLE_RAD, _MAX_ANGLE_RAD, _MAX_RATE_RAD_S, _MAX_GAIN, _MAX_GAIN)
+        self._in_lo = np.repeat(np.asarray(caps_lo)[:, None], n, axis=1)
+        self._in_hi = np.repeat(np.asarray(caps_hi)[:, None], n, axis=1)
         self._setup_solver()
         self.reset()
 
@@ -479,6 +491,11 @@ class CommandProjector:
         )  # fmt: skip
         self._zero_y = np.zeros(m)
         self._polish_on = False
+        # The compiled solver behind osqp's Python wrapper: calling it directly skips
+        # the wrapper's per-call bookkeeping (~20-40 us). Same solver, same data.
+        raw = getattr(self._solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
+        self._direct = raw if cfg.direct_bindings and all(hasattr(raw, a) for a in needed) else None
 
     def reset(self) -> None:
         """Forget the last command, the warm start and the counters (new episode)."""
@@ -523,43 +540,20 @@ class CommandProjector:
         """
         self.n_ticks += 1
         lim = self.angle_limit_rad
-        repaired = False
-        # q_prev first: everything else falls back on it.
-        qp, bad = self._arr("q_prev", q_prev)
-        if bad is not None:
+        buf = self._in
+        for row, (name, val) in enumerate(
+            (("q_prev", q_prev), ("q", q), ("q_des", q_des), ("qd", qd), ("stiffness", stiffness), ("damping", damping))
+        ):
+            if np.shape(val) != (self.n,):
+                raise ValueError(f"{name} must have shape ({self.n},), got {np.shape(val)}")
+            buf[row] = val
+        if np.isfinite(buf).all():
+            repaired = False
+            clean = np.minimum(np.maximum(buf, self._in_lo), self._in_hi)
+            qp, qm, qdes, qdm, k, c = clean
+        else:
             repaired = True
-            if self._last_cmd is not None:
-                alt = self._last_cmd
-            else:
-                qm = np.asarray(q, dtype=float).reshape(-1)
-                alt = np.where(np.isfinite(qm), qm, 0.0) if qm.shape == (self.n,) else np.zeros(self.n)
-            qp = np.where(bad, alt, qp)
-        qp = np.minimum(np.maximum(qp, -lim), lim)
-        qm, bad = self._arr("q", q)
-        if bad is not None:
-            repaired = True
-            qm = np.where(bad, qp, qm)
-        qm = np.minimum(np.maximum(qm, -_MAX_ANGLE_RAD), _MAX_ANGLE_RAD)
-        qdes, bad = self._arr("q_des", q_des)
-        if bad is not None:
-            repaired = True
-            qdes = np.where(bad, qp, qdes)
-        qdes = np.minimum(np.maximum(qdes, -_MAX_ANGLE_RAD), _MAX_ANGLE_RAD)
-        qdm, bad = self._arr("qd", qd)
-        if bad is not None:
-            repaired = True
-            qdm = np.where(bad, 0.0, qdm)
-        qdm = np.minimum(np.maximum(qdm, -_MAX_RATE_RAD_S), _MAX_RATE_RAD_S)
-        k, bad = self._arr("stiffness", stiffness)
-        if bad is not None:
-            repaired = True
-            k = np.where(bad, self._k_nom, k)
-        k = np.minimum(np.maximum(k, 0.0), _MAX_GAIN)
-        c, bad = self._arr("damping", damping)
-        if bad is not None:
-            repaired = True
-            c = np.where(bad, self._c_nom, c)
-        c = np.minimum(np.maximum(c, -_MAX_GAIN), _MAX_GAIN)
+            qp, qm, qdes, qdm, k, c = self._repair(buf)
         h = None
         if w_est is not None:
             try:
@@ -581,18 +575,41 @@ class CommandProjector:
             angle_limit_rad=lim, rate_step_rad=self.rate_step_rad, torque_max_nm=self.torque_max_nm,
         )  # fmt: skip
         x_clip = np.minimum(np.maximum(qdes, b_lo), b_hi)
-        y0 = jac = None
+        y0 = jac = lat = None
+        clip_ok = True
+        excess = 0.0
         if h is not None:
             y0, jac = lateral_offsets(qm, self._link, _mask=self._mask)
             lat = y0 + jac @ (x_clip - qm)
-            if self.config.closed_form_shortcut and np.max(np.abs(lat)) <= h:
-                return self._finish(x_clip, "closed_form", "closed_form", 0, None, h, lat, b_lo, b_hi,
-                                    h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
-        elif self.config.closed_form_shortcut:
-            # Without clearance rows the QP is separable: the clip is its exact solution.
-            return self._finish(x_clip, "closed_form", "closed_form", 0, None, None, None, b_lo, b_hi,
+            excess = float(np.max(np.abs(lat))) - h
+            clip_ok = excess <= 0.0
+        if clip_ok and self.config.closed_form_shortcut:
+            # The clip solves the box-only relaxation and meets the clearance rows, so it
+            # is the QP's exact optimum (without clearance rows the QP is separable).
+            return self._finish(x_clip, "closed_form", "closed_form", 0, None, h, lat, b_lo, b_hi,
                                 h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
+        # Polishing needs an active constraint (OSQP prints to stdout when it finds none):
+        # only polish when the clip clearly violates a clearance row, so that the optimum
+        # has a clearance multiplier OSQP can detect. Otherwise ADMM's eps accuracy stands.
+        self._set_polish(self.config.polish and excess > _POLISH_MIN_EXCESS_M)
         return self._solve(qdes, qm, x_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, repaired)
+
+    def _repair(self, buf: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Replace non-finite inputs as documented (rows of buf: q_prev, q, q_des, qd, k, c)."""
+        raw_qp, raw_q, raw_qdes, raw_qd, raw_k, raw_c = (buf[r].copy() for r in range(6))
+        if self._last_cmd is not None:
+            alt = self._last_cmd
+        else:
+            alt = np.where(np.isfinite(raw_q), raw_q, 0.0)
+        qp = np.where(np.isfinite(raw_qp), raw_qp, alt)
+        qp = np.minimum(np.maximum(qp, -self.angle_limit_rad), self.angle_limit_rad)
+        qm = np.where(np.isfinite(raw_q), raw_q, qp)
+        qdes = np.where(np.isfinite(raw_qdes), raw_qdes, qp)
+        qdm = np.where(np.isfinite(raw_qd), raw_qd, 0.0)
+        k = np.where(np.isfinite(raw_k), raw_k, self._k_nom)
+        c = np.where(np.isfinite(raw_c), raw_c, self._c_nom)
+        clean = np.minimum(np.maximum(np.stack((qp, qm, qdes, qdm, k, c)), self._in_lo), self._in_hi)
+        return tuple(clean)
 
     def _solve(self, qdes, qm, x_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, repaired):
         n, p = self.n, self.p
@@ -607,24 +624,28 @@ class CommandProjector:
             lvec[n:] = base - h
             self._ax[self._ax_j] = jac.ravel()[self._ax_jsrc]
             kw["Ax"] = self._ax
-            if not self._clearance_on:
-                self._clearance_on = True
-                self._set_polish(self.config.polish)
+            self._clearance_on = True
         elif self._clearance_on:
             uvec[n:] = _OSQP_INF
             lvec[n:] = -_OSQP_INF
             self._clearance_on = False
-            # Without clearance rows there may be no active constraint, and OSQP's
-            # polisher then prints to stdout; the box-only QP needs no polishing.
-            self._set_polish(False)
         self.n_solves += 1
         try:
-            self._solver.update(q=self._qvec, l=lvec, u=uvec, **kw)
-            res = self._solver.solve(raise_error=False)
-            info = res.info
+            if self._direct is not None:
+                d = self._direct
+                d.update_data_vec(q=self._qvec, l=lvec, u=uvec)
+                if kw:
+                    d.update_data_mat(P_x=None, P_i=None, A_x=self._ax, A_i=None)
+                d.solve()
+                info = d.info
+                z, ydual = d.solution.x, d.solution.y
+            else:
+                self._solver.update(q=self._qvec, l=lvec, u=uvec, **kw)
+                res = self._solver.solve(raise_error=False)
+                info = res.info
+                z, ydual = res.x, res.y
             status = int(info.status_val)
             iters = int(info.iter)
-            z = res.x
             ok = status == _SOLVED or (
                 status == _SOLVED_INACCURATE
                 and info.prim_res <= self.config.inaccurate_tol
@@ -633,14 +654,14 @@ class CommandProjector:
             ok = ok and bool(np.isfinite(z).all())
             status_name = _STATUS_NAMES.get(status, str(status))
         except Exception as exc:  # noqa: BLE001 - any solver failure must still give a command
-            ok, status_name, iters, z, res = False, "error", 0, None, None
+            ok, status_name, iters, z, ydual = False, "error", 0, None, None
             logger.debug("projection tick %d: OSQP raised %r", self.n_ticks, exc)
         if ok:
             x = np.minimum(np.maximum(z[:n], b_lo), b_hi)
             slack = np.abs(z[n:])
             lat = None if h is None else y0 + jac @ (x - qm)
             return self._finish(x, "osqp", status_name, iters, slack, h, lat, b_lo, b_hi,
-                                h_lo, h_hi, t_lo, t_hi, res.y, repaired, primal=z)  # fmt: skip
+                                h_lo, h_hi, t_lo, t_hi, ydual, repaired, primal=z)  # fmt: skip
         self.n_fallbacks += 1
         self._event({"kind": "fallback", "tick": self.n_ticks, "status": status_name, "iterations": iters,
                      "clearance": h is not None})  # fmt: skip
@@ -675,15 +696,6 @@ class CommandProjector:
         if on != self._polish_on:
             self._solver.update_settings(polishing=on)
             self._polish_on = on
-
-    def _arr(self, name: str, value: Any) -> tuple[np.ndarray, np.ndarray | None]:
-        a = np.asarray(value, dtype=float)
-        if a.shape != (self.n,):
-            raise ValueError(f"{name} must have shape ({self.n},), got {a.shape}")
-        fin = np.isfinite(a)
-        if fin.all():
-            return a, None
-        return a, ~fin
 
     def _event(self, ev: dict[str, Any]) -> None:
         if len(self.events) < self.config.max_events:

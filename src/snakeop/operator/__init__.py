@@ -16,8 +16,8 @@ from snakeop.operator.model import OUTPUT_CHANNELS, GaitOperator, OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy, grid_to_joints
 from snakeop.operator.runtime import FastOperator, OperatorRuntime
 from snakeop.operator.train import (
-    OperatorDataset, TrainConfig, TrainResult, composite_loss, merge_datasets, split_by_fixture, train_operator,
-    train_recurrent,
+    OperatorDataset, TrainConfig, TrainResult, composite_loss, merge_training_sets, split_by_fixture, train_operator,
+    train_recurrent, training_set_from_arrays,
 )
 
 __all__ = [
@@ -27,8 +27,8 @@ __all__ = [
     "RecurrentConfig", "RecurrentPolicy", "grid_to_joints",
     "Checkpoint", "CheckpointError", "save_checkpoint", "load_checkpoint",
     "OperatorRuntime", "FastOperator",
-    "OperatorDataset", "TrainConfig", "TrainResult", "composite_loss", "merge_datasets", "split_by_fixture",
-    "train_operator", "train_recurrent",
+    "OperatorDataset", "TrainConfig", "TrainResult", "composite_loss", "merge_training_sets", "split_by_fixture",
+    "train_operator", "train_recurrent", "training_set_from_arrays",
     "export_onnx", "verify_onnx", "read_onnx_metadata",
 ]
 

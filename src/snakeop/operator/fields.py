@@ -14,8 +14,9 @@ ticks (0.25 s at 80 Hz by default). Pipeline per tick (paper, Sec. "Methodology"
 3. filter: a causal second-order Butterworth low-pass on the accelerometers;
 4. interpolate the node values (joints at ``spec.joint_s``, links and strips at
    ``spec.link_s``) to the grid with mask-weighted linear interpolation, so missing
-   nodes (NaN/inf samples, dead modules, missing strips) never leak values and every
-   value channel carries a validity-mask channel in [0, 1].
+   nodes (NaN/inf or garbage samples beyond `GARBAGE_LIMIT`, dead modules, missing
+   strips) never leak values and every value channel carries a validity-mask channel
+   in [0, 1]; a masked grid point has value 0.
 
 Nothing here ever looks at a future sample: the field at tick t is a function of the
 observations up to t only.
@@ -36,6 +37,8 @@ from snakeop.dynamics.spec import SnakeSpec
 
 __all__ = [
     "GRAVITY_M_S2",
+    "WINDOW_S",
+    "GARBAGE_LIMIT",
     "VALUE_CHANNELS",
     "CHANNELS",
     "N_CHANNELS",
@@ -51,6 +54,11 @@ __all__ = [
 ]
 
 GRAVITY_M_S2 = 9.80665  # (m/s^2) standard gravity, the unit of the acceleration channel
+WINDOW_S = 0.25  # (s) default history of the field window: 20 ticks at 80 Hz
+# A normalised sample beyond this magnitude (e.g. 600 A of motor current, 1000 g) is
+# sensor garbage, not a measurement: it is treated as missing like NaN/inf, so it can
+# neither overflow float32 nor ring through the accelerometer filter's state.
+GARBAGE_LIMIT = 1e3  # (-) in normalised field units
 
 #: Value channels, in order; each has a mask channel ``<name>_mask`` after all values.
 VALUE_CHANNELS: tuple[str, ...] = (
@@ -373,7 +381,8 @@ class FieldBuilder:
         spec: the robot.
         calibration: sensor calibration (`Calibration.default(spec)` if None).
         n_s: number of body-grid points S (>= 4).
-        window: number of ticks T kept (20 = 0.25 s at 80 Hz).
+        window: number of ticks T kept (default: `WINDOW_S` at the spec's control rate,
+            20 ticks at 80 Hz).
         accel_cutoff_hz: Butterworth cutoff of the accelerometer low-pass (Hz).
 
     Joint i sits at ``spec.joint_s[i]`` and is hosted by module (link) i + 1, whose
@@ -386,9 +395,11 @@ class FieldBuilder:
         calibration: Calibration | None = None,
         *,
         n_s: int = 32,
-        window: int = 20,
+        window: int | None = None,
         accel_cutoff_hz: float = 15.0,
     ) -> None:
+        if window is None:
+            window = max(1, int(round(WINDOW_S * spec.control_hz)))
         if not isinstance(window, int) or isinstance(window, bool) or not 1 <= window <= 10_000:
             raise ValueError(f"window={window!r} must be an integer in [1, 10000]")
         self.spec = spec
@@ -497,12 +508,12 @@ class FieldBuilder:
             np.maximum(a, 0.0, out=a)
             a *= np.sign(cur)
             np.multiply(a, self._inv_icont, out=jv[:, 2])
-            np.isfinite(jv, out=jm)
+            np.less_equal(np.abs(jv), GARBAGE_LIMIT, out=jm)  # False for NaN/inf/garbage
             jm &= ok[1:, None]
             self._interp(0, jv, jm, self._w_joint)
 
             # links: dynamic acceleration magnitude of the low-passed accelerometer
-            valid3 = np.isfinite(acc)
+            valid3 = np.abs(acc) <= GARBAGE_LIMIT * GRAVITY_M_S2
             valid3 &= ok[:, None]
             y = self._lp.step(acc, valid3)
             dyn = y - self._a0
@@ -510,12 +521,12 @@ class FieldBuilder:
             lv[:, 0] = np.sqrt(np.einsum("ij,ij->i", dyn, dyn)) * self._inv_g
             lm = self._lm
             np.logical_and(valid3.all(axis=1), self._lp.started.all(axis=1), out=lm[:, 0])
-            lm &= np.isfinite(lv)
+            lm &= np.abs(lv) <= GARBAGE_LIMIT
             self._interp(3, lv, lm, self._w_link)
 
             # strips: total and left-right imbalance per instrumented link
             p = (prs - self._p0).reshape(-1, self._n_sides)
-            pf = np.isfinite(p)
+            pf = np.abs(p) <= GARBAGE_LIMIT * self.norm["pressure_scale_n"]
             pf &= ok[self._strip_link][:, None]
             m = pf.all(axis=1)
             np.copyto(p, 0.0, where=~pf)
@@ -528,7 +539,7 @@ class FieldBuilder:
             else:
                 sv[:, 1] = 0.0
                 sm[:, 1] = False
-            sm &= np.isfinite(sv)
+            sm &= np.abs(sv) <= GARBAGE_LIMIT
             self._interp(4, sv, sm, self._w_strip)
 
         pos = self._pos

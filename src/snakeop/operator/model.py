@@ -305,30 +305,29 @@ class GaitOperator(nn.Module):
         nn.init.zeros_(self.proj2.bias)
         self.register_buffer("bounds", torch.tensor(c.bounds, dtype=torch.float32), persistent=False)
 
+    def _features(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, s, t = x.shape
+        return self.temporal(x.permute(0, 2, 1, 3).reshape(b * s, c, t)).reshape(b, s, -1)
+
+    def _pre_bound(self, feat: torch.Tensor) -> torch.Tensor:
+        h = self.lift(feat)
+        for k, w in zip(self.spectral, self.pointwise):
+            h = self.act(w(h) + k(h))
+        return self.proj2(self.act(self.proj1(h)))
+
     def head(self, feat: torch.Tensor) -> torch.Tensor:
         """Spatial part: per-point temporal features (B, S, F) → corrections (B, 3, S)."""
-        h = self.lift(feat)
-        for k, w in zip(self.spectral, self.pointwise):
-            h = self.act(w(h) + k(h))
-        z = self.proj2(self.act(self.proj1(h)))
-        return (torch.tanh(z) * self.bounds).transpose(1, 2)
+        return (torch.tanh(self._pre_bound(feat)) * self.bounds).transpose(1, 2)
 
     def raw(self, x: torch.Tensor) -> torch.Tensor:
-        """Pre-tanh outputs (B, 3, S) (for diagnostics of saturation)."""
-        b, c, s, t = x.shape
-        feat = self.temporal(x.permute(0, 2, 1, 3).reshape(b * s, c, t)).reshape(b, s, -1)
-        h = self.lift(feat)
-        for k, w in zip(self.spectral, self.pointwise):
-            h = self.act(w(h) + k(h))
-        return self.proj2(self.act(self.proj1(h))).transpose(1, 2)
+        """Pre-saturation outputs (B, 3, S): u = bounds · tanh(raw), for saturation diagnostics."""
+        return self._pre_bound(self._features(x)).transpose(1, 2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Args: x (B, C, S, T) field window, newest tick last. Returns (B, 3, S)."""
         if x.dim() != 4 or x.shape[1] != self.config.n_channels:
             raise ValueError(f"x must be (B, {self.config.n_channels}, S, T), got {tuple(x.shape)}")
-        b, c, s, t = x.shape
-        feat = self.temporal(x.permute(0, 2, 1, 3).reshape(b * s, c, t)).reshape(b, s, -1)
-        return self.head(feat)
+        return self.head(self._features(x))
 
     def init_state(self, batch: int = 1, n_s: int | None = None) -> list[torch.Tensor]:
         """Streaming state (zero history) for `step`."""

@@ -17,7 +17,9 @@ dropout of the pressure and inertial channels (values and masks set to "missing"
 holds out a validation split by fixture parameters (whole scenes / clearance levels,
 never random samples), is seeded (torch + numpy), uses Adam with a cosine learning
 rate, stops early on the validation objective, logs one CSV row per epoch and shows a
-tqdm bar only when asked. DAgger is driven from outside with `merge_datasets`.
+tqdm bar only when asked. DAgger is driven from outside with `merge_training_sets`;
+`training_set_from_arrays` turns the raw windows of a target-field dataset
+(`snakeop.operator.dataset`) into field windows with a `FieldBuilder`.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
@@ -36,14 +38,16 @@ from torch import nn
 
 from snakeop.dynamics.spec import SnakeSpec
 from snakeop.operator.checkpoint import save_checkpoint
-from snakeop.operator.fields import INERTIAL_CHANNELS, PRESSURE_CHANNELS
+from snakeop.control.base import Observation
+from snakeop.operator.fields import INERTIAL_CHANNELS, PRESSURE_CHANNELS, Calibration, FieldBuilder, body_grid, interpolation_matrix
 from snakeop.operator.model import GaitOperator, OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy, grid_to_joints
 
 __all__ = [
     "CONTEXT_KEYS",
     "OperatorDataset",
-    "merge_datasets",
+    "merge_training_sets",
+    "training_set_from_arrays",
     "TrainConfig",
     "TrainResult",
     "Surrogate",
@@ -151,13 +155,13 @@ class OperatorDataset:
                    d.get("weights"), {k[5:]: v for k, v in d.items() if k.startswith("aux__")})
 
 
-def merge_datasets(*datasets: OperatorDataset) -> OperatorDataset:
-    """Concatenate datasets (e.g. DAgger rounds); context and aux keys must agree.
+def merge_training_sets(*datasets: OperatorDataset) -> OperatorDataset:
+    """Concatenate in-memory training sets (e.g. DAgger rounds); context and aux keys must agree.
 
     Missing weights count as 1.
     """
     if not datasets:
-        raise ValueError("merge_datasets needs at least one dataset")
+        raise ValueError("merge_training_sets needs at least one dataset")
     first = datasets[0]
     for i, d in enumerate(datasets[1:], 1):
         if d.X.shape[1:] != first.X.shape[1:]:
@@ -175,6 +179,72 @@ def merge_datasets(*datasets: OperatorDataset) -> OperatorDataset:
         if any_w else None,
         {k: np.concatenate([d.aux[k] for d in datasets]) for k in first.aux},
     )
+
+
+#: Context keys of `training_set_from_arrays`: dataset field → training-set context key.
+_CTX_FROM_ARRAYS = {
+    "ctx_fixture": "fixture_id",
+    "ctx_clearance": "clearance",
+    "ctx_friction": "friction",
+    "ctx_bend_radius_m": "bend_radius_m",
+    "ctx_payload_offset_m": "payload_offset_m",
+    "ctx_payload_kg": "payload_kg",
+    "ctx_scene_hash": "scene_id",
+    "dagger_round": "dagger_round",
+}
+
+
+def training_set_from_arrays(
+    arrays: Mapping[str, np.ndarray],
+    spec: SnakeSpec,
+    *,
+    s_grid: np.ndarray,
+    calibration: Calibration | None = None,
+    n_s: int = 32,
+    window: int = 20,
+    accel_cutoff_hz: float = 15.0,
+) -> OperatorDataset:
+    """Field windows and targets from raw sample arrays (the target-field dataset schema).
+
+    Each sample's raw window (``obs_q`` (N, W, n_joints), ``obs_qd``, ``obs_current``,
+    ``obs_accel`` (N, W, n_links, 3), ``obs_pressure`` (N, W, n_strips),
+    ``obs_module_ok`` (N, W, n_links), oldest first) is streamed through a fresh
+    `FieldBuilder`, exactly as in deployment, and its last ``window`` columns kept
+    (W < window leaves the older columns missing). ``target_u`` (N, 3, S_t) on
+    ``s_grid`` is interpolated linearly to the builder's grid. Context: the
+    `_CTX_FROM_ARRAYS` fields present (bytes decoded to str); ``scene_id`` is the scene hash.
+
+    Returns:
+        An `OperatorDataset` (X (N, C, n_s, window), U (N, 3, n_s), context).
+    """
+    need = ("obs_q", "obs_qd", "obs_current", "obs_accel", "obs_pressure", "obs_module_ok", "target_u")
+    missing = [k for k in need if k not in arrays]
+    if missing:
+        raise ValueError(f"arrays lack {', '.join(missing)}")
+    q = np.asarray(arrays["obs_q"])
+    n, w = q.shape[:2]
+    fb = FieldBuilder(spec, calibration, n_s=n_s, window=window, accel_cutoff_hz=accel_cutoff_hz)
+    x = np.zeros((n, *fb.shape), np.float32)
+    qd, cur, acc = arrays["obs_qd"], arrays["obs_current"], arrays["obs_accel"]
+    prs, ok = arrays["obs_pressure"], arrays["obs_module_ok"]
+    t = arrays.get("obs_t", np.zeros((n, w)))
+    for i in range(n):
+        fb.reset()
+        for k in range(w):
+            fb.update(Observation(float(t[i, k]), q[i, k], qd[i, k], cur[i, k], acc[i, k], prs[i, k], ok[i, k]))
+        x[i] = fb.window_view()
+    u = np.asarray(arrays["target_u"], np.float64)
+    grid = body_grid(n_s)
+    src = np.asarray(s_grid, float)
+    if u.shape[1:] != (3, src.size):
+        raise ValueError(f"target_u has shape {u.shape[1:]}, expected (3, {src.size}) for s_grid")
+    u_grid = u if (src.size == n_s and np.allclose(src, grid)) else u @ interpolation_matrix(src, grid).T
+    ctx = {}
+    for key, name in _CTX_FROM_ARRAYS.items():
+        if key in arrays:
+            v = np.asarray(arrays[key])
+            ctx[name] = v.astype(str) if v.dtype.kind == "S" else v
+    return OperatorDataset(x, u_grid.astype(np.float32), ctx)
 
 
 # ---------------------------------------------------------------------------------

@@ -1,0 +1,71 @@
+"""The field basis, the MuJoCo field evaluator, the shooting teacher and its label check."""
+
+import numpy as np
+import pytest
+
+from snakeop.control.base import SceneInfo
+from snakeop.control.fixed import FixedSerpenoid
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
+from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, roughness_matrix
+
+
+def test_roughness_matrix_is_the_exact_integral():
+    basis = FieldBasis(n_coef=4)
+    R = roughness_matrix(basis)
+    c = np.array([0.3, -0.7, 0.2, 0.5])
+    s = np.linspace(0, 1, 20001)
+    u = basis.matrix(s) @ c
+    du = np.gradient(u, s)
+    assert c @ R @ c == pytest.approx(np.trapezoid(du**2, s), rel=1e-4)
+    assert np.allclose(R[0], 0) and np.allclose(R[:, 0], 0)  # a constant field is not rough
+
+
+def test_basis_fit_round_trip():
+    basis = FieldBasis(n_coef=3)
+    s = np.linspace(0, 1, 32)
+    C = np.random.default_rng(0).normal(size=(3, 3))
+    np.testing.assert_allclose(basis.fit(basis.field(C, s), s), C, atol=1e-12)
+
+
+def _state_after(fixture, kappa, ticks=160):
+    scene = build_scene(SceneParams(fixture=fixture, clearance=kappa, length_m=2.0))
+    rig = Rig(scene, sensor_noise=False)
+    ctrl = FixedSerpenoid(supervisor=False, project=False)
+    ctrl.reset(SceneInfo(spec=scene.snake))
+    obs = rig.observe()
+    for _ in range(ticks):
+        rig.apply(ctrl.step(obs))
+        obs = rig.observe()
+    return scene, rig, ctrl
+
+
+def test_evaluator_reproduces_the_closed_loop():
+    scene, rig, ctrl = _state_after("straight", 1.4)
+    state = PlantState.capture(rig, ctrl.gait)
+    ev = FieldEvaluator(scene, max_batch=2)
+    r = ev.evaluate(state, np.zeros((1, 3, 3)), horizon_s=1.0)
+    s0 = rig.truth()["head_s"]
+    obs = rig.observe()
+    for _ in range(80):  # the same gait, zero corrections, through the real loop
+        rig.apply(ctrl.step(obs))
+        obs = rig.observe()
+    # not bit-exact: rollout's solver warm start differs from the loop's, and sliding
+    # contacts amplify 1e-16 differences; 2e-4 m is 2 % of the progress over the second
+    assert r["progress_m"][0] == pytest.approx(rig.truth()["head_s"] - s0, abs=2e-4)
+
+
+def test_shooting_teacher_label_beats_nominal_and_constant_amplitude_in_a_pipe():
+    scene, rig, ctrl = _state_after("straight", 1.4)
+    state = PlantState.capture(rig, ctrl.gait)
+    cfg = TeacherConfig(horizon_s=2.0, population=8, iterations=2, seed=1)
+    res = ShootingTeacher(scene, config=cfg).solve(state)
+    assert res.status in ("solved", "max_iter")
+    assert np.all(np.isfinite(res.coefs)) and res.coefs.shape == (3, 3)
+    chk = res.check
+    assert chk.horizon_s == pytest.approx(4.0)
+    # the open-space gait backs up in this pipe; the label must not
+    assert chk.progress_nominal < 0
+    assert chk.accepted == (chk.progress_label > max(chk.progress_nominal, chk.progress_best_const))
+    assert chk.progress_label > chk.progress_nominal
