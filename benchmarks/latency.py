@@ -1,9 +1,9 @@
 """Latency of the operator's real-time path; prints ONE JSON object.
 
 For operator widths 24/48/64: p50/p99/max (ms) of the field update
-(`FieldBuilder.update`), of inference with each backend (torch eager on the full
-window and streaming, the numpy fast path streaming and full window, onnxruntime on
-the full window), and peak memory (tracemalloc peak of the numpy paths, RSS growth).
+(`FieldBuilder.update`), of inference with each backend (torch eager, the numpy fast
+path and onnxruntime, each on the full window and streaming one column per tick with
+carried state), and peak memory (tracemalloc peak of the numpy paths, RSS growth).
 Single thread, float32, after warm-up. Goal: inference p50 <= 0.1 ms.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/latency.py [--n 2000] [--warmup 200]
@@ -114,9 +114,8 @@ def bench_width(spec: SnakeSpec, width: int, n: int, warmup: int, tmp: Path) -> 
             res["inference_ms"][f"{backend}_window"] = {"error": str(exc)}
             continue
         res["inference_ms"][f"{backend}_window"] = _time(rt.infer, windows, warmup)
-        if backend != "onnx":  # onnx streams by re-running the window: same as its window number
-            rt.reset()
-            res["inference_ms"][f"{backend}_step"] = _time(rt.step, columns, warmup)
+        rt.reset()
+        res["inference_ms"][f"{backend}_step"] = _time(rt.step, columns, warmup)
         if backend == "fast":
             tracemalloc.start()
             for c in columns[:200]:

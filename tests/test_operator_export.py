@@ -138,6 +138,16 @@ def test_onnx_export_matches_torch_and_carries_metadata(ckpt_dir, tmp_path):
     assert not [n.op_type for n in proto.graph.node if "DFT" in n.op_type or "FFT" in n.op_type]
 
 
+def test_onnx_streaming_export_matches_torch_step(ckpt_dir, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from snakeop.operator.export import export_onnx, read_onnx_metadata, verify_onnx_streaming
+
+    ck = load_checkpoint(ckpt_dir)
+    path = export_onnx(ck, tmp_path / "step.onnx", streaming=True)
+    assert verify_onnx_streaming(ck.model, path, n_ticks=25, seed=3) <= 1e-5
+    assert read_onnx_metadata(path)["streaming"] is True
+
+
 def test_onnx_recurrent_export(tmp_path):
     pytest.importorskip("onnxruntime")
     from snakeop.operator.export import export_onnx
@@ -151,9 +161,9 @@ def test_onnx_recurrent_export(tmp_path):
     export_onnx(ck, tmp_path / "rec.onnx")  # verify=True raises on a mismatch
 
 
-@pytest.mark.parametrize("width", [24, 64])
-def test_fast_path_equals_torch(width):
-    cfg = OperatorConfig(width=width, activation="gelu" if width == 64 else "silu")
+@pytest.mark.parametrize("width,n_layers", [(24, 3), (64, 2), (16, 1), (16, 0)])
+def test_fast_path_equals_torch(width, n_layers):
+    cfg = OperatorConfig(width=width, n_layers=n_layers, activation="gelu" if width == 64 else "silu")
     m = _trained_like(cfg, seed=width)
     fast = FastOperator(m)
     rng = np.random.default_rng(0)
@@ -203,3 +213,22 @@ def test_runtime_backends_agree(ckpt_dir, backend):
 def test_runtime_rejects_unknown_backend(ckpt_dir):
     with pytest.raises(ValueError, match="backend"):
         OperatorRuntime(ckpt_dir, backend="cuda")
+
+
+@pytest.mark.parametrize("backend", ["torch", "fast"])
+def test_field_builder_to_runtime_streaming_matches_windows(ckpt_dir, backend):
+    from snakeop.control.base import Observation
+    from snakeop.operator.fields import FieldBuilder
+
+    rng = np.random.default_rng(11)
+    fb = FieldBuilder(SPEC)
+    rt = OperatorRuntime(ckpt_dir, backend=backend)
+    ref = OperatorRuntime(ckpt_dir, backend="torch")
+    for k in range(30):
+        o = Observation(k / 80, rng.normal(0, 0.4, 15), rng.normal(0, 1, 15), rng.normal(0, 0.5, 15),
+                        rng.normal(0, 3, (16, 3)) + [0, 0, 9.8], rng.uniform(0, 8, 16), np.ones(16, bool))
+        if k == 12:
+            o.pressure[:] = np.nan
+        win = fb.update(o)
+        u = rt.step(fb.latest)  # a strided view straight from the ring buffer
+        np.testing.assert_allclose(u, ref.infer(win), atol=2e-5)

@@ -123,11 +123,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def _extend(sub) -> None:
     """Subcommands of the later pipeline stages (targets, train, evaluate, report, demo)."""
-    try:
-        from snakeop import pipeline_cli
-    except ImportError:
-        return
-    pipeline_cli.register(sub)
+    import importlib
+
+    for mod in ("snakeop.pipeline_cli", "snakeop.cli_learning"):
+        try:
+            m = importlib.import_module(mod)
+        except ImportError as exc:
+            if exc.name != mod:  # a real import error inside the module: surface it
+                raise
+            continue
+        m.register(sub)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -540,7 +540,7 @@ class CampaignConfig:
         return _from_dict(cls, d)
 
 
-def preset(name: str, **overrides: Any) -> CampaignConfig:
+def preset(name: str, /, **overrides: Any) -> CampaignConfig:
     """A named campaign configuration, with optional field overrides.
 
     * ``quick``: 8 scenarios × every registered controller, time limit 25 s, exit at
@@ -549,8 +549,8 @@ def preset(name: str, **overrides: Any) -> CampaignConfig:
 
     Args:
         name: one of `PRESETS`.
-        **overrides: `CampaignConfig` fields (``controllers`` as a sequence or a
-            comma-separated string); ``length_m`` sets ``space.length_m``.
+        **overrides: `CampaignConfig` fields (``name`` included; ``controllers`` as a
+            sequence or a comma-separated string); ``length_m`` sets ``space.length_m``.
 
     Raises:
         ValueError: unknown preset or field, or an invalid value.
@@ -558,6 +558,7 @@ def preset(name: str, **overrides: Any) -> CampaignConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: valid presets are {', '.join(PRESETS)}")
     overrides = dict(overrides)
+    out_name = overrides.get("name", name)
     length = overrides.pop("length_m", None)
     if name == "quick":
         base: dict[str, Any] = dict(name="quick", n_scenarios=8, time_limit_s=25.0,
@@ -565,7 +566,7 @@ def preset(name: str, **overrides: Any) -> CampaignConfig:
     else:
         base = dict(name="paper", n_scenarios=280, time_limit_s=60.0, space=ScenarioSpace(length_m=1.0),
                     workers=None)
-    base.update(store_path=f"runs/{name}/results.sqlite", out_dir=f"runs/{name}")
+    base.update(store_path=f"runs/{out_name}/results.sqlite", out_dir=f"runs/{out_name}")
     if "controllers" not in overrides:
         base["controllers"] = tuple(_valid_controllers())
     base.update(overrides)

@@ -101,6 +101,7 @@ class GaitController(Controller):
                            if cfg else None)
         n = sp.n_joints
         self._zeros = np.zeros(n)
+        self._n_malformed = 0
         self._q_prev = np.zeros(n)
         self._i_peak = sp.actuator.peak_current_a
         self._p_max = sp.sensors.max_safe_skin_load_n
@@ -115,6 +116,7 @@ class GaitController(Controller):
         ok = np.isfinite(q)
         if not ok.any():
             return None
+        q = np.clip(q, -np.pi, np.pi)  # an encoder cannot read more than a turn
         a = self._ema
         self._ms_q += a * (float(np.mean(q[ok] ** 2)) - self._ms_q)
         self._ms_cmd += a * (float(np.mean(self._q_prev[ok] ** 2)) - self._ms_cmd)
@@ -122,8 +124,36 @@ class GaitController(Controller):
             return None  # wave not yet ramped in
         return float(np.sqrt(self._ms_q / self._ms_cmd))
 
+    def _sanitise(self, obs: Observation) -> Observation:
+        """Shape-correct float arrays; a missing or malformed channel becomes all-NaN (missing)."""
+        sp = self.spec
+        nj, nl, ns = sp.n_joints, sp.n_links, len(sp.strip_names)
+
+        def arr(x, shape):
+            try:
+                a = np.asarray(x, dtype=float)
+            except (TypeError, ValueError):
+                a = np.empty(0)
+            if a.size != int(np.prod(shape)):
+                self._n_malformed += 1
+                return np.full(shape, np.nan)
+            return a.reshape(shape)
+
+        try:
+            t = float(obs.t)
+        except (TypeError, ValueError):
+            t = float("nan")
+        if not np.isfinite(t):
+            t = self.gait.t  # the controller's own clock
+        ok = np.asarray(obs.module_ok, dtype=bool) if obs.module_ok is not None else np.ones(nl, bool)
+        if ok.shape != (nl,):
+            ok = np.ones(nl, bool)
+        return Observation(t=t, q=arr(obs.q, (nj,)), qd=arr(obs.qd, (nj,)), current=arr(obs.current, (nj,)),
+                           accel=arr(obs.accel, (nl, 3)), pressure=arr(obs.pressure, (ns,)), module_ok=ok)
+
     def step(self, obs: Observation) -> Command:
         sp = self.spec
+        obs = self._sanitise(obs)
         da, dp, dk = self.policy(obs)
         info: dict = {}
         amp_scale = stiff_scale = None

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -213,13 +214,14 @@ class Calibration:
             raise ValueError("observations must contain at least one Observation")
         if not (contact_margin_n > 0):
             raise ValueError(f"contact_margin_n={contact_margin_n!r} must be > 0")
+        for o in observations:
+            _check_obs_shapes(spec, o)
         nom = cls.default(spec)
         q = np.stack([np.asarray(o.q, float) for o in observations])
         cur = np.stack([np.asarray(o.current, float) for o in observations])
         prs = np.stack([np.asarray(o.pressure, float) for o in observations])
         acc = np.stack([np.asarray(o.accel, float) for o in observations])
         ok = np.stack([np.asarray(o.module_ok, bool) for o in observations])
-        _check_obs_shapes(spec, observations[0])
         joint_ok = ok[:, 1:]
         strip_ok = ok[:, np.repeat(np.asarray(spec.instrumented_links), len(spec.sensors.pressure_strip_sides))]
 
@@ -238,12 +240,9 @@ class Calibration:
         else:
             drift = np.zeros(spec.n_joints)
         pv = np.where(strip_ok & np.isfinite(prs), prs, np.nan)
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmedian(pv, axis=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a strip without any valid sample
+            med = np.nanmedian(pv, axis=0)
         untouched = np.isfinite(pv) & (pv <= med + contact_margin_n)
         p0 = masked_mean(prs, untouched, np.asarray(nom.pressure_offset_n))
         a0 = masked_mean(acc, ok[:, :, None] & np.ones_like(acc, bool), np.asarray(nom.accel_static_m_s2))

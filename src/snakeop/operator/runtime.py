@@ -8,7 +8,8 @@ backends, all float32 and single-threaded, all with preallocated outputs:
   the spectral transforms and per-mode weights are fixed real matrices; the temporal
   convolutions run on a per-layer ring buffer, so a streaming tick does one tap of
   work per layer);
-- ``"onnx"``: onnxruntime on an exported graph (full window every tick).
+- ``"onnx"``: onnxruntime on exported graphs (the window graph for `infer`, the
+  streaming graph with explicit state for `step`).
 
 `infer(window)` evaluates a whole (C, S, T) window; `step(column)` consumes only the
 newest column (C, S) and carries state, and equals `infer` on the last T columns.
@@ -59,6 +60,7 @@ class FastOperator:
         cfg = model.config
         self.config = cfg
         self.n_s = cfg.n_s if n_s is None else n_s
+        self.width = cfg.width
         f32 = np.float32
         self.act = _act_np(cfg.activation)
         k = cfg.temporal_kernel
@@ -85,10 +87,23 @@ class FastOperator:
             g_int = np.stack([g[:, :m], g[:, m:]], axis=2).reshape(self.n_s, 2 * m)
             self.layers.append((fm.astype(f32), np.ascontiguousarray(g_int.astype(f32)),
                                 np.ascontiguousarray(wcat), *lin(pw)))
+        # Precompose the lifting P (linear) into the first operator layer: with
+        # h0 = feat Wl + bl, the layer's spectral and pointwise paths become maps of the
+        # (narrower) temporal features plus a constant (S, W) term.
+        self.first = None
+        if self.layers:
+            fm, g_int, wcat, pw_w, pw_b = self.layers[0]
+            f64 = np.float64
+            wl, bl = self.lift_w.astype(f64), self.lift_b.astype(f64)
+            a1 = np.einsum("fi,mio->mfo", wl, wcat.astype(f64))             # (M, F, 2W)
+            f1 = fm.astype(f64).sum(axis=1)                                   # F @ 1, (M,)
+            const_y = f1[:, None] * (bl @ wcat.astype(f64))                   # (M, 2W)
+            c1 = g_int.astype(f64) @ const_y.reshape(-1, self.width) + (bl @ pw_w.astype(f64) + pw_b)[None, :]
+            self.first = (fm, g_int, np.ascontiguousarray(a1.astype(f32)),
+                          np.ascontiguousarray((wl @ pw_w.astype(f64)).astype(f32)), c1.astype(f32))
         self.q1_w, self.q1_b = lin(model.proj1)
         self.q2_w, self.q2_b = lin(model.proj2)
         self.bounds = np.asarray(cfg.bounds, f32)
-        self.width = cfg.width
         self._init_rings()
         self.reset()
 
@@ -161,9 +176,17 @@ class FastOperator:
         """`head` without the errstate guard (the caller holds it)."""
         act = self.act
         w_ = self.width
-        h = feat @ self.lift_w
-        h += self.lift_b
-        for fm, g_int, wcat, pw_w, pw_b in self.layers:
+        if self.first is None:
+            h = feat @ self.lift_w
+            h += self.lift_b
+        else:
+            fm, g_int, a1, b1, c1 = self.first
+            y = np.matmul((fm @ feat)[:, None, :], a1)
+            z = g_int @ y.reshape(-1, w_)
+            z += feat @ b1
+            z += c1
+            h = act(z)
+        for fm, g_int, wcat, pw_w, pw_b in self.layers[1:]:
             c = fm @ h                                      # (M, W) even-extension coefficients
             y = np.matmul(c[:, None, :], wcat)              # (M, 1, 2W): [Re | Im] per mode
             z = g_int @ y.reshape(-1, w_)                    # (S, W) back on the grid
@@ -185,12 +208,15 @@ class OperatorRuntime:
     Args:
         checkpoint: a `Checkpoint`, or the path of a checkpoint directory.
         backend: "torch", "fast" (operator only) or "onnx".
-        onnx_path: an exported model (onnx backend); exported to a temp file if None.
+        onnx_path: an exported window graph (onnx backend); exported to a temp file if None.
+        onnx_step_path: an exported streaming graph (``export_onnx(..., streaming=True)``)
+            for `step` with the onnx backend (operator); exported to a temp file if None.
         n_threads: torch / onnxruntime intra-op threads (1 for the control loop).
     """
 
     def __init__(self, checkpoint: Checkpoint | str | Path, *, backend: str = "torch",
-                 onnx_path: str | Path | None = None, n_threads: int = 1) -> None:
+                 onnx_path: str | Path | None = None, onnx_step_path: str | Path | None = None,
+                 n_threads: int = 1) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r} must be one of {BACKENDS}")
         ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
@@ -211,19 +237,21 @@ class OperatorRuntime:
                 raise ValueError("backend='fast' supports the operator only (kind='operator')")
             self.fast = FastOperator(self.model)
         elif backend == "onnx":
-            import onnxruntime as ort
+            from snakeop.operator.export import INPUT_NAME, OUTPUT_NAME, export_onnx, onnx_session
 
-            from snakeop.operator.export import INPUT_NAME, OUTPUT_NAME, export_onnx
-
-            if onnx_path is None:
+            if onnx_path is None or (onnx_step_path is None and self.kind == "operator"):
                 self._tmp = tempfile.TemporaryDirectory()
+            if onnx_path is None:
                 onnx_path = export_onnx(ckpt, Path(self._tmp.name) / "model.onnx", dynamic_batch=False)
-            opts = ort.SessionOptions()
-            opts.intra_op_num_threads = n_threads
-            opts.inter_op_num_threads = 1
-            opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-            self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+            if onnx_step_path is None and self.kind == "operator":
+                onnx_step_path = export_onnx(ckpt, Path(self._tmp.name) / "step.onnx", streaming=True)
+            self.session = onnx_session(onnx_path, n_threads=n_threads)
             self._in_name, self._out_name = INPUT_NAME, OUTPUT_NAME
+            self.step_session = None
+            if onnx_step_path is not None:
+                self.step_session = onnx_session(onnx_step_path, n_threads=n_threads)
+                self._step_names = [i.name for i in self.step_session.get_inputs()]
+                self._col = np.zeros((1, cfg.n_channels, cfg.n_s), np.float32)
         # streaming window for backends that evaluate whole windows (onnx, recurrent torch)
         c, s, t = cfg.n_channels, cfg.n_s, cfg.window
         self._ring = np.zeros((c, s, 2 * t), np.float32)
@@ -239,6 +267,8 @@ class OperatorRuntime:
             self.fast.reset()
         if self.kind == "operator" and self.backend == "torch":
             self._state = self.model.init_state(1)
+        if self.backend == "onnx" and self.step_session is not None:
+            self._ort_state = [s.numpy().copy() for s in self.model.init_state(1)]
 
     def infer(self, window: np.ndarray) -> np.ndarray:
         """One full field window (C, S, T) → corrections (3, S) (operator) or (3, n_joints).
@@ -265,6 +295,12 @@ class OperatorRuntime:
             with torch.inference_mode():
                 u, self._state = self.model.step(torch.from_numpy(np.asarray(column, np.float32))[None], self._state)
                 np.copyto(self._out, u[0].numpy())
+            return self._out
+        if self.backend == "onnx" and self.step_session is not None:
+            np.copyto(self._col[0], column)
+            out = self.step_session.run(None, dict(zip(self._step_names, [self._col, *self._ort_state])))
+            self._ort_state = out[1:]
+            np.copyto(self._out, out[0][0])
             return self._out
         t = self.config.window
         p = self._rpos
