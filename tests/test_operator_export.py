@@ -138,6 +138,15 @@ def test_onnx_export_matches_torch_and_carries_metadata(ckpt_dir, tmp_path):
     assert not [n.op_type for n in proto.graph.node if "DFT" in n.op_type or "FFT" in n.op_type]
 
 
+def test_onnx_export_on_a_finer_grid(ckpt_dir, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from snakeop.operator.export import export_onnx, verify_onnx
+
+    ck = load_checkpoint(ckpt_dir)
+    path = export_onnx(ck, tmp_path / "op64.onnx", n_s=64)  # basis for S = 64 built at export
+    assert verify_onnx(ck.model, path, n_s=64) <= 1e-5
+
+
 def test_onnx_streaming_export_matches_torch_step(ckpt_dir, tmp_path):
     pytest.importorskip("onnxruntime")
     from snakeop.operator.export import export_onnx, read_onnx_metadata, verify_onnx_streaming

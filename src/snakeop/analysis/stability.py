@@ -881,7 +881,7 @@ def operator_lipschitz_estimate(model: Any, x_samples: Any, *, n_iter: int = 30,
             _, pullback = vjp(f, xb)
             for _ in range(n_iter):
                 _, jv = jvp(f, (xb,), (v,))
-                s = float(jv.norm())
+                s = float(jv.detach().norm())
                 if s == 0.0:
                     break
                 (w,) = pullback(jv)

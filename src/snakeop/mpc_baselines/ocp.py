@@ -395,27 +395,51 @@ class SmoothModel:
                            ["x", "u", "t", "h", "w", "p"], ["x_next", "r_dyn", "terms"])
 
 
-def _compile_with_derivatives(fn: ca.Function, *, key: str, hessian: bool) -> ca.Function:
+def _jacobian_wrt(fn: ca.Function, n_diff: int, name: str) -> ca.Function:
+    """``fn.jacobian()``'s signature, with derivatives only w.r.t. the first ``n_diff`` inputs.
+
+    The other inputs (time, step, weights, parameters) are constants of the NLP, so their
+    blocks are structurally zero: CasADi's own ``jacobian()`` would differentiate w.r.t.
+    the ~300 parameters too and make the compiled code many times slower.
+    """
+    ins = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+    outs = fn(*ins)
+    outs = [outs] if isinstance(outs, ca.SX) else list(outs)
+    outs_sym = [ca.SX.sym("out_" + fn.name_out(j), fn.sparsity_out(j)) for j in range(fn.n_out())]
+    jac, names = [], []
+    for j in range(fn.n_out()):
+        for i in range(fn.n_in()):
+            names.append(f"jac_{fn.name_out(j)}_{fn.name_in(i)}")
+            if i < n_diff:
+                jac.append(ca.jacobian(ca.vec(outs[j]), ca.vec(ins[i])))
+            else:
+                jac.append(ca.SX(outs[j].numel(), ins[i].numel()))
+    return ca.Function(name, ins + outs_sym, jac, [fn.name_in(i) for i in range(fn.n_in())]
+                       + ["out_" + fn.name_out(j) for j in range(fn.n_out())], names)
+
+
+def _compile_with_derivatives(fn: ca.Function, *, key: str, n_diff: int, hessian: bool) -> ca.Function:
     """C-generate fn with its Jacobian (and the Jacobian's Jacobian) into one cached .so.
 
-    CasADi's `external` finds the derivatives by name (``jac_<name>``, ``jac_jac_<name>``),
-    so the NLP's gradients and Hessians run compiled code too. Cached like
+    CasADi's `external` finds derivatives by name (``jac_<name>``, ``jac_jac_<name>``),
+    so the NLP's gradients (and, with ``hessian``, second derivatives) run compiled code.
+    Only the first ``n_diff`` inputs are differentiated (`_jacobian_wrt`). Cached like
     `casadi_dynamics.compile_function` (same folder), keyed by ``key``, the function's
     serialisation and the CasADi version.
     """
     cdir = cd._cache_dir()
     cdir.mkdir(parents=True, exist_ok=True)
-    h = hashlib.sha256((key + fn.serialize() + ca.__version__ + str(hessian)).encode()).hexdigest()[:16]
+    h = hashlib.sha256((key + fn.serialize() + ca.__version__ + str(hessian) + str(n_diff)).encode()).hexdigest()[:16]
     name = f"{fn.name()}_{h}"
     so = cdir / f"{name}.so"
     if not so.exists():
         with tempfile.TemporaryDirectory(dir=cdir) as tmp:
             cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
             cg.add(fn)
-            J = fn.jacobian()
+            J = _jacobian_wrt(fn, n_diff, "jac_" + fn.name())
             cg.add(J)
             if hessian:
-                cg.add(J.jacobian())
+                cg.add(_jacobian_wrt(J, n_diff, "jac_jac_" + fn.name()))
             cg.generate(tmp + os.sep)
             tmp_so = Path(tmp) / f"{name}.so"
             subprocess.run(["gcc", "-O1", "-fPIC", "-shared", str(Path(tmp) / f"{name}.c"), "-o", str(tmp_so)],
@@ -524,7 +548,7 @@ class OCPTeacher:
         N = o.n_knots
         stage = m.stage
         if o.codegen:
-            stage = _compile_with_derivatives(stage, key=m.key(), hessian=(o.hessian == "exact"))
+            stage = _compile_with_derivatives(stage, key=m.key(), n_diff=2, hessian=(o.hessian == "exact"))
         self.stage_fn = stage
         h = o.horizon_s / N
         t_end = h * np.arange(1, N + 1)

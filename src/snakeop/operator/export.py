@@ -4,8 +4,10 @@ The default exported graph is the full-window forward: input ``field`` (B, C, S,
 float32, output ``correction`` (B, 3, S) for the operator or (B, 3, n_joints) for the
 recurrent baseline. ``streaming=True`` (operator only) exports one tick instead:
 inputs ``column`` (1, C, S) and the temporal state ``state0..`` (see
-`GaitOperator.init_state`), outputs ``correction`` and ``state0_out..``. The model's joint names, channel list, normalisation constants, config and
-spec hash travel in the ONNX ``metadata_props`` (all values JSON strings).
+`GaitOperator.init_state`), outputs ``correction`` and ``state0_out..``.
+
+The model's joint names, channel list, normalisation constants, config and spec hash
+travel in the ONNX ``metadata_props`` (all values JSON strings).
 
 onnx / onnxruntime are optional dependencies (``pip install snakeop[onnx]``).
 """

@@ -223,7 +223,7 @@ class SpectralConv(nn.Module):
         return self._cache[key]
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        n_s = h.shape[1]
+        n_s = int(h.shape[1])  # static under ONNX tracing: the basis becomes a constant
         f, g = self.bases(n_s, h)
         c = torch.matmul(f, h)                                   # (B, M, W)
         wcat = torch.cat([self.weight_re, self.weight_im], dim=2)  # (M, W, 2W)

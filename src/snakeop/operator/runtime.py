@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from snakeop.operator.checkpoint import Checkpoint, load_checkpoint
-from snakeop.operator.model import GaitOperator
+from snakeop.operator.model import GaitOperator, spectral_basis
 from snakeop.operator.recurrent import grid_to_joints
 
 __all__ = ["OperatorRuntime", "FastOperator", "BACKENDS"]
@@ -50,6 +50,11 @@ def _act_np(name: str):
 
 class FastOperator:
     """Numpy float32 implementation of a `GaitOperator` (no autograd, no dispatch).
+
+    Weights are copied once and precomposed where the network is linear between
+    activations: the lifting P is folded into the first operator layer, the spectral
+    transforms are fixed matrices with interleaved (Re, Im) columns, and the temporal
+    convolutions keep one ring buffer per layer for streaming.
 
     Args:
         model: the torch operator whose weights are copied (once).
@@ -77,8 +82,6 @@ class FastOperator:
         self.lift_w, self.lift_b = lin(model.lift)
         self.layers = []
         for spec_layer, pw in zip(model.spectral, model.pointwise):
-            from snakeop.operator.model import spectral_basis
-
             fm, g = spectral_basis(self.n_s, cfg.n_modes)
             wcat = torch.cat([spec_layer.weight_re, spec_layer.weight_im], dim=2).detach().numpy().astype(f32)
             m = cfg.n_modes

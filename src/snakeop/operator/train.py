@@ -39,7 +39,9 @@ from torch import nn
 from snakeop.dynamics.spec import SnakeSpec
 from snakeop.operator.checkpoint import save_checkpoint
 from snakeop.control.base import Observation
-from snakeop.operator.fields import INERTIAL_CHANNELS, PRESSURE_CHANNELS, Calibration, FieldBuilder, body_grid, interpolation_matrix
+from snakeop.operator.fields import (
+    INERTIAL_CHANNELS, PRESSURE_CHANNELS, Calibration, FieldBuilder, body_grid, interpolation_matrix,
+)
 from snakeop.operator.model import GaitOperator, OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy, grid_to_joints
 
