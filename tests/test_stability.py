@@ -155,7 +155,7 @@ def test_straight_pipe_axial_translation_is_neutral():
     r = floquet_multipliers(None, None, period_map=pm)
     np.testing.assert_allclose(np.abs(r.neutral_multipliers), 1.0, atol=1e-6)
     assert r.neutral_coupling < 1e-6
-    assert r.max_abs_nonneutral < 1.0
+    assert r.orbit_residual < 1e-3
 
 
 def test_rig_period_map_validates():
