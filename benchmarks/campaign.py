@@ -53,7 +53,8 @@ def _run(tmp: Path, tag: str, **kw) -> dict:
 
 def main() -> None:
     use_ray = "--no-ray" not in sys.argv[1:]
-    out: dict = {"benchmark": "campaign", "cpu_count": os.cpu_count(), "loadavg_1min_at_start": os.getloadavg()[0], "trials": N_SCENARIOS * len(CONTROLLERS_BENCH),
+    out: dict = {"benchmark": "campaign", "cpu_count": os.cpu_count(), "loadavg_1min_at_start": os.getloadavg()[0],
+                 "trials": N_SCENARIOS * len(CONTROLLERS_BENCH),
                  "settings": "paper preset, 6 scenarios × (fixed, impedance), time limit 60 s, exit 1 m"}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)

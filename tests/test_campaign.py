@@ -103,6 +103,10 @@ def test_too_tight_bends_are_redrawn_and_counted():
         build_scene(scene_params(s))
     with pytest.raises(ValueError, match="no bend radius"):
         sample_design(space.with_(bend_radii_m=(0.2,)), 2, 0)
+    from snakeop.analysis.campaign import Payload
+
+    with pytest.raises(ValueError, match="cannot be built.*payload_link"):
+        sample_design(ScenarioSpace(fixtures=("straight",), payloads=(Payload(0.3, 40, 0.0),)), 1, 0)
 
 
 def test_trials_are_paired_with_a_seeded_controller_order(tmp_path):
@@ -112,7 +116,8 @@ def test_trials_are_paired_with_a_seeded_controller_order(tmp_path):
     assert len(tasks) == 20
     per = collections.defaultdict(list)
     for t in tasks:
-        per[t["controller"]].append((t["scenario"]["scenario_id"], t["seed"], json.dumps(t["scenario"]["disturbances"])))
+        sc = t["scenario"]
+        per[t["controller"]].append((sc["scenario_id"], t["seed"], json.dumps(sc["disturbances"])))
         assert t["task_id"] == make_trial_key("tiny", t["controller"], t["scenario"]["scenario_id"], t["seed"])
     assert per["fixed"] == per["impedance"]  # same scenarios, seeds and disturbances, in design order
     orders = [tuple(t["controller"] for t in tasks[i:i + 2]) for i in range(0, 20, 2)]
@@ -153,6 +158,24 @@ def test_cli_reports_bad_preset_and_controller(capsys, tmp_path):
     assert "unknown preset 'nope'" in capsys.readouterr().err
     assert main(["evaluate", "--controllers", "fixed,zzz", "--out", str(tmp_path)]) == 2
     assert "unknown controller(s) 'zzz'" in capsys.readouterr().err
+
+
+def test_only_privileged_references_get_the_scene():
+    from snakeop.analysis.campaign import _needs_privileged
+    from snakeop.control.registry import make_controller
+
+    class Declares:
+        def __init__(self, ref):
+            self.reference = ref
+
+    assert _needs_privileged("mpc_proprio", Declares(False)) is False  # its own word beats the name
+    assert _needs_privileged("anything", Declares(True)) is True
+    assert _needs_privileged("mpc_privileged", object()) is True  # undeclared: by name
+    assert _needs_privileged("fixed", object()) is False
+    assert _needs_privileged("fixed", make_controller("fixed")) is False
+    for name, want in (("mpc_privileged", True), ("mpc_proprio", False)):
+        if name in CONTROLLERS():
+            assert _needs_privileged(name, make_controller(name)) is want
 
 
 # ---------------------------------------------------------------------------------- running

@@ -225,8 +225,9 @@ def cmd_limit(args: argparse.Namespace) -> int:
                                workers=args.workers, address=args.address, progress=_progress(args, "limit"))
     for c in cells:
         if c["ok"]:
+            note = "" if c["stored"] else "  [not stored: ≤ 0]"
             print(f"{c['fixture']:>8} κ={c['clearance']:.2f}: best {100 * c['best_speed_m_s']:+.2f} cm/s "
-                  f"(nominal gait {100 * c['nominal_speed_m_s']:+.2f} cm/s){'' if c['stored'] else '  [not stored: ≤ 0]'}")
+                  f"(nominal gait {100 * c['nominal_speed_m_s']:+.2f} cm/s){note}")
         else:
             print(f"{c['fixture']:>8} κ={c['clearance']:.2f}: failed: {c['error']}")
     print(f"store {store}; {Path(args.out) / 'physical_limit.json'}")
@@ -280,7 +281,7 @@ def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int |
 
     Args:
         out: output folder.
-        fast: a smoke version (2 scenarios, 4 s trials, one physical-limit cell).
+        fast: a smoke version (2 scenarios, 2 s trials, one physical-limit cell).
         workers: local processes (default: all CPUs).
         progress: None (quiet), ``"tqdm"`` or ``"text"`` (a line with an ETA), per stage.
         log: where progress lines go.
@@ -289,7 +290,14 @@ def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int |
         Paths and counts: ``scenes``, ``limits``, ``campaign`` (`CampaignResult.to_dict`),
         ``report``, ``contours``, ``wall_s``.
     """
-    from snakeop.analysis.campaign import CampaignConfig, LimitConfig, ScenarioSpace, preset, run_campaign, run_physical_limit
+    from snakeop.analysis.campaign import (
+        CampaignConfig,
+        LimitConfig,
+        ScenarioSpace,
+        preset,
+        run_campaign,
+        run_physical_limit,
+    )
     from snakeop.analysis.report import write_report
     from snakeop.control.registry import CONTROLLERS
 
@@ -316,7 +324,7 @@ def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int |
     ctrls = tuple(CONTROLLERS())
     common = dict(controllers=ctrls, store_path=store, out_dir=str(out / "campaign"), workers=workers)
     if fast:
-        cfg = CampaignConfig(name="demo_fast", n_scenarios=2, time_limit_s=4.0, space=ScenarioSpace(length_m=0.6),
+        cfg = CampaignConfig(name="demo_fast", n_scenarios=2, time_limit_s=2.0, space=ScenarioSpace(length_m=0.6),
                              **common)
     else:
         cfg = preset("quick", **common)

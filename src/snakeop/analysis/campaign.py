@@ -345,8 +345,12 @@ def sample_design(space: ScenarioSpace, n_scenarios: int, seed: int) -> Design:
         ``payload_offset_m``, ``sensor_condition``, ``disturbance`` and ``disturbances``
         (the disturbance objects as dicts).
 
+    Every scenario's scene is built once here (a few ms each) so that an unbuildable
+    one fails at once rather than in a worker.
+
     Raises:
-        ValueError: bad arguments, or an elbow clearance that no bend radius fits.
+        ValueError: bad arguments, an elbow clearance that no bend radius fits, or a
+            scenario `build_scene` rejects (e.g. a payload link beyond the body).
     """
     from snakeop.dynamics.scene import build_scene
     from snakeop.dynamics.spec import SnakeSpec
@@ -404,6 +408,11 @@ def sample_design(space: ScenarioSpace, n_scenarios: int, seed: int) -> Design:
             else:
                 raise ValueError(f"no bend radius in bend_radii_m={space.bend_radii_m} fits an elbow at "
                                  f"clearance {clearance}: add a larger radius or drop that clearance")
+        else:
+            try:  # fail here, not in a worker hours into the campaign
+                build_scene(scene_params(sc), snake)
+            except SpecError as exc:
+                raise ValueError(f"scenario {i} ({fixture}, clearance {clearance}) cannot be built: {exc}") from None
         sid = scenario_id(sc)
         for _ in range(_MAX_RESAMPLE):  # same parameters and scene seed twice: redraw the scene seed
             if sid not in seen:
@@ -620,10 +629,19 @@ def build_trials(config: CampaignConfig, design: Design, *, code_version: str = 
 
 
 def _needs_privileged(name: str, controller: Any) -> bool:
+    """Whether the loop must hand a controller the scene (``run_traversal(privileged=True)``).
+
+    A controller says so itself through a bool ``needs_privileged`` or ``reference``
+    attribute (the privileged MPC sets ``reference = True``, the proprioceptive one
+    ``False``); otherwise its name decides (`snakeop.analysis.figures.is_reference`).
+    """
     from snakeop.analysis.figures import is_reference
 
-    return bool(getattr(controller, "privileged", False) or getattr(controller, "needs_privileged", False)
-                or is_reference(name))
+    for attr in ("needs_privileged", "reference"):
+        v = getattr(controller, attr, None)
+        if isinstance(v, bool):
+            return v
+    return is_reference(name)
 
 
 def _save_trace(path: str, log: Mapping[str, np.ndarray], hz: float, joint_s: Sequence[float], meta: dict) -> None:
@@ -637,6 +655,35 @@ def _save_trace(path: str, log: Mapping[str, np.ndarray], hz: float, joint_s: Se
     tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp.npz")
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, p)  # atomic: a killed worker never leaves a half-written trace
+
+
+_WATCHDOG_PERIOD_S = 1.0
+_watchdog_started = False
+
+
+def _watch_parent() -> None:
+    """In a multiprocessing worker, exit when the parent dies (e.g. ``kill -9`` of the campaign).
+
+    Spawned pool workers otherwise block on their task queue forever once their parent
+    is gone. Inline (workers=1) and Ray workers are not multiprocessing children and
+    start no watchdog.
+    """
+    global _watchdog_started
+    import multiprocessing
+    import threading
+
+    if _watchdog_started or multiprocessing.parent_process() is None:
+        return
+    _watchdog_started = True
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(_WATCHDOG_PERIOD_S)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="snakeop-parent-watchdog", daemon=True).start()
 
 
 def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
@@ -659,6 +706,7 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
     from snakeop.dynamics.rig import Rig
     from snakeop.dynamics.scene import build_scene, mjcf_hash
 
+    _watch_parent()
     t_start = time.perf_counter()
     key = task["task_id"]
     try:
@@ -899,6 +947,7 @@ def _limit_task(task: Mapping[str, Any]) -> dict[str, Any]:
     from snakeop.analysis.physical_limit import search_physical_limit
     from snakeop.dynamics.scene import SceneParams, build_scene
 
+    _watch_parent()
     t0 = time.perf_counter()
     base = {"task_id": task["task_id"], "fixture": task["fixture"], "clearance": task["clearance"],
             "friction": task["friction"]}

@@ -76,6 +76,8 @@ def run_traversal(rig: Rig, controller: Controller, *, config: LoopConfig = Loop
     obs = rig.reset(seed=seed)
     info = SceneInfo(spec=sp, forward_speed_m_s=config.forward_speed_m_s,
                      privileged=rig.scene if privileged else None)
+    if privileged and hasattr(controller, "attach"):
+        controller.attach(rig)  # the privileged MPC reference re-plans from the plant state
     controller.reset(info, seed=seed)
     dt = sp.control_period_s
     n_max = int(round(config.time_limit_s / dt))

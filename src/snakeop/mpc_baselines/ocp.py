@@ -548,7 +548,7 @@ class OCPTeacher:
         N = o.n_knots
         stage = m.stage
         if o.codegen:
-            stage = _compile_with_derivatives(stage, key=m.key(), n_diff=2, hessian=(o.hessian == "exact"))
+            stage = _compile_with_derivatives(stage, key=m.key(), n_diff=2, hessian=False)
         self.stage_fn = stage
         h = o.horizon_s / N
         t_end = h * np.arange(1, N + 1)
@@ -584,6 +584,8 @@ class OCPTeacher:
         self._terms_fn = ca.Function("terms", [z, P], [ca.sum2(Tm), rough])
         self.nlp = {"x": z, "p": P, "f": f, "g": g}
         opts: dict = {"print_time": False}
+        if o.hessian == "exact":
+            opts["hess_lag"] = self._hess_lag(z, P, X, U, p_model, weights, f, c)
         if o.solver == "ipopt":
             opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": o.max_iter,
                          "ipopt.tol": o.tol, "ipopt.acceptable_tol": 10 * o.tol, "ipopt.acceptable_iter": 5,
@@ -610,6 +612,46 @@ class OCPTeacher:
         res = ca.Function("res", [us, xs, ts_, ps], [r])
         self._step_solve = ca.rootfinder("fwd", "newton", res, {"abstol": 1e-10, "max_iter": 30,
                                                                 "error_on_fail": False})
+
+    def _hess_lag(self, z, P, X, U, p_model, weights, f, c) -> ca.Function:
+        """Exact Hessian of the Lagrangian, assembled from per-stage 63×63 blocks.
+
+        The gap constraints are linear in (x, u), so only the dynamics residual and the
+        stage costs contribute: H_k = ∇²_{(x_k, u_k)} [σ wᵀ terms_k + λ_rᵀ r_k], one SX
+        function (C-generated when ``codegen``) mapped over the stages and placed on the
+        block diagonal, plus the constant Hessian of the roughness and ridge terms on c.
+        """
+        m, o, N = self.model, self.ocp, self.ocp.n_knots
+        nx, nq = m.nx, m.nq
+        xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nq)
+        ts, hs, ws, ps = ca.SX.sym("t"), ca.SX.sym("h"), ca.SX.sym("w"), ca.SX.sym("p", m.np)
+        lam_r, sig = ca.SX.sym("lam_r", nq), ca.SX.sym("sigma")
+        _, r, terms = m.stage(xs, us, ts, hs, ws, ps)
+        lag = sig * ca.dot(ca.DM(weights), terms) + ca.dot(lam_r, r)
+        Hk = ca.hessian(lag, ca.vertcat(xs, us))[0]
+        Hf = ca.Function("snake_stage_hess", [xs, us, ts, hs, ws, ps, lam_r, sig], [Hk])
+        if o.codegen:
+            Hf = cd.compile_function(Hf, key=m.key(), flags=("-O1",))
+        lam_f = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", self.ng)
+        LG = ca.reshape(lam_g[2 * nq:], nx + nq, N)
+        Hs = Hf.map(N, "serial")(X[:, :N], U, ca.DM(self.t_end).T, self.h, ca.DM(self.w).T,
+                                 ca.repmat(p_model, 1, N), LG[nx:, :], lam_f)
+        blocks = ca.horzsplit(Hs, list(range(0, (N + 1) * (nx + nq), nx + nq)))
+        H = ca.diagcat(*blocks, ca.MX(nx, nx))
+        # constant part: roughness + ridge on c (the coefficients of stage 0)
+        cs = ca.SX.sym("c", m.nc)
+        nb = self.basis.n_coef
+        Cm = ca.reshape(cs, nb, 3)
+        sc2 = np.asarray(self.basis.scale) ** 2
+        rough = sum(sc2[ch] * ca.mtimes([Cm[:, ch].T, ca.DM(self.R), Cm[:, ch]]) for ch in range(3))
+        Hc = np.asarray(ca.evalf(ca.hessian(self.config.lambda_rough * rough / _V_REF_M_S + o.w_ridge * ca.sumsqr(cs),
+                                            cs)[0]))
+        E = np.zeros((self.nz, m.nc))
+        E[2 * nq:nx, :] = np.eye(m.nc)
+        H = H + lam_f * ca.DM(ca.sparsify(ca.DM(E @ Hc @ E.T)))
+        return ca.Function("hess_lag", [z, P, lam_f, lam_g], [ca.triu(H)], ["x", "p", "lam:f", "lam:g"],
+                           ["triu:hess:gamma:x:x"])
 
     # ---- parameters of one solve ------------------------------------------------------
     def walls_near(self, q: np.ndarray) -> np.ndarray:

@@ -1,0 +1,115 @@
+"""The MPC baselines: short traversals, command bounds, the proprioceptive width estimate."""
+
+from __future__ import annotations
+
+import math
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+import pytest
+
+from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.control.registry import CONTROLLERS, make_controller
+from snakeop.dynamics import casadi_dynamics as cd
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.dynamics.spec import SnakeSpec
+from snakeop.mpc_baselines.mpc import (
+    MPCConfig,
+    PrivilegedMPC,
+    ProprioceptiveMPC,
+    envelope_width,
+    proprioceptive_state,
+)
+from snakeop.mpc_baselines.ocp import state_from_plant
+from snakeop.mpc_baselines.teacher import TeacherConfig
+
+SMALL = TeacherConfig(horizon_s=1.0, skip_s=0.25, population=4, iterations=1)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene(SceneParams(fixture="straight", clearance=1.4, length_m=1.0))
+
+
+def _check_bounds(tr, spec):
+    log = tr.log
+    assert np.all(np.isfinite(log["q_cmd"]))
+    assert np.all(np.abs(log["q_cmd"]) <= spec.joint_limit_rad + 1e-12)
+    lo, hi = spec.actuator.stiffness_range_nm_per_rad
+    assert np.all(log["stiffness"] >= lo - 1e-12) and np.all(log["stiffness"] <= hi + 1e-12)
+
+
+def test_registered():
+    names = CONTROLLERS()
+    assert "mpc_privileged" in names and "mpc_proprio" in names
+    c = make_controller("mpc_privileged", SnakeSpec(), config=MPCConfig(teacher_config=SMALL))
+    assert isinstance(c, PrivilegedMPC) and PrivilegedMPC.reference is True
+    assert ProprioceptiveMPC.reference is False
+
+
+def test_privileged_mpc_short_traversal(scene):
+    spec = scene.snake
+    ctrl = PrivilegedMPC(config=MPCConfig(replan_s=1.0, teacher_config=SMALL))
+    tr = run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=4.0), privileged=True)
+    _check_bounds(tr, spec)
+    assert len(ctrl.plans) == 4  # t = 0, 1, 2, 3 s
+    assert all(p["solve_s"] > 0 for p in ctrl.plans)
+    # the solve time is reported as inference on the re-planning ticks
+    ti = tr.log["time_inference"]
+    assert np.count_nonzero(ti) == 4 and np.max(ti) > 0
+    # the plan's corrections are what the gait applies (amplitude channel, clipped by the bounds)
+    assert np.any(np.abs(tr.log["amp_corr"]) > 0)
+
+
+def test_privileged_mpc_needs_scene_and_rig(scene):
+    ctrl = PrivilegedMPC(config=MPCConfig(teacher_config=SMALL))
+    with pytest.raises(ValueError, match="privileged"):
+        run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=0.5), privileged=False)
+
+
+def test_proprio_mpc_traversal_and_width(scene):
+    spec = scene.snake
+    ctrl = ProprioceptiveMPC(config=MPCConfig(replan_s=2.0, teacher_config=SMALL))
+    tr = run_traversal(Rig(scene, seed=1), ctrl, config=LoopConfig(time_limit_s=6.0))
+    _check_bounds(tr, spec)
+    w = ctrl.passage_width_estimate()
+    assert ctrl.width_samples > 0 and w is not None
+    assert abs(w - scene.width_m) / scene.width_m < 0.30
+    assert len(ctrl.plans) >= 1
+
+
+def test_envelope_width_exact():
+    spec = SnakeSpec()
+    # a straight body is exactly one diameter wide
+    assert envelope_width(np.zeros(spec.n_joints), spec) == pytest.approx(spec.diameter_m, abs=1e-12)
+    # a zig-zag: headings 0, -2a, 0, -2a, ... (±a about an axis at -a): the 17 axis points
+    # alternate between two rows l sin(a) apart whose x-means coincide, so the principal
+    # axis is exactly parallel to the rows
+    a = 0.3
+    q = np.array([(-1) ** (i + 1) * 2 * a for i in range(spec.n_joints)])
+    expect = spec.link_length_m * math.sin(a) + spec.diameter_m
+    assert envelope_width(q, spec) == pytest.approx(expect, abs=1e-12)
+
+
+def test_proprioceptive_state_reconstruction(scene):
+    from snakeop.serpenoid import CorrectedGait, SerpenoidParams
+
+    spec = scene.snake
+    model = scene.compile()
+    q = 0.25 * np.sin(np.arange(spec.n_joints) * 0.9)
+    qd = 0.1 * np.cos(np.arange(spec.n_joints))
+    g = CorrectedGait(spec, SerpenoidParams.from_spec(spec))
+    st = proprioceptive_state(model, scene, q, qd, g, 1.0)
+    q18, v18 = state_from_plant(model, st)
+    np.testing.assert_allclose(q18[3:], q, atol=1e-12)
+    np.testing.assert_allclose(v18[3:], qd, atol=1e-12)
+    np.testing.assert_allclose(v18[:3], 0.0, atol=1e-12)
+    # the body's lateral envelope is centred on the channel centreline (y = 0)
+    P, _ = cd.point_states(q18, v18, [(k, 0.0, 0.0) for k in range(spec.n_links)]
+                           + [(spec.n_links - 1, -spec.link_length_m, 0.0)], spec)
+    _, lat, _ = scene.centreline.project(P)
+    assert lat.max() + lat.min() == pytest.approx(0.0, abs=2e-3)
+    assert lat.max() - lat.min() + spec.diameter_m == pytest.approx(envelope_width(q, spec), abs=2e-3)
