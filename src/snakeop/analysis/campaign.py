@@ -345,8 +345,8 @@ def sample_design(space: ScenarioSpace, n_scenarios: int, seed: int) -> Design:
         ``payload_offset_m``, ``sensor_condition``, ``disturbance`` and ``disturbances``
         (the disturbance objects as dicts).
 
-    Every scenario's scene is built once here (a few ms each) so that an unbuildable
-    one fails at once rather than in a worker.
+    Each distinct scene geometry is built once here (a few ms each) so that an
+    unbuildable scenario fails at once rather than in a worker.
 
     Raises:
         ValueError: bad arguments, an elbow clearance that no bend radius fits, or a
@@ -373,6 +373,19 @@ def sample_design(space: ScenarioSpace, n_scenarios: int, seed: int) -> Design:
     rejected: list[dict[str, Any]] = []
     scenarios: list[dict[str, Any]] = []
     seen: set[str] = set()
+    checked: dict[tuple, str | None] = {}
+
+    def build_error(sc: dict[str, Any]) -> str | None:
+        # geometry decides whether a scene builds; check each geometry once
+        key = tuple(sc[k] for k in ("fixture", "clearance", "bend_radius_m", "length_m", "payload_kg",
+                                    "payload_link", "payload_offset_m"))
+        if key not in checked:
+            try:
+                build_scene(scene_params(sc), snake)
+                checked[key] = None
+            except SpecError as exc:
+                checked[key] = str(exc)
+        return checked[key]
     for i in range(n):
         p = space.payloads[pay[i]]
         fixture, clearance = space.fixtures[fx[i]], space.clearances[kap[i]]
@@ -399,20 +412,15 @@ def sample_design(space: ScenarioSpace, n_scenarios: int, seed: int) -> Design:
                 r = space.bend_radii_m[j]
                 sc["bend_radius_m"] = r
                 sc["length_m"] = elbow_length_m(space.length_m, r, space.elbow_exit_margin_m)
-                try:
-                    build_scene(scene_params(sc), snake)
+                why = build_error(sc)
+                if why is None:
                     break
-                except SpecError as exc:
-                    rejected.append({"fixture": fixture, "clearance": clearance, "bend_radius_m": r,
-                                     "reason": str(exc)})
+                rejected.append({"fixture": fixture, "clearance": clearance, "bend_radius_m": r, "reason": why})
             else:
                 raise ValueError(f"no bend radius in bend_radii_m={space.bend_radii_m} fits an elbow at "
                                  f"clearance {clearance}: add a larger radius or drop that clearance")
-        else:
-            try:  # fail here, not in a worker hours into the campaign
-                build_scene(scene_params(sc), snake)
-            except SpecError as exc:
-                raise ValueError(f"scenario {i} ({fixture}, clearance {clearance}) cannot be built: {exc}") from None
+        elif (why := build_error(sc)) is not None:  # fail here, not in a worker hours into the campaign
+            raise ValueError(f"scenario {i} ({fixture}, clearance {clearance}) cannot be built: {why}")
         sid = scenario_id(sc)
         for _ in range(_MAX_RESAMPLE):  # same parameters and scene seed twice: redraw the scene seed
             if sid not in seen:
