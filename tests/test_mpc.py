@@ -113,3 +113,16 @@ def test_proprioceptive_state_reconstruction(scene):
     _, lat, _ = scene.centreline.project(P)
     assert lat.max() + lat.min() == pytest.approx(0.0, abs=2e-3)
     assert lat.max() - lat.min() + spec.diameter_m == pytest.approx(envelope_width(q, spec), abs=2e-3)
+
+
+def test_privileged_mpc_with_the_ocp_teacher(scene):
+    ocp = {"horizon_s": 0.6, "n_knots": 6, "skip_s": 0.2, "codegen": False, "max_iter": 5,
+           "anneal": ((0.01, 5e-4),)}
+    ctrl = PrivilegedMPC(config=MPCConfig(teacher="ocp", replan_s=1.0, ocp=ocp,
+                                          teacher_config=TeacherConfig(horizon_s=1.0, skip_s=0.25)))
+    tr = run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=1.5), privileged=True)
+    _check_bounds(tr, scene.snake)
+    assert len(ctrl.plans) == 2
+    assert all(p["status"] == "solved" or p["status"].startswith("failed: ") for p in ctrl.plans)
+    with pytest.raises(ValueError, match="unknown"):
+        MPCConfig(teacher="ocp", ocp={"horizon": 1.0})

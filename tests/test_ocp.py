@@ -208,3 +208,26 @@ def test_state_mapping_roundtrip(setup):
     mujoco.mj_forward(teacher.mj_model, d)
     head = d.site_xpos[teacher.mj_model.site("head_tip").id, :2]
     np.testing.assert_allclose(teacher._head_xy(q), head, atol=1e-9)
+
+
+def test_exact_hessian_of_lagrangian_matches_differences_of_its_gradient(setup):
+    scene, state, _ = setup
+    T = OCPTeacher(scene, config=TeacherConfig(horizon_s=0.8, skip_s=0.2),
+                   ocp=OCPConfig(**{**SMALL.__dict__, "hessian": "exact"}))
+    rng = np.random.default_rng(7)
+    z, P = _random_point(T, state, rng)
+    lam_f, lam_g = 1.3, rng.standard_normal(T.ng)
+    H = np.asarray(ca.DM(T.solver.get_function("nlp_hess_l")(z, P, lam_f, lam_g)))
+    H = H + H.T - np.diag(np.diag(H))  # the solver gets the upper triangle
+    grad_f, jac_g = T.solver.get_function("nlp_grad_f"), T.solver.get_function("nlp_jac_g")
+
+    def grad_lag(zz):
+        g = np.asarray(grad_f(zz, P)[1]).ravel()
+        J = np.asarray(ca.DM(jac_g(zz, P)[1]))
+        return lam_f * g + J.T @ lam_g
+
+    h = 1e-6
+    for _ in range(3):
+        d = rng.standard_normal(z.size)
+        fd = (grad_lag(z + h * d) - grad_lag(z - h * d)) / (2 * h)
+        np.testing.assert_allclose(H @ d, fd, rtol=1e-4, atol=1e-5 * (1 + np.abs(fd).max()))

@@ -276,13 +276,15 @@ def _contours(traces: list[str], fig_dir: Path) -> list[str]:
 
 
 def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int | None = None,
-             progress: str | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+             controllers: tuple[str, ...] | None = None, progress: str | None = None,
+             log: Callable[[str], None] = print) -> dict[str, Any]:
     """The whole pipeline, small: scenes, physical limit, the quick campaign, the report.
 
     Args:
         out: output folder.
         fast: a smoke version (2 scenarios, 2 s trials, one physical-limit cell).
         workers: local processes (default: all CPUs).
+        controllers: the campaign's controllers (default: every registered one).
         progress: None (quiet), ``"tqdm"`` or ``"text"`` (a line with an ETA), per stage.
         log: where progress lines go.
 
@@ -321,7 +323,7 @@ def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int |
         log(f"      {c['fixture']} κ={c['clearance']:g}: " + (f"{100 * c['best_speed_m_s']:+.2f} cm/s" if c["ok"]
                                                              else f"failed: {c['error']}"))
 
-    ctrls = tuple(CONTROLLERS())
+    ctrls = tuple(controllers) if controllers else tuple(CONTROLLERS())
     common = dict(controllers=ctrls, store_path=store, out_dir=str(out / "campaign"), workers=workers)
     if fast:
         cfg = CampaignConfig(name="demo_fast", n_scenarios=2, time_limit_s=2.0, space=ScenarioSpace(length_m=0.6),
@@ -358,8 +360,9 @@ def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int |
 def add_demo(sub: Any) -> None:
     p = sub.add_parser("demo", help="scenes, physical limit, the quick campaign and the report, end to end")
     p.add_argument("--out", default="demo_out", help="output folder")
-    p.add_argument("--fast", action="store_true", help="a ~1-minute smoke version")
+    p.add_argument("--fast", action="store_true", help="a smoke version (~1 minute)")
     p.add_argument("--workers", type=int, default=None, help="local processes (default: all CPUs)")
+    p.add_argument("--controllers", default=None, help="comma-separated controllers (default: all registered)")
     p.add_argument("--no-progress", action="store_true", help="no progress meter")
     p.set_defaults(fn=cmd_demo)
 
@@ -367,7 +370,9 @@ def add_demo(sub: Any) -> None:
 @_guard
 def cmd_demo(args: argparse.Namespace) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    summary = run_demo(args.out, fast=args.fast, workers=args.workers, progress=_progress_kind(args))
+    ctrls = tuple(_csv(args.controllers) or ()) or None
+    summary = run_demo(args.out, fast=args.fast, workers=args.workers, controllers=ctrls,
+                       progress=_progress_kind(args))
     return 0 if not summary["campaign"]["errors"] else 1
 
 

@@ -73,6 +73,7 @@ from snakeop.serpenoid import ImpedanceMap
 __all__ = ["OCPConfig", "OCPTeacher", "SmoothModel", "sample_plant_state", "state_from_plant"]
 
 _TWO_PI = 2.0 * math.pi
+SCHEMES = ("trapezoidal", "implicit_euler")
 _FAR_WALL = (100.0, 100.0, 0.0, 0.01, 0.01)  # a dummy box far away (open ground)
 _V_REF_M_S = 0.05  # progress speed scale
 _SLIP_REF_M_S = 0.05
@@ -98,6 +99,12 @@ class OCPConfig:
         w_slip, w_energy, w_torque, w_amp, w_clear, w_ridge: objective weights (O(1) terms).
         pen_tol_m: penetration allowed before the clearance penalty starts (m).
         wrap_resolve: re-solve once when the solution's phase wrap differs from the guess.
+        multi_start: without an explicit ``warm``, start from the best (smooth-model speed)
+            of the previous solution, the nominal gait and a short-wave guess.
+        scheme: "trapezoidal" (q_{k+1} = q_k + h (v_k + v_{k+1})/2, v implicit Euler; default)
+            or "implicit_euler" (q_{k+1} = q_k + h v_{k+1}). Measured on open ground at
+            h = 0.1 s: the default gait's speed is 20 cm/s (trapezoidal) vs 10 cm/s (implicit
+            Euler; 15.6 at h = 0.05) against MuJoCo's 25.9 cm/s.
     """
 
     horizon_s: float = 2.5
@@ -119,8 +126,12 @@ class OCPConfig:
     w_ridge: float = 1e-3
     pen_tol_m: float = 3e-3
     wrap_resolve: bool = True
+    multi_start: bool = True
+    scheme: str = "trapezoidal"
 
     def __post_init__(self) -> None:
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme={self.scheme!r} must be one of {SCHEMES}")
         if not 0 < self.horizon_s <= 6:
             raise ValueError(f"horizon_s={self.horizon_s} is outside its valid range (0, 6]")
         if not (isinstance(self.n_knots, int) and 4 <= self.n_knots <= 200):
@@ -208,7 +219,11 @@ class SmoothModel:
     """
 
     def __init__(self, spec, basis: FieldBasis, *, n_walls_per_point: int, gait_limits: tuple[float, float],
-                 gait_rates: tuple[float, float, float, float, float], pen_tol_m: float = 3e-3) -> None:
+                 gait_rates: tuple[float, float, float, float, float], pen_tol_m: float = 3e-3,
+                 scheme: str = "trapezoidal") -> None:
+        if scheme not in SCHEMES:
+            raise ValueError(f"scheme={scheme!r} must be one of {SCHEMES}")
+        self.scheme = scheme
         self.spec = spec
         self.basis = basis
         self.nq = 3 + spec.n_joints
@@ -239,10 +254,12 @@ class SmoothModel:
         self.stage = self._build()
 
     def key(self) -> str:
-        """Cache key of the stage function: spec hash, basis, K, gait settings, source version."""
-        src = Path(__file__).read_bytes()
+        """Cache key of the stage function: spec hash, basis, K, gait and contact settings.
+
+        (`_compile_with_derivatives` also hashes the function's serialisation, so any change
+        of the model's maths gives a new build.)"""
         txt = repr((cd.spec_hash(self.spec), self.basis, self.K, self.gait_limits, self.gait_rates, self.pen_tol_m,
-                    hashlib.sha256(src).hexdigest()[:16]))
+                    self.scheme))
         return hashlib.sha256(txt.encode()).hexdigest()[:16]
 
     def param_vector(self, **kw) -> np.ndarray:
@@ -366,7 +383,7 @@ class SmoothModel:
         p = ca.SX.sym("p", self.np)
         q, v, c = x[:nq], x[nq:2 * nq], x[2 * nq:]
         v1 = v + h * u
-        q1 = q + h * v1
+        q1 = q + h * v1 if self.scheme == "implicit_euler" else q + h * v + 0.5 * h * h * u
         r, tau_j, raw, ds = self.dyn_residual(q1, v1, u, t, c, p)
         # cost terms
         tan = self._p(p, "tangent")
@@ -527,7 +544,7 @@ class OCPTeacher:
         self.model = SmoothModel(self.spec, self.basis, n_walls_per_point=ocp.n_walls_per_point,
                                  gait_limits=(g.limits.limit_rad, g.limits.knee),
                                  gait_rates=(g.max_amp_rate, g.max_phase_rate, g.max_delta_amp, g.max_delta_phase,
-                                             g.max_amplitude_rad), pen_tol_m=ocp.pen_tol_m)
+                                             g.max_amplitude_rad), pen_tol_m=ocp.pen_tol_m, scheme=ocp.scheme)
         self.mj_model = scene.compile()
         self.evaluator = FieldEvaluator(scene, basis=self.basis, max_batch=2 + len(config.const_amp_grid))
         self.R = roughness_matrix(self.basis)
@@ -567,7 +584,7 @@ class OCPTeacher:
         x0 = P[m.np:]
         F = stage.map(N, "serial")
         Xn, Rd, Tm = F(X[:, :N], U, ca.DM(t_end).T, h, ca.DM(w).T, ca.repmat(p_model, 1, N))
-        gaps = Xn - X[:, 1:]
+        gaps = X[:, 1:] - Xn  # x_{k+1} − F(x_k, u_k): the form fatrop requires
         # stage-ordered constraints: initial (q, v), then per stage [gap_k ; r_dyn_k]
         g = ca.vertcat(X[:2 * nq, 0] - x0, ca.vec(ca.vertcat(gaps, Rd)))
         weights = ca.DM([-1.0, o.w_slip, o.w_energy, o.w_torque, o.w_amp, o.w_clear])
@@ -584,7 +601,7 @@ class OCPTeacher:
         self._terms_fn = ca.Function("terms", [z, P], [ca.sum2(Tm), rough])
         self.nlp = {"x": z, "p": P, "f": f, "g": g}
         opts: dict = {"print_time": False}
-        if o.hessian == "exact":
+        if o.hessian == "exact" and o.solver == "ipopt":  # fatrop builds its own (it has no hess_lag option)
             opts["hess_lag"] = self._hess_lag(z, P, X, U, p_model, weights, f, c)
         if o.solver == "ipopt":
             opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": o.max_iter,
@@ -596,7 +613,8 @@ class OCPTeacher:
             self.solver = ca.nlpsol("ocp", "ipopt", self.nlp, opts)
         else:
             opts.update({"structure_detection": "auto", "expand": False, "debug": False,
-                         "fatrop.print_level": 0, "fatrop.max_iter": o.max_iter, "fatrop.tol": o.tol})
+                         "equality": [True] * self.ng, "fatrop.max_iter": o.max_iter, "fatrop.tol": o.tol,
+                         "fatrop.print_level": int(os.environ.get("SNAKEOP_FATROP_PRINT", "0"))})
             self.solver = ca.nlpsol("ocp", "fatrop", self.nlp, opts)
         # bounds: coefficients boxed (stage 0 only: the gap constraints carry them)
         lbz = -np.inf * np.ones(self.nz)
@@ -606,19 +624,25 @@ class OCPTeacher:
         ubz[2 * nq:nx] = cb
         self.lbz, self.ubz = lbz, ubz
         # forward simulation of the smooth model: Newton on the stage's dynamics residual
-        xs, ts_, ps = ca.SX.sym("x", nx), ca.SX.sym("t"), ca.SX.sym("p", m.np)
-        us = ca.SX.sym("u", nq)
-        _, r, _ = m.stage(xs, us, ts_, h, 0.0, ps)
-        res = ca.Function("res", [us, xs, ts_, ps], [r])
+        xs, ts_, ps = ca.MX.sym("x", nx), ca.MX.sym("t"), ca.MX.sym("p", m.np)
+        us = ca.MX.sym("u", nq)
+        _, r, _ = stage(xs, us, ts_, h, 0.0, ps)  # the compiled stage (with its Jacobian) when codegen
+        hs_ = ca.MX.sym("h")
+        _, r_h, _ = stage(xs, us, ts_, hs_, 0.0, ps)
+        res = ca.Function("res", [us, xs, ts_, hs_, ps], [r_h])
+        self._res_fn = res
         self._step_solve = ca.rootfinder("fwd", "newton", res, {"abstol": 1e-10, "max_iter": 30,
                                                                 "error_on_fail": False})
+        self._step_solve_ls = ca.rootfinder("fwd_ls", "kinsol", res, {"strategy": "linesearch", "abstol": 1e-10,
+                                                                      "max_iter": 200, "error_on_fail": False,
+                                                                      "print_level": 0})
 
     def _hess_lag(self, z, P, X, U, p_model, weights, f, c) -> ca.Function:
         """Exact Hessian of the Lagrangian, assembled from per-stage 63×63 blocks.
 
         The gap constraints are linear in (x, u), so only the dynamics residual and the
         stage costs contribute: H_k = ∇²_{(x_k, u_k)} [σ wᵀ terms_k + λ_rᵀ r_k], one SX
-        function (C-generated when ``codegen``) mapped over the stages and placed on the
+        function mapped over the stages and placed on the
         block diagonal, plus the constant Hessian of the roughness and ridge terms on c.
         """
         m, o, N = self.model, self.ocp, self.ocp.n_knots
@@ -629,9 +653,9 @@ class OCPTeacher:
         _, r, terms = m.stage(xs, us, ts, hs, ws, ps)
         lag = sig * ca.dot(ca.DM(weights), terms) + ca.dot(lam_r, r)
         Hk = ca.hessian(lag, ca.vertcat(xs, us))[0]
+        # evaluated by CasADi's SX virtual machine even with ``codegen``: its C code is ~29 MB
+        # and gcc -O1 did not finish within 10 minutes on this machine
         Hf = ca.Function("snake_stage_hess", [xs, us, ts, hs, ws, ps, lam_r, sig], [Hk])
-        if o.codegen:
-            Hf = cd.compile_function(Hf, key=m.key(), flags=("-O1",))
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", self.ng)
         LG = ca.reshape(lam_g[2 * nq:], nx + nq, N)
@@ -655,12 +679,12 @@ class OCPTeacher:
 
     # ---- parameters of one solve ------------------------------------------------------
     def walls_near(self, q: np.ndarray) -> np.ndarray:
-        """(P, K, 5) the K nearest wall boxes of every wall contact point at configuration q."""
+        """(P, K, 5) the K nearest wall boxes of every wall contact point at q, and (P, M) clearances (m)."""
         m = self.model
         Pw, _ = cd.point_states(q, np.zeros_like(q), m.wall_pts, self.spec)
         W = np.asarray(self.scene.walls, dtype=float).reshape(-1, 5)
         if W.shape[0] == 0:
-            return np.tile(np.asarray(_FAR_WALL), (m.P, m.K, 1))
+            return np.tile(np.asarray(_FAR_WALL), (m.P, m.K, 1)), np.full((m.P, 1), np.inf)
         D = np.stack([wall_sdf(Pw, W[j:j + 1], radius=self.spec.radius_m)[0] for j in range(W.shape[0])], axis=1)
         order = np.argsort(D, axis=1)
         idx = np.stack([order[:, min(k, W.shape[0] - 1)] for k in range(m.K)], axis=1)
@@ -716,12 +740,19 @@ class OCPTeacher:
         U = []
         u = np.zeros(m.nq)
         res_max = 0.0
+        n_fallback = 0
         for k in range(n):
             tk = (k + 1) * self.h
-            u = np.asarray(self._step_solve(u, x, tk, p)).ravel()
-            xn, r, _ = m.stage(x, u, tk, self.h, 0.0, p)
-            res_max = max(res_max, float(np.max(np.abs(np.asarray(r)))))
-            x = np.asarray(xn).ravel()
+            xn, u, r = self._robust_step(x, u, tk, self.h, p)
+            if r > 1e-6:  # no root at this step from here: integrate it in 4 sub-steps (guess only)
+                n_fallback += 1
+                xs_, us_ = x, u
+                for j in range(4):
+                    xs_, us_, _ = self._robust_step(xs_, us_, tk - self.h + (j + 1) * self.h / 4, self.h / 4, p)
+                xn, u = xs_, us_
+                r = float(np.max(np.abs(np.asarray(self._res_fn(u, x, tk, self.h, p)))))
+            res_max = max(res_max, r)
+            x = xn
             X.append(x)
             U.append(u)
         X = np.stack(X, 1)
@@ -732,7 +763,27 @@ class OCPTeacher:
         t = self.h * np.arange(n + 1)
         i0 = int(np.searchsorted(t, self.ocp.skip_s - 1e-9))
         speed = float(tan @ (com[-1] - com[i0]) / max(t[-1] - t[i0], 1e-9))
-        return {"X": X, "U": U, "t": t, "residual": res_max, "p": Pv, "com": com, "com_speed": speed}
+        ok = bool(np.isfinite(speed) and res_max < 1e-6 and np.all(np.isfinite(X)))
+        return {"X": X, "U": U, "t": t, "residual": res_max, "p": Pv, "com": com, "com_speed": speed, "ok": ok,
+                "n_fallback": n_fallback}
+
+    def _robust_step(self, x: np.ndarray, u: np.ndarray, t: float, h: float, p: np.ndarray):
+        """One step of the smooth model: Newton, then KINSOL with line search; (x_next, u, max|r|)."""
+        best = None
+        for solver, u0 in ((self._step_solve, u), (self._step_solve_ls, u), (self._step_solve_ls, np.zeros_like(u))):
+            try:
+                uu = np.asarray(solver(u0, x, t, h, p)).ravel()
+            except RuntimeError:
+                continue
+            r = float(np.max(np.abs(np.asarray(self._res_fn(uu, x, t, h, p))))) if np.all(np.isfinite(uu)) \
+                else np.inf
+            if best is None or r < best[1]:
+                best = (uu, r)
+            if r < 1e-8:
+                break
+        uu, r = best if best is not None else (u, np.inf)
+        xn, _, _ = self.stage_fn(x, uu, t, h, 0.0, p)
+        return np.asarray(xn).ravel(), uu, r
 
     # ---- solve --------------------------------------------------------------------------
     def solve(self, state: PlantState, *, warm: np.ndarray | None = None, check: bool = True) -> TeacherResult:
@@ -758,9 +809,28 @@ class OCPTeacher:
             c0 = self._warm["coefs"].copy()
         else:
             c0 = np.zeros((3, nb))
-        stats_all: list = []
+        # initial guess: the best (smooth-model speed) of the warm start, the nominal gait and
+        # the short-wave guess that pipes need (ΔA < 0, Δφ < 0): the problem is non-convex
+        sims: dict = {}
+        z0 = None
+        if o.multi_start and warm is None:
+            e0, s0 = o.anneal[0]
+            cands = [c0, np.zeros((3, nb)), self._short_wave_guess()]
+            best = None
+            for i, cc in enumerate(cands):
+                if i and any(np.array_equal(cc, d) for d in cands[:i]):
+                    continue
+                sim = self.simulate(state, cc, eps=e0, smooth=s0)
+                sims[i] = sim["com_speed"]
+                if sim["ok"] and (best is None or sim["com_speed"] > best[0]):
+                    best = (sim["com_speed"], cc, sim)
+            if best is not None:
+                c0 = best[1]
+                z0 = self._pack(best[2]["X"], best[2]["U"])
+        stats_all: list = [{"start_speeds_m_s": sims}] if sims else []
         lam_x = lam_g = None
-        status, iters, n_evals, z, obj = "failed: not run", 0, 0, None, float("nan")
+        status, iters, n_evals, obj = "failed: not run", 0, 0, float("nan")
+        z = z0
         for attempt in range(2 if o.wrap_resolve else 1):
             wrap_used = self._wrap_of(state, c0)
             for si, (eps, smooth) in enumerate(o.anneal):
@@ -808,6 +878,14 @@ class OCPTeacher:
             res.check = check_label(self.evaluator, state, coefs, self.config)
         res.solve_time_s = time.perf_counter() - t0
         return res
+
+    def _short_wave_guess(self) -> np.ndarray:
+        """Coefficients of ΔA ≈ −0.25 rad, Δφ ≈ −0.9 rad (uniform), clipped to the bounds."""
+        c = np.zeros((3, self.basis.n_coef))
+        sc = self.basis.scale
+        c[0, 0] = -0.25 / sc[0]
+        c[1, 0] = -0.9 / sc[1]
+        return np.clip(c, -self.config.coef_bound, self.config.coef_bound)
 
     def _wrap_of(self, state: PlantState, coefs: np.ndarray) -> np.ndarray:
         g = state.gait

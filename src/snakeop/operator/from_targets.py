@@ -13,13 +13,15 @@ from typing import Sequence
 
 import numpy as np
 
-from snakeop.control.base import Observation
-from snakeop.dynamics.scene import FIXTURES
 from snakeop.dynamics.spec import SnakeSpec
-from snakeop.operator.fields import Calibration, FieldBuilder, body_grid
-from snakeop.operator.train import OperatorDataset
+from snakeop.operator.fields import Calibration
+from snakeop.operator.train import OperatorDataset, merge_training_sets, training_set_from_arrays
 
-__all__ = ["calibration_routine", "fields_from_windows", "load_training_set"]
+__all__ = ["calibration_routine", "load_training_set", "GEOMETRY_GROUP"]
+
+#: the context key that groups samples by passage geometry for the held-out split
+GEOMETRY_GROUP = "geometry_group"
+_CLEARANCE_BANDS = (1.2, 1.4, 1.6)
 
 
 def calibration_routine(spec: SnakeSpec, *, seed: int = 0, duration_s: float = 4.0,
@@ -48,22 +50,6 @@ def calibration_routine(spec: SnakeSpec, *, seed: int = 0, duration_s: float = 4
     return Calibration.fit(spec, observations, commanded_q=np.asarray(commanded))
 
 
-def fields_from_windows(arrays: dict[str, np.ndarray], spec: SnakeSpec, calibration: Calibration, *,
-                        n_s: int = 32) -> np.ndarray:
-    """Field windows (N, C, S, W) from stored raw windows (``obs_*`` arrays, (N, W, ...))."""
-    n, W = arrays["obs_q"].shape[:2]
-    fb = FieldBuilder(spec, calibration, n_s=n_s, window=W)
-    out = np.empty((n, *fb.shape), np.float32)
-    for i in range(n):
-        fb.reset()
-        for k in range(W):
-            fb.update(Observation(t=float(arrays["obs_t"][i, k]), q=arrays["obs_q"][i, k], qd=arrays["obs_qd"][i, k],
-                                  current=arrays["obs_current"][i, k], accel=arrays["obs_accel"][i, k],
-                                  pressure=arrays["obs_pressure"][i, k], module_ok=arrays["obs_module_ok"][i, k]))
-        out[i] = fb.window_view()
-    return out
-
-
 def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration: Calibration, *,
                       n_s: int = 32, accepted_only: bool = True) -> OperatorDataset:
     """Concatenate teacher datasets (e.g. DAgger rounds) into an `OperatorDataset`."""
@@ -71,24 +57,16 @@ def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration:
 
     keys = ["obs_t", "obs_q", "obs_qd", "obs_current", "obs_accel", "obs_pressure", "obs_module_ok", "target_u",
             "ctx_fixture", "ctx_clearance", "ctx_friction", "ctx_bend_radius_m", "ctx_payload_offset_m",
-            "ctx_scene_seed", "dagger_round"]
+            "ctx_payload_kg", "ctx_scene_hash", "dagger_round"]
     parts = []
     for p in paths:
         rd = DatasetReader(str(p))
         a = rd.arrays(keys, accepted_only=accepted_only)
-        s_grid = np.asarray(rd.constant("s_grid"), dtype=float)
-        U = a["target_u"].astype(np.float64)
-        grid = body_grid(n_s)
-        if s_grid.shape != grid.shape or not np.allclose(s_grid, grid):
-            U = np.stack([np.stack([np.interp(grid, s_grid, U[i, c]) for c in range(3)]) for i in range(len(U))])
-        fixture = np.array([FIXTURES.index(f.decode() if isinstance(f, bytes) else str(f)) for f in a["ctx_fixture"]])
-        ctx = {"fixture_id": fixture.astype(np.int64), "clearance": a["ctx_clearance"], "friction": a["ctx_friction"],
-               "bend_radius_m": np.nan_to_num(a["ctx_bend_radius_m"], nan=0.0),
-               "payload_offset_m": a["ctx_payload_offset_m"], "scene_id": a["ctx_scene_seed"].astype(np.int64)}
-        X = fields_from_windows(a, spec, calibration, n_s=n_s)
-        parts.append(OperatorDataset(X=X, U=U.astype(np.float32), context=ctx))
-    if len(parts) == 1:
-        return parts[0]
-    from snakeop.operator.train import merge_training_sets
-
-    return merge_training_sets(*parts)
+        ds = training_set_from_arrays(a, spec, s_grid=np.asarray(rd.constant("s_grid"), dtype=float),
+                                      calibration=calibration, n_s=n_s, window=int(a["obs_q"].shape[1]))
+        ds.context["bend_radius_m"] = np.nan_to_num(ds.context["bend_radius_m"], nan=0.0)
+        # held out by passage geometry, not at random: clearance bands x fixture
+        ds.context["geometry_group"] = np.array([f"{f}:{int(np.digitize(k, _CLEARANCE_BANDS))}" for f, k in
+                                                 zip(ds.context["fixture_id"], ds.context["clearance"])])
+        parts.append(ds)
+    return parts[0] if len(parts) == 1 else merge_training_sets(*parts)
