@@ -101,22 +101,22 @@ def run_timing(n: int, variants: list[str]) -> dict:
     return out
 
 
-def run_labels(n: int, ocp_kw: dict) -> dict:
+def run_labels(n: int, ocp_kw: dict, *, shooting: bool = True) -> dict:
     states = state_set(n)
     cfg = TeacherConfig(horizon_s=4.0)
     rows = []
     ocps, shoots = {}, {}
     for name, sc, st in states:
         o = ocps.setdefault(id(sc), OCPTeacher(sc, config=cfg, ocp=OCPConfig(**ocp_kw)))
-        s = shoots.setdefault(id(sc), ShootingTeacher(sc, config=cfg))
-        ro = o.solve(st, warm=np.zeros((3, cfg.n_coef)))
-        rs = s.solve(st)
+        ro = o.solve(st)
+        rs = shoots.setdefault(id(sc), ShootingTeacher(sc, config=cfg)).solve(st) if shooting else None
         row = {"state": name,
                "ocp": {"status": ro.status, "accepted": ro.check.accepted, "margin_m": ro.check.margin_m,
                        "progress_m": ro.check.progress_label, "model_speed_m_s": ro.speed_m_s,
-                       "time_s": ro.solve_time_s, "coefs": np.round(ro.coefs, 3).tolist()},
+                       "time_s": ro.solve_time_s, "solve_only_s": ro.extra.get("solve_only_s"),
+                       "iterations": ro.iterations, "coefs": np.round(ro.coefs, 3).tolist()},
                "shooting": {"status": rs.status, "accepted": rs.check.accepted, "margin_m": rs.check.margin_m,
-                            "progress_m": rs.check.progress_label, "time_s": rs.solve_time_s},
+                            "progress_m": rs.check.progress_label, "time_s": rs.solve_time_s} if rs else None,
                "nominal_m": ro.check.progress_nominal, "best_const_m": ro.check.progress_best_const,
                "check_horizon_s": ro.check.horizon_s}
         rows.append(row)
@@ -128,7 +128,8 @@ def run_labels(n: int, ocp_kw: dict) -> dict:
         return {"accepted_fraction": float(np.mean(acc)), "median_margin_m": float(np.median(mar)),
                 "mean_margin_m": float(np.mean(mar)), "median_time_s": float(np.median([r[key]["time_s"] for r in rows]))}
 
-    return {"n_states": n, "ocp_config": ocp_kw, "ocp": summ("ocp"), "shooting": summ("shooting"), "rows": rows}
+    return {"n_states": n, "ocp_config": ocp_kw, "ocp": summ("ocp"), "shooting": summ("shooting") if shooting else None,
+            "ocp_converged": float(np.mean([r["ocp"]["status"] == "solved" for r in rows])), "rows": rows}
 
 
 def main() -> None:
@@ -137,12 +138,13 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=10)
     ap.add_argument("--variants", default="ipopt_lbfgs_codegen,ipopt_lbfgs_sx,ipopt_exact_sx,fatrop_exact_sx,shooting")
     ap.add_argument("--ocp", default="{}", help="OCPConfig overrides as JSON (labels mode)")
+    ap.add_argument("--no-shooting", action="store_true", help="labels mode: OCP only")
     a = ap.parse_args()
     t0 = time.perf_counter()
     if a.mode == "timing":
         out = run_timing(a.n, [v for v in a.variants.split(",") if v])
     else:
-        out = run_labels(a.n, json.loads(a.ocp))
+        out = run_labels(a.n, json.loads(a.ocp), shooting=not a.no_shooting)
     out["wall_s"] = time.perf_counter() - t0
     print(json.dumps(out))
 

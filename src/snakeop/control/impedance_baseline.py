@@ -15,8 +15,12 @@ the phase lag (that is what separates it from the operator). Spatial smoothing a
 the body (a 3-tap kernel) keeps neighbouring joints consistent. Missing (NaN)
 channels count as unloaded.
 
-Tuning: `tune_impedance_baseline` grid-searches (g_k, g_a, L0) on validation scenes
-disjoint from the test scenes; the chosen values are the defaults below.
+Tuning (`snakeop.control.tuning`, ``python -m snakeop.control.tuning``): a grid of
+3 × 2 × 2 = 12 (g_k, g_a, L0) configurations on 6 validation scenes (seeds 10 001+,
+never in a campaign design), 72 traversals of ≤ 25 s. The defaults below are the best
+(g_k = 2, g_a = 0.8, L0 = 0.2: mean progress +1.8 cm, vs −6.8 cm for the worst); no
+configuration reached the exit of any validation scene — without a phase change the
+body wave stays too long for the passages.
 """
 
 from __future__ import annotations
@@ -35,9 +39,9 @@ __all__ = ["ImpedanceGains", "ImpedanceAdaptive"]
 class ImpedanceGains:
     """Admittance gains of the impedance-only baseline (dimensionless, ``tau_s`` in s)."""
 
-    g_k: float = 1.0
+    g_k: float = 2.0
     g_a: float = 0.8
-    load_threshold: float = 0.35
+    load_threshold: float = 0.2
     tau_s: float = 0.4
 
     def __post_init__(self) -> None:
@@ -75,7 +79,7 @@ class ImpedanceAdaptive(GaitController):
         cur = np.abs(np.nan_to_num(np.asarray(obs.current, dtype=float), nan=0.0, posinf=0.0, neginf=0.0))
         pres = np.nan_to_num(np.asarray(obs.pressure, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
         p_j = (self._strip_to_joint @ np.clip(pres, 0.0, self._p_max)) / self._p_max
-        load = np.maximum(np.clip(cur / self._i_cont, 0.0, 5.0), p_j)
+        load = np.maximum(np.clip(cur, 0.0, 1e6) / self._i_cont, p_j).clip(0.0, 5.0)
         load = np.convolve(load, [0.25, 0.5, 0.25], mode="same")
         excess = np.maximum(load - g.load_threshold, 0.0)
         A = self.spec.gait.amplitude_rad

@@ -18,8 +18,8 @@ plan, sampled at the joints, and re-plans every ``replan_s`` seconds:
 
 The solve is blocking (it runs inside the control tick that re-plans); its real duration
 is reported in ``timing()['inference']`` on that tick, and every plan's `TeacherResult`
-is kept in ``plans``. A failed plan keeps the previous corrections (recorded, never a
-silent zero).
+is kept in ``plans`` (status, solve time, whether it was used). A failed plan keeps the
+previous corrections (recorded, never a silent zero).
 """
 
 from __future__ import annotations
@@ -61,6 +61,8 @@ class MPCConfig:
         width_window: width samples kept for the running median (proprioceptive).
         clearance_step: the planning channel's κ is rounded to this (teachers are cached per κ).
         friction_guess: liner friction of the planning channel (proprioceptive: unknown, nominal).
+        accept_max_iter: use an OCP iterate that stopped at the iteration limit (finite, status
+            "failed: Maximum_Iterations_Exceeded") as the plan; other failures keep the last plan.
     """
 
     teacher: str = "shooting"
@@ -73,6 +75,7 @@ class MPCConfig:
     width_window: int = 240
     clearance_step: float = 0.05
     friction_guess: float = 0.45
+    accept_max_iter: bool = True
 
     def __post_init__(self) -> None:
         if self.teacher not in TEACHERS:
@@ -113,13 +116,18 @@ class _PlanningMixin:
 
     def _apply_plan(self, teacher, state: PlantState, t: float) -> None:
         t0 = time.perf_counter()
-        res = teacher.solve(state, warm=self._coefs, check=False)
+        try:
+            res = teacher.solve(state, warm=self._coefs, check=False)
+            status, coefs = res.status, res.coefs
+        except ValueError as exc:  # e.g. an infeasible (reconstructed) state: keep the last plan
+            status, coefs = f"failed: {exc}", np.full((3, teacher.basis.n_coef), np.nan)
         dt = time.perf_counter() - t0
-        ok = np.all(np.isfinite(res.coefs)) and not res.status.startswith("failed")
+        usable = not status.startswith("failed") or (self.config.accept_max_iter and "Maximum_Iterations" in status)
+        ok = bool(np.all(np.isfinite(coefs)) and usable)
         if ok:
-            self._coefs = res.coefs.copy()
-            self._corr = teacher.evaluator.joint_corrections(res.coefs)
-        self.plans.append({"t": t, "status": res.status, "solve_s": dt, "coefs": res.coefs.tolist(), "used": bool(ok)})
+            self._coefs = coefs.copy()
+            self._corr = teacher.evaluator.joint_corrections(coefs)
+        self.plans.append({"t": t, "status": status, "solve_s": dt, "coefs": np.asarray(coefs).tolist(), "used": ok})
         self._timing["inference"] = dt
 
     def _corrections(self):

@@ -4,20 +4,28 @@ From a MuJoCo state (mapped by `from_mujoco_state`) and the gait's phase state, 
 teacher optimises the correction field's coefficients c (3 × n_coef, `FieldBasis`) over
 a horizon of H seconds (N knots, step h = H/N).
 
-Transcription (implicit Euler, accelerations as decision variables): the stage state is
-x_k = (q_k, v_k, c) (c is carried as a constant state, c_{k+1} = c_k, so that every stage
-depends only on its own (x_k, u_k) and the problem has the banded structure `fatrop`
-needs), the stage control is u_k = a_k, and
+Transcription (accelerations as decision variables): the stage state is x_k = (q_k, v_k, c)
+(c is carried as a constant state, c_{k+1} = c_k, so that every stage depends only on its
+own (x_k, u_k) and the problem has the banded structure `fatrop` needs), the stage
+control is u_k = a_k, and
 
-    v_{k+1} = v_k + h a_k,     q_{k+1} = q_k + h v_{k+1}                     (gap, explicit)
+    v_{k+1} = v_k + h a_k,  q_{k+1} = q_k + h (v_k + v_{k+1})/2   (gap, explicit; trapezoidal
+                                                                  in q, implicit Euler in v)
     rnea(q_{k+1}, v_{k+1}, a_k) − τ_servo(q_{k+1}, v_{k+1}, t_{k+1}; c)
                                 − τ_contact(q_{k+1}, v_{k+1}) = 0         (path, per stage)
 
-so the dynamics are an inverse-dynamics residual, no mass-matrix inverse. ONE SX stage
-function is built per robot and contact layout, C-generated with its first and second
-derivatives (cached on disk, keyed by the spec hash) and ``map``-ped over the horizon;
-the ``nlpsol`` is built once per teacher and re-called with parameters (initial state,
-gait state, walls near the body, contact smoothing, friction calibration).
+so the dynamics are an inverse-dynamics residual, no mass-matrix inverse ("implicit_euler",
+q_{k+1} = q_k + h v_{k+1}, is the other `OCPConfig.scheme`). ONE SX stage function is built
+per robot and contact layout, C-generated with its Jacobian w.r.t. (x, u) (cached on disk,
+keyed by the spec hash and the function's serialisation) and ``map``-ped over the
+horizon; the ``nlpsol`` is built once per teacher and re-called with parameters (initial
+state, gait state, walls near the body, contact smoothing, friction calibration). IPOPT
+runs with L-BFGS, or with the exact Hessian of the Lagrangian assembled from per-stage
+blocks (`OCPTeacher._hess_lag`; SX virtual machine: its generated C is too large to
+compile); fatrop runs on the same problem (structure detection "auto").
+
+Initial guess: the smooth model simulated forward (Newton per step, KINSOL line search as
+a fallback) with the best of {previous solution, nominal gait, short-wave guess}.
 
 Gait model (Eq. 3 with the rate limiters of `CorrectedGait` frozen as smooth ramps):
 θ_i(t) = Θ_0 + ω t + ψ_i(t), ψ_i(t) = ψ_i0 + e_i r(e_i, ρ_φ t), a_i(t) likewise with
@@ -48,7 +56,6 @@ with it, never silently replaced by zeros). Labels are then checked in MuJoCo by
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import math
 import os
@@ -89,7 +96,8 @@ class OCPConfig:
         n_knots: N knots (h = H/N), in [4, 200].
         skip_s: start of the scored window (s), in [0, H).
         n_walls_per_point: K nearest wall boxes per contact point, in [1, 8].
-        hessian: "limited-memory" (L-BFGS) or "exact".
+        hessian: "exact" (default: per-stage blocks, `_hess_lag`) or "limited-memory" (L-BFGS;
+            measured to stop at its iteration limit and give worse labels, see benchmarks/targets.py).
         solver: "ipopt" or "fatrop".
         codegen: C-generate the stage function and its derivatives (cached on disk).
         max_iter: iterations per annealing stage.
@@ -111,7 +119,7 @@ class OCPConfig:
     n_knots: int = 25
     skip_s: float = 0.5
     n_walls_per_point: int = 3
-    hessian: str = "limited-memory"
+    hessian: str = "exact"
     solver: str = "ipopt"
     codegen: bool = True
     max_iter: int = 60
@@ -540,6 +548,7 @@ class OCPTeacher:
                                           max_amp_rate=b.amp_rate_rad_s, max_phase_rate=b.phase_rate_rad_s,
                                           max_delta_amp=b.amp_rad, max_delta_phase=b.phase_rad)
         self._gait_sig = self._gait_signature(gait_template)
+        t_build = time.perf_counter()
         g = gait_template
         self.model = SmoothModel(self.spec, self.basis, n_walls_per_point=ocp.n_walls_per_point,
                                  gait_limits=(g.limits.limit_rad, g.limits.knee),
@@ -549,10 +558,8 @@ class OCPTeacher:
         self.evaluator = FieldEvaluator(scene, basis=self.basis, max_batch=2 + len(config.const_amp_grid))
         self.R = roughness_matrix(self.basis)
         self._warm: dict | None = None
-        self.build_time_s = 0.0
-        t0 = time.perf_counter()
         self._build()
-        self.build_time_s = time.perf_counter() - t0
+        self.build_time_s = time.perf_counter() - t_build  # model, code generation (or cache), nlpsol
 
     @staticmethod
     def _gait_signature(g) -> tuple:

@@ -133,6 +133,7 @@ class _Behaviour(GaitController):
         self.basis = basis
         self.corr = None
         self.student: Callable | None = None
+        self.following = False  # executing a teacher label (else: random or the student)
 
     def reset_policy(self, info: SceneInfo, *, seed: int) -> None:
         self.corr = np.zeros((3, info.spec.n_joints))
@@ -143,7 +144,9 @@ class _Behaviour(GaitController):
 
     def policy(self, obs):
         if self.student is not None:
-            return self.student(obs)
+            u = self.student(obs)  # keeps the student's field window streaming either way
+            if not self.following:
+                return u
         return self.corr[0], self.corr[1], self.corr[2]
 
 
@@ -191,6 +194,7 @@ def generate_episode(task: dict) -> dict:
 
     def behaviour_coefs():
         beh.set_coefs(np.clip(rng.normal(0.0, cfg.behaviour_sigma, (3, basis.n_coef)), -1.5, 1.5))
+        beh.following = False
 
     behaviour_coefs()
     warm = float(rng.uniform(*cfg.warmup_s))
@@ -232,6 +236,7 @@ def generate_episode(task: dict) -> dict:
         follow = rng.random() < cfg.follow_prob and (chk is None or chk.accepted)
         if follow:
             beh.set_coefs(res.coefs)
+            beh.following = True
         else:
             behaviour_coefs()
         for k in range(1, n_h + 1):
