@@ -85,10 +85,13 @@ class _FieldPolicy(GaitController):
 
         if self.checkpoint is None or not (self.checkpoint / "config.json").exists():
             raise SpecError(f"no checkpoint at {self.checkpoint}: run `snakeop train` or pass checkpoint=...")
-        self._runtime = OperatorRuntime(self.checkpoint, backend=self.backend)
-        if self._runtime.kind != self.kind:
-            raise SpecError(f"checkpoint {self.checkpoint} holds a {self._runtime.kind!r} model, "
+        from snakeop.operator.checkpoint import load_checkpoint
+
+        ckpt = load_checkpoint(self.checkpoint, spec=spec)
+        if ckpt.kind != self.kind:
+            raise SpecError(f"checkpoint {self.checkpoint} holds a {ckpt.kind!r} model, "
                             f"{type(self).__name__} needs {self.kind!r}")
+        self._runtime = OperatorRuntime(ckpt, backend=self.backend)
         cal_path = self.checkpoint / "calibration.json"
         cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
         cfg = self._runtime.config

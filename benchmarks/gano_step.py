@@ -1,0 +1,69 @@
+"""Whole GANO control step (fields → operator → Eq. 3 → projection → command): prints one JSON object.
+
+Observations are recorded from a real traversal (elbow, κ = 1.2); the GANO controller
+(shipped checkpoint, or ``--checkpoint``) steps through them single-threaded after a
+warm-up, per backend; reported: p50/p99/max (ms) of the whole step and of its parts
+(field update, inference, projection) and deadline misses at 80 Hz.
+
+    OMP_NUM_THREADS=1 python benchmarks/gano_step.py [--checkpoint DIR] [--n 3000]
+"""
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from snakeop.control.base import SceneInfo  # noqa: E402
+from snakeop.control.fixed import OpenLoopSerpenoid  # noqa: E402
+from snakeop.control.learned import GANOController, asset_checkpoint  # noqa: E402
+from snakeop.dynamics.rig import Rig  # noqa: E402
+from snakeop.dynamics.scene import SceneParams, build_scene  # noqa: E402
+
+
+def _st(x):
+    a = np.asarray(x) * 1e3
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default=str(asset_checkpoint("gano_w48")))
+    ap.add_argument("--n", type=int, default=3000)
+    ap.add_argument("--warmup", type=int, default=300)
+    a = ap.parse_args()
+    scene = build_scene(SceneParams(fixture="elbow", clearance=1.2, length_m=3.0))
+    rig = Rig(scene, seed=0)
+    drv = OpenLoopSerpenoid()
+    drv.reset(SceneInfo(spec=scene.snake))
+    obs = [rig.observe()]
+    for _ in range(a.n + a.warmup):
+        rig.apply(drv.step(obs[-1]))
+        obs.append(rig.observe())
+    out = {"benchmark": "gano_step", "checkpoint": a.checkpoint, "n": a.n, "backends": {}}
+    period = scene.snake.control_period_s
+    for backend in ("fast", "torch", "onnx"):
+        ctrl = GANOController(a.checkpoint, backend=backend)
+        ctrl.reset(SceneInfo(spec=scene.snake))
+        rows = {"step": [], "field": [], "inference": [], "projection": []}
+        for k, o in enumerate(obs[: a.n + a.warmup]):
+            t0 = time.perf_counter()
+            ctrl.step(o)
+            dt = time.perf_counter() - t0
+            if k >= a.warmup:
+                rows["step"].append(dt)
+                for key in ("field", "inference", "projection"):
+                    rows[key].append(ctrl.timing()[key])
+        res = {k: _st(v) for k, v in rows.items()}
+        res["deadline_misses_80hz"] = int(np.sum(np.asarray(rows["step"]) > period))
+        out["backends"][backend] = res
+    out["goal"] = {"inference_p50_ms": 0.1, "step_p99_ms": 0.5}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
