@@ -101,7 +101,9 @@ class OCPConfig:
         solver: "ipopt" or "fatrop".
         codegen: C-generate the stage function and its derivatives (cached on disk).
         max_iter: iterations per annealing stage.
-        tol: IPOPT tolerance.
+        tol: solver tolerance of the last (sharpest) annealing stage.
+        tol_smooth: tolerance of the smoother stages (they warm-start the next; 1e-2 measured no
+            faster and slightly worse labels than 1e-4).
         anneal: (floor friction ε m/s, wall smoothing m) per annealing stage, smooth first.
         mu_scale: calibration factor on the floor friction μ (see `calibrate_friction`).
         w_slip, w_energy, w_torque, w_amp, w_clear, w_ridge: objective weights (O(1) terms).
@@ -124,6 +126,7 @@ class OCPConfig:
     codegen: bool = True
     max_iter: int = 60
     tol: float = 1e-4
+    tol_smooth: float = 1e-4
     anneal: tuple[tuple[float, float], ...] = ((0.03, 2e-3), (0.01, 5e-4))
     mu_scale: float = 1.0
     w_slip: float = 0.05
@@ -154,8 +157,9 @@ class OCPConfig:
             raise ValueError(f"solver={self.solver!r} must be 'ipopt' or 'fatrop'")
         if not (isinstance(self.max_iter, int) and 1 <= self.max_iter <= 10_000):
             raise ValueError(f"max_iter={self.max_iter!r} is outside its valid range [1, 10000]")
-        if not 0 < self.tol < 1:
-            raise ValueError(f"tol={self.tol} is outside its valid range (0, 1)")
+        for nm in ("tol", "tol_smooth"):
+            if not 0 < getattr(self, nm) < 1:
+                raise ValueError(f"{nm}={getattr(self, nm)} is outside its valid range (0, 1)")
         if not self.anneal or any(len(a) != 2 or not (0 < a[0] <= 1 and 0 < a[1] <= 0.05) for a in self.anneal):
             raise ValueError(f"anneal={self.anneal!r} must be non-empty (eps in (0, 1] m/s, smoothing in (0, 0.05] m)")
         if not 0 < self.mu_scale <= 3:
@@ -609,7 +613,7 @@ class OCPTeacher:
         self.nlp = {"x": z, "p": P, "f": f, "g": g}
         opts: dict = {"print_time": False}
         if o.hessian == "exact" and o.solver == "ipopt":  # fatrop builds its own (it has no hess_lag option)
-            opts["hess_lag"] = self._hess_lag(z, P, X, U, p_model, weights, f, c)
+            opts["hess_lag"] = self._hess_lag(z, P, X, U, p_model, weights)
         if o.solver == "ipopt":
             opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": o.max_iter,
                          "ipopt.tol": o.tol, "ipopt.acceptable_tol": 10 * o.tol, "ipopt.acceptable_iter": 5,
@@ -618,11 +622,15 @@ class OCPTeacher:
                          "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.nlp_scaling_method": "gradient-based",
                          "ipopt.linear_solver": "mumps"})
             self.solver = ca.nlpsol("ocp", "ipopt", self.nlp, opts)
+            # the smoother annealing stages only need a rough solution (a warm start)
+            loose = {**opts, "ipopt.tol": o.tol_smooth, "ipopt.acceptable_tol": 10 * o.tol_smooth}
+            self._solver_smooth = ca.nlpsol("ocp_smooth", "ipopt", self.nlp, loose)
         else:
             opts.update({"structure_detection": "auto", "expand": False, "debug": False,
                          "equality": [True] * self.ng, "fatrop.max_iter": o.max_iter, "fatrop.tol": o.tol,
                          "fatrop.print_level": int(os.environ.get("SNAKEOP_FATROP_PRINT", "0"))})
             self.solver = ca.nlpsol("ocp", "fatrop", self.nlp, opts)
+            self._solver_smooth = ca.nlpsol("ocp_smooth", "fatrop", self.nlp, {**opts, "fatrop.tol": o.tol_smooth})
         # bounds: coefficients boxed (stage 0 only: the gap constraints carry them)
         lbz = -np.inf * np.ones(self.nz)
         ubz = np.inf * np.ones(self.nz)
@@ -644,7 +652,7 @@ class OCPTeacher:
                                                                       "max_iter": 200, "error_on_fail": False,
                                                                       "print_level": 0})
 
-    def _hess_lag(self, z, P, X, U, p_model, weights, f, c) -> ca.Function:
+    def _hess_lag(self, z, P, X, U, p_model, weights) -> ca.Function:
         """Exact Hessian of the Lagrangian, assembled from per-stage 63×63 blocks.
 
         The gap constraints are linear in (x, u), so only the dynamics residual and the
@@ -848,12 +856,13 @@ class OCPTeacher:
                 args = dict(x0=z, p=Pv, lbx=self.lbz, ubx=self.ubz, lbg=0.0, ubg=0.0)
                 if lam_x is not None:
                     args.update(lam_x0=lam_x, lam_g0=lam_g)
+                solver = self.solver if si == len(o.anneal) - 1 else self._solver_smooth
                 try:
-                    sol = self.solver(**args)
+                    sol = solver(**args)
                 except RuntimeError as exc:  # evaluation errors (NaN) inside the solver
                     status = f"failed: {exc}"
                     break
-                st = self.solver.stats()
+                st = solver.stats()
                 stats_all.append({"stage": si, "status": st.get("return_status"), "iter": st.get("iter_count"),
                                   "success": bool(st.get("success"))})
                 iters += int(st.get("iter_count", 0) or 0)

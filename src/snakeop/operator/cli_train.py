@@ -17,7 +17,8 @@ __all__ = ["register", "train_from_datasets"]
 
 
 def train_from_datasets(data: list[str], out: str | Path, *, width: int = 48, epochs: int = 40, seed: int = 0,
-                        recurrent: bool = False, progress=None, batch_size: int = 64) -> dict:
+                        recurrent: bool = False, progress=None, batch_size: int = 64, lambda_r: float = 1e-3,
+                        weight_decay: float = 0.0) -> dict:
     import numpy as np
 
     from snakeop.control.gait_controller import CorrectionBounds
@@ -36,7 +37,8 @@ def train_from_datasets(data: list[str], out: str | Path, *, width: int = 48, ep
     b = CorrectionBounds()
     bounds = dict(max_delta_amplitude_rad=b.amp_rad, max_delta_phase_rad=b.phase_rad, max_delta_impedance=1.0)
     groups = np.unique(ds.context[GEOMETRY_GROUP])
-    tc = TrainConfig(epochs=epochs, batch_size=batch_size, split_by=(GEOMETRY_GROUP,), val_fraction=0.25, patience=8)
+    tc = TrainConfig(epochs=epochs, batch_size=batch_size, split_by=(GEOMETRY_GROUP,), val_fraction=0.25, patience=8,
+                     lambda_r=lambda_r, weight_decay=weight_decay)
     summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)), "datasets": list(map(str, data))}
     res = train_operator(ds, OperatorConfig(width=width, **bounds), seed=seed, out_dir=out, train=tc, spec=spec,
                          progress=progress)
@@ -55,7 +57,8 @@ def train_from_datasets(data: list[str], out: str | Path, *, width: int = 48, ep
 
 def cmd_train(args) -> int:
     res = train_from_datasets(args.data, args.out, width=args.width, epochs=args.epochs, seed=args.seed,
-                              recurrent=args.recurrent, progress=None if args.quiet else "tqdm")
+                              recurrent=args.recurrent, progress=None if args.quiet else "tqdm",
+                              lambda_r=args.lambda_r, weight_decay=args.weight_decay)
     print(json.dumps(res, indent=2))
     return 0
 
@@ -68,5 +71,7 @@ def register(sub) -> None:
     p.add_argument("--epochs", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--recurrent", action="store_true", help="also train the recurrent baseline (same budget)")
+    p.add_argument("--lambda-r", type=float, default=1e-3, help="Eq. 4 roughness weight λ_r")
+    p.add_argument("--weight-decay", type=float, default=0.0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_train)
