@@ -275,6 +275,9 @@ def _contours(traces: list[str], fig_dir: Path) -> list[str]:
     return out
 
 
+_DEMO_MPC = {"replan_s": 3.0, "horizon_s": 1.5, "population": 6, "iterations": 1}
+
+
 def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int | None = None,
              controllers: tuple[str, ...] | None = None, progress: str | None = None,
              log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -324,7 +327,10 @@ def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int |
                                                              else f"failed: {c['error']}"))
 
     ctrls = tuple(controllers) if controllers else tuple(CONTROLLERS())
-    common = dict(controllers=ctrls, store_path=store, out_dir=str(out / "campaign"), workers=workers)
+    # the MPC references re-plan online with a MuJoCo teacher: a smaller budget keeps the demo short
+    mpc_kw = {c: dict(_DEMO_MPC) for c in ctrls if c.startswith("mpc_")}
+    common = dict(controllers=ctrls, store_path=store, out_dir=str(out / "campaign"), workers=workers,
+                  controller_kwargs=mpc_kw)
     if fast:
         cfg = CampaignConfig(name="demo_fast", n_scenarios=2, time_limit_s=2.0, space=ScenarioSpace(length_m=0.6),
                              **common)

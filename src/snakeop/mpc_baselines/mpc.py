@@ -341,5 +341,31 @@ class ProprioceptiveMPC(_PlanningMixin, GaitController):
         return self._corrections()
 
 
-register_controller("mpc_privileged", lambda spec, **kw: PrivilegedMPC(**kw))
-register_controller("mpc_proprio", lambda spec, **kw: ProprioceptiveMPC(**kw))
+def _mpc_factory(cls, default: MPCConfig):
+    """Registry factory: accepts ``config=MPCConfig(...)`` or flat JSON settings
+    (``teacher``, ``replan_s``, ``horizon_s``, ``population``, ``iterations``), so
+    campaigns can store an MPC's budget as plain data."""
+
+    def make(spec, *, config: MPCConfig | None = None, teacher: str | None = None, replan_s: float | None = None,
+             horizon_s: float | None = None, population: int | None = None, iterations: int | None = None, **kw):
+        cfg = config or default
+        tc = cfg.teacher_config
+        tc_kw = {k: v for k, v in (("horizon_s", horizon_s), ("population", population),
+                                   ("iterations", iterations)) if v is not None}
+        if "horizon_s" in tc_kw:
+            tc_kw["skip_s"] = min(tc.skip_s, 0.25 * tc_kw["horizon_s"])
+        if tc_kw:
+            from dataclasses import replace
+
+            cfg = replace(cfg, teacher_config=replace(tc, **tc_kw))
+        if teacher is not None or replan_s is not None:
+            from dataclasses import replace
+
+            cfg = replace(cfg, **{k: v for k, v in (("teacher", teacher), ("replan_s", replan_s)) if v is not None})
+        return cls(config=cfg, **kw)
+
+    return make
+
+
+register_controller("mpc_privileged", _mpc_factory(PrivilegedMPC, MPCConfig()))
+register_controller("mpc_proprio", _mpc_factory(ProprioceptiveMPC, MPCConfig(replan_s=2.0)))
