@@ -107,8 +107,10 @@ Definitions (t0 = t[0]; all times relative to it):
 
 from __future__ import annotations
 
+from snakeop._config import known_kwargs
+
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any, Mapping
 
 import numpy as np
@@ -220,11 +222,7 @@ class MetricConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "MetricConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown MetricConfig key(s): {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
-        kw = dict(d)
+        kw = known_kwargs(cls, d)
         if "recovery_kinds" in kw:
             kw["recovery_kinds"] = tuple(kw["recovery_kinds"])
         return cls(**kw)

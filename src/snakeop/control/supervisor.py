@@ -26,8 +26,10 @@ makes the gait jump. Missing inputs (None or NaN) neither advance nor reset a ti
 
 from __future__ import annotations
 
+from snakeop._config import known_kwargs
+
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -112,11 +114,7 @@ class SupervisorConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "SupervisorConfig":
         """Build from a mapping; unknown keys are errors."""
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) in SupervisorConfig: {', '.join(unknown)} (valid: {sorted(names)})")
-        return cls(**data)
+        return cls(**known_kwargs(cls, data))
 
 
 @dataclass(frozen=True)

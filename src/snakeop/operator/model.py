@@ -27,7 +27,7 @@ so the model exports to ONNX and runs as plain matrix products.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from snakeop.operator.fields import N_CHANNELS
+from snakeop._config import known_kwargs
 
 __all__ = [
     "OUTPUT_CHANNELS",
@@ -137,11 +138,7 @@ class OperatorConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "OperatorConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) in OperatorConfig: {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
-        d = dict(data)
+        d = known_kwargs(cls, data)
         if "temporal_dilations" in d:
             d["temporal_dilations"] = tuple(d["temporal_dilations"])
         return cls(**d)

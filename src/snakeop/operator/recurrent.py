@@ -9,8 +9,10 @@ untrained policy is the pure serpenoid.
 
 from __future__ import annotations
 
+from snakeop._config import known_kwargs
+
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -68,11 +70,7 @@ class RecurrentConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "RecurrentConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) in RecurrentConfig: {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
-        return cls(**data)
+        return cls(**known_kwargs(cls, data))
 
 
 class RecurrentPolicy(nn.Module):

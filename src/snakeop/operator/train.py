@@ -24,11 +24,13 @@ tqdm bar only when asked. DAgger is driven from outside with `merge_training_set
 
 from __future__ import annotations
 
+from snakeop._config import known_kwargs
+
 import copy
 import csv
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -328,11 +330,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "TrainConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) in TrainConfig: {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
-        d = dict(data)
+        d = known_kwargs(cls, data)
         if "val_groups" in d:
             d["val_groups"] = tuple(tuple(g) if isinstance(g, list) else g for g in d["val_groups"])
         return cls(**d)
