@@ -24,7 +24,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from snakeop.analysis.metrics import FAILURE_MODES, GAIT_QUALITY_KEYS
-from snakeop.analysis.stats import bootstrap_mean_ci, fit_slope
+from snakeop.analysis.stats import as_float, bootstrap_mean_ci, fit_slope
 
 __all__ = [
     "PAPER_CONTROLLERS",
@@ -106,15 +106,6 @@ def _label(name: str) -> str:
     return CONTROLLER_LABELS.get(canonical_controller(name), name)
 
 
-def _f(v: Any) -> float:
-    if v is None or isinstance(v, str):
-        return math.nan
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
-
-
 def _controllers(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     return order_controllers(str(r["controller"]) for r in rows if r.get("controller") is not None)
 
@@ -142,7 +133,7 @@ def _levels(rows: Sequence[Mapping[str, Any]], key: str) -> list[Any]:
 
 
 def _mean(vals: Iterable[float]) -> float:
-    x = np.asarray([_f(v) for v in vals], dtype=float)
+    x = np.asarray([as_float(v) for v in vals], dtype=float)
     x = x[np.isfinite(x)]
     return float(x.mean()) if x.size else math.nan
 
@@ -207,7 +198,7 @@ def fig_success_vs_clearance(rows: Sequence[Mapping[str, Any]], path: str | Path
 def fig_completion_time_by_fixture(rows: Sequence[Mapping[str, Any]], path: str | Path) -> FigureResult:
     """Fig. 3b: completion-time dispersion of successful traversals, per fixture (box plot)."""
     name = "completion_time_by_fixture"
-    rows = [r for r in _has(rows, "fixture", "completion_time_s") if _f(r.get("success")) == 1.0]
+    rows = [r for r in _has(rows, "fixture", "completion_time_s") if as_float(r.get("success")) == 1.0]
     if not rows:
         return _skip(name, "no successful traversals with a completion time")
     fixtures, ctrls = _levels(rows, "fixture"), _controllers(rows)
@@ -217,7 +208,7 @@ def fig_completion_time_by_fixture(rows: Sequence[Mapping[str, Any]], path: str 
     for j, c in enumerate(ctrls):
         data, pos = [], []
         for i, fx in enumerate(fixtures):
-            d = [_f(r["completion_time_s"]) for r in rows if r["controller"] == c and r["fixture"] == fx]
+            d = [as_float(r["completion_time_s"]) for r in rows if r["controller"] == c and r["fixture"] == fx]
             if d:
                 data.append(d)
                 pos.append(i + (j - (len(ctrls) - 1) / 2) * width)
@@ -270,8 +261,8 @@ def fig_slip_vs_imbalance(rows: Sequence[Mapping[str, Any]], path: str | Path) -
     ax = fig.subplots()
     slopes = []
     for j, c in enumerate(_controllers(rows)):
-        x = np.array([_f(r["pressure_imbalance"]) for r in rows if r["controller"] == c])
-        y = np.array([_f(r["slip_events_per_m"]) for r in rows if r["controller"] == c])
+        x = np.array([as_float(r["pressure_imbalance"]) for r in rows if r["controller"] == c])
+        y = np.array([as_float(r["slip_events_per_m"]) for r in rows if r["controller"] == c])
         slope, icpt, _ = fit_slope(x, y)
         lab = _label(c) + (f" (slope {slope:.2f})" if math.isfinite(slope) else "")
         ax.scatter(x, y, s=10, alpha=0.5, color=f"C{j}", label=lab)
@@ -313,7 +304,7 @@ def fig_gait_quality_radar(rows: Sequence[Mapping[str, Any]], path: str | Path) 
 def fig_cost_by_fixture(rows: Sequence[Mapping[str, Any]], path: str | Path) -> FigureResult:
     """Fig. 5b: normalised transport cost of successful traversals, per fixture."""
     name = "cost_by_fixture"
-    rows = [r for r in _has(rows, "fixture", "cost") if _f(r.get("success")) == 1.0]
+    rows = [r for r in _has(rows, "fixture", "cost") if as_float(r.get("success")) == 1.0]
     if not rows:
         return _skip(name, "no successful traversals with a cost")
     fixtures, ctrls = _levels(rows, "fixture"), _controllers(rows)
@@ -440,7 +431,7 @@ def fig_endpoint_error(rows: Sequence[Mapping[str, Any]], path: str | Path) -> F
         return [r for r in rows if r["controller"] == c and r["fixture"] == g]
 
     def spread(c, g):
-        x = [_f(r.get("endpoint_lat_m")) for r in sel(c, g)]
+        x = [as_float(r.get("endpoint_lat_m")) for r in sel(c, g)]
         x = [v for v in x if math.isfinite(v)]
         return 100 * float(np.std(x)) if len(x) > 1 else 0.0
 
@@ -507,7 +498,7 @@ def fig_timing_components(rows: Sequence[Mapping[str, Any]], path: str | Path) -
 def fig_failure_modes(rows: Sequence[Mapping[str, Any]], path: str | Path) -> FigureResult:
     """Fig. 9d: composition of failures by mode (share of each controller's failures)."""
     name = "failure_modes"
-    fails = [r for r in rows if _f(r.get("success")) == 0.0 and r.get("failure_mode")]
+    fails = [r for r in rows if as_float(r.get("success")) == 0.0 and r.get("failure_mode")]
     if not fails:
         return _skip(name, "no failed traversals")
     ctrls = _controllers(fails)
@@ -550,7 +541,7 @@ def fig_speed_vs_physical_limit(rows: Sequence[Mapping[str, Any]], path: str | P
     for c in _controllers(rows):
         rc = [r for r in rows if r["controller"] == c]
         ks = _levels(rc, "clearance")
-        frac = [_mean(_f(r["speed_m_s"]) / ref[(str(r["fixture"]), round(float(r["clearance"]), 6))]
+        frac = [_mean(as_float(r["speed_m_s"]) / ref[(str(r["fixture"]), round(float(r["clearance"]), 6))]
                       for r in rc if r["clearance"] == k) for k in ks]
         ax.plot(ks, frac, "o-", label=_label(c))
     ax.axhline(1.0, color="k", ls="--", lw=1)

@@ -42,7 +42,7 @@ from snakeop.analysis.figures import (
     make_all_figures,
     order_controllers,
 )
-from snakeop.analysis.stats import BREAKDOWN_KEYS, bootstrap_mean_ci, fit_slope, group_rows, paired_bootstrap
+from snakeop.analysis.stats import BREAKDOWN_KEYS, as_float, bootstrap_mean_ci, fit_slope, group_rows, paired_bootstrap
 from snakeop.analysis.store import ResultsStore
 
 __all__ = ["PAPER_TABLE1", "PAPER_CLAIMS", "TABLE1_METRICS", "ReportResult", "table1", "write_table1", "write_report"]
@@ -99,17 +99,8 @@ class ReportResult:
     table: tuple[dict[str, Any], ...]
 
 
-def _f(v: Any) -> float:
-    if v is None or isinstance(v, str):
-        return math.nan
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
-
-
 def _is_success(r: Mapping[str, Any]) -> bool:
-    return _f(r.get("success")) == 1.0
+    return as_float(r.get("success")) == 1.0
 
 
 def table1(rows: Sequence[Mapping[str, Any]], *, n_boot: int = 2000, seed: int = 0,
@@ -130,12 +121,12 @@ def table1(rows: Sequence[Mapping[str, Any]], *, n_boot: int = 2000, seed: int =
                                  n=len(rc), n_success=len(rs))
         for col, metric, scale, which in TABLE1_METRICS:
             src = rc if which == "all" else rs
-            m, lo, hi, _ = bootstrap_mean_ci([_f(r.get(metric)) * scale for r in src], n_boot=n_boot, seed=seed)
+            m, lo, hi, _ = bootstrap_mean_ci([as_float(r.get(metric)) * scale for r in src], n_boot=n_boot, seed=seed)
             d[col], d[f"{col}_lo"], d[f"{col}_hi"] = m, lo, hi
-        cl = [_f(r.get("current_limit_any")) for r in rc]
+        cl = [as_float(r.get("current_limit_any")) for r in rc]
         cl = [x for x in cl if math.isfinite(x)]
         d["current_limit_pct"] = 100 * float(np.mean(cl)) if cl else math.nan
-        p99 = [_f(r.get("latency_p99_ms")) for r in rc]
+        p99 = [as_float(r.get("latency_p99_ms")) for r in rc]
         p99 = [x for x in p99 if math.isfinite(x)]
         d["latency_p99_ms"] = float(np.mean(p99)) if p99 else math.nan
         paper = PAPER_TABLE1.get(canonical_controller(c)) if paper_reference else None
@@ -256,7 +247,7 @@ def _breakdowns(rows, ctrls: Sequence[str]) -> list[str]:
         for c in ctrls:
             cells = []
             for grp in groups.values():
-                x = [_f(r.get("success")) for r in grp if r["controller"] == c]
+                x = [as_float(r.get("success")) for r in grp if r["controller"] == c]
                 x = [v for v in x if math.isfinite(v)]
                 cells.append(f"{100 * np.mean(x):.1f} (n={len(x)})" if x else "–")
             lines.append(f"| {CONTROLLER_LABELS.get(canonical_controller(c), c)} | " + " | ".join(cells) + " |")
@@ -305,7 +296,7 @@ def _ctrl_rows(rows, key: str) -> dict[str, list[Mapping[str, Any]]]:
 
 
 def _finite(vals) -> list[float]:
-    return [x for x in (_f(v) for v in vals) if math.isfinite(x)]
+    return [x for x in (as_float(v) for v in vals) if math.isfinite(x)]
 
 
 def _ours(rows, key: str, fn) -> float:
@@ -315,7 +306,7 @@ def _ours(rows, key: str, fn) -> float:
 
 def _mean_of(metric: str, *, where=None, scale: float = 1.0, success_only: bool = False):
     def fn(rc):
-        x = _finite(scale * _f(r.get(metric)) for r in rc
+        x = _finite(scale * as_float(r.get(metric)) for r in rc
                     if (where is None or where(r)) and (not success_only or _is_success(r)))
         return float(np.mean(x)) if x else math.nan
     return fn
@@ -328,7 +319,7 @@ def _paper_quantities(rows) -> list[tuple[str, str, float, float]]:
         q.append(("runs with a current-limit trigger (%)", k, _ours(rows, k, _mean_of("current_limit_any", scale=100)), v))
     for k, v in PAPER_CLAIMS["success_at_k110_pct"].items():
         q.append(("success at κ = 1.10 (%)", k, _ours(rows, k, _mean_of(
-            "success", scale=100, where=lambda r: abs(_f(r.get("clearance")) - 1.10) < 1e-6)), v))
+            "success", scale=100, where=lambda r: abs(as_float(r.get("clearance")) - 1.10) < 1e-6)), v))
     elbow = lambda r: r.get("fixture") == "elbow"  # noqa: E731
 
     def median_ct(rc):
@@ -355,7 +346,7 @@ def _paper_quantities(rows) -> list[tuple[str, str, float, float]]:
         q.append((f"pressure concentration, {region}", k, _ours(rows, k, _mean_of(f"pressure_conc_{region}")), v))
 
     def jam_share(rc):
-        fails = [r for r in rc if _f(r.get("success")) == 0.0]
+        fails = [r for r in rc if as_float(r.get("success")) == 0.0]
         return 100 * sum(r.get("failure_mode") == "jam" for r in fails) / len(fails) if fails else math.nan
 
     for k, v in PAPER_CLAIMS["jam_share_of_failures_pct"].items():
@@ -365,7 +356,7 @@ def _paper_quantities(rows) -> list[tuple[str, str, float, float]]:
             "recovery_distance_m", where=lambda r: "yaw" in str(r.get("disturbance_kind") or r.get("disturbance")))), v))
 
     def slope(rc):
-        return fit_slope([_f(r.get("pressure_imbalance")) for r in rc], [_f(r.get("slip_events_per_m")) for r in rc])[0]
+        return fit_slope([as_float(r.get("pressure_imbalance")) for r in rc], [as_float(r.get("slip_events_per_m")) for r in rc])[0]
 
     for k, v in PAPER_CLAIMS["slip_imbalance_slope"].items():
         q.append(("slip density vs imbalance slope (events/m per unit)", k, _ours(rows, k, slope), v))

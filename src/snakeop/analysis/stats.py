@@ -24,6 +24,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 __all__ = [
+    "as_float",
     "BREAKDOWN_KEYS",
     "COMPARE_METRICS",
     "PairedCI",
@@ -78,7 +79,8 @@ def _check_boot(n_boot: int, ci: float) -> None:
         raise ValueError(f"ci={ci!r} is outside its valid range (0, 1)")
 
 
-def _num(v: Any) -> float:
+def as_float(v: Any) -> float:
+    """A results-row value as a float; None, strings and non-numbers are NaN."""
     if v is None or isinstance(v, str):
         return math.nan
     try:
@@ -91,7 +93,7 @@ def _per_key(rows: Iterable[Mapping[str, Any]], controller: str, metric: str) ->
     acc: dict[tuple, list[float]] = defaultdict(list)
     for r in rows:
         if r.get("controller") == controller:
-            acc[tuple(r.get(k) for k in _PAIR_KEYS)].append(_num(r.get(metric)))
+            acc[tuple(r.get(k) for k in _PAIR_KEYS)].append(as_float(r.get(metric)))
     return {k: float(np.mean(v)) for k, v in acc.items()}
 
 
@@ -167,7 +169,7 @@ def bootstrap_mean_ci(values: Iterable[float], *, n_boot: int = 2000, ci: float 
         (mean, lo, hi, n); NaNs when no value is finite.
     """
     _check_boot(n_boot, ci)
-    x = np.asarray([_num(v) for v in values], dtype=float)
+    x = np.asarray([as_float(v) for v in values], dtype=float)
     x = x[np.isfinite(x)]
     if x.size == 0:
         return math.nan, math.nan, math.nan, 0
