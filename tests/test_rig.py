@@ -55,7 +55,7 @@ def test_servo_is_the_impedance_law_with_torque_limit():
 
     mujoco.mj_forward(rig.model, d)  # actuator_force of the state now in qpos/qvel
     q, qd = d.qpos[rig.joint_qadr], d.qvel[rig.joint_dadr]
-    law = rig._k * (d.ctrl - q) - rig._c * qd
+    law = rig.stiffness * (d.ctrl - q) - rig.damping * qd
     np.testing.assert_allclose(d.actuator_force, np.clip(law, -spec.actuator.peak_torque_nm,
                                                         spec.actuator.peak_torque_nm), atol=1e-9)
 
@@ -125,7 +125,7 @@ def test_servo_ignores_nan_and_out_of_range_commands():
     assert rig.commanded[0] == spec.joint_limit_rad
     assert np.all(rig.commanded[1:] == 0.0)
     lo, hi = spec.actuator.stiffness_range_nm_per_rad
-    assert np.all((rig._k >= lo) & (rig._k <= hi)) and np.all(rig._c > 0)
+    assert np.all((rig.stiffness >= lo) & (rig.stiffness <= hi)) and np.all(rig.damping > 0)
     assert np.all(np.isfinite(rig.data.qpos))
 
 

@@ -178,12 +178,11 @@ class GaitController(Controller):
             q_cmd = q_star
         self._timing["projection"] = time.perf_counter() - t0
         self._q_prev = q_cmd
-        lim = self.gait.limits
         info.update(amp_corr=self.gait.amp - sp.gait.amplitude_rad,
                     phase_corr=np.clip(np.nan_to_num(np.asarray(dp, dtype=float)), -self.bounds.phase_rad,
                                        self.bounds.phase_rad),
                     stiff_corr=np.log(k / sp.actuator.stiffness_nm_per_rad),
-                    sat_active=np.abs(self.gait._x) > lim.knee * lim.limit_rad)
+                    sat_active=self.gait.saturating)
         return Command(q_target=q_cmd, stiffness=k, damping=c, info=info)
 
     def timing(self) -> dict[str, float]:

@@ -168,7 +168,7 @@ def _record(log: dict, n: int, tr: dict, cmd: Command, rig: Rig, obs, t_ctrl: fl
     log["q"][n] = tr["q"]
     log["qd"][n] = tr["qd"]
     log["q_cmd"][n] = rig.commanded
-    log["stiffness"][n] = rig._k
+    log["stiffness"][n] = rig.stiffness
     log["tau"][n] = tr["tau"]
     log["current"][n] = tr["current"]
     log["elec_power"][n] = tr["elec_power"]

@@ -162,6 +162,16 @@ class Rig:
         self.motor.advance(i, sp.control_period_s)
 
     @property
+    def stiffness(self) -> np.ndarray:
+        """The servo stiffness (N m/rad) in effect, after the hardware's clipping."""
+        return self._k
+
+    @property
+    def damping(self) -> np.ndarray:
+        """The servo damping (N m s/rad) in effect, after the hardware's clipping."""
+        return self._c
+
+    @property
     def commanded(self) -> np.ndarray:
         """The joint targets actually applied at the last tick (after the servo's clipping)."""
         return self._last_cmd

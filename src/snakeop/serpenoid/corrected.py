@@ -275,6 +275,16 @@ class CorrectedGait:
         self.qd_ff = np.zeros(self.n)
 
     @property
+    def unsaturated(self) -> np.ndarray:
+        """The last command before `sat` (rad), (n_joints,): where it exceeds the knee, sat is active."""
+        return self._x
+
+    @property
+    def saturating(self) -> np.ndarray:
+        """(n_joints,) bool: joints whose last command was in `sat`'s knee (beyond identity)."""
+        return np.abs(self._x) > self.limits.knee * self.limits.limit_rad
+
+    @property
     def theta(self) -> np.ndarray:
         """Per-joint phase Theta + psi_i (rad), (n_joints,)."""
         return self.base_phase + self.psi
