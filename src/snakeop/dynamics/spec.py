@@ -184,9 +184,10 @@ class SnakeSpec:
     Physics timestep: 3.125 ms (exactly 4 substeps per 12.5 ms control period). The
     contact time constant (``contact_timeconst_s`` = 10 ms) spans 3.2 timesteps, above
     MuJoCo's stability floor of 2; the fastest servo mode (stiffness 25 N m/rad on a
-    link's yaw inertia plus armature, about 2.2e-3 kg m^2) has a period of about 59 ms,
-    i.e. ~19 steps, which the implicit-in-velocity integrator resolves. Halving the
-    step changes the open-ground speed by < 1 % (tests/test_physics.py).
+    link's yaw inertia about its joint plus armature, 2.7e-3 kg m^2) has a period of
+    65 ms, i.e. ~21 steps, which the implicit-in-velocity integrator resolves. Halving
+    the step changed the open-ground speed (A = 0.3 rad) by 1.6 %
+    (tests/test_physics.py asserts < 3 %).
     """
 
     n_links: int = 16
