@@ -28,7 +28,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from snakeop.analysis.campaign import preset, run_campaign  # noqa: E402
+from snakeop.experiments.campaign import preset, run_campaign  # noqa: E402
 from snakeop.analysis.store import ResultsStore  # noqa: E402
 from snakeop.control.registry import CONTROLLERS  # noqa: E402
 
@@ -65,7 +65,7 @@ def main() -> None:
         out["speedup_local_2_vs_1"] = one["wall_s"] / two["wall_s"]
         if use_ray:
             try:
-                from snakeop.parallel import RayBackend
+                from snakeop.experiments.parallel import RayBackend
 
                 t0 = time.perf_counter()
                 be = RayBackend(None, workers=2, init_kwargs={"include_dashboard": False, "log_to_driver": False})

@@ -13,7 +13,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from snakeop.control.base import SceneInfo  # noqa: E402
+from snakeop.core.contract import SceneInfo  # noqa: E402
 from snakeop.control.fixed import OpenLoopSerpenoid  # noqa: E402
 from snakeop.control.registry import make_controller  # noqa: E402
 from snakeop.dynamics.rig import Rig  # noqa: E402

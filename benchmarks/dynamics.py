@@ -26,7 +26,7 @@ from snakeop.dynamics import casadi_dynamics as cd  # noqa: E402
 from snakeop.dynamics import contact as ct  # noqa: E402
 from snakeop.dynamics.pinocchio_model import build_pinocchio_model  # noqa: E402
 from snakeop.dynamics.scene import SceneParams, build_scene  # noqa: E402
-from snakeop.dynamics.spec import SnakeSpec  # noqa: E402
+from snakeop.core.spec import SnakeSpec  # noqa: E402
 
 BATCH = 2000
 

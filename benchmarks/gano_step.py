@@ -18,9 +18,9 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from snakeop.control.base import SceneInfo  # noqa: E402
+from snakeop.core.contract import SceneInfo  # noqa: E402
 from snakeop.control.fixed import OpenLoopSerpenoid  # noqa: E402
-from snakeop.control.learned import GANOController, asset_checkpoint  # noqa: E402
+from snakeop.operator.policies import asset_checkpoint, gano  # noqa: E402
 from snakeop.dynamics.rig import Rig  # noqa: E402
 from snakeop.dynamics.scene import SceneParams, build_scene  # noqa: E402
 
@@ -47,7 +47,7 @@ def main():
     out = {"benchmark": "gano_step", "checkpoint": a.checkpoint, "n": a.n, "backends": {}}
     period = scene.snake.control_period_s
     for backend in ("fast", "torch", "onnx"):
-        ctrl = GANOController(a.checkpoint, backend=backend)
+        ctrl = gano(scene.snake, checkpoint=a.checkpoint, backend=backend)
         ctrl.reset(SceneInfo(spec=scene.snake))
         rows = {"step": [], "field": [], "inference": [], "projection": []}
         for k, o in enumerate(obs[: a.n + a.warmup]):

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snakeop.control.base import Observation
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.contract import Observation
+from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import Checkpoint
 from snakeop.operator.fields import CHANNELS, FieldBuilder, normalisation_constants
 from snakeop.operator.model import GaitOperator, OperatorConfig

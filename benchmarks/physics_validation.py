@@ -6,7 +6,7 @@ speed × amplitude × κ table with wall forces, and the energy-balance error.
 
 import json
 
-from snakeop.dynamics.validation import energy_balance, fit_speed_exponents, open_ground_speed, passage_table
+from snakeop.experiments.validation import energy_balance, fit_speed_exponents, open_ground_speed, passage_table
 
 if __name__ == "__main__":
     iso = {f"A={a}": {"isotropic_m_s": open_ground_speed(a, 0.5, isotropic=True), "anisotropic_m_s": open_ground_speed(a, 0.5)}

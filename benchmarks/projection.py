@@ -35,8 +35,8 @@ import time
 import numpy as np
 import osqp
 
-from snakeop.dynamics.spec import SnakeSpec
-from snakeop.mpc_baselines import CommandProjector, ProjectionConfig, lateral_offsets
+from snakeop.core.spec import SnakeSpec
+from snakeop.control.projection import CommandProjector, ProjectionConfig, lateral_offsets
 
 GOAL_P99_US = 100.0
 

@@ -1,9 +1,9 @@
-"""Closed-loop simulation speed per fixture: prints one JSON object (see snakeop.benchmarks_impl.bench_sim)."""
+"""Closed-loop simulation speed per fixture: prints one JSON object (see snakeop.experiments.bench.bench_sim)."""
 
 import json
 import sys
 
-from snakeop.benchmarks_impl import bench_sim
+from snakeop.experiments.bench import bench_sim
 
 if __name__ == "__main__":
     dur = float(sys.argv[1]) if len(sys.argv) > 1 else 20.0

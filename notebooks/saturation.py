@@ -33,8 +33,8 @@ import matplotlib
 matplotlib.use("Agg")
 
 from snakeop.analysis.saturation import plot_saturation, saturation_report
-from snakeop.control.fixed import FixedSerpenoid
-from snakeop.control.impedance_baseline import ImpedanceAdaptive
+from snakeop.control.fixed import fixed_serpenoid
+from snakeop.control.impedance_baseline import impedance_adaptive
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
@@ -50,7 +50,7 @@ reports = {}
 for kappa in (1.4, 1.8):
     scene = build_scene(SceneParams(clearance=kappa, length_m=1.0))
     logs = {}
-    for name, ctrl in (("fixed", FixedSerpenoid()), ("impedance", ImpedanceAdaptive())):
+    for name, ctrl in (("fixed", fixed_serpenoid()), ("impedance", impedance_adaptive())):
         logs[name] = run_traversal(Rig(scene, seed=1), ctrl, config=LoopConfig(time_limit_s=SECONDS), seed=1)
     reports[kappa] = saturation_report(logs)
 print(f"{time.time() - t0:.1f} s")

@@ -42,7 +42,7 @@ from snakeop.analysis.stability import (
     floquet_multipliers,
     incremental_gain_bound,
 )
-from snakeop.control.fixed import FixedSerpenoid, OpenLoopSerpenoid
+from snakeop.control.fixed import fixed_serpenoid, OpenLoopSerpenoid
 from snakeop.dynamics.scene import SceneParams
 
 OUT = Path(os.environ.get("SNAKEOP_NB_OUT") or tempfile.mkdtemp(prefix="snakeop_stability_"))
@@ -58,12 +58,12 @@ print("figures ->", OUT, "| full:", FULL)
 
 # %%
 t0 = time.time()
-pm_open = RigPeriodMap(SceneParams(walls=False, length_m=3.0), FixedSerpenoid, n_settle_cycles=8,
+pm_open = RigPeriodMap(SceneParams(walls=False, length_m=3.0), fixed_serpenoid, n_settle_cycles=8,
                        reduced="x+y+heading+shape+velocity")
 res = {}
-res["open_ground"] = floquet_multipliers(None, None, eps=(1e-5, 1e-4), period_map=pm_open)
+res["open_ground"] = floquet_multipliers(eps=(1e-5, 1e-4), period_map=pm_open)
 if FULL:  # the 10x step check (also in tests/test_stability.py)
-    res["open_ground_eps10"] = floquet_multipliers(None, None, eps=(1e-4, 1e-3), period_map=pm_open)
+    res["open_ground_eps10"] = floquet_multipliers(eps=(1e-4, 1e-3), period_map=pm_open)
 for k in [k for k in res if k.startswith("open_ground")]:
     print(k, json.dumps(res[k].summary()))
 print(f"{time.time() - t0:.1f} s")
@@ -79,9 +79,9 @@ print(f"{time.time() - t0:.1f} s")
 # %%
 t0 = time.time()
 for kappa in (1.4, 1.8):
-    pm = RigPeriodMap(SceneParams(clearance=kappa, length_m=3.0), FixedSerpenoid, n_settle_cycles=6,
+    pm = RigPeriodMap(SceneParams(clearance=kappa, length_m=3.0), fixed_serpenoid, n_settle_cycles=6,
                       reduced=PIPE_REDUCED)
-    res[f"pipe_{kappa}_fixed"] = floquet_multipliers(None, None, period_map=pm)
+    res[f"pipe_{kappa}_fixed"] = floquet_multipliers(period_map=pm)
     print(f"kappa={kappa}", json.dumps(res[f"pipe_{kappa}_fixed"].summary()))
     print("   settle residuals per period:", np.round(pm.settle_residuals, 4).tolist())
 print(f"{time.time() - t0:.1f} s")
@@ -98,9 +98,9 @@ t0 = time.time()
 pm_fit = RigPeriodMap(SceneParams(clearance=1.8, length_m=3.0),
                       lambda: OpenLoopSerpenoid(amplitude_rad=0.2, phase_lag_rad=-1.2), n_settle_cycles=6,
                       reduced=PIPE_REDUCED)
-res["pipe_1.8_fitted_open_loop"] = floquet_multipliers(None, None, period_map=pm_fit)
+res["pipe_1.8_fitted_open_loop"] = floquet_multipliers(period_map=pm_fit)
 if FULL:
-    res["pipe_1.8_fitted_open_loop_eps10"] = floquet_multipliers(None, None, eps=(1e-4, 1e-3), period_map=pm_fit)
+    res["pipe_1.8_fitted_open_loop_eps10"] = floquet_multipliers(eps=(1e-4, 1e-3), period_map=pm_fit)
 for k in [k for k in res if k.startswith("pipe_1.8_fitted")]:
     print(k, json.dumps(res[k].summary()))
 print(f"{time.time() - t0:.1f} s")

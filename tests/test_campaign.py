@@ -1,4 +1,4 @@
-"""Tests for snakeop.analysis.campaign and the pipeline CLI (evaluate, report, limit, demo)."""
+"""Tests for snakeop.experiments.campaign and the pipeline CLI (evaluate, report, limit, demo)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from snakeop.analysis.campaign import (
+from snakeop.experiments.campaign import (
     CampaignConfig,
     LimitConfig,
     ScenarioSpace,
@@ -103,7 +103,7 @@ def test_too_tight_bends_are_redrawn_and_counted():
         build_scene(scene_params(s))
     with pytest.raises(ValueError, match="no bend radius"):
         sample_design(space.with_(bend_radii_m=(0.2,)), 2, 0)
-    from snakeop.analysis.campaign import Payload
+    from snakeop.experiments.campaign import Payload
 
     with pytest.raises(ValueError, match="cannot be built.*payload_link"):
         sample_design(ScenarioSpace(fixtures=("straight",), payloads=(Payload(0.3, 40, 0.0),)), 1, 0)
@@ -161,7 +161,7 @@ def test_cli_reports_bad_preset_and_controller(capsys, tmp_path):
 
 
 def test_only_privileged_references_get_the_scene():
-    from snakeop.analysis.campaign import _needs_privileged
+    from snakeop.experiments.campaign import _needs_privileged
     from snakeop.control.registry import make_controller
 
     class Declares:
@@ -237,7 +237,7 @@ def test_a_failing_trial_is_reported_not_stored(tmp_path):
 
 _KILL_SCRIPT = textwrap.dedent("""
     import sys
-    from snakeop.analysis.campaign import CampaignConfig, ScenarioSpace, run_campaign
+    from snakeop.experiments.campaign import CampaignConfig, ScenarioSpace, run_campaign
     cfg = CampaignConfig(name="killed", controllers=("fixed", "impedance"), n_scenarios=3, seed=9, time_limit_s=3.0,
                          workers=1, store_path=sys.argv[1], out_dir=sys.argv[2],
                          space=ScenarioSpace(fixtures=("straight", "elbow"), length_m=0.6))

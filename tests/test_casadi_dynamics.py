@@ -12,7 +12,7 @@ import pytest
 
 from snakeop.dynamics import casadi_dynamics as cd
 from snakeop.dynamics.pinocchio_model import build_pinocchio_model
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 TOL = 1e-9
 

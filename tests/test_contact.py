@@ -11,7 +11,7 @@ import pytest
 
 from snakeop.dynamics import contact as ct
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 SPEC = SnakeSpec()
 R = SPEC.radius_m

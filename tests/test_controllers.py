@@ -7,12 +7,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from snakeop.control.base import Observation, SceneInfo
+from snakeop.core.contract import Observation, SceneInfo
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import CONTROLLERS, make_controller
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec, SpecError
+from snakeop.core.spec import SnakeSpec, SpecError
 
 SPEC = SnakeSpec()
 FAST = [c for c in CONTROLLERS() if not c.startswith("mpc")]  # MPCs have their own tests

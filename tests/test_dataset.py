@@ -15,8 +15,8 @@ import h5py
 import numpy as np
 import pytest
 
-from snakeop.control.base import Observation
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.contract import Observation
+from snakeop.core.spec import SnakeSpec
 from snakeop.operator.dataset import (
     ACCEPT_KEY,
     MANIFEST_NAME,

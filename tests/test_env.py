@@ -4,8 +4,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import snakeop  # noqa: F401  (registers the environment)
-from snakeop.dynamics.env import ENV_ID, SnakeConfinedEnv
-from snakeop.dynamics.spec import SpecError
+from snakeop.experiments.env import ENV_ID, SnakeConfinedEnv
+from snakeop.core.spec import SpecError
 
 
 @pytest.mark.parametrize("mode", ["gait", "joint"])

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from snakeop.control.base import SceneInfo
-from snakeop.control.fixed import FixedSerpenoid
-from snakeop.control.learned import GANOController, RecurrentController, _ablation_channels
+from snakeop.core.contract import SceneInfo
+from snakeop.control.fixed import fixed_serpenoid
+from snakeop.operator.policies import FieldPolicy, _ablation_channels, gano, recurrent
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec, SpecError
+from snakeop.core.spec import SnakeSpec, SpecError
 from snakeop.operator.checkpoint import save_checkpoint
 from snakeop.operator.fields import CHANNELS
 from snakeop.operator.model import GaitOperator, OperatorConfig
@@ -34,14 +34,14 @@ def _run(ctrl):
 @pytest.mark.parametrize("backend", ["fast", "torch"])
 def test_zero_initialised_operator_is_the_pure_serpenoid(ckpts, backend):
     """The last layer starts at zero, so GANO must command exactly the fixed gait."""
-    a = _run(GANOController(ckpts[0], backend=backend))
-    b = _run(FixedSerpenoid())
+    a = _run(gano(SPEC, checkpoint=ckpts[0], backend=backend))
+    b = _run(fixed_serpenoid())
     np.testing.assert_allclose(a["q_cmd"], b["q_cmd"], atol=1e-12)
     assert a["time_inference"].max() > 0
 
 
 def test_recurrent_zero_init_is_the_pure_serpenoid(ckpts):
-    np.testing.assert_allclose(_run(RecurrentController(ckpts[1]))["q_cmd"], _run(FixedSerpenoid())["q_cmd"],
+    np.testing.assert_allclose(_run(recurrent(SPEC, checkpoint=ckpts[1]))["q_cmd"], _run(fixed_serpenoid())["q_cmd"],
                                atol=1e-12)
 
 
@@ -57,8 +57,8 @@ def test_ablations_mask_the_right_channels():
 
 def test_bad_checkpoints_are_clear_errors(ckpts, tmp_path):
     with pytest.raises(SpecError, match="ablation"):
-        GANOController(ckpts[0], ablation="no_brain")
+        FieldPolicy(ckpts[0], kind="operator", spec=SPEC, ablation="no_brain")
     with pytest.raises(SpecError, match="no checkpoint"):
-        GANOController(tmp_path / "missing").reset(SceneInfo(spec=SPEC))
+        gano(SPEC, checkpoint=tmp_path / "missing")  # checked when built, before any simulation
     with pytest.raises(SpecError, match="recurrent"):
-        GANOController(ckpts[1]).reset(SceneInfo(spec=SPEC))
+        gano(SPEC, checkpoint=ckpts[1])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from snakeop.analysis import metrics as M
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 DT = 1.0 / 80.0
 SPEC = SnakeSpec()
@@ -85,18 +85,6 @@ def test_abort_and_timeout_modes():
 def test_log_ending_one_step_short_of_limit_still_low_traction():
     log = make_log(lambda t: 0.01 * t, duration_s=60.0 - DT)
     assert M.traversal_outcome(log, make_meta()).failure_mode == "low_traction"
-
-
-def test_early_stop_without_net_progress_is_jam():
-    # moves to 0.6 m at 10 s, then slides back to 0.54 m; the loop stopped the run at 14 s.
-    # Best progress over the last 5 s is 5 cm (not a jam by the best-progress test), but
-    # net progress s(14) - s(9) = 0.54 - 0.55 < eps.
-    def s(t):
-        return np.where(t < 10, 0.06 * t, 0.6 - 0.015 * (t - 10))
-
-    log = make_log(s, duration_s=14.0)
-    out = M.traversal_outcome(log, make_meta())
-    assert out.failure_mode == "jam" and out.t_eval == pytest.approx(14.0)
 
 
 def test_exit_after_time_limit_is_not_success():

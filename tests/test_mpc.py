@@ -15,12 +15,15 @@ from snakeop.control.registry import CONTROLLERS, make_controller
 from snakeop.dynamics import casadi_dynamics as cd
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.contract import SceneInfo
+from snakeop.core.spec import SnakeSpec
 from snakeop.mpc_baselines.mpc import (
     MPCConfig,
     PrivilegedMPC,
     ProprioceptiveMPC,
     envelope_width,
+    mpc_privileged,
+    mpc_proprio,
     proprioceptive_state,
 )
 from snakeop.mpc_baselines.ocp import state_from_plant
@@ -46,17 +49,18 @@ def test_registered():
     names = CONTROLLERS()
     assert "mpc_privileged" in names and "mpc_proprio" in names
     c = make_controller("mpc_privileged", SnakeSpec(), config=MPCConfig(teacher_config=SMALL))
-    assert isinstance(c, PrivilegedMPC) and PrivilegedMPC.reference is True
-    assert ProprioceptiveMPC.reference is False
+    assert isinstance(c.policy, PrivilegedMPC) and c.privileged is True
+    p = make_controller("mpc_proprio", SnakeSpec(), config=MPCConfig(teacher_config=SMALL))
+    assert isinstance(p.policy, ProprioceptiveMPC) and p.privileged is False
 
 
 def test_privileged_mpc_short_traversal(scene):
     spec = scene.snake
-    ctrl = PrivilegedMPC(config=MPCConfig(replan_s=1.0, teacher_config=SMALL))
-    tr = run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=4.0), privileged=True)
+    ctrl = mpc_privileged(spec, config=MPCConfig(replan_s=1.0, teacher_config=SMALL))
+    tr = run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=4.0))
     _check_bounds(tr, spec)
-    assert len(ctrl.plans) == 4  # t = 0, 1, 2, 3 s
-    assert all(p["solve_s"] > 0 for p in ctrl.plans)
+    assert len(ctrl.policy.plans) == 4  # t = 0, 1, 2, 3 s
+    assert all(p["solve_s"] > 0 for p in ctrl.policy.plans)
     # the solve time is reported as inference on the re-planning ticks
     ti = tr.log["time_inference"]
     assert np.count_nonzero(ti) == 4 and np.max(ti) > 0
@@ -65,18 +69,22 @@ def test_privileged_mpc_short_traversal(scene):
 
 
 def test_privileged_mpc_needs_scene_and_rig(scene):
-    ctrl = PrivilegedMPC(config=MPCConfig(teacher_config=SMALL))
+    pol = PrivilegedMPC(config=MPCConfig(teacher_config=SMALL))
     with pytest.raises(ValueError, match="privileged"):
-        run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=0.5), privileged=False)
+        pol.reset(SceneInfo(spec=scene.snake))  # not handed the scene
+    # the loop hands the scene only to a controller that declares the privilege
+    fixed = make_controller("fixed")
+    tr = run_traversal(Rig(scene, seed=0), fixed, config=LoopConfig(time_limit_s=0.1))
+    assert tr.meta["privileged"] is False
 
 
 def test_proprio_mpc_traversal_and_width(scene):
     spec = scene.snake
-    ctrl = ProprioceptiveMPC(config=MPCConfig(replan_s=2.0, teacher_config=SMALL))
+    ctrl = mpc_proprio(spec, config=MPCConfig(replan_s=2.0, teacher_config=SMALL))
     tr = run_traversal(Rig(scene, seed=1), ctrl, config=LoopConfig(time_limit_s=6.0))
     _check_bounds(tr, spec)
-    w = ctrl.passage_width_estimate()
-    assert ctrl.width_samples > 0 and w is not None
+    w = ctrl.policy.width_estimate_m
+    assert ctrl.policy.width_samples > 0 and w is not None
     assert abs(w - scene.width_m) / scene.width_m < 0.30
     assert len(ctrl.plans) >= 1
 
@@ -118,11 +126,12 @@ def test_proprioceptive_state_reconstruction(scene):
 def test_privileged_mpc_with_the_ocp_teacher(scene):
     ocp = {"horizon_s": 0.6, "n_knots": 6, "skip_s": 0.2, "codegen": False, "max_iter": 5,
            "anneal": ((0.01, 5e-4),)}
-    ctrl = PrivilegedMPC(config=MPCConfig(teacher="ocp", replan_s=1.0, ocp=ocp,
-                                          teacher_config=TeacherConfig(horizon_s=1.0, skip_s=0.25)))
-    tr = run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=1.5), privileged=True)
+    ctrl = mpc_privileged(scene.snake, config=MPCConfig(teacher="ocp", replan_s=1.0, ocp=ocp,
+                                                        teacher_config=TeacherConfig(horizon_s=1.0, skip_s=0.25)))
+    tr = run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=1.5))
     _check_bounds(tr, scene.snake)
-    assert len(ctrl.plans) == 2
-    assert all(p["status"] == "solved" or p["status"].startswith("failed: ") for p in ctrl.plans)
+    plans = ctrl.policy.plans
+    assert len(plans) == 2
+    assert all(p["status"] == "solved" or p["status"].startswith("failed: ") for p in plans)
     with pytest.raises(ValueError, match="unknown"):
         MPCConfig(teacher="ocp", ocp={"horizon": 1.0})

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import (
     CONFIG_FILE, WEIGHTS_FILE, Checkpoint, CheckpointError, load_checkpoint, save_checkpoint,
 )
@@ -226,7 +226,7 @@ def test_runtime_rejects_unknown_backend(ckpt_dir):
 
 @pytest.mark.parametrize("backend", ["torch", "fast"])
 def test_field_builder_to_runtime_streaming_matches_windows(ckpt_dir, backend):
-    from snakeop.control.base import Observation
+    from snakeop.core.contract import Observation
     from snakeop.operator.fields import FieldBuilder
 
     rng = np.random.default_rng(11)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from snakeop.control.base import Observation
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.contract import Observation
+from snakeop.core.spec import SnakeSpec
 from snakeop.operator.fields import (
     CHANNELS, GRAVITY_M_S2, N_CHANNELS, VALUE_CHANNELS, Biquad, Calibration, FieldBuilder,
     butterworth_lowpass, interpolation_matrix, normalisation_constants,
@@ -260,7 +260,7 @@ def test_wrong_shapes_are_rejected():
 
 
 def test_one_sided_strips_have_no_imbalance_channel():
-    from snakeop.dynamics.spec import SensorSpec
+    from snakeop.core.spec import SensorSpec
 
     spec = SnakeSpec(sensors=SensorSpec(pressure_strip_sides=("left",)))
     fb = FieldBuilder(spec, n_s=33)

@@ -212,7 +212,7 @@ def test_config_and_data_validation(tmp_path):
 
 
 def _raw_arrays(n, w, rng):
-    from snakeop.dynamics.spec import SnakeSpec
+    from snakeop.core.spec import SnakeSpec
 
     spec = SnakeSpec()
     nj, nl, ns = spec.n_joints, spec.n_links, len(spec.strip_names)
@@ -231,7 +231,7 @@ def _raw_arrays(n, w, rng):
 
 
 def test_training_set_from_raw_arrays_streams_a_field_builder():
-    from snakeop.control.base import Observation
+    from snakeop.core.contract import Observation
     from snakeop.operator.fields import FieldBuilder
     from snakeop.operator.train import training_set_from_arrays
 
@@ -254,7 +254,7 @@ def test_training_set_from_raw_arrays_streams_a_field_builder():
 
 def test_training_set_keys_exist_in_the_target_dataset_schema():
     dsm = pytest.importorskip("snakeop.operator.dataset")
-    from snakeop.dynamics.spec import SnakeSpec
+    from snakeop.core.spec import SnakeSpec
     from snakeop.operator.train import _CTX_FROM_ARRAYS
 
     schema = dsm.target_field_schema(SnakeSpec(), window_ticks=20, s_grid=np.linspace(0, 1, 32))

@@ -1,4 +1,4 @@
-"""Tests for snakeop.parallel: local (inline and process pool) and Ray backends."""
+"""Tests for snakeop.experiments.parallel: local (inline and process pool) and Ray backends."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import threading
 import numpy as np
 import pytest
 
-from snakeop.parallel import (
+from snakeop.experiments.parallel import (
     THREAD_ENV_VARS,
     Backend,
     LocalBackend,

@@ -10,8 +10,8 @@ from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec
-from snakeop.dynamics.validation import energy_balance, fit_speed_exponents, open_ground_speed, passage_table
+from snakeop.core.spec import SnakeSpec
+from snakeop.experiments.validation import energy_balance, fit_speed_exponents, open_ground_speed, passage_table
 
 
 @pytest.mark.parametrize("amp", [0.12, 0.18])

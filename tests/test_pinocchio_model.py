@@ -20,7 +20,7 @@ from snakeop.dynamics.pinocchio_model import (
     from_mujoco_state,
 )
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import ActuatorSpec, SnakeSpec
+from snakeop.core.spec import ActuatorSpec, SnakeSpec
 
 REL_TOL = 1e-10
 

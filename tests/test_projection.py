@@ -18,8 +18,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.optimize import lsq_linear, minimize
 
-from snakeop.dynamics.spec import SnakeSpec
-from snakeop.mpc_baselines import CommandProjector, ProjectionConfig, box_bounds, lateral_offsets
+from snakeop.core.spec import SnakeSpec
+from snakeop.control.projection import CommandProjector, ProjectionConfig, box_bounds, lateral_offsets
 
 SPEC = SnakeSpec()
 N = SPEC.n_joints
@@ -337,7 +337,7 @@ def test_fallback_on_iteration_limit_is_counted_and_logged(caplog):
     cfg = ProjectionConfig(max_iter=1, check_termination=1, polish=False, closed_form_shortcut=False)
     pr = CommandProjector(SPEC, config=cfg)
     prob = random_problem(np.random.default_rng(11))
-    with caplog.at_level(logging.DEBUG, logger="snakeop.mpc_baselines.projection"):
+    with caplog.at_level(logging.DEBUG, logger="snakeop.control.projection"):
         res = pr.project(**prob)
     lo, hi = ref_box(prob["q"], prob["qd"], prob["q_prev"], prob["stiffness"], prob["damping"])
     assert res.source == "fallback" and res.status == "max_iter_reached"

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from snakeop.control.base import Command
+from snakeop.core.contract import Command
 from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.disturbances import (
@@ -14,7 +14,7 @@ from snakeop.dynamics.disturbances import (
 )
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec, SpecError
+from snakeop.core.spec import SnakeSpec, SpecError
 
 
 def _cmd(spec, q):

@@ -9,7 +9,7 @@ import pytest
 
 from snakeop.analysis.saturation import link_clearance_margins, plot_saturation, saturation_report
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 SP = SnakeSpec()
 NJ, NL = SP.n_joints, SP.n_links
@@ -108,13 +108,13 @@ def test_pooling_open_ground_and_errors(tmp_path):
 
 
 def test_real_traversal_matches_rig_geometry():
-    from snakeop.control.fixed import FixedSerpenoid
+    from snakeop.control.fixed import fixed_serpenoid
     from snakeop.control.loop import LoopConfig, run_traversal
     from snakeop.dynamics.rig import Rig
 
     scene = build_scene(SceneParams(clearance=1.4, length_m=1.0), SP)
     rig = Rig(scene, sensor_noise=False)
-    tr = run_traversal(rig, FixedSerpenoid(), config=LoopConfig(time_limit_s=2.0))
+    tr = run_traversal(rig, fixed_serpenoid(), config=LoopConfig(time_limit_s=2.0))
     rep = saturation_report({"fixed": tr})["fixed"]
     log = tr.log
     assert rep["projection"]["active_frac"] == pytest.approx(float(np.mean(log["proj_active"])))

@@ -10,7 +10,7 @@ from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import FIXTURES, SceneParams, build_scene, mjcf_hash
-from snakeop.dynamics.spec import SnakeSpec, SpecError
+from snakeop.core.spec import SnakeSpec, SpecError
 
 
 @pytest.mark.parametrize("fixture", FIXTURES)

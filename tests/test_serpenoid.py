@@ -11,7 +11,7 @@ import scipy.special
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from snakeop.dynamics.spec import ActuatorSpec, SnakeSpec
+from snakeop.core.spec import ActuatorSpec, SnakeSpec
 from snakeop.serpenoid import (
     CorrectedGait,
     FieldSampler,

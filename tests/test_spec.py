@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from snakeop.dynamics.spec import SnakeSpec, SpecError
+from snakeop.core.spec import SnakeSpec, SpecError
 
 
 def test_defaults_are_the_documented_robot():

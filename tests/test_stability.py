@@ -19,9 +19,9 @@ from snakeop.analysis.stability import (
     operator_lipschitz_estimate,
     parse_reduced,
 )
-from snakeop.control.fixed import FixedSerpenoid, OpenLoopSerpenoid
+from snakeop.control.fixed import fixed_serpenoid, OpenLoopSerpenoid
 from snakeop.dynamics.scene import SceneParams
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 from snakeop.serpenoid.corrected import sample_field
 
 
@@ -111,7 +111,7 @@ def test_parse_reduced():
 # ---- MuJoCo --------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def open_ground_map():
-    return RigPeriodMap(SceneParams(walls=False, length_m=3.0), FixedSerpenoid, n_settle_cycles=8,
+    return RigPeriodMap(SceneParams(walls=False, length_m=3.0), fixed_serpenoid, n_settle_cycles=8,
                         reduced="x+y+heading+shape+velocity")
 
 
@@ -127,8 +127,8 @@ def test_reduced_coordinates_round_trip_and_map_is_deterministic(open_ground_map
 
 def test_open_ground_floquet_neutral_directions_and_eps_robustness(open_ground_map):
     pm = open_ground_map
-    r1 = floquet_multipliers(None, None, eps=(1e-5, 1e-4), period_map=pm)
-    r2 = floquet_multipliers(None, None, eps=(1e-4, 1e-3), period_map=pm)
+    r1 = floquet_multipliers(eps=(1e-5, 1e-4), period_map=pm)
+    r2 = floquet_multipliers(eps=(1e-4, 1e-3), period_map=pm)
     # converged orbit, controller state time-periodic on it
     assert r1.orbit_residual < 1e-5
     assert r1.supervisor_active_frac == 0.0 and r1.projection_active_frac == 0.0
@@ -152,7 +152,7 @@ def test_straight_pipe_axial_translation_is_neutral():
                       reduced="x+y+heading+shape")
     assert pm.coordinates[:3] == ("x", "y", "heading")
     assert pm.neutral.tolist()[:3] == [True, False, False]
-    r = floquet_multipliers(None, None, period_map=pm)
+    r = floquet_multipliers(period_map=pm)
     np.testing.assert_allclose(np.abs(r.neutral_multipliers), 1.0, atol=1e-6)
     assert r.neutral_coupling < 1e-6
     assert r.orbit_residual < 1e-3
@@ -160,9 +160,9 @@ def test_straight_pipe_axial_translation_is_neutral():
 
 def test_rig_period_map_validates():
     with pytest.raises(ValueError, match="period_s"):
-        RigPeriodMap(SceneParams(walls=False), FixedSerpenoid, n_settle_cycles=1, period_s=0.01)
+        RigPeriodMap(SceneParams(walls=False), fixed_serpenoid, n_settle_cycles=1, period_s=0.01)
     with pytest.raises(ValueError, match="n_settle_cycles"):
-        RigPeriodMap(SceneParams(walls=False), FixedSerpenoid, n_settle_cycles=0)
+        RigPeriodMap(SceneParams(walls=False), fixed_serpenoid, n_settle_cycles=0)
 
 
 # ---- incremental gain ---------------------------------------------------------------------
@@ -191,7 +191,7 @@ def test_empirical_gain_below_bound_and_bound_not_vacuous():
 
 
 def test_large_signal_bound_from_rate_limits():
-    from snakeop.control.gait_controller import CorrectionBounds
+    from snakeop.core.bounds import CorrectionBounds
     from snakeop.serpenoid import CorrectedGait, SerpenoidParams
 
     sp = SnakeSpec()

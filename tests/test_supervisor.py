@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig, pressure_concentration
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 SPEC = SnakeSpec()
 NJ = SPEC.n_joints

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from snakeop.dynamics.scene import build_scene
-from snakeop.dynamics.spec import SnakeSpec, SpecError
-from snakeop.mpc_baselines.targets import TargetsConfig, generate_targets, sample_episode_scene
+from snakeop.core.spec import SnakeSpec, SpecError
+from snakeop.experiments.targets import TargetsConfig, generate_targets, sample_episode_scene
 from snakeop.mpc_baselines.teacher import TeacherConfig
 from snakeop.operator.dataset import DatasetReader
 

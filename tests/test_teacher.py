@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from snakeop.control.base import SceneInfo
-from snakeop.control.fixed import FixedSerpenoid
+from snakeop.core.contract import SceneInfo
+from snakeop.control.fixed import fixed_serpenoid
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
@@ -32,7 +32,7 @@ def test_basis_fit_round_trip():
 def _state_after(fixture, kappa, ticks=160):
     scene = build_scene(SceneParams(fixture=fixture, clearance=kappa, length_m=2.0))
     rig = Rig(scene, sensor_noise=False)
-    ctrl = FixedSerpenoid(supervisor=False, project=False)
+    ctrl = fixed_serpenoid(supervisor=False, project=False)
     ctrl.reset(SceneInfo(spec=scene.snake))
     obs = rig.observe()
     for _ in range(ticks):

@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
+from snakeop.control.registry import REGISTRY
 from snakeop.analysis.metrics import FAILURE_MODES, GAIT_QUALITY_KEYS
 from snakeop.analysis.stats import as_float, bootstrap_mean_ci, fit_slope
 
@@ -90,9 +91,13 @@ def canonical_controller(name: str) -> str:
 
 
 def is_reference(name: str) -> bool:
-    """Whether a controller is a privileged reference (the MPC), not a competitor."""
-    key = canonical_controller(name).lower()
-    return key.startswith("mpc") or "privileged" in key
+    """Whether a controller is a privileged reference, not a competitor.
+
+    Decided by the privilege the controller registry declares (never by its name);
+    a name the registry does not know is a competitor.
+    """
+    entry = REGISTRY.get(str(name))
+    return bool(entry is not None and entry.privileged)
 
 
 def order_controllers(names: Iterable[str]) -> list[str]:

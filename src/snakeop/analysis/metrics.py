@@ -42,19 +42,15 @@ Definitions (t0 = t[0]; all times relative to it):
 
 * **Exit time** t_exit: first time head_s reaches ``exit_s`` (linear interpolation
   between samples).
-* **Jam**: with P(t) = max_{t'≤t} head_s(t') the farthest point reached, the run is
-  jammed at the first sample t ≥ t0 + W (W = ``jam_window_s``) where
-  P(t) − P(t − W) < ``jam_eps_m``: the head has not advanced its best progress by eps
-  in the last W seconds (oscillating in place, or backing up, is no progress).
-* **Outcome** (the first event wins): success if t_exit − t0 ≤ ``time_limit_s`` and no
-  jam before t_exit; else ``jam`` if a jam is detected within the time limit; else
-  ``current_limit_abort`` if ``meta["abort"] == "current_limit"`` (the log ends at the
-  abort); else ``low_traction`` if the run reached its time limit still moving (not
-  jammed) but short of the exit (a log ending within 1.5 control periods of the limit
-  reached it); else, if the log ended early with net progress head_s(t_end) −
-  head_s(t_end − W) < eps (the loop stopped on its own jam test), ``jam``; else
-  ``timeout``: the log ended before the time limit with no exit, jam or abort (the run
-  was cut off by its harness).
+* **Verdict** (success, jam, abort, timeout): `snakeop.control.referee.judge`, the
+  closed loop's own referee replayed on the log, so the loop's outcome and these
+  metrics never disagree. Jam: the best centreline distance reached so far grows by
+  less than ``jam_eps_m`` over ``jam_window_s`` (oscillating in place, or backing up,
+  is no progress). Failure modes: ``jam``; ``current_limit_abort`` (and other aborts)
+  if ``meta["abort"]`` is set; ``low_traction`` if the run reached its time limit
+  still moving but short of the exit (a log ending within 1.5 control periods of the
+  limit reached it); else ``timeout``: the log ended early with no event (the run was
+  cut off by its harness).
 * **Evaluation horizon** t_eval: t_exit (success), the jam time (jam), the log end
   (abort, timeout), t0 + time limit (low traction). Every integral and count below is
   over [t0, t_eval].
@@ -107,7 +103,8 @@ Definitions (t0 = t[0]; all times relative to it):
 
 from __future__ import annotations
 
-from snakeop._config import known_kwargs
+from snakeop.control.referee import RefereeConfig, judge
+from snakeop.core.config import known_kwargs
 
 import math
 from dataclasses import asdict, dataclass
@@ -116,7 +113,7 @@ from typing import Any, Mapping
 import numpy as np
 from scipy.signal import hilbert
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 __all__ = [
     "FAILURE_MODES",
@@ -368,27 +365,18 @@ def traversal_outcome(log: Mapping[str, np.ndarray], meta: Mapping[str, Any]) ->
             frac = (exit_s - s[k - 1]) / (s[k] - s[k - 1])
             t_exit = float(t[k - 1] + frac * (t[k] - t[k - 1]))
 
-    best = np.maximum.accumulate(s)
-    t_jam = math.nan
-    cand = np.nonzero(t - t0 >= win - 1e-9)[0]
-    if cand.size:
-        back = np.interp(t[cand] - win, t, best)
-        stalled = cand[best[cand] - back < eps]
-        if stalled.size:
-            t_jam = float(t[stalled[0]])
-
-    tol = 1e-9 * max(1.0, limit)
-    if not math.isnan(t_exit) and t_exit - t0 <= limit + tol and not (t_jam < t_exit):
+    # The verdict is the loop's own referee replayed on the log (one definition).
+    dt = _dt(t) if t.size > 1 else limit
+    abort_tick = s.size - 1 if meta.get("abort") is not None else None
+    verdict, k = judge(s, exit_s=exit_s, dt=dt, config=RefereeConfig(limit, win, eps), abort_tick=abort_tick)
+    if verdict == "success":
         return Outcome(True, "", t_exit, t_exit - t0, exit_s, t_exit - t0, t_exit)
-    if not math.isnan(t_jam) and t_jam - t0 <= limit + tol:
-        mode, t_eval = "jam", t_jam
-    elif meta.get("abort") is not None:
+    if verdict == "jam":
+        mode, t_eval = "jam", float(t[k])
+    elif verdict == "abort":
         mode, t_eval = _ABORTS[meta["abort"]], t_end
-    elif t_end - t0 >= limit - _LIMIT_SLACK_STEPS * _dt(t):
+    elif t_end - t0 >= limit - _LIMIT_SLACK_STEPS * dt:
         mode, t_eval = "low_traction", min(t_end, t0 + limit)
-    elif t_end - t0 >= win and float(s[-1] - np.interp(t_end - win, t, s)) < eps:
-        # the loop stopped the run early on its own jam test (net progress over the last window)
-        mode, t_eval = "jam", t_end
     else:
         mode, t_eval = "timeout", t_end
     dist = float(np.interp(t_eval, t, s))

@@ -32,7 +32,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from snakeop.dynamics.scene import Scene, SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 __all__ = ["REGIONS", "link_clearance_margins", "saturation_report", "plot_saturation"]
 

@@ -41,7 +41,7 @@ filters, previous command) is deep-copied together with the MuJoCo state
 (``mj_getState``/``mj_setState``, mjSTATE_INTEGRATION, which includes the solver's
 warm start) for every perturbed run, and is not itself perturbed. The multipliers are
 those of the full closed loop when the controller's state is a function of time only
-on and near the orbit (true for `OpenLoopSerpenoid`, and for `FixedSerpenoid` while its
+on and near the orbit (true for `OpenLoopSerpenoid`, and for `fixed_serpenoid` while its
 supervisor and projection stay inactive: see ``supervisor_active_frac`` and
 ``projection_active_frac`` in the result). Sensor noise is off (``sensor_noise=False``);
 encoder quantisation stays, which matters only where the controller uses q.
@@ -65,7 +65,6 @@ torch operator's local Lipschitz constant by power iteration on its Jacobian.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -73,16 +72,22 @@ from typing import Any, Callable, Sequence
 import mujoco
 import numpy as np
 
-from snakeop.control.base import Controller, SceneInfo
+from snakeop.core.contract import Controller, SceneInfo
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.errors import SpecError
+from snakeop.core.spec import SnakeSpec
+from snakeop.dynamics.rig import Rig
+from snakeop.serpenoid.corrected import FieldSampler
+from snakeop.serpenoid.corrected import SaturationLimits
+from snakeop.core.bounds import CorrectionBounds
+from snakeop.control.projection import CommandProjector
+from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
 
 __all__ = [
     "REDUCED_GROUPS",
     "parse_reduced",
     "finite_difference_jacobian",
     "floquet_from_jacobian",
-    "copy_controller",
     "RigPeriodMap",
     "FloquetResult",
     "floquet_multipliers",
@@ -96,7 +101,6 @@ __all__ = [
 
 REDUCED_GROUPS = ("x", "y", "heading", "shape", "velocity", "body_velocity", "joint_velocity")
 _DEFAULT_EPS = (1e-5, 1e-4)  # (position-like: rad or m, velocity-like: rad/s or m/s)
-_STATE_KIND = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 # ---------------------------------------------------------------------------------------
@@ -209,45 +213,6 @@ def _neutral_groups(params: SceneParams) -> frozenset[str]:
 # ---------------------------------------------------------------------------------------
 # the rig's period map
 # ---------------------------------------------------------------------------------------
-def _shared_uncopyables(obj: Any, memo: dict[int, Any], depth: int = 0, seen: set[int] | None = None) -> None:
-    """Put solver handles that cannot be deep-copied (OSQP) into a deepcopy memo (shared)."""
-    seen = set() if seen is None else seen
-    if depth > 8 or id(obj) in seen:
-        return
-    seen.add(id(obj))
-    mod = type(obj).__module__ or ""
-    if mod.split(".")[0] in ("osqp",):
-        memo[id(obj)] = obj
-        return
-    if isinstance(obj, dict):
-        items = list(obj.values())
-    elif isinstance(obj, (list, tuple, set)):
-        items = list(obj)
-    elif hasattr(obj, "__dict__") and not isinstance(obj, (np.ndarray, type)):
-        items = list(vars(obj).values())
-    else:
-        return
-    for v in items:
-        if isinstance(v, (np.ndarray, int, float, str, bool, type(None))):
-            continue
-        _shared_uncopyables(v, memo, depth + 1, seen)
-
-
-def copy_controller(controller: Controller) -> Controller:
-    """Deep copy of a controller; OSQP solver handles (not copyable) are shared.
-
-    A shared OSQP solver keeps one warm start across copies, so runs that call OSQP are
-    reproducible only to its tolerance (controllers without clearance rows never call
-    it: the projection then has a closed form).
-    """
-    try:
-        return copy.deepcopy(controller)
-    except TypeError:
-        memo: dict[int, Any] = {}
-        _shared_uncopyables(controller, memo)
-        return copy.deepcopy(controller, memo)
-
-
 class RigPeriodMap:
     """The closed loop's one-period map on reduced coordinates, from a settled state.
 
@@ -271,7 +236,6 @@ class RigPeriodMap:
     def __init__(self, params: SceneParams, controller_factory: Callable[[], Controller], *,
                  spec: SnakeSpec | None = None, n_settle_cycles: int = 6, reduced: str = "auto",
                  period_s: float | None = None, forward_speed_m_s: float = 0.05) -> None:
-        from snakeop.dynamics.rig import Rig
 
         if not isinstance(n_settle_cycles, int) or isinstance(n_settle_cycles, bool) or n_settle_cycles < 1:
             raise ValueError(f"n_settle_cycles={n_settle_cycles!r} must be an integer >= 1")
@@ -350,19 +314,16 @@ class RigPeriodMap:
             if prev is not None:
                 res.append(float(np.max(np.abs((x - prev)[~self.neutral]))) if (~self.neutral).any() else 0.0)
             prev = x
-        self._snap_state = np.empty(mujoco.mj_stateSize(rig.model, _STATE_KIND))
-        mujoco.mj_getState(rig.model, rig.data, self._snap_state, _STATE_KIND)
-        self._snap_ctrl = copy_controller(ctrl)
-        self._snap_rig = (rig.t, rig.n_ticks, rig._last_cmd.copy(), copy.deepcopy(rig.motor), rig.energy_j)
+        # the public state APIs capture everything that decides the future (bit-exact)
+        self._ctrl = ctrl
+        self._snap_rig = rig.get_state()
+        self._snap_ctrl = ctrl.get_state()
         return res
 
     def _restore(self) -> Controller:
-        rig = self.rig
-        mujoco.mj_setState(rig.model, rig.data, self._snap_state, _STATE_KIND)
-        t, n, last, motor, energy = self._snap_rig
-        rig.t, rig.n_ticks, rig._last_cmd, rig.energy_j = t, n, last.copy(), energy
-        rig.motor = copy.deepcopy(motor)
-        return copy_controller(self._snap_ctrl)
+        self.rig.set_state(self._snap_rig)
+        self._ctrl.set_state(self._snap_ctrl)
+        return self._ctrl
 
     def _heading(self, qpos: np.ndarray) -> float:
         return self._h0 + float(qpos[self._qadr["root_yaw"]])
@@ -525,7 +486,8 @@ class FloquetResult:
         }
 
 
-def floquet_multipliers(scene_params: SceneParams, controller_factory: Callable[[], Controller], *,
+def floquet_multipliers(scene_params: SceneParams | None = None,
+                        controller_factory: Callable[[], Controller] | None = None, *,
                         n_settle_cycles: int = 6, eps: float | tuple[float, float] = _DEFAULT_EPS,
                         reduced: str = "auto", spec: SnakeSpec | None = None, period_s: float | None = None,
                         period_map: RigPeriodMap | None = None) -> FloquetResult:
@@ -533,7 +495,7 @@ def floquet_multipliers(scene_params: SceneParams, controller_factory: Callable[
 
     Args:
         scene_params: the scene (straight pipe, open ground with ``walls=False``, ...).
-        controller_factory: () -> a fresh controller (e.g. ``FixedSerpenoid``).
+        controller_factory: () -> a fresh controller (e.g. ``fixed_serpenoid``).
         n_settle_cycles: gait periods run before linearising, >= 1.
         eps: finite-difference step: scalar, or (position rad|m, velocity rad/s|m/s).
         reduced: reduced coordinates, see `parse_reduced` ("auto" = the non-neutral ones).
@@ -545,6 +507,8 @@ def floquet_multipliers(scene_params: SceneParams, controller_factory: Callable[
     Returns:
         `FloquetResult`.
     """
+    if period_map is None and (scene_params is None or controller_factory is None):
+        raise SpecError("floquet_multipliers needs scene_params and controller_factory, or period_map=")
     pm = period_map or RigPeriodMap(scene_params, controller_factory, spec=spec, n_settle_cycles=n_settle_cycles,
                                     reduced=reduced, period_s=period_s)
     e = pm.eps_vector(eps)
@@ -580,18 +544,15 @@ def _default_grid(s_grid: np.ndarray | None) -> np.ndarray:
 
 def _sampling_matrix(s_grid: np.ndarray, joint_s: np.ndarray) -> np.ndarray:
     """(n_joints, S) matrix of `FieldSampler` (linear interpolation, rows sum to 1)."""
-    from snakeop.serpenoid.corrected import FieldSampler
-
     fs = FieldSampler(s_grid, joint_s)
     return fs(np.eye(s_grid.size)).T
 
 
 def _applied_amplitude_max(spec: SnakeSpec, bounds: Any) -> tuple[float, Any]:
-    from snakeop.serpenoid.corrected import SaturationLimits
 
     limits = SaturationLimits.from_spec(spec)
     # CorrectedGait clips a_target = A + clip(dA, +-max_delta_amp) into [0, max_amplitude_rad]
-    # (= the saturation limit in GaitController); amp_scale <= 1 only lowers it.
+    # (= the saturation limit in the gait pipeline); amp_scale <= 1 only lowers it.
     return min(limits.limit_rad, spec.gait.amplitude_rad + bounds.amp_rad), limits
 
 
@@ -627,7 +588,7 @@ def incremental_gain_bound(spec: SnakeSpec | None = None, *, s_grid: np.ndarray 
                            bounds: Any = None) -> IncrementalGainBound:
     """Analytic incremental-gain bound of the correction path, per control tick.
 
-    The path (as in `GaitController.step`): field u(s) -> joint samples S u (linear
+    The path (as in `GaitPipeline.step`): field u(s) -> joint samples S u (linear
     interpolation, rows of S are convex weights) -> `CorrectedGait` (clip of ΔA, Δφ:
     slope <= 1; a_target = A + ΔA_i clipped into [0, A_max]; rate limiters
     a_i += clip(a_target - a_i, ±r_a dt), ψ_i += clip(i (φ + Δφ_i) - ψ_i, ±r_φ dt): slope
@@ -643,12 +604,11 @@ def incremental_gain_bound(spec: SnakeSpec | None = None, *, s_grid: np.ndarray 
     Args:
         spec: the robot (None = defaults).
         s_grid: (S,) body grid of the field (None = 32 equispaced points, the operator's).
-        bounds: `CorrectionBounds` (None = the `GaitController` defaults).
+        bounds: `CorrectionBounds` (None = the `CorrectionBounds` defaults).
 
     Returns:
         `IncrementalGainBound`.
     """
-    from snakeop.control.gait_controller import CorrectionBounds
 
     sp = spec or SnakeSpec()
     b = CorrectionBounds() if bounds is None else bounds
@@ -717,9 +677,6 @@ def empirical_incremental_gain(spec: SnakeSpec | None = None, *, s_grid: np.ndar
     Returns:
         `EmpiricalGain`.
     """
-    from snakeop.control.gait_controller import CorrectionBounds
-    from snakeop.mpc_baselines.projection import CommandProjector
-    from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
 
     if not (isinstance(n_states, int) and n_states >= 1):
         raise ValueError(f"n_states={n_states!r} must be an integer >= 1")
@@ -745,8 +702,7 @@ def empirical_incremental_gain(spec: SnakeSpec | None = None, *, s_grid: np.ndar
     Spinv = np.linalg.pinv(S)
 
     def new_gait() -> CorrectedGait:
-        return CorrectedGait(sp, params, max_amp_rate=b.amp_rate_rad_s, max_phase_rate=b.phase_rate_rad_s,
-                             max_delta_amp=b.amp_rad, max_delta_phase=b.phase_rad, limits=limits)
+        return CorrectedGait(sp, params, bounds=b, limits=limits)
 
     def smooth_field(scale: float) -> np.ndarray:
         knots = rng.uniform(-1.0, 1.0, 5)
@@ -780,9 +736,8 @@ def empirical_incremental_gain(spec: SnakeSpec | None = None, *, s_grid: np.ndar
         gait.reset(phase0_rad=theta0)
         da0 = np.clip(S @ u0[:ns], -b.amp_rad, b.amp_rad)
         dp0 = np.clip(S @ u0[ns:], -b.phase_rad, b.phase_rad)
-        gait.amp = np.clip(params.amplitude_rad + da0, 0.0, gait.max_amplitude_rad)
-        gait.psi = i * (params.phase_lag_rad + dp0)
-        gait.q_star = gait._output()
+        gait.set_wave(amp=np.clip(params.amplitude_rad + da0, 0.0, gait.max_amplitude_rad),
+                      psi=i * (params.phase_lag_rad + dp0))
         proj = CommandProjector(sp)
         q_prev = gait.q_star.copy()
         qd = np.zeros(nj)
@@ -797,11 +752,13 @@ def empirical_incremental_gain(spec: SnakeSpec | None = None, *, s_grid: np.ndar
             q_prev = q_new
         if kind == "adversarial":
             # step back one tick of base phase so the forked tick lands on theta = 0
-            gait.base_phase = (gait.base_phase - params.omega_rad_s * dt) % (2 * math.pi)
+            gait.set_wave(base_phase=gait.base_phase - params.omega_rad_s * dt)
 
         def f(uu: np.ndarray) -> np.ndarray:
-            g2 = copy.deepcopy(gait)
-            return tick(g2, CommandProjector(sp), uu, q_prev, qd)
+            saved = gait.get_state()
+            out = tick(gait, CommandProjector(sp), uu, q_prev, qd)
+            gait.set_state(saved)
+            return out
 
         q0 = f(u)
         J = np.column_stack([(f(u + delta * e) - f(u - delta * e)) / (2 * delta) for e in np.eye(2 * ns)])

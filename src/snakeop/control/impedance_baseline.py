@@ -15,7 +15,7 @@ the phase lag (that is what separates it from the operator). Spatial smoothing a
 the body (a 3-tap kernel) keeps neighbouring joints consistent. Missing (NaN)
 channels count as unloaded.
 
-Tuning (`snakeop.control.tuning`, ``python -m snakeop.control.tuning``): a grid of
+Tuning (`snakeop.experiments.tuning`, ``python -m snakeop.experiments.tuning``): a grid of
 3 × 2 × 2 = 12 (g_k, g_a, L0) configurations on 6 validation scenes (seeds 10 001+,
 never in a campaign design), 72 traversals of ≤ 25 s. The defaults below are the best
 (g_k = 2, g_a = 0.8, L0 = 0.2: mean progress +1.8 cm, vs −6.8 cm for the worst); no
@@ -29,14 +29,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from snakeop.control.base import Observation, SceneInfo
-from snakeop.control.gait_controller import GaitController
+from snakeop.control.pipeline import GaitPipeline
+from snakeop.core.config import ConfigMixin
+from snakeop.core.contract import Corrections, Observation, SceneInfo
+from snakeop.core.errors import check_nonnegative, check_positive
 
-__all__ = ["ImpedanceGains", "ImpedanceAdaptive"]
+__all__ = ["ImpedanceGains", "ImpedancePolicy", "impedance_adaptive"]
 
 
 @dataclass(frozen=True)
-class ImpedanceGains:
+class ImpedanceGains(ConfigMixin):
     """Admittance gains of the impedance-only baseline (dimensionless, ``tau_s`` in s)."""
 
     g_k: float = 2.0
@@ -45,45 +47,53 @@ class ImpedanceGains:
     tau_s: float = 0.4
 
     def __post_init__(self) -> None:
-        for nm in ("g_k", "g_a", "load_threshold", "tau_s"):
-            v = getattr(self, nm)
-            if not np.isfinite(v) or v < 0 or (nm == "tau_s" and v == 0):
-                raise ValueError(f"{nm}={v!r} must be a non-negative finite number (tau_s > 0)")
+        for nm in ("g_k", "g_a", "load_threshold"):
+            check_nonnegative(nm, getattr(self, nm))
+        check_positive("tau_s", self.tau_s)
 
 
-class ImpedanceAdaptive(GaitController):
+class ImpedancePolicy:
+    """The admittance laws above, as a policy for the shared `GaitPipeline`."""
+
     name = "impedance"
+    privileged = False
 
-    def __init__(self, *, gains: ImpedanceGains = ImpedanceGains(), **kw) -> None:
-        super().__init__(**kw)
-        self.gains_cfg = gains
+    def __init__(self, gains: ImpedanceGains = ImpedanceGains()) -> None:
+        self.gains = gains
 
-    def reset_policy(self, info: SceneInfo, *, seed: int) -> None:
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         sp = info.spec
         n = sp.n_joints
+        self._zeros = np.zeros(n)
         self._dk = np.zeros(n)
         self._da = np.zeros(n)
+        self._amp = info.nominal.amplitude_rad if info.nominal is not None else sp.gait.amplitude_rad
         self._i_cont = sp.actuator.continuous_torque_nm / sp.actuator.torque_per_amp_nm
-        # strip -> joint map: a strip loads the joints at both ends of its link
-        W = np.zeros((n, len(sp.strip_names)))
-        for col, name in enumerate(sp.strip_names):
-            link = int(name[5:].split("_")[0])
-            for j in (link - 1, link):
-                if 0 <= j < n:
-                    W[j, col] = 1.0
-        self._strip_to_joint = W
-        self._alpha = min(1.0, sp.control_period_s / self.gains_cfg.tau_s)
+        self._p_max = sp.sensors.max_safe_skin_load_n
+        self._strip_to_joint = sp.strip_to_joint_matrix()
+        self._alpha = min(1.0, sp.control_period_s / self.gains.tau_s)
 
-    def policy(self, obs: Observation):
-        g = self.gains_cfg
-        cur = np.abs(np.nan_to_num(np.asarray(obs.current, dtype=float), nan=0.0, posinf=0.0, neginf=0.0))
-        pres = np.nan_to_num(np.asarray(obs.pressure, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+    def __call__(self, obs: Observation) -> Corrections:
+        g = self.gains
+        cur = np.abs(np.nan_to_num(obs.current, nan=0.0, posinf=0.0, neginf=0.0))
+        pres = np.nan_to_num(obs.pressure, nan=0.0, posinf=0.0, neginf=0.0)
         p_j = (self._strip_to_joint @ np.clip(pres, 0.0, self._p_max)) / self._p_max
         load = np.maximum(np.clip(cur, 0.0, 1e6) / self._i_cont, p_j).clip(0.0, 5.0)
         load = np.convolve(load, [0.25, 0.5, 0.25], mode="same")
         excess = np.maximum(load - g.load_threshold, 0.0)
-        A = self.spec.gait.amplitude_rad
         a = self._alpha
         self._dk += a * (-g.g_k * excess - self._dk)
-        self._da += a * (-g.g_a * A * excess - self._da)
-        return self._da, self._zeros, self._dk
+        self._da += a * (-g.g_a * self._amp * excess - self._da)
+        return Corrections(self._da.copy(), self._zeros, self._dk.copy())
+
+    def get_state(self) -> dict:
+        return {"dk": self._dk.copy(), "da": self._da.copy()}
+
+    def set_state(self, state: dict) -> None:
+        self._dk, self._da = state["dk"].copy(), state["da"].copy()
+
+
+def impedance_adaptive(spec=None, *, gains: ImpedanceGains = ImpedanceGains(), **kw) -> GaitPipeline:
+    """The impedance-only baseline behind the shared pipeline (``kw``: `GaitPipeline` options)."""
+    kw.setdefault("name", "impedance")
+    return GaitPipeline(ImpedancePolicy(gains), **kw)

@@ -3,13 +3,9 @@
 `run_traversal` joins a `Rig` and a `Controller`, times every control step (and the
 parts a controller reports: field update, inference, projection), logs commands,
 sensors and ground truth into preallocated arrays, and referees the trial with the
-DESIGN.md definitions:
-
-* success: the head passes the exit (centreline distance ``exit_s`` from its start)
-  within ``time_limit_s``, without a jam or a safety abort;
-* jam: the head gains less than ``jam_eps_m`` along the centreline over
-  ``jam_window_s``;
-* a safety abort ends the trial when the controller's supervisor reports one.
+one `snakeop.control.referee.Referee` (success, jam, abort, timeout; the same rule
+the Gym environment and the metrics use). The scene geometry is handed only to a
+controller that declares ``privileged = True``.
 
 The log is the reference format of `snakeop.analysis.metrics` (keys documented there).
 """
@@ -22,7 +18,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from snakeop.control.base import Command, Controller, SceneInfo
+from snakeop.control.referee import Referee, RefereeConfig
+from snakeop.core.contract import Command, Controller, SceneInfo
 from snakeop.dynamics.rig import Rig
 
 __all__ = ["LoopConfig", "Traversal", "run_traversal"]
@@ -50,10 +47,12 @@ class LoopConfig:
     stop_at_exit: bool = True
 
     def __post_init__(self) -> None:
-        for nm in ("time_limit_s", "jam_window_s", "jam_eps_m"):
-            v = getattr(self, nm)
-            if not np.isfinite(v) or v <= 0:
-                raise ValueError(f"{nm}={v!r} must be a positive finite number")
+        self.referee  # validates the referee fields (one rule, `RefereeConfig`)
+
+    @property
+    def referee(self) -> RefereeConfig:
+        return RefereeConfig(time_limit_s=self.time_limit_s, jam_window_s=self.jam_window_s,
+                             jam_eps_m=self.jam_eps_m)
 
 
 @dataclass
@@ -70,22 +69,27 @@ class Traversal:
 
 
 def run_traversal(rig: Rig, controller: Controller, *, config: LoopConfig = LoopConfig(), seed: int = 0,
-                  privileged: bool = False, progress: Callable[[float], None] | None = None) -> Traversal:
-    """Run one traversal from the rig's initial state until success, jam, abort or timeout."""
+                  progress: Callable[[float], None] | None = None) -> Traversal:
+    """Run one traversal from the rig's initial state until success, jam, abort or timeout.
+
+    A controller that declares ``privileged`` gets the scene in `SceneInfo.privileged`
+    and, if it has ``attach``, the rig itself (the MPC reference re-plans from the
+    plant state); every other controller sees proprioception only.
+    """
     sp = rig.spec
     obs = rig.reset(seed=seed)
+    privileged = bool(getattr(controller, "privileged", False))
     info = SceneInfo(spec=sp, forward_speed_m_s=config.forward_speed_m_s,
                      privileged=rig.scene if privileged else None)
     if privileged and hasattr(controller, "attach"):
-        controller.attach(rig)  # the privileged MPC reference re-plans from the plant state
+        controller.attach(rig)
     controller.reset(info, seed=seed)
     dt = sp.control_period_s
     n_max = int(round(config.time_limit_s / dt))
     nj, nl, ns = sp.n_joints, sp.n_links, len(sp.strip_names)
     log = _alloc(n_max, nj, nl, ns, config.log_sensors)
     exit_s = rig.exit_distance_m
-    win = int(round(config.jam_window_s / dt))
-    outcome = "timeout"
+    referee = Referee(config.referee, exit_s=exit_s, dt=dt)
     n = 0
     events: list[dict[str, Any]] = []
     for n in range(n_max):
@@ -99,19 +103,14 @@ def run_traversal(rig: Rig, controller: Controller, *, config: LoopConfig = Loop
         obs = obs_next
         if progress is not None and n % 80 == 0:
             progress(tr["t"])
-        if cmd.info.get("abort"):
-            outcome = "abort"
+        abort = bool(cmd.info.get("abort"))
+        if abort and referee.verdict is None:
             events.append({"t": tr["t"], "cause": cmd.info.get("abort"), "action": "abort"})
+        verdict = referee.update(tr["head_s"], abort=abort)
+        if verdict in ("abort", "jam") or (verdict == "success" and config.stop_at_exit):
             break
-        if tr["head_s"] >= exit_s and config.stop_at_exit:
-            outcome = "success"
-            break
-        if n >= win and log["head_s"][n] - log["head_s"][n - win] < config.jam_eps_m:
-            outcome = "jam"
-            break
+    outcome = referee.verdict or "timeout"
     T = n + 1
-    if outcome == "timeout" and log["head_s"][n] >= exit_s:
-        outcome = "success"
     log = {k: v[:T] for k, v in log.items()}
     sup = getattr(controller, "supervisor", None)
     if sup is not None:
@@ -130,6 +129,7 @@ def run_traversal(rig: Rig, controller: Controller, *, config: LoopConfig = Loop
         "link_length_m": sp.link_length_m,
         "control_hz": sp.control_hz,
         "abort": events[-1]["cause"] if outcome == "abort" else None,
+        "privileged": privileged,
         "disturbances": [d.to_dict() for d in rig.disturbances],
         "seed": seed,
         "loop": asdict(config),

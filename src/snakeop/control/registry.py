@@ -1,45 +1,89 @@
-"""Controllers by name: what campaigns, the CLI and the demo instantiate."""
+"""Controllers by name: one explicit table of import paths and declared privileges.
+
+Campaigns, the CLI, the demo and the conformance tests build controllers only through
+this table. Each entry names a factory ``f(spec, **kwargs) -> Controller`` by import
+path and declares whether the controller is *privileged* (sees the scene geometry:
+a reference, never a competitor). Nothing registers itself on import; an entry whose
+module or factory is missing fails loudly with its name, and a built controller whose
+``privileged`` flag contradicts the table is refused.
+"""
 
 from __future__ import annotations
 
-from typing import Callable
+import importlib
+from dataclasses import dataclass
 
-from snakeop.control.base import Controller
-from snakeop.dynamics.spec import SnakeSpec, SpecError
+from snakeop.core.contract import Controller
+from snakeop.core.errors import SpecError
+from snakeop.core.spec import SnakeSpec
 
-__all__ = ["CONTROLLERS", "make_controller", "register_controller"]
-
-_FACTORIES: dict[str, Callable[..., Controller]] = {}
-
-
-def register_controller(name: str, factory: Callable[..., Controller]) -> None:
-    _FACTORIES[name] = factory
+__all__ = ["ControllerEntry", "REGISTRY", "CONTROLLERS", "controller_entry", "is_privileged", "make_controller"]
 
 
-def _builtin() -> None:
-    from snakeop.control.fixed import FixedSerpenoid
-    from snakeop.control.impedance_baseline import ImpedanceAdaptive
+@dataclass(frozen=True)
+class ControllerEntry:
+    """One registry row: ``target`` is ``"module:factory"``; ``privileged`` is declared here."""
 
-    _FACTORIES.setdefault("fixed", lambda spec, **kw: FixedSerpenoid(**kw))
-    _FACTORIES.setdefault("impedance", lambda spec, **kw: ImpedanceAdaptive(**kw))
-    try:
-        from snakeop.control import learned  # noqa: F401  (registers gano*, recurrent)
-    except ImportError:
-        pass
-    try:
-        from snakeop.mpc_baselines import mpc  # noqa: F401  (registers mpc_privileged, mpc_proprio)
-    except ImportError:
-        pass
+    name: str
+    target: str
+    privileged: bool
+    summary: str
+
+
+_ROWS = (
+    ControllerEntry("fixed", "snakeop.control.fixed:fixed_serpenoid", False,
+                    "the nominal serpenoid, never adapted (the fixed baseline)"),
+    ControllerEntry("impedance", "snakeop.control.impedance_baseline:impedance_adaptive", False,
+                    "impedance-only adaptation of amplitude and stiffness"),
+    ControllerEntry("gano", "snakeop.operator.policies:gano", False, "the neural operator (width 48)"),
+    ControllerEntry("gano_w24", "snakeop.operator.policies:gano_w24", False, "the neural operator (width 24)"),
+    ControllerEntry("gano_no_pressure", "snakeop.operator.policies:gano_no_pressure", False,
+                    "GANO with pressure channels masked at run time"),
+    ControllerEntry("gano_no_current", "snakeop.operator.policies:gano_no_current", False,
+                    "GANO with the current channel masked at run time"),
+    ControllerEntry("gano_no_inertial", "snakeop.operator.policies:gano_no_inertial", False,
+                    "GANO with accelerometer channels masked at run time"),
+    ControllerEntry("gano_angles_only", "snakeop.operator.policies:gano_angles_only", False,
+                    "GANO seeing joint angles (curvature and its rate) only"),
+    ControllerEntry("recurrent", "snakeop.operator.policies:recurrent", False,
+                    "the recurrent-policy baseline (GRU over the flattened fields)"),
+    ControllerEntry("mpc_privileged", "snakeop.mpc_baselines.mpc:mpc_privileged", True,
+                    "MPC re-planning from the plant state and the scene geometry (reference)"),
+    ControllerEntry("mpc_proprio", "snakeop.mpc_baselines.mpc:mpc_proprio", False,
+                    "MPC on a proprioceptive passage-width estimate"),
+)
+
+REGISTRY: dict[str, ControllerEntry] = {r.name: r for r in _ROWS}
 
 
 def CONTROLLERS() -> list[str]:  # noqa: N802 - reads like a constant
-    _builtin()
-    return sorted(_FACTORIES)
+    """Every registered controller name, sorted."""
+    return sorted(REGISTRY)
+
+
+def controller_entry(name: str) -> ControllerEntry:
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise SpecError(f"unknown controller {name!r}: valid controllers are {', '.join(CONTROLLERS())}") from None
+
+
+def is_privileged(name: str) -> bool:
+    """The declared privilege of a registered controller (reports label references by this)."""
+    return controller_entry(name).privileged
 
 
 def make_controller(name: str, spec: SnakeSpec | None = None, **kw) -> Controller:
-    """Build a controller by name (see `CONTROLLERS()`)."""
-    _builtin()
-    if name not in _FACTORIES:
-        raise SpecError(f"unknown controller {name!r}: valid controllers are {', '.join(sorted(_FACTORIES))}")
-    return _FACTORIES[name](spec or SnakeSpec(), **kw)
+    """Build a registered controller; ``kw`` go to its factory (e.g. ``nominal``, ``checkpoint``)."""
+    entry = controller_entry(name)
+    mod_name, _, attr = entry.target.partition(":")
+    try:
+        factory = getattr(importlib.import_module(mod_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise RuntimeError(f"controller {name!r}: registry entry {entry.target} is broken ({exc})") from exc
+    ctrl = factory(spec or SnakeSpec(), **kw)
+    if bool(getattr(ctrl, "privileged", False)) != entry.privileged:
+        raise RuntimeError(f"controller {name!r} declares privileged={ctrl.privileged} but the registry says "
+                           f"{entry.privileged}")
+    ctrl.name = name
+    return ctrl

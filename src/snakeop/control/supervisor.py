@@ -26,7 +26,7 @@ makes the gait jump. Missing inputs (None or NaN) neither advance nor reset a ti
 
 from __future__ import annotations
 
-from snakeop._config import known_kwargs
+from snakeop.core.config import known_kwargs
 
 import math
 from dataclasses import dataclass
@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 __all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "pressure_concentration", "CAUSES"]
 

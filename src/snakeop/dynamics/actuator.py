@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from snakeop.dynamics.spec import ActuatorSpec
+from snakeop.core.spec import ActuatorSpec
 
 __all__ = ["MotorModel"]
 

@@ -29,7 +29,7 @@ from typing import Any, Sequence
 import casadi as ca
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 __all__ = [
     "spec_hash",

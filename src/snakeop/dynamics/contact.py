@@ -33,7 +33,7 @@ import casadi as ca
 import numpy as np
 
 from snakeop.dynamics import casadi_dynamics as cd
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 __all__ = [
     "GRAVITY_M_S2",

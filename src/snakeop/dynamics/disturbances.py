@@ -21,12 +21,12 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from snakeop.dynamics.spec import SpecError
+from snakeop.core.spec import SpecError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from snakeop.control.base import Observation
+    from snakeop.core.contract import Observation
     from snakeop.dynamics.rig import Rig
-    from snakeop.dynamics.spec import SnakeSpec
+    from snakeop.core.spec import SnakeSpec
 
 __all__ = [
     "Disturbance",

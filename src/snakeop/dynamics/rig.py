@@ -21,18 +21,31 @@ offset, noise, and saturation at the maximum safe skin load.
 
 from __future__ import annotations
 
+import copy
 import math
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Any, Sequence
 
 import mujoco
 import numpy as np
 
-from snakeop.control.base import Command, Observation
+from snakeop.core.contract import Command, Observation
 from snakeop.dynamics.actuator import MotorModel
 from snakeop.dynamics.disturbances import Disturbance
 from snakeop.dynamics.scene import Scene
 
-__all__ = ["Rig"]
+
+@dataclass
+class RigState:
+    """A snapshot of a `Rig` (see `Rig.get_state`); plain arrays and dicts, picklable."""
+
+    physics: np.ndarray
+    model_fields: dict[str, np.ndarray]
+    rig: dict[str, Any]
+    motor: dict[str, Any]
+    disturbances: list[dict[str, Any]]
+
+__all__ = ["Rig", "RigState"]
 
 
 class Rig:
@@ -268,6 +281,61 @@ class Rig:
     def exit_distance_m(self) -> float:
         c = self.scene.centreline
         return c.s_exit - c.s_start_head
+
+
+    # ---- state API ---------------------------------------------------------------
+    _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # physics, controls, applied forces, warm start
+
+    def get_state(self) -> RigState:
+        """Everything that determines the rig's future: restore it with `set_state`.
+
+        MuJoCo's integration state (time, qpos, qvel, activations, controls, applied
+        forces, the solver's warm start), the model fields the rig and disturbances
+        change (servo gains, torque limits, joint ranges of jammed joints), the motor's
+        thermal state, fault flags, sensor drift/offsets, the noise generator, the
+        energy counter and every disturbance's own state.
+        """
+        m, d = self.model, self.data
+        phys = np.empty(mujoco.mj_stateSize(m, self._STATE_SPEC))
+        mujoco.mj_getState(m, d, phys, self._STATE_SPEC)
+        return RigState(
+            physics=phys,
+            model_fields={"actuator_gainprm": m.actuator_gainprm.copy(), "actuator_biasprm": m.actuator_biasprm.copy(),
+                          "actuator_forcerange": m.actuator_forcerange.copy(), "jnt_range": m.jnt_range.copy()},
+            rig={"t": self.t, "n_ticks": self.n_ticks, "seed": self.seed, "energy_j": self.energy_j,
+                 "last_cmd": self._last_cmd.copy(), "k": self._k.copy(), "c": self._c.copy(),
+                 "enc_drift": self.enc_drift.copy(), "strip_offset": self.strip_offset.copy(),
+                 "current": getattr(self, "_current", None), "elec_power": getattr(self, "_elec_power", 0.0),
+                 "rng": self.rng.bit_generator.state, "fault_state": copy.deepcopy(self.fault_state)},
+            motor=copy.deepcopy(self.motor.__dict__),
+            disturbances=[copy.deepcopy(dist.__dict__) for dist in self.disturbances],
+        )
+
+    def set_state(self, state: RigState) -> None:
+        """Restore a `get_state` snapshot of this rig (same scene): the continuation is bit-identical."""
+        m, d = self.model, self.data
+        if state.physics.size != mujoco.mj_stateSize(m, self._STATE_SPEC):
+            raise ValueError("state was taken from a rig of another model")
+        for k, v in state.model_fields.items():
+            getattr(m, k)[:] = v
+        r = state.rig
+        self.t, self.n_ticks, self.seed, self.energy_j = r["t"], r["n_ticks"], r["seed"], r["energy_j"]
+        self._last_cmd = r["last_cmd"].copy()
+        self._k[:], self._c[:] = r["k"], r["c"]
+        self.enc_drift, self.strip_offset = r["enc_drift"].copy(), r["strip_offset"].copy()
+        if r["current"] is not None:
+            self._current = r["current"].copy()
+        self._elec_power = r["elec_power"]
+        self.rng.bit_generator.state = r["rng"]
+        self.fault_state.clear()
+        self.fault_state.update(copy.deepcopy(r["fault_state"]))
+        self.motor.__dict__.update(copy.deepcopy(state.motor))
+        for dist, st in zip(self.disturbances, state.disturbances):
+            dist.__dict__.update(copy.deepcopy(st))
+        mujoco.mj_setState(m, d, state.physics, self._STATE_SPEC)
+        mujoco.mj_forward(m, d)  # derived quantities (sensors, contacts) for observe()/truth()
+        # mj_forward leaves the warm start alone, but restore it again to be exact
+        mujoco.mj_setState(m, d, state.physics, self._STATE_SPEC)
 
 
 def _wrap(a: float) -> float:

@@ -27,7 +27,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec, SpecError
+from snakeop.core.spec import SnakeSpec, SpecError
 
 __all__ = [
     "FIXTURES",

@@ -1,11 +1,3 @@
-"""MPC baselines: CasADi teacher and MPC controllers, and the OSQP command projection."""
-
-from .projection import (
-    CommandProjector,
-    ProjectionConfig,
-    ProjectionResult,
-    box_bounds,
-    lateral_offsets,
-)
-
-__all__ = ["CommandProjector", "ProjectionConfig", "ProjectionResult", "box_bounds", "lateral_offsets"]
+"""MPC baselines: the CasADi trajectory-optimisation teacher (on the Pinocchio model with the
+calibrated contact model), the MuJoCo shooting teacher that polishes and checks its labels,
+and the MPC policies built on them (the command projection lives in `snakeop.control`)."""

@@ -1,10 +1,10 @@
 """Receding-horizon MPC baselines built on the teachers.
 
-Both controllers are `GaitController` subclasses (the shared supervisor, Eq. 3 gait,
-impedance map and projection); their `policy` returns the correction field of the last
-plan, sampled at the joints, and re-plans every ``replan_s`` seconds:
+Both are policies inside the shared `GaitPipeline` (supervisor, Eq. 3 gait, impedance
+map and projection); each returns the correction field of the last plan, sampled at the
+joints, and re-plans every ``replan_s`` seconds from a copy of the pipeline's gait:
 
-* `PrivilegedMPC` (reference, ``reference = True``): re-solves a teacher ("shooting",
+* `PrivilegedMPC` (declares ``privileged = True``: a reference): re-solves a teacher ("shooting",
   default, or "ocp") from the CURRENT plant state. It is told the scene through
   ``SceneInfo.privileged`` and reads the MuJoCo state through `attach(rig)`, which
   `snakeop.control.loop.run_traversal` calls when ``privileged=True``. Reported as a
@@ -33,16 +33,17 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from snakeop.control.base import Observation, SceneInfo
-from snakeop.control.gait_controller import GaitController
-from snakeop.control.registry import register_controller
+from snakeop.core.contract import Observation, SceneInfo
+from snakeop.control.pipeline import GaitPipeline
+from snakeop.core.contract import Corrections
 from snakeop.dynamics import casadi_dynamics as cd
 from snakeop.dynamics.pinocchio_model import base_pose_from_mujoco
 from snakeop.dynamics.scene import Scene, SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, PlantState
 from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig
 
-__all__ = ["MPCConfig", "PrivilegedMPC", "ProprioceptiveMPC", "envelope_width", "proprioceptive_state"]
+__all__ = ["MPCConfig", "PrivilegedMPC", "ProprioceptiveMPC", "envelope_width", "mpc_privileged", "mpc_proprio",
+           "proprioceptive_state"]
 
 TEACHERS = ("shooting", "ocp")
 
@@ -112,6 +113,7 @@ class _PlanningMixin:
         self._corr = np.zeros((3, n_joints))
         self._coefs: np.ndarray | None = None
         self._next_plan_t = 0.0
+        self._t_infer = 0.0
         self.plans: list[dict] = []
 
     def _apply_plan(self, teacher, state: PlantState, t: float) -> None:
@@ -128,25 +130,28 @@ class _PlanningMixin:
             self._coefs = coefs.copy()
             self._corr = teacher.evaluator.joint_corrections(coefs)
         self.plans.append({"t": t, "status": status, "solve_s": dt, "coefs": np.asarray(coefs).tolist(), "used": ok})
-        self._timing["inference"] = dt
+        self._t_infer = dt
 
-    def _corrections(self):
-        return self._corr[0].copy(), self._corr[1].copy(), self._corr[2].copy()
+    def bind_gait(self, snapshot) -> None:
+        """The pipeline hands a planner a function returning a copy of its gait (read-only view)."""
+        self._gait_snapshot = snapshot
+
+    def _corrections(self, width: float | None = None) -> Corrections:
+        return Corrections(self._corr[0].copy(), self._corr[1].copy(), self._corr[2].copy(),
+                           width_estimate_m=width, timing={"inference": self._t_infer})
 
 
-class PrivilegedMPC(_PlanningMixin, GaitController):
-    """Receding-horizon teacher on the true plant state and geometry (a reference).
+class PrivilegedMPC(_PlanningMixin):
+    """Receding-horizon teacher on the true plant state and geometry (a privileged reference).
 
     Args:
         config: MPC settings.
-        **kw: `GaitController` options (bounds, supervisor, project).
     """
 
     name = "mpc_privileged"
-    reference = True
+    privileged = True
 
-    def __init__(self, *, config: MPCConfig = MPCConfig(), **kw) -> None:
-        super().__init__(**kw)
+    def __init__(self, *, config: MPCConfig = MPCConfig()) -> None:
         self.config = config
         self._rig = None
         self._teachers: dict[str, object] = {}
@@ -155,7 +160,7 @@ class PrivilegedMPC(_PlanningMixin, GaitController):
         """Give the controller the rig, whose MuJoCo state it re-plans from (privileged)."""
         self._rig = rig
 
-    def reset_policy(self, info: SceneInfo, *, seed: int) -> None:
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         scene = info.privileged
         if not isinstance(scene, Scene):
             raise ValueError("PrivilegedMPC needs the scene in SceneInfo.privileged "
@@ -166,12 +171,12 @@ class PrivilegedMPC(_PlanningMixin, GaitController):
         self.teacher = self._teachers[key]
         self._init_plan(info.spec.n_joints)
 
-    def policy(self, obs: Observation):
-        self._timing["inference"] = 0.0
+    def __call__(self, obs: Observation) -> Corrections:
+        self._t_infer = 0.0
         if obs.t + 1e-9 >= self._next_plan_t:
             if self._rig is None:
                 raise RuntimeError("PrivilegedMPC needs attach(rig) before it can plan")
-            state = PlantState.capture(self._rig, self.gait)
+            state = PlantState.capture(self._rig, self._gait_snapshot())
             self._apply_plan(self.teacher, state, obs.t)
             self._next_plan_t = obs.t + self.config.replan_s
         return self._corrections()
@@ -274,33 +279,33 @@ def proprioceptive_state(model: mujoco.MjModel, scene: Scene, q_joints: np.ndarr
     return PlantState(mj_state=st, gait=copy.deepcopy(gait), t=t)
 
 
-class ProprioceptiveMPC(_PlanningMixin, GaitController):
-    """MPC on a straight channel of the proprioceptively estimated width.
+class ProprioceptiveMPC(_PlanningMixin):
+    """MPC on a straight channel of the proprioceptively estimated width (not privileged).
 
     Args:
         config: MPC settings (``replan_s`` defaults to a few seconds here: 2 s).
-        **kw: `GaitController` options.
     """
 
     name = "mpc_proprio"
-    reference = False
+    privileged = False
 
-    def __init__(self, *, config: MPCConfig = MPCConfig(replan_s=2.0), **kw) -> None:
-        super().__init__(**kw)
+    def __init__(self, *, config: MPCConfig = MPCConfig(replan_s=2.0)) -> None:
         self.config = config
         self._teachers: dict[float, tuple] = {}
 
-    def reset_policy(self, info: SceneInfo, *, seed: int) -> None:
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         sp = info.spec
+        self.spec = sp
         self._init_plan(sp.n_joints)
         self._widths: deque = deque(maxlen=self.config.width_window)
         self._w_est: float | None = None
         self.width_samples = 0
-        names = sp.strip_names
-        self._left = np.array([n.endswith("_left") for n in names])
-        self._right = np.array([n.endswith("_right") for n in names])
+        sides = np.array(sp.strip_sides)
+        self._left = sides == "left"
+        self._right = sides == "right"
 
-    def passage_width_estimate(self) -> float | None:
+    @property
+    def width_estimate_m(self) -> float | None:
         """Running median of the envelope widths measured while both sides touched (m), or None."""
         return self._w_est
 
@@ -329,16 +334,17 @@ class ProprioceptiveMPC(_PlanningMixin, GaitController):
             self._teachers[kap] = (scene, teacher, scene.compile())
         return self._teachers[kap]
 
-    def policy(self, obs: Observation):
-        self._timing["inference"] = 0.0
+    def __call__(self, obs: Observation) -> Corrections:
+        self._t_infer = 0.0
         self._update_width(obs)
         if self._w_est is not None and obs.t + 1e-9 >= self._next_plan_t:
             q = np.nan_to_num(np.asarray(obs.q, dtype=float))
             scene, teacher, model = self._teacher_for(self._w_est, q)
-            state = proprioceptive_state(model, scene, q, np.asarray(obs.qd, dtype=float), self.gait, obs.t)
+            state = proprioceptive_state(model, scene, q, np.asarray(obs.qd, dtype=float), self._gait_snapshot(),
+                                         obs.t)
             self._apply_plan(teacher, state, obs.t)
             self._next_plan_t = obs.t + self.config.replan_s
-        return self._corrections()
+        return self._corrections(self._w_est)
 
 
 def _mpc_factory(cls, default: MPCConfig):
@@ -362,10 +368,11 @@ def _mpc_factory(cls, default: MPCConfig):
             from dataclasses import replace
 
             cfg = replace(cfg, **{k: v for k, v in (("teacher", teacher), ("replan_s", replan_s)) if v is not None})
-        return cls(config=cfg, **kw)
+        pol = cls(config=cfg)
+        return GaitPipeline(pol, name=pol.name, **kw)
 
     return make
 
 
-register_controller("mpc_privileged", _mpc_factory(PrivilegedMPC, MPCConfig()))
-register_controller("mpc_proprio", _mpc_factory(ProprioceptiveMPC, MPCConfig(replan_s=2.0)))
+mpc_privileged = _mpc_factory(PrivilegedMPC, MPCConfig())
+mpc_proprio = _mpc_factory(ProprioceptiveMPC, MPCConfig(replan_s=2.0))

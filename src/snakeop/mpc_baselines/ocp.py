@@ -76,6 +76,9 @@ from snakeop.dynamics.scene import Scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 from snakeop.mpc_baselines.teacher import TeacherConfig, TeacherResult, check_label, roughness_matrix
 from snakeop.serpenoid import ImpedanceMap
+from snakeop.core.contract import SceneInfo
+from snakeop.control.fixed import fixed_serpenoid
+from snakeop.dynamics.rig import Rig
 
 __all__ = ["OCPConfig", "OCPTeacher", "SmoothModel", "sample_plant_state", "state_from_plant"]
 
@@ -498,16 +501,13 @@ def sample_plant_state(scene: Scene, *, t_s: float, seed: int = 0, controller=No
         scene: the scene.
         t_s: simulated time before the capture (s), > 0.
         seed: rig seed.
-        controller: a `GaitController` (its ``gait`` is captured); default `FixedSerpenoid()`.
+        controller: a `GaitPipeline` (its ``gait`` is captured); default `fixed_serpenoid()`.
     """
-    from snakeop.control.base import SceneInfo
-    from snakeop.control.fixed import FixedSerpenoid
-    from snakeop.dynamics.rig import Rig
 
     if not (math.isfinite(t_s) and t_s > 0):
         raise ValueError(f"t_s={t_s!r} must be a positive finite number (s)")
     rig = Rig(scene, seed=seed, sensor_noise=False)
-    ctrl = controller or FixedSerpenoid()
+    ctrl = controller or fixed_serpenoid()
     obs = rig.reset(seed=seed)
     ctrl.reset(SceneInfo(spec=scene.snake), seed=seed)
     for _ in range(int(round(t_s / scene.snake.control_period_s))):
@@ -530,7 +530,7 @@ class OCPTeacher:
         basis: the field basis.
         ocp: transcription and solver settings.
         gait_template: a `CorrectedGait` whose rate limits and saturation the OCP freezes
-            (default: the `GaitController` defaults); solves of states whose gait has other
+            (default: the `CorrectionBounds` defaults); solves of states whose gait has other
             settings raise ValueError.
     """
 
@@ -544,13 +544,10 @@ class OCPTeacher:
         self.ocp = ocp
         self.basis = basis or FieldBasis(n_coef=config.n_coef)
         if gait_template is None:
-            from snakeop.control.gait_controller import CorrectionBounds
+            from snakeop.core.bounds import CorrectionBounds
             from snakeop.serpenoid import CorrectedGait, SerpenoidParams
 
-            b = CorrectionBounds()
-            gait_template = CorrectedGait(self.spec, SerpenoidParams.from_spec(self.spec),
-                                          max_amp_rate=b.amp_rate_rad_s, max_phase_rate=b.phase_rate_rad_s,
-                                          max_delta_amp=b.amp_rad, max_delta_phase=b.phase_rad)
+            gait_template = CorrectedGait(self.spec, SerpenoidParams.from_spec(self.spec), bounds=CorrectionBounds())
         self._gait_sig = self._gait_signature(gait_template)
         t_build = time.perf_counter()
         g = gait_template

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 from snakeop.operator.fields import CHANNELS, normalisation_constants
 from snakeop.operator.model import GaitOperator, OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy

@@ -29,7 +29,7 @@ the manifest, the solver status, the MuJoCo acceptance check and the DAgger roun
 
 Only numpy, h5py and the standard library are used; a single process writes a dataset
 (an advisory lock file enforces this where ``fcntl`` exists), while workers compute the
-samples and send them back as arrays (see `snakeop.parallel`).
+samples and send them back as arrays (see `snakeop.experiments.parallel`).
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ from typing import Any
 
 import h5py
 import numpy as np
+from snakeop.core.spec import SnakeSpec
 
 try:  # advisory single-writer lock; not available on Windows
     import fcntl
@@ -92,10 +93,8 @@ _GZIP_LEVEL = 4  # a balance of file size and write time for float32 sensor wind
 class DatasetError(Exception):
     """A dataset on disk is missing, corrupt, or inconsistent with what was asked."""
 
-
 class SchemaMismatchError(DatasetError, ValueError):
     """Samples or an existing dataset do not match the schema (names, shapes, dtypes)."""
-
 
 # ---------------------------------------------------------------------------------------
 # schema
@@ -970,8 +969,6 @@ class DatasetReader:
 
     def snake_spec(self) -> Any:
         """The robot as a `SnakeSpec` (rebuilt from the manifest)."""
-        from snakeop.dynamics.spec import SnakeSpec
-
         return SnakeSpec.from_dict(self.spec)
 
     def verify(self) -> None:

@@ -33,8 +33,8 @@ from typing import Sequence
 
 import numpy as np
 
-from snakeop.control.base import Observation
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.contract import Observation
+from snakeop.core.spec import SnakeSpec
 
 __all__ = [
     "GRAVITY_M_S2",

@@ -13,9 +13,14 @@ from typing import Sequence
 
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 from snakeop.operator.fields import Calibration
 from snakeop.operator.train import OperatorDataset, merge_training_sets, training_set_from_arrays
+from snakeop.core.contract import SceneInfo
+from snakeop.control.fixed import OpenLoopSerpenoid
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.operator.dataset import DatasetReader
 
 __all__ = ["calibration_routine", "load_training_set", "GEOMETRY_GROUP"]
 
@@ -31,10 +36,6 @@ def calibration_routine(spec: SnakeSpec, *, seed: int = 0, duration_s: float = 4
     Records no-load current, encoder drift and pressure-strip offsets (the body barely
     touches the walls at this amplitude). Deterministic for a seed.
     """
-    from snakeop.control.base import SceneInfo
-    from snakeop.control.fixed import OpenLoopSerpenoid
-    from snakeop.dynamics.rig import Rig
-    from snakeop.dynamics.scene import SceneParams, build_scene
 
     rig = Rig(build_scene(SceneParams(fixture="straight", clearance=1.8, length_m=2.0), spec), seed=seed)
     ctrl = OpenLoopSerpenoid(amplitude_rad=amplitude_rad, ramp_s=0.5)
@@ -53,8 +54,6 @@ def calibration_routine(spec: SnakeSpec, *, seed: int = 0, duration_s: float = 4
 def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration: Calibration, *,
                       n_s: int = 32, accepted_only: bool = True) -> OperatorDataset:
     """Concatenate teacher datasets (e.g. DAgger rounds) into an `OperatorDataset`."""
-    from snakeop.operator.dataset import DatasetReader
-
     keys = ["obs_t", "obs_q", "obs_qd", "obs_current", "obs_accel", "obs_pressure", "obs_module_ok", "target_u",
             "ctx_fixture", "ctx_clearance", "ctx_friction", "ctx_bend_radius_m", "ctx_payload_offset_m",
             "ctx_payload_kg", "ctx_scene_hash", "dagger_round"]

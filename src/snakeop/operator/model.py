@@ -36,7 +36,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from snakeop.operator.fields import N_CHANNELS
-from snakeop._config import known_kwargs
+from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.config import known_kwargs
 
 __all__ = [
     "OUTPUT_CHANNELS",
@@ -89,9 +90,10 @@ class OperatorConfig:
     temporal_dilations: tuple[int, ...] = (1, 2, 4)
     projection_width: int = 32
     activation: str = "silu"
-    max_delta_amplitude_rad: float = 0.35
-    max_delta_phase_rad: float = 0.4
-    max_delta_impedance: float = 1.0
+    # output scaling: defaults from the one bounds object (snakeop.core.bounds)
+    max_delta_amplitude_rad: float = CorrectionBounds().amp_rad
+    max_delta_phase_rad: float = CorrectionBounds().phase_rad
+    max_delta_impedance: float = CorrectionBounds().impedance
 
     def __post_init__(self) -> None:
         _int_in("n_channels", self.n_channels, 1, 1024)
@@ -130,6 +132,11 @@ class OperatorConfig:
     def bounds(self) -> tuple[float, float, float]:
         """(ΔA max rad, Δφ max rad, Δk max)."""
         return (float(self.max_delta_amplitude_rad), float(self.max_delta_phase_rad), float(self.max_delta_impedance))
+
+    def correction_bounds(self) -> CorrectionBounds:
+        """The model's output scaling as the pipeline's bounds object (rate limits: the defaults)."""
+        return CorrectionBounds(amp_rad=self.max_delta_amplitude_rad, phase_rad=self.max_delta_phase_rad,
+                                impedance=self.max_delta_impedance)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -9,7 +9,8 @@ untrained policy is the pure serpenoid.
 
 from __future__ import annotations
 
-from snakeop._config import known_kwargs
+from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.config import known_kwargs
 
 import math
 from dataclasses import asdict, dataclass
@@ -46,9 +47,9 @@ class RecurrentConfig:
     n_joints: int = 15
     hidden: int = 64
     n_layers: int = 1
-    max_delta_amplitude_rad: float = 0.35
-    max_delta_phase_rad: float = 0.4
-    max_delta_impedance: float = 1.0
+    max_delta_amplitude_rad: float = CorrectionBounds().amp_rad
+    max_delta_phase_rad: float = CorrectionBounds().phase_rad
+    max_delta_impedance: float = CorrectionBounds().impedance
 
     def __post_init__(self) -> None:
         for name, lo, hi in (("n_channels", 1, 1024), ("n_s", 4, 4096), ("window", 1, 10_000),
@@ -64,6 +65,11 @@ class RecurrentConfig:
     @property
     def bounds(self) -> tuple[float, float, float]:
         return (float(self.max_delta_amplitude_rad), float(self.max_delta_phase_rad), float(self.max_delta_impedance))
+
+    def correction_bounds(self) -> CorrectionBounds:
+        """The model's output scaling as the pipeline's bounds object (rate limits: the defaults)."""
+        return CorrectionBounds(amp_rad=self.max_delta_amplitude_rad, phase_rad=self.max_delta_phase_rad,
+                                impedance=self.max_delta_impedance)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -24,7 +24,7 @@ tqdm bar only when asked. DAgger is driven from outside with `merge_training_set
 
 from __future__ import annotations
 
-from snakeop._config import known_kwargs
+from snakeop.core.config import known_kwargs
 
 import copy
 import csv
@@ -38,9 +38,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import save_checkpoint
-from snakeop.control.base import Observation
+from snakeop.core.contract import Observation
 from snakeop.operator.fields import (
     INERTIAL_CHANNELS, PRESSURE_CHANNELS, Calibration, FieldBuilder, body_grid, interpolation_matrix,
 )

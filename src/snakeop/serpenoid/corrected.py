@@ -29,7 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.errors import SpecError
+from snakeop.core.spec import SnakeSpec
 from snakeop.serpenoid.gait import SerpenoidParams
 
 __all__ = [
@@ -221,17 +223,25 @@ class CorrectedGait:
         limits: saturation limits; None = ``SaturationLimits.from_spec(spec)``.
     """
 
-    def __init__(self, spec: SnakeSpec, params: SerpenoidParams, *, max_amp_rate: float = 0.5,
-                 max_phase_rate: float = 2.0, max_offset_rate: float = 0.05, max_delta_amp: float = 0.4,
-                 max_delta_phase: float = 0.5, max_amplitude_rad: float | None = None,
+    def __init__(self, spec: SnakeSpec, params: SerpenoidParams, *, bounds: CorrectionBounds | None = None,
+                 max_amp_rate: float | None = None, max_phase_rate: float | None = None,
+                 max_offset_rate: float = 0.05, max_delta_amp: float | None = None,
+                 max_delta_phase: float | None = None, max_amplitude_rad: float | None = None,
                  limits: SaturationLimits | None = None) -> None:
+        # The correction limits come from the one bounds object; an explicit keyword
+        # overrides one field of it (used by studies of the gait alone).
+        b = CorrectionBounds() if bounds is None else bounds
+        max_amp_rate = b.amp_rate_rad_s if max_amp_rate is None else max_amp_rate
+        max_phase_rate = b.phase_rate_rad_s if max_phase_rate is None else max_phase_rate
+        max_delta_amp = b.amp_rad if max_delta_amp is None else max_delta_amp
+        max_delta_phase = b.phase_rad if max_delta_phase is None else max_delta_phase
         for nm, v in (("max_amp_rate", max_amp_rate), ("max_phase_rate", max_phase_rate),
                       ("max_offset_rate", max_offset_rate)):
             if not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"{nm}={v!r} must be a positive finite number (rad/s)")
+                raise SpecError(f"{nm}={v!r} must be a positive finite number (rad/s)")
         for nm, v in (("max_delta_amp", max_delta_amp), ("max_delta_phase", max_delta_phase)):
             if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"{nm}={v!r} must be a non-negative finite number (rad)")
+                raise SpecError(f"{nm}={v!r} must be a non-negative finite number (rad)")
         self.spec = spec
         self.n = spec.n_joints
         self.limits = SaturationLimits.from_spec(spec) if limits is None else limits
@@ -293,6 +303,39 @@ class CorrectedGait:
         """Largest possible |q*_i(t + dt) - q*_i(t)| of one step (rad); see module docstring."""
         w = self.params.omega_rad_s if omega_rad_s is None else omega_rad_s
         return (self.max_amplitude_rad * (w + self.max_phase_rate) + self.max_amp_rate + self.max_offset_rate) * dt
+
+    _STATE_FIELDS = ("t", "base_phase", "psi", "amp", "offsets", "q_star", "qd_ff", "_x")
+
+    def get_state(self) -> dict:
+        """Everything that determines the future commands (copies): for rewinding and analysis."""
+        st = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k in self._STATE_FIELDS
+              for v in (getattr(self, k),)}
+        st["params"] = self.params
+        return st
+
+    def set_state(self, state: dict) -> None:
+        """Restore a `get_state` snapshot (bit-identical continuation)."""
+        if state["params"] is not self.params:
+            self.set_params(state["params"])
+        for k in self._STATE_FIELDS:
+            v = state[k]
+            setattr(self, k, v.copy() if isinstance(v, np.ndarray) else v)
+
+    def set_wave(self, *, amp: np.ndarray | None = None, psi: np.ndarray | None = None,
+                 base_phase: float | None = None) -> np.ndarray:
+        """Set the applied amplitude, per-joint phases and/or base phase directly and return q*.
+
+        For analysis that places the gait at a chosen point of its orbit (the stability
+        analysis' period map); normal stepping moves these only at their rate limits.
+        """
+        if amp is not None:
+            self.amp = np.array(amp, dtype=float, copy=True).reshape(self.n)
+        if psi is not None:
+            self.psi = np.array(psi, dtype=float, copy=True).reshape(self.n)
+        if base_phase is not None:
+            self.base_phase = float(base_phase) % _TWO_PI
+        self.q_star = self._output()
+        return self.q_star.copy()
 
     def _output(self) -> np.ndarray:
         np.sin(self.base_phase + self.psi, out=self._x)

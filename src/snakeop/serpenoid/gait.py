@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 __all__ = [
     "SerpenoidParams",

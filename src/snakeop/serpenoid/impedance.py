@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.spec import SnakeSpec
 
 __all__ = ["joint_inertia_kgm2", "ImpedanceConfig", "ImpedanceMap"]
 
@@ -58,8 +59,11 @@ class ImpedanceMap:
         config: settings.
     """
 
-    def __init__(self, spec: SnakeSpec, config: ImpedanceConfig = ImpedanceConfig()) -> None:
+    def __init__(self, spec: SnakeSpec, config: ImpedanceConfig = ImpedanceConfig(), *,
+                 bounds: CorrectionBounds | None = None) -> None:
         act = spec.actuator
+        # |dk| bound: the one bounds object's impedance limit (1 by default)
+        self.max_delta_k = float((CorrectionBounds() if bounds is None else bounds).impedance)
         self.spec = spec
         self.config = config
         self.k0 = act.stiffness_nm_per_rad
@@ -86,7 +90,7 @@ class ImpedanceMap:
             the spec's ranges.
         """
         dk = np.asarray(delta_k, dtype=float)
-        dk = np.clip(np.where(np.isnan(dk), 0.0, dk), -1.0, 1.0)
+        dk = np.clip(np.where(np.isnan(dk), 0.0, dk), -self.max_delta_k, self.max_delta_k)
         k = self.k0 * np.exp(self.config.alpha * dk)
         if stiffness_scale is not None:
             sc = np.asarray(stiffness_scale, dtype=float)

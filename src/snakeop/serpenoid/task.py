@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 from snakeop.serpenoid.gait import (
     BESSEL_J0_FIRST_ZERO,
     SerpenoidParams,

@@ -1,4 +1,8 @@
-"""The one controller interface every controller in snakeop implements.
+"""The plant↔controller contract: the one interface every controller and policy implements.
+
+This module is the bottom layer with `snakeop.core.spec` and `snakeop.core.bounds`:
+the rig, the controllers, the Gym environment and the analysis all import it, and it
+imports nothing of snakeop above the core.
 
 Data flow each 12.5 ms control tick::
 
@@ -14,13 +18,13 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
-__all__ = ["Observation", "Command", "SceneInfo", "Controller"]
+__all__ = ["Observation", "Command", "SceneInfo", "Controller", "Corrections", "Policy"]
 
 
 @dataclass
@@ -69,18 +73,62 @@ class SceneInfo:
     Attributes:
         spec: the robot.
         forward_speed_m_s: the low-rate task command (desired forward speed).
-        privileged: scene geometry, only for the privileged MPC reference (else None).
+        privileged: scene geometry, only for controllers that declare ``privileged``
+            (else None).
+        nominal: the nominal gait (`snakeop.serpenoid.SerpenoidParams`) every
+            correction is around; filled by the gait pipeline (None: the spec's default).
     """
 
     spec: SnakeSpec
     forward_speed_m_s: float = 0.05
     privileged: Any = None
+    nominal: Any = None
+
+
+@dataclass
+class Corrections:
+    """What a policy decides each tick: (ΔA, Δφ, Δk) per joint, before bounds and supervision.
+
+    Attributes:
+        amp, phase, impedance: (n_joints,) arrays; NaN entries count as 0.
+        width_estimate_m: a passage-width estimate for the projection's clearance rows
+            (None: the policy does not know it, the usual case).
+        timing: seconds spent in the policy's parts this tick (e.g. ``field``, ``inference``).
+    """
+
+    amp: np.ndarray
+    phase: np.ndarray
+    impedance: np.ndarray
+    width_estimate_m: float | None = None
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Observation -> `Corrections`. Wrapped by `snakeop.control.GaitPipeline`.
+
+    A policy never reaches into the pipeline: it sees the sanitised observation only.
+    ``privileged`` declares whether it needs `SceneInfo.privileged` (the scene).
+    """
+
+    name: str
+    privileged: bool
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None: ...
+
+    def __call__(self, obs: Observation) -> Corrections: ...
 
 
 class Controller(abc.ABC):
-    """Observation in, command out, at the spec's control rate."""
+    """Observation in, command out, at the spec's control rate.
+
+    ``privileged`` is declared by the controller (never inferred from its name): the
+    loop hands the scene geometry in `SceneInfo.privileged` only when it is True, and
+    reports label such controllers as references.
+    """
 
     name: str = "controller"
+    privileged: bool = False
 
     @abc.abstractmethod
     def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
@@ -93,3 +141,11 @@ class Controller(abc.ABC):
     def timing(self) -> dict[str, float]:
         """Seconds spent in this tick's parts (field update, inference, projection)."""
         return {}
+
+    def get_state(self) -> Any:
+        """Everything that determines the controller's future commands (for rewinding)."""
+        raise NotImplementedError(f"{type(self).__name__} has no state API")
+
+    def set_state(self, state: Any) -> None:
+        """Restore a state returned by `get_state`."""
+        raise NotImplementedError(f"{type(self).__name__} has no state API")

@@ -12,6 +12,12 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.spec import SnakeSpec
+from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, load_training_set
+from snakeop.operator.model import OperatorConfig
+from snakeop.operator.recurrent import RecurrentConfig
+from snakeop.operator.train import TrainConfig, train_operator, train_recurrent
 
 __all__ = ["register", "train_from_datasets"]
 
@@ -21,12 +27,6 @@ def train_from_datasets(data: list[str], out: str | Path, *, width: int = 48, ep
                         weight_decay: float = 0.0) -> dict:
     import numpy as np
 
-    from snakeop.control.gait_controller import CorrectionBounds
-    from snakeop.dynamics.spec import SnakeSpec
-    from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, load_training_set
-    from snakeop.operator.model import OperatorConfig
-    from snakeop.operator.recurrent import RecurrentConfig
-    from snakeop.operator.train import TrainConfig, train_operator, train_recurrent
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

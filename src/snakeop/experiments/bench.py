@@ -7,6 +7,10 @@ import platform
 import time
 
 import numpy as np
+from snakeop.control.fixed import OpenLoopSerpenoid
+from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
 
 __all__ = ["bench_sim"]
 
@@ -23,10 +27,6 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
     """
     import mujoco
 
-    from snakeop.control.fixed import OpenLoopSerpenoid
-    from snakeop.control.loop import LoopConfig, run_traversal
-    from snakeop.dynamics.rig import Rig
-    from snakeop.dynamics.scene import SceneParams, build_scene
 
     out: dict = {"benchmark": "sim", "duration_s": duration_s, "clearance": clearance,
                  "python": platform.python_version(), "mujoco": mujoco.__version__, "cpu_count": os.cpu_count(),

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from snakeop._version import code_version
-from snakeop.control.base import Controller
+from snakeop.core.provenance import code_version
+from snakeop.core.contract import Controller
 from snakeop.control.loop import LoopConfig, Traversal, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import Scene, mjcf_hash

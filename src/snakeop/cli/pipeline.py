@@ -20,6 +20,17 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+from snakeop.experiments.parallel import TaskError
+from snakeop.experiments.campaign import preset
+from snakeop.experiments.campaign import run_campaign
+from snakeop.analysis.report import write_report
+from snakeop.experiments.campaign import LimitConfig, run_physical_limit
+from snakeop.experiments.campaign import elbow_length_m
+from snakeop.dynamics.render import save_scene_png
+from snakeop.dynamics.scene import FIXTURES, SceneParams, build_scene
+from snakeop.analysis.figures import plot_correction_contour
+from snakeop.experiments.campaign import (CampaignConfig, LimitConfig, ScenarioSpace, preset, run_campaign, run_physical_limit)
+from snakeop.control.registry import CONTROLLERS
 
 __all__ = ["register", "SUBCOMMANDS", "run_demo", "add_evaluate", "add_report", "add_limit", "add_demo"]
 
@@ -30,10 +41,8 @@ __all__ = ["register", "SUBCOMMANDS", "run_demo", "add_evaluate", "add_report", 
 
 def _guard(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """Turn configuration and task errors into one ``snakeop: error:`` line and status 2."""
-
     @functools.wraps(fn)
     def run(args: argparse.Namespace) -> int:
-        from snakeop.parallel import TaskError
 
         try:
             return int(fn(args) or 0)
@@ -68,9 +77,9 @@ def _progress_kind(args: argparse.Namespace) -> str | None:
 
 
 def _meter(kind: str | None, desc: str) -> Any:
-    """A fresh `snakeop.parallel` progress argument of a kind (None, "tqdm", "text") for one stage."""
+    """A fresh `snakeop.experiments.parallel` progress argument of a kind (None, "tqdm", "text") for one stage."""
     if kind == "text":
-        from snakeop.parallel import TextProgress
+        from snakeop.experiments.parallel import TextProgress
 
         return TextProgress(desc=desc, min_interval_s=5.0)
     if kind not in (None, "tqdm"):
@@ -114,7 +123,6 @@ def add_evaluate(sub: Any) -> None:
 
 
 def _evaluate_config(args: argparse.Namespace):
-    from snakeop.analysis.campaign import preset
 
     out = Path(args.out) if args.out else Path("runs") / args.preset
     kw: dict[str, Any] = dict(out_dir=str(out), store_path=str(args.store or out / "results.sqlite"),
@@ -146,7 +154,6 @@ def _print_campaign(res: Any) -> None:
 
 @_guard
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from snakeop.analysis.campaign import run_campaign
 
     cfg = _evaluate_config(args)
     print(f"campaign {cfg.name!r}: {cfg.n_scenarios} scenarios × {len(cfg.controllers)} controllers "
@@ -180,7 +187,6 @@ def add_report(sub: Any) -> None:
 
 @_guard
 def cmd_report(args: argparse.Namespace) -> int:
-    from snakeop.analysis.report import write_report
 
     rep = write_report(args.store, args.out, paper_reference=not args.no_paper, campaign=args.campaign,
                        focus=args.focus, n_boot=args.n_boot, seed=args.seed)
@@ -211,7 +217,6 @@ def add_limit(sub: Any) -> None:
 
 @_guard
 def cmd_limit(args: argparse.Namespace) -> int:
-    from snakeop.analysis.campaign import LimitConfig, run_physical_limit
 
     kw: dict[str, Any] = dict(friction=args.friction, population=args.population, iterations=args.iterations,
                               horizon_s=args.horizon, seed=args.seed)
@@ -241,9 +246,6 @@ _DEMO_CLEARANCE = 1.4
 
 
 def _demo_scenes(out: Path) -> list[str]:
-    from snakeop.analysis.campaign import elbow_length_m
-    from snakeop.dynamics.render import save_scene_png
-    from snakeop.dynamics.scene import FIXTURES, SceneParams, build_scene
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -260,7 +262,6 @@ def _contours(traces: list[str], fig_dir: Path) -> list[str]:
     """Fig. 6a per controller from the saved elbow traces (all-zero corrections skipped)."""
     import numpy as np
 
-    from snakeop.analysis.figures import plot_correction_contour
 
     out = []
     for tp in sorted(traces):
@@ -295,16 +296,6 @@ def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int |
         Paths and counts: ``scenes``, ``limits``, ``campaign`` (`CampaignResult.to_dict`),
         ``report``, ``contours``, ``wall_s``.
     """
-    from snakeop.analysis.campaign import (
-        CampaignConfig,
-        LimitConfig,
-        ScenarioSpace,
-        preset,
-        run_campaign,
-        run_physical_limit,
-    )
-    from snakeop.analysis.report import write_report
-    from snakeop.control.registry import CONTROLLERS
 
     t0 = time.perf_counter()
     out = Path(out)

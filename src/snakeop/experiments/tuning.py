@@ -14,10 +14,11 @@ from dataclasses import asdict
 
 import numpy as np
 
-from snakeop.control.impedance_baseline import ImpedanceAdaptive, ImpedanceGains
+from snakeop.control.impedance_baseline import impedance_adaptive, ImpedanceGains
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.experiments.parallel import make_backend
 
 __all__ = ["VALIDATION_SCENES", "tune_impedance_baseline"]
 
@@ -33,7 +34,7 @@ VALIDATION_SCENES = (
 
 def _trial(args):
     gains, params, tl = args
-    tr = run_traversal(Rig(build_scene(params), seed=params.seed), ImpedanceAdaptive(gains=gains),
+    tr = run_traversal(Rig(build_scene(params), seed=params.seed), impedance_adaptive(gains=gains),
                        config=LoopConfig(time_limit_s=tl), seed=params.seed)
     return tr.meta["success"], float(tr.log["head_s"][-1])
 
@@ -41,8 +42,6 @@ def _trial(args):
 def tune_impedance_baseline(*, g_k=(0.0, 1.0, 2.0), g_a=(0.4, 0.8), thresholds=(0.2, 0.4),
                             scenes=VALIDATION_SCENES, time_limit_s: float = 25.0, workers: int = 2) -> dict:
     """Grid search; returns every configuration's score and the best one."""
-    from snakeop.parallel import make_backend
-
     grid = [ImpedanceGains(g_k=a, g_a=b, load_threshold=c) for a, b, c in itertools.product(g_k, g_a, thresholds)]
     tasks = [(g, p, time_limit_s) for g in grid for p in scenes]
     be = make_backend("local", workers=workers)
@@ -66,5 +65,5 @@ def _trial_indexed(item):
     return i, _trial(task)
 
 
-if __name__ == "__main__":  # python -m snakeop.control.tuning
+if __name__ == "__main__":  # python -m snakeop.experiments.tuning
     print(json.dumps(tune_impedance_baseline()))

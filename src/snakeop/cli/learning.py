@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from snakeop.experiments.targets import TargetsConfig, generate_targets
+from snakeop.mpc_baselines.teacher import TeacherConfig
+from snakeop.operator.dataset import DatasetReader
 
 __all__ = ["register"]
 
 
 def cmd_targets(args) -> int:
-    from snakeop.mpc_baselines.targets import TargetsConfig, generate_targets
-    from snakeop.mpc_baselines.teacher import TeacherConfig
 
     tc = TeacherConfig(horizon_s=args.horizon, skip_s=min(1.0, 0.3 * args.horizon), population=args.population,
                        iterations=args.iterations, seed=args.seed)
@@ -21,7 +22,6 @@ def cmd_targets(args) -> int:
     progress = "tqdm" if not args.quiet else None
     res = generate_targets(args.out, cfg, backend=args.backend, workers=args.workers, address=args.address,
                            progress=progress)
-    from snakeop.operator.dataset import DatasetReader
 
     rd = DatasetReader(args.out)
     res.update(total_samples=rd.n_samples, accepted_samples=rd.n_accepted)
@@ -49,7 +49,7 @@ def register(sub) -> None:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_targets)
     try:
-        from snakeop.operator import cli_train
+        from snakeop.cli import train as cli_train
     except ImportError:
         return
     cli_train.register(sub)

@@ -26,13 +26,17 @@ from typing import Any, Callable
 
 import numpy as np
 
-from snakeop.control.base import SceneInfo
-from snakeop.control.gait_controller import GaitController
+from snakeop.control.pipeline import GaitPipeline
+from snakeop.core.contract import Corrections, SceneInfo
+from snakeop.core.spec import SnakeSpec, SpecError
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import FRICTION_LEVELS, SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec, SpecError
+from snakeop.experiments.parallel import make_backend
 from snakeop.mpc_baselines.field_basis import FieldBasis, PlantState
+from snakeop.mpc_baselines.ocp import OCPTeacher
 from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig
+from snakeop.operator.dataset import DatasetWriter, observation_window, stack_samples, target_field_schema
+from snakeop.operator.policies import student_policy
 
 __all__ = ["TargetsConfig", "sample_episode_scene", "generate_episode", "generate_targets", "S_GRID"]
 
@@ -123,31 +127,35 @@ def sample_episode_scene(cfg: TargetsConfig, episode: int, spec: SnakeSpec) -> t
     raise SpecError("could not sample a feasible scene in 50 tries")
 
 
-class _Behaviour(GaitController):
-    """Nominal gait plus held random corrections, or a field set by the generator."""
+class _Behaviour:
+    """Behaviour policy of data collection: held random corrections, a teacher label being
+    followed, or the student (DAgger), inside the shared `GaitPipeline`."""
 
     name = "behaviour"
+    privileged = False
 
-    def __init__(self, basis: FieldBasis, **kw) -> None:
-        super().__init__(supervisor=False, **kw)
+    def __init__(self, basis: FieldBasis) -> None:
         self.basis = basis
         self.corr = None
-        self.student: Callable | None = None
+        self.student = None
         self.following = False  # executing a teacher label (else: random or the student)
 
-    def reset_policy(self, info: SceneInfo, *, seed: int) -> None:
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
+        self.spec = info.spec
         self.corr = np.zeros((3, info.spec.n_joints))
+        if self.student is not None:
+            self.student.reset(info, seed=seed)
 
     def set_coefs(self, coefs: np.ndarray) -> None:
         B = self.basis.matrix(np.asarray(self.spec.joint_s))
         self.corr = np.einsum("ck,jk->cj", coefs, B) * np.asarray(self.basis.scale)[:, None]
 
-    def policy(self, obs):
+    def __call__(self, obs) -> Corrections:
         if self.student is not None:
             u = self.student(obs)  # keeps the student's field window streaming either way
             if not self.following:
                 return u
-        return self.corr[0], self.corr[1], self.corr[2]
+        return Corrections(self.corr[0], self.corr[1], self.corr[2])
 
 
 def _scene_hash(xml: str) -> bytes:
@@ -156,7 +164,6 @@ def _scene_hash(xml: str) -> bytes:
 
 def generate_episode(task: dict) -> dict:
     """One episode (worker function: plain data in, arrays out)."""
-    from snakeop.operator.dataset import observation_window
 
     cfg: TargetsConfig = task["config"]
     ep = int(task["episode"])
@@ -167,15 +174,13 @@ def generate_episode(task: dict) -> dict:
     basis = FieldBasis(n_coef=cfg.teacher_config.n_coef)
     rig = Rig(scene, seed=cfg.seed + ep)
     beh = _Behaviour(basis)
-    obs = rig.reset(seed=cfg.seed + ep)
-    beh.reset(SceneInfo(spec=spec), seed=ep)
-    beh.gait.reset(phase0_rad=phase0, start_amplitude_rad=0.0)
     if cfg.policy_checkpoint:
-        from snakeop.control.learned import student_policy
-
         beh.student = student_policy(cfg.policy_checkpoint, spec)
+    pipe = GaitPipeline(beh, supervisor=False)
+    obs = rig.reset(seed=cfg.seed + ep)
+    pipe.reset(SceneInfo(spec=spec), seed=ep)
+    pipe.gait.reset(phase0_rad=phase0, start_amplitude_rad=0.0)
     if cfg.teacher == "ocp":
-        from snakeop.mpc_baselines.ocp import OCPTeacher
 
         teacher = OCPTeacher(scene, config=cfg.teacher_config, basis=basis)
     else:
@@ -189,7 +194,7 @@ def generate_episode(task: dict) -> dict:
     def tick():
         nonlocal obs
         hist.append(obs)
-        rig.apply(beh.step(obs))
+        rig.apply(pipe.step(obs))
         obs = rig.observe()
 
     def behaviour_coefs():
@@ -204,7 +209,7 @@ def generate_episode(task: dict) -> dict:
     for _ in range(cfg.solves_per_episode):
         while len(hist) < W:
             tick()
-        state = PlantState.capture(rig, beh.gait)
+        state = PlantState.capture(rig, pipe.gait)
         res = teacher.solve(state)
         u = basis.field(res.coefs, s_grid).astype(np.float32)
         chk = res.check
@@ -250,8 +255,6 @@ def generate_episode(task: dict) -> dict:
 def generate_targets(out: str, cfg: TargetsConfig, *, spec: SnakeSpec | None = None, backend: str = "local",
                      workers: int = 1, address: str | None = None, progress=None) -> dict:
     """Run (or resume) a target-generation campaign into the dataset directory ``out``."""
-    from snakeop.operator.dataset import DatasetWriter, stack_samples, target_field_schema
-    from snakeop.parallel import make_backend
 
     spec = spec or SnakeSpec()
     schema = target_field_schema(spec, window_ticks=cfg.window_ticks, s_grid=S_GRID,

@@ -74,7 +74,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 __all__ = [
     "ProjectionConfig",
@@ -508,6 +508,31 @@ class CommandProjector:
         self.n_repaired = 0
         self.events: list[dict[str, Any]] = []
         self._solver.warm_start(x=np.zeros(self.n + self.p), y=self._zero_y)
+
+    def get_state(self) -> dict[str, Any]:
+        """What decides the next projections: last command, mode flags, counters and OSQP's warm start."""
+        sol = self._solver.solution if self.n_solves else None
+        x = None if sol is None or sol.x is None else np.array(sol.x, dtype=float)
+        y = None if sol is None or sol.y is None else np.array(sol.y, dtype=float)
+        return {"last_cmd": None if self._last_cmd is None else self._last_cmd.copy(),
+                "clearance_on": self._clearance_on, "polish_on": self._polish_on, "n_ticks": self.n_ticks,
+                "n_solves": self.n_solves, "n_fallbacks": self.n_fallbacks, "n_repaired": self.n_repaired,
+                "events": list(self.events), "warm_x": x, "warm_y": y}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a `get_state` snapshot (the OSQP iterate is restored as a warm start)."""
+        lc = state["last_cmd"]
+        self._last_cmd = None if lc is None else lc.copy()
+        self._clearance_on = state["clearance_on"]
+        self._set_polish(state["polish_on"])
+        self.n_ticks, self.n_solves = state["n_ticks"], state["n_solves"]
+        self.n_fallbacks, self.n_repaired = state["n_fallbacks"], state["n_repaired"]
+        self.events = list(state["events"])
+        x, y = state["warm_x"], state["warm_y"]
+        if x is not None and y is not None and np.isfinite(x).all() and np.isfinite(y).all():
+            self._solver.warm_start(x=x, y=y)
+        else:
+            self._solver.warm_start(x=np.zeros(self.n + self.p), y=self._zero_y)
 
     # ---- the hot path -------------------------------------------------------------
     def project(

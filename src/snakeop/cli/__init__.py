@@ -10,6 +10,17 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.core.spec import SnakeSpec
+from snakeop.dynamics.render import save_scene_png, save_traversal_gif
+from snakeop.control.fixed import OpenLoopSerpenoid
+from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.dynamics.rig import Rig
+from snakeop.control.loop import LoopConfig
+from snakeop.control.registry import make_controller
+from snakeop.experiments.runlog import run_and_save
+from snakeop.experiments.bench import bench_sim
+from snakeop.core.spec import SpecError
 
 __all__ = ["main"]
 
@@ -28,8 +39,6 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
 
 
 def _scene_from(args):
-    from snakeop.dynamics.scene import SceneParams, build_scene
-    from snakeop.dynamics.spec import SnakeSpec
 
     spec = SnakeSpec.load(args.spec) if args.spec else SnakeSpec()
     params = SceneParams(fixture=args.fixture, clearance=args.clearance, friction=args.friction,
@@ -39,7 +48,6 @@ def _scene_from(args):
 
 
 def cmd_scene(args) -> int:
-    from snakeop.dynamics.render import save_scene_png, save_traversal_gif
 
     scene = _scene_from(args)
     out = Path(args.out)
@@ -49,9 +57,6 @@ def cmd_scene(args) -> int:
     if args.png:
         print(f"wrote {save_scene_png(scene, args.png)}")
     if args.gif:
-        from snakeop.control.fixed import OpenLoopSerpenoid
-        from snakeop.control.loop import LoopConfig, run_traversal
-        from snakeop.dynamics.rig import Rig
 
         tr = run_traversal(Rig(scene, seed=args.seed), OpenLoopSerpenoid(),
                            config=LoopConfig(time_limit_s=args.duration, jam_window_s=args.duration + 1))
@@ -61,9 +66,6 @@ def cmd_scene(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from snakeop.control.loop import LoopConfig
-    from snakeop.control.registry import make_controller
-    from snakeop.control.runlog import run_and_save
 
     scene = _scene_from(args)
     ctrl = make_controller(args.controller, scene.snake)
@@ -75,7 +77,6 @@ def cmd_run(args) -> int:
 
 def cmd_bench(args) -> int:
     if args.what == "sim":
-        from snakeop.benchmarks_impl import bench_sim
 
         res = bench_sim(duration_s=args.duration)
     else:  # pragma: no cover - argparse restricts choices
@@ -112,7 +113,6 @@ def main(argv: list[str] | None = None) -> int:
 
     _extend(sub)
     args = ap.parse_args(argv)
-    from snakeop.dynamics.spec import SpecError
 
     try:
         return int(args.fn(args) or 0)
@@ -125,7 +125,7 @@ def _extend(sub) -> None:
     """Subcommands of the later pipeline stages (targets, train, evaluate, report, demo)."""
     import importlib
 
-    for mod in ("snakeop.pipeline_cli", "snakeop.cli_learning"):
+    for mod in ("snakeop.cli.pipeline", "snakeop.cli.learning"):
         try:
             m = importlib.import_module(mod)
         except ImportError as exc:

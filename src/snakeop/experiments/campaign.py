@@ -13,7 +13,7 @@ with the same trial seeds (sensor noise, rubble layout) and the same disturbance
 order of the controllers is shuffled per scenario (seeded), as in the paper's protocol.
 
 `run_campaign` lists the trials, asks the `ResultsStore` which are still pending, runs
-those through a `snakeop.parallel` backend with the module-level worker `run_trial`
+those through a `snakeop.experiments.parallel` backend with the module-level worker `run_trial`
 (plain data in, plain data out: workers rebuild the scene from its parameters) and
 inserts each row as it arrives. Killing the parent at any instant (``kill -9``
 included) loses at most the trials in flight and, on rerun, duplicates none.
@@ -43,8 +43,27 @@ from typing import Any
 import numpy as np
 
 from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, FRICTION_LEVELS
-from snakeop.dynamics.spec import SpecError
-from snakeop.parallel import BACKENDS, ProgressArg
+from snakeop.core.spec import SpecError
+from snakeop.experiments.parallel import BACKENDS, ProgressArg
+from snakeop.dynamics.disturbances import ChannelDropout, LoadPush, SensorNoise, YawImpulse
+from snakeop.dynamics.scene import SceneParams
+from snakeop.dynamics.scene import build_scene
+from snakeop.core.spec import SnakeSpec
+from snakeop.control.registry import CONTROLLERS
+from snakeop.analysis.store import make_trial_key
+from snakeop.analysis.figures import is_reference
+from snakeop.analysis.metrics import summarise
+from snakeop.analysis.store import SCENARIO_KEYS
+from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.control.registry import make_controller
+from snakeop.dynamics.disturbances import disturbance_from_dict
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import build_scene, mjcf_hash
+from snakeop.analysis.store import ResultsStore, TrialRecord, code_version
+from snakeop.experiments.parallel import make_backend
+from snakeop.experiments.physical_limit import search_physical_limit
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.analysis.store import ResultsStore
 
 __all__ = [
     "SENSOR_CONDITIONS",
@@ -119,7 +138,6 @@ def _from_dict(cls, d: Mapping[str, Any]):
 @dataclass(frozen=True)
 class Payload:
     """A payload setting: ``kg`` on link ``link`` at lateral ``offset_m`` (m) off its axis."""
-
     kg: float = 0.0
     link: int = 8
     offset_m: float = 0.0
@@ -234,8 +252,6 @@ class ScenarioSpace:
 
     def disturbance_dicts(self, sensor_condition: str, disturbance: str) -> list[dict[str, Any]]:
         """The `snakeop.dynamics.disturbances` objects (as ``to_dict`` data) of a scenario."""
-        from snakeop.dynamics.disturbances import ChannelDropout, LoadPush, SensorNoise, YawImpulse
-
         out = []
         if sensor_condition == "noisy":
             out += [SensorNoise(scale=self.noise_scale), ChannelDropout(channel="pressure", prob=self.dropout_prob)]
@@ -277,8 +293,6 @@ def scenario_id(scenario: Mapping[str, Any]) -> str:
 
 def scene_params(scenario: Mapping[str, Any]):
     """The `SceneParams` of a scenario dict (from `sample_design`)."""
-    from snakeop.dynamics.scene import SceneParams
-
     kw = dict(fixture=scenario["fixture"], clearance=float(scenario["clearance"]),
               friction=float(scenario["friction"]), length_m=float(scenario["length_m"]),
               payload_kg=float(scenario["payload_kg"]), payload_link=int(scenario["payload_link"]),
@@ -352,8 +366,6 @@ def sample_design(space: ScenarioSpace, n_scenarios: int, seed: int) -> Design:
         ValueError: bad arguments, an elbow clearance that no bend radius fits, or a
             scenario `build_scene` rejects (e.g. a payload link beyond the body).
     """
-    from snakeop.dynamics.scene import build_scene
-    from snakeop.dynamics.spec import SnakeSpec
 
     if not isinstance(space, ScenarioSpace):
         raise ValueError(f"space must be a ScenarioSpace, got {type(space).__name__}")
@@ -437,7 +449,6 @@ def sample_design(space: ScenarioSpace, n_scenarios: int, seed: int) -> Design:
 
 
 def _valid_controllers() -> list[str]:
-    from snakeop.control.registry import CONTROLLERS
 
     return CONTROLLERS()
 
@@ -608,7 +619,6 @@ def build_trials(config: CampaignConfig, design: Design, *, code_version: str = 
     Every controller gets every scenario of the design with the scenario's trial seed.
     The first elbow scenario's trials carry a ``trace_path`` when ``config.traces``.
     """
-    from snakeop.analysis.store import make_trial_key
 
     rng = np.random.default_rng([config.seed, 0x5EED])
     trace_idx = next((s["index"] for s in design if s["fixture"] == "elbow"), None) if config.traces else None
@@ -634,22 +644,6 @@ def build_trials(config: CampaignConfig, design: Design, *, code_version: str = 
                 "design_seed": config.seed,
             })
     return tasks
-
-
-def _needs_privileged(name: str, controller: Any) -> bool:
-    """Whether the loop must hand a controller the scene (``run_traversal(privileged=True)``).
-
-    A controller says so itself through a bool ``needs_privileged`` or ``reference``
-    attribute (the privileged MPC sets ``reference = True``, the proprioceptive one
-    ``False``); otherwise its name decides (`snakeop.analysis.figures.is_reference`).
-    """
-    from snakeop.analysis.figures import is_reference
-
-    for attr in ("needs_privileged", "reference"):
-        v = getattr(controller, attr, None)
-        if isinstance(v, bool):
-            return v
-    return is_reference(name)
 
 
 def _save_trace(path: str, log: Mapping[str, np.ndarray], hz: float, joint_s: Sequence[float], meta: dict) -> None:
@@ -706,13 +700,6 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
         or ``{"ok": False, "trial_key", "error"}`` (with the traceback) if it raised.
         ``metrics`` adds ``sim_duration_s`` (simulated s) and ``trial_wall_s`` (wall s).
     """
-    from snakeop.analysis.metrics import summarise
-    from snakeop.analysis.store import SCENARIO_KEYS
-    from snakeop.control.loop import LoopConfig, run_traversal
-    from snakeop.control.registry import make_controller
-    from snakeop.dynamics.disturbances import disturbance_from_dict
-    from snakeop.dynamics.rig import Rig
-    from snakeop.dynamics.scene import build_scene, mjcf_hash
 
     _watch_parent()
     t_start = time.perf_counter()
@@ -724,8 +711,7 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
         seed = int(task["seed"])
         rig = Rig(scene, seed=seed, disturbances=dists)
         ctrl = make_controller(task["controller"], scene.snake, **task["controller_kwargs"])
-        tr = run_traversal(rig, ctrl, config=LoopConfig(**task["loop"]), seed=seed,
-                           privileged=_needs_privileged(task["controller"], ctrl))
+        tr = run_traversal(rig, ctrl, config=LoopConfig(**task["loop"]), seed=seed)
         metrics = dict(summarise(tr.log, tr.meta, spec=scene.snake))
         t = tr.log["t"]
         metrics["sim_duration_s"] = float(t[-1] - t[0] + scene.snake.control_period_s) if len(t) else 0.0
@@ -831,9 +817,9 @@ def run_campaign(config: CampaignConfig, *, progress: ProgressArg = None, backen
 
     Args:
         config: the campaign.
-        progress: `snakeop.parallel` progress argument (None quiet, ``"tqdm"``, ``"text"``,
+        progress: `snakeop.experiments.parallel` progress argument (None quiet, ``"tqdm"``, ``"text"``,
             or ``progress(done, total)``) over the pending trials.
-        backend: an open `snakeop.parallel.Backend` to use (left open); default: one
+        backend: an open `snakeop.experiments.parallel.Backend` to use (left open); default: one
             built from ``config.backend``/``workers``/``address`` and closed afterwards.
 
     Returns:
@@ -844,8 +830,6 @@ def run_campaign(config: CampaignConfig, *, progress: ProgressArg = None, backen
         ValueError: the store already holds some of these trials made with other loop
             settings or controller arguments.
     """
-    from snakeop.analysis.store import ResultsStore, TrialRecord, code_version
-    from snakeop.parallel import make_backend
 
     t0 = time.perf_counter()
     design = sample_design(config.space, config.n_scenarios, config.seed)
@@ -898,7 +882,7 @@ def run_campaign(config: CampaignConfig, *, progress: ProgressArg = None, backen
 
 @dataclass(frozen=True)
 class LimitConfig:
-    """Cells and CEM budget of a physical-limit search (see `snakeop.analysis.physical_limit`).
+    """Cells and CEM budget of a physical-limit search (see `snakeop.experiments.physical_limit`).
 
     Attributes:
         fixtures, clearances: the cells (every fixture × clearance).
@@ -952,9 +936,6 @@ class LimitConfig:
 
 def _limit_task(task: Mapping[str, Any]) -> dict[str, Any]:
     """Worker: CEM physical-limit search of one cell; returns `LimitResult.to_dict()` plus ``ok``/``wall_s``."""
-    from snakeop.analysis.physical_limit import search_physical_limit
-    from snakeop.dynamics.scene import SceneParams, build_scene
-
     _watch_parent()
     t0 = time.perf_counter()
     base = {"task_id": task["task_id"], "fixture": task["fixture"], "clearance": task["clearance"],
@@ -983,15 +964,13 @@ def run_physical_limit(config: LimitConfig, *, store_path: str | Path, out_dir: 
         config: cells and budget.
         store_path: the results store.
         out_dir: if given, ``physical_limit.json`` with every cell's result goes there.
-        backend, workers, address: see `snakeop.parallel.make_backend`.
+        backend, workers, address: see `snakeop.experiments.parallel.make_backend`.
         progress: progress argument.
 
     Returns:
         One dict per cell (`LimitResult` fields, ``ok``, ``stored``, ``wall_s``), sorted
         by fixture then clearance.
     """
-    from snakeop.analysis.store import ResultsStore
-    from snakeop.parallel import make_backend
 
     cells = config.cells()
     if backend == "local":

@@ -19,32 +19,11 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from snakeop.core.errors import SpecError, check_int as _check_int, check_range as _check_range
+
 __all__ = ["SpecError", "ActuatorSpec", "SensorSpec", "GaitDefaults", "SnakeSpec"]
-
-
-class SpecError(ValueError):
-    """A parameter is out of its valid range or a spec file is malformed."""
-
-
-def _check_range(name: str, value: float, lo: float, hi: float, *, lo_open: bool = False) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        raise SpecError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise SpecError(f"{name} must be finite, got {value!r} (valid range {_fmt(lo, hi, lo_open)})")
-    ok = (value > lo if lo_open else value >= lo) and value <= hi
-    if not ok:
-        raise SpecError(f"{name}={value!r} is outside its valid range {_fmt(lo, hi, lo_open)}")
-
-
-def _fmt(lo: float, hi: float, lo_open: bool) -> str:
-    return f"{'(' if lo_open else '['}{lo}, {hi}]"
-
-
-def _check_int(name: str, value: int, lo: int, hi: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool):
-        raise SpecError(f"{name} must be an integer, got {value!r}")
-    if not lo <= value <= hi:
-        raise SpecError(f"{name}={value!r} is outside its valid range [{lo}, {hi}]")
 
 
 @dataclass(frozen=True)
@@ -281,6 +260,26 @@ class SnakeSpec:
     @property
     def strip_names(self) -> tuple[str, ...]:
         return tuple(f"strip{k}_{side}" for k in self.instrumented_links for side in self.sensors.pressure_strip_sides)
+
+    @property
+    def strip_links(self) -> tuple[int, ...]:
+        """The link index of each pressure strip, in `strip_names` order (the one layout rule)."""
+        return tuple(k for k in self.instrumented_links for _ in self.sensors.pressure_strip_sides)
+
+    @property
+    def strip_sides(self) -> tuple[str, ...]:
+        """The side of each pressure strip, in `strip_names` order."""
+        return tuple(side for _ in self.instrumented_links for side in self.sensors.pressure_strip_sides)
+
+    def strip_to_joint_matrix(self) -> "np.ndarray":
+        """(n_joints, n_strips) 0/1 map: a strip on link k loads joints k-1 and k (where they exist)."""
+
+        w = np.zeros((self.n_joints, len(self.strip_names)))
+        for col, link in enumerate(self.strip_links):
+            for j in (link - 1, link):
+                if 0 <= j < self.n_joints:
+                    w[j, col] = 1.0
+        return w
 
     @property
     def joint_s(self) -> tuple[float, ...]:

@@ -25,7 +25,7 @@ from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.dynamics.spec import SnakeSpec
+from snakeop.core.spec import SnakeSpec
 
 __all__ = ["open_ground_speed", "fit_speed_exponents", "passage_table", "energy_balance", "cycle_speed"]
 

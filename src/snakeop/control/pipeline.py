@@ -1,0 +1,253 @@
+"""The one gait pipeline every gait-based controller, the Gym env, DAgger and the analysis use.
+
+    policy(obs) -> Corrections (ΔA, Δφ, Δk per joint)
+        -> safety supervisor (current saturation, pressure concentration, no progress)
+        -> Eq. 3 with a phase accumulator (`CorrectedGait`, smooth saturation)
+        -> impedance map (Δk -> servo stiffness and damping)
+        -> OSQP projection (angle, rate, torque, clearance bounds)
+        -> Command
+
+Controllers differ only in their policy (composition, not inheritance): the nominal
+gait, the bounds, the supervisor and the projection are the same objects for all of
+them, so comparisons are fair. The nominal gait is an input (`SerpenoidParams`, e.g.
+a tuned gait file); the wave is ramped in from a straight body.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+
+from snakeop.control.projection import CommandProjector, ProjectionConfig
+from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig
+from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.contract import Command, Controller, Corrections, Observation, Policy, SceneInfo
+from snakeop.core.errors import SpecError
+from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
+
+__all__ = ["GaitPipeline", "ZeroPolicy", "sanitise_observation"]
+
+
+class ZeroPolicy:
+    """No corrections: the nominal gait through the shared pipeline (the fixed baseline)."""
+
+    name = "fixed"
+    privileged = False
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
+        self._z = np.zeros(info.spec.n_joints)
+
+    def __call__(self, obs: Observation) -> Corrections:
+        z = self._z
+        return Corrections(z, z, z)
+
+    def get_state(self) -> dict:
+        return {}
+
+    def set_state(self, state: dict) -> None:
+        pass
+
+
+def _channel(x: Any, shape: tuple[int, ...]) -> tuple[np.ndarray, bool]:
+    """(array of ``shape``, ok): a channel of another shape (not just size) is malformed."""
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        return np.full(shape, np.nan), False
+    if a.shape != shape:
+        return np.full(shape, np.nan), False
+    return a, True
+
+
+def sanitise_observation(obs: Observation, spec, *, t_fallback: float) -> tuple[Observation, int]:
+    """Shape-exact float arrays; a missing or malformed channel becomes all-NaN (read as missing).
+
+    Returns:
+        (clean observation, number of malformed channels). A transposed or flattened
+        accelerometer array is malformed, never silently reshaped.
+    """
+    nj, nl, ns = spec.n_joints, spec.n_links, len(spec.strip_names)
+    bad = 0
+    chans = {}
+    for key, shape in (("q", (nj,)), ("qd", (nj,)), ("current", (nj,)), ("accel", (nl, 3)), ("pressure", (ns,))):
+        chans[key], ok = _channel(getattr(obs, key, None), shape)
+        bad += not ok
+    try:
+        t = float(obs.t)
+    except (TypeError, ValueError):
+        t = float("nan")
+    if not np.isfinite(t):
+        t = t_fallback
+    mo = getattr(obs, "module_ok", None)
+    ok_mask = np.asarray(mo, dtype=bool) if mo is not None else np.ones(nl, bool)
+    if ok_mask.shape != (nl,):
+        ok_mask = np.ones(nl, bool)
+    return Observation(t=t, module_ok=ok_mask, **chans), bad
+
+
+class GaitPipeline(Controller):
+    """A policy composed with the shared supervisor, Eq. 3, impedance map and projection.
+
+    Args:
+        policy: observation -> `Corrections` (see `snakeop.core.contract.Policy`).
+        nominal: the nominal gait every correction is around (None: the spec's
+            open-space default). A tuned gait file gives the fair-comparison nominal.
+        bounds: correction bounds (None: the policy's own ``bounds`` if it has them,
+            e.g. a trained operator's output scaling, else the defaults). If both are
+            given they must agree.
+        supervisor: True for the standard `SafetySupervisor`, a `SupervisorConfig` to
+            configure it, False to disable it (experiments only).
+        projection: True for the standard OSQP projection, a `ProjectionConfig`, or
+            False to send Eq. 3's command unprojected (experiments only).
+        name: report name (default: the policy's).
+    """
+
+    def __init__(self, policy: Policy, *, nominal: SerpenoidParams | None = None,
+                 bounds: CorrectionBounds | None = None, supervisor: bool | SupervisorConfig = True,
+                 projection: bool | ProjectionConfig = True, name: str | None = None) -> None:
+        pb = getattr(policy, "bounds", None)
+        if bounds is None:
+            bounds = pb if isinstance(pb, CorrectionBounds) else CorrectionBounds()
+        elif isinstance(pb, CorrectionBounds) and pb.magnitudes != bounds.magnitudes:
+            raise SpecError(f"bounds {bounds.magnitudes} disagree with the policy's own output bounds "
+                            f"{pb.magnitudes} (a trained model's scaling): pass matching bounds or none")
+        if nominal is not None and not isinstance(nominal, SerpenoidParams):
+            raise SpecError(f"nominal must be a SerpenoidParams (see snakeop.serpenoid), got {type(nominal).__name__}")
+        self.policy = policy
+        self.nominal = nominal
+        self.bounds = bounds
+        self._sup_cfg = supervisor
+        self._proj_cfg = projection
+        self.name = name or getattr(policy, "name", type(policy).__name__)
+        self.privileged = bool(getattr(policy, "privileged", False))
+        self._timing = {"field": 0.0, "inference": 0.0, "projection": 0.0}
+        self.spec = None
+
+    def attach(self, rig) -> None:
+        """Hand the plant to a privileged policy (the MPC reference re-plans from its state)."""
+        if not self.privileged:
+            raise SpecError(f"{self.name} is not privileged: it may not see the plant")
+        if hasattr(self.policy, "attach"):
+            self.policy.attach(rig)
+
+    # ---- the shared pipeline ------------------------------------------------------------
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
+        sp = info.spec
+        if info.privileged is not None and not self.privileged:
+            raise SpecError(f"{self.name} is not privileged but was handed the scene")
+        self.spec = sp
+        self.info = info
+        b = self.bounds
+        nominal = self.nominal or SerpenoidParams.from_spec(sp)
+        self.gait = CorrectedGait(sp, nominal, bounds=b)
+        self.gait.reset(start_amplitude_rad=0.0)
+        self.impedance = ImpedanceMap(sp, bounds=b)
+        pc = self._proj_cfg
+        self.projector = (CommandProjector(sp, config=pc if isinstance(pc, ProjectionConfig) else ProjectionConfig())
+                          if pc else None)
+        cfg = self._sup_cfg
+        self.supervisor = (SafetySupervisor(sp, cfg if isinstance(cfg, SupervisorConfig) else SupervisorConfig())
+                           if cfg else None)
+        n = sp.n_joints
+        self.n_malformed = 0
+        self._q_prev = np.zeros(n)
+        self._i_peak = sp.actuator.peak_current_a
+        self._p_max = sp.sensors.max_safe_skin_load_n
+        # running mean squares of measured and commanded joint motion (~1 gait cycle)
+        self._ms_q = 0.0
+        self._ms_cmd = 0.0
+        self._ema = sp.control_period_s / (1.0 / nominal.frequency_hz)
+        self._k_nom = sp.actuator.stiffness_nm_per_rad
+        self.info = dataclasses.replace(info, nominal=nominal)
+        if hasattr(self.policy, "bind_gait"):  # planners read a copy of the gait they correct
+            self.policy.bind_gait(lambda: copy.deepcopy(self.gait))
+        self.policy.reset(self.info, seed=seed)
+
+    def _progress_proxy(self, q: np.ndarray) -> float | None:
+        """Measured ÷ commanded wave amplitude (1 = the wave runs freely, ~0 = pinned)."""
+        ok = np.isfinite(q)
+        if not ok.any():
+            return None
+        q = np.clip(q, -np.pi, np.pi)  # an encoder cannot read more than a turn
+        a = self._ema
+        self._ms_q += a * (float(np.mean(q[ok] ** 2)) - self._ms_q)
+        self._ms_cmd += a * (float(np.mean(self._q_prev[ok] ** 2)) - self._ms_cmd)
+        if self._ms_cmd < 1e-4:
+            return None  # wave not yet ramped in
+        return float(np.sqrt(self._ms_q / self._ms_cmd))
+
+    def sanitise(self, obs: Observation) -> Observation:
+        """The observation as every policy sees it (see `sanitise_observation`)."""
+        clean, bad = sanitise_observation(obs, self.spec, t_fallback=self.gait.t)
+        self.n_malformed += bad
+        return clean
+
+    def step(self, obs: Observation) -> Command:
+        sp = self.spec
+        obs = self.sanitise(obs)
+        corr = self.policy(obs)
+        da, dp, dk = corr.amp, corr.phase, corr.impedance
+        for k in ("field", "inference"):
+            self._timing[k] = float(corr.timing.get(k, 0.0))
+        info: dict = {}
+        amp_scale = stiff_scale = None
+        if self.supervisor is not None:
+            cur = np.abs(obs.current) / self._i_peak
+            pres = obs.pressure / self._p_max
+            act = self.supervisor.step(obs.t, current_norm=cur, pressure_norm=pres,
+                                       progress=self._progress_proxy(obs.q))
+            amp_scale, stiff_scale = act.amp_scale, act.stiffness_scale
+            info["current_limit"] = bool(self.supervisor.current_limit_active)
+            info["supervisor_active"] = bool(act.active)
+        q_star = self.gait.step(sp.control_period_s, da, dp, amp_scale=amp_scale)
+        k, c = self.impedance.gains(dk, stiff_scale)
+        t0 = time.perf_counter()
+        if self.projector is not None:
+            res = self.projector.project(q_des=q_star, q=obs.q, qd=obs.qd, q_prev=self._q_prev,
+                                         stiffness=k, damping=c, w_est=corr.width_estimate_m)
+            q_cmd = res.q_cmd
+            info["proj_active"] = bool(np.max(np.abs(q_cmd - q_star)) > 1e-6)
+        else:
+            q_cmd = q_star
+        self._timing["projection"] = time.perf_counter() - t0
+        self._q_prev = q_cmd
+        info.update(amp_corr=self.gait.amp - self.gait.params.amplitude_rad,
+                    phase_corr=np.clip(np.nan_to_num(np.asarray(dp, dtype=float)), -self.bounds.phase_rad,
+                                       self.bounds.phase_rad),
+                    stiff_corr=np.log(k / self._k_nom),
+                    sat_active=self.gait.saturating)
+        return Command(q_target=q_cmd, stiffness=k, damping=c, info=info)
+
+    def timing(self) -> dict[str, float]:
+        return dict(self._timing)
+
+    # ---- state API ------------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """Everything that determines the future commands: gait, supervisor, projector, policy."""
+        pol = self.policy.get_state() if hasattr(self.policy, "get_state") else None
+        if pol is None:
+            raise SpecError(f"policy {self.name} has no state API (get_state/set_state)")
+        return {
+            "gait": self.gait.get_state(),
+            "supervisor": copy.deepcopy(self.supervisor.__dict__) if self.supervisor is not None else None,
+            "projector": self.projector.get_state() if self.projector is not None else None,
+            "policy": pol,
+            "pipeline": {"q_prev": self._q_prev.copy(), "ms_q": self._ms_q, "ms_cmd": self._ms_cmd,
+                         "n_malformed": self.n_malformed},
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a `get_state` snapshot; the pipeline must have been `reset` on the same spec."""
+        self.gait.set_state(state["gait"])
+        if self.supervisor is not None:
+            self.supervisor.__dict__.update(copy.deepcopy(state["supervisor"]))
+        if self.projector is not None:
+            self.projector.set_state(state["projector"])
+        self.policy.set_state(state["policy"])
+        p = state["pipeline"]
+        self._q_prev = p["q_prev"].copy()
+        self._ms_q, self._ms_cmd, self.n_malformed = p["ms_q"], p["ms_cmd"], p["n_malformed"]

@@ -1,0 +1,55 @@
+"""The one bounds object for gait corrections: every layer reads its limits from here.
+
+The operator's output scaling (``bound · tanh``), Eq. 3's clipping in `CorrectedGait`,
+the impedance map's Δk clip, the Gym environment's action scaling and the gait
+pipeline all take a `CorrectionBounds`; nothing else defines ΔA/Δφ/Δk limits. Physical
+limits (joint range, speed, torque, clearance) belong to `SnakeSpec` and the projection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, Mapping
+
+from snakeop.core.config import known_kwargs
+from snakeop.core.errors import check_nonnegative, check_positive
+
+__all__ = ["CorrectionBounds"]
+
+
+@dataclass(frozen=True)
+class CorrectionBounds:
+    """Largest corrections a policy may apply, and how fast the applied ones may move.
+
+    Attributes:
+        amp_rad: |ΔA_i| bound (rad).
+        phase_rad: |Δφ_i| bound (rad); wide enough to shorten the body wave to the
+            ~1.5 rad lags a tight pipe needs from the 0.6 rad open-space default.
+        impedance: |Δk_i| bound (dimensionless; Δk = ±1 scales stiffness by e^{±α}).
+        amp_rate_rad_s, phase_rate_rad_s: rate limits of the applied amplitude and
+            per-joint phase offsets (phase continuity), rad/s.
+    """
+
+    amp_rad: float = 0.45
+    phase_rad: float = 1.2
+    impedance: float = 1.0
+    amp_rate_rad_s: float = 0.5
+    phase_rate_rad_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        for nm in ("amp_rad", "phase_rad", "impedance"):
+            check_nonnegative(f"bounds.{nm}", getattr(self, nm))
+        for nm in ("amp_rate_rad_s", "phase_rate_rad_s"):
+            check_positive(f"bounds.{nm}", getattr(self, nm))
+
+    @property
+    def magnitudes(self) -> tuple[float, float, float]:
+        """(ΔA, Δφ, Δk) bounds, the order of every correction triple in snakeop."""
+        return (float(self.amp_rad), float(self.phase_rad), float(self.impedance))
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "CorrectionBounds":
+        return cls(**known_kwargs(cls, data))

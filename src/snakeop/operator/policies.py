@@ -1,0 +1,168 @@
+"""The learned controllers: GANO (the neural operator) and the recurrent-policy baseline.
+
+Both are policies in the same `GaitPipeline` as every controller: each the causal proprioceptive field window into corrections (ΔA, Δφ, Δk)
+per joint, which then go through the supervisor, Eq. 3, the impedance map and the
+OSQP projection.
+
+* `FieldPolicy` of kind ``operator`` (GANO): `FieldBuilder` → operator (Eq. 2) on the body grid → sampled at the
+  joints. Ablations mask input channels at run time (values and their validity masks
+  read "missing", the state the model was trained to degrade gracefully from with
+  random pressure/inertial dropout): ``no_pressure``, ``no_current``, ``no_inertial``,
+  ``angles_only`` (curvature and curvature rate only).
+* `FieldPolicy` of kind ``recurrent``: the same fields flattened into one global vector per tick
+  through a GRU (no body structure), trained on the same data with the same budget.
+
+Shipped checkpoints live in ``snakeop/assets/checkpoints/<name>/`` (safetensors +
+JSON config + the calibration used in training); `snakeop train` regenerates them.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from pathlib import Path
+
+import numpy as np
+
+from snakeop.control.pipeline import GaitPipeline
+from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.contract import Corrections, Observation, SceneInfo
+from snakeop.core.errors import SpecError
+from snakeop.core.spec import SnakeSpec
+from snakeop.operator.checkpoint import load_checkpoint
+from snakeop.operator.fields import CHANNELS, VALUE_CHANNELS, Calibration, FieldBuilder
+from snakeop.operator.runtime import OperatorRuntime
+
+__all__ = ["ABLATIONS", "FieldPolicy", "asset_checkpoint", "gano", "recurrent", "student_policy"]
+
+ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
+
+ABLATIONS = ("none", "no_pressure", "no_current", "no_inertial", "angles_only")
+
+
+def _ablation_channels() -> dict[str, tuple[int, ...]]:
+    nv = len(VALUE_CHANNELS)
+
+    def idx(*names):
+        out = []
+        for n in names:
+            i = VALUE_CHANNELS.index(n)
+            out += [i, i + nv]
+        return tuple(out)
+
+    keep_angles = idx("curvature", "curvature_rate")
+    return {
+        "none": (),
+        "no_pressure": idx("pressure", "pressure_imbalance"),
+        "no_current": idx("current"),
+        "no_inertial": idx("accel"),
+        "angles_only": tuple(i for i in range(len(CHANNELS)) if i not in keep_angles),
+    }
+
+
+def asset_checkpoint(name: str) -> Path:
+    """Path of a shipped checkpoint (``gano_w48``, ``gano_w24``, ``recurrent``)."""
+    return ASSET_DIR / name
+
+
+class FieldPolicy:
+    """Calibration, field builder and runtime of a checkpoint: observation -> `Corrections`.
+
+    Args:
+        checkpoint: checkpoint directory.
+        kind: the model kind the checkpoint must hold (``operator`` or ``recurrent``).
+        spec: the robot (the checkpoint's spec hash must match).
+        backend: runtime backend (``fast``, ``torch``, ``onnx``).
+        ablation: input channels masked at run time (see `ABLATIONS`).
+        name: report name.
+
+    The checkpoint is loaded and checked at construction, so a bad or mismatched
+    checkpoint fails before any simulation starts. ``bounds`` is the model's own output
+    scaling; the pipeline must use the same bounds.
+    """
+
+    privileged = False
+
+    def __init__(self, checkpoint: str | Path, *, kind: str, spec: SnakeSpec, backend: str = "fast",
+                 ablation: str = "none", name: str = "gano") -> None:
+        if ablation not in ABLATIONS:
+            raise SpecError(f"unknown ablation {ablation!r}: valid ablations are {', '.join(ABLATIONS)}")
+        self.checkpoint = Path(checkpoint)
+        if not (self.checkpoint / "config.json").exists():
+            raise SpecError(f"no checkpoint at {self.checkpoint}: run `snakeop train` or pass checkpoint=...")
+        ckpt = load_checkpoint(self.checkpoint, spec=spec)
+        if ckpt.kind != kind:
+            raise SpecError(f"checkpoint {self.checkpoint} holds a {ckpt.kind!r} model, {name} needs {kind!r}")
+        self.name = name
+        self.kind = kind
+        self.ablation = ablation
+        self.spec = spec
+        self.runtime = OperatorRuntime(ckpt, backend=backend)
+        cfg = self.runtime.config
+        self.bounds: CorrectionBounds = cfg.correction_bounds()
+        cal_path = self.checkpoint / "calibration.json"
+        cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
+        self.fields = FieldBuilder(spec, cal, n_s=cfg.n_s, window=cfg.window)
+        self._drop = np.array(_ablation_channels()[ablation], dtype=np.intp)
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
+        if info.spec.to_json() != self.spec.to_json():
+            raise SpecError(f"{self.name}: the checkpoint was loaded for another spec than the scene's")
+        self.fields.reset()
+        self.runtime.reset()
+
+    def __call__(self, obs: Observation) -> Corrections:
+        t0 = time.perf_counter()
+        self.fields.update(obs)
+        col = self.fields.latest
+        if self._drop.size:
+            col = col.copy()
+            col[self._drop] = 0.0
+        t1 = time.perf_counter()
+        u = self.runtime.step(col)
+        uj = self.runtime.at_joints(u)
+        t2 = time.perf_counter()
+        return Corrections(uj[0].copy(), uj[1].copy(), uj[2].copy(), timing={"field": t1 - t0, "inference": t2 - t1})
+
+    def get_state(self) -> dict:
+        # the network weights are shared (immutable); the streaming buffers are copied
+        rt = self.runtime
+        memo = {id(rt.model): rt.model, id(rt.ckpt): rt.ckpt}
+        return {"fields": copy.deepcopy(self.fields.__dict__), "runtime": copy.deepcopy(rt.__dict__, memo)}
+
+    def set_state(self, state: dict) -> None:
+        self.fields.__dict__.update(copy.deepcopy(state["fields"]))
+        rt = self.runtime
+        memo = {id(rt.model): rt.model, id(rt.ckpt): rt.ckpt}
+        rt.__dict__.update(copy.deepcopy(state["runtime"], memo))
+
+
+def student_policy(checkpoint: str | Path, spec: SnakeSpec) -> FieldPolicy:
+    """The operator's policy alone (for DAgger rollouts inside the shared pipeline)."""
+    return FieldPolicy(checkpoint, kind="operator", spec=spec, name="student")
+
+
+def _gano_factory(name: str, ckpt: str, ablation: str = "none"):
+    def make(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "fast", **kw) -> GaitPipeline:
+        pol = FieldPolicy(checkpoint or asset_checkpoint(ckpt), kind="operator", spec=spec, backend=backend,
+                          ablation=ablation, name=name)
+        return GaitPipeline(pol, name=name, **kw)
+
+    make.__doc__ = f"{name}: the operator from {ckpt} behind the shared pipeline (ablation {ablation!r})."
+    return make
+
+
+gano = _gano_factory("gano", "gano_w48")
+gano_w24 = _gano_factory("gano_w24", "gano_w24")
+gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48", "no_pressure")
+gano_no_current = _gano_factory("gano_no_current", "gano_w48", "no_current")
+gano_no_inertial = _gano_factory("gano_no_inertial", "gano_w48", "no_inertial")
+gano_angles_only = _gano_factory("gano_angles_only", "gano_w48", "angles_only")
+
+
+def recurrent(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "torch",
+              **kw) -> GaitPipeline:
+    """The recurrent-policy baseline behind the shared pipeline."""
+    pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent"), kind="recurrent", spec=spec, backend=backend,
+                      name="recurrent")
+    return GaitPipeline(pol, name="recurrent", **kw)
