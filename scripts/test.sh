@@ -5,4 +5,5 @@ cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
 . .venv/bin/activate
 export MPLBACKEND=Agg OMP_NUM_THREADS=1
+lint-imports  # the layer contracts of pyproject.toml ([tool.importlinter])
 python -m pytest "$@"

@@ -161,21 +161,12 @@ def test_cli_reports_bad_preset_and_controller(capsys, tmp_path):
 
 
 def test_only_privileged_references_get_the_scene():
-    from snakeop.experiments.campaign import _needs_privileged
-    from snakeop.control.registry import make_controller
+    """The registry declares privilege; a built controller must agree; the loop obeys it."""
+    from snakeop.control.registry import REGISTRY, make_controller
 
-    class Declares:
-        def __init__(self, ref):
-            self.reference = ref
-
-    assert _needs_privileged("mpc_proprio", Declares(False)) is False  # its own word beats the name
-    assert _needs_privileged("anything", Declares(True)) is True
-    assert _needs_privileged("mpc_privileged", object()) is True  # undeclared: by name
-    assert _needs_privileged("fixed", object()) is False
-    assert _needs_privileged("fixed", make_controller("fixed")) is False
-    for name, want in (("mpc_privileged", True), ("mpc_proprio", False)):
-        if name in CONTROLLERS():
-            assert _needs_privileged(name, make_controller(name)) is want
+    assert {n for n, e in REGISTRY.items() if e.privileged} == {"mpc_privileged"}
+    for name in ("fixed", "mpc_privileged", "mpc_proprio"):
+        assert make_controller(name).privileged is REGISTRY[name].privileged
 
 
 # ---------------------------------------------------------------------------------- running

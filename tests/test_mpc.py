@@ -86,7 +86,7 @@ def test_proprio_mpc_traversal_and_width(scene):
     w = ctrl.policy.width_estimate_m
     assert ctrl.policy.width_samples > 0 and w is not None
     assert abs(w - scene.width_m) / scene.width_m < 0.30
-    assert len(ctrl.plans) >= 1
+    assert len(ctrl.policy.plans) >= 1
 
 
 def test_envelope_width_exact():

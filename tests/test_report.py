@@ -195,7 +195,7 @@ def test_where_focus_loses_lists_competitor_cells_only(tmp_path):
     for i in range(8):
         fx = "elbow" if i < 4 else "straight"
         win_fixed = fx == "elbow"  # the operator loses every elbow pair to the fixed gait
-        for c, ok in (("fixed", win_fixed), ("gano", not win_fixed), ("mpc", True)):
+        for c, ok in (("fixed", win_fixed), ("gano", not win_fixed), ("mpc_privileged", True)):
             recs.append(TrialRecord(campaign="m", controller=c, scenario_id=f"s{i}", seed=0, scenario={"fixture": fx},
                                     metrics={"success": float(ok), "speed_m_s": 0.04 if ok else 0.01},
                                     code_version="t"))

@@ -32,7 +32,7 @@ def test_basis_fit_round_trip():
 def _state_after(fixture, kappa, ticks=160):
     scene = build_scene(SceneParams(fixture=fixture, clearance=kappa, length_m=2.0))
     rig = Rig(scene, sensor_noise=False)
-    ctrl = fixed_serpenoid(supervisor=False, project=False)
+    ctrl = fixed_serpenoid(supervisor=False, projection=False)
     ctrl.reset(SceneInfo(spec=scene.snake))
     obs = rig.observe()
     for _ in range(ticks):

@@ -61,6 +61,8 @@ CONTROLLER_LABELS = {
     "gano": "Proposed neural operator",
     "gano_no_pressure": "Proposed without pressure",
     "mpc": "Privileged MPC (reference)",
+    "mpc_privileged": "Privileged MPC (reference)",
+    "mpc_proprio": "Proprioceptive MPC",
 }
 _ALIASES = {
     "fixed_serpenoid": "fixed", "serpenoid": "fixed",
