@@ -253,7 +253,8 @@ def test_training_set_from_raw_arrays_streams_a_field_builder():
 
 
 def test_training_set_keys_exist_in_the_target_dataset_schema():
-    dsm = pytest.importorskip("snakeop.operator.dataset")
+    # a failing import of the package's own module is a failure, not a skip
+    import snakeop.operator.dataset as dsm
     from snakeop.dynamics.spec import SnakeSpec
     from snakeop.operator.train import _CTX_FROM_ARRAYS
 
