@@ -240,3 +240,22 @@ def test_cli_main(store, tmp_path, capsys):
     assert main([str(store), str(tmp_path / "cli"), "--n-boot", "50", "--no-paper"]) == 0
     assert (tmp_path / "cli" / "report.md").exists()
     assert "paper" not in (tmp_path / "cli" / "table1.md").read_text()
+
+
+def test_paired_speed_against_a_backing_up_baseline_is_an_absolute_difference(tmp_path):
+    # the fixed gait backs up in every pair (speed -0.01 m/s): a "relative change" of the
+    # operator's +0.03 m/s would be -400 %; the report must give +0.04 m/s instead
+    recs = []
+    for i in range(6):
+        for c, v in (("fixed", -0.01), ("gano", 0.03)):
+            recs.append(TrialRecord(campaign="m", controller=c, scenario_id=f"s{i}", seed=0,
+                                    scenario={"fixture": "straight"},
+                                    metrics={"success": 0.0, "speed_m_s": v}, code_version="t"))
+    with ResultsStore(tmp_path / "b.sqlite") as st:
+        st.insert_many(recs)
+    md = write_report(tmp_path / "b.sqlite", tmp_path / "o", n_boot=100).report_md.read_text()
+    paired = md.split("## Paired comparisons")[1].split("\n## ")[0]
+    row = [ln for ln in paired.splitlines() if ln.startswith("| Fixed serpenoid | 6 |")]
+    assert len(row) == 1, paired
+    assert "+0.04 [+0.04, +0.04] (abs.)" in row[0]
+    assert "%" not in row[0]

@@ -114,3 +114,36 @@ def test_bootstrap_mean_ci_and_slope():
         S.bootstrap_mean_ci([1.0], n_boot=0)
     with pytest.raises(ValueError, match="ci"):
         S.bootstrap_mean_ci([1.0], ci=1.5)
+
+
+def test_relative_change_refuses_non_positive_baselines():
+    assert S.relative_change(0.06, 0.04) == pytest.approx(0.5, abs=1e-12)
+    for base in (0.0, -0.02, math.nan):
+        with pytest.raises(ValueError, match="positive baseline"):
+            S.relative_change(0.05, base)
+
+
+def test_relative_bootstrap_against_a_backing_up_baseline_is_refused():
+    # the baseline backs up (mean speed < 0): "+300 %" or "-300 %" would both be nonsense
+    rng = np.random.default_rng(4)
+    xb = rng.normal(-0.01, 0.002, 30)
+    xa = xb + 0.03
+    rows = rows_for({"a": xa, "b": xb})
+    with pytest.raises(ValueError, match="positive baseline"):
+        S.paired_bootstrap(rows, "speed_m_s", "a", "b", n_boot=200, relative=True)
+    # zero baseline (e.g. no slip events at all) is refused too
+    with pytest.raises(ValueError, match="positive baseline"):
+        S.paired_bootstrap(rows_for({"a": xa, "b": np.zeros(30)}), "speed_m_s", "a", "b", n_boot=200,
+                           relative=True)
+    # a positive mean whose resamples can reach <= 0 is not a usable relative baseline either
+    xs = np.r_[np.full(29, -0.001), 0.5]
+    with pytest.raises(ValueError, match="bootstrap baseline means"):
+        S.paired_bootstrap(rows_for({"a": xs + 0.01, "b": xs}), "speed_m_s", "a", "b", n_boot=500, relative=True)
+    # where relative change is reported, the absolute difference takes its place
+    ch = S.paired_change(rows, "speed_m_s", "a", "b", n_boot=200)
+    assert not ch.relative and ch.point == pytest.approx(0.03, abs=1e-12)
+    cmp = S.compare_controllers(rows, "a", "b", metrics=("speed_m_s",), n_boot=200)
+    assert not cmp["speed_m_s"].relative and cmp["speed_m_s"].lo == pytest.approx(0.03, abs=1e-12)
+    # a positive baseline keeps the relative change
+    ok = S.paired_change(rows_for({"a": 1.5 * (xb + 0.05), "b": xb + 0.05}), "speed_m_s", "a", "b", n_boot=200)
+    assert ok.relative and ok.point == pytest.approx(0.5, abs=1e-12)

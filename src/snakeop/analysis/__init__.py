@@ -25,6 +25,8 @@ from snakeop.analysis.stats import (
     compare_controllers,
     paired_bootstrap,
     paired_breakdown,
+    paired_change,
+    relative_change,
 )
 from snakeop.analysis.store import MAIN_METRICS, SCENARIO_KEYS, ResultsStore, TrialRecord, code_version, make_trial_key
 
@@ -43,6 +45,8 @@ __all__ = [
     "compare_controllers",
     "paired_bootstrap",
     "paired_breakdown",
+    "paired_change",
+    "relative_change",
     "MAIN_METRICS",
     "SCENARIO_KEYS",
     "ResultsStore",

@@ -42,7 +42,15 @@ from snakeop.analysis.figures import (
     make_all_figures,
     order_controllers,
 )
-from snakeop.analysis.stats import BREAKDOWN_KEYS, as_float, bootstrap_mean_ci, fit_slope, group_rows, paired_bootstrap
+from snakeop.analysis.stats import (
+    BREAKDOWN_KEYS,
+    as_float,
+    bootstrap_mean_ci,
+    fit_slope,
+    group_rows,
+    paired_bootstrap,
+    paired_change,
+)
 from snakeop.analysis.store import ResultsStore
 
 __all__ = ["PAPER_TABLE1", "PAPER_CLAIMS", "TABLE1_METRICS", "ReportResult", "table1", "write_table1", "write_report"]
@@ -197,6 +205,8 @@ def _pp(ci) -> str:
 
 
 def _rel(ci) -> str:
+    if not ci.relative:  # the baseline's mean was not positive: the absolute difference
+        return f"{ci.point:+.3g} [{ci.lo:+.3g}, {ci.hi:+.3g}] (abs.)"
     return f"{100 * ci.point:+.1f}% [{100 * ci.lo:+.1f}, {100 * ci.hi:+.1f}]"
 
 
@@ -204,14 +214,14 @@ def _comparisons(rows, focus: str, others: Sequence[str], n_boot: int, seed: int
     lines = [f"## Paired comparisons: {CONTROLLER_LABELS.get(canonical_controller(focus), focus)} vs baselines", "",
              "Paired bootstrap over traversals with the same scenario and seed; success as a difference in "
              "percentage points, the others as relative change of the mean (cost and slip over pairs where "
-             "both succeeded).", "",
+             "both succeeded; an absolute difference, marked abs., where the baseline's mean is not positive).", "",
              "| vs | pairs | Δ success | Δ speed | Δ cost | Δ slip/m |", "|---|---|---|---|---|---|"]
     for b in others:
         s = paired_bootstrap(rows, "success", focus, b, n_boot=n_boot, seed=seed)
-        v = paired_bootstrap(rows, "speed_m_s", focus, b, n_boot=n_boot, seed=seed, relative=True)
+        v = paired_change(rows, "speed_m_s", focus, b, n_boot=n_boot, seed=seed)
         both = _both_succeeded(rows, focus, b)
-        c = paired_bootstrap(both, "cost", focus, b, n_boot=n_boot, seed=seed, relative=True)
-        sl = paired_bootstrap(both, "slip_events_per_m", focus, b, n_boot=n_boot, seed=seed, relative=True)
+        c = paired_change(both, "cost", focus, b, n_boot=n_boot, seed=seed)
+        sl = paired_change(both, "slip_events_per_m", focus, b, n_boot=n_boot, seed=seed)
         cells = [_pp(s) if s.n_pairs else "–", _rel(v) if v.n_pairs else "–",
                  _rel(c) if c.n_pairs else "–", _rel(sl) if sl.n_pairs else "–"]
         lab = CONTROLLER_LABELS.get(canonical_controller(b), b)
@@ -268,8 +278,9 @@ def _where_focus_loses(rows, focus: str, others: Sequence[str], n_boot: int, see
     for key in BREAKDOWN_KEYS:
         for level, grp in group_rows(rows, key).items():
             for b in others:
-                for metric, rel in (("success", False), ("speed_m_s", True)):
-                    ci = paired_bootstrap(grp, metric, focus, b, n_boot=n_boot, seed=seed, relative=rel)
+                for metric in ("success", "speed_m_s"):
+                    ci = (paired_bootstrap(grp, metric, focus, b, n_boot=n_boot, seed=seed) if metric == "success"
+                          else paired_change(grp, metric, focus, b, n_boot=n_boot, seed=seed))
                     if ci.n_pairs and math.isfinite(ci.point) and ci.point < 0:
                         found.append((key, level, b, metric, ci))
     if not found:

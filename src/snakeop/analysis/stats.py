@@ -10,7 +10,10 @@ nowhere) is dropped for that metric.
 The bootstrap resamples pairs with replacement (``n_boot`` times, a seeded
 ``numpy.random.Generator``) and reports the percentile interval. The statistic is the
 difference of means ``mean(a) − mean(b)`` or, with ``relative=True``, the relative
-change ``mean(a) / mean(b) − 1``. Success is a 0/1 metric, so its mean is the success
+change ``mean(a) / mean(b) − 1``, defined only against a positive baseline mean
+(`relative_change` refuses a baseline <= 0: a speed that backs up, or a slip rate of
+zero, has no meaningful percentage change; `paired_change` then reports the absolute
+difference instead). Success is a 0/1 metric, so its mean is the success
 rate and the difference is in rate units (×100 for percentage points).
 """
 
@@ -30,6 +33,8 @@ __all__ = [
     "PairedCI",
     "pair_values",
     "paired_bootstrap",
+    "paired_change",
+    "relative_change",
     "bootstrap_mean_ci",
     "compare_controllers",
     "group_rows",
@@ -123,6 +128,19 @@ def _indices(rng: np.random.Generator, n: int, n_boot: int) -> list[np.ndarray]:
     return out
 
 
+def relative_change(value: float, baseline: float) -> float:
+    """value / baseline − 1.
+
+    Raises:
+        ValueError: the baseline is not a finite positive number (a relative change
+            against a zero or negative baseline has no meaning; use value − baseline).
+    """
+    if not (math.isfinite(baseline) and baseline > 0):
+        raise ValueError(f"relative change needs a positive baseline, got {baseline:.6g}; "
+                         "report the absolute difference instead")
+    return value / baseline - 1.0
+
+
 def paired_bootstrap(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: str, *, n_boot: int = 2000,
                      ci: float = 0.95, seed: int = 0, relative: bool = False) -> PairedCI:
     """Paired bootstrap CI of controller a minus controller b on one metric.
@@ -138,6 +156,10 @@ def paired_bootstrap(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: 
 
     Returns:
         The `PairedCI` (NaN point and interval when there are no pairs).
+
+    Raises:
+        ValueError: ``relative`` and the baseline mean, or that of a bootstrap
+            resample, is not positive (see `relative_change`).
     """
     _check_boot(n_boot, ci)
     xa, xb, _ = pair_values(rows, metric, a, b)
@@ -147,10 +169,16 @@ def paired_bootstrap(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: 
     rng = np.random.default_rng(seed)
     idx = _indices(rng, n, n_boot)
     if relative:
+        try:
+            point = relative_change(float(xa.mean()), float(xb.mean()))
+        except ValueError as e:
+            raise ValueError(f"{metric} of {a!r} vs {b!r}: {e}") from None
         ma, mb = _boot_means(xa, idx), _boot_means(xb, idx)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            boot = ma / mb - 1.0
-        point = xa.mean() / xb.mean() - 1.0 if xb.mean() != 0 else math.nan
+        if not np.all(mb > 0):
+            raise ValueError(f"{metric} of {a!r} vs {b!r}: relative change needs a positive baseline, but "
+                             f"{int(np.sum(mb <= 0))} of {mb.size} bootstrap baseline means are <= 0; "
+                             "report the absolute difference instead")
+        boot = ma / mb - 1.0
     else:
         boot = _boot_means(xa - xb, idx)
         point = float(xa.mean() - xb.mean())
@@ -179,11 +207,25 @@ def bootstrap_mean_ci(values: Iterable[float], *, n_boot: int = 2000, ci: float 
     return float(x.mean()), float(lo), float(hi), int(x.size)
 
 
+def paired_change(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: str, *, n_boot: int = 2000,
+                  ci: float = 0.95, seed: int = 0) -> PairedCI:
+    """The relative change of a vs b where the baseline's mean is positive, else the difference.
+
+    Check ``.relative`` of the result to tell which one was reported.
+    """
+    try:
+        return paired_bootstrap(rows, metric, a, b, n_boot=n_boot, ci=ci, seed=seed, relative=True)
+    except ValueError:
+        return paired_bootstrap(rows, metric, a, b, n_boot=n_boot, ci=ci, seed=seed, relative=False)
+
+
 def compare_controllers(rows: Sequence[Mapping[str, Any]], a: str, b: str, *,
                         metrics: Sequence[str] = COMPARE_METRICS, n_boot: int = 2000, seed: int = 0,
                         ci: float = 0.95) -> dict[str, PairedCI]:
-    """Paired CIs of a vs b: success as a rate difference, the others as relative changes."""
-    return {m: paired_bootstrap(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci, relative=(m != "success"))
+    """Paired CIs of a vs b: success as a rate difference, the others as relative changes
+    (absolute differences where the baseline's mean is not positive, see `paired_change`)."""
+    return {m: (paired_bootstrap(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci) if m == "success"
+                else paired_change(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci))
             for m in metrics}
 
 
