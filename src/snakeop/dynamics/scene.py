@@ -246,6 +246,10 @@ def _add_snake(spec: mujoco.MjSpec, snake: SnakeSpec, params: SceneParams, x0: f
                 axis=[0, 0, 1],
                 range=[-snake.joint_limit_rad, snake.joint_limit_rad],
                 limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+                # a hard stop: MuJoCo's default soft limit (time constant 20 ms) lets a
+                # full-torque swing of the head link run 0.13 rad past the stop; at 2 physics
+                # steps (the stiffest stable choice) the overshoot is 0.04 rad
+                solref_limit=[2.0 * snake.physics_dt_s, 1.0],
                 armature=act.joint_armature_kgm2,
                 frictionloss=act.joint_friction_nm,
             )
