@@ -44,6 +44,19 @@ def test_speed_grows_with_amplitude_and_frequency():
     assert 1.8 < fit["amplitude_exponent"] < 3.5
 
 
+def test_speed_grows_with_the_friction_anisotropy():
+    """Liljebäck et al. (TAC 2011), averaged model: the propulsive force of lateral
+    undulation is proportional to (c_n − c_t), the drag of the body sliding along itself
+    to c_t, so at a fixed gait the speed grows with the normal/tangential friction ratio
+    (and vanishes at 1, see the isotropic test). Fixed open-loop gait on open ground.
+    Measured (A 0.15 rad, 0.5 Hz): 0.011, 0.053, 0.13 m/s at ratios 1.5, 3, 5."""
+    ratios = (1.5, 3.0, 5.0)
+    v = [open_ground_speed(0.15, 0.5, cycles=2, spec=SnakeSpec(friction_anisotropy=r)) for r in ratios]
+    assert v[0] > 0.0
+    # strictly monotone with a margin far above the run-to-run noise (runs are deterministic)
+    assert all(b > 1.5 * a for a, b in zip(v, v[1:])), v
+
+
 def test_pipe_walls_are_touched_and_forces_fall_with_clearance():
     rows = passage_table(clearances=(1.1, 1.4, 1.8), amplitudes=(0.5,), cycles=2)
     force = [r["mean_wall_force_n"] for r in rows if r["clearance"] is not None]
