@@ -3,6 +3,7 @@
 Numbers measured here are reported in full by ``benchmarks/physics_validation.py``.
 """
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -71,10 +72,82 @@ def test_pipe_walls_are_touched_and_forces_fall_with_clearance():
     assert narrow["speed_m_s"] < 0.1 * open_ground["speed_m_s"]
 
 
-def test_energy_balance_closes():
+def _independent_energy_budget(duration_s: float = 3.0, clearance: float = 1.4, amplitude_rad: float = 0.3) -> dict:
+    """Work and dissipation measured contact by contact, not from MuJoCo's generalised forces.
+
+    Per physics step: the actuator power is joint torque × joint velocity (the servo's
+    damping term included); each contact's force and torque (`mj_contactForce`, contact
+    frame) are rotated to world and dotted with the relative velocity of the two bodies
+    at the contact point (from `mj_jac`); the mechanical energy is ½ vᵀM v (`mj_mulM`)
+    plus Σ m g z of the bodies. Velocities are the step's mean, as in
+    `snakeop.dynamics.validation.energy_balance`, whose gait this repeats.
+    """
+    sp = SnakeSpec()
+    rig = Rig(build_scene(SceneParams(fixture="straight", clearance=clearance), sp), sensor_noise=False)
+    m, d = rig.model, rig.data
+    dt, nv = m.opt.timestep, m.nv
+    jac1, jr1, jac2, jr2 = (np.zeros((3, nv)) for _ in range(4))
+    f6, Mv = np.zeros(6), np.zeros(nv)
+    contact_types = (mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC, mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL)
+
+    def mechanical_energy() -> float:
+        mujoco.mj_mulM(m, d, Mv, d.qvel)
+        return 0.5 * float(d.qvel @ Mv) - float(m.body_mass @ (d.xipos @ m.opt.gravity))
+
+    omega = 2 * np.pi * sp.gait.frequency_hz
+    idx = np.arange(sp.n_joints)
+    dof = rig.joint_dadr
+    mujoco.mj_forward(m, d)
+    e0 = mechanical_energy()
+    w_act = w_damp = d_contact = 0.0
+    other_constraint_rows = 0
+    for k in range(int(round(duration_s / dt))):
+        t = k * dt
+        d.ctrl[:] = min(1.0, t) * amplitude_rad * np.sin(omega * t + idx * sp.gait.phase_lag_rad)
+        mujoco.mj_forward(m, d)
+        v0, tau = d.qvel.copy(), d.actuator_force.copy()
+        other_constraint_rows += int(np.sum(~np.isin(d.efc_type, contact_types)))
+        contacts = []
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if c.efc_address < 0:  # excluded or inactive
+                continue
+            mujoco.mj_contactForce(m, d, i, f6)
+            R = c.frame.reshape(3, 3)  # rows: normal (geom1 -> geom2), two tangents, in world
+            mujoco.mj_jac(m, d, jac1, jr1, c.pos, m.geom_bodyid[c.geom1])
+            mujoco.mj_jac(m, d, jac2, jr2, c.pos, m.geom_bodyid[c.geom2])
+            # the force acts on geom2's body, its reaction on geom1's: power on the slip velocity
+            contacts.append((R.T @ f6[:3], R.T @ f6[3:], jac2 - jac1, jr2 - jr1))
+        mujoco.mj_step(m, d)
+        v = 0.5 * (v0 + d.qvel)
+        w_act += float(tau @ v[dof]) * dt
+        w_damp += float(m.dof_damping[dof] @ v[dof] ** 2) * dt
+        for F, T, Jp, Jr in contacts:
+            d_contact -= (float(F @ (Jp @ v)) + float(T @ (Jr @ v))) * dt
+    mujoco.mj_forward(m, d)
+    return {"actuator_work_j": w_act, "contact_dissipation_j": d_contact, "joint_damping_j": w_damp,
+            "delta_energy_j": mechanical_energy() - e0, "other_constraint_rows": other_constraint_rows}
+
+
+def test_energy_balance_closes_with_independently_measured_dissipation():
+    b = _independent_energy_budget(duration_s=3.0)
+    # only contacts constrain this run (no joint limit or joint friction rows), so the
+    # contacts and the joints' own damping are the only dissipation
+    assert b["other_constraint_rows"] == 0
+    dissipated = b["contact_dissipation_j"] + b["joint_damping_j"]
+    assert b["actuator_work_j"] > 1.0
+    assert dissipated > 0.5 * b["actuator_work_j"]  # friction eats most of the work in a pipe
+    residual = b["actuator_work_j"] - (dissipated + b["delta_energy_j"])
+    # measured: W 3.0716 J, D 3.0632 J, ΔE 0.0081 J, residual 2.3e-4 J (7.4e-5 of W); the
+    # residual is the integrator's (mean-velocity quadrature of a position-dependent M and
+    # implicit servo damping), so 5e-4 of W leaves ~7x margin while a missing or
+    # mis-signed contact term (~1 J) cannot pass
+    assert abs(residual) < 5e-4 * b["actuator_work_j"]
+    # MuJoCo's own generalised-force account agrees with the contact-by-contact one
     eb = energy_balance(duration_s=3.0)
-    assert eb["actuator_work_j"] > 1.0
-    assert eb["relative_error"] < 0.01
+    assert eb["actuator_work_j"] == pytest.approx(b["actuator_work_j"], rel=1e-9)
+    assert eb["dissipated_j"] == pytest.approx(dissipated, rel=1e-6)
+    assert eb["relative_error"] < 5e-4
 
 
 def test_halving_the_timestep_keeps_the_speed():
