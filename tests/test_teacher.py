@@ -1,18 +1,15 @@
 """The field basis, the MuJoCo field evaluator, the shooting teacher and its label check."""
 
-import copy
-
-import mujoco
 import numpy as np
 import pytest
+from _replay import replay_check
 
-from snakeop.control.base import Command, SceneInfo
+from snakeop.control.base import SceneInfo
 from snakeop.control.fixed import FixedSerpenoid
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, roughness_matrix
-from snakeop.serpenoid import ImpedanceMap
 
 
 def test_roughness_matrix_is_the_exact_integral():
@@ -60,32 +57,6 @@ def test_evaluator_reproduces_the_closed_loop():
     assert r["progress_m"][0] == pytest.approx(rig.truth()["head_s"] - s0, abs=2e-4)
 
 
-def _replay_progress(scene, rig, gait, coefs, horizon_s, scale=(0.3, 0.8, 1.0)) -> float:
-    """Head progress (m) of a correction field applied open loop from the rig's state.
-
-    Independent of `FieldEvaluator`/`check_label`: a fresh `Rig` set to the same MuJoCo
-    state, the field evaluated at the joints with numpy's Legendre series, the gait
-    stepped tick by tick and sent through `Rig.apply`, progress from `Rig.truth`.
-    """
-    sp = scene.snake
-    x = 2.0 * np.asarray(sp.joint_s) - 1.0
-    corr = np.stack([np.polynomial.legendre.legval(x, coefs[ch]) * scale[ch] for ch in range(3)])
-    fp = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    st = np.empty(mujoco.mj_stateSize(rig.model, fp))
-    mujoco.mj_getState(rig.model, rig.data, st, fp)
-    r = Rig(scene, sensor_noise=False)
-    mujoco.mj_setState(r.model, r.data, st, fp)
-    r.data.qacc_warmstart[:] = rig.data.qacc_warmstart
-    r.motor = copy.deepcopy(rig.motor)  # the same (barely warmed) drives
-    mujoco.mj_forward(r.model, r.data)
-    g = copy.deepcopy(gait)
-    k, c = ImpedanceMap(sp).gains(corr[2])
-    s0 = r.truth()["head_s"]
-    for _ in range(int(round(horizon_s / sp.control_period_s))):
-        r.apply(Command(g.step(sp.control_period_s, corr[0], corr[1]), k, c))
-    return r.truth()["head_s"] - s0
-
-
 def test_shooting_teacher_label_beats_nominal_and_constant_amplitude_in_a_pipe():
     scene, rig, ctrl = _state_after("straight", 1.4)
     state = PlantState.capture(rig, ctrl.gait)
@@ -101,14 +72,8 @@ def test_shooting_teacher_label_beats_nominal_and_constant_amplitude_in_a_pipe()
     assert chk.horizon_s == pytest.approx(4.0)
     assert chk.accepted
     # the same fields replayed independently over the check horizon
-    H = chk.horizon_s
-    p_label = _replay_progress(scene, rig, ctrl.gait, res.coefs, H)
-    p_nominal = _replay_progress(scene, rig, ctrl.gait, np.zeros((3, 3)), H)
-    p_const = []
-    for a in cfg.const_amp_grid:
-        C = np.zeros((3, 3))
-        C[0, 0] = a  # a uniform ΔA (P_0 = 1), no phase or impedance change
-        p_const.append(_replay_progress(scene, rig, ctrl.gait, C, H))
+    rep = replay_check(scene, state, res.coefs, chk.horizon_s, cfg.const_amp_grid, motor=rig.motor)
+    p_label, p_nominal, p_const = rep["label"], rep["nominal"], rep["const"]
     # the open-space gait backs up in this pipe (measured -4.0 cm in 4 s); the label does not
     assert p_nominal < -0.02
     # measured: label +3.5 cm, best constant amplitude +1.7 cm: margins of 7 and 1.8 cm
