@@ -1,9 +1,14 @@
+import copy
+
 import numpy as np
 import pytest
+from _replay import replay_check
 
+import snakeop.mpc_baselines.targets as targets_mod
 from snakeop.dynamics.scene import build_scene
 from snakeop.dynamics.spec import SnakeSpec, SpecError
 from snakeop.mpc_baselines.targets import TargetsConfig, generate_targets, sample_episode_scene
+from snakeop.mpc_baselines.field_basis import FieldBasis
 from snakeop.mpc_baselines.teacher import TeacherConfig
 from snakeop.operator.dataset import DatasetReader
 
@@ -25,7 +30,17 @@ def test_episode_scenes_are_seeded_and_feasible():
         assert 1.1 <= p.clearance <= 1.8
 
 
-def test_generate_is_resumable_and_labels_are_checked(tmp_path):
+def test_generate_is_resumable_and_labels_are_checked(tmp_path, monkeypatch):
+    # record every solve's state, scene and label, to replay them independently below
+    solves = []
+    real_solve = targets_mod.ShootingTeacher.solve
+
+    def recording_solve(self, state, **kw):
+        res = real_solve(self, state, **kw)
+        solves.append((self.scene, copy.deepcopy(state), res.coefs.copy(), res.check))
+        return res
+
+    monkeypatch.setattr(targets_mod.ShootingTeacher, "solve", recording_solve)
     out = tmp_path / "ds"
     r1 = generate_targets(str(out), _cfg(1), workers=1)
     assert r1["episodes_run"] == 1 and r1["new_samples"] >= 1
@@ -39,9 +54,25 @@ def test_generate_is_resumable_and_labels_are_checked(tmp_path):
     n = rd.n_samples
     assert n == r1["new_samples"] + r2["new_samples"]
     assert a["target_u"].shape == (n, 3, 32) and a["obs_q"].shape == (n, 20, 15)
-    acc = a["check_progress_label_m"] > a["check_progress_baseline_m"].max(axis=1)
-    np.testing.assert_array_equal(a["accepted"], acc)
     assert np.all(np.isfinite(a["target_u"]))
+    # each solve's label, nominal and constant-amplitude baselines, replayed in a fresh rig
+    # from the recorded state: the stored verdict and numbers are what MuJoCo says
+    # (measured: within 0.5 mm over the 2 s check; both labels here are rejected, 9 and
+    # 36 mm short of the best constant amplitude)
+    assert len(solves) == 2
+    tc = _cfg(1).teacher_config
+    first = {}  # the first sample of each solve carries its label (later ones: following it)
+    for i, u in enumerate(a["target_u"]):
+        first.setdefault(u.tobytes(), i)
+    assert len(first) == 2
+    for scene, state, coefs, chk in solves:
+        H = tc.check_factor * tc.horizon_s
+        rep = replay_check(scene, state, coefs, H, tc.const_amp_grid)
+        u = FieldBasis(n_coef=tc.n_coef).field(coefs, np.linspace(0, 1, 32)).astype(np.float32)
+        i = first[u.tobytes()]
+        assert a["accepted"][i] == (rep["label"] > max(rep["nominal"], rep["best_const"]))
+        assert a["check_progress_label_m"][i] == pytest.approx(rep["label"], abs=3e-3)
+        np.testing.assert_allclose(a["check_progress_baseline_m"][i], [rep["nominal"], rep["best_const"]], atol=3e-3)
 
 
 def test_bad_config():
