@@ -10,6 +10,7 @@ import casadi as ca
 import mujoco
 import numpy as np
 import pytest
+from _replay import replay_check
 
 from snakeop.dynamics import casadi_dynamics as cd
 from snakeop.dynamics.scene import SceneParams, build_scene
@@ -182,20 +183,90 @@ def test_config_validation():
         OCPConfig(horizon_s=1.0, skip_s=1.0)
 
 
-def test_end_to_end_solve_returns_coefficients_and_status(setup):
-    _, state, teacher = setup
+class _RecordingSolver:
+    """Wraps a CasADi nlpsol: records each call's arguments and solution."""
+
+    def __init__(self, solver):
+        self.solver = solver
+        self.calls = []
+
+    def __call__(self, **kw):
+        sol = self.solver(**kw)
+        self.calls.append((kw, sol))
+        return sol
+
+    def __getattr__(self, name):
+        return getattr(self.solver, name)
+
+
+def _kkt_residuals(solver, kw, sol) -> dict:
+    """First-order optimality of an NLP solution, evaluated with CasADi's own functions.
+
+    min f(x) s.t. g(x) = 0, lbx <= x <= ubx: stationarity ∇f + J_gᵀλ_g + λ_x = 0,
+    primal feasibility, bounds, and complementarity (λ_x > 0 only at an upper bound,
+    < 0 only at a lower one: CasADi's sign convention).
+    """
+    x = np.asarray(sol["x"]).ravel()
+    lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+    p = kw["p"]
+    g = np.asarray(solver.get_function("nlp_g")(x, p)).ravel()
+    _, grad_f = solver.get_function("nlp_grad_f")(x, p)
+    _, jac_g = solver.get_function("nlp_jac_g")(x, p)
+    stat = np.asarray(grad_f).ravel() + np.asarray(jac_g).T @ lam_g + lam_x
+    lb = np.broadcast_to(np.asarray(kw["lbx"], float).ravel(), x.shape)
+    ub = np.broadcast_to(np.asarray(kw["ubx"], float).ravel(), x.shape)
+    gap = np.where(lam_x > 0, ub - x, np.where(lam_x < 0, x - lb, 0.0))
+    return {"stationarity": float(np.abs(stat).max()), "primal": float(np.abs(g).max()),
+            "bounds": float(max((lb - x).max(), (x - ub).max(), 0.0)),
+            "complementarity": float(np.abs(lam_x * gap).max())}
+
+
+def test_end_to_end_solve_returns_coefficients_and_status(setup, monkeypatch):
+    scene, state, teacher = setup
+    rec = _RecordingSolver(teacher.solver)
+    monkeypatch.setattr(teacher, "solver", rec)
     res = teacher.solve(state, warm=np.zeros((3, teacher.basis.n_coef)))
     assert res.teacher == "ocp"
     assert res.coefs.shape == (3, teacher.basis.n_coef) and np.all(np.isfinite(res.coefs))
-    assert res.status == "solved" or res.status.startswith("failed: ")
-    assert res.converged == (res.status == "solved")
-    assert isinstance(res.check, LabelCheck) and np.isfinite(res.check.margin_m)
-    assert np.isfinite(res.objective) and res.iterations > 0
+    # 15 iterations per annealing stage cannot reach a KKT point from the nominal gait
+    # (measured: both stages hit the cap, stationarity residual 42): the result must say
+    # so, and the final iterate must indeed not satisfy first-order optimality
+    assert res.iterations == len(SMALL.anneal) * SMALL.max_iter
+    assert res.status == "failed: Maximum_Iterations_Exceeded" and not res.converged
+    kkt = _kkt_residuals(rec.solver, *rec.calls[-1])
+    assert kkt["stationarity"] > 1e-2 or kkt["primal"] > 1e-4
+    assert np.isfinite(res.objective)
+    # the MuJoCo check's numbers, against an independent replay of the same fields
+    assert isinstance(res.check, LabelCheck)
+    tc = teacher.config
+    rep = replay_check(scene, state, res.coefs, tc.check_factor * tc.horizon_s, tc.const_amp_grid)
+    assert res.check.accepted == (rep["label"] > max(rep["nominal"], rep["best_const"]))
+    assert res.check.progress_label == pytest.approx(rep["label"], abs=3e-3)
+    assert res.check.progress_nominal == pytest.approx(rep["nominal"], abs=3e-3)
+    assert res.check.progress_best_const == pytest.approx(rep["best_const"], abs=3e-3)
     # a starved solve is recorded as a failure, with its (non-zero) iterate, not a zero target
     starved = OCPTeacher(teacher.scene, config=teacher.config, ocp=OCPConfig(**{**SMALL.__dict__, "max_iter": 1}))
     r1 = starved.solve(state, warm=np.full((3, teacher.basis.n_coef), 0.2), check=False)
     assert r1.status.startswith("failed: ")
     assert not r1.converged and np.any(r1.coefs != 0)
+
+
+@pytest.mark.slow
+def test_a_solved_ocp_satisfies_the_kkt_conditions(setup, monkeypatch):
+    scene, state, _ = setup
+    T = OCPTeacher(scene, config=TeacherConfig(horizon_s=0.8, skip_s=0.2),
+                   ocp=OCPConfig(**{**SMALL.__dict__, "max_iter": 200}))
+    rec = _RecordingSolver(T.solver)
+    monkeypatch.setattr(T, "solver", rec)
+    res = T.solve(state, warm=np.zeros((3, T.basis.n_coef)), check=False)
+    assert res.status == "solved" and res.converged
+    kkt = _kkt_residuals(rec.solver, *rec.calls[-1])
+    # measured: stationarity 1.1e-7 (|∇f| ~ 5), dynamics defects 6.7e-9 (IPOPT tol 1e-8,
+    # scaled); bounds hold exactly
+    assert kkt["stationarity"] < 1e-5
+    assert kkt["primal"] < 1e-6
+    assert kkt["bounds"] <= 1e-9
+    assert kkt["complementarity"] < 1e-6
 
 
 def test_state_mapping_roundtrip(setup):
