@@ -10,6 +10,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 import pytest
 
+from snakeop.control.fixed import FixedSerpenoid
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import CONTROLLERS, make_controller
 from snakeop.dynamics import casadi_dynamics as cd
@@ -50,6 +51,26 @@ def test_registered():
     assert ProprioceptiveMPC.reference is False
 
 
+def _phase_field(coefs, spec, bound_rad):
+    """The plan's Δφ at the joints (numpy Legendre, unit coefficient = 0.8 rad), clipped."""
+    x = 2.0 * np.asarray(spec.joint_s) - 1.0
+    return np.clip(np.polynomial.legendre.legval(x, np.asarray(coefs)[1]) * 0.8, -bound_rad, bound_rad)
+
+
+def _check_plans_are_applied(tr, ctrl, spec):
+    """From each plan's tick to the next, the phase correction sent is the last used plan's."""
+    t = tr.log["t"] - spec.control_period_s  # a log row's time is the end of its tick
+    starts = [p["t"] for p in ctrl.plans] + [np.inf]
+    current = np.zeros(spec.n_joints)
+    for p, t_next in zip(ctrl.plans, starts[1:]):
+        if p["used"]:
+            current = _phase_field(p["coefs"], spec, ctrl.bounds.phase_rad)
+        sel = (t >= p["t"] - 1e-9) & (t < t_next - 1e-9)
+        assert sel.any()
+        np.testing.assert_allclose(tr.log["phase_corr"][sel], np.broadcast_to(current, (sel.sum(), spec.n_joints)),
+                                   atol=1e-12)
+
+
 def test_privileged_mpc_short_traversal(scene):
     spec = scene.snake
     ctrl = PrivilegedMPC(config=MPCConfig(replan_s=1.0, teacher_config=SMALL))
@@ -60,8 +81,15 @@ def test_privileged_mpc_short_traversal(scene):
     # the solve time is reported as inference on the re-planning ticks
     ti = tr.log["time_inference"]
     assert np.count_nonzero(ti) == 4 and np.max(ti) > 0
-    # the plan's corrections are what the gait applies (amplitude channel, clipped by the bounds)
-    assert np.any(np.abs(tr.log["amp_corr"]) > 0)
+    # the plan's corrections are what the gait applies, and they are not the nominal gait
+    assert all(p["used"] for p in ctrl.plans)
+    _check_plans_are_applied(tr, ctrl, spec)
+    assert np.abs(_phase_field(ctrl.plans[0]["coefs"], spec, ctrl.bounds.phase_rad)).max() > 0.1
+    # against the fixed gait on the same scene and seed: the open-space gait backs up in
+    # this pipe, the re-planning reference loses less ground (measured -1.1 vs -3.0 cm in 4 s)
+    fixed = run_traversal(Rig(scene, seed=0), FixedSerpenoid(), config=LoopConfig(time_limit_s=4.0))
+    assert fixed.log["head_s"][-1] < -0.01
+    assert tr.log["head_s"][-1] > fixed.log["head_s"][-1] + 0.01
 
 
 def test_privileged_mpc_needs_scene_and_rig(scene):
@@ -123,6 +151,17 @@ def test_privileged_mpc_with_the_ocp_teacher(scene):
     tr = run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=1.5), privileged=True)
     _check_bounds(tr, scene.snake)
     assert len(ctrl.plans) == 2
-    assert all(p["status"] == "solved" or p["status"].startswith("failed: ") for p in ctrl.plans)
+    # 5 IPOPT iterations cannot converge: each plan says so, and its iterate is used
+    # (accept_max_iter) and applied until the next plan
+    assert all(p["status"] == "failed: Maximum_Iterations_Exceeded" for p in ctrl.plans)
+    assert all(p["used"] and np.all(np.isfinite(p["coefs"])) for p in ctrl.plans)
+    _check_plans_are_applied(tr, ctrl, scene.snake)
+    assert np.abs(tr.log["phase_corr"]).max() > 0.1
+    # without accept_max_iter the same failed plans are refused: the gait stays nominal
+    strict = PrivilegedMPC(config=MPCConfig(teacher="ocp", replan_s=1.0, ocp=ocp, accept_max_iter=False,
+                                            teacher_config=TeacherConfig(horizon_s=1.0, skip_s=0.25)))
+    tr2 = run_traversal(Rig(scene, seed=0), strict, config=LoopConfig(time_limit_s=1.5), privileged=True)
+    assert [p["used"] for p in strict.plans] == [False, False]
+    assert np.all(tr2.log["phase_corr"] == 0.0)
     with pytest.raises(ValueError, match="unknown"):
         MPCConfig(teacher="ocp", ocp={"horizon": 1.0})
