@@ -124,4 +124,14 @@ def test_real_traversal_matches_rig_geometry():
     got = link_clearance_margins(log["link_pose"][-1:], scene)[0]
     np.testing.assert_allclose(got, expect, atol=1e-9)
     assert rep["clearance"]["min_margin_m"] > -2e-3  # soft contacts: sub-millimetre penetration
-    assert rep["torque"]["min_margin_nm"] >= -1e-9  # the servo never exceeds its force range
+    # the report's torques are the plant's: the last logged row is MuJoCo's actuator force
+    np.testing.assert_array_equal(log["tau"][-1], rig.data.actuator_force)
+    peak = SP.actuator.peak_torque_nm
+    tau_max = np.abs(log["tau"]).max(axis=0)
+    np.testing.assert_allclose(rep["torque"]["per_joint_min_margin_nm"], peak - tau_max, atol=1e-12)
+    # this gait in this pipe drives joints into the servo's torque limit (derated by the
+    # winding temperature, measured 2.4e-4 N m below peak): a margin of ~0, not negative,
+    # and a non-trivial share of joint-ticks within 1 % of the limit (measured 7.8 %)
+    assert 0.0 <= rep["torque"]["min_margin_nm"] < 0.01 * peak
+    assert rep["torque"]["near_limit_frac"] > 0.01
+    assert np.all(tau_max <= peak + 1e-12)
