@@ -49,10 +49,28 @@ def test_saturation_notebook(tmp_path, monkeypatch):
     _execute(NB_DIR / "saturation.py", tmp_path, monkeypatch)
     s = json.loads((tmp_path / "saturation_summary.json").read_text())
     assert set(s) == {"1.4", "1.8"}
+    from snakeop.dynamics.spec import SnakeSpec
+    from snakeop.serpenoid import SaturationLimits
+
+    sp = SnakeSpec()
+    peak = sp.actuator.peak_torque_nm
+    knee_rad = SaturationLimits.from_spec(sp).knee * SaturationLimits.from_spec(sp).limit_rad
     for rep in s.values():
+        assert set(rep) == {"fixed", "impedance"}
         for r in rep.values():
-            assert 0.0 <= r["sat"]["any_frac"] <= 1.0
-            assert r["torque"]["min_margin_nm"] >= -1e-9
+            assert r["n_ticks"] == 3 * 80  # 3 s at the 80 Hz control rate, no early stop
+            # the nominal amplitude (0.5 rad) and these corrections stay inside sat's
+            # identity region: the smooth saturation never acts
+            assert sp.gait.amplitude_rad < knee_rad
+            assert r["sat"]["any_frac"] == 0.0
+        # the stiff fixed gait drives joints into the (derated) torque limit, while the
+        # impedance baseline's softer servo keeps a margin (measured ~2e-4 N m vs 0.94 N m)
+        fx, im = rep["fixed"]["torque"], rep["impedance"]["torque"]
+        assert 0.0 <= fx["min_margin_nm"] < 0.01 * peak and fx["near_limit_frac"] > 0.01
+        assert im["min_margin_nm"] > 0.2 * peak and im["near_limit_frac"] == 0.0
+    # a narrower pipe keeps the body on its walls more of the time (measured 0.89 vs 0.81)
+    for name in ("fixed", "impedance"):
+        assert s["1.4"][name]["wall"]["contact_frac"] > s["1.8"][name]["wall"]["contact_frac"] + 0.03
     assert len(list(tmp_path.glob("saturation_k*.png"))) == 6
 
 
