@@ -1,6 +1,7 @@
 """Checkpoints (safetensors + JSON), ONNX export and the runtime backends."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -241,3 +242,81 @@ def test_field_builder_to_runtime_streaming_matches_windows(ckpt_dir, backend):
         win = fb.update(o)
         u = rt.step(fb.latest)  # a strided view straight from the ring buffer
         np.testing.assert_allclose(u, ref.infer(win), atol=2e-5)
+
+
+# ---- the shipped checkpoints (not random networks) ----------------------------------------
+
+SHIPPED = Path(__file__).resolve().parents[1] / "src" / "snakeop" / "assets" / "checkpoints"
+
+
+@pytest.fixture(scope="module")
+def real_windows():
+    """Proprioceptive field windows of a real traversal (fixed gait, κ 1.4 pipe, noisy sensors)."""
+    from snakeop.control.base import Observation
+    from snakeop.control.fixed import FixedSerpenoid
+    from snakeop.control.loop import LoopConfig, run_traversal
+    from snakeop.dynamics.rig import Rig
+    from snakeop.dynamics.scene import SceneParams, build_scene
+    from snakeop.operator.fields import FieldBuilder
+
+    rig = Rig(build_scene(SceneParams(clearance=1.4, length_m=1.0), SPEC), seed=3)
+    tr = run_traversal(rig, FixedSerpenoid(), config=LoopConfig(time_limit_s=1.5), seed=3)
+    log = tr.log
+    fb = FieldBuilder(SPEC)
+    wins = []
+    for k in range(len(log["t"])):
+        o = Observation(log["t"][k], log["obs_q"][k], log["obs_qd"][k], log["obs_current"][k],
+                        log["obs_accel"][k], log["obs_pressure"][k], np.ones(SPEC.n_links, bool))
+        w = fb.update(o)
+        if k in (5, 40, 80, 119):  # a partly filled history and full windows
+            wins.append(np.array(w, dtype=np.float32))
+    return np.stack(wins)
+
+
+@pytest.mark.parametrize("name", ["gano_w24", "gano_w48", "recurrent"])
+def test_onnx_parity_of_the_shipped_checkpoints(name, real_windows, tmp_path):
+    pytest.importorskip("onnxruntime")
+    import onnxruntime as ort
+
+    from snakeop.operator.export import export_onnx
+
+    ck = load_checkpoint(SHIPPED / name, spec=SPEC)
+    assert ck.kind == ("recurrent" if name == "recurrent" else "operator")
+    path = export_onnx(ck, tmp_path / f"{name}.onnx")
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (inp,) = sess.get_inputs()
+    got = sess.run(None, {inp.name: real_windows})[0]
+    with torch.inference_mode():
+        ref = ck.model.eval()(torch.from_numpy(real_windows)).numpy()
+    # the operator outputs fields on its grid, the recurrent baseline per joint
+    n_out = SPEC.n_joints if ck.kind == "recurrent" else ck.config.n_s
+    assert got.shape == ref.shape == (len(real_windows), 3, n_out)
+    assert np.abs(ref).max() > 1e-3  # a trained net's corrections, not a dead output
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["gano_w24", "gano_w48"])
+def test_onnx_streaming_parity_of_the_shipped_operators(name, real_windows, tmp_path):
+    pytest.importorskip("onnxruntime")
+    import onnxruntime as ort
+
+    from snakeop.operator.export import export_onnx
+
+    ck = load_checkpoint(SHIPPED / name, spec=SPEC)
+    path = export_onnx(ck, tmp_path / f"{name}_step.onnx", streaming=True)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    names = [i.name for i in sess.get_inputs()]
+    model = ck.model.eval()
+    state = model.init_state(1)
+    ort_state = [s.numpy().copy() for s in state]
+    cols = real_windows[-1]  # the last full window, fed column by column
+    for t in range(cols.shape[-1]):
+        x = np.ascontiguousarray(cols[None, :, :, t])
+        with torch.inference_mode():
+            ref, state = model.step(torch.from_numpy(x), state)
+        out = sess.run(None, dict(zip(names, [x, *ort_state])))
+        ort_state = out[1:]
+        np.testing.assert_allclose(out[0], ref.numpy(), rtol=0, atol=1e-5)
+    # after a full window of columns the stream equals the window forward of the same data
+    with torch.inference_mode():
+        np.testing.assert_allclose(out[0], model(torch.from_numpy(cols[None])).numpy(), atol=2e-5)
