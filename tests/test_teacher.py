@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from _replay import replay_check
 
 from snakeop.core.contract import SceneInfo
 from snakeop.control.fixed import fixed_serpenoid
@@ -61,11 +62,25 @@ def test_shooting_teacher_label_beats_nominal_and_constant_amplitude_in_a_pipe()
     state = PlantState.capture(rig, ctrl.gait)
     cfg = TeacherConfig(horizon_s=2.0, population=8, iterations=2, seed=1)
     res = ShootingTeacher(scene, config=cfg).solve(state)
-    assert res.status in ("solved", "max_iter")
+    # 2 CEM iterations from this state: the best objective still rose by 6.4 mm/s in the
+    # second (measured), well above the 1 mm/s convergence test, so it did not converge
+    assert res.status == "max_iter" and not res.converged
+    assert res.n_evals == cfg.population * cfg.iterations
     assert np.all(np.isfinite(res.coefs)) and res.coefs.shape == (3, 3)
+    assert 0.0 < res.objective <= res.speed_m_s  # the penalties only subtract
     chk = res.check
     assert chk.horizon_s == pytest.approx(4.0)
-    # the open-space gait backs up in this pipe; the label must not
-    assert chk.progress_nominal < 0
-    assert chk.accepted == (chk.progress_label > max(chk.progress_nominal, chk.progress_best_const))
-    assert chk.progress_label > chk.progress_nominal
+    assert chk.accepted
+    # the same fields replayed independently over the check horizon
+    rep = replay_check(scene, state, res.coefs, chk.horizon_s, cfg.const_amp_grid, motor=rig.motor)
+    p_label, p_nominal, p_const = rep["label"], rep["nominal"], rep["const"]
+    # the open-space gait backs up in this pipe (measured -4.0 cm in 4 s); the label does not
+    assert p_nominal < -0.02
+    # measured: label +3.5 cm, best constant amplitude +1.7 cm: margins of 7 and 1.8 cm
+    assert p_label > p_nominal + 0.03
+    assert p_label > max(p_const) + 0.005
+    # and the check's own numbers are these (head tip vs link-0 estimate, solver warm
+    # start: measured within 0.4 mm)
+    assert chk.progress_label == pytest.approx(p_label, abs=2e-3)
+    assert chk.progress_nominal == pytest.approx(p_nominal, abs=2e-3)
+    assert chk.progress_best_const == pytest.approx(max(p_const), abs=2e-3)
