@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snakeop.core.provenance import code_version
+from snakeop.core.provenance import code_version, package_versions
 from snakeop.core.contract import Controller
 from snakeop.control.loop import LoopConfig, Traversal, run_traversal
 from snakeop.dynamics.rig import Rig
@@ -46,8 +46,8 @@ def save_traversal(tr: Traversal, scene: Scene, out: Path, *, gif: bool = True, 
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "log.npz", **tr.log)
     meta = dict(tr.meta)
-    meta.update(code_version=code_version(), mjcf_hash=mjcf_hash(scene.xml), spec=scene.snake.to_dict(),
-                summary=summary or {})
+    meta.update(code_version=code_version(), package_versions=package_versions(), mjcf_hash=mjcf_hash(scene.xml),
+                spec=scene.snake.to_dict(), summary=summary or {})
     (out / "meta.json").write_text(json.dumps(_jsonable(meta), indent=2))
     (out / "events.json").write_text(json.dumps(_jsonable(tr.events), indent=2))
     (out / "scene.xml").write_text(scene.xml)
