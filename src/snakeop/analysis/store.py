@@ -14,6 +14,17 @@ columns (`MAIN_METRICS`, NaN stored as NULL), every metric as JSON
 (``metrics_json``), provenance (``code_version``, ``mjcf_hash``, ``config_json``) and
 a UTC ``timestamp``. Table ``physical_limit`` (fixture, clearance, best_speed m/s)
 holds an optional physical-limit reference for the report.
+
+Table ``campaigns`` (name, identity JSON) pins what a campaign name means (its design
+and loop settings), so a name cannot silently be reused for another campaign. Table
+``claims`` (trial_key, owner, heartbeat) lets several processes share one campaign:
+a process claims pending trials in one ``BEGIN IMMEDIATE`` transaction (`claim`),
+keeps its claims alive (`heartbeat`) and releases them (`release`); a claim whose
+owner process is gone, or whose heartbeat is older than ``stale_s``, may be taken over.
+
+``ResultsStore(path, readonly=True)`` opens an existing store without writing to it
+(SQLite ``mode=ro``): what readers such as the report use. A file that is not a
+SQLite database, or a database without this schema, is a `StoreError` naming the path.
 """
 
 from __future__ import annotations
@@ -22,8 +33,11 @@ import contextlib
 import importlib.metadata
 import json
 import math
+import os
+import socket
 import sqlite3
 import subprocess
+import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -34,6 +48,8 @@ __all__ = [
     "MAIN_METRICS",
     "TrialRecord",
     "ResultsStore",
+    "StoreError",
+    "claim_owner",
     "make_trial_key",
     "code_version",
 ]
@@ -73,6 +89,29 @@ _PROV_COLS = ("metrics_json", "code_version", "mjcf_hash", "config_json", "times
 _ALL_COLS = _ID_COLS + SCENARIO_KEYS + MAIN_METRICS + _PROV_COLS
 _SEP = "|"
 _SCHEMA_VERSION = 1
+
+
+class StoreError(ValueError):
+    """A results store that cannot be opened or is not a snakeop results store."""
+
+
+def claim_owner() -> str:
+    """This process as a claim owner: ``host:pid``."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _owner_alive(owner: str) -> bool | None:
+    """True/False for an owner on this host (its pid runs or not); None for another host."""
+    host, _, pid = owner.rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit():
+        return None
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def make_trial_key(campaign: str, controller: str, scenario_id: str, seed: int) -> str:
@@ -152,6 +191,11 @@ class TrialRecord:
         return make_trial_key(self.campaign, self.controller, self.scenario_id, self.seed)
 
 
+def _short(v: Any, n: int = 160) -> str:
+    text = json.dumps(v, sort_keys=True, default=str)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
 def _sql_value(v: Any) -> Any:
     v = _clean(v)
     if isinstance(v, float) and not math.isfinite(v):
@@ -169,16 +213,41 @@ class ResultsStore:
     Use as a context manager or call `close`.
     """
 
-    def __init__(self, path: str | Path, *, timeout_s: float = 60.0) -> None:
+    def __init__(self, path: str | Path, *, timeout_s: float = 60.0, readonly: bool = False) -> None:
         if not (isinstance(timeout_s, (int, float)) and 0 < timeout_s <= 3600):
             raise ValueError(f"timeout_s={timeout_s!r} is outside its valid range (0, 3600]")
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._conn = sqlite3.connect(str(self.path), timeout=timeout_s, isolation_level=None)
-        self._conn.execute("PRAGMA journal_mode=WAL")
-        self._conn.execute("PRAGMA synchronous=FULL")
+        self.readonly = bool(readonly)
         self._in_batch = False
-        self._create()
+        if self.path.is_dir():
+            raise StoreError(f"results store {self.path} is a directory, not a SQLite file")
+        if self.readonly:
+            if not self.path.is_file():
+                raise StoreError(f"results store {self.path} does not exist")
+            uri = f"file:{self.path.resolve().as_posix()}?mode=ro"
+            try:
+                self._conn = sqlite3.connect(uri, uri=True, timeout=timeout_s, isolation_level=None)
+                names = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            except sqlite3.DatabaseError as exc:
+                raise StoreError(f"results store {self.path} is not a readable SQLite database ({exc})") from None
+            if "traversals" not in names:
+                self._conn.close()
+                raise StoreError(f"results store {self.path} is not a snakeop results store "
+                                 f"(no traversals table{'; the file is empty' if not names else ''})")
+            return
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"results store {self.path}: cannot create its folder ({exc.strerror or exc})") from None
+        try:
+            self._conn = sqlite3.connect(str(self.path), timeout=timeout_s, isolation_level=None)
+            if self._conn.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+                self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA synchronous=FULL")
+            self._create()
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"results store {self.path} is not a usable SQLite database ({exc}): "
+                             "give another --store") from None
 
     # ------------------------------------------------------------------ schema
     def _create(self) -> None:
@@ -194,11 +263,16 @@ class ResultsStore:
             self._conn.execute("CREATE TABLE IF NOT EXISTS physical_limit (fixture TEXT NOT NULL, "
                                "clearance REAL NOT NULL, best_speed REAL NOT NULL, PRIMARY KEY (fixture, clearance))")
             self._conn.execute("CREATE TABLE IF NOT EXISTS store_meta (key TEXT PRIMARY KEY, value TEXT)")
+            self._conn.execute("CREATE TABLE IF NOT EXISTS campaigns (name TEXT PRIMARY KEY, identity TEXT NOT NULL)")
+            self._conn.execute("CREATE TABLE IF NOT EXISTS claims (trial_key TEXT PRIMARY KEY, owner TEXT NOT NULL, "
+                               "heartbeat REAL NOT NULL)")
             self._conn.execute("INSERT OR IGNORE INTO store_meta VALUES ('schema_version', ?)",
                                (str(_SCHEMA_VERSION),))
 
     @contextlib.contextmanager
     def _write(self) -> Iterator[None]:
+        if self.readonly:
+            raise StoreError(f"results store {self.path} was opened read-only")
         if self._in_batch:
             yield
             return
@@ -259,6 +333,80 @@ class ResultsStore:
         with self._write():
             self._conn.execute("INSERT OR REPLACE INTO physical_limit VALUES (?, ?, ?)",
                                (str(fixture), float(clearance), float(best_speed)))
+
+    # ------------------------------------------------------------------ campaigns and claims
+    def pin_campaign(self, name: str, identity: Mapping[str, Any]) -> None:
+        """Record what campaign ``name`` means, or refuse if the store pins it to something else.
+
+        Raises:
+            StoreError: ``name`` is pinned to another identity; the message names each
+                differing key with its stored and its new value.
+        """
+        new = json.loads(json.dumps(dict(identity), sort_keys=True, default=str))
+        with self._write():
+            row = self._conn.execute("SELECT identity FROM campaigns WHERE name = ?", (name,)).fetchone()
+            if row is None:
+                self._conn.execute("INSERT INTO campaigns VALUES (?, ?)", (name, json.dumps(new, sort_keys=True)))
+                return
+        old = json.loads(row[0])
+        diff = [f"{k}: stored {_short(old.get(k))}, now {_short(new.get(k))}" for k in sorted(set(old) | set(new))
+                if old.get(k) != new.get(k)]
+        if diff:
+            raise StoreError(f"campaign {name!r} in {self.path} was run with another design: {'; '.join(diff)}. "
+                             "Choose another campaign name (--name) or store")
+
+    def claim(self, keys: Iterable[str], *, owner: str | None = None, stale_s: float = 120.0) -> tuple[list[str], dict[str, int]]:
+        """Claim the pending ``keys`` for ``owner`` in one transaction.
+
+        A key already stored is skipped; a key claimed by another owner is left to it
+        unless that owner's process is gone (same host) or its heartbeat is older than
+        ``stale_s``.
+
+        Returns:
+            (keys now claimed by ``owner``, in the given order; {other owner: keys it holds}).
+        """
+        owner = owner or claim_owner()
+        keys = list(dict.fromkeys(keys))
+        now = time.time()
+        mine: list[str] = []
+        others: dict[str, int] = {}
+        with self._write():
+            pend = set(self.pending(keys))
+            held = {}
+            for i in range(0, len(keys), 500):
+                chunk = keys[i: i + 500]
+                held.update({k: (o, hb) for k, o, hb in self._conn.execute(
+                    f"SELECT trial_key, owner, heartbeat FROM claims WHERE trial_key IN "
+                    f"({', '.join('?' * len(chunk))})", chunk)})
+            alive: dict[str, bool] = {}
+            for k in keys:
+                if k not in pend:
+                    continue
+                if k in held and held[k][0] != owner:
+                    o, hb = held[k]
+                    if o not in alive:
+                        alive[o] = _owner_alive(o) is not False and now - hb <= stale_s
+                    if alive[o]:
+                        others[o] = others.get(o, 0) + 1
+                        continue
+                mine.append(k)
+            self._conn.executemany("INSERT OR REPLACE INTO claims VALUES (?, ?, ?)",
+                                   [(k, owner, now) for k in mine])
+        return mine, others
+
+    def heartbeat(self, owner: str | None = None) -> None:
+        """Refresh the heartbeat of ``owner``'s claims."""
+        with self._write():
+            self._conn.execute("UPDATE claims SET heartbeat = ? WHERE owner = ?", (time.time(), owner or claim_owner()))
+
+    def release(self, owner: str | None = None) -> None:
+        """Drop every claim of ``owner`` (done or abandoned trials alike)."""
+        with self._write():
+            self._conn.execute("DELETE FROM claims WHERE owner = ?", (owner or claim_owner(),))
+
+    def claims(self) -> dict[str, str]:
+        """Current claims: trial key -> owner."""
+        return dict(self._conn.execute("SELECT trial_key, owner FROM claims"))
 
     # ------------------------------------------------------------------ reads
     def done_keys(self, campaign: str | None = None) -> set[str]:

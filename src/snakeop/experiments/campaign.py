@@ -42,28 +42,17 @@ from typing import Any
 
 import numpy as np
 
-from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, FRICTION_LEVELS
-from snakeop.core.spec import SpecError
-from snakeop.experiments.parallel import BACKENDS, ProgressArg
-from snakeop.dynamics.disturbances import ChannelDropout, LoadPush, SensorNoise, YawImpulse
-from snakeop.dynamics.scene import SceneParams
-from snakeop.dynamics.scene import build_scene
-from snakeop.core.spec import SnakeSpec
-from snakeop.control.registry import CONTROLLERS
-from snakeop.analysis.store import make_trial_key
-from snakeop.analysis.figures import is_reference
 from snakeop.analysis.metrics import summarise
-from snakeop.analysis.store import SCENARIO_KEYS
+from snakeop.analysis.store import SCENARIO_KEYS, ResultsStore, TrialRecord, claim_owner, code_version, make_trial_key
 from snakeop.control.loop import LoopConfig, run_traversal
-from snakeop.control.registry import make_controller
-from snakeop.dynamics.disturbances import disturbance_from_dict
+from snakeop.control.registry import CONTROLLERS, make_controller
+from snakeop.core.spec import SnakeSpec, SpecError
+from snakeop.dynamics.disturbances import ChannelDropout, LoadPush, SensorNoise, YawImpulse, disturbance_from_dict
 from snakeop.dynamics.rig import Rig
-from snakeop.dynamics.scene import build_scene, mjcf_hash
-from snakeop.analysis.store import ResultsStore, TrialRecord, code_version
-from snakeop.experiments.parallel import make_backend
+from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, FRICTION_LEVELS, SceneParams, build_scene, mjcf_hash
+from snakeop.experiments.parallel import BACKENDS, ProgressArg, make_backend
 from snakeop.experiments.physical_limit import search_physical_limit
-from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.analysis.store import ResultsStore
+from snakeop.serpenoid.gait import SerpenoidParams
 
 __all__ = [
     "SENSOR_CONDITIONS",
@@ -471,7 +460,9 @@ class CampaignConfig:
         store_path: the SQLite results store.
         out_dir: where the design file and traces go.
         controller_kwargs: per-controller keyword arguments for `make_controller`
-            (e.g. ``{"gano": {"checkpoint": "ckpt/gano.safetensors"}}``); JSON data only.
+            (e.g. ``{"gano": {"checkpoint": "runs/train/operator"}}``); JSON data only.
+        nominal: the nominal gait of every controller (`SerpenoidParams.to_dict` data;
+            None: each controller's default, the spec's gait).
         space: the `ScenarioSpace`.
         traces: save the correction fields of one elbow scenario per controller.
         trace_hz: sample rate of the saved traces (Hz, ≤ the 80 Hz control rate).
@@ -490,6 +481,7 @@ class CampaignConfig:
     store_path: str = "runs/campaign/results.sqlite"
     out_dir: str = "runs/campaign"
     controller_kwargs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    nominal: Mapping[str, Any] | None = None
     space: ScenarioSpace = field(default_factory=ScenarioSpace)
     traces: bool = True
     trace_hz: float = 10.0
@@ -535,6 +527,13 @@ class CampaignConfig:
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"controller_kwargs[{c!r}] must be JSON data (paths as strings): {exc}") from None
         put("controller_kwargs", clean)
+        for c, d in clean.items():
+            if "nominal" in d:
+                raise ValueError(f"controller_kwargs[{c!r}] sets 'nominal': give the gait as nominal= (--gait) instead")
+        if self.nominal is not None:
+            g = self.nominal if isinstance(self.nominal, SerpenoidParams) else SerpenoidParams.from_dict(
+                dict(self.nominal))
+            put("nominal", g.to_dict())
         if isinstance(self.space, Mapping):
             put("space", ScenarioSpace.from_dict(self.space))
         elif not isinstance(self.space, ScenarioSpace):
@@ -557,7 +556,17 @@ class CampaignConfig:
         d["controllers"] = list(self.controllers)
         d["space"] = self.space.to_dict()
         d["controller_kwargs"] = {k: dict(v) for k, v in self.controller_kwargs.items()}
+        d["nominal"] = None if self.nominal is None else dict(self.nominal)
         return d
+
+    def identity(self) -> dict[str, Any]:
+        """What a campaign name stands for in a store: the design, the loop settings and the gait."""
+        return {"n_scenarios": self.n_scenarios, "seed": self.seed, "space": self.space.to_dict(),
+                "loop": self.loop_dict(), "nominal": None if self.nominal is None else dict(self.nominal)}
+
+    def controller_kw(self, controller: str) -> dict[str, Any]:
+        """`make_controller` keyword arguments of one controller (its JSON kwargs plus the nominal gait)."""
+        return _controller_kw(dict(self.controller_kwargs.get(controller, {})), self.nominal)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "CampaignConfig":
@@ -608,6 +617,29 @@ def preset(name: str, /, **overrides: Any) -> CampaignConfig:
 # trials and the worker
 
 
+def _controller_kw(kw: dict[str, Any], nominal: Mapping[str, Any] | None) -> dict[str, Any]:
+    if nominal is not None:
+        kw["nominal"] = SerpenoidParams.from_dict(dict(nominal))
+    return kw
+
+
+def check_controllers(config: CampaignConfig) -> None:
+    """Build every controller of the campaign once, so a bad argument or checkpoint fails now.
+
+    Registry factories load and check their checkpoints at construction.
+
+    Raises:
+        ValueError: naming the controller and its arguments.
+    """
+    spec = SnakeSpec()
+    for c in config.controllers:
+        kw = config.controller_kwargs.get(c, {})
+        try:
+            make_controller(c, spec, **config.controller_kw(c))
+        except (TypeError, ValueError, OSError, RuntimeError) as exc:
+            raise ValueError(f"controller {c!r} with arguments {json.dumps(kw)}: {exc}") from None
+
+
 def trace_filename(trial_key: str) -> str:
     """File name of a trial's trace: the trial key with ``|`` as ``__`` plus ``.npz``."""
     return trial_key.replace("|", "__").replace("/", "_") + ".npz"
@@ -634,6 +666,7 @@ def build_trials(config: CampaignConfig, design: Design, *, code_version: str = 
                 "campaign": config.name,
                 "controller": ctrl,
                 "controller_kwargs": dict(config.controller_kwargs.get(ctrl, {})),
+                "nominal": None if config.nominal is None else dict(config.nominal),
                 "scenario": sc,
                 "seed": sc["seed"],
                 "order": pos,
@@ -710,7 +743,8 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
         dists = [disturbance_from_dict(d) for d in sc["disturbances"]]
         seed = int(task["seed"])
         rig = Rig(scene, seed=seed, disturbances=dists)
-        ctrl = make_controller(task["controller"], scene.snake, **task["controller_kwargs"])
+        ctrl = make_controller(task["controller"], scene.snake,
+                               **_controller_kw(dict(task["controller_kwargs"]), task.get("nominal")))
         tr = run_traversal(rig, ctrl, config=LoopConfig(**task["loop"]), seed=seed)
         metrics = dict(summarise(tr.log, tr.meta, spec=scene.snake))
         t = tr.log["t"]
@@ -723,6 +757,7 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
             "scenario": dict(sc),
             "loop": dict(task["loop"]),
             "controller_kwargs": dict(task["controller_kwargs"]),
+            "nominal": task.get("nominal"),
             "order": task["order"],
             "design_seed": task["design_seed"],
             "outcome": tr.meta["outcome"],
@@ -758,6 +793,8 @@ class CampaignResult:
         errors: (trial key, error text) of trials that raised (not stored; rerun retries them).
         traces: trace files written by this run.
         wall_s: wall time of this run (s).
+        n_claimed_elsewhere: pending trials left to another live process that claimed them.
+        claim_owners: those processes (``host:pid``).
     """
 
     name: str
@@ -771,6 +808,8 @@ class CampaignResult:
     errors: tuple[tuple[str, str], ...]
     traces: tuple[str, ...]
     wall_s: float
+    n_claimed_elsewhere: int = 0
+    claim_owners: tuple[str, ...] = ()
 
     @property
     def complete(self) -> bool:
@@ -812,8 +851,43 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+_HEARTBEAT_S = 15.0
+_STALE_S = 120.0
+
+
+class _Heartbeat:
+    """Keeps this process's trial claims alive from a thread with its own store connection."""
+
+    def __init__(self, path: str, owner: str, period_s: float = _HEARTBEAT_S) -> None:
+        import threading
+
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, args=(path, owner, period_s),
+                                        name="snakeop-claims-heartbeat", daemon=True)
+        self._thread.start()
+
+    def _beat(self, path: str, owner: str, period_s: float) -> None:
+        while not self._stop.wait(period_s):
+            try:
+                with ResultsStore(path) as st:
+                    st.heartbeat(owner)
+            except Exception:  # noqa: BLE001 - a missed beat only risks a takeover after _STALE_S
+                pass
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+
 def run_campaign(config: CampaignConfig, *, progress: ProgressArg = None, backend: Any = None) -> CampaignResult:
     """Run a campaign's pending trials and insert each row into the store as it arrives.
+
+    Before anything runs, every controller is built once (`check_controllers`: bad
+    arguments and checkpoints fail now) and the campaign name is pinned in the store
+    to its design (`ResultsStore.pin_campaign`: reusing a name for another design is
+    refused, naming the difference). The pending trials are then claimed in the store,
+    so a second process running the same campaign works only on trials nobody holds;
+    the result then is not ``complete`` and counts ``n_claimed_elsewhere``.
 
     Args:
         config: the campaign.
@@ -827,53 +901,66 @@ def run_campaign(config: CampaignConfig, *, progress: ProgressArg = None, backen
         so a rerun retries it); the others go on.
 
     Raises:
-        ValueError: the store already holds some of these trials made with other loop
-            settings or controller arguments.
+        ValueError: a controller cannot be built with its arguments, the campaign name
+            is pinned to another design, or the store already holds some of these trials
+            made with other loop settings or controller arguments.
     """
 
     t0 = time.perf_counter()
+    check_controllers(config)
     design = sample_design(config.space, config.n_scenarios, config.seed)
     tasks = build_trials(config, design, code_version=code_version())
-    out_dir = Path(config.out_dir)
-    _write_json_atomic(out_dir / f"{config.name}.campaign.json", {
-        "config": config.to_dict(), "n_rejected": design.n_rejected, "rejected": list(design.rejected),
-        "scenarios": list(design.scenarios),
-    })
     errors: list[tuple[str, str]] = []
     traces: list[str] = []
     n_new = 0
+    owner = claim_owner()
     with ResultsStore(config.store_path) as store:
+        store.pin_campaign(config.name, config.identity())
         keys = [t["task_id"] for t in tasks]
         _check_compatible(store, config, set(keys))
-        pending = set(store.pending(keys))
-        todo = [t for t in tasks if t["task_id"] in pending]
-        n_skipped = len(tasks) - len(todo)
-        if todo:
-            own = backend is None
-            if own:
-                workers = config.workers
-                if config.backend == "local":
-                    workers = min(workers or os.cpu_count() or 1, len(todo))
-                backend = make_backend(config.backend, workers=workers, address=config.address)
-            try:
-                for res in backend.map_unordered(run_trial, todo, progress=progress):
-                    if not res["ok"]:
-                        errors.append((res["trial_key"], res["error"]))
-                        continue
-                    rec = TrialRecord(campaign=res["campaign"], controller=res["controller"],
-                                      scenario_id=res["scenario_id"], seed=res["seed"], scenario=res["scenario"],
-                                      metrics=res["metrics"], code_version=res["code_version"],
-                                      mjcf_hash=res["mjcf_hash"], config=res["config"])
-                    n_new += int(store.insert(rec))
-                    if res.get("trace_path"):
-                        traces.append(res["trace_path"])
-            finally:
+        _write_json_atomic(Path(config.out_dir) / f"{config.name}.campaign.json", {
+            "config": config.to_dict(), "n_rejected": design.n_rejected, "rejected": list(design.rejected),
+            "scenarios": list(design.scenarios),
+        })
+        pending = store.pending(keys)
+        n_skipped = len(tasks) - len(pending)
+        mine, others = store.claim(pending, owner=owner, stale_s=_STALE_S)
+        mine_set = set(mine)
+        todo = [t for t in tasks if t["task_id"] in mine_set]
+        beat = _Heartbeat(config.store_path, owner) if todo else None
+        try:
+            if todo:
+                own = backend is None
                 if own:
-                    backend.close()
+                    workers = config.workers
+                    if config.backend == "local":
+                        workers = min(workers or os.cpu_count() or 1, len(todo))
+                    backend = make_backend(config.backend, workers=workers, address=config.address)
+                try:
+                    for res in backend.map_unordered(run_trial, todo, progress=progress):
+                        if not res["ok"]:
+                            errors.append((res["trial_key"], res["error"]))
+                            continue
+                        rec = TrialRecord(campaign=res["campaign"], controller=res["controller"],
+                                          scenario_id=res["scenario_id"], seed=res["seed"],
+                                          scenario=res["scenario"], metrics=res["metrics"],
+                                          code_version=res["code_version"], mjcf_hash=res["mjcf_hash"],
+                                          config=res["config"])
+                        n_new += int(store.insert(rec))
+                        if res.get("trace_path"):
+                            traces.append(res["trace_path"])
+                finally:
+                    if own:
+                        backend.close()
+        finally:
+            if beat is not None:
+                beat.stop()
+            store.release(owner)
     return CampaignResult(name=config.name, store_path=config.store_path, out_dir=config.out_dir,
                           n_scenarios=len(design), n_rejected=design.n_rejected, n_trials=len(tasks),
                           n_skipped=n_skipped, n_new=n_new, errors=tuple(errors), traces=tuple(traces),
-                          wall_s=time.perf_counter() - t0)
+                          wall_s=time.perf_counter() - t0, n_claimed_elsewhere=sum(others.values()),
+                          claim_owners=tuple(sorted(others)))
 
 
 # --------------------------------------------------------------------------------------

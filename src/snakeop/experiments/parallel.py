@@ -41,6 +41,7 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import pickle
+import socket
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -56,6 +57,7 @@ __all__ = [
     "make_progress",
     "task_label",
     "limit_threads",
+    "probe_address",
     "BACKENDS",
     "THREAD_ENV_VARS",
 ]
@@ -425,10 +427,13 @@ class RayBackend:
         workers: cap on tasks in flight; also ``num_cpus`` when a local instance is started.
             Default: the cluster's CPU count.
         init_kwargs: extra keyword arguments for ``ray.init`` (e.g. ``include_dashboard``).
+        connect_timeout_s: an explicit ``host:port`` address must accept a TCP connection
+            within this time, else `ConnectionError` (``ray.init`` itself may retry for minutes).
     """
 
     def __init__(
-        self, address: str | None = None, *, workers: int | None = None, init_kwargs: dict[str, Any] | None = None
+        self, address: str | None = None, *, workers: int | None = None, init_kwargs: dict[str, Any] | None = None,
+        connect_timeout_s: float = 10.0,
     ):
         self._ray = _import_ray()
         if workers is not None:
@@ -438,7 +443,15 @@ class RayBackend:
             kwargs = dict(init_kwargs or {})
             if address is None and workers is not None:
                 kwargs.setdefault("num_cpus", workers)
-            self._ray.init(address=address, **kwargs)
+            if address not in (None, "auto", "local"):
+                probe_address(address, timeout_s=connect_timeout_s)
+            try:
+                self._ray.init(address=address, **kwargs)
+            except BaseException:
+                # a half-started local instance must not outlive the failed run
+                if self._ray.is_initialized():
+                    self._ray.shutdown()
+                raise
             self._owns_ray = True
         elif init_kwargs:
             raise ValueError("init_kwargs given but Ray is already initialised; call ray.shutdown() first")
@@ -511,6 +524,26 @@ class RayBackend:
         if self._owns_ray and self._ray.is_initialized():
             self._ray.shutdown()
         self._owns_ray = False
+
+
+def probe_address(address: str, *, timeout_s: float = 10.0) -> None:
+    """Check that a Ray address (``host:port`` or ``ray://host:port``) accepts a TCP connection.
+
+    Raises:
+        ValueError: the address is not ``host:port``.
+        ConnectionError: nothing answers there within ``timeout_s`` seconds.
+    """
+    hostport = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"Ray address {address!r} must be host:port (or ray://host:port, or 'auto')")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise ConnectionError(f"no Ray cluster answers at {address} ({reason} within {timeout_s:g} s): start one "
+                              "with `ray start --head` or leave --address out to run a local Ray") from None
 
 
 def _ray_task(fn: Callable[[Any], Any], task: Any) -> Any:

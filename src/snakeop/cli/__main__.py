@@ -1,0 +1,7 @@
+"""``python -m snakeop.cli``."""
+
+import sys
+
+from snakeop.cli import main
+
+sys.exit(main())

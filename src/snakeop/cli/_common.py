@@ -1,0 +1,142 @@
+"""Helpers shared by the subcommand modules (argument groups, output checks, progress).
+
+Kept free of heavy imports: every subcommand imports this module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+__all__ = ["UserError", "scene_arguments", "scene_from", "backend_arguments", "csv", "floats",
+           "progress_kind", "meter", "progress", "writable_dir", "writable_file", "load_gait_arg"]
+
+
+class UserError(ValueError):
+    """A bad argument or file: printed as one ``snakeop <cmd>: error:`` line, exit status 2."""
+
+
+def scene_arguments(p: argparse.ArgumentParser) -> None:
+    """The scene flags of ``scene`` and ``run``; defaults are `SceneParams`' own."""
+    from snakeop.dynamics.scene import FIXTURES, SceneParams
+
+    d = SceneParams()
+    p.add_argument("--fixture", default=d.fixture, help=" | ".join(FIXTURES))
+    p.add_argument("--clearance", type=float, default=d.clearance,
+                   help=f"clearance ratio κ = width / body diameter (> 1; default {d.clearance:g})")
+    p.add_argument("--friction", type=float, default=d.friction, help=f"liner friction (> 0; default {d.friction:g})")
+    p.add_argument("--length", type=float, default=d.length_m, help="centreline distance to the exit (m)")
+    p.add_argument("--bend-radius", type=float, default=d.bend_radius_m, help="elbow centreline radius (m)")
+    p.add_argument("--payload", type=float, default=d.payload_kg, help="payload mass (kg)")
+    p.add_argument("--payload-link", type=int, default=d.payload_link)
+    p.add_argument("--payload-offset", type=float, default=d.payload_offset_m, help="payload lateral offset (m)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--spec", type=Path, default=None, help="SnakeSpec TOML/JSON file (default: built-in)")
+
+
+def scene_from(args: argparse.Namespace):
+    from snakeop.core.spec import SnakeSpec
+    from snakeop.dynamics.scene import SceneParams, build_scene
+
+    spec = SnakeSpec.load(args.spec) if args.spec else SnakeSpec()
+    params = SceneParams(fixture=args.fixture, clearance=args.clearance, friction=args.friction,
+                         length_m=args.length, bend_radius_m=args.bend_radius, payload_kg=args.payload,
+                         payload_link=args.payload_link, payload_offset_m=args.payload_offset, seed=args.seed)
+    return build_scene(params, spec)
+
+
+def load_gait_arg(path: str | Path | None):
+    """``--gait FILE`` as a `SerpenoidParams` (None when not given)."""
+    if path is None:
+        return None
+    from snakeop.serpenoid.gait_file import load_gait
+
+    return load_gait(path)
+
+
+def backend_arguments(p: argparse.ArgumentParser, *, workers_default: int | None = None) -> None:
+    from snakeop.experiments.parallel import BACKENDS
+
+    p.add_argument("--workers", type=int, default=workers_default,
+                   help="processes (local; 1 runs inline) or tasks in flight (ray); default: "
+                        + ("all CPUs" if workers_default is None else str(workers_default)))
+    p.add_argument("--backend", default="local", choices=BACKENDS)
+    p.add_argument("--address", default=None, help="Ray cluster address, host:port (ray only)")
+    p.add_argument("--no-progress", action="store_true", help="no progress meter")
+
+
+def csv(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def floats(name: str, text: str | None) -> list[float] | None:
+    items = csv(text)
+    if items is None:
+        return None
+    try:
+        return [float(x) for x in items]
+    except ValueError:
+        raise UserError(f"--{name} must be comma-separated numbers, got {text!r}") from None
+
+
+def progress_kind(args: argparse.Namespace) -> str | None:
+    """tqdm on a terminal, a text line with ETA otherwise, nothing with --no-progress."""
+    if getattr(args, "no_progress", False):
+        return None
+    return "tqdm" if sys.stderr.isatty() else "text"
+
+
+def meter(kind: str | None, desc: str) -> Any:
+    """A fresh `snakeop.experiments.parallel` progress argument of a kind (None, "tqdm", "text")."""
+    if kind == "text":
+        from snakeop.experiments.parallel import TextProgress
+
+        return TextProgress(desc=desc, min_interval_s=5.0)
+    if kind not in (None, "tqdm"):
+        raise UserError(f"progress must be None, 'tqdm' or 'text', got {kind!r}")
+    return kind
+
+
+def progress(args: argparse.Namespace, desc: str) -> Any:
+    return meter(progress_kind(args), desc)
+
+
+def writable_dir(path: str | Path, flag: str) -> Path:
+    """Create ``path`` as a directory (with parents) and prove a file can be written in it.
+
+    Called before any simulation, so a bad ``--out`` costs nothing.
+
+    Raises:
+        UserError: ``path`` (or a parent) is a file, or the place is not writable.
+    """
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                what = "is a file" if p == path else f"lies below the file {p}"
+                raise UserError(f"{flag} {path} {what}: give a directory")
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise UserError(f"{flag} {path} is not writable: {exc.strerror or exc}") from None
+    return path
+
+
+def writable_file(path: str | Path, flag: str) -> Path:
+    """Check that the file ``path`` can be written (its folder is created; the file is not)."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{flag} {path} is a directory: give a file name")
+    writable_dir(path.parent if str(path.parent) else Path("."), flag)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise UserError(f"{flag} {path} is not writable")
+    return path

@@ -1,0 +1,49 @@
+"""``snakeop scene``: a scene's MJCF, a top-down PNG and optionally a GIF of the nominal gait."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from snakeop.cli._common import UserError, scene_arguments, scene_from, writable_file
+
+# the GIF rollout is a preview, not a trial: shorter than a trial's `LoopConfig().time_limit_s`
+GIF_DURATION_S = 10.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    scene_arguments(p)
+    p.add_argument("--out", default="scene.xml", help="MJCF file to write")
+    p.add_argument("--png", default=None, help="top-down PNG to write")
+    p.add_argument("--gif", default=None, help="GIF of the nominal gait to write")
+    p.add_argument("--duration", type=float, default=GIF_DURATION_S, help="GIF rollout duration (s, > 0)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from snakeop.control.loop import LoopConfig
+
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise UserError(f"--duration must be a finite number of seconds > 0, got {args.duration!r}")
+    loop = LoopConfig(time_limit_s=args.duration, jam_window_s=args.duration + 1)
+    out = writable_file(args.out, "--out")
+    png = writable_file(args.png, "--png") if args.png else None
+    gif = writable_file(args.gif, "--gif") if args.gif else None
+    scene = scene_from(args)
+    out.write_text(scene.xml)
+    print(f"wrote {out} (MJCF, {len(scene.xml)} bytes; width {scene.width_m * 1000:.1f} mm)")
+    if png:
+        from snakeop.dynamics.render import save_scene_png
+
+        print(f"wrote {save_scene_png(scene, png)}")
+    if gif:
+        from snakeop.control.fixed import OpenLoopSerpenoid
+        from snakeop.control.loop import run_traversal
+        from snakeop.dynamics.render import save_traversal_gif
+        from snakeop.dynamics.rig import Rig
+
+        tr = run_traversal(Rig(scene, seed=args.seed), OpenLoopSerpenoid(), config=loop)
+        print(f"wrote {save_traversal_gif(scene, tr.log['link_pose'], Path(gif), t=tr.log['t'])} "
+              f"(nominal gait, {tr.log['t'][-1]:.1f} s, progress {tr.log['head_s'][-1]:+.3f} m)")
+    return 0

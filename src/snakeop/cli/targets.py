@@ -1,0 +1,52 @@
+"""``snakeop targets``: generate (or resume) a teacher-labelled target-field dataset."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from snakeop.cli._common import backend_arguments, writable_dir
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from snakeop.experiments.targets import TargetsConfig
+
+    d = TargetsConfig()
+    tc = d.teacher_config
+    p.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
+    p.add_argument("--episodes", type=int, default=d.n_episodes)
+    p.add_argument("--solves", type=int, default=d.solves_per_episode, help="teacher solves per episode")
+    p.add_argument("--teacher", default=d.teacher, choices=["shooting", "ocp"])
+    p.add_argument("--horizon", type=float, default=tc.horizon_s, help="teacher horizon (s)")
+    p.add_argument("--population", type=int, default=tc.population)
+    p.add_argument("--iterations", type=int, default=tc.iterations)
+    p.add_argument("--follow-prob", type=float, default=d.follow_prob)
+    p.add_argument("--stride", type=int, default=d.window_stride_ticks,
+                   help="ticks between labelled windows on a followed horizon")
+    p.add_argument("--dagger-round", type=int, default=d.dagger_round)
+    p.add_argument("--policy", default=d.policy_checkpoint, help="operator checkpoint driving the behaviour (DAgger)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    backend_arguments(p, workers_default=2)
+    p.add_argument("--quiet", action="store_true", help="no progress meter (same as --no-progress)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from snakeop.experiments.targets import TargetsConfig, generate_targets
+    from snakeop.operator.dataset import DatasetReader
+
+    d = TargetsConfig()
+    tc = replace(d.teacher_config, horizon_s=args.horizon, skip_s=min(d.teacher_config.skip_s, 0.3 * args.horizon),
+                 population=args.population, iterations=args.iterations, seed=args.seed)
+    cfg = replace(d, n_episodes=args.episodes, seed=args.seed, solves_per_episode=args.solves, teacher=args.teacher,
+                  teacher_config=tc, follow_prob=args.follow_prob, window_stride_ticks=args.stride,
+                  dagger_round=args.dagger_round, policy_checkpoint=args.policy)
+    writable_dir(args.out, "--out")
+    progress = None if (args.quiet or args.no_progress) else "tqdm"
+    res = generate_targets(args.out, cfg, backend=args.backend, workers=args.workers, address=args.address,
+                           progress=progress)
+    rd = DatasetReader(args.out)
+    res.update(total_samples=rd.n_samples, accepted_samples=rd.n_accepted)
+    print(json.dumps(res, indent=2))
+    return 0
