@@ -155,27 +155,18 @@ def test_config_errors_are_clear():
 
 def test_cli_reports_bad_preset_and_controller(capsys, tmp_path):
     assert main(["evaluate", "--preset", "nope", "--out", str(tmp_path)]) == 2
-    assert "unknown preset 'nope'" in capsys.readouterr().err
+    assert "snakeop evaluate: error: argument --preset: invalid choice: 'nope'" in capsys.readouterr().err
     assert main(["evaluate", "--controllers", "fixed,zzz", "--out", str(tmp_path)]) == 2
     assert "unknown controller(s) 'zzz'" in capsys.readouterr().err
 
 
 def test_only_privileged_references_get_the_scene():
-    from snakeop.experiments.campaign import _needs_privileged
-    from snakeop.control.registry import make_controller
+    from snakeop.control.registry import is_privileged, make_controller
 
-    class Declares:
-        def __init__(self, ref):
-            self.reference = ref
-
-    assert _needs_privileged("mpc_proprio", Declares(False)) is False  # its own word beats the name
-    assert _needs_privileged("anything", Declares(True)) is True
-    assert _needs_privileged("mpc_privileged", object()) is True  # undeclared: by name
-    assert _needs_privileged("fixed", object()) is False
-    assert _needs_privileged("fixed", make_controller("fixed")) is False
-    for name, want in (("mpc_privileged", True), ("mpc_proprio", False)):
-        if name in CONTROLLERS():
-            assert _needs_privileged(name, make_controller(name)) is want
+    # the registry's declaration and the built controller's own flag agree
+    for name, want in (("mpc_privileged", True), ("mpc_proprio", False), ("fixed", False), ("impedance", False)):
+        assert is_privileged(name) is want
+        assert make_controller(name).privileged is want
 
 
 # ---------------------------------------------------------------------------------- running
@@ -219,18 +210,27 @@ def test_tiny_campaign_runs_end_to_end_and_resumes(tmp_path):
     assert (res2.n_new, res2.n_skipped) == (0, 4)
     with ResultsStore(cfg.store_path) as st:
         assert st.count("tiny") == 4
-    # resuming with other referee settings into the same trial keys is refused
-    with pytest.raises(ValueError, match="already holds traversals"):
+    # reusing the name with other referee settings or another design is refused, naming the difference
+    with pytest.raises(ValueError, match=r"another design: loop: stored .*\"time_limit_s\": 3\.0.*now .*4\.0"):
         run_campaign(cfg.with_(time_limit_s=4.0))
+    with pytest.raises(ValueError, match="n_scenarios: stored 2, now 3"):
+        run_campaign(cfg.with_(n_scenarios=3))
+    with ResultsStore(cfg.store_path) as st:
+        assert st.count("tiny") == 4 and st.claims() == {}
+
+
+def test_bad_controller_arguments_fail_before_the_campaign_starts(tmp_path):
+    cfg = tiny_config(tmp_path, controllers=("fixed",), controller_kwargs={"fixed": {"no_such_option": 1}})
+    with pytest.raises(ValueError, match=r"controller 'fixed' with arguments \{\"no_such_option\": 1\}"):
+        run_campaign(cfg)
+    bad_ckpt = tiny_config(tmp_path, controllers=("gano",), controller_kwargs={"gano": {"checkpoint": str(tmp_path)}})
+    with pytest.raises(ValueError, match=f"no checkpoint at {tmp_path}"):
+        run_campaign(bad_ckpt)
+    assert not Path(cfg.store_path).exists() and not Path(cfg.out_dir).exists()  # nothing written
 
 
 def test_a_failing_trial_is_reported_not_stored(tmp_path):
-    cfg = tiny_config(tmp_path, controllers=("fixed",), controller_kwargs={"fixed": {"no_such_option": 1}})
-    res = run_campaign(cfg)
-    assert res.n_new == 0 and len(res.errors) == 2 and not res.complete
-    assert "no_such_option" in res.errors[0][1]
-    with ResultsStore(cfg.store_path) as st:
-        assert st.count() == 0
+    cfg = tiny_config(tmp_path, controllers=("fixed",))
     out = run_trial({**build_trials(cfg, sample_design(cfg.space, 2, cfg.seed))[0], "scenario": {"fixture": "x"}})
     assert out["ok"] is False and "KeyError" in out["error"]
 

@@ -59,7 +59,10 @@ def main(argv: list[str] | None = None) -> int:
         if name == chosen:
             mod = importlib.import_module(mod_name)
             mod.add_arguments(p)
-    args = ap.parse_args(argv)
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:  # argparse's usage errors (status 2) and --help (0): a return value for callers
+        return exc.code if isinstance(exc.code, int) else 2
     if mod is None:  # pragma: no cover - argparse exits on an unknown command
         return 2
     prev = signal.signal(signal.SIGTERM, _on_sigterm) if _main_thread() else None
