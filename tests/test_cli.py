@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import mujoco
+import numpy as np
 import pytest
 
 from snakeop.cli import main
@@ -51,3 +52,179 @@ def test_bench_sim_prints_one_json_object():
     assert set(d["fixtures"]) == set(FIXTURES)
     for v in d["fixtures"].values():
         assert v["real_time_factor"] > 0 and v["loop_over_bare"] > 0
+
+
+# ---------------------------------------------------------------------------------- the edges a user hits first
+import math  # noqa: E402
+import os  # noqa: E402
+import sqlite3  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+def _err_line(capsys, cmd: str) -> str:
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith(f"snakeop {cmd}: error: ")]
+    assert len(lines) == 1 and "Traceback" not in err, err  # one line, no traceback
+    assert err.rstrip().endswith(lines[0])  # and it is the last word
+    return lines[0]
+
+
+@pytest.mark.parametrize("value", ["-5", "0", "nan"])
+def test_run_refuses_a_bad_time_limit_before_writing(tmp_path, capsys, value):
+    out = tmp_path / "run"
+    assert main(["run", "--time-limit", value, "--out", str(out), "--no-gif"]) == 2
+    line = _err_line(capsys, "run")
+    assert "--time-limit" in line and value in line
+    assert not out.exists()
+
+
+def test_scene_refuses_a_bad_duration_before_writing(tmp_path, capsys):
+    xml = tmp_path / "s.xml"
+    assert main(["scene", "--duration", "-1", "--out", str(xml)]) == 2
+    assert "--duration" in _err_line(capsys, "scene") and not xml.exists()
+
+
+def test_run_checks_its_output_folder_before_simulating(tmp_path, capsys):
+    f = tmp_path / "a_file"
+    f.write_text("keep me")
+    for out, what in ((f, "is a file"), (f / "below", f"lies below the file {f}"),
+                      (Path("/proc/snakeop_no/run"), "is not writable")):
+        t0 = time.perf_counter()
+        assert main(["run", "--out", str(out), "--time-limit", "30", "--no-gif"]) == 2
+        line = _err_line(capsys, "run")
+        assert f"--out {out} {what}" in line
+        assert time.perf_counter() - t0 < 5.0  # refused before a 30 s traversal
+    assert f.read_text() == "keep me"
+
+
+def test_a_checkpoint_for_another_spec_is_a_clean_error(tmp_path, capsys):
+    spec = tmp_path / "spec.toml"
+    spec.write_text("n_links = 12\n")
+    assert main(["run", "--controller", "gano", "--spec", str(spec), "--out", str(tmp_path / "r"), "--no-gif",
+                 "--time-limit", "1"]) == 2
+    line = _err_line(capsys, "run")
+    assert "spec" in line and "checkpoint" in line
+    assert not (tmp_path / "r" / "log.npz").exists()
+
+
+def test_run_gait_file_sets_the_nominal_gait(tmp_path, capsys):
+    # zero amplitude: the commanded joints stay straight (|q| tiny), unlike the default gait
+    gait = tmp_path / "g.toml"
+    gait.write_text("amplitude_rad = 0.0\nfrequency_hz = 0.5\nphase_lag_rad = -0.6\n")
+    logs = {}
+    for name, extra in (("flat", ["--gait", str(gait)]), ("default", [])):
+        out = tmp_path / name
+        assert main(["run", "--fixture", "straight", "--clearance", "4.0", "--time-limit", "3", "--no-gif",
+                     "--out", str(out), *extra]) == 0
+        with np.load(out / "log.npz") as z:
+            logs[name] = z["q_cmd"][-40:]
+    capsys.readouterr()
+    assert np.max(np.abs(logs["flat"])) < 0.05 < np.max(np.abs(logs["default"]))
+    gait.write_text("amplitude_rad = 0.5\nphase_lag_rad = -0.6\n")
+    assert main(["run", "--gait", str(gait), "--out", str(tmp_path / "x")]) == 2
+    assert "exactly one of omega_rad_s or frequency_hz" in _err_line(capsys, "run")
+
+
+def _real_store(tmp_path) -> Path:
+    from snakeop.analysis.store import ResultsStore, TrialRecord
+
+    p = tmp_path / "real.sqlite"
+    with ResultsStore(p) as st:
+        for i in range(40):
+            st.insert(TrialRecord("c", "fixed", f"s{i}", i, metrics={"success": 1.0, "speed_m_s": 0.01 * i},
+                                  config={"pad": "x" * 2000}))
+    return p
+
+
+def test_report_and_evaluate_refuse_bad_stores_without_touching_them(tmp_path, capsys):
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    text = tmp_path / "notes.sqlite"
+    text.write_text("not a database " * 100)
+    real = _real_store(tmp_path)
+    trunc = tmp_path / "trunc.sqlite"
+    with sqlite3.connect(real) as c:  # checkpoint the WAL into the main file before cutting it
+        c.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    data = real.read_bytes()
+    trunc.write_bytes(data[: len(data) // 3])
+    for bad in (empty, text, trunc):
+        before = bad.read_bytes()
+        assert main(["report", "--store", str(bad), "--out", str(tmp_path / "rep")]) == 2
+        line = _err_line(capsys, "report")
+        assert str(bad) in line
+        assert bad.read_bytes() == before and not Path(f"{bad}-wal").exists()  # readers never write their input
+    assert empty.stat().st_size == 0
+    for bad in (text, trunc):
+        assert main(["evaluate", "--store", str(bad), "--out", str(tmp_path / "ev"), "--controllers", "fixed",
+                     "--scenarios", "1", "--workers", "1", "--no-progress"]) == 2
+        assert str(bad) in _err_line(capsys, "evaluate")
+
+
+def test_controller_kwargs_help_example_is_accepted():
+    from snakeop.cli.evaluate import CONTROLLER_KWARGS_EXAMPLE
+    from snakeop.experiments.campaign import check_controllers, preset
+
+    kw = json.loads(CONTROLLER_KWARGS_EXAMPLE)
+    check_controllers(preset("quick", controllers=tuple(kw), controller_kwargs=kw))
+    r = subprocess.run([sys.executable, "-m", "snakeop.cli", "evaluate", "--help"], capture_output=True, text=True,
+                       timeout=120, check=True)
+    assert "".join(CONTROLLER_KWARGS_EXAMPLE.split()) in "".join(r.stdout.split())
+
+
+def test_evaluate_checks_checkpoints_before_the_campaign(tmp_path, capsys):
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--controllers", "fixed,gano", "--scenarios", "1", "--workers", "1", "--out", str(out),
+                 "--controller-kwargs", json.dumps({"gano": {"checkpoint": str(tmp_path / "missing")}}),
+                 "--no-progress"]) == 2
+    line = _err_line(capsys, "evaluate")
+    assert "controller 'gano'" in line and str(tmp_path / "missing") in line
+    assert not (out / "results.sqlite").exists()
+
+
+def test_evaluate_leaves_trials_claimed_by_a_live_process_and_exits_nonzero(tmp_path, capsys):
+    import socket
+
+    from snakeop.analysis.store import ResultsStore
+    from snakeop.experiments.campaign import build_trials, sample_design
+
+    out = tmp_path / "ev"
+    args = ["evaluate", "--controllers", "fixed", "--scenarios", "2", "--time-limit", "1", "--workers", "1",
+            "--out", str(out), "--no-progress", "--no-traces", "--name", "shared"]
+    from snakeop.cli.evaluate import add_arguments, config_from
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    cfg = config_from(p.parse_args(args[1:]))
+    keys = [t["task_id"] for t in build_trials(cfg, sample_design(cfg.space, cfg.n_scenarios, cfg.seed))]
+    other = f"{socket.gethostname()}:{os.getppid()}"  # a live process that is not us
+    with ResultsStore(cfg.store_path) as st:
+        got, _ = st.claim(keys[:1], owner=other)
+        assert got == keys[:1]
+    assert main(args) == 1
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["n_new"] == 1 and summary["n_claimed_elsewhere"] == 1 and not summary["complete"]
+    with ResultsStore(cfg.store_path) as st:
+        assert st.pending(keys) == keys[:1] and st.claims() == {keys[0]: other}
+        st.release(other)
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out)["n_new"] == 1
+
+
+@pytest.mark.slow
+def test_ray_at_an_unreachable_address_fails_fast(tmp_path, capsys):
+    pytest.importorskip("ray")
+    t0 = time.perf_counter()
+    assert main(["evaluate", "--controllers", "fixed", "--scenarios", "1", "--out", str(tmp_path / "ev"),
+                 "--backend", "ray", "--address", "127.0.0.1:1", "--no-progress"]) == 2
+    assert time.perf_counter() - t0 < 20.0
+    line = _err_line(capsys, "evaluate")
+    assert "no Ray cluster answers at 127.0.0.1:1" in line
+
+
+def test_help_is_fast_and_lazy():
+    code = ("import sys, time; t=time.perf_counter(); from snakeop.cli import main; "
+            "rc = main(['--help']); print(sorted(m for m in ('mujoco', 'torch', 'casadi') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip().splitlines()[-1] == "[]"

@@ -224,7 +224,9 @@ class ResultsStore:
         if self.readonly:
             if not self.path.is_file():
                 raise StoreError(f"results store {self.path} does not exist")
-            uri = f"file:{self.path.resolve().as_posix()}?mode=ro"
+            # no -wal beside it: nothing can be pending, so open immutable (SQLite then creates no -wal/-shm)
+            live = Path(f"{self.path}-wal").exists()
+            uri = f"file:{self.path.resolve().as_posix()}?mode=ro" + ("" if live else "&immutable=1")
             try:
                 self._conn = sqlite3.connect(uri, uri=True, timeout=timeout_s, isolation_level=None)
                 names = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
