@@ -6,6 +6,7 @@ import io
 import os
 import pickle
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -281,3 +282,23 @@ def test_ray_backend_matches_reference_and_propagates_errors():
     finally:
         backend.close()
     assert not ray.is_initialized()
+
+
+def test_probe_address_fails_fast_on_a_closed_port_and_names_it():
+    import socket
+
+    from snakeop.experiments.parallel import probe_address
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.perf_counter()
+    with pytest.raises(ConnectionError, match=f"no Ray cluster answers at 127.0.0.1:{port}"):
+        probe_address(f"127.0.0.1:{port}", timeout_s=5.0)
+    assert time.perf_counter() - t0 < 5.0
+    with pytest.raises(ValueError, match="host:port"):
+        probe_address("localhost")
+    with socket.socket() as srv:  # a listening port passes
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        probe_address(f"ray://127.0.0.1:{srv.getsockname()[1]}", timeout_s=5.0)

@@ -157,3 +157,56 @@ def test_two_concurrent_writers_no_duplicates(tmp_path):
         p.communicate(timeout=120)
         assert p.returncode == 0
     _check_complete(db)
+
+
+# ---------------------------------------------------------------------------------- claims and pinning
+def test_claims_share_work_and_dead_or_stale_owners_are_taken_over(tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from snakeop.analysis.store import ResultsStore
+
+    host = socket.gethostname()
+    keys = [f"c|fixed|s{i}|{i}" for i in range(4)]
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_owner = f"{host}:{int(dead.stdout)}"  # that process has exited
+    live_owner = f"{host}:{os.getppid()}"
+    with ResultsStore(tmp_path / "s.sqlite") as st:
+        assert st.claim(keys[:2], owner=live_owner) == (keys[:2], {})
+        assert st.claim(keys[2:3], owner=dead_owner) == (keys[2:3], {})
+        mine, others = st.claim(keys, owner="me:1")
+        assert mine == keys[2:] and others == {live_owner: 2}  # the dead owner's key is taken over
+        # a live owner whose heartbeat is older than stale_s loses its claims too
+        st._conn.execute("UPDATE claims SET heartbeat = heartbeat - 1000 WHERE owner = ?", (live_owner,))
+        assert st.claim(keys, owner="me:1", stale_s=120.0) == (keys, {})
+        st.release("me:1")
+        assert st.claims() == {}
+
+
+def test_a_campaign_name_is_pinned_to_its_design(tmp_path):
+    from snakeop.analysis.store import ResultsStore, StoreError
+
+    with ResultsStore(tmp_path / "s.sqlite") as st:
+        st.pin_campaign("c", {"n_scenarios": 8, "seed": 0})
+        st.pin_campaign("c", {"seed": 0, "n_scenarios": 8})  # same identity: fine
+        with pytest.raises(StoreError, match="n_scenarios: stored 8, now 280"):
+            st.pin_campaign("c", {"n_scenarios": 280, "seed": 0})
+
+
+def test_readonly_store_never_writes(tmp_path):
+    from snakeop.analysis.store import ResultsStore, StoreError, TrialRecord
+
+    p = tmp_path / "s.sqlite"
+    with ResultsStore(p) as st:
+        st.insert(TrialRecord("c", "fixed", "s0", 0, metrics={"success": 1.0}))
+    before = p.read_bytes()
+    with ResultsStore(p, readonly=True) as st:
+        assert st.count() == 1
+        with pytest.raises(StoreError, match="read-only"):
+            st.set_physical_limit("straight", 1.4, 0.01)
+    assert p.read_bytes() == before
+    with pytest.raises(StoreError, match="does not exist"):
+        ResultsStore(tmp_path / "none.sqlite", readonly=True)
+    assert not (tmp_path / "none.sqlite").exists()
