@@ -228,3 +228,37 @@ def test_help_is_fast_and_lazy():
             "rc = main(['--help']); print(sorted(m for m in ('mujoco', 'torch', 'casadi') if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.stdout.strip().splitlines()[-1] == "[]"
+
+
+@pytest.mark.slow
+def test_sigterm_of_a_ray_run_leaves_no_ray_processes(tmp_path):
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("ray")
+    import signal
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_ADDRESS", None)
+    proc = subprocess.Popen([sys.executable, "-m", "snakeop.cli", "evaluate", "--controllers", "fixed",
+                             "--scenarios", "4", "--time-limit", "20", "--backend", "ray", "--workers", "1",
+                             "--out", str(tmp_path / "ev"), "--no-progress", "--no-traces"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        me = psutil.Process(proc.pid)
+        deadline = time.monotonic() + 120
+        kids: list = []
+        while time.monotonic() < deadline and proc.poll() is None:
+            kids = [k for k in me.children(recursive=True) if "raylet" in " ".join(k.cmdline())]
+            if kids:
+                break
+            time.sleep(0.5)
+        assert kids, "Ray never started"
+        family = me.children(recursive=True)
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, proc.stderr.read()[-2000:]
+    _, still = psutil.wait_procs(family, timeout=30)
+    assert not [p for p in still if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]

@@ -453,6 +453,7 @@ class RayBackend:
                     self._ray.shutdown()
                 raise
             self._owns_ray = True
+            self._prev_sigterm = _unwind_on_sigterm()
         elif init_kwargs:
             raise ValueError("init_kwargs given but Ray is already initialised; call ray.shutdown() first")
         self.address = address
@@ -523,7 +524,28 @@ class RayBackend:
         """Shut Ray down if this backend started it (idempotent)."""
         if self._owns_ray and self._ray.is_initialized():
             self._ray.shutdown()
+        if self._owns_ray and getattr(self, "_prev_sigterm", None) is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, self._prev_sigterm)
+            self._prev_sigterm = None
         self._owns_ray = False
+
+
+def _sigterm_to_interrupt(signum: int, frame: Any) -> None:  # noqa: ARG001 - signal handler signature
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _unwind_on_sigterm() -> Any:
+    """After ``ray.init`` (whose core replaces the SIGTERM handler with one that just dies), make
+    SIGTERM unwind like Ctrl-C again, so `close` runs and shuts down the Ray this run started.
+    Returns the previous handler (None off the main thread, where handlers cannot be set)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _sigterm_to_interrupt)
 
 
 def probe_address(address: str, *, timeout_s: float = 10.0) -> None:
