@@ -247,13 +247,13 @@ def test_sigterm_of_a_ray_run_leaves_no_ray_processes(tmp_path):
         deadline = time.monotonic() + 120
         kids: list = []
         while time.monotonic() < deadline and proc.poll() is None:
-            kids = [k for k in me.children(recursive=True) if "raylet" in " ".join(k.cmdline())]
+            # a worker running our task: ray.init has returned and the campaign is under way
+            kids = [k for k in me.children(recursive=True) if "ray::_ray_task" in " ".join(k.cmdline())]
             if kids:
                 break
             time.sleep(0.5)
-        assert kids, "Ray never started"
+        assert kids, "no Ray task ever ran"
         family = me.children(recursive=True)
-        time.sleep(3.0)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
     finally:
