@@ -1,4 +1,4 @@
-"""``python -m snakeop.cli``: the same as the ``snakeop`` command."""
+"""``python -m snakeop.cli``."""
 
 import sys
 

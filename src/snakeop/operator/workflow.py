@@ -28,16 +28,17 @@ __all__ = ["train_from_datasets"]
 
 
 def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: SnakeSpec | None = None,
-                        width: int = 48, epochs: int = 40, seed: int = 0, recurrent: bool = False, progress=None,
-                        batch_size: int = 64, lambda_r: float = 1e-3, weight_decay: float = 0.0,
-                        bounds: CorrectionBounds | None = None) -> dict:
+                        width: int | None = None, epochs: int | None = None, seed: int = 0, recurrent: bool = False,
+                        progress=None, batch_size: int | None = None, lambda_r: float | None = None,
+                        weight_decay: float | None = None, bounds: CorrectionBounds | None = None) -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
         data: dataset directories written by `snakeop.experiments.targets.generate_targets`.
         out: output directory (created).
         spec: the robot (default `SnakeSpec()`); the datasets must have been made with it.
-        width, epochs, seed, batch_size, lambda_r, weight_decay: training settings.
+        width, epochs, seed, batch_size, lambda_r, weight_decay: training settings; None takes the
+            defaults of `OperatorConfig` and `TrainConfig`.
         recurrent: also train the recurrent baseline on the same data and budget.
         progress: None, ``"tqdm"`` or a callable (see `train_operator`).
         bounds: output scaling of both networks (default `CorrectionBounds()`).
@@ -45,6 +46,12 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     Returns:
         The summary also written to ``out/train_summary.json`` (paths relative to ``out``).
     """
+    d = TrainConfig()
+    width = OperatorConfig().width if width is None else width
+    epochs = d.epochs if epochs is None else epochs
+    batch_size = d.batch_size if batch_size is None else batch_size
+    lambda_r = d.lambda_r if lambda_r is None else lambda_r
+    weight_decay = d.weight_decay if weight_decay is None else weight_decay
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     spec = spec or SnakeSpec()
