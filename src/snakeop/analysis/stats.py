@@ -23,6 +23,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from snakeop.core.errors import check_int, check_range
+
 __all__ = [
     "as_float",
     "BREAKDOWN_KEYS",
@@ -73,10 +75,8 @@ class PairedCI:
 
 
 def _check_boot(n_boot: int, ci: float) -> None:
-    if not isinstance(n_boot, int) or isinstance(n_boot, bool) or not 1 <= n_boot <= 10**6:
-        raise ValueError(f"n_boot={n_boot!r} is outside its valid range [1, 1000000]")
-    if not (isinstance(ci, float) and 0.0 < ci < 1.0):
-        raise ValueError(f"ci={ci!r} is outside its valid range (0, 1)")
+    check_int("n_boot", n_boot, 1, 10**6)
+    check_range("ci", ci, 0.0, 1.0, lo_open=True, hi_open=True)
 
 
 def as_float(v: Any) -> float:

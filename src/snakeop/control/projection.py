@@ -74,6 +74,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
 
 __all__ = [
@@ -101,18 +102,6 @@ _POLISH_MIN_EXCESS_M = 1.0e-4  # clearance excess of the clip above which OSQP p
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 _SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 _STATUS_NAMES = {int(s): s.name.removeprefix("OSQP_").lower() for s in osqp.SolverStatus}
-
-
-def _check_number(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number in {'(' if lo_open else '['}{lo}, {hi}], got {value!r}")
-    if not ((value > lo if lo_open else value >= lo) and value <= hi):
-        raise ValueError(f"{name}={value!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]")
-
-
-def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
-        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -169,23 +158,23 @@ class ProjectionConfig:
             if not w:
                 raise ValueError("joint_weights must be None or a non-empty tuple of positive numbers")
             for i, wi in enumerate(w):
-                _check_number(f"joint_weights[{i}]", wi, 0.0, 1.0e6, lo_open=True)
+                check_range(f"joint_weights[{i}]", wi, 0.0, 1.0e6, lo_open=True)
             object.__setattr__(self, "joint_weights", tuple(float(x) for x in w))
-        _check_number("torque_margin_frac", self.torque_margin_frac, 0.0, 0.9)
-        _check_number("rate_margin_frac", self.rate_margin_frac, 0.0, 0.9)
-        _check_number("clearance_margin_m", self.clearance_margin_m, 0.0, 1.0)
-        _check_number("slack_penalty", self.slack_penalty, 0.0, 1.0e9, lo_open=True)
+        check_range("torque_margin_frac", self.torque_margin_frac, 0.0, 0.9)
+        check_range("rate_margin_frac", self.rate_margin_frac, 0.0, 0.9)
+        check_range("clearance_margin_m", self.clearance_margin_m, 0.0, 1.0)
+        check_range("slack_penalty", self.slack_penalty, 0.0, 1.0e9, lo_open=True)
         for nm in ("closed_form_shortcut", "polish", "adaptive_rho", "direct_bindings"):
             if not isinstance(getattr(self, nm), bool):
                 raise ValueError(f"{nm} must be a bool, got {getattr(self, nm)!r}")
-        _check_number("eps_abs", self.eps_abs, 0.0, 1.0e-2, lo_open=True)
-        _check_number("eps_rel", self.eps_rel, 0.0, 1.0e-2)
-        _check_int("max_iter", self.max_iter, 1, 1_000_000)
-        _check_int("check_termination", self.check_termination, 1, 1000)
-        _check_int("scaling", self.scaling, 0, 100)
-        _check_number("rho_admm", self.rho_admm, 0.0, 1.0e6, lo_open=True)
-        _check_number("inaccurate_tol", self.inaccurate_tol, 0.0, 1.0)
-        _check_int("max_events", self.max_events, 0, 10_000_000)
+        check_range("eps_abs", self.eps_abs, 0.0, 1.0e-2, lo_open=True)
+        check_range("eps_rel", self.eps_rel, 0.0, 1.0e-2)
+        check_int("max_iter", self.max_iter, 1, 1_000_000)
+        check_int("check_termination", self.check_termination, 1, 1000)
+        check_int("scaling", self.scaling, 0, 100)
+        check_range("rho_admm", self.rho_admm, 0.0, 1.0e6, lo_open=True)
+        check_range("inaccurate_tol", self.inaccurate_tol, 0.0, 1.0)
+        check_int("max_events", self.max_events, 0, 10_000_000)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ProjectionConfig":

@@ -27,6 +27,7 @@ makes the gait jump. Missing inputs (None or NaN) neither advance nor reset a ti
 from __future__ import annotations
 
 from snakeop.core.config import known_kwargs
+from snakeop.core.errors import check_int, check_range
 
 import math
 from dataclasses import dataclass
@@ -84,12 +85,8 @@ class SupervisorConfig:
     neighbourhood_joints: int = 2
 
     def __post_init__(self) -> None:
-        def chk(nm: str, lo: float, hi: float, *, lo_open: bool = False) -> None:
-            v = getattr(self, nm)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            ok = ok and (v > lo if lo_open else v >= lo) and v <= hi
-            if not ok:
-                raise ValueError(f"{nm}={v!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]")
+        def chk(nm: str, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False) -> None:
+            check_range(nm, getattr(self, nm), lo, hi, lo_open=lo_open, hi_open=hi_open)
         chk("current_enter", 0.0, 10.0, lo_open=True)
         chk("current_exit", 0.0, self.current_enter)
         chk("pressure_enter", 0.0, 100.0, lo_open=True)
@@ -102,14 +99,9 @@ class SupervisorConfig:
             chk(nm, 0.0, 1e4)
         for nm in ("progress_time_s", "progress_hold_s", "ramp_s"):
             chk(nm, 0.0, 1e4, lo_open=True)
-        chk("amp_floor", 0.0, 1.0)
-        if self.amp_floor >= 1.0:
-            raise ValueError(f"amp_floor={self.amp_floor!r} is outside its valid range [0, 1)")
-        chk("stiffness_floor", 0.0, 1.0, lo_open=True)
-        if self.stiffness_floor >= 1.0:
-            raise ValueError(f"stiffness_floor={self.stiffness_floor!r} is outside its valid range (0, 1)")
-        if not isinstance(self.neighbourhood_joints, int) or not 0 <= self.neighbourhood_joints <= 64:
-            raise ValueError(f"neighbourhood_joints={self.neighbourhood_joints!r} is outside its valid range [0, 64]")
+        chk("amp_floor", 0.0, 1.0, hi_open=True)
+        chk("stiffness_floor", 0.0, 1.0, lo_open=True, hi_open=True)
+        check_int("neighbourhood_joints", self.neighbourhood_joints, 0, 64)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "SupervisorConfig":

@@ -8,6 +8,7 @@ subclasses `ValueError` so generic callers can still catch it.
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 __all__ = ["SpecError", "check_range", "check_int", "check_positive", "check_nonnegative", "check_choice"]
@@ -27,7 +28,7 @@ def check_range(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = 
     Raises:
         SpecError: naming the parameter, the value and the valid range.
     """
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):  # numpy scalars are Real too
         raise SpecError(f"{name} must be a number, got {value!r}")
     if not math.isfinite(value):
         raise SpecError(f"{name} must be finite, got {value!r} (valid range {_fmt(lo, hi, lo_open, hi_open)})")

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from snakeop.core.provenance import short_hash
 from snakeop.core.errors import SpecError, check_int as _check_int, check_range as _check_range
 
 __all__ = ["SpecError", "ActuatorSpec", "SensorSpec", "GaitDefaults", "SnakeSpec"]
@@ -344,9 +345,8 @@ class SnakeSpec:
         return cls.from_dict(data)
 
     def hash(self) -> str:
-        import hashlib
-
-        return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
+        """16-hex-digit SHA-256 of `to_json` (checkpoints and caches key on it)."""
+        return short_hash(self.to_json(), 16)
 
 
 def _take(cls: type, data: dict[str, Any], where: str) -> dict[str, Any]:

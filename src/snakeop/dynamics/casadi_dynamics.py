@@ -18,7 +18,6 @@ Shapes: nq = nv = 3 + n_joints (18 by default); n_links = 16.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import tempfile
@@ -29,6 +28,7 @@ from typing import Any, Sequence
 import casadi as ca
 import numpy as np
 
+from snakeop.core.provenance import short_hash
 from snakeop.core.spec import SnakeSpec
 
 __all__ = [
@@ -54,7 +54,7 @@ _CASADI = (ca.SX, ca.MX, ca.DM)
 
 def spec_hash(spec: SnakeSpec) -> str:
     """16-hex-digit SHA-256 of the spec's JSON: the cache key of its functions."""
-    return hashlib.sha256(spec.to_json().encode()).hexdigest()[:16]
+    return spec.hash()
 
 
 # ---------------------------------------------------------------------------------
@@ -547,7 +547,7 @@ def compile_function(fn: ca.Function, *, key: str, cache_dir: str | Path | None 
     """
     cdir = Path(cache_dir) if cache_dir is not None else _cache_dir()
     cdir.mkdir(parents=True, exist_ok=True)
-    h = hashlib.sha256((key + fn.name() + fn.serialize() + ca.__version__ + " ".join(flags)).encode()).hexdigest()[:16]
+    h = short_hash(key + fn.name() + fn.serialize() + ca.__version__ + " ".join(flags), 16)
     name = f"{fn.name()}_{h}"
     so = cdir / f"{name}.so"
     if not so.exists():

@@ -33,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from snakeop.dynamics import casadi_dynamics as cd
+from snakeop.core.errors import check_range
 from snakeop.core.spec import SnakeSpec
 
 __all__ = [
@@ -52,13 +53,6 @@ __all__ = [
 
 GRAVITY_M_S2 = 9.81  # (m/s²), as MuJoCo's default
 _CASADI = (ca.SX, ca.MX, ca.DM)
-
-
-def _pos(name: str, value: float, hi: float = 1e9) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if not 0.0 < value <= hi:
-        raise ValueError(f"{name}={value!r} is outside its valid range (0, {hi}]")
 
 
 @dataclass(frozen=True)
@@ -87,14 +81,14 @@ class WallContactParams:
     slip_eps_m_s: float = 5e-3
 
     def __post_init__(self) -> None:
-        _pos("stiffness_n_per_m", self.stiffness_n_per_m, 1e8)
+        check_range("stiffness_n_per_m", self.stiffness_n_per_m, 0.0, 1e8, lo_open=True)
         if not (isinstance(self.damping_ns_per_m, (int, float)) and 0.0 <= self.damping_ns_per_m <= 1e6):
             raise ValueError(f"damping_ns_per_m={self.damping_ns_per_m!r} is outside its valid range [0, 1e6]")
-        _pos("smoothing_m", self.smoothing_m, 0.1)
-        _pos("force_smoothing_n", self.force_smoothing_n, 100.0)
-        _pos("blend_m", self.blend_m, 0.1)
-        _pos("corner_m", self.corner_m, 0.1)
-        _pos("slip_eps_m_s", self.slip_eps_m_s, 10.0)
+        check_range("smoothing_m", self.smoothing_m, 0.0, 0.1, lo_open=True)
+        check_range("force_smoothing_n", self.force_smoothing_n, 0.0, 100.0, lo_open=True)
+        check_range("blend_m", self.blend_m, 0.0, 0.1, lo_open=True)
+        check_range("corner_m", self.corner_m, 0.0, 0.1, lo_open=True)
+        check_range("slip_eps_m_s", self.slip_eps_m_s, 0.0, 10.0, lo_open=True)
 
     @classmethod
     def from_dict(cls, d: dict[str, float]) -> "WallContactParams":
@@ -218,8 +212,8 @@ def wall_sdf(points, walls, *, radius: float, blend_m: float = 3e-4, corner_m: f
         (P, 2). n is the blend of the walls' normals (not the exact gradient of d; equal to
         it where one wall is nearest).
     """
-    _pos("blend_m", blend_m, 0.1)
-    _pos("corner_m", corner_m, 0.1)
+    check_range("blend_m", blend_m, 0.0, 0.1, lo_open=True)
+    check_range("corner_m", corner_m, 0.0, 0.1, lo_open=True)
     xp = _be(points, walls)
     if not xp.cas:
         walls = np.asarray(walls, dtype=float).reshape(-1, 5)
@@ -258,7 +252,7 @@ def select_walls(walls: np.ndarray, points: np.ndarray, *, margin_m: float) -> n
     Returns:
         (K, 5) the selected boxes (K ≥ 1 when walls is non-empty: the nearest is kept).
     """
-    _pos("margin_m", margin_m, 100.0)
+    check_range("margin_m", margin_m, 0.0, 100.0, lo_open=True)
     walls = np.asarray(walls, dtype=float).reshape(-1, 5)
     P = np.asarray(points, dtype=float).reshape(-1, 2)
     if walls.shape[0] == 0:
@@ -321,8 +315,8 @@ def wall_force(points, velocities, walls, *, radius: float, mu_wall: float,
         ``(force, normal_force, clearance)``: world force on the snake (N) numpy (..., 2) /
         casadi (P, 2); F_n ≥ 0 (N) and d (m), numpy (...,) / casadi (P, 1).
     """
-    _pos("radius", radius, 1.0)
-    _pos("mu_wall", mu_wall, 5.0)
+    check_range("radius", radius, 0.0, 1.0, lo_open=True)
+    check_range("mu_wall", mu_wall, 0.0, 5.0, lo_open=True)
     xp = _be(points, velocities, walls)
     d, n = wall_sdf(points, walls, radius=radius, blend_m=params.blend_m, corner_m=params.corner_m)
     nx, ny = _cols(n, xp)
@@ -373,8 +367,8 @@ def ground_friction(velocities, heading, normal_force, *, mu: float, anisotropy:
     Returns:
         World friction forces on the points (N): numpy (..., 2) or casadi (P, 2).
     """
-    _pos("mu", mu, 5.0)
-    _pos("eps_m_s", eps_m_s, 10.0)
+    check_range("mu", mu, 0.0, 5.0, lo_open=True)
+    check_range("eps_m_s", eps_m_s, 0.0, 10.0, lo_open=True)
     if not (isinstance(anisotropy, (int, float)) and 1.0 <= anisotropy <= 50.0):
         raise ValueError(f"anisotropy={anisotropy!r} is outside its valid range [1, 50]")
     if law not in FRICTION_LAWS:
@@ -541,9 +535,9 @@ def identify_wall_contact(spec: SnakeSpec | None = None, *, speeds_m_s: Sequence
     speeds = [float(s) for s in speeds_m_s]
     if len(set(speeds)) < 2 or any(not 0 < s <= 10 for s in speeds):
         raise ValueError(f"speeds_m_s={speeds_m_s!r} must hold at least two distinct speeds in (0, 10] m/s")
-    _pos("max_depth_m", max_depth_m, spec.radius_m)
+    check_range("max_depth_m", max_depth_m, 0.0, spec.radius_m, lo_open=True)
     mass = spec.link_mass_kg if mass_kg is None else mass_kg
-    _pos("mass_kg", mass, 1e3)
+    check_range("mass_kg", mass, 0.0, 1e3, lo_open=True)
     if not isinstance(n_depths, int) or not 2 <= n_depths <= 10_000:
         raise ValueError(f"n_depths={n_depths!r} is outside its valid range [2, 10000]")
     m, d = _press_model(spec, mass, friction)

@@ -19,7 +19,6 @@ Every length is in metres; angles in radians (the compiler's ``degree`` is off).
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -27,6 +26,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from snakeop.core.provenance import short_hash
 from snakeop.core.spec import SnakeSpec, SpecError
 
 __all__ = [
@@ -218,7 +218,8 @@ class Scene:
 
 
 def mjcf_hash(xml: str) -> str:
-    return hashlib.sha256(xml.encode()).hexdigest()[:16]
+    """16-hex-digit SHA-256 of the MJCF text (the key results store beside themselves)."""
+    return short_hash(xml, 16)
 
 
 # ---------------------------------------------------------------------------------

@@ -17,7 +17,6 @@ shared parallel backend (workers rebuild scenes from parameters, exchange arrays
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from collections import deque
@@ -28,6 +27,7 @@ import numpy as np
 
 from snakeop.control.pipeline import GaitPipeline
 from snakeop.core.contract import Corrections, SceneInfo
+from snakeop.core.provenance import sha256_text
 from snakeop.core.spec import SnakeSpec, SpecError
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import FRICTION_LEVELS, SceneParams, build_scene
@@ -159,7 +159,7 @@ class _Behaviour:
 
 
 def _scene_hash(xml: str) -> bytes:
-    return hashlib.sha256(xml.encode()).hexdigest().encode()
+    return sha256_text(xml).encode()
 
 
 def generate_episode(task: dict) -> dict:

@@ -56,7 +56,6 @@ with it, never silently replaced by zeros). Labels are then checked in MuJoCo by
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import subprocess
@@ -77,6 +76,7 @@ from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantS
 from snakeop.mpc_baselines.teacher import TeacherConfig, TeacherResult, check_label, roughness_matrix
 from snakeop.serpenoid import ImpedanceMap
 from snakeop.core.contract import SceneInfo
+from snakeop.core.provenance import short_hash
 from snakeop.control.fixed import fixed_serpenoid
 from snakeop.dynamics.rig import Rig
 
@@ -275,7 +275,7 @@ class SmoothModel:
         of the model's maths gives a new build.)"""
         txt = repr((cd.spec_hash(self.spec), self.basis, self.K, self.gait_limits, self.gait_rates, self.pen_tol_m,
                     self.scheme))
-        return hashlib.sha256(txt.encode()).hexdigest()[:16]
+        return short_hash(txt, 16)
 
     def param_vector(self, **kw) -> np.ndarray:
         """Pack named parameters (see the layout) into the flat vector p."""
@@ -461,7 +461,7 @@ def _compile_with_derivatives(fn: ca.Function, *, key: str, n_diff: int, hessian
     """
     cdir = cd._cache_dir()
     cdir.mkdir(parents=True, exist_ok=True)
-    h = hashlib.sha256((key + fn.serialize() + ca.__version__ + str(hessian) + str(n_diff)).encode()).hexdigest()[:16]
+    h = short_hash(key + fn.serialize() + ca.__version__ + str(hessian) + str(n_diff), 16)
     name = f"{fn.name()}_{h}"
     so = cdir / f"{name}.so"
     if not so.exists():

@@ -14,7 +14,6 @@ corrupt file raises `CheckpointError` naming what is wrong.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from snakeop.core.provenance import code_version, sha256_file
 from snakeop.core.spec import SnakeSpec
 from snakeop.operator.fields import CHANNELS, normalisation_constants
 from snakeop.operator.model import GaitOperator, OperatorConfig
@@ -40,16 +40,6 @@ _KINDS = {"operator": (GaitOperator, OperatorConfig), "recurrent": (RecurrentPol
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, corrupt or does not match what the caller expects."""
-
-
-def code_version() -> str:
-    """The installed snakeop version (or "unknown")."""
-    try:
-        from importlib.metadata import version
-
-        return version("snakeop")
-    except Exception:  # pragma: no cover - not installed
-        return "unknown"
 
 
 def build_model(kind: str, config: OperatorConfig | RecurrentConfig) -> nn.Module:
@@ -94,14 +84,6 @@ class Checkpoint:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_checkpoint(
     model: nn.Module,
     path: str | Path,
@@ -143,7 +125,7 @@ def save_checkpoint(
         "spec_hash": spec.hash(),
         "code_version": code_version(),
         "tensors": {k: list(v.shape) for k, v in tensors.items()},
-        "weights_sha256": _sha256(wpath),
+        "weights_sha256": sha256_file(wpath),
         "extra": extra or {},
     }
     try:
@@ -237,7 +219,7 @@ def load_checkpoint(
         if tuple(tensors[k].shape) != shp:
             raise CheckpointError(f"checkpoint {path}: shape mismatch for tensor {k!r}: stored "
                                   f"{tuple(tensors[k].shape)}, the config needs {shp}")
-    sha = _sha256(wpath)
+    sha = sha256_file(wpath)
     if sha != doc["weights_sha256"]:
         raise CheckpointError(f"checkpoint {path}: {WEIGHTS_FILE} is corrupt (sha256 {sha[:12]}… differs from "
                               f"the recorded {str(doc['weights_sha256'])[:12]}…)")

@@ -35,11 +35,9 @@ samples and send them back as arrays (see `snakeop.experiments.parallel`).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import re
-import subprocess
 import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -49,6 +47,7 @@ from typing import Any
 
 import h5py
 import numpy as np
+from snakeop.core.provenance import code_version, sha256_file, sha256_text
 from snakeop.core.spec import SnakeSpec
 
 try:  # advisory single-writer lock; not available on Windows
@@ -204,7 +203,7 @@ class DatasetSchema:
             "fields": [[f.name, f.dtype, list(f.shape)] for f in self.fields],
             "constants": self.constants,
         }
-        return hashlib.sha256(_canonical(core).encode()).hexdigest()
+        return sha256_text(_canonical(core))
 
     def diff(self, other: "DatasetSchema") -> list[str]:
         """Human-readable differences from ``other`` (empty when the data layouts agree)."""
@@ -494,37 +493,6 @@ def _canonical(obj: Any) -> str:
     return json.dumps(_plain(obj), sort_keys=True, separators=(",", ":"))
 
 
-def _code_version() -> str:
-    """``snakeop <version>`` plus the git commit when the package sits in a checkout."""
-    try:
-        from importlib.metadata import version
-
-        text = f"snakeop {version('snakeop')}"
-    except Exception:  # not installed as a distribution
-        text = "snakeop unknown"
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-        if sha.returncode == 0 and sha.stdout.strip():
-            text += f" ({sha.stdout.strip()})"
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return text
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _fsync_file(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -680,7 +648,7 @@ class DatasetWriter:
         self.path = Path(path)
         self.schema = schema
         self.compression = compression
-        self.code_version = code_version if code_version is not None else _code_version()
+        self.code_version = code_version if code_version is not None else code_version()
         self._fingerprint = schema.fingerprint()
         spec_d, config_d = json.loads(_canonical(spec)), json.loads(_canonical(config))
         self.path.mkdir(parents=True, exist_ok=True)
@@ -803,7 +771,7 @@ class DatasetWriter:
                 info = ChunkInfo(
                     chunk_id=chunk_id,
                     file=p.name,
-                    sha256=_sha256_file(p),
+                    sha256=sha256_file(p),
                     size_bytes=p.stat().st_size,
                     n_samples=n,
                     n_accepted=int(acc.sum()) if acc is not None else n,
@@ -882,7 +850,7 @@ class DatasetWriter:
             info = ChunkInfo(
                 chunk_id=chunk_id,
                 file=final.name,
-                sha256=_sha256_file(tmp),
+                sha256=sha256_file(tmp),
                 size_bytes=tmp.stat().st_size,
                 n_samples=n,
                 n_accepted=int(arrays[ACCEPT_KEY].sum()) if ACCEPT_KEY in arrays else n,
@@ -986,7 +954,7 @@ class DatasetReader:
             size = file.stat().st_size
             if size != info.size_bytes:
                 raise DatasetError(f"{info.file}: truncated or altered ({size} bytes, manifest says {info.size_bytes})")
-            if _sha256_file(file) != info.sha256:
+            if sha256_file(file) != info.sha256:
                 raise DatasetError(f"{info.file}: sha256 does not match the manifest (corrupt chunk)")
         _check_chunk_file(file, info, self.schema, self._fingerprint)
         self._verified.add(info.chunk_id)

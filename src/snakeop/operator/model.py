@@ -38,6 +38,7 @@ from torch import nn
 from snakeop.operator.fields import N_CHANNELS
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.config import known_kwargs
+from snakeop.core.errors import check_int
 
 __all__ = [
     "OUTPUT_CHANNELS",
@@ -50,11 +51,6 @@ __all__ = [
 ]
 
 OUTPUT_CHANNELS: tuple[str, ...] = ("delta_amplitude_rad", "delta_phase_rad", "delta_impedance")
-
-
-def _int_in(name: str, v: Any, lo: int, hi: int) -> None:
-    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-        raise ValueError(f"{name}={v!r} must be an integer in [{lo}, {hi}]")
 
 
 @dataclass(frozen=True)
@@ -96,20 +92,20 @@ class OperatorConfig:
     max_delta_impedance: float = CorrectionBounds().impedance
 
     def __post_init__(self) -> None:
-        _int_in("n_channels", self.n_channels, 1, 1024)
-        _int_in("window", self.window, 1, 10_000)
-        _int_in("n_s", self.n_s, 4, 4096)
-        _int_in("width", self.width, 1, 1024)
-        _int_in("n_modes", self.n_modes, 1, self.n_s - 1)
-        _int_in("n_layers", self.n_layers, 0, 64)
-        _int_in("temporal_width", self.temporal_width, 1, 1024)
-        _int_in("temporal_kernel", self.temporal_kernel, 1, 64)
-        _int_in("projection_width", self.projection_width, 1, 1024)
+        check_int("n_channels", self.n_channels, 1, 1024)
+        check_int("window", self.window, 1, 10_000)
+        check_int("n_s", self.n_s, 4, 4096)
+        check_int("width", self.width, 1, 1024)
+        check_int("n_modes", self.n_modes, 1, self.n_s - 1)
+        check_int("n_layers", self.n_layers, 0, 64)
+        check_int("temporal_width", self.temporal_width, 1, 1024)
+        check_int("temporal_kernel", self.temporal_kernel, 1, 64)
+        check_int("projection_width", self.projection_width, 1, 1024)
         dil = tuple(self.temporal_dilations)
         if not dil:
             raise ValueError("temporal_dilations must hold at least one dilation")
         for d in dil:
-            _int_in("temporal_dilations[i]", d, 1, 1024)
+            check_int("temporal_dilations[i]", d, 1, 1024)
         object.__setattr__(self, "temporal_dilations", dil)
         if self.receptive_field > self.window:
             raise ValueError(

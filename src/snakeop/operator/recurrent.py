@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.config import known_kwargs
+from snakeop.core.errors import check_int, check_range
 
 import math
 from dataclasses import asdict, dataclass
@@ -54,13 +55,9 @@ class RecurrentConfig:
     def __post_init__(self) -> None:
         for name, lo, hi in (("n_channels", 1, 1024), ("n_s", 4, 4096), ("window", 1, 10_000),
                              ("n_joints", 1, 1024), ("hidden", 1, 4096), ("n_layers", 1, 16)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-                raise ValueError(f"{name}={v!r} must be an integer in [{lo}, {hi}]")
+            check_int(name, getattr(self, name), lo, hi)
         for name in ("max_delta_amplitude_rad", "max_delta_phase_rad", "max_delta_impedance"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0 < v <= 10:
-                raise ValueError(f"{name}={v!r} must be a number in (0, 10]")
+            check_range(name, getattr(self, name), 0.0, 10.0, lo_open=True)
 
     @property
     def bounds(self) -> tuple[float, float, float]:

@@ -25,6 +25,7 @@ tqdm bar only when asked. DAgger is driven from outside with `merge_training_set
 from __future__ import annotations
 
 from snakeop.core.config import known_kwargs
+from snakeop.core.errors import check_int, check_range
 
 import copy
 import csv
@@ -254,13 +255,6 @@ def training_set_from_arrays(
 # ---------------------------------------------------------------------------------
 # Configuration
 # ---------------------------------------------------------------------------------
-def _num(name: str, v: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-    ok = ok and (v > lo if lo_open else v >= lo) and v <= hi
-    if not ok:
-        raise ValueError(f"{name}={v!r} must be a number in {'(' if lo_open else '['}{lo}, {hi}]")
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     """Training hyper-parameters (shared by the operator and the recurrent baseline).
@@ -303,19 +297,17 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name, lo, hi in (("epochs", 1, 100_000), ("batch_size", 1, 1 << 20), ("patience", 1, 100_000),
                              ("num_threads", 1, 1024)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-                raise ValueError(f"{name}={v!r} must be an integer in [{lo}, {hi}]")
-        _num("lr", self.lr, 0.0, 10.0)
-        _num("lr_min_ratio", self.lr_min_ratio, 0.0, 1.0)
-        _num("weight_decay", self.weight_decay, 0.0, 10.0)
+            check_int(name, getattr(self, name), lo, hi)
+        check_range("lr", self.lr, 0.0, 10.0)
+        check_range("lr_min_ratio", self.lr_min_ratio, 0.0, 1.0)
+        check_range("weight_decay", self.weight_decay, 0.0, 10.0)
         for name in ("lambda_fit", "lambda_r", "lambda_p", "lambda_s", "lambda_e"):
-            _num(name, getattr(self, name), 0.0, 1e6)
-        _num("dropout_pressure_p", self.dropout_pressure_p, 0.0, 1.0)
-        _num("dropout_inertial_p", self.dropout_inertial_p, 0.0, 1.0)
-        _num("val_fraction", self.val_fraction, 0.0, 1.0, lo_open=True)
-        _num("min_delta", self.min_delta, 0.0, 1e6)
-        _num("grad_clip", self.grad_clip, 0.0, 1e6)
+            check_range(name, getattr(self, name), 0.0, 1e6)
+        check_range("dropout_pressure_p", self.dropout_pressure_p, 0.0, 1.0)
+        check_range("dropout_inertial_p", self.dropout_inertial_p, 0.0, 1.0)
+        check_range("val_fraction", self.val_fraction, 0.0, 1.0, lo_open=True)
+        check_range("min_delta", self.min_delta, 0.0, 1e6)
+        check_range("grad_clip", self.grad_clip, 0.0, 1e6)
         sb = (self.split_by,) if isinstance(self.split_by, str) else tuple(self.split_by)
         if not sb or not all(isinstance(k, str) for k in sb):
             raise ValueError(f"split_by={self.split_by!r} must be a context key or a tuple of keys")

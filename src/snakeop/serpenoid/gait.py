@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from snakeop.core.errors import check_range
 from snakeop.core.spec import SnakeSpec
 
 __all__ = [
@@ -70,9 +71,9 @@ class SerpenoidParams:
     offsets_rad: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        _check("amplitude_rad", self.amplitude_rad, 0.0, _MAX_AMPLITUDE_RAD)
-        _check("omega_rad_s", self.omega_rad_s, 0.0, _MAX_OMEGA_RAD_S, lo_open=True)
-        _check("phase_lag_rad", self.phase_lag_rad, -math.pi, math.pi)
+        check_range("amplitude_rad", self.amplitude_rad, 0.0, _MAX_AMPLITUDE_RAD)
+        check_range("omega_rad_s", self.omega_rad_s, 0.0, _MAX_OMEGA_RAD_S, lo_open=True)
+        check_range("phase_lag_rad", self.phase_lag_rad, -math.pi, math.pi)
         if self.offsets_rad is not None:
             b = np.asarray(self.offsets_rad, dtype=float)
             if b.ndim != 1 or b.size == 0:
@@ -116,14 +117,6 @@ class SerpenoidParams:
         if len(self.offsets_rad) != n_joints:
             raise ValueError(f"offsets_rad has {len(self.offsets_rad)} entries but n_joints={n_joints}")
         return np.asarray(self.offsets_rad, dtype=float)
-
-
-def _check(name: str, v: float, lo: float, hi: float, *, lo_open: bool = False) -> None:
-    if not isinstance(v, (int, float, np.floating, np.integer)) or isinstance(v, bool):
-        raise ValueError(f"{name} must be a number, got {v!r}")
-    ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
-    if not ok:
-        raise ValueError(f"{name}={v!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]")
 
 
 def joint_angles(params: SerpenoidParams, t: float | np.ndarray, n_joints: int) -> np.ndarray:
