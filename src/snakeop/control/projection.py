@@ -67,13 +67,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
 
@@ -178,12 +179,8 @@ class ProjectionConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ProjectionConfig":
-        """Build from a mapping; unknown keys raise ValueError listing the valid ones."""
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown ProjectionConfig key(s) {unknown}; valid: {sorted(names)}")
-        kw = dict(data)
+        """Build from a mapping; unknown keys raise SpecError listing the valid ones."""
+        kw = known_kwargs(cls, data)
         if isinstance(kw.get("joint_weights"), list):
             kw["joint_weights"] = tuple(kw["joint_weights"])
         return cls(**kw)

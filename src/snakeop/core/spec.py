@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from snakeop.core.config import known_kwargs
 from snakeop.core.provenance import short_hash
 from snakeop.core.errors import SpecError, check_int as _check_int, check_range as _check_range
 
@@ -350,11 +351,10 @@ class SnakeSpec:
 
 
 def _take(cls: type, data: dict[str, Any], where: str) -> dict[str, Any]:
-    names = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise SpecError(f"unknown key(s) in {where}: {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
-    out = dict(data)
+    try:
+        out = known_kwargs(cls, data)
+    except SpecError as exc:
+        raise SpecError(f"{where}: {exc}") from None
     for f in fields(cls):
         if f.name in out and isinstance(out[f.name], list):
             out[f.name] = tuple(out[f.name])

@@ -33,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from snakeop.dynamics import casadi_dynamics as cd
+from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_range
 from snakeop.core.spec import SnakeSpec
 
@@ -92,11 +93,8 @@ class WallContactParams:
 
     @classmethod
     def from_dict(cls, d: dict[str, float]) -> "WallContactParams":
-        """Build from a mapping; unknown keys are errors (ValueError)."""
-        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"unknown wall contact parameter(s): {', '.join(unknown)}")
-        return cls(**d)
+        """Build from a mapping; unknown keys are errors (SpecError)."""
+        return cls(**known_kwargs(cls, d))
 
 
 # ---------------------------------------------------------------------------------

@@ -16,11 +16,12 @@ so campaigns can store them beside each result.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from snakeop.core.config import known_kwargs
 from snakeop.core.spec import SpecError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -292,10 +293,10 @@ def disturbance_from_dict(d: dict[str, Any]) -> Disturbance:
     if kind not in _KINDS:
         raise SpecError(f"unknown disturbance kind {kind!r}: valid kinds are {', '.join(_KINDS)}")
     cls = _KINDS[kind]
-    names = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise SpecError(f"unknown key(s) for disturbance {kind!r}: {', '.join(unknown)}")
+    try:
+        d = known_kwargs(cls, d)
+    except SpecError as exc:
+        raise SpecError(f"disturbance {kind!r}: {exc}") from None
     if d.get("end_s") is None and "end_s" in d:
         d["end_s"] = math.inf
     return cls(**d)

@@ -26,6 +26,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from snakeop.core.config import known_kwargs
 from snakeop.core.provenance import short_hash
 from snakeop.core.spec import SnakeSpec, SpecError
 
@@ -113,11 +114,7 @@ class SceneParams:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SceneParams":
-        names = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise SpecError(f"unknown scene parameter(s): {', '.join(unknown)}")
-        return cls(**d)
+        return cls(**known_kwargs(cls, d))
 
 
 def _num(name: str, v: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:

@@ -61,7 +61,7 @@ import os
 import subprocess
 import tempfile
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -75,6 +75,7 @@ from snakeop.dynamics.scene import Scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 from snakeop.mpc_baselines.teacher import TeacherConfig, TeacherResult, check_label, roughness_matrix
 from snakeop.serpenoid import ImpedanceMap
+from snakeop.core.config import known_kwargs
 from snakeop.core.contract import SceneInfo
 from snakeop.core.provenance import short_hash
 from snakeop.control.fixed import fixed_serpenoid
@@ -176,11 +177,8 @@ class OCPConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "OCPConfig":
-        """Build from a mapping; unknown keys are errors (ValueError)."""
-        unknown = sorted(set(d) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown OCP setting(s): {', '.join(unknown)}")
-        return cls(**d)
+        """Build from a mapping; unknown keys are errors (SpecError)."""
+        return cls(**known_kwargs(cls, d))
 
 
 # ---------------------------------------------------------------------------------

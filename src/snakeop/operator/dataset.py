@@ -47,6 +47,8 @@ from typing import Any
 
 import h5py
 import numpy as np
+from snakeop.core.config import known_kwargs
+from snakeop.core.errors import SpecError
 from snakeop.core.provenance import code_version, sha256_file, sha256_text
 from snakeop.core.spec import SnakeSpec
 
@@ -186,16 +188,12 @@ class DatasetSchema:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "DatasetSchema":
-        unknown = set(data) - {"fields", "constants"}
-        if unknown:
-            raise ValueError(f"unknown schema keys: {', '.join(sorted(unknown))}")
+        d = known_kwargs(cls, data)
         fields_ = []
-        for f in data["fields"]:
-            extra = set(f) - {"name", "dtype", "shape", "doc"}
-            if extra:
-                raise ValueError(f"unknown keys in field {f.get('name')!r}: {', '.join(sorted(extra))}")
+        for f in d["fields"]:
+            f = known_kwargs(FieldSpec, f)
             fields_.append(FieldSpec(f["name"], f["dtype"], tuple(f.get("shape", ())), f.get("doc", "")))
-        return cls(tuple(fields_), data.get("constants", {}))
+        return cls(tuple(fields_), d.get("constants", {}))
 
     def fingerprint(self) -> str:
         """sha256 of the canonical JSON of fields (names, dtypes, shapes) and constants."""
@@ -456,11 +454,11 @@ class ChunkInfo:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "ChunkInfo":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise DatasetError(f"manifest chunk entry has unknown keys: {', '.join(sorted(unknown))}")
-        return cls(**data)
+        try:
+            kw = known_kwargs(cls, data)
+        except SpecError as exc:
+            raise DatasetError(f"manifest chunk entry: {exc}") from None
+        return cls(**kw)
 
 
 def chunk_file_name(chunk_id: int) -> str:

@@ -33,7 +33,9 @@ from typing import Sequence
 
 import numpy as np
 
+from snakeop.core.config import known_kwargs
 from snakeop.core.contract import Observation
+from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
 
 __all__ = [
@@ -265,16 +267,11 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, data: dict) -> "Calibration":
-        if not isinstance(data, dict):
-            raise ValueError("a calibration must be a mapping")
-        names = {"no_load_current_a", "encoder_offset_rad", "pressure_offset_n", "accel_static_m_s2", "spec_hash"}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) in calibration: {', '.join(unknown)} (valid: {', '.join(sorted(names))})")
-        missing = sorted(names - {"spec_hash"} - set(data))
+        kw = known_kwargs(cls, data)
+        missing = sorted({"no_load_current_a", "encoder_offset_rad", "pressure_offset_n", "accel_static_m_s2"} - set(kw))
         if missing:
-            raise ValueError(f"calibration is missing key(s): {', '.join(missing)}")
-        return cls(**data)
+            raise SpecError(f"calibration is missing key(s): {', '.join(missing)}")
+        return cls(**kw)
 
     def save(self, path: str | Path) -> Path:
         """Write the calibration as JSON."""

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_range
 from snakeop.core.spec import SnakeSpec
 
@@ -91,11 +92,7 @@ class SerpenoidParams:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "SerpenoidParams":
         """Build from a mapping; unknown keys are errors."""
-        names = {"amplitude_rad", "omega_rad_s", "phase_lag_rad", "offsets_rad"}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) in SerpenoidParams: {', '.join(unknown)} (valid: {sorted(names)})")
-        return cls(**data)
+        return cls(**known_kwargs(cls, data))
 
     def to_dict(self) -> dict[str, Any]:
         return {"amplitude_rad": self.amplitude_rad, "omega_rad_s": self.omega_rad_s,
