@@ -113,6 +113,7 @@ from typing import Any, Mapping
 import numpy as np
 from scipy.signal import hilbert
 
+from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
 
 __all__ = [
@@ -510,20 +511,20 @@ def phase_smoothness(q: np.ndarray, dt: float, *, edge_trim_frac: float = 0.1,
 def strip_layout(meta: Mapping[str, Any], spec: SnakeSpec) -> tuple[np.ndarray, np.ndarray]:
     """Link index and side (+1 left, −1 right) of each pressure strip.
 
-    Uses ``meta["strip_names"]`` if present (names ``strip<link>_<side>``), else the spec's.
+    The layout is the spec's (`SnakeSpec.strip_links`, `SnakeSpec.strip_sides`); a trace
+    that records ``meta["strip_names"]`` must agree with it.
+
+    Raises:
+        SpecError: the trace's strip names differ from the spec's, or a side is neither left nor right.
     """
-    names = meta.get("strip_names") or spec.strip_names
-    links, sides = [], []
-    for nm in names:
-        try:
-            head, side = str(nm).split("_")
-            links.append(int(head.removeprefix("strip")))
-        except ValueError as exc:
-            raise ValueError(f"strip name {nm!r} is not of the form 'strip<link>_<left|right>'") from exc
-        if side not in ("left", "right"):
-            raise ValueError(f"strip name {nm!r}: side must be 'left' or 'right'")
-        sides.append(1 if side == "left" else -1)
-    return np.asarray(links, dtype=int), np.asarray(sides, dtype=int)
+    names = meta.get("strip_names")
+    if names and tuple(map(str, names)) != tuple(spec.strip_names):
+        raise SpecError(f"trace strip_names {list(names)} do not match the spec's {list(spec.strip_names)}")
+    bad = sorted(set(spec.strip_sides) - {"left", "right"})
+    if bad:
+        raise SpecError(f"strip sides must be 'left' or 'right', the spec has {bad}")
+    sides = [1 if side == "left" else -1 for side in spec.strip_sides]
+    return np.asarray(spec.strip_links, dtype=int), np.asarray(sides, dtype=int)
 
 
 def contact_balance(pressure: np.ndarray, sides: np.ndarray, *, contact_threshold_n: float = 0.5) -> float:

@@ -164,9 +164,8 @@ class SafetySupervisor:
         self.n = spec.n_joints
         nj = self.n
         # strip -> link -> the joints at its two ends (link k sits between joints k-1 and k).
-        sides = len(spec.sensors.pressure_strip_sides)
-        links = np.repeat(np.asarray(spec.instrumented_links, dtype=int), sides)
-        self._strip_joints = [sorted({j for j in (k - 1, k) if 0 <= j < nj}) for k in links]
+        w = spec.strip_to_joint_matrix()
+        self._strip_joints = [np.flatnonzero(w[:, s]).tolist() for s in range(w.shape[1])]
         r = config.neighbourhood_joints
         d = np.abs(np.arange(nj)[:, None] - np.arange(nj)[None, :]).astype(float)
         self._kernel = 0.5 * (1.0 + np.cos(np.pi * d / (r + 1))) * (d <= r)  # (joint, offender)

@@ -278,9 +278,7 @@ class DisabledModule(Disturbance):
         obs.accel[k] = np.nan
         if k < spec.n_joints:
             obs.q[k] = obs.qd[k] = obs.current[k] = np.nan
-        for idx, name in enumerate(spec.strip_names):
-            if name.startswith(f"strip{k}_"):
-                obs.pressure[idx] = np.nan
+        obs.pressure[np.asarray(spec.strip_links, dtype=int) == k] = np.nan
 
 
 _KINDS = {c.kind: c for c in (SensorNoise, ChannelDropout, Spikes, BiasDrift, ActuatorHeating, YawImpulse,

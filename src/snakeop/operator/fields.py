@@ -225,7 +225,7 @@ class Calibration:
         acc = np.stack([np.asarray(o.accel, float) for o in observations])
         ok = np.stack([np.asarray(o.module_ok, bool) for o in observations])
         joint_ok = ok[:, 1:]
-        strip_ok = ok[:, np.repeat(np.asarray(spec.instrumented_links), len(spec.sensors.pressure_strip_sides))]
+        strip_ok = ok[:, np.asarray(spec.strip_links, dtype=int)]
 
         def masked_mean(x: np.ndarray, valid: np.ndarray, fallback: np.ndarray) -> np.ndarray:
             valid = valid & np.isfinite(x)
