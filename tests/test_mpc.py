@@ -21,7 +21,7 @@ from snakeop.mpc_baselines.mpc import (
     MPCConfig,
     PrivilegedMPC,
     ProprioceptiveMPC,
-    envelope_width,
+    principal_axis_width,
     mpc_privileged,
     mpc_proprio,
     proprioceptive_state,
@@ -89,17 +89,17 @@ def test_proprio_mpc_traversal_and_width(scene):
     assert len(ctrl.plans) >= 1
 
 
-def test_envelope_width_exact():
+def test_principal_axis_width_exact():
     spec = SnakeSpec()
     # a straight body is exactly one diameter wide
-    assert envelope_width(np.zeros(spec.n_joints), spec) == pytest.approx(spec.diameter_m, abs=1e-12)
+    assert principal_axis_width(np.zeros(spec.n_joints), spec) == pytest.approx(spec.diameter_m, abs=1e-12)
     # a zig-zag: headings 0, -2a, 0, -2a, ... (±a about an axis at -a): the 17 axis points
     # alternate between two rows l sin(a) apart whose x-means coincide, so the principal
     # axis is exactly parallel to the rows
     a = 0.3
     q = np.array([(-1) ** (i + 1) * 2 * a for i in range(spec.n_joints)])
     expect = spec.link_length_m * math.sin(a) + spec.diameter_m
-    assert envelope_width(q, spec) == pytest.approx(expect, abs=1e-12)
+    assert principal_axis_width(q, spec) == pytest.approx(expect, abs=1e-12)
 
 
 def test_proprioceptive_state_reconstruction(scene):
@@ -120,7 +120,7 @@ def test_proprioceptive_state_reconstruction(scene):
                            + [(spec.n_links - 1, -spec.link_length_m, 0.0)], spec)
     _, lat, _ = scene.centreline.project(P)
     assert lat.max() + lat.min() == pytest.approx(0.0, abs=2e-3)
-    assert lat.max() - lat.min() + spec.diameter_m == pytest.approx(envelope_width(q, spec), abs=2e-3)
+    assert lat.max() - lat.min() + spec.diameter_m == pytest.approx(principal_axis_width(q, spec), abs=2e-3)
 
 
 def test_privileged_mpc_with_the_ocp_teacher(scene):

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig, pressure_concentration
+from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig, peak_strip_load
 from snakeop.core.spec import SnakeSpec
 
 SPEC = SnakeSpec()
@@ -125,7 +125,7 @@ def test_pressure_causes_peak_and_share():
     sup3 = SafetySupervisor(SPEC, CFG)
     q = np.full(NS, 0.01)
     q[0] = 0.5
-    mx, share, k = pressure_concentration(q)
+    mx, share, k = peak_strip_load(q)
     assert (mx, k) == (0.5, 0) and share == pytest.approx(0.5 / (0.5 + 0.01 * (NS - 1)))
     acts, _ = run(sup3, 10, pressure=q)
     assert acts[-1].active and sup3.events[0]["joints"] == [0]

@@ -552,6 +552,9 @@ def pressure_concentration(pressure: np.ndarray, links: np.ndarray, n_links: int
                            max_safe_load_n: float) -> dict[str, float]:
     """Mean over time of each body third's largest strip load ÷ the safe skin load.
 
+    (The paper's pressure concentration index, Fig. 9b; the supervisor's instantaneous
+    per-strip reading is `snakeop.control.supervisor.peak_strip_load`.)
+
     Args:
         pressure: (T, n_strips) strip loads (N).
         links: (n_strips,) link index of each strip.

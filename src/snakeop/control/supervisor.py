@@ -1,4 +1,4 @@
-"""The safety supervisor: current saturation, pressure concentration and lack of progress.
+"""The safety supervisor: current saturation, a peak strip load and lack of progress.
 
 Each control tick it reads proprioceptive summaries only. When a limit is exceeded for
 long enough it intervenes as the paper describes: it ramps the wave amplitude down
@@ -37,7 +37,7 @@ import numpy as np
 
 from snakeop.core.spec import SnakeSpec
 
-__all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "pressure_concentration", "CAUSES"]
+__all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "peak_strip_load", "CAUSES"]
 
 CAUSES = ("current", "pressure", "progress")
 
@@ -52,7 +52,7 @@ class SupervisorConfig:
         pressure_enter, pressure_exit: strip load / max safe skin load enter / exit levels.
         share_enter, share_exit: most loaded strip's share of the total pressure.
         share_min_load: the share rule applies only when the top strip carries at least
-            this fraction of the max safe load (a light touch is no concentration).
+            this fraction of the max safe load (a light touch does not count).
         pressure_time_s: how long a pressure condition must hold (rejects single spikes).
         progress_enter: progress estimate below which there is no progress.
         progress_time_s: how long progress must be missing (w).
@@ -124,8 +124,11 @@ class SupervisorAction:
     active: bool
 
 
-def pressure_concentration(pressure_norm: np.ndarray) -> tuple[float, float, int]:
-    """Concentration of a strip pressure vector normalised by the max safe skin load.
+def peak_strip_load(pressure_norm: np.ndarray) -> tuple[float, float, int]:
+    """The most loaded strip of one tick: its normalised load, its share of the total, its index.
+
+    (An instantaneous per-strip reading for the supervisor's ``pressure`` cause; not the
+    per-body-third, time-averaged `snakeop.analysis.metrics.pressure_concentration`.)
 
     Args:
         pressure_norm: (n_strips,) strip load / max safe skin load; NaN strips are ignored,
@@ -289,7 +292,7 @@ class SafetySupervisor:
             p = np.asarray(pressure_norm, dtype=float).reshape(-1)
             if p.shape != (len(self._strip_joints),):
                 raise ValueError(f"pressure_norm must have shape ({len(self._strip_joints)},), got {p.shape}")
-            pmax, share, k = pressure_concentration(p)
+            pmax, share, k = peak_strip_load(p)
             if k >= 0:
                 enter = pmax > c.pressure_enter or (pmax >= c.share_min_load and share > c.share_enter)
                 exit_ok = pmax < c.pressure_exit and (share < c.share_exit or pmax < c.share_min_load)

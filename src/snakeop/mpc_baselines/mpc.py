@@ -11,8 +11,8 @@ joints, and re-plans every ``replan_s`` seconds from a copy of the pipeline's ga
   reference, not a competitor: it sees the geometry and simulates the true plant.
 * `ProprioceptiveMPC`: no privileged information. It estimates the passage width from
   what the robot senses — when pressure strips on BOTH sides report contact, the body's
-  lateral envelope (forward kinematics of the encoder angles, principal axis of the body,
-  plus the diameter) spans the passage — and plans in a straight channel of that width,
+  lateral extent (`principal_axis_width`: forward kinematics of the encoder angles,
+  principal axis of the body, plus the diameter) spans the passage — and plans in a straight channel of that width,
   on a MuJoCo copy whose state is reconstructed from proprioception (joint angles and
   rates from the encoders, the body placed on the channel centreline, base at rest).
 
@@ -42,7 +42,7 @@ from snakeop.dynamics.scene import Scene, SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, PlantState
 from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig
 
-__all__ = ["MPCConfig", "PrivilegedMPC", "ProprioceptiveMPC", "envelope_width", "mpc_privileged", "mpc_proprio",
+__all__ = ["MPCConfig", "PrivilegedMPC", "ProprioceptiveMPC", "principal_axis_width", "mpc_privileged", "mpc_proprio",
            "proprioceptive_state"]
 
 TEACHERS = ("shooting", "ocp")
@@ -205,8 +205,11 @@ def _principal_frame(P: np.ndarray) -> tuple[np.ndarray, float]:
     return c, math.atan2(d[1], d[0])
 
 
-def envelope_width(q_joints: np.ndarray, spec) -> float:
+def principal_axis_width(q_joints: np.ndarray, spec) -> float:
     """Lateral extent of the body (m) across its principal axis, diameter included.
+
+    An instantaneous measurement from joint angles (one pose); not the gait-design
+    `snakeop.serpenoid.gait.envelope_width`, the maximum over a commanded gait period.
 
     Args:
         q_joints: (n_joints,) joint angles (rad), e.g. encoder readings (NaN = 0).
@@ -306,7 +309,7 @@ class ProprioceptiveMPC(_PlanningMixin):
 
     @property
     def width_estimate_m(self) -> float | None:
-        """Running median of the envelope widths measured while both sides touched (m), or None."""
+        """Running median of the principal-axis widths measured while both sides touched (m), or None."""
         return self._w_est
 
     def _update_width(self, obs: Observation) -> None:
@@ -317,13 +320,13 @@ class ProprioceptiveMPC(_PlanningMixin):
         if np.any(p[self._left] > thr) and np.any(p[self._right] > thr):
             q = np.asarray(obs.q, dtype=float)
             if np.all(np.isfinite(q)):
-                self._widths.append(envelope_width(q, self.spec))
+                self._widths.append(principal_axis_width(q, self.spec))
                 self.width_samples += 1
                 self._w_est = float(np.median(self._widths))
 
     def _teacher_for(self, width: float, q: np.ndarray):
         sp, cfg = self.spec, self.config
-        kap = max(width, envelope_width(q, sp) + 0.004) / sp.diameter_m
+        kap = max(width, principal_axis_width(q, sp) + 0.004) / sp.diameter_m
         kap = float(np.clip(cfg.clearance_step * math.ceil(kap / cfg.clearance_step - 1e-9), 1.02, 5.0))
         if kap not in self._teachers:
             if len(self._teachers) >= 4:

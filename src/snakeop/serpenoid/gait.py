@@ -189,6 +189,9 @@ def _widths(pts: np.ndarray, axis: np.ndarray) -> np.ndarray:
 def envelope_width(params: SerpenoidParams, spec: SnakeSpec, *, n_samples: int = 96) -> float:
     """Lateral extent of the moving body: what must fit inside a passage (m).
 
+    A gait-design quantity (from the commanded parameters, maximum over a period); the
+    MPC's one-pose measurement from joint angles is `snakeop.mpc_baselines.mpc.principal_axis_width`.
+
     The width at time t is the spread of the joint and end points perpendicular to
     the body's mean axis (`mean_axis_angle`, the axis of the passage the gait would
     travel along); a capsule body adds its diameter (the polyline's extremes are at its
