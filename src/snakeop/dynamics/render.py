@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import Scene
 
 __all__ = ["draw_scene", "save_scene_png", "save_traversal_gif", "body_polyline"]
@@ -87,8 +88,6 @@ def save_scene_png(scene: Scene, path: str | Path, link_pose: np.ndarray | None 
     import matplotlib.pyplot as plt
 
     if link_pose is None:
-        from snakeop.dynamics.rig import Rig
-
         link_pose = Rig(scene, sensor_noise=False).link_poses()
     (x0, x1), (y0, y1) = _limits(scene)
     aspect = (y1 - y0) / (x1 - x0)

@@ -19,9 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
+from snakeop.analysis.metrics import summarise
 from snakeop.core.provenance import code_version
 from snakeop.core.contract import Controller
 from snakeop.control.loop import LoopConfig, Traversal, run_traversal
+from snakeop.dynamics.render import save_traversal_gif
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import Scene, mjcf_hash
 
@@ -52,8 +54,6 @@ def save_traversal(tr: Traversal, scene: Scene, out: Path, *, gif: bool = True, 
     (out / "events.json").write_text(json.dumps(_jsonable(tr.events), indent=2))
     (out / "scene.xml").write_text(scene.xml)
     if gif:
-        from snakeop.dynamics.render import save_traversal_gif
-
         save_traversal_gif(scene, tr.log["link_pose"], out / "traversal.gif", t=tr.log["t"])
     return out
 
@@ -76,8 +76,6 @@ def run_and_save(scene: Scene, controller: Controller, out: Path, *, seed: int =
                "progress_m": float(tr.log["head_s"][-1]), "time_s": float(tr.log["t"][-1]),
                "energy_j": float(tr.meta["energy_j"])}
     try:
-        from snakeop.analysis.metrics import summarise
-
         summary.update(summarise(tr.log, tr.meta))
     except Exception as exc:  # metrics are a report, never a reason to lose the run
         summary["metrics_error"] = repr(exc)

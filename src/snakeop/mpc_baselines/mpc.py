@@ -40,6 +40,7 @@ from snakeop.dynamics import casadi_dynamics as cd
 from snakeop.dynamics.pinocchio_model import base_pose_from_mujoco
 from snakeop.dynamics.scene import Scene, SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, PlantState
+from snakeop.mpc_baselines.ocp import OCPConfig, OCPTeacher
 from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig
 
 __all__ = ["MPCConfig", "PrivilegedMPC", "ProprioceptiveMPC", "principal_axis_width", "mpc_privileged", "mpc_proprio",
@@ -92,16 +93,12 @@ class MPCConfig:
         if not 0 < self.friction_guess <= 2:
             raise ValueError(f"friction_guess={self.friction_guess!r} is outside its valid range (0, 2]")
         if self.ocp:
-            from snakeop.mpc_baselines.ocp import OCPConfig
-
             OCPConfig.from_dict(dict(self.ocp))  # validates the keys
 
 
 def _make_teacher(scene: Scene, cfg: MPCConfig):
     basis = FieldBasis(n_coef=cfg.n_coef)
     if cfg.teacher == "ocp":
-        from snakeop.mpc_baselines.ocp import OCPConfig, OCPTeacher
-
         return OCPTeacher(scene, config=cfg.teacher_config, basis=basis, ocp=OCPConfig.from_dict(dict(cfg.ocp)))
     return ShootingTeacher(scene, config=cfg.teacher_config, basis=basis)
 

@@ -74,7 +74,8 @@ from snakeop.dynamics.pinocchio_model import from_mujoco_state
 from snakeop.dynamics.scene import Scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 from snakeop.mpc_baselines.teacher import TeacherConfig, TeacherResult, check_label, roughness_matrix
-from snakeop.serpenoid import ImpedanceMap
+from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
+from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.config import known_kwargs
 from snakeop.core.contract import SceneInfo
 from snakeop.core.provenance import short_hash
@@ -542,9 +543,6 @@ class OCPTeacher:
         self.ocp = ocp
         self.basis = basis or FieldBasis(n_coef=config.n_coef)
         if gait_template is None:
-            from snakeop.core.bounds import CorrectionBounds
-            from snakeop.serpenoid import CorrectedGait, SerpenoidParams
-
             gait_template = CorrectedGait(self.spec, SerpenoidParams.from_spec(self.spec), bounds=CorrectionBounds())
         self._gait_sig = self._gait_signature(gait_template)
         t_build = time.perf_counter()

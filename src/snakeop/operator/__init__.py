@@ -35,7 +35,7 @@ __all__ = [
 
 def __getattr__(name):  # export needs onnx (optional): import it on first use
     if name in ("export_onnx", "verify_onnx", "read_onnx_metadata"):
-        from snakeop.operator import export
+        from snakeop.operator import export  # lazy: export needs onnx, an optional dependency
 
         return getattr(export, name)
     raise AttributeError(f"module 'snakeop.operator' has no attribute {name!r}")

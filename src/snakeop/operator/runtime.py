@@ -240,7 +240,8 @@ class OperatorRuntime:
                 raise ValueError("backend='fast' supports the operator only (kind='operator')")
             self.fast = FastOperator(self.model)
         elif backend == "onnx":
-            from snakeop.operator.export import INPUT_NAME, OUTPUT_NAME, export_onnx, onnx_session
+            from snakeop.operator.export import (  # lazy: onnx is an optional dependency
+                INPUT_NAME, OUTPUT_NAME, export_onnx, onnx_session)
 
             if onnx_path is None or (onnx_step_path is None and self.kind == "operator"):
                 self._tmp = tempfile.TemporaryDirectory()
