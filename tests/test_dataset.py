@@ -309,7 +309,7 @@ _CHILD = textwrap.dedent(
     import sys, time, pathlib
     sys.path.insert(0, {tests_dir!r})
     import h5py
-    import snakeop.operator.dataset as ds
+    import snakeop.operator.dataset.files as ds
     from test_dataset import new_writer, make_samples, small_schema
 
     path, mode, signal_file = sys.argv[1], sys.argv[2], pathlib.Path(sys.argv[3])
