@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"snakeop {args.cmd}: interrupted", file=sys.stderr)
         return 130
     except RuntimeError as exc:
-        from snakeop.experiments.parallel import TaskError
+        from snakeop.experiments.parallel import TaskError  # lazy: keeps `snakeop --help` fast
 
         if not isinstance(exc, TaskError):
             raise

@@ -22,7 +22,7 @@ class UserError(ValueError):
 
 def scene_arguments(p: argparse.ArgumentParser) -> None:
     """The scene flags of ``scene`` and ``run``; defaults are `SceneParams`' own."""
-    from snakeop.dynamics.scene import FIXTURES, SceneParams
+    from snakeop.dynamics.scene import FIXTURES, SceneParams  # lazy: _common loads for --help
 
     d = SceneParams()
     p.add_argument("--fixture", default=d.fixture, help=" | ".join(FIXTURES))
@@ -39,8 +39,8 @@ def scene_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def scene_from(args: argparse.Namespace):
-    from snakeop.core.spec import SnakeSpec
-    from snakeop.dynamics.scene import SceneParams, build_scene
+    from snakeop.core.spec import SnakeSpec  # lazy: _common loads for --help
+    from snakeop.dynamics.scene import SceneParams, build_scene  # lazy: _common loads for --help
 
     spec = SnakeSpec.load(args.spec) if args.spec else SnakeSpec()
     params = SceneParams(fixture=args.fixture, clearance=args.clearance, friction=args.friction,
@@ -53,13 +53,13 @@ def load_gait_arg(path: str | Path | None):
     """``--gait FILE`` as a `SerpenoidParams` (None when not given)."""
     if path is None:
         return None
-    from snakeop.serpenoid.gait_file import load_gait
+    from snakeop.serpenoid.gait_file import load_gait  # lazy: _common loads for --help
 
     return load_gait(path)
 
 
 def backend_arguments(p: argparse.ArgumentParser, *, workers_default: int | None = None) -> None:
-    from snakeop.experiments.parallel import BACKENDS
+    from snakeop.experiments.parallel import BACKENDS  # lazy: _common loads for --help
 
     p.add_argument("--workers", type=int, default=workers_default,
                    help="processes (local; 1 runs inline) or tasks in flight (ray); default: "
@@ -95,7 +95,7 @@ def progress_kind(args: argparse.Namespace) -> str | None:
 def meter(kind: str | None, desc: str) -> Any:
     """A fresh `snakeop.experiments.parallel` progress argument of a kind (None, "tqdm", "text")."""
     if kind == "text":
-        from snakeop.experiments.parallel import TextProgress
+        from snakeop.experiments.parallel import TextProgress  # lazy: _common loads for --help
 
         return TextProgress(desc=desc, min_interval_s=5.0)
     if kind not in (None, "tqdm"):

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import inspect
 import json
+from snakeop.experiments.bench import bench_sim
 
 
 def _default_duration() -> float:
-    from snakeop.experiments.bench import bench_sim
 
     return inspect.signature(bench_sim).parameters["duration_s"].default
 
@@ -20,7 +20,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from snakeop.experiments.bench import bench_sim
 
     res = bench_sim(duration_s=args.duration)
     print(json.dumps(res, indent=None if args.json else 2))

@@ -10,6 +10,14 @@ from pathlib import Path
 from typing import Any
 
 from snakeop.cli._common import csv, meter, progress_kind, writable_dir
+from snakeop.dynamics.render import save_scene_png
+from snakeop.dynamics.scene import FIXTURES, SceneParams, build_scene
+from snakeop.experiments.campaign import elbow_length_m
+from snakeop.analysis.figures import plot_correction_contour
+from snakeop.analysis.report import write_report
+from snakeop.control.registry import CONTROLLERS
+from snakeop.experiments.campaign import CampaignConfig, LimitConfig, ScenarioSpace, preset, run_campaign
+from snakeop.experiments.campaign import run_physical_limit
 
 __all__ = ["add_arguments", "run", "run_demo"]
 
@@ -17,9 +25,6 @@ _DEMO_CLEARANCE = 1.4
 
 
 def _demo_scenes(out: Path) -> list[str]:
-    from snakeop.dynamics.render import save_scene_png
-    from snakeop.dynamics.scene import FIXTURES, SceneParams, build_scene
-    from snakeop.experiments.campaign import elbow_length_m
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -36,7 +41,6 @@ def _contours(traces: list[str], fig_dir: Path) -> list[str]:
     """Fig. 6a per controller from the saved elbow traces (all-zero corrections skipped)."""
     import numpy as np
 
-    from snakeop.analysis.figures import plot_correction_contour
 
     out = []
     for tp in sorted(traces):
@@ -72,10 +76,6 @@ def run_demo(out: str | Path = "demo_out", *, fast: bool = False, workers: int |
         ``report``, ``contours``, ``wall_s``.
     """
 
-    from snakeop.analysis.report import write_report
-    from snakeop.control.registry import CONTROLLERS
-    from snakeop.experiments.campaign import CampaignConfig, LimitConfig, ScenarioSpace, preset, run_campaign
-    from snakeop.experiments.campaign import run_physical_limit
 
     t0 = time.perf_counter()
     out = Path(out)

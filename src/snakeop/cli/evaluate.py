@@ -9,13 +9,16 @@ from pathlib import Path
 from typing import Any
 
 from snakeop.cli._common import UserError, backend_arguments, csv, load_gait_arg, progress
+from snakeop.experiments.campaign import PRESETS
+from snakeop.experiments.campaign import preset
+from snakeop.experiments.campaign import run_campaign
+from snakeop.analysis.report import write_report
 
 # shown in --help; tests check that it is accepted as is
 CONTROLLER_KWARGS_EXAMPLE = '{"mpc_proprio": {"horizon_s": 1.5, "population": 6}, "gano": {"backend": "torch"}}'
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snakeop.experiments.campaign import PRESETS
 
     p.add_argument("--preset", default=PRESETS[0], choices=PRESETS)
     p.add_argument("--controllers", default=None, help="comma-separated controller names (default: all registered)")
@@ -39,8 +42,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from(args: argparse.Namespace):
     """The `CampaignConfig` of the parsed arguments (the preset's values unless given)."""
-    from snakeop.experiments.campaign import preset
-
     out = Path(args.out) if args.out else Path("runs") / (args.name or args.preset)
     kw: dict[str, Any] = dict(out_dir=str(out), store_path=str(args.store or out / "results.sqlite"),
                               backend=args.backend, address=args.address)
@@ -66,7 +67,6 @@ def config_from(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from snakeop.experiments.campaign import run_campaign
 
     cfg = config_from(args)
     print(f"campaign {cfg.name!r}: {cfg.n_scenarios} scenarios × {len(cfg.controllers)} controllers "
@@ -80,8 +80,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"snakeop evaluate: {res.n_claimed_elsewhere} trials are being run by another process "
               f"({', '.join(res.claim_owners)}); rerun when it has finished", file=sys.stderr)
     if args.report and res.n_skipped + res.n_new > 0:
-        from snakeop.analysis.report import write_report
-
         rep = write_report(cfg.store_path, Path(cfg.out_dir) / "report", campaign=cfg.name)
         print(f"report: {rep.report_md}")
     return 0 if res.complete else 1

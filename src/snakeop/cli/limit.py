@@ -7,10 +7,11 @@ from pathlib import Path
 from typing import Any
 
 from snakeop.cli._common import backend_arguments, csv, floats, progress, writable_dir
+from snakeop.experiments.campaign import LimitConfig
+from snakeop.experiments.campaign import LimitConfig, run_physical_limit
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snakeop.experiments.campaign import LimitConfig
 
     d = LimitConfig()
     p.add_argument("--fixtures", default=None, help=f"comma-separated fixtures (default: {','.join(d.fixtures)})")
@@ -27,7 +28,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from snakeop.experiments.campaign import LimitConfig, run_physical_limit
 
     kw: dict[str, Any] = dict(friction=args.friction, population=args.population, iterations=args.iterations,
                               horizon_s=args.horizon, seed=args.seed)

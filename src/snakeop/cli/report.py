@@ -7,10 +7,11 @@ import inspect
 from pathlib import Path
 
 from snakeop.cli._common import writable_dir
+from snakeop.analysis.report import write_report
+from snakeop.analysis.store import ResultsStore
 
 
 def _defaults() -> dict:
-    from snakeop.analysis.report import write_report
 
     return {k: v.default for k, v in inspect.signature(write_report).parameters.items()
             if v.default is not inspect.Parameter.empty}
@@ -28,8 +29,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from snakeop.analysis.report import write_report
-    from snakeop.analysis.store import ResultsStore
 
     # a reader never writes its input: validate read-only (a 0-byte or foreign file stays untouched)
     with ResultsStore(args.store, readonly=True) as st:

@@ -7,10 +7,12 @@ import json
 import math
 
 from snakeop.cli._common import UserError, load_gait_arg, scene_arguments, scene_from, writable_dir
+from snakeop.control.loop import LoopConfig
+from snakeop.control.registry import make_controller
+from snakeop.experiments.runlog import run_and_save
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snakeop.control.loop import LoopConfig
 
     scene_arguments(p)
     p.add_argument("--controller", default="fixed", help="a registered controller name (see `snakeop evaluate`)")
@@ -25,8 +27,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from snakeop.control.loop import LoopConfig
-    from snakeop.control.registry import make_controller
 
     if not (math.isfinite(args.time_limit) and args.time_limit > 0):
         raise UserError(f"--time-limit must be a finite number of seconds > 0, got {args.time_limit!r}")
@@ -49,7 +49,6 @@ def run(args: argparse.Namespace) -> int:
     except TypeError as exc:
         raise UserError(f"controller {args.controller!r}: {exc}") from None
 
-    from snakeop.experiments.runlog import run_and_save
 
     res = run_and_save(scene, ctrl, out, seed=args.seed, config=config, gif=not args.no_gif)
     print(json.dumps(res, indent=2))

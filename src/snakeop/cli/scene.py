@@ -6,6 +6,12 @@ import argparse
 import math
 
 from snakeop.cli._common import UserError, scene_arguments, scene_from, writable_file
+from snakeop.control.loop import LoopConfig
+from snakeop.dynamics.render import save_scene_png
+from snakeop.control.fixed import OpenLoopSerpenoid
+from snakeop.control.loop import run_traversal
+from snakeop.dynamics.render import save_traversal_gif
+from snakeop.dynamics.rig import Rig
 
 # the GIF rollout is a preview, not a trial: shorter than a trial's `LoopConfig().time_limit_s`
 GIF_DURATION_S = 10.0
@@ -22,7 +28,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from snakeop.control.loop import LoopConfig
 
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise UserError(f"--duration must be a finite number of seconds > 0, got {args.duration!r}")
@@ -34,15 +39,8 @@ def run(args: argparse.Namespace) -> int:
     out.write_text(scene.xml)
     print(f"wrote {out} (MJCF, {len(scene.xml)} bytes; width {scene.width_m * 1000:.1f} mm)")
     if png:
-        from snakeop.dynamics.render import save_scene_png
-
         print(f"wrote {save_scene_png(scene, png)}")
     if gif:
-        from snakeop.control.fixed import OpenLoopSerpenoid
-        from snakeop.control.loop import run_traversal
-        from snakeop.dynamics.render import save_traversal_gif
-        from snakeop.dynamics.rig import Rig
-
         tr = run_traversal(Rig(scene, seed=args.seed), OpenLoopSerpenoid(), config=loop)
         print(f"wrote {save_traversal_gif(scene, tr.log['link_pose'], Path(gif), t=tr.log['t'])} "
               f"(nominal gait, {tr.log['t'][-1]:.1f} s, progress {tr.log['head_s'][-1]:+.3f} m)")

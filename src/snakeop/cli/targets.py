@@ -6,10 +6,12 @@ import argparse
 import json
 
 from snakeop.cli._common import backend_arguments, writable_dir
+from snakeop.experiments.targets import TargetsConfig
+from snakeop.experiments.targets import TargetsConfig, generate_targets
+from snakeop.operator.dataset import DatasetReader
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snakeop.experiments.targets import TargetsConfig
 
     d = TargetsConfig()
     tc = d.teacher_config
@@ -33,8 +35,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from snakeop.experiments.targets import TargetsConfig, generate_targets
-    from snakeop.operator.dataset import DatasetReader
 
     d = TargetsConfig()
     tc = replace(d.teacher_config, horizon_s=args.horizon, skip_s=min(d.teacher_config.skip_s, 0.3 * args.horizon),

@@ -1,4 +1,4 @@
-"""The safety supervisor: current saturation, pressure concentration and lack of progress.
+"""The safety supervisor: current saturation, a peak strip load and lack of progress.
 
 Each control tick it reads proprioceptive summaries only. When a limit is exceeded for
 long enough it intervenes as the paper describes: it ramps the wave amplitude down
@@ -27,6 +27,7 @@ makes the gait jump. Missing inputs (None or NaN) neither advance nor reset a ti
 from __future__ import annotations
 
 from snakeop.core.config import known_kwargs
+from snakeop.core.errors import check_int, check_range
 
 import math
 from dataclasses import dataclass
@@ -36,7 +37,7 @@ import numpy as np
 
 from snakeop.core.spec import SnakeSpec
 
-__all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "pressure_concentration", "CAUSES"]
+__all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "peak_strip_load", "CAUSES"]
 
 CAUSES = ("current", "pressure", "progress")
 
@@ -51,7 +52,7 @@ class SupervisorConfig:
         pressure_enter, pressure_exit: strip load / max safe skin load enter / exit levels.
         share_enter, share_exit: most loaded strip's share of the total pressure.
         share_min_load: the share rule applies only when the top strip carries at least
-            this fraction of the max safe load (a light touch is no concentration).
+            this fraction of the max safe load (a light touch does not count).
         pressure_time_s: how long a pressure condition must hold (rejects single spikes).
         progress_enter: progress estimate below which there is no progress.
         progress_time_s: how long progress must be missing (w).
@@ -84,12 +85,8 @@ class SupervisorConfig:
     neighbourhood_joints: int = 2
 
     def __post_init__(self) -> None:
-        def chk(nm: str, lo: float, hi: float, *, lo_open: bool = False) -> None:
-            v = getattr(self, nm)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            ok = ok and (v > lo if lo_open else v >= lo) and v <= hi
-            if not ok:
-                raise ValueError(f"{nm}={v!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]")
+        def chk(nm: str, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False) -> None:
+            check_range(nm, getattr(self, nm), lo, hi, lo_open=lo_open, hi_open=hi_open)
         chk("current_enter", 0.0, 10.0, lo_open=True)
         chk("current_exit", 0.0, self.current_enter)
         chk("pressure_enter", 0.0, 100.0, lo_open=True)
@@ -102,14 +99,9 @@ class SupervisorConfig:
             chk(nm, 0.0, 1e4)
         for nm in ("progress_time_s", "progress_hold_s", "ramp_s"):
             chk(nm, 0.0, 1e4, lo_open=True)
-        chk("amp_floor", 0.0, 1.0)
-        if self.amp_floor >= 1.0:
-            raise ValueError(f"amp_floor={self.amp_floor!r} is outside its valid range [0, 1)")
-        chk("stiffness_floor", 0.0, 1.0, lo_open=True)
-        if self.stiffness_floor >= 1.0:
-            raise ValueError(f"stiffness_floor={self.stiffness_floor!r} is outside its valid range (0, 1)")
-        if not isinstance(self.neighbourhood_joints, int) or not 0 <= self.neighbourhood_joints <= 64:
-            raise ValueError(f"neighbourhood_joints={self.neighbourhood_joints!r} is outside its valid range [0, 64]")
+        chk("amp_floor", 0.0, 1.0, hi_open=True)
+        chk("stiffness_floor", 0.0, 1.0, lo_open=True, hi_open=True)
+        check_int("neighbourhood_joints", self.neighbourhood_joints, 0, 64)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "SupervisorConfig":
@@ -132,8 +124,11 @@ class SupervisorAction:
     active: bool
 
 
-def pressure_concentration(pressure_norm: np.ndarray) -> tuple[float, float, int]:
-    """Concentration of a strip pressure vector normalised by the max safe skin load.
+def peak_strip_load(pressure_norm: np.ndarray) -> tuple[float, float, int]:
+    """The most loaded strip of one tick: its normalised load, its share of the total, its index.
+
+    (An instantaneous per-strip reading for the supervisor's ``pressure`` cause; not the
+    per-body-third, time-averaged `snakeop.analysis.metrics.pressure_concentration`.)
 
     Args:
         pressure_norm: (n_strips,) strip load / max safe skin load; NaN strips are ignored,
@@ -172,9 +167,8 @@ class SafetySupervisor:
         self.n = spec.n_joints
         nj = self.n
         # strip -> link -> the joints at its two ends (link k sits between joints k-1 and k).
-        sides = len(spec.sensors.pressure_strip_sides)
-        links = np.repeat(np.asarray(spec.instrumented_links, dtype=int), sides)
-        self._strip_joints = [sorted({j for j in (k - 1, k) if 0 <= j < nj}) for k in links]
+        w = spec.strip_to_joint_matrix()
+        self._strip_joints = [np.flatnonzero(w[:, s]).tolist() for s in range(w.shape[1])]
         r = config.neighbourhood_joints
         d = np.abs(np.arange(nj)[:, None] - np.arange(nj)[None, :]).astype(float)
         self._kernel = 0.5 * (1.0 + np.cos(np.pi * d / (r + 1))) * (d <= r)  # (joint, offender)
@@ -298,7 +292,7 @@ class SafetySupervisor:
             p = np.asarray(pressure_norm, dtype=float).reshape(-1)
             if p.shape != (len(self._strip_joints),):
                 raise ValueError(f"pressure_norm must have shape ({len(self._strip_joints)},), got {p.shape}")
-            pmax, share, k = pressure_concentration(p)
+            pmax, share, k = peak_strip_load(p)
             if k >= 0:
                 enter = pmax > c.pressure_enter or (pmax >= c.share_min_load and share > c.share_enter)
                 exit_ok = pmax < c.pressure_exit and (share < c.share_exit or pmax < c.share_min_load)

@@ -16,11 +16,12 @@ so campaigns can store them beside each result.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from snakeop.core.config import known_kwargs
 from snakeop.core.spec import SpecError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -277,9 +278,7 @@ class DisabledModule(Disturbance):
         obs.accel[k] = np.nan
         if k < spec.n_joints:
             obs.q[k] = obs.qd[k] = obs.current[k] = np.nan
-        for idx, name in enumerate(spec.strip_names):
-            if name.startswith(f"strip{k}_"):
-                obs.pressure[idx] = np.nan
+        obs.pressure[np.asarray(spec.strip_links, dtype=int) == k] = np.nan
 
 
 _KINDS = {c.kind: c for c in (SensorNoise, ChannelDropout, Spikes, BiasDrift, ActuatorHeating, YawImpulse,
@@ -292,10 +291,10 @@ def disturbance_from_dict(d: dict[str, Any]) -> Disturbance:
     if kind not in _KINDS:
         raise SpecError(f"unknown disturbance kind {kind!r}: valid kinds are {', '.join(_KINDS)}")
     cls = _KINDS[kind]
-    names = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise SpecError(f"unknown key(s) for disturbance {kind!r}: {', '.join(unknown)}")
+    try:
+        d = known_kwargs(cls, d)
+    except SpecError as exc:
+        raise SpecError(f"disturbance {kind!r}: {exc}") from None
     if d.get("end_s") is None and "end_s" in d:
         d["end_s"] = math.inf
     return cls(**d)

@@ -19,7 +19,6 @@ Every length is in metres; angles in radians (the compiler's ``degree`` is off).
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -27,6 +26,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from snakeop.core.config import known_kwargs
+from snakeop.core.provenance import short_hash
 from snakeop.core.spec import SnakeSpec, SpecError
 
 __all__ = [
@@ -113,11 +114,7 @@ class SceneParams:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SceneParams":
-        names = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise SpecError(f"unknown scene parameter(s): {', '.join(unknown)}")
-        return cls(**d)
+        return cls(**known_kwargs(cls, d))
 
 
 def _num(name: str, v: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:
@@ -218,7 +215,8 @@ class Scene:
 
 
 def mjcf_hash(xml: str) -> str:
-    return hashlib.sha256(xml.encode()).hexdigest()[:16]
+    """16-hex-digit SHA-256 of the MJCF text (the key results store beside themselves)."""
+    return short_hash(xml, 16)
 
 
 # ---------------------------------------------------------------------------------
