@@ -14,14 +14,13 @@ durations, is representative; learned controllers cost more per step than these 
 An upper bound assumes every trial runs to its 60 s limit at the 1-worker rate of wall
 seconds per simulated second, divided by the 2-worker speed-up.
 
-Usage: ``python benchmarks/campaign.py [--no-ray]``
+Usage: ``python benchmarks/campaign.py [--no-ray] [--save]``
 """
 
 from __future__ import annotations
 
-import json
+import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from snakeop.analysis.campaign import preset, run_campaign  # noqa: E402
+from snakeop.benchmarks_impl import emit, machine_info  # noqa: E402
 from snakeop.analysis.store import ResultsStore  # noqa: E402
 from snakeop.control.registry import CONTROLLERS  # noqa: E402
 
@@ -52,7 +52,12 @@ def _run(tmp: Path, tag: str, **kw) -> dict:
 
 
 def main() -> None:
-    use_ray = "--no-ray" not in sys.argv[1:]
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--no-ray", action="store_true", help="skip the Ray run")
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/campaign.json")
+    args = ap.parse_args()
+    use_ray = not args.no_ray
+    machine = machine_info()
     out: dict = {"benchmark": "campaign", "cpu_count": os.cpu_count(), "loadavg_1min_at_start": os.getloadavg()[0],
                  "trials": N_SCENARIOS * len(CONTROLLERS_BENCH),
                  "settings": "paper preset, 6 scenarios × (fixed, impedance), time limit 60 s, exit 1 m"}
@@ -97,7 +102,7 @@ def main() -> None:
         "assumption": "estimate: the 12-trial sample's mean wall time per trial at 2 workers; upper bound: every "
                       "trial runs its full 60 s at the 1-worker rate, divided by the 2-worker speed-up",
     }
-    print(json.dumps(out))
+    emit("campaign", out, machine=machine, save=args.save)
 
 
 if __name__ == "__main__":

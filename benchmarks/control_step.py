@@ -5,7 +5,7 @@ controller's `step` is timed on them single-threaded after a warm-up; the projec
 share comes from the controller's own timing. All numbers in microseconds.
 """
 
-import json
+import argparse
 import os
 import time
 
@@ -13,6 +13,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from snakeop.benchmarks_impl import emit, machine_info  # noqa: E402
 from snakeop.control.base import SceneInfo  # noqa: E402
 from snakeop.control.fixed import OpenLoopSerpenoid  # noqa: E402
 from snakeop.control.registry import make_controller  # noqa: E402
@@ -54,4 +55,9 @@ def main(n_ticks: int = 4000, warmup: int = 400) -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(main()))
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=4000, help="timed ticks")
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/control_step.json")
+    a = ap.parse_args()
+    machine = machine_info()
+    emit("control_step", main(n_ticks=a.n), machine=machine, save=a.save)

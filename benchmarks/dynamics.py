@@ -10,7 +10,7 @@ Generated C is built with the system gcc (-O2), cached under ~/.cache/snakeop/ca
 
 from __future__ import annotations
 
-import json
+import argparse
 import os
 import platform
 import shutil
@@ -22,6 +22,7 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
 
+from snakeop.benchmarks_impl import emit, machine_info  # noqa: E402
 from snakeop.dynamics import casadi_dynamics as cd  # noqa: E402
 from snakeop.dynamics import contact as ct  # noqa: E402
 from snakeop.dynamics.pinocchio_model import build_pinocchio_model  # noqa: E402
@@ -54,6 +55,10 @@ def _mapped_us(fn: ca.Function, args: list[np.ndarray]) -> float:
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/dynamics.json")
+    save = ap.parse_args().save
+    machine = machine_info()
     spec = SnakeSpec()
     n = 3 + spec.n_joints
     rng = np.random.default_rng(0)
@@ -115,7 +120,8 @@ def main() -> None:
             codegen_contact_tau_us=_time_us(c_contact, q_c, v),
             codegen_max_abs_diff=float(np.abs(np.array(c_rnea(q, v, a)) - np.array(f_rnea(q, v, a))).max()),
         )
-    print(json.dumps({k: (round(val, 3) if isinstance(val, float) else val) for k, val in out.items()}))
+    emit("dynamics", {k: (round(val, 3) if isinstance(val, float) else val) for k, val in out.items()},
+         machine=machine, save=save)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ Observations are recorded from a real traversal (elbow, κ = 1.2); the GANO cont
 warm-up, per backend; reported: p50/p99/max (ms) of the whole step and of its parts
 (field update, inference, projection) and deadline misses at 80 Hz.
 
-    OMP_NUM_THREADS=1 python benchmarks/gano_step.py [--checkpoint DIR] [--n 3000]
+    OMP_NUM_THREADS=1 python benchmarks/gano_step.py [--checkpoint DIR] [--n 3000] [--save]
 """
 
 import os
@@ -13,11 +13,11 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from snakeop.benchmarks_impl import emit, machine_info  # noqa: E402
 from snakeop.control.base import SceneInfo  # noqa: E402
 from snakeop.control.fixed import OpenLoopSerpenoid  # noqa: E402
 from snakeop.control.learned import GANOController, asset_checkpoint  # noqa: E402
@@ -35,7 +35,9 @@ def main():
     ap.add_argument("--checkpoint", default=str(asset_checkpoint("gano_w48")))
     ap.add_argument("--n", type=int, default=3000)
     ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/gano_step.json")
     a = ap.parse_args()
+    machine = machine_info()
     scene = build_scene(SceneParams(fixture="elbow", clearance=1.2, length_m=3.0))
     rig = Rig(scene, seed=0)
     drv = OpenLoopSerpenoid()
@@ -62,7 +64,7 @@ def main():
         res["deadline_misses_80hz"] = int(np.sum(np.asarray(rows["step"]) > period))
         out["backends"][backend] = res
     out["goal"] = {"inference_p50_ms": 0.1, "step_p99_ms": 0.5}
-    print(json.dumps(out))
+    emit("gano_step", out, machine=machine, save=a.save)
 
 
 if __name__ == "__main__":

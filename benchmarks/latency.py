@@ -6,7 +6,7 @@ path and onnxruntime, each on the full window and streaming one column per tick 
 carried state), and peak memory (tracemalloc peak of the numpy paths, RSS growth).
 Single thread, float32, after warm-up. Goal: inference p50 <= 0.1 ms.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/latency.py [--n 2000] [--warmup 200]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/latency.py [--n 2000] [--warmup 200] [--save]
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse
-import json
 import platform
 import resource
 import sys
@@ -29,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from snakeop.benchmarks_impl import emit, machine_info
 from snakeop.control.base import Observation
 from snakeop.dynamics.spec import SnakeSpec
 from snakeop.operator.checkpoint import Checkpoint
@@ -142,7 +142,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--n", type=int, default=2000, help="timed calls per measurement")
     ap.add_argument("--warmup", type=int, default=200, help="untimed calls first")
     ap.add_argument("--widths", type=int, nargs="+", default=[24, 48, 64])
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/latency.json")
     args = ap.parse_args(argv)
+    machine = machine_info()
     torch.set_num_threads(1)
     spec = SnakeSpec()
     out = {
@@ -162,7 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for w in args.widths:
             out["widths"][str(w)] = bench_width(spec, w, args.n, args.warmup, Path(tmp))
-    print(json.dumps(out, indent=1))
+    emit("latency", out, machine=machine, save=args.save, indent=1)
     return out
 
 

@@ -14,7 +14,7 @@ fallback count, and the largest deviation from the same QPs solved to 1e-9; then
 same loop with the closed-form shortcut off (every tick through OSQP). Goal: p99 <=
 100 us.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/projection.py [--ticks 5000] [--warmup 500] [--seed 0]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/projection.py [--ticks 5000] [--warmup 500] [--seed 0] [--save]
 """
 
 from __future__ import annotations
@@ -28,13 +28,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import dataclasses
 import gc
-import json
 import platform
 import time
 
 import numpy as np
 import osqp
 
+from snakeop.benchmarks_impl import emit, machine_info
 from snakeop.dynamics.spec import SnakeSpec
 from snakeop.mpc_baselines import CommandProjector, ProjectionConfig, lateral_offsets
 
@@ -136,7 +136,9 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--warmup", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/projection.json")
     args = ap.parse_args()
+    machine = machine_info()
     spec = SnakeSpec()
     ticks = make_ticks(spec, args.ticks + args.warmup, args.seed)
     cfg = ProjectionConfig()
@@ -166,7 +168,7 @@ def main() -> None:
         "load_avg_1min": os.getloadavg()[0],
         "threads": 1,
     }
-    print(json.dumps(out))
+    emit("projection", out, machine=machine, save=args.save)
 
 
 if __name__ == "__main__":

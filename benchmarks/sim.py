@@ -1,10 +1,16 @@
-"""Closed-loop simulation speed per fixture: prints one JSON object (see snakeop.benchmarks_impl.bench_sim)."""
+"""Closed-loop simulation speed per fixture: prints one JSON object (see snakeop.benchmarks_impl.bench_sim).
 
-import json
-import sys
+    OMP_NUM_THREADS=1 python benchmarks/sim.py [DURATION_S] [--save]
+"""
 
-from snakeop.benchmarks_impl import bench_sim
+import argparse
+
+from snakeop.benchmarks_impl import bench_sim, emit, machine_info
 
 if __name__ == "__main__":
-    dur = float(sys.argv[1]) if len(sys.argv) > 1 else 20.0
-    print(json.dumps(bench_sim(duration_s=dur)))
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("duration", nargs="?", type=float, default=20.0, help="simulated seconds per fixture")
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/sim.json")
+    a = ap.parse_args()
+    machine = machine_info()
+    emit("sim", bench_sim(duration_s=a.duration), machine=machine, save=a.save)

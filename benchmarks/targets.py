@@ -28,6 +28,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from snakeop.benchmarks_impl import emit, machine_info  # noqa: E402
 from snakeop.dynamics.scene import SceneParams, build_scene  # noqa: E402
 from snakeop.mpc_baselines.ocp import OCPConfig, OCPTeacher, sample_plant_state  # noqa: E402
 from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig  # noqa: E402
@@ -139,14 +140,16 @@ def main() -> None:
     ap.add_argument("--variants", default="ipopt_lbfgs_codegen,ipopt_lbfgs_sx,ipopt_exact_sx,fatrop_exact_sx,shooting")
     ap.add_argument("--ocp", default="{}", help="OCPConfig overrides as JSON (labels mode)")
     ap.add_argument("--no-shooting", action="store_true", help="labels mode: OCP only")
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/targets_<mode>.json")
     a = ap.parse_args()
+    machine = machine_info()
     t0 = time.perf_counter()
     if a.mode == "timing":
         out = run_timing(a.n, [v for v in a.variants.split(",") if v])
     else:
         out = run_labels(a.n, json.loads(a.ocp), shooting=not a.no_shooting)
     out["wall_s"] = time.perf_counter() - t0
-    print(json.dumps(out))
+    emit(f"targets_{a.mode}", out, machine=machine, save=a.save)
 
 
 if __name__ == "__main__":

@@ -1,14 +1,115 @@
-"""Benchmarks shared by ``benchmarks/*.py`` and ``snakeop bench`` (each returns one JSON-able dict)."""
+"""Benchmarks shared by ``benchmarks/*.py`` and ``snakeop bench`` (each returns one JSON-able dict).
+
+Kept results: every benchmark script takes ``--save``; it calls `machine_info` when it
+starts (so the load average is the one the run began under) and `emit` at the end, which
+prints the one JSON object and, with ``save=True``, writes it with the machine
+description to ``docs/bench/<name>.json``. ``docs/results.md`` cites those files (see
+``tests/test_bench_docs.py`` for the convention).
+"""
 
 from __future__ import annotations
 
+import datetime as _dt
+import importlib
+import json
 import os
 import platform
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bench_sim"]
+__all__ = ["bench_sim", "machine_info", "emit", "bench_dir", "MACHINE_KEYS"]
+
+#: The keys of the machine description every saved benchmark carries.
+MACHINE_KEYS = ("cpu_model", "cpu_count", "loadavg_at_start", "python", "versions", "git_commit", "date_utc")
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git_commit(root: Path) -> str:
+    """HEAD of the checkout the benchmark ran from, with ``-dirty`` when tracked files differ."""
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
+
+
+def _repo_root() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
+def bench_dir() -> Path:
+    """Where saved results go: ``docs/bench`` of this source checkout."""
+    return _repo_root() / "docs" / "bench"
+
+
+def machine_info() -> dict:
+    """Describe the machine and software now (call at the start of a benchmark).
+
+    Returns cpu model, logical cores, the 1/5/15-minute load average at this moment,
+    the Python version, the versions of mujoco, torch, osqp, numpy (those that import),
+    the git commit of the source checkout and the UTC date.
+    """
+    versions = {}
+    for mod in ("mujoco", "torch", "osqp", "numpy"):
+        try:
+            versions[mod] = str(importlib.import_module(mod).__version__)
+        except ImportError:
+            versions[mod] = None
+    return {
+        "cpu_model": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
+        "python": platform.python_version(),
+        "versions": versions,
+        "git_commit": _git_commit(_repo_root()),
+        "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
+
+
+def emit(name: str, result: dict, *, machine: dict, save: bool, indent: int | None = None,
+         out_dir: Path | None = None) -> Path | None:
+    """Print ``result`` (with ``machine`` under ``"machine"``) as one JSON object; keep it if ``save``.
+
+    Args:
+        name: benchmark name, the file stem (``docs/bench/<name>.json``).
+        result: the benchmark's JSON-able figures.
+        machine: `machine_info()` taken when the benchmark started.
+        save: also write the object to ``out_dir / f"{name}.json"``.
+        out_dir: defaults to `bench_dir()`.
+
+    Returns:
+        The written path, or None when not saving.
+    """
+    if not name.isidentifier():
+        raise ValueError(f"benchmark name {name!r} must be an identifier (it names a file)")
+    obj = {**result, "machine": machine}
+    text = json.dumps(obj, indent=indent)
+    print(text)
+    if not save:
+        return None
+    d = Path(out_dir) if out_dir is not None else bench_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / f"{name}.json"
+    path.write_text(json.dumps(obj, indent=1) + "\n", encoding="utf-8")
+    print(f"saved {path}", file=sys.stderr)
+    return path
 
 
 def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straight", "elbow", "rubble", "tray"),
