@@ -112,6 +112,58 @@ def emit(name: str, result: dict, *, machine: dict, save: bool, indent: int | No
     return path
 
 
+def _tick_profile(d, rig, ctrl: np.ndarray, loop_s: float, bare_s: float, controller_s: float) -> dict:
+    """Per control tick (microseconds): where the closed loop's time goes.
+
+    Physics parts come from MuJoCo's own timers of the bare replay ``d`` (constraint
+    solve, collision, the rest of the step); the plant's Python (``Rig.apply`` beyond its
+    ``mj_step``, ``observe``, ``truth``) is timed on a third replay of the same commands;
+    the remainder of the loop (controller step from the log, logging and referee) is
+    ``loop - bare - plant Python - controller``.
+    """
+    import mujoco
+
+    from snakeop.control.base import Command
+
+    T = mujoco.mjtTimer
+    n = ctrl.shape[0]
+    step = d.timer[T.mjTIMER_STEP].duration
+    solve = d.timer[T.mjTIMER_CONSTRAINT].duration
+    coll = d.timer[T.mjTIMER_POS_COLLISION].duration
+    sp = rig.spec
+    k = np.full(sp.n_joints, sp.actuator.stiffness_nm_per_rad)
+    c = np.full(sp.n_joints, sp.actuator.damping_nms_per_rad)
+    rig.reset(seed=0)
+    ta = to = tt = 0.0
+    clock = time.perf_counter
+    for q in ctrl:
+        cmd = Command(q, k, c)
+        t0 = clock()
+        rig.apply(cmd)
+        t1 = clock()
+        rig.observe()
+        t2 = clock()
+        rig.truth()
+        t3 = clock()
+        ta, to, tt = ta + t1 - t0, to + t2 - t1, tt + t3 - t2
+    us = 1e6 / n
+    bare = bare_s * us
+    apply_py = max(ta * us - bare, 0.0)
+    rest = loop_s * us - bare - apply_py - to * us - tt * us - controller_s * us
+    return {
+        "tick_us": round(loop_s * us, 1),
+        "physics_us": round(bare, 1),
+        "physics_constraint_solve_us": round(bare * solve / step, 1),
+        "physics_collision_us": round(bare * coll / step, 1),
+        "physics_other_us": round(bare * (step - solve - coll) / step, 1),
+        "rig_apply_python_us": round(apply_py, 1),
+        "rig_observe_us": round(to * us, 1),
+        "rig_truth_us": round(tt * us, 1),
+        "controller_us": round(controller_s * us, 1),
+        "loop_logging_referee_us": round(rest, 1),
+    }
+
+
 def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straight", "elbow", "rubble", "tray"),
               clearance: float = 1.4) -> dict:
     """Closed-loop real-time factor per fixture, and its cost over bare physics.
@@ -147,11 +199,21 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
         m = rig.model
         d = mujoco.MjData(m)
         n = rig.spec.substeps
+        ncon = nefc = iters = 0
         t0 = time.perf_counter()
         for k in range(ctrl.shape[0]):
             d.ctrl[:] = ctrl[k]
             mujoco.mj_step(m, d, nstep=n)
         bare_s = time.perf_counter() - t0
+        # untimed: contact statistics along the same replay
+        d2 = mujoco.MjData(m)
+        for k in range(ctrl.shape[0]):
+            d2.ctrl[:] = ctrl[k]
+            mujoco.mj_step(m, d2, nstep=n)
+            ncon += d2.ncon
+            nefc += d2.nefc
+            iters += int(d2.solver_niter[: max(d2.nisland, 1)].max())
+        n_ticks = ctrl.shape[0]
         out["fixtures"][fx] = {
             "sim_s": sim_s,
             "loop_wall_s": round(loop_s, 4),
@@ -159,6 +221,9 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
             "real_time_factor": round(sim_s / loop_s, 2),
             "bare_real_time_factor": round(sim_s / bare_s, 2),
             "loop_over_bare": round(loop_s / bare_s, 3),
+            "profile": {**_tick_profile(d, rig, ctrl, loop_s, bare_s, float(np.sum(tr.log["step_time"]))),
+                        "mean_contacts": round(ncon / n_ticks, 1), "mean_constraint_rows": round(nefc / n_ticks, 1),
+                        "mean_solver_iterations": round(iters / n_ticks, 2), "nv": int(m.nv), "ngeom": int(m.ngeom)},
         }
     rtf = [v["real_time_factor"] for v in out["fixtures"].values()]
     ratio = [v["loop_over_bare"] for v in out["fixtures"].values()]

@@ -85,6 +85,21 @@ class Rig:
         self._root_body = int(m.body_rootid[self.link_body_ids[0]])
         self._k = np.empty(sp.n_joints)
         self._c = np.empty(sp.n_joints)
+        # Per-tick fast paths (docs/performance.md): contiguous index sets become slices,
+        # and views into the model/data arrays written every tick are taken once (MjModel
+        # and MjData build a fresh numpy view on every attribute access).
+        self._qsl = _as_slice(self.joint_qadr)
+        self._dsl = _as_slice(self.joint_dadr)
+        self._bsl = _as_slice(self.link_body_ids)
+        self._gain_k = m.actuator_gainprm[:, 0]
+        self._bias_k = m.actuator_biasprm[:, 1]
+        self._bias_c = m.actuator_biasprm[:, 2]
+        self._frc_lo = m.actuator_forcerange[:, 0]
+        self._frc_hi = m.actuator_forcerange[:, 1]
+        self._quantum = 2 * math.pi / 2**sp.sensors.encoder_bits
+        act = sp.actuator
+        self._k_lo, self._k_hi = act.stiffness_range_nm_per_rad
+        self._c_lo, self._c_hi = act.damping_range_nms_per_rad
 
     def reset(self, *, seed: int | None = None) -> Observation:
         """Back to the initial state; re-seed noise, drift, offsets and disturbances."""
@@ -93,6 +108,10 @@ class Rig:
         sp = self.spec
         self.rng = np.random.default_rng(self.seed)
         mujoco.mj_resetData(self.model, self.data)
+        d = self.data
+        self._ctrl = d.ctrl
+        self._qpos, self._qvel, self._act_force = d.qpos, d.qvel, d.actuator_force
+        self._sensordata = d.sensordata
         self.model.jnt_range[:] = self._jnt_range0
         self.motor.reset()
         self.motor.extra_heat_w[:] = 0.0
@@ -112,13 +131,12 @@ class Rig:
 
     # ---- actuation ---------------------------------------------------------------
     def set_gains(self, stiffness: np.ndarray, damping: np.ndarray) -> None:
-        act = self.spec.actuator
-        np.clip(stiffness, *act.stiffness_range_nm_per_rad, out=self._k)
-        np.clip(damping, *act.damping_range_nms_per_rad, out=self._c)
-        m = self.model
-        m.actuator_gainprm[:, 0] = self._k
-        m.actuator_biasprm[:, 1] = -self._k
-        m.actuator_biasprm[:, 2] = -self._c
+        # minimum(maximum(.)) is np.clip's result (NaN included) without its Python wrapper
+        np.minimum(np.maximum(stiffness, self._k_lo), self._k_hi, out=self._k)
+        np.minimum(np.maximum(damping, self._c_lo), self._c_hi, out=self._c)
+        self._gain_k[:] = self._k
+        np.negative(self._k, out=self._bias_k)
+        np.negative(self._c, out=self._bias_c)
 
     def apply(self, command: Command) -> None:
         """Send one command and advance the physics by one control period.
@@ -128,22 +146,26 @@ class Rig:
         ranges, torque to the motor's current limit.
         """
         sp = self.spec
+        nj = sp.n_joints
         lim = sp.joint_limit_rad
-        q_t = np.array(command.q_target, dtype=float, copy=True).reshape(sp.n_joints)
-        bad = ~np.isfinite(q_t)
-        q_t[bad] = self._last_cmd[bad]
-        np.clip(q_t, -lim, lim, out=q_t)
-        k = np.array(command.stiffness, dtype=float, copy=True).reshape(sp.n_joints)
-        k[~np.isfinite(k)] = sp.actuator.stiffness_nm_per_rad
-        c = np.array(command.damping, dtype=float, copy=True).reshape(sp.n_joints)
-        c[~np.isfinite(c)] = sp.actuator.damping_nms_per_rad
+        q_t = np.array(command.q_target, dtype=float).reshape(nj)  # always a fresh copy
+        if not np.isfinite(q_t).all():
+            bad = ~np.isfinite(q_t)
+            q_t[bad] = self._last_cmd[bad]
+        np.minimum(np.maximum(q_t, -lim, out=q_t), lim, out=q_t)
+        k = np.array(command.stiffness, dtype=float).reshape(nj)
+        if not np.isfinite(k).all():
+            k[~np.isfinite(k)] = sp.actuator.stiffness_nm_per_rad
+        c = np.array(command.damping, dtype=float).reshape(nj)
+        if not np.isfinite(c).all():
+            c[~np.isfinite(c)] = sp.actuator.damping_nms_per_rad
         for dist in self.disturbances:
             dist.command(q_t, k, self, self.t)
         self.set_gains(k, c)
         tl = self.motor.torque_limit()
-        self.model.actuator_forcerange[:, 0] = -tl
-        self.model.actuator_forcerange[:, 1] = tl
-        self.data.ctrl[:] = q_t
+        np.negative(tl, out=self._frc_lo)
+        self._frc_hi[:] = tl
+        self._ctrl[:] = q_t
         self._last_cmd = q_t
         if self.disturbances:
             self.data.xfrc_applied[:] = 0.0
@@ -153,8 +175,8 @@ class Rig:
         self.n_ticks += 1
         self.t = self.n_ticks * sp.control_period_s
         # drive electrics and heating at the control rate
-        tau = self.data.actuator_force
-        qd = self.data.qvel[self.joint_dadr]
+        tau = self._act_force
+        qd = self._qvel[self._dsl]
         power, i = self.motor.electrical_power(tau, qd)
         self.energy_j += float(power.sum()) * sp.control_period_s
         self._current = i
@@ -179,16 +201,16 @@ class Rig:
     # ---- sensing -----------------------------------------------------------------
     def observe(self) -> Observation:
         """The sensor streams at the current tick (never ground truth)."""
-        sp, d, s = self.spec, self.data, self.spec.sensors
+        sp, s = self.spec, self.spec.sensors
         rng = self.rng
-        q_true = d.qpos[self.joint_qadr]
-        qd_true = d.qvel[self.joint_dadr]
-        quantum = 2 * math.pi / 2**s.encoder_bits
+        q_true = self._qpos[self._qsl]
+        qd_true = self._qvel[self._dsl]
+        quantum = self._quantum
         q = np.round((q_true + self.enc_drift * self.t) / quantum) * quantum
-        tau = d.actuator_force
-        current = self.motor.current(tau, qd_true)
-        accel = d.sensordata[self.acc_slice].reshape(sp.n_links, 3).copy()
-        pressure = d.sensordata[self.touch_slice] + self.strip_offset
+        current = self.motor.current(self._act_force, qd_true)
+        sd = self._sensordata
+        accel = sd[self.acc_slice].reshape(sp.n_links, 3).copy()
+        pressure = sd[self.touch_slice] + self.strip_offset
         if self.sensor_noise:
             qd = qd_true + rng.normal(0.0, s.velocity_noise_rad_s, sp.n_joints)
             current = current + rng.normal(0.0, s.current_noise_a, sp.n_joints)
@@ -196,7 +218,7 @@ class Rig:
             pressure = pressure + rng.normal(0.0, s.pressure_noise_n, pressure.shape)
         else:
             qd = qd_true.copy()
-        pressure = np.clip(pressure, 0.0, s.max_safe_skin_load_n)
+        pressure = np.minimum(np.maximum(pressure, 0.0), s.max_safe_skin_load_n)  # = np.clip, NaN included
         obs = Observation(t=self.t, q=q, qd=qd, current=current, accel=accel, pressure=pressure,
                           module_ok=np.ones(sp.n_links, dtype=bool))
         for dist in self.disturbances:
@@ -206,13 +228,16 @@ class Rig:
     # ---- ground truth --------------------------------------------------------------
     def link_poses(self) -> np.ndarray:
         """(n_links, 3) world x, y of each link's front joint and its heading (rad)."""
-        d, ids = self.data, self.link_body_ids
+        d, ids = self.data, self._bsl
         R = d.xmat[ids]
-        return np.column_stack([d.xpos[ids, 0], d.xpos[ids, 1], np.arctan2(R[:, 3], R[:, 0])])
+        out = np.empty((self.spec.n_links, 3))
+        out[:, :2] = d.xpos[ids, :2]
+        np.arctan2(R[:, 3], R[:, 0], out=out[:, 2])
+        return out
 
     def slip_speed(self) -> np.ndarray:
         """Transverse floor slip speed of every link centre (m/s), ground truth."""
-        d, ids = self.data, self.link_body_ids
+        d, ids = self.data, self._bsl
         cv = d.cvel[ids]
         r = d.xipos[ids] - d.subtree_com[self._root_body]
         # planar: the angular velocity is about z only, so v = v0 + w_z e_z x r
@@ -234,17 +259,18 @@ class Rig:
         link = np.where(l1 >= 0, l1, l2)
         sel = (link >= 0) & (ob1 | ob2) & (adr >= 0)
         if sel.any():
-            np.add.at(out, link[sel], d.efc_force[adr[sel]])
+            # bincount adds in input order, as np.add.at does, at a fraction of its cost
+            out += np.bincount(link[sel], weights=d.efc_force[adr[sel]], minlength=n)
         return out
 
     def truth(self) -> dict[str, np.ndarray | float]:
         """Ground truth at the current tick (for logs and referees only)."""
         d = self.data
         head = d.site_xpos[self.head_site, :2].copy()
-        s, lat, heading = self.scene.centreline.project_point(head[0], head[1])
+        s, lat, heading = self.scene.centreline.project_point(float(head[0]), float(head[1]))
         R0 = d.xmat[self.link_body_ids[0]]
-        tau = d.actuator_force.copy()
-        qd = d.qvel[self.joint_dadr].copy()
+        tau = self._act_force.copy()
+        qd = self._qvel[self._dsl].copy()
         cur = getattr(self, "_current", np.zeros(self.spec.n_joints))
         return {
             "t": self.t,
@@ -252,14 +278,14 @@ class Rig:
             "head_s": float(s) - self.scene.centreline.s_start_head,
             "head_lat": float(lat),
             "head_heading_err": _wrap(math.atan2(R0[3], R0[0]) - heading),
-            "q": d.qpos[self.joint_qadr].copy(),
+            "q": self._qpos[self._qsl].copy(),
             "qd": qd,
             "tau": tau,
             "current": np.asarray(cur).copy(),
             "elec_power": getattr(self, "_elec_power", 0.0),
             "slip_speed": self.slip_speed(),
             "wall_force": self.wall_forces(),
-            "pressure": d.sensordata[self.touch_slice].copy(),
+            "pressure": self._sensordata[self.touch_slice].copy(),
             "temp_c": self.motor.temp_c.copy(),
             "z": float(d.qpos[self.root_qadr[2]]),
         }
@@ -268,6 +294,14 @@ class Rig:
     def exit_distance_m(self) -> float:
         c = self.scene.centreline
         return c.s_exit - c.s_start_head
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """``idx`` as a slice when it is a contiguous ascending run (a view, no gather), else itself."""
+    idx = np.asarray(idx)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
 
 
 def _wrap(a: float) -> float:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 from typing import Any
 
 import mujoco
@@ -145,16 +146,22 @@ class Centreline:
         seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
         return Centreline(points, np.concatenate([[0.0], np.cumsum(seg)]), s_start_head, s_exit)
 
+    @cached_property
+    def _segments(self) -> tuple[np.ndarray, ...]:
+        """Segment starts, directions and squared lengths as contiguous columns (computed once)."""
+        a, d = self.points[:-1], np.diff(self.points, axis=0)
+        dx, dy = np.ascontiguousarray(d[:, 0]), np.ascontiguousarray(d[:, 1])
+        return np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]), dx, dy, dx * dx + dy * dy
+
     def project_point(self, x: float, y: float) -> tuple[float, float, float]:
         """`project` for one point, without array overhead (used every control tick)."""
-        a, d = self.points[:-1], np.diff(self.points, axis=0)
-        rx, ry = x - a[:, 0], y - a[:, 1]
-        L2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
-        t = np.clip((rx * d[:, 0] + ry * d[:, 1]) / L2, 0.0, 1.0)
-        ex, ey = rx - t * d[:, 0], ry - t * d[:, 1]
+        ax, ay, dx, dy, L2 = self._segments
+        rx, ry = x - ax, y - ay
+        t = np.minimum(np.maximum((rx * dx + ry * dy) / L2, 0.0), 1.0)  # = np.clip, cheaper per call
+        ex, ey = rx - t * dx, ry - t * dy
         k = int(np.argmin(ex * ex + ey * ey))
         L = math.sqrt(L2[k])
-        tx, ty = d[k, 0] / L, d[k, 1] / L
+        tx, ty = dx[k] / L, dy[k] / L
         return float(self.s[k] + t[k] * L), float(tx * ey[k] - ty * ex[k]), math.atan2(ty, tx)
 
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -431,6 +438,10 @@ def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
     opt.iterations = 40
     opt.ls_iterations = 20
     opt.tolerance = 1e-8
+    # Sparse constraint Jacobian: the same solve (trajectories agree to ~1e-15 m), but
+    # ~1.3-1.5x faster on this chain than the dense one MuJoCo picks for nv < 60 (the
+    # Newton solver's Hessian assembly dominates the step; docs/performance.md).
+    opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
     spec.stat.extent = 2.0
     spec.visual.global_.offwidth = 640
     spec.visual.global_.offheight = 480
