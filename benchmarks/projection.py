@@ -11,8 +11,8 @@ estimate. The inputs are generated first and replayed, so only ``project`` is ti
 Reported (microseconds): p50, p99, max and mean over all ticks, the same over the
 ticks OSQP actually ran, OSQP iteration percentiles, how ticks were solved, and the
 fallback count, and the largest deviation from the same QPs solved to 1e-9; then the
-same loop with the closed-form shortcut off (every tick through OSQP). Goal: p99 <=
-100 us.
+same loop with the closed-form shortcut off (every tick through OSQP), and with the
+exact active-set method instead of OSQP (``solver="active_set"``). Goal: p99 <= 100 us.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/projection.py [--ticks 5000] [--warmup 500] [--seed 0] [--save]
 """
@@ -107,7 +107,7 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
     us = dts / 1e3
     src = np.asarray(sources)
     it = np.asarray(iters)
-    ran = src != "closed_form"
+    ran = src != "closed_form"  # a solver ran (OSQP, or the active-set method with solver="active_set")
 
     def stats(a: np.ndarray) -> dict:
         if a.size == 0:
@@ -123,7 +123,7 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
         **{k: v for k, v in stats(us).items() if k != "n"},
         **err,
         "n_fallbacks": int(pr.n_fallbacks),
-        "sources": {s: int((src == s).sum()) for s in ("closed_form", "osqp", "fallback")},
+        "sources": {s: int((src == s).sum()) for s in ("closed_form", "osqp", "active_set", "fallback")},
         "osqp_ticks_us": stats(us[ran]),
         "closed_form_ticks_us": stats(us[~ran]),
         "osqp_iterations": {"p50": float(np.percentile(it[ran], 50)), "p99": float(np.percentile(it[ran], 99)),
@@ -150,6 +150,7 @@ def main() -> None:
     reference = [tight.project(**tk).q_cmd for tk in ticks[args.warmup :]]
     main_run = run(spec, cfg, ticks, args.warmup, reference)
     off = run(spec, dataclasses.replace(cfg, closed_form_shortcut=False), ticks, args.warmup, reference)
+    exact = run(spec, dataclasses.replace(cfg, solver="active_set"), ticks, args.warmup, reference)
     out = {
         "benchmark": "projection",
         "unit": "us",
@@ -160,6 +161,7 @@ def main() -> None:
         "goal_p99_us": GOAL_P99_US,
         "meets_goal": bool(main_run["p99"] <= GOAL_P99_US),
         "shortcut_off": off,
+        "active_set": {**exact, "meets_goal": bool(exact["p99"] <= GOAL_P99_US)},
         "config": cfg.to_dict(),
         "osqp": osqp.__version__,
         "python": platform.python_version(),

@@ -73,6 +73,7 @@ from typing import Any
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from scipy.linalg.lapack import dposv
 
 from snakeop.dynamics.spec import SnakeSpec
 
@@ -98,6 +99,7 @@ _MIN_STIFFNESS_NM_PER_RAD = 1.0e-9
 _OSQP_INF = 1.0e30  # OSQP treats |bound| >= 1e30 as infinite
 _POLISH_MIN_EXCESS_M = 1.0e-4  # clearance excess of the clip above which OSQP polishes
 
+_SOLVERS = ("osqp", "active_set")
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 _SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 _STATUS_NAMES = {int(s): s.name.removeprefix("OSQP_").lower() for s in osqp.SolverStatus}
@@ -143,6 +145,10 @@ class ProjectionConfig:
         inaccurate_tol: accept "solved inaccurate" when both OSQP residuals are below it.
         max_events: how many fallback events `CommandProjector.events` keeps (the count
             `n_fallbacks` is always exact).
+        solver: "osqp" (ADMM, the default) or "active_set": an exact primal-dual active-set
+            method on the slack-eliminated problem (see `CommandProjector`), with OSQP as
+            its fallback when it does not settle within ``active_set_max_iter`` steps.
+        active_set_max_iter: active-set steps before handing the tick to OSQP.
     """
 
     joint_weights: tuple[float, ...] | None = None
@@ -162,6 +168,8 @@ class ProjectionConfig:
     direct_bindings: bool = True
     inaccurate_tol: float = 1.0e-4
     max_events: int = 1000
+    solver: str = "osqp"
+    active_set_max_iter: int = 25
 
     def __post_init__(self) -> None:
         if self.joint_weights is not None:
@@ -186,6 +194,9 @@ class ProjectionConfig:
         _check_number("rho_admm", self.rho_admm, 0.0, 1.0e6, lo_open=True)
         _check_number("inaccurate_tol", self.inaccurate_tol, 0.0, 1.0)
         _check_int("max_events", self.max_events, 0, 10_000_000)
+        if self.solver not in _SOLVERS:
+            raise ValueError(f"solver must be one of {_SOLVERS}, got {self.solver!r}")
+        _check_int("active_set_max_iter", self.active_set_max_iter, 1, 10_000)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ProjectionConfig":
@@ -209,7 +220,7 @@ class ProjectionResult:
 
     Attributes:
         q_cmd: the command to send (n_joints,) rad; finite and inside [box_lo, box_hi].
-        source: "closed_form" (clip was optimal), "osqp" or "fallback".
+        source: "closed_form" (clip was optimal), "osqp", "active_set" or "fallback".
         status: OSQP's status name ("solved", "max_iter_reached", ...), or
             "closed_form", or "error" when OSQP raised.
         iterations: OSQP iterations (0 when OSQP was not run).
@@ -304,8 +315,11 @@ def box_bounds(
     inv_k = 1.0 / np.maximum(stiffness, _MIN_STIFFNESS_NM_PER_RAD)
     centre = q + damping * qd * inv_k
     half = torque_max_nm * inv_k
-    t_lo = np.where(ok, centre - half, -np.inf)
-    t_hi = np.where(ok, centre + half, np.inf)
+    t_lo = centre - half
+    t_hi = centre + half
+    if not ok.all():  # the usual tick has every joint stiff: skip the two selects
+        t_lo = np.where(ok, t_lo, -np.inf)
+        t_hi = np.where(ok, t_hi, np.inf)
     b_lo = np.minimum(np.maximum(t_lo, h_lo), h_hi)
     b_hi = np.minimum(np.maximum(t_hi, h_lo), h_hi)
     return b_lo, b_hi, h_lo, h_hi, t_lo, t_hi
@@ -373,7 +387,7 @@ def lateral_offsets(
     jac = np.subtract.outer(u, uj)
     jac *= mask
     jac -= dv_mean
-    jac -= np.outer(u, dalpha)
+    jac -= np.multiply.outer(u, dalpha)  # np.outer's result without its wrapper
     return v.copy(), jac
 
 
@@ -389,7 +403,8 @@ def _kinematics_tables(n: int) -> tuple[np.ndarray, ...]:
     i = np.arange(n)[None, :]
     mask = (j >= i + 2).astype(float)
     lq = np.tril(np.ones((n + 1, n)), -1)
-    lp = np.tril(np.ones((n + 2, n + 1)), -1)
+    # complex, so the per-tick product with complex directions needs no cast (same values)
+    lp = np.tril(np.ones((n + 2, n + 1)), -1).astype(complex)
     return mask, mask.astype(complex), mask.sum(axis=0), lq, lp
 
 
@@ -405,6 +420,7 @@ class CommandProjector:
         n_fallbacks: ticks whose OSQP answer was rejected (clip fallback used).
         n_ticks, n_solves, n_repaired: ticks projected, OSQP solves run, ticks with
             repaired (non-finite) inputs.
+        n_active_set: ticks solved by the active-set method (``solver="active_set"``).
         events: dicts describing fallbacks and input repairs (at most
             ``config.max_events``).
     """
@@ -506,6 +522,7 @@ class CommandProjector:
         self.n_solves = 0
         self.n_fallbacks = 0
         self.n_repaired = 0
+        self.n_active_set = 0
         self.events: list[dict[str, Any]] = []
         self._solver.warm_start(x=np.zeros(self.n + self.p), y=self._zero_y)
 
@@ -544,8 +561,9 @@ class CommandProjector:
         for row, (name, val) in enumerate(
             (("q_prev", q_prev), ("q", q), ("q_des", q_des), ("qd", qd), ("stiffness", stiffness), ("damping", damping))
         ):
-            if np.shape(val) != (self.n,):
-                raise ValueError(f"{name} must have shape ({self.n},), got {np.shape(val)}")
+            shape = val.shape if isinstance(val, np.ndarray) else np.shape(val)
+            if shape != (self.n,):
+                raise ValueError(f"{name} must have shape ({self.n},), got {shape}")
             buf[row] = val
         if np.isfinite(buf).all():
             repaired = False
@@ -591,8 +609,105 @@ class CommandProjector:
         # Polishing needs an active constraint (OSQP prints to stdout when it finds none):
         # only polish when the clip clearly violates a clearance row, so that the optimum
         # has a clearance multiplier OSQP can detect. Otherwise ADMM's eps accuracy stands.
+        if self.config.solver == "active_set":
+            res = self._solve_active_set(qdes, qm, x_clip, lat, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
+                                         repaired)
+            if res is not None:
+                return res
         self._set_polish(self.config.polish and excess > _POLISH_MIN_EXCESS_M)
         return self._solve(qdes, qm, x_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, repaired)
+
+    def _solve_active_set(self, qdes, qm, x_clip, lat_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
+                          repaired):
+        """The QP solved exactly by a primal-dual active-set method, or None (then OSQP runs).
+
+        Eliminating the slack (for fixed x the best s_j is the distance of row j from its
+        interval) leaves ``min_x 1/2 |x - q_des|_W^2 + rho/2 sum_j dist(g_j(x), [-h, h])^2``
+        over the box B, with ``g = J x - (J q - y0)``: strongly convex and piecewise
+        quadratic. A state fixes, per joint, lower bound / free / upper bound and, per
+        row, below / inside / above the interval; for a state the minimiser is one SPD
+        solve (Cholesky, n x n). The next state is read off that minimiser (rows from
+        g, joints from the bounds and the sign of the gradient) until it repeats, which
+        makes the point a KKT point of the QP itself, i.e. the exact optimum. Duals are
+        returned in OSQP's convention so `ProjectionResult` reads the same.
+        """
+        n = self.n
+        w = self._w
+        rho = self.config.slack_penalty
+        if h is None:
+            x = x_clip
+            grad = w * (x - qdes)
+            iters = 1
+            s_rows = np.zeros(self.p)
+            fixed = x != qdes
+        else:
+            base = jac @ qm - y0
+            jt = jac.T
+            diag = slice(None, None, n + 1)
+            wq = w * qdes
+
+            def cost(g_: np.ndarray, x_: np.ndarray) -> float:
+                r_ = g_ - np.minimum(np.maximum(g_, -h), h)
+                e_ = x_ - qdes
+                return 0.5 * float((w * e_) @ e_ + rho * (r_ @ r_))
+
+            x, g = x_clip, lat_clip  # g = J x - base
+            f = cost(g, x)
+            for iters in range(1, self.config.active_set_max_iter + 1):
+                rs = (g > h) * 1.0 - (g < -h)  # rows below (-1), inside (0), above (+1) the interval
+                s_rows = g - np.minimum(np.maximum(g, -h), h)
+                grad = w * (x - qdes) + rho * (jt @ s_rows)
+                # joints held on a bound: the gradient pushes them outward
+                fixed = ((x <= b_lo) & (grad > 0.0)) | ((x >= b_hi) & (grad < 0.0))
+                # Newton step on the quadratic piece of the current row states, joints in
+                # `fixed` held where they are (an SPD solve)
+                hess = jt @ (jac * (rho * rs * rs)[:, None])
+                hess.flat[diag] += w
+                rhs = wq + jt @ (rho * (base * (rs * rs) + h * rs))
+                if fixed.any():
+                    fx = fixed * 1.0
+                    free = 1.0 - fx
+                    xfix = x * fx
+                    red = hess * np.outer(free, free)
+                    red.flat[diag] += fx
+                    _, xn, info = dposv(red, (rhs - hess @ xfix) * free + xfix)
+                else:
+                    _, xn, info = dposv(hess, rhs)
+                if info != 0 or not np.isfinite(xn).all():
+                    return None
+                gn = jac @ xn - base
+                in_box = bool(((xn >= b_lo) & (xn <= b_hi)).all())
+                if in_box and np.array_equal((gn > h) * 1.0 - (gn < -h), rs):
+                    # the step stays on its piece: xn minimises it over the free joints;
+                    # it is the optimum if the held joints' gradients still push outward
+                    gr = hess @ xn - rhs
+                    if bool((~fixed | ((xn <= b_lo) & (gr >= 0.0)) | ((xn >= b_hi) & (gr <= 0.0))).all()):
+                        x, g = xn, gn
+                        break
+                # otherwise a projected, backtracked step (monotone in the cost, so no cycling)
+                d = xn - x
+                t = 1.0
+                for _ in range(40):
+                    xt = np.minimum(np.maximum(x + t * d, b_lo), b_hi)
+                    gt = jac @ xt - base
+                    ft = cost(gt, xt)
+                    if ft <= f + 1e-4 * float(grad @ (xt - x)):
+                        break
+                    t *= 0.5
+                else:
+                    return None
+                x, g, f = xt, gt, ft
+            else:
+                return None
+            s_rows = g - np.minimum(np.maximum(g, -h), h)
+            grad = w * (x - qdes) + rho * (jt @ s_rows)
+            fixed = (x <= b_lo) | (x >= b_hi)
+        duals = np.concatenate([-grad * fixed, rho * s_rows])
+        primal = np.concatenate([x, s_rows])
+        lat = None if h is None else y0 + jac @ (x - qm)
+        self.n_active_set += 1
+        return self._finish(x, "active_set", "solved", iters, np.abs(s_rows), h, lat, b_lo, b_hi,
+                            h_lo, h_hi, t_lo, t_hi, duals, repaired, primal=primal)  # fmt: skip
 
     def _repair(self, buf: np.ndarray) -> tuple[np.ndarray, ...]:
         """Replace non-finite inputs as documented (rows of buf: q_prev, q, q_des, qd, k, c)."""
