@@ -14,7 +14,11 @@ durations, is representative; learned controllers cost more per step than these 
 An upper bound assumes every trial runs to its 60 s limit at the 1-worker rate of wall
 seconds per simulated second, divided by the 2-worker speed-up.
 
-Usage: ``python benchmarks/campaign.py [--no-ray] [--save]``
+The load average is read first and reported beside the speed-up: on a shared machine
+other jobs take cores from the 2-worker run, so the script flags a start under load
+(1-minute load average >= half the cores) as not measuring scaling.
+
+Usage: ``python benchmarks/campaign.py [--no-ray] [--scenarios 6] [--save]``
 """
 
 from __future__ import annotations
@@ -37,8 +41,8 @@ CONTROLLERS_BENCH = ("fixed", "impedance")
 PAPER_SCENARIOS = 280
 
 
-def _run(tmp: Path, tag: str, **kw) -> dict:
-    cfg = preset("paper", name="bench", n_scenarios=N_SCENARIOS, controllers=CONTROLLERS_BENCH,
+def _run(tmp: Path, tag: str, n_scenarios: int = N_SCENARIOS, **kw) -> dict:
+    cfg = preset("paper", name="bench", n_scenarios=n_scenarios, controllers=CONTROLLERS_BENCH,
                  store_path=str(tmp / f"{tag}.sqlite"), out_dir=str(tmp / tag), traces=False, **kw)
     t0 = time.perf_counter()
     res = run_campaign(cfg)
@@ -54,20 +58,28 @@ def _run(tmp: Path, tag: str, **kw) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-ray", action="store_true", help="skip the Ray run")
+    ap.add_argument("--scenarios", type=int, default=N_SCENARIOS, help="scenarios (× 2 controllers)")
     ap.add_argument("--save", action="store_true", help="also write docs/bench/campaign.json")
     args = ap.parse_args()
     use_ray = not args.no_ray
     machine = machine_info()
-    out: dict = {"benchmark": "campaign", "cpu_count": os.cpu_count(), "loadavg_1min_at_start": os.getloadavg()[0],
-                 "trials": N_SCENARIOS * len(CONTROLLERS_BENCH),
-                 "settings": "paper preset, 6 scenarios × (fixed, impedance), time limit 60 s, exit 1 m"}
+    load0 = os.getloadavg()[0]
+    ncpu = os.cpu_count() or 1
+    out: dict = {"benchmark": "campaign", "cpu_count": ncpu, "loadavg_1min_at_start": load0,
+                 "loaded_at_start": bool(load0 >= 0.5 * ncpu),
+                 "trials": args.scenarios * len(CONTROLLERS_BENCH),
+                 "settings": f"paper preset, {args.scenarios} scenarios × (fixed, impedance), time limit 60 s, exit 1 m"}
+    if out["loaded_at_start"]:
+        out["note"] = (f"1-minute load average {load0:.2f} on {ncpu} cores at start: other jobs share the cores, "
+                       "so the 2-worker speed-up understates scaling")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        one = _run(tmp, "w1", workers=1)
-        two = _run(tmp, "w2", workers=2)
+        one = _run(tmp, "w1", args.scenarios, workers=1)
+        two = _run(tmp, "w2", args.scenarios, workers=2)
         out["local_1_worker"] = one
         out["local_2_workers"] = two
         out["speedup_local_2_vs_1"] = one["wall_s"] / two["wall_s"]
+        out["loadavg_1min_after_local_runs"] = os.getloadavg()[0]
         if use_ray:
             try:
                 from snakeop.parallel import RayBackend
@@ -76,7 +88,7 @@ def main() -> None:
                 be = RayBackend(None, workers=2, init_kwargs={"include_dashboard": False, "log_to_driver": False})
                 init_s = time.perf_counter() - t0
                 try:
-                    cfg = preset("paper", name="bench", n_scenarios=N_SCENARIOS, controllers=CONTROLLERS_BENCH,
+                    cfg = preset("paper", name="bench", n_scenarios=args.scenarios, controllers=CONTROLLERS_BENCH,
                                  store_path=str(tmp / "ray.sqlite"), out_dir=str(tmp / "ray"), traces=False,
                                  backend="ray", workers=2)
                     t0 = time.perf_counter()
