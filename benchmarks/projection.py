@@ -83,7 +83,8 @@ def make_ticks(spec: SnakeSpec, n_ticks: int, seed: int) -> list[dict]:
 
 
 def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
-        reference: list[np.ndarray] | None = None) -> dict:  # fmt: skip
+        reference: list[np.ndarray] | None = None, clock=time.perf_counter_ns) -> dict:  # fmt: skip
+    """Time ``project`` over the ticks after ``warmup`` with ``clock`` (a ``*_ns`` clock)."""
     pr = CommandProjector(spec, config=cfg)
     for tk in ticks[:warmup]:
         pr.project(**tk)
@@ -91,7 +92,6 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
     timed = ticks[warmup:]
     dts = np.empty(len(timed))
     sources, iters, cmds = [], [], []
-    clock = time.perf_counter_ns
     gc.collect()
     gc.disable()
     try:
@@ -151,6 +151,12 @@ def main() -> None:
     main_run = run(spec, cfg, ticks, args.warmup, reference)
     off = run(spec, dataclasses.replace(cfg, closed_form_shortcut=False), ticks, args.warmup, reference)
     exact = run(spec, dataclasses.replace(cfg, solver="active_set"), ticks, args.warmup, reference)
+    # The same two on this thread's CPU time: other jobs on a shared machine pre-empt the
+    # loop, which wall-clock percentiles include (the clock call itself adds ~1 us).
+    cpu = {k: run(spec, c, ticks, args.warmup, None, clock=time.thread_time_ns)
+           for k, c in (("osqp", cfg), ("active_set", dataclasses.replace(cfg, solver="active_set")))}
+    cpu = {k: {s: v[s] for s in ("p50", "p99", "max", "mean")} | {"solver_ticks_us": v["osqp_ticks_us"]}
+           for k, v in cpu.items()}
     out = {
         "benchmark": "projection",
         "unit": "us",
@@ -162,6 +168,7 @@ def main() -> None:
         "meets_goal": bool(main_run["p99"] <= GOAL_P99_US),
         "shortcut_off": off,
         "active_set": {**exact, "meets_goal": bool(exact["p99"] <= GOAL_P99_US)},
+        "thread_cpu_time": cpu,
         "config": cfg.to_dict(),
         "osqp": osqp.__version__,
         "python": platform.python_version(),

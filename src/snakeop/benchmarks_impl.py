@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as _dt
 import importlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -112,67 +113,75 @@ def emit(name: str, result: dict, *, machine: dict, save: bool, indent: int | No
     return path
 
 
-def _tick_profile(d, rig, ctrl: np.ndarray, loop_s: float, bare_s: float, controller_s: float) -> dict:
+def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
     """Per control tick (microseconds): where the closed loop's time goes.
 
     Physics parts come from MuJoCo's own timers of the bare replay ``d`` (constraint
-    solve, collision, the rest of the step); the plant's Python (``Rig.apply`` beyond its
-    ``mj_step``, ``observe``, ``truth``) is timed on a third replay of the same commands;
-    the remainder of the loop (controller step from the log, logging and referee) is
-    ``loop - bare - plant Python - controller``.
+    solve, collision, the rest of the step). One more closed-loop run is made with the
+    rig's ``apply``/``observe``/``truth`` wrapped in timers (on the instance, restored
+    after); ``apply`` beyond the bare physics is the plant's Python actuation, the
+    controller step comes from the loop's own log, and the remainder of the tick is the
+    loop's logging and referee. All parts of one run, so they add up to its tick.
     """
     import mujoco
 
-    from snakeop.control.base import Command
+    from snakeop.control.loop import run_traversal
 
     T = mujoco.mjtTimer
-    n = ctrl.shape[0]
     step = d.timer[T.mjTIMER_STEP].duration
     solve = d.timer[T.mjTIMER_CONSTRAINT].duration
     coll = d.timer[T.mjTIMER_POS_COLLISION].duration
-    sp = rig.spec
-    k = np.full(sp.n_joints, sp.actuator.stiffness_nm_per_rad)
-    c = np.full(sp.n_joints, sp.actuator.damping_nms_per_rad)
-    rig.reset(seed=0)
-    ta = to = tt = 0.0
+    spent = {"apply": 0.0, "observe": 0.0, "truth": 0.0}
     clock = time.perf_counter
-    for q in ctrl:
-        cmd = Command(q, k, c)
+
+    def timed(name, fn):
+        def call(*a, **kw):
+            t0 = clock()
+            r = fn(*a, **kw)
+            spent[name] += clock() - t0
+            return r
+        return call
+
+    for name in spent:
+        setattr(rig, name, timed(name, getattr(rig, name)))
+    try:
         t0 = clock()
-        rig.apply(cmd)
-        t1 = clock()
-        rig.observe()
-        t2 = clock()
-        rig.truth()
-        t3 = clock()
-        ta, to, tt = ta + t1 - t0, to + t2 - t1, tt + t3 - t2
+        tr = run_traversal(rig, controller, config=cfg)
+        wall = clock() - t0
+    finally:
+        for name in spent:
+            delattr(rig, name)
+    n = tr.log["t"].shape[0]
     us = 1e6 / n
     bare = bare_s * us
-    apply_py = max(ta * us - bare, 0.0)
-    rest = loop_s * us - bare - apply_py - to * us - tt * us - controller_s * us
+    ctrl_us = float(np.sum(tr.log["step_time"])) * us
+    apply_py = spent["apply"] * us - bare
+    rest = wall * us - spent["apply"] * us - (spent["observe"] + spent["truth"]) * us - ctrl_us
     return {
-        "tick_us": round(loop_s * us, 1),
+        "tick_us": round(wall * us, 1),
         "physics_us": round(bare, 1),
         "physics_constraint_solve_us": round(bare * solve / step, 1),
         "physics_collision_us": round(bare * coll / step, 1),
         "physics_other_us": round(bare * (step - solve - coll) / step, 1),
         "rig_apply_python_us": round(apply_py, 1),
-        "rig_observe_us": round(to * us, 1),
-        "rig_truth_us": round(tt * us, 1),
-        "controller_us": round(controller_s * us, 1),
+        "rig_observe_us": round(spent["observe"] * us, 1),
+        "rig_truth_us": round(spent["truth"] * us, 1),
+        "controller_us": round(ctrl_us, 1),
         "loop_logging_referee_us": round(rest, 1),
     }
 
 
 def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straight", "elbow", "rubble", "tray"),
-              clearance: float = 1.4) -> dict:
+              clearance: float = 1.4, repeats: int = 3) -> dict:
     """Closed-loop real-time factor per fixture, and its cost over bare physics.
 
     For each fixture: run the 80 Hz Python loop with the nominal gait for
     ``duration_s`` of simulated time (no early stop), then replay the same command
     sequence through bare ``mj_step`` calls (one C call of ``substeps`` steps per tick,
     nothing else) on the same model. Reports real-time factors and their ratio.
-    Single process; MuJoCo is single-threaded here.
+    Single process; MuJoCo is single-threaded here. Each of the two is run ``repeats``
+    times and the fastest run counts (the runs are deterministic, so the spread is
+    other jobs taking the core: on a shared machine the minimum is the cost).
     """
     import mujoco
 
@@ -183,28 +192,34 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
 
     out: dict = {"benchmark": "sim", "duration_s": duration_s, "clearance": clearance,
                  "python": platform.python_version(), "mujoco": mujoco.__version__, "cpu_count": os.cpu_count(),
-                 "fixtures": {}}
+                 "repeats": repeats, "fixtures": {}}
     cfg = LoopConfig(time_limit_s=duration_s, jam_window_s=duration_s * 2, jam_eps_m=1e-9)
     for fx in fixtures:
         scene = build_scene(SceneParams(fixture=fx, clearance=clearance, length_m=5.0))
         rig = Rig(scene, seed=0)
         # warm-up: one short run so imports and caches do not count
         run_traversal(rig, OpenLoopSerpenoid(), config=LoopConfig(time_limit_s=0.5, jam_window_s=1.0))
-        t0 = time.perf_counter()
-        tr = run_traversal(rig, OpenLoopSerpenoid(), config=cfg)
-        loop_s = time.perf_counter() - t0
+        loop_s = loop_cpu = math.inf
+        for _ in range(repeats):
+            t0, c0 = time.perf_counter(), time.process_time()
+            tr = run_traversal(rig, OpenLoopSerpenoid(), config=cfg)
+            loop_s = min(loop_s, time.perf_counter() - t0)
+            loop_cpu = min(loop_cpu, time.process_time() - c0)
         sim_s = float(tr.log["t"][-1])
         ctrl = tr.log["q_cmd"]
         rig.reset(seed=0)  # restores the nominal gains in the model
         m = rig.model
-        d = mujoco.MjData(m)
         n = rig.spec.substeps
         ncon = nefc = iters = 0
-        t0 = time.perf_counter()
-        for k in range(ctrl.shape[0]):
-            d.ctrl[:] = ctrl[k]
-            mujoco.mj_step(m, d, nstep=n)
-        bare_s = time.perf_counter() - t0
+        bare_s = bare_cpu = math.inf
+        for _ in range(repeats):
+            d = mujoco.MjData(m)
+            t0, c0 = time.perf_counter(), time.process_time()
+            for k in range(ctrl.shape[0]):
+                d.ctrl[:] = ctrl[k]
+                mujoco.mj_step(m, d, nstep=n)
+            bare_s = min(bare_s, time.perf_counter() - t0)
+            bare_cpu = min(bare_cpu, time.process_time() - c0)
         # untimed: contact statistics along the same replay
         d2 = mujoco.MjData(m)
         for k in range(ctrl.shape[0]):
@@ -221,7 +236,14 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
             "real_time_factor": round(sim_s / loop_s, 2),
             "bare_real_time_factor": round(sim_s / bare_s, 2),
             "loop_over_bare": round(loop_s / bare_s, 3),
-            "profile": {**_tick_profile(d, rig, ctrl, loop_s, bare_s, float(np.sum(tr.log["step_time"]))),
+            # the same on this process's CPU time: what one core gives when other jobs
+            # pre-empt it (wall-clock figures above include the time it was taken away)
+            "loop_cpu_s": round(loop_cpu, 4),
+            "bare_cpu_s": round(bare_cpu, 4),
+            "real_time_factor_cpu": round(sim_s / loop_cpu, 2),
+            "bare_real_time_factor_cpu": round(sim_s / bare_cpu, 2),
+            "loop_over_bare_cpu": round(loop_cpu / bare_cpu, 3),
+            "profile": {**_tick_profile(d, rig, OpenLoopSerpenoid(), cfg, bare_s),
                         "mean_contacts": round(ncon / n_ticks, 1), "mean_constraint_rows": round(nefc / n_ticks, 1),
                         "mean_solver_iterations": round(iters / n_ticks, 2), "nv": int(m.nv), "ngeom": int(m.ngeom)},
         }
@@ -229,5 +251,7 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
     ratio = [v["loop_over_bare"] for v in out["fixtures"].values()]
     out["min_real_time_factor"] = float(np.min(rtf))
     out["max_loop_over_bare"] = float(np.max(ratio))
+    out["min_real_time_factor_cpu"] = float(np.min([v["real_time_factor_cpu"] for v in out["fixtures"].values()]))
+    out["max_loop_over_bare_cpu"] = float(np.max([v["loop_over_bare_cpu"] for v in out["fixtures"].values()]))
     out["goal"] = {"real_time_factor": ">= 20", "loop_over_bare": "<= 1.5"}
     return out
