@@ -11,10 +11,10 @@ estimate. The inputs are generated first and replayed, so only ``project`` is ti
 Reported (microseconds): p50, p99, max and mean over all ticks, the same over the
 ticks OSQP actually ran, OSQP iteration percentiles, how ticks were solved, and the
 fallback count, and the largest deviation from the same QPs solved to 1e-9; then the
-same loop with the closed-form shortcut off (every tick through OSQP). Goal: p99 <=
-100 us.
+same loop with the closed-form shortcut off (every tick through OSQP), and with the
+exact active-set method instead of OSQP (``solver="active_set"``). Goal: p99 <= 100 us.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/projection.py [--ticks 5000] [--warmup 500] [--seed 0]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/projection.py [--ticks 5000] [--warmup 500] [--seed 0] [--save]
 """
 
 from __future__ import annotations
@@ -28,13 +28,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import dataclasses
 import gc
-import json
 import platform
 import time
 
 import numpy as np
 import osqp
 
+from snakeop.experiments.bench import emit, machine_info
 from snakeop.core.spec import SnakeSpec
 from snakeop.control.projection import CommandProjector, ProjectionConfig, lateral_offsets
 
@@ -83,7 +83,8 @@ def make_ticks(spec: SnakeSpec, n_ticks: int, seed: int) -> list[dict]:
 
 
 def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
-        reference: list[np.ndarray] | None = None) -> dict:  # fmt: skip
+        reference: list[np.ndarray] | None = None, clock=time.perf_counter_ns) -> dict:  # fmt: skip
+    """Time ``project`` over the ticks after ``warmup`` with ``clock`` (a ``*_ns`` clock)."""
     pr = CommandProjector(spec, config=cfg)
     for tk in ticks[:warmup]:
         pr.project(**tk)
@@ -91,7 +92,6 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
     timed = ticks[warmup:]
     dts = np.empty(len(timed))
     sources, iters, cmds = [], [], []
-    clock = time.perf_counter_ns
     gc.collect()
     gc.disable()
     try:
@@ -107,7 +107,7 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
     us = dts / 1e3
     src = np.asarray(sources)
     it = np.asarray(iters)
-    ran = src != "closed_form"
+    ran = src != "closed_form"  # a solver ran (OSQP, or the active-set method with solver="active_set")
 
     def stats(a: np.ndarray) -> dict:
         if a.size == 0:
@@ -123,7 +123,7 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
         **{k: v for k, v in stats(us).items() if k != "n"},
         **err,
         "n_fallbacks": int(pr.n_fallbacks),
-        "sources": {s: int((src == s).sum()) for s in ("closed_form", "osqp", "fallback")},
+        "sources": {s: int((src == s).sum()) for s in ("closed_form", "osqp", "active_set", "fallback")},
         "osqp_ticks_us": stats(us[ran]),
         "closed_form_ticks_us": stats(us[~ran]),
         "osqp_iterations": {"p50": float(np.percentile(it[ran], 50)), "p99": float(np.percentile(it[ran], 99)),
@@ -136,7 +136,9 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--warmup", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--save", action="store_true", help="also write docs/bench/projection.json")
     args = ap.parse_args()
+    machine = machine_info()
     spec = SnakeSpec()
     ticks = make_ticks(spec, args.ticks + args.warmup, args.seed)
     cfg = ProjectionConfig()
@@ -148,6 +150,13 @@ def main() -> None:
     reference = [tight.project(**tk).q_cmd for tk in ticks[args.warmup :]]
     main_run = run(spec, cfg, ticks, args.warmup, reference)
     off = run(spec, dataclasses.replace(cfg, closed_form_shortcut=False), ticks, args.warmup, reference)
+    exact = run(spec, dataclasses.replace(cfg, solver="active_set"), ticks, args.warmup, reference)
+    # The same two on this thread's CPU time: other jobs on a shared machine pre-empt the
+    # loop, which wall-clock percentiles include (the clock call itself adds ~1 us).
+    cpu = {k: run(spec, c, ticks, args.warmup, None, clock=time.thread_time_ns)
+           for k, c in (("osqp", cfg), ("active_set", dataclasses.replace(cfg, solver="active_set")))}
+    cpu = {k: {s: v[s] for s in ("p50", "p99", "max", "mean")} | {"solver_ticks_us": v["osqp_ticks_us"]}
+           for k, v in cpu.items()}
     out = {
         "benchmark": "projection",
         "unit": "us",
@@ -158,6 +167,8 @@ def main() -> None:
         "goal_p99_us": GOAL_P99_US,
         "meets_goal": bool(main_run["p99"] <= GOAL_P99_US),
         "shortcut_off": off,
+        "active_set": {**exact, "meets_goal": bool(exact["p99"] <= GOAL_P99_US)},
+        "thread_cpu_time": cpu,
         "config": cfg.to_dict(),
         "osqp": osqp.__version__,
         "python": platform.python_version(),
@@ -166,7 +177,7 @@ def main() -> None:
         "load_avg_1min": os.getloadavg()[0],
         "threads": 1,
     }
-    print(json.dumps(out))
+    emit("projection", out, machine=machine, save=args.save)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,24 @@
-"""Benchmarks shared by ``benchmarks/*.py`` and ``snakeop bench`` (each returns one JSON-able dict)."""
+"""Benchmarks shared by ``benchmarks/*.py`` and ``snakeop bench`` (each returns one JSON-able dict).
+
+Kept results: every benchmark script takes ``--save``; it calls `machine_info` when it
+starts (so the load average is the one the run began under) and `emit` at the end, which
+prints the one JSON object and, with ``save=True``, writes it with the machine
+description to ``docs/bench/<name>.json``. ``docs/results.md`` cites those files (see
+``tests/test_bench_docs.py`` for the convention).
+"""
 
 from __future__ import annotations
 
+import datetime as _dt
+import importlib
+import json
+import math
 import os
 import platform
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from snakeop.control.fixed import OpenLoopSerpenoid
@@ -12,45 +26,209 @@ from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 
-__all__ = ["bench_sim"]
+__all__ = ["bench_sim", "machine_info", "emit", "bench_dir", "MACHINE_KEYS"]
+
+#: The keys of the machine description every saved benchmark carries.
+MACHINE_KEYS = ("cpu_model", "cpu_count", "loadavg_at_start", "python", "versions", "git_commit", "date_utc")
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git_commit(root: Path) -> str:
+    """HEAD of the checkout the benchmark ran from, with ``-dirty`` when tracked files differ."""
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
+
+
+def _repo_root() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
+def bench_dir() -> Path:
+    """Where saved results go: ``docs/bench`` of this source checkout."""
+    return _repo_root() / "docs" / "bench"
+
+
+def machine_info() -> dict:
+    """Describe the machine and software now (call at the start of a benchmark).
+
+    Returns cpu model, logical cores, the 1/5/15-minute load average at this moment,
+    the Python version, the versions of mujoco, torch, osqp, numpy (those that import),
+    the git commit of the source checkout and the UTC date.
+    """
+    versions = {}
+    for mod in ("mujoco", "torch", "osqp", "numpy"):
+        try:
+            versions[mod] = str(importlib.import_module(mod).__version__)
+        except ImportError:
+            versions[mod] = None
+    return {
+        "cpu_model": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
+        "python": platform.python_version(),
+        "versions": versions,
+        "git_commit": _git_commit(_repo_root()),
+        "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
+
+
+def emit(name: str, result: dict, *, machine: dict, save: bool, indent: int | None = None,
+         out_dir: Path | None = None) -> Path | None:
+    """Print ``result`` (with ``machine`` under ``"machine"``) as one JSON object; keep it if ``save``.
+
+    Args:
+        name: benchmark name, the file stem (``docs/bench/<name>.json``).
+        result: the benchmark's JSON-able figures.
+        machine: `machine_info()` taken when the benchmark started.
+        save: also write the object to ``out_dir / f"{name}.json"``.
+        out_dir: defaults to `bench_dir()`.
+
+    Returns:
+        The written path, or None when not saving.
+    """
+    if not name.isidentifier():
+        raise ValueError(f"benchmark name {name!r} must be an identifier (it names a file)")
+    obj = {**result, "machine": machine}
+    text = json.dumps(obj, indent=indent)
+    print(text)
+    if not save:
+        return None
+    d = Path(out_dir) if out_dir is not None else bench_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / f"{name}.json"
+    path.write_text(json.dumps(obj, indent=1) + "\n", encoding="utf-8")
+    print(f"saved {path}", file=sys.stderr)
+    return path
+
+
+def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
+    """Per control tick (microseconds): where the closed loop's time goes.
+
+    Physics parts come from MuJoCo's own timers of the bare replay ``d`` (constraint
+    solve, collision, the rest of the step). One more closed-loop run is made with the
+    rig's ``apply``/``observe``/``truth`` wrapped in timers (on the instance, restored
+    after); ``apply`` beyond the bare physics is the plant's Python actuation, the
+    controller step comes from the loop's own log, and the remainder of the tick is the
+    loop's logging and referee. All parts of one run, so they add up to its tick.
+    """
+    import mujoco
+
+    from snakeop.control.loop import run_traversal
+
+    T = mujoco.mjtTimer
+    step = d.timer[T.mjTIMER_STEP].duration
+    solve = d.timer[T.mjTIMER_CONSTRAINT].duration
+    coll = d.timer[T.mjTIMER_POS_COLLISION].duration
+    spent = {"apply": 0.0, "observe": 0.0, "truth": 0.0}
+    clock = time.perf_counter
+
+    def timed(name, fn):
+        def call(*a, **kw):
+            t0 = clock()
+            r = fn(*a, **kw)
+            spent[name] += clock() - t0
+            return r
+        return call
+
+    for name in spent:
+        setattr(rig, name, timed(name, getattr(rig, name)))
+    try:
+        t0 = clock()
+        tr = run_traversal(rig, controller, config=cfg)
+        wall = clock() - t0
+    finally:
+        for name in spent:
+            delattr(rig, name)
+    n = tr.log["t"].shape[0]
+    us = 1e6 / n
+    bare = bare_s * us
+    ctrl_us = float(np.sum(tr.log["step_time"])) * us
+    apply_py = spent["apply"] * us - bare
+    rest = wall * us - spent["apply"] * us - (spent["observe"] + spent["truth"]) * us - ctrl_us
+    return {
+        "tick_us": round(wall * us, 1),
+        "physics_us": round(bare, 1),
+        "physics_constraint_solve_us": round(bare * solve / step, 1),
+        "physics_collision_us": round(bare * coll / step, 1),
+        "physics_other_us": round(bare * (step - solve - coll) / step, 1),
+        "rig_apply_python_us": round(apply_py, 1),
+        "rig_observe_us": round(spent["observe"] * us, 1),
+        "rig_truth_us": round(spent["truth"] * us, 1),
+        "controller_us": round(ctrl_us, 1),
+        "loop_logging_referee_us": round(rest, 1),
+    }
 
 
 def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straight", "elbow", "rubble", "tray"),
-              clearance: float = 1.4) -> dict:
+              clearance: float = 1.4, repeats: int = 3) -> dict:
     """Closed-loop real-time factor per fixture, and its cost over bare physics.
 
     For each fixture: run the 80 Hz Python loop with the nominal gait for
     ``duration_s`` of simulated time (no early stop), then replay the same command
     sequence through bare ``mj_step`` calls (one C call of ``substeps`` steps per tick,
     nothing else) on the same model. Reports real-time factors and their ratio.
-    Single process; MuJoCo is single-threaded here.
+    Single process; MuJoCo is single-threaded here. Each of the two is run ``repeats``
+    times and the fastest run counts (the runs are deterministic, so the spread is
+    other jobs taking the core: on a shared machine the minimum is the cost).
     """
     import mujoco
 
 
     out: dict = {"benchmark": "sim", "duration_s": duration_s, "clearance": clearance,
                  "python": platform.python_version(), "mujoco": mujoco.__version__, "cpu_count": os.cpu_count(),
-                 "fixtures": {}}
+                 "repeats": repeats, "fixtures": {}}
     cfg = LoopConfig(time_limit_s=duration_s, jam_window_s=duration_s * 2, jam_eps_m=1e-9)
     for fx in fixtures:
         scene = build_scene(SceneParams(fixture=fx, clearance=clearance, length_m=5.0))
         rig = Rig(scene, seed=0)
         # warm-up: one short run so imports and caches do not count
         run_traversal(rig, OpenLoopSerpenoid(), config=LoopConfig(time_limit_s=0.5, jam_window_s=1.0))
-        t0 = time.perf_counter()
-        tr = run_traversal(rig, OpenLoopSerpenoid(), config=cfg)
-        loop_s = time.perf_counter() - t0
+        loop_s = loop_cpu = math.inf
+        for _ in range(repeats):
+            t0, c0 = time.perf_counter(), time.process_time()
+            tr = run_traversal(rig, OpenLoopSerpenoid(), config=cfg)
+            loop_s = min(loop_s, time.perf_counter() - t0)
+            loop_cpu = min(loop_cpu, time.process_time() - c0)
         sim_s = float(tr.log["t"][-1])
         ctrl = tr.log["q_cmd"]
         rig.reset(seed=0)  # restores the nominal gains in the model
         m = rig.model
-        d = mujoco.MjData(m)
         n = rig.spec.substeps
-        t0 = time.perf_counter()
+        ncon = nefc = iters = 0
+        bare_s = bare_cpu = math.inf
+        for _ in range(repeats):
+            d = mujoco.MjData(m)
+            t0, c0 = time.perf_counter(), time.process_time()
+            for k in range(ctrl.shape[0]):
+                d.ctrl[:] = ctrl[k]
+                mujoco.mj_step(m, d, nstep=n)
+            bare_s = min(bare_s, time.perf_counter() - t0)
+            bare_cpu = min(bare_cpu, time.process_time() - c0)
+        # untimed: contact statistics along the same replay
+        d2 = mujoco.MjData(m)
         for k in range(ctrl.shape[0]):
-            d.ctrl[:] = ctrl[k]
-            mujoco.mj_step(m, d, nstep=n)
-        bare_s = time.perf_counter() - t0
+            d2.ctrl[:] = ctrl[k]
+            mujoco.mj_step(m, d2, nstep=n)
+            ncon += d2.ncon
+            nefc += d2.nefc
+            iters += int(d2.solver_niter[: max(d2.nisland, 1)].max())
+        n_ticks = ctrl.shape[0]
         out["fixtures"][fx] = {
             "sim_s": sim_s,
             "loop_wall_s": round(loop_s, 4),
@@ -58,10 +236,22 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
             "real_time_factor": round(sim_s / loop_s, 2),
             "bare_real_time_factor": round(sim_s / bare_s, 2),
             "loop_over_bare": round(loop_s / bare_s, 3),
+            # the same on this process's CPU time: what one core gives when other jobs
+            # pre-empt it (wall-clock figures above include the time it was taken away)
+            "loop_cpu_s": round(loop_cpu, 4),
+            "bare_cpu_s": round(bare_cpu, 4),
+            "real_time_factor_cpu": round(sim_s / loop_cpu, 2),
+            "bare_real_time_factor_cpu": round(sim_s / bare_cpu, 2),
+            "loop_over_bare_cpu": round(loop_cpu / bare_cpu, 3),
+            "profile": {**_tick_profile(d, rig, OpenLoopSerpenoid(), cfg, bare_s),
+                        "mean_contacts": round(ncon / n_ticks, 1), "mean_constraint_rows": round(nefc / n_ticks, 1),
+                        "mean_solver_iterations": round(iters / n_ticks, 2), "nv": int(m.nv), "ngeom": int(m.ngeom)},
         }
     rtf = [v["real_time_factor"] for v in out["fixtures"].values()]
     ratio = [v["loop_over_bare"] for v in out["fixtures"].values()]
     out["min_real_time_factor"] = float(np.min(rtf))
     out["max_loop_over_bare"] = float(np.max(ratio))
+    out["min_real_time_factor_cpu"] = float(np.min([v["real_time_factor_cpu"] for v in out["fixtures"].values()]))
+    out["max_loop_over_bare_cpu"] = float(np.max([v["loop_over_bare_cpu"] for v in out["fixtures"].values()]))
     out["goal"] = {"real_time_factor": ">= 20", "loop_over_bare": "<= 1.5"}
     return out
