@@ -129,8 +129,6 @@ def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
     """
     import mujoco
 
-    from snakeop.control.loop import run_traversal
-
     T = mujoco.mjtTimer
     step = d.timer[T.mjTIMER_STEP].duration
     solve = d.timer[T.mjTIMER_CONSTRAINT].duration
