@@ -103,9 +103,6 @@ Definitions (t0 = t[0]; all times relative to it):
 
 from __future__ import annotations
 
-from snakeop.control.referee import RefereeConfig, judge
-from snakeop.core.config import known_kwargs
-
 import math
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping
@@ -113,6 +110,8 @@ from typing import Any, Mapping
 import numpy as np
 from scipy.signal import hilbert
 
+from snakeop.control.referee import RefereeConfig, judge
+from snakeop.core.config import known_kwargs
 from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
 

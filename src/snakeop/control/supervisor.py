@@ -26,15 +26,14 @@ makes the gait jump. Missing inputs (None or NaN) neither advance nor reset a ti
 
 from __future__ import annotations
 
-from snakeop.core.config import known_kwargs
-from snakeop.core.errors import check_int, check_range
-
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from snakeop.core.config import known_kwargs
+from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
 
 __all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "peak_strip_load", "CAUSES"]

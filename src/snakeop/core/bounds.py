@@ -14,7 +14,7 @@ from typing import Any, Mapping
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_nonnegative, check_positive
 
-__all__ = ["CorrectionBounds"]
+__all__ = ["CorrectionBounds", "OutputScaling"]
 
 
 @dataclass(frozen=True)
@@ -53,3 +53,19 @@ class CorrectionBounds:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "CorrectionBounds":
         return cls(**known_kwargs(cls, data))
+
+
+class OutputScaling:
+    """For a model config with ``max_delta_amplitude_rad``, ``max_delta_phase_rad`` and
+    ``max_delta_impedance`` fields: its output scaling as a triple and as the bounds object."""
+
+    @property
+    def bounds(self) -> tuple[float, float, float]:
+        """(ΔA max rad, Δφ max rad, Δk max)."""
+        return (float(self.max_delta_amplitude_rad), float(self.max_delta_phase_rad),  # type: ignore[attr-defined]
+                float(self.max_delta_impedance))  # type: ignore[attr-defined]
+
+    def correction_bounds(self) -> CorrectionBounds:
+        """The output scaling as the pipeline's bounds object (rate limits: the defaults)."""
+        a, p, k = self.bounds
+        return CorrectionBounds(amp_rad=a, phase_rad=p, impedance=k)

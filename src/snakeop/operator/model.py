@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from snakeop.operator.fields import N_CHANNELS
-from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.bounds import CorrectionBounds, OutputScaling
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int
 
@@ -54,7 +54,7 @@ OUTPUT_CHANNELS: tuple[str, ...] = ("delta_amplitude_rad", "delta_phase_rad", "d
 
 
 @dataclass(frozen=True)
-class OperatorConfig:
+class OperatorConfig(OutputScaling):
     """Architecture of `GaitOperator` (validated; unknown keys are errors in `from_dict`).
 
     Attributes:
@@ -124,15 +124,6 @@ class OperatorConfig:
         """Ticks the temporal encoder's newest output depends on."""
         return 1 + (self.temporal_kernel - 1) * sum(self.temporal_dilations)
 
-    @property
-    def bounds(self) -> tuple[float, float, float]:
-        """(ΔA max rad, Δφ max rad, Δk max)."""
-        return (float(self.max_delta_amplitude_rad), float(self.max_delta_phase_rad), float(self.max_delta_impedance))
-
-    def correction_bounds(self) -> CorrectionBounds:
-        """The model's output scaling as the pipeline's bounds object (rate limits: the defaults)."""
-        return CorrectionBounds(amp_rad=self.max_delta_amplitude_rad, phase_rad=self.max_delta_phase_rad,
-                                impedance=self.max_delta_impedance)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -9,10 +9,6 @@ untrained policy is the pure serpenoid.
 
 from __future__ import annotations
 
-from snakeop.core.bounds import CorrectionBounds
-from snakeop.core.config import known_kwargs
-from snakeop.core.errors import check_int, check_range
-
 import math
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -21,6 +17,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from snakeop.core.bounds import CorrectionBounds, OutputScaling
+from snakeop.core.config import known_kwargs
+from snakeop.core.errors import check_int, check_range
 from snakeop.operator.fields import N_CHANNELS, body_grid, interpolation_matrix
 
 __all__ = ["RecurrentConfig", "RecurrentPolicy", "grid_to_joints"]
@@ -33,7 +32,7 @@ def grid_to_joints(n_s: int, n_joints: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class RecurrentConfig:
+class RecurrentConfig(OutputScaling):
     """Architecture of `RecurrentPolicy`.
 
     Attributes:
@@ -59,14 +58,6 @@ class RecurrentConfig:
         for name in ("max_delta_amplitude_rad", "max_delta_phase_rad", "max_delta_impedance"):
             check_range(name, getattr(self, name), 0.0, 10.0, lo_open=True)
 
-    @property
-    def bounds(self) -> tuple[float, float, float]:
-        return (float(self.max_delta_amplitude_rad), float(self.max_delta_phase_rad), float(self.max_delta_impedance))
-
-    def correction_bounds(self) -> CorrectionBounds:
-        """The model's output scaling as the pipeline's bounds object (rate limits: the defaults)."""
-        return CorrectionBounds(amp_rad=self.max_delta_amplitude_rad, phase_rad=self.max_delta_phase_rad,
-                                impedance=self.max_delta_impedance)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -24,9 +24,6 @@ tqdm bar only when asked. DAgger is driven from outside with `merge_training_set
 
 from __future__ import annotations
 
-from snakeop.core.config import known_kwargs
-from snakeop.core.errors import check_int, check_range
-
 import copy
 import csv
 import math
@@ -39,9 +36,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from snakeop.core.config import known_kwargs
+from snakeop.core.contract import Observation
+from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import save_checkpoint
-from snakeop.core.contract import Observation
 from snakeop.operator.fields import (
     INERTIAL_CHANNELS, PRESSURE_CHANNELS, Calibration, FieldBuilder, body_grid, interpolation_matrix,
 )
