@@ -344,3 +344,16 @@ def test_demo_fast_runs(tmp_path):
     with ResultsStore(out / "results.sqlite") as st:
         assert st.count("demo_fast") == 2 * len(CONTROLLERS())
     assert "report:" in proc.stdout
+
+
+def test_stratified_subset_covers_every_fixture_and_clearance_first():
+    from snakeop.experiments.campaign import stratified_subset
+
+    space = ScenarioSpace(length_m=0.6)
+    design = sample_design(space, 60, 4)
+    strata = {(s["fixture"], float(s["clearance"])) for s in design}
+    sub = stratified_subset(design, len(strata))
+    assert {(s["fixture"], float(s["clearance"])) for s in sub} == strata  # one of each
+    bigger = stratified_subset(design, len(strata) + 5)
+    assert len(bigger) == len(strata) + 5 and {s["index"] for s in sub} <= {s["index"] for s in bigger}
+    assert stratified_subset(design, 10_000) == sorted(design, key=lambda s: s["index"])

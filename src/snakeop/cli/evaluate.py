@@ -36,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--store", default=None, help="results store (default: OUT/results.sqlite)")
     p.add_argument("--out", default=None, help="output folder (default: runs/PRESET)")
     p.add_argument("--no-traces", action="store_true", help="do not save correction-field traces")
+    p.add_argument("--subset", type=int, default=None,
+                   help="run only a stratified subset of N scenarios of the design (every fixture × κ first), "
+                        "e.g. the MPC references; pairs with the full campaign of the same name")
     p.add_argument("--report", action="store_true", help="write the report into OUT/report afterwards")
     backend_arguments(p)
 
@@ -61,6 +64,8 @@ def config_from(args: argparse.Namespace):
     gait = load_gait_arg(args.gait)
     if gait is not None:
         kw["nominal"] = gait.to_dict()
+    if args.subset is not None:
+        kw["subset"] = args.subset
     if args.no_traces:
         kw["traces"] = False
     return preset(args.preset, **kw)

@@ -70,6 +70,7 @@ __all__ = [
     "scene_params",
     "elbow_length_m",
     "build_trials",
+    "stratified_subset",
     "preset",
     "run_trial",
     "run_campaign",
@@ -467,6 +468,10 @@ class CampaignConfig:
         space: the `ScenarioSpace`.
         traces: save the correction fields of one elbow scenario per controller.
         trace_hz: sample rate of the saved traces (Hz, ≤ the 80 Hz control rate).
+        subset: run only a stratified subset of this many scenarios of the design (every
+            fixture × κ stratum before any stratum twice; `stratified_subset`), e.g. the
+            expensive MPC references; the design is unchanged, so the trials pair with a
+            full campaign of the same name. None: every scenario.
     """
 
     name: str = "campaign"
@@ -486,9 +491,12 @@ class CampaignConfig:
     space: ScenarioSpace = field(default_factory=ScenarioSpace)
     traces: bool = True
     trace_hz: float = 10.0
+    subset: int | None = None
 
     def __post_init__(self) -> None:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass normalisation
+        if self.subset is not None:
+            _chk_int("subset", self.subset, 1, _MAX_SCENARIOS)
         if not isinstance(self.name, str) or not self.name or "|" in self.name or "/" in self.name:
             raise ValueError(f"name must be a non-empty string without '|' or '/', got {self.name!r}")
         if isinstance(self.controllers, str):
@@ -646,6 +654,26 @@ def trace_filename(trial_key: str) -> str:
     return trial_key.replace("|", "__").replace("/", "_") + ".npz"
 
 
+def stratified_subset(design: Design, n: int) -> list[dict[str, Any]]:
+    """``n`` scenarios of a design covering every fixture × κ stratum before any twice.
+
+    Strata are visited in (fixture, κ) order, each giving its scenarios in design order;
+    deterministic for a given design.
+    """
+    strata: dict[tuple, list[dict[str, Any]]] = {}
+    for sc in design:
+        strata.setdefault((sc["fixture"], float(sc["clearance"])), []).append(sc)
+    keys = sorted(strata)
+    out: list[dict[str, Any]] = []
+    depth = 0
+    while len(out) < n and any(len(strata[k]) > depth for k in keys):
+        for k in keys:
+            if len(strata[k]) > depth and len(out) < n:
+                out.append(strata[k][depth])
+        depth += 1
+    return sorted(out, key=lambda sc: sc["index"])
+
+
 def build_trials(config: CampaignConfig, design: Design, *, code_version: str = "") -> list[dict[str, Any]]:
     """The campaign's trial tasks (plain data), controller order shuffled per scenario.
 
@@ -658,7 +686,8 @@ def build_trials(config: CampaignConfig, design: Design, *, code_version: str = 
     tdir = Path(config.out_dir) / "traces"
     loop = config.loop_dict()
     tasks = []
-    for sc in design:
+    scenarios = list(design) if config.subset is None else stratified_subset(design, config.subset)
+    for sc in scenarios:
         order = [config.controllers[j] for j in rng.permutation(len(config.controllers))]
         for pos, ctrl in enumerate(order):
             key = make_trial_key(config.name, ctrl, sc["scenario_id"], sc["seed"])
