@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
 from snakeop.analysis import metrics as M
 from snakeop.core.spec import SnakeSpec
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
 
 DT = 1.0 / 80.0
 SPEC = SnakeSpec()
@@ -112,7 +115,7 @@ def test_transport_cost_linear_power_trapezoid_exact():
 
 
 # ---------------------------------------------------------------- slip, current limit
-def test_slip_events_counts_runs_of_minimum_duration():
+def test_transverse_slip_events_counts_runs_of_minimum_duration():
     T = 800
     v = np.zeros((T, 3))
     v[100:116, 0] = 0.05  # 16 samples = 0.2 s  -> event
@@ -121,19 +124,99 @@ def test_slip_events_counts_runs_of_minimum_duration():
     v[400:407, 2] = 0.04  # 7 samples           -> too short
     v[500:600, 2] = 0.031  # long               -> event
     v[700:800, 1] = 0.03  # equal to threshold -> not above
-    assert M.slip_events(v, DT, threshold_m_s=0.03, min_duration_s=0.1) == 3
+    assert M.transverse_slip_events(v, DT, threshold_m_s=0.03, min_duration_s=0.1) == 3
 
 
-def test_slip_events_per_metre_in_summary():
-    T = int(20 / DT) + 1
-    v = np.zeros((T, NL))
-    v[100:120, 4] = 0.1
-    v[300:330, 9] = 0.1
-    log = make_log(lambda t: 0.05 * t, duration_s=20.0, slip_speed=v)
-    row = M.summarise(log, make_meta())  # exit at 20 s exactly: whole log, 1 m
+def test_traction_loss_events_need_backward_slip_under_load_for_the_minimum_time():
+    T = 1000
+    v = np.full((T, 3), 0.02)  # every link moving forward along its axis
+    f = np.full((T, 3), 2.0)  # and pushing on a wall
+    v[100:116, 0] = -0.01  # 16 ticks = 0.2 s backward under load      -> event
+    v[300:316, 0] = -0.01
+    f[300:316, 0] = 0.4  # the same slide on an unloaded link (< 0.5 N) -> no
+    v[100:109, 1] = -0.01  # 9 ticks = 0.1125 s < 0.125 s               -> too short
+    v[400:410, 1] = -0.01  # 10 ticks = 0.125 s, exactly the minimum     -> event
+    v[500:600, 2] = -0.0019  # backward, but slower than 2 mm/s          -> no
+    v[700:716, 2] = -0.01
+    f[708, 2] = 0.0  # contact lost for one tick: two 8-tick runs          -> no
+    v[800:900, 2] = -0.002  # equal to the threshold, not beyond         -> no
+    assert M.traction_loss_events(v, f, DT, back_speed_m_s=0.002, load_n=0.5, min_duration_s=0.125) == 2
+    # the defaults are the stated thresholds (2 mm/s, 0.5 N, 0.125 s)
+    assert M.traction_loss_events(v, f, DT) == 2
+    with pytest.raises(ValueError, match="same shape"):
+        M.traction_loss_events(v, f[:, :2], DT)
+
+
+def _slip_log(**extra):
+    # 20 s at 5 cm/s: exit (1 m) at the last sample, so every sample is in the window
+    return make_log(lambda t: 0.05 * t, duration_s=20.0, **extra)
+
+
+def test_transverse_slip_every_half_cycle_is_not_a_slip_event():
+    T = int(round(20 / DT)) + 1
+    k = np.arange(T)
+    # large transverse slip (0.1 m/s) during one half of every 1 s cycle on every link,
+    # while every link moves forward along its axis and pushes on a wall
+    vt = np.where((k % 80 < 40)[:, None], 0.1, 0.0) * np.ones((1, NL))
+    log = _slip_log(slip_speed=vt, long_slip=np.full((T, NL), 0.05), wall_force=np.full((T, NL), 3.0))
+    row = M.summarise(log, make_meta())
+    assert row["success"] == 1.0 and row["distance_m"] == pytest.approx(1.0)
+    assert row["slip_events"] == 0.0 and row["slip_events_per_m"] == 0.0 and row["slip_fraction"] == 0.0
+    assert row["slip_free"] == 1.0
+    # the transverse count keeps its own name: 20 half-cycle runs of 0.5 s per link (the
+    # lone last sample, at k = 1600, is one tick long and too short)
+    assert row["transverse_slip_events"] == 20.0 * NL
+    assert row["transverse_slip_events_per_m"] == pytest.approx(20.0 * NL)
+    assert row["transverse_slip_fraction"] == pytest.approx((20 * 40 + 1) / T)
+
+
+def test_slip_events_per_metre_in_summary_count_constructed_traction_losses():
+    T = int(round(20 / DT)) + 1
+    vl = np.full((T, NL), 0.02)
+    wf = np.full((T, NL), 2.0)
+    vl[200:240, 3] = -0.01  # 0.5 s backward under load       -> event
+    vl[500:520, 7] = -0.005  # 0.25 s backward under load     -> event
+    vl[800:840, 10] = -0.01
+    wf[800:840, 10] = 0.0  # backward in free space            -> no
+    log = _slip_log(long_slip=vl, wall_force=wf, slip_speed=np.zeros((T, NL)))
+    row = M.summarise(log, make_meta())
     assert row["slip_events"] == 2.0
-    assert row["slip_events_per_m"] == pytest.approx(2.0)
-    assert row["slip_fraction"] == pytest.approx(50 / (T * NL))
+    assert row["slip_events_per_m"] == pytest.approx(2.0)  # 1 m travelled
+    assert row["slip_fraction"] == pytest.approx(60 / (T * NL))
+    assert row["transverse_slip_events"] == 0.0
+    # thresholds come from MetricConfig: a 0.3 s minimum drops the 0.25 s event
+    row = M.summarise(log, make_meta(), config=M.MetricConfig(back_slip_min_duration_s=0.3))
+    assert row["slip_events"] == 1.0
+
+
+def test_slip_event_without_long_slip_channel_is_nan():
+    T = int(round(20 / DT)) + 1
+    row = M.summarise(_slip_log(slip_speed=np.zeros((T, NL))), make_meta())
+    assert math.isnan(row["slip_events"]) and math.isnan(row["slip_events_per_m"])
+    assert row["transverse_slip_events"] == 0.0
+
+
+def test_rig_long_slip_sign_and_wall_load_from_ground_truth():
+    # the rig's channels the slip event reads: a straight body translated along its own
+    # axis at v has every link's longitudinal velocity +v (towards the head) and no
+    # transverse slip; backwards gives -v.
+    rig = Rig(build_scene(SceneParams(fixture="straight", clearance=1.4), SPEC), sensor_noise=False)
+    m, d = rig.model, rig.data
+    R0 = d.xmat[rig.link_body_ids[0]]
+    ex, ey = R0[0], R0[3]  # link 0's axis, towards the head tip
+    vx_adr, vy_adr = (m.jnt_dofadr[m.joint(n).id] for n in ("root_x", "root_y"))
+    for v in (0.03, -0.03):
+        d.qvel[:] = 0.0
+        d.qvel[vx_adr], d.qvel[vy_adr] = v * ex, v * ey
+        mujoco.mj_forward(m, d)
+        tr = rig.truth()
+        np.testing.assert_allclose(tr["long_slip"], v, atol=1e-12)
+        np.testing.assert_allclose(tr["slip_speed"], 0.0, atol=1e-12)
+    assert tr["wall_force"].shape == tr["floor_force"].shape == (NL,)
+    assert np.all(tr["wall_force"] == 0.0)  # the body starts clear of the walls
+    # the head tip lies ahead of link 0's centre along the axis used above
+    tip = d.site_xpos[rig.head_site, :2] - d.xipos[rig.link_body_ids[0], :2]
+    assert tip @ np.array([ex, ey]) > 0
 
 
 def test_current_limit_rising_edges():
@@ -252,7 +335,7 @@ def full_log(duration_s=25.0, v=0.05):
     return {
         "t": t, "head_s": v * t, "head_lat": 0.002 * np.sin(np.pi * t), "head_xy": np.c_[v * t, 0 * t],
         "q": q, "q_cmd": q, "tau": 0.1 * q, "qd": np.gradient(q, DT, axis=0), "current": 0.1 * q,
-        "elec_power": np.full(n, 5.0), "slip_speed": np.zeros((n, NL)), "wall_force": np.ones((n, NL)),
+        "elec_power": np.full(n, 5.0), "slip_speed": np.zeros((n, NL)), "long_slip": np.full((n, NL), v), "wall_force": np.ones((n, NL)),
         "pressure": np.abs(rng.normal(size=(n, NS))), "amp_corr": np.zeros((n, NJ)),
         "phase_corr": np.zeros((n, NJ)), "stiff_corr": np.zeros((n, NJ)),
         "sat_active": np.zeros((n, NJ), bool), "proj_active": np.zeros(n, bool),

@@ -17,7 +17,12 @@ key                shape        meaning (SI units)
 ``current``        (T, nj)      true motor current, A
 ``elec_power``     (T,)         electrical input power Σ i²R(T) + Σ max(τ·qd, 0), W
 ``slip_speed``     (T, n_links) transverse floor slip speed of each link, m/s (ground truth)
+``long_slip``      (T, n_links) signed longitudinal velocity of each link centre along its
+                                own axis, positive towards the head, m/s (ground truth,
+                                `snakeop.dynamics.rig.Rig.long_slip_velocity`)
 ``wall_force``     (T, n_links) normal wall-contact force per link, N
+``floor_force``    (T, n_links) normal floor-contact force per link, N (logged, not used:
+                                see the slip event)
 ``pressure``       (T, n_strips) true strip loads, N, ordered as ``SnakeSpec.strip_names``
 ``amp_corr``       (T, nj)      applied amplitude correction (zeros for the fixed gait)
 ``phase_corr``     (T, nj)      applied phase correction, rad
@@ -59,11 +64,37 @@ Definitions (t0 = t[0]; all times relative to it):
   speed is distance ÷ elapsed).
 * **Normalised transport cost** = ∫ elec_power dt ÷ (m g · distance) (dimensionless);
   NaN when distance < ``min_distance_m``.
-* **Slip event**: a maximal run of consecutive samples in which one link's
-  ``slip_speed`` exceeds ``slip_speed_threshold_m_s``, lasting at least
-  ``slip_min_duration_s`` (a run of n samples lasts n·dt). Counted over all links;
-  **slip events per metre** = count ÷ distance (NaN when distance < ``min_distance_m``).
-  **Slip fraction** = share of link-samples above the threshold.
+* **Slip event** (a loss of traction): a maximal run of consecutive samples in which
+  one link slides backward, ``long_slip`` < −``back_slip_speed_m_s``, while its
+  propulsive contact is loaded, ``wall_force`` > ``back_slip_load_n``, lasting at least
+  ``back_slip_min_duration_s`` (a run of n samples lasts n·dt). Counted over all links;
+  **slip events per metre** (``slip_events_per_m``) = count ÷ distance (NaN when
+  distance < ``min_distance_m``). **Slip fraction** = share of link-samples in that
+  state; ``slip_free`` = 1 − slip fraction.
+
+  The propulsive contact is the wall: in a passage the body wave pushes on the walls
+  and their normal reaction is what drives it forward; a link that slides backward
+  while pushing on a wall is losing its purchase. The floor's per-link normal force is
+  logged but not used: the rig's body is planar (the head carries the only vertical
+  freedom, the joints are yaw hinges), so how the weight is shared between links is
+  statically indeterminate and its per-link value is the contact solver's arbitrary
+  split (at the 80 Hz samples the summed floor load ranges over 0 to about 2.5 m g).
+  Consequently a link in free space (no wall contact) never counts: in open space the
+  measure reads zero, and backing up shows in the speed instead.
+
+  Thresholds, from the rig (the fixed nominal gait, 12 s on the straight passage,
+  ``docs/design.md``): loaded links of a progressing run (κ 1.8, 2 cm/s) never move
+  backward faster than 0.1 mm/s, while in a run that backs up (κ 1.2, −0.4 cm/s)
+  loaded links creep backward at a median of 1.7 mm/s. Hence 2 mm/s (a tenth of the
+  progressing speed); 0.5 N is a sixth of a link's weight and below the 10th
+  percentile of wall loads in contact (0.7–2.2 N), so it separates a push from a
+  graze; 0.125 s (10 control ticks, 1/16 of the 2 s gait period) keeps the instant a
+  contact changes sides from counting. That run gives 19 events in 12 s, the
+  progressing one 0.
+* **Transverse slip events** (``transverse_slip_events``, ``_per_m``, ``_fraction``):
+  the former count, kept for comparison: runs of ``slip_speed`` above
+  ``slip_speed_threshold_m_s`` lasting ``slip_min_duration_s``. Lateral undulation slips
+  transversely every half cycle by construction, so this is not a failure measure.
 * **Current-limit triggers**: rising edges of ``current_limit`` (a run that starts
   active counts one); ``current_limit_any`` = 1.0 if there was any.
 * **Wave coherence** ∈ [1/nj, 1]: with Z the analytic signal (Hilbert transform along
@@ -124,7 +155,8 @@ __all__ = [
     "validate_log",
     "traversal_outcome",
     "transport_cost",
-    "slip_events",
+    "traction_loss_events",
+    "transverse_slip_events",
     "current_limit_triggers",
     "wave_coherence",
     "contact_balance",
@@ -158,8 +190,13 @@ class MetricConfig:
     """Thresholds of the metric definitions (see the module docstring).
 
     Attributes:
-        slip_speed_threshold_m_s: link slip speed above which a link slips (m/s).
-        slip_min_duration_s: minimum duration of a slip event (s).
+        back_slip_speed_m_s: backward longitudinal link speed above which a loaded link
+            loses traction (m/s).
+        back_slip_load_n: wall normal load above which a link's propulsive contact is
+            loaded (N).
+        back_slip_min_duration_s: minimum duration of a slip (traction-loss) event (s).
+        slip_speed_threshold_m_s: transverse slip speed of the transverse count (m/s).
+        slip_min_duration_s: minimum duration of a transverse slip run (s).
         min_distance_m: below this distance, per-metre metrics are NaN (m).
         contact_threshold_n: summed strip load that counts as contact (N).
         edge_trim_frac: share of the window dropped at each end for Hilbert phases.
@@ -174,6 +211,9 @@ class MetricConfig:
         control_hz: control rate whose period is the step deadline (Hz).
     """
 
+    back_slip_speed_m_s: float = 0.002
+    back_slip_load_n: float = 0.5
+    back_slip_min_duration_s: float = 0.125
     slip_speed_threshold_m_s: float = 0.03
     slip_min_duration_s: float = 0.1
     min_distance_m: float = 0.05
@@ -198,6 +238,9 @@ class MetricConfig:
                     f"MetricConfig.{name}={v!r} is outside its valid range {'(' if lo_open else '['}{lo}, {hi}]"
                 )
 
+        chk("back_slip_speed_m_s", 0.0, 10.0)
+        chk("back_slip_load_n", 0.0, 1e4, lo_open=False)
+        chk("back_slip_min_duration_s", 0.0, 60.0, lo_open=False)
         chk("slip_speed_threshold_m_s", 0.0, 10.0)
         chk("slip_min_duration_s", 0.0, 60.0, lo_open=False)
         chk("min_distance_m", 0.0, 100.0)
@@ -416,9 +459,48 @@ def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts, ends - starts
 
 
-def slip_events(slip_speed: np.ndarray, dt: float, *, threshold_m_s: float = 0.03,
-                min_duration_s: float = 0.1) -> int:
-    """Count slip events: per link, runs above the threshold lasting ≥ the minimum.
+def _count_runs(mask: np.ndarray, dt: float, min_duration_s: float) -> int:
+    """Runs of True per column of a (T, n) mask lasting ≥ ``min_duration_s`` (n samples last n·dt)."""
+    n_min = min_duration_s / dt - 1e-9
+    return sum(int(np.sum(_runs(mask[:, j])[1] >= n_min)) for j in range(mask.shape[1]))
+
+
+def _traction_loss_mask(long_slip: np.ndarray, load: np.ndarray, back_speed_m_s: float,
+                        load_n: float) -> np.ndarray:
+    v = np.asarray(long_slip, dtype=float)
+    f = np.asarray(load, dtype=float)
+    if v.ndim == 1:
+        v, f = v[:, None], f.reshape(-1, 1)
+    if v.shape != f.shape:
+        raise ValueError(f"long_slip {v.shape} and load {f.shape} must have the same shape")
+    return (v < -back_speed_m_s) & (f > load_n)
+
+
+def traction_loss_events(long_slip: np.ndarray, load: np.ndarray, dt: float, *, back_speed_m_s: float = 0.002,
+                         load_n: float = 0.5, min_duration_s: float = 0.125) -> int:
+    """Count slip events (losses of traction): per link, runs of backward slip under load.
+
+    Args:
+        long_slip: (T, n_links) signed longitudinal link velocity, positive towards the
+            head (m/s).
+        load: (T, n_links) normal load of each link's propulsive (wall) contact (N).
+        dt: sample period (s); a run of n samples lasts n·dt.
+        back_speed_m_s: a link slips when ``long_slip < −back_speed_m_s``.
+        load_n: ... while ``load > load_n``.
+        min_duration_s: minimum event duration (s).
+
+    Returns:
+        Total number of events over all links.
+    """
+    return _count_runs(_traction_loss_mask(long_slip, load, back_speed_m_s, load_n), dt, min_duration_s)
+
+
+def transverse_slip_events(slip_speed: np.ndarray, dt: float, *, threshold_m_s: float = 0.03,
+                           min_duration_s: float = 0.1) -> int:
+    """Count transverse slip runs: per link, runs above the threshold lasting ≥ the minimum.
+
+    (Not the slip event of the design: lateral undulation slips transversely every half
+    cycle. See `traction_loss_events`.)
 
     Args:
         slip_speed: (T, n_links) transverse slip speed (m/s).
@@ -432,12 +514,7 @@ def slip_events(slip_speed: np.ndarray, dt: float, *, threshold_m_s: float = 0.0
     v = np.asarray(slip_speed, dtype=float)
     if v.ndim == 1:
         v = v[:, None]
-    n_min = min_duration_s / dt - 1e-9
-    count = 0
-    for j in range(v.shape[1]):
-        _, lengths = _runs(v[:, j] > threshold_m_s)
-        count += int(np.sum(lengths >= n_min))
-    return count
+    return _count_runs(v > threshold_m_s, dt, min_duration_s)
 
 
 def current_limit_triggers(active: np.ndarray) -> int:
@@ -715,17 +792,26 @@ def summarise(log: Mapping[str, np.ndarray], meta: Mapping[str, Any], *, spec: S
     energy, cost = transport_cost(log, meta, out_, min_distance_m=cfg.min_distance_m)
     row["energy_j"], row["cost"] = energy, cost
 
-    v = _arr(log, "slip_speed")
-    if v is not None:
-        n_ev = slip_events(v[w], dt, threshold_m_s=cfg.slip_speed_threshold_m_s,
-                           min_duration_s=cfg.slip_min_duration_s)
+    per_m = (lambda n: n / out_.distance_m) if out_.distance_m >= cfg.min_distance_m else (lambda n: nan)
+    vl, wf = _arr(log, "long_slip"), _arr(log, "wall_force")
+    if vl is not None and wf is not None:
+        mask = _traction_loss_mask(vl[w], wf[w], cfg.back_slip_speed_m_s, cfg.back_slip_load_n)
+        n_ev = _count_runs(mask, dt, cfg.back_slip_min_duration_s)
         row["slip_events"] = float(n_ev)
-        row["slip_events_per_m"] = n_ev / out_.distance_m if out_.distance_m >= cfg.min_distance_m else nan
-        slip_frac = float(np.mean(v[w] > cfg.slip_speed_threshold_m_s))
-        row["slip_fraction"] = slip_frac
-        row["slip_free"] = 1.0 - slip_frac
+        row["slip_events_per_m"] = per_m(n_ev)
+        row["slip_fraction"] = float(np.mean(mask))
+        row["slip_free"] = 1.0 - row["slip_fraction"]
     else:
         row.update(slip_events=nan, slip_events_per_m=nan, slip_fraction=nan, slip_free=nan)
+    v = _arr(log, "slip_speed")
+    if v is not None:
+        n_tr = transverse_slip_events(v[w], dt, threshold_m_s=cfg.slip_speed_threshold_m_s,
+                                      min_duration_s=cfg.slip_min_duration_s)
+        row["transverse_slip_events"] = float(n_tr)
+        row["transverse_slip_events_per_m"] = per_m(n_tr)
+        row["transverse_slip_fraction"] = float(np.mean(v[w] > cfg.slip_speed_threshold_m_s))
+    else:
+        row.update(transverse_slip_events=nan, transverse_slip_events_per_m=nan, transverse_slip_fraction=nan)
 
     cl = log.get("current_limit")
     if cl is not None:

@@ -145,7 +145,8 @@ def _alloc(n: int, nj: int, nl: int, ns: int, sensors: bool) -> dict[str, np.nda
     log = {
         "t": f(), "head_s": f(), "head_lat": f(), "head_xy": f(2), "heading_err": f(), "z": f(),
         "q": f(nj), "qd": f(nj), "q_cmd": f(nj), "stiffness": f(nj), "tau": f(nj), "current": f(nj),
-        "elec_power": f(), "slip_speed": f(nl), "wall_force": f(nl), "pressure": f(ns), "temp_c": f(nj),
+        "elec_power": f(), "slip_speed": f(nl), "long_slip": f(nl), "wall_force": f(nl),
+        "floor_force": f(nl), "pressure": f(ns), "temp_c": f(nj),
         "link_pose": f(nl, 3),
         "amp_corr": f(nj), "phase_corr": f(nj), "stiff_corr": f(nj),
         "sat_active": np.zeros((n, nj), dtype=bool), "proj_active": np.zeros(n, dtype=bool),
@@ -173,7 +174,9 @@ def _record(log: dict, n: int, tr: dict, cmd: Command, rig: Rig, obs, t_ctrl: fl
     log["current"][n] = tr["current"]
     log["elec_power"][n] = tr["elec_power"]
     log["slip_speed"][n] = tr["slip_speed"]
+    log["long_slip"][n] = tr["long_slip"]
     log["wall_force"][n] = tr["wall_force"]
+    log["floor_force"][n] = tr["floor_force"]
     log["pressure"][n] = tr["pressure"]
     log["temp_c"][n] = tr["temp_c"]
     log["link_pose"][n] = rig.link_poses()

@@ -8,8 +8,9 @@
    disturbances act, and ``spec.substeps`` physics steps run in one C call;
 2. `observe()`: the sensor models turn the simulator state into an `Observation`
    (what a controller may read);
-3. `truth()`: ground truth (pose, progress, slip, wall forces, energy), logged
-   separately and never handed to a controller.
+3. `truth()`: ground truth (pose, progress, transverse and longitudinal slip, floor
+   and wall normal forces per link, energy), logged separately and never handed to a
+   controller.
 
 Sensor models: encoders are quantised (``encoder_bits``) with a slow per-joint drift;
 velocity and current carry white noise; current follows the torque through
@@ -86,6 +87,7 @@ class Rig:
         self.geom_link = np.full(m.ngeom, -1, dtype=np.int64)
         self.geom_link[self.link_geom_ids] = np.arange(sp.n_links)
         self.geom_is_obstacle = (m.geom_priority > 0) & (m.geom_type != mujoco.mjtGeom.mjGEOM_PLANE)
+        self.geom_is_floor = m.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
         self.head_site = m.site("head_tip").id
         acc0 = m.sensor("acc0").id
         self.acc_slice = slice(m.sensor_adr[acc0], m.sensor_adr[acc0] + 3 * sp.n_links)
@@ -248,19 +250,46 @@ class Rig:
         np.arctan2(R[:, 3], R[:, 0], out=out[:, 2])
         return out
 
-    def slip_speed(self) -> np.ndarray:
-        """Transverse floor slip speed of every link centre (m/s), ground truth."""
+    def _link_velocity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World x, y velocity of every link centre (m/s) and the links' rotation matrices."""
         d, ids = self.data, self._bsl
         cv = d.cvel[ids]
         r = d.xipos[ids] - d.subtree_com[self._root_body]
         # planar: the angular velocity is about z only, so v = v0 + w_z e_z x r
         vx = cv[:, 3] - cv[:, 2] * r[:, 1]
         vy = cv[:, 4] + cv[:, 2] * r[:, 0]
-        R = d.xmat[ids]
+        return vx, vy, d.xmat[ids]
+
+    def slip_speed(self) -> np.ndarray:
+        """Transverse floor slip speed of every link centre (m/s), ground truth."""
+        vx, vy, R = self._link_velocity()
         return np.abs(vx * R[:, 1] + vy * R[:, 4])
+
+    def long_slip_velocity(self) -> np.ndarray:
+        """Signed longitudinal velocity of every link centre along its own axis (m/s), ground truth.
+
+        v_long,k = v_k · x̂_k, with x̂_k the link's axis pointing towards the head (the link
+        body's x axis: each link hangs behind its parent at −l along x). The robot travels
+        head first, so along the body's own centreline positive is forward and **negative
+        is backward**: the link slides tail-wards over its contacts.
+        """
+        vx, vy, R = self._link_velocity()
+        return vx * R[:, 0] + vy * R[:, 3]
+
+    def floor_forces(self) -> np.ndarray:
+        """Normal force (N) on every link from the floor, ground truth."""
+        return self._contact_normal(self.geom_is_floor)
 
     def wall_forces(self) -> np.ndarray:
         """Normal force (N) on every link from walls, supports and blocks, ground truth."""
+        return self._contact_normal(self.geom_is_obstacle)
+
+    def _contact_normal(self, other: np.ndarray) -> np.ndarray:
+        """Summed normal force (N) per link over its contacts with geoms where ``other`` is True.
+
+        The cone is elliptic (`snakeop.dynamics.scene`), so a contact's first constraint
+        row (``efc_address``) is its normal force.
+        """
         d, n = self.data, self.spec.n_links
         out = np.zeros(n)
         if d.ncon == 0:
@@ -268,7 +297,7 @@ class Rig:
         g = d.contact.geom
         adr = d.contact.efc_address
         l1, l2 = self.geom_link[g[:, 0]], self.geom_link[g[:, 1]]
-        ob1, ob2 = self.geom_is_obstacle[g[:, 0]], self.geom_is_obstacle[g[:, 1]]
+        ob1, ob2 = other[g[:, 0]], other[g[:, 1]]
         link = np.where(l1 >= 0, l1, l2)
         sel = (link >= 0) & (ob1 | ob2) & (adr >= 0)
         if sel.any():
@@ -297,7 +326,9 @@ class Rig:
             "current": np.asarray(cur).copy(),
             "elec_power": getattr(self, "_elec_power", 0.0),
             "slip_speed": self.slip_speed(),
+            "long_slip": self.long_slip_velocity(),
             "wall_force": self.wall_forces(),
+            "floor_force": self.floor_forces(),
             "pressure": self._sensordata[self.touch_slice].copy(),
             "temp_c": self.motor.temp_c.copy(),
             "z": float(d.qpos[self.root_qadr[2]]),
