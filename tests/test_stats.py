@@ -147,3 +147,36 @@ def test_relative_bootstrap_against_a_backing_up_baseline_is_refused():
     # a positive baseline keeps the relative change
     ok = S.paired_change(rows_for({"a": 1.5 * (xb + 0.05), "b": xb + 0.05}), "speed_m_s", "a", "b", n_boot=200)
     assert ok.relative and ok.point == pytest.approx(0.5, abs=1e-12)
+
+
+def test_holm_matches_a_hand_computed_example():
+    # p = (0.01, 0.04, 0.03, 0.005), m = 4. Sorted: 0.005, 0.01, 0.03, 0.04, multiplied by
+    # 4, 3, 2, 1: 0.02, 0.03, 0.06, 0.04; running maximum: 0.02, 0.03, 0.06, 0.06.
+    adj = S.holm([0.01, 0.04, 0.03, 0.005])
+    assert adj == pytest.approx([0.03, 0.06, 0.06, 0.02], abs=1e-15)
+    # at alpha 0.05 Holm rejects the first and the last; Bonferroni (x4) only the last
+    assert [a < 0.05 for a in adj] == [True, False, False, True]
+    # capped at 1; NaN (a test that could not run) is not counted in m
+    assert S.holm([0.5, math.nan, 0.6]) == pytest.approx([1.0, math.nan, 1.0], nan_ok=True)
+    assert S.holm([0.02, math.nan]) == pytest.approx([0.02, math.nan], nan_ok=True)
+    assert S.holm([]) == []
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        S.holm([1.2])
+
+
+def test_sign_flip_p_exact_small_cases_and_monte_carlo_against_enumeration():
+    import itertools
+
+    # d = (1, 2, 3): of the 8 sign patterns only +++ and --- reach |mean| = 2
+    assert S.paired_sign_flip_p([1.0, 2.0, 3.0]) == pytest.approx(0.25)
+    # d = (1, -1): every pattern has |mean| >= 0
+    assert S.paired_sign_flip_p([1.0, -1.0]) == 1.0
+    assert math.isnan(S.paired_sign_flip_p([math.nan]))
+    rng = np.random.default_rng(3)
+    d = rng.normal(0.3, 1.0, 12)
+    obs = abs(d.mean())
+    hits = sum(abs(np.dot(s, d)) / d.size >= obs - 1e-12 for s in itertools.product((-1.0, 1.0), repeat=d.size))
+    exact = hits / 2**d.size
+    assert S.paired_sign_flip_p(d) == pytest.approx(exact, abs=1e-12)
+    mc = S.paired_sign_flip_p(d, n_perm=20_000, seed=1, exact_max_n=0)  # forced Monte Carlo
+    assert abs(mc - exact) < 4 * math.sqrt(exact * (1 - exact) / 20_000) + 1e-4

@@ -15,6 +15,12 @@ change ``mean(a) / mean(b) − 1``, defined only against a positive baseline mea
 zero, has no meaningful percentage change; `paired_change` then reports the absolute
 difference instead). Success is a 0/1 metric, so its mean is the success
 rate and the difference is in rate units (×100 for percentage points).
+
+Significance: `paired_sign_flip_p` is the two-sided sign-flip (paired permutation)
+test of a zero mean difference (exact for up to 16 pairs, Monte Carlo beyond), and
+`holm` adjusts a family of p-values by Holm's step-down procedure (Holm 1979), which
+controls the family-wise error rate: a table that compares one controller with
+several others reports Holm-adjusted p-values.
 """
 
 from __future__ import annotations
@@ -43,6 +49,8 @@ __all__ = [
     "breakdown",
     "paired_breakdown",
     "fit_slope",
+    "holm",
+    "paired_sign_flip_p",
 ]
 
 BREAKDOWN_KEYS = ("fixture", "clearance", "friction", "payload_kg", "sensor_condition")
@@ -227,6 +235,64 @@ def compare_controllers(rows: Sequence[Mapping[str, Any]], a: str, b: str, *,
     return {m: (paired_bootstrap(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci) if m == "success"
                 else paired_change(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci))
             for m in metrics}
+
+
+def paired_sign_flip_p(diffs: Iterable[float], *, n_perm: int = 10_000, seed: int = 0,
+                       exact_max_n: int = 16) -> float:
+    """Two-sided sign-flip test of H0: the paired differences are symmetric about zero.
+
+    The statistic is |mean(d)|; under H0 each difference's sign is a fair coin. With
+    n ≤ ``exact_max_n`` finite differences all 2^n sign patterns are enumerated and
+    p = (patterns with |mean| ≥ the observed one) ÷ 2^n; beyond, ``n_perm`` random
+    patterns give p = (1 + count) ÷ (1 + n_perm).
+
+    Returns:
+        The p-value in (0, 1]; NaN without finite differences.
+    """
+    check_int("n_perm", n_perm, 1, 10**7)
+    d = np.asarray([as_float(v) for v in diffs], dtype=float)
+    d = d[np.isfinite(d)]
+    n = d.size
+    if n == 0:
+        return math.nan
+    obs = abs(float(d.mean()))
+    tol = 1e-12 * max(1.0, float(np.max(np.abs(d))))
+    if n <= exact_max_n:
+        signs = 1 - 2 * ((np.arange(2**n)[:, None] >> np.arange(n)) & 1)
+        stat = np.abs(signs @ d) / n
+        return float(np.mean(stat >= obs - tol))
+    rng = np.random.default_rng(seed)
+    count = 0
+    for lo in range(0, n_perm, max(1, _MAX_BOOT_CELLS // n)):
+        m = min(n_perm - lo, max(1, _MAX_BOOT_CELLS // n))
+        signs = rng.choice(np.array([-1.0, 1.0]), size=(m, n))
+        count += int(np.sum(np.abs(signs @ d) / n >= obs - tol))
+    return (1 + count) / (1 + n_perm)
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm–Bonferroni adjusted p-values of one family of tests.
+
+    With the m finite p-values sorted ascending, p_(1) ≤ … ≤ p_(m), the adjusted value
+    of the i-th is max over j ≤ i of min(1, (m − j + 1) p_(j)); rejecting the tests whose
+    adjusted p is below α controls the family-wise error rate at α. NaN entries (tests
+    that could not be run) are not counted in m and stay NaN.
+
+    Returns:
+        Adjusted p-values in the input order.
+    """
+    p = [as_float(v) for v in pvalues]
+    idx = sorted((i for i, v in enumerate(p) if math.isfinite(v)), key=lambda i: p[i])
+    for i in idx:
+        if not 0.0 <= p[i] <= 1.0:
+            raise ValueError(f"p-values must lie in [0, 1], got {p[i]!r}")
+    m = len(idx)
+    out = [math.nan] * len(p)
+    running = 0.0
+    for rank, i in enumerate(idx):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return out
 
 
 def group_rows(rows: Iterable[Mapping[str, Any]], key: str) -> dict[Any, list[Mapping[str, Any]]]:
