@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from snakeop.analysis import figures as F
-from snakeop.analysis.report import PAPER_TABLE1, table1, write_report
+from snakeop.analysis.report import PAPER_TABLE1, label_acceptance, paired_table, table1, write_report
 from snakeop.analysis.store import ResultsStore, TrialRecord
 
 FIXTURES = ("straight", "elbow", "rubble", "tray")
@@ -204,6 +204,10 @@ def test_where_focus_loses_lists_competitor_cells_only(tmp_path):
     md = write_report(tmp_path / "w.sqlite", tmp_path / "o", n_boot=200).report_md.read_text()
     loses = md.split("## Where Proposed neural operator loses")[1].split("\n## ")[0]
     assert "| fixture | elbow | Fixed serpenoid | success | -100.0 pp [-100.0, -100.0] * | 4 |" in loses
+    # speed, absolute cm/s: 0.01 - 0.04 m/s in the elbow pairs
+    assert "| fixture | elbow | Fixed serpenoid | speed_m_s | -3 [-3, -3] cm/s * | 4 |" in loses
+    table = [ln for ln in loses.splitlines() if ln.startswith("| fixture |")]
+    assert len(table) == 2 and all(ln.split("|")[5].strip().startswith("-") for ln in table)
     assert "straight" not in loses and "MPC" not in loses
     assert "| Privileged MPC (reference) | 8 |" in md  # still compared in the paired table
 
@@ -255,7 +259,101 @@ def test_paired_speed_against_a_backing_up_baseline_is_an_absolute_difference(tm
         st.insert_many(recs)
     md = write_report(tmp_path / "b.sqlite", tmp_path / "o", n_boot=100).report_md.read_text()
     paired = md.split("## Paired comparisons")[1].split("\n## ")[0]
-    row = [ln for ln in paired.splitlines() if ln.startswith("| Fixed serpenoid | 6 |")]
+    row = [ln for ln in paired.splitlines() if ln.startswith("| Fixed serpenoid |")]
     assert len(row) == 1, paired
-    assert "+0.04 [+0.04, +0.04] (abs.)" in row[0]
-    assert "%" not in row[0]
+    # +4 cm/s in all 6 pairs; exact sign-flip p = 2/64, Holm over the 2 tests with pairs
+    # (success: all differences 0, p = 1): max(2 * 2/64, 1) = 1 for success, 2 * 2/64 for speed
+    assert "| +4 [+4, +4] (n=6, p_Holm=0.062) |" in row[0]
+    assert "%" not in row[0] and "rel." not in row[0]
+
+
+def _paired_store(tmp_path):
+    # 6 pairs; the fixed gait succeeds in pairs 0 and 1 only; the operator in all
+    recs = []
+    for i in range(6):
+        for c, m in (("fixed", dict(success=float(i < 2), speed_m_s=0.03, distance_m=0.5, cost=0.5,
+                                    slip_events_per_m=0.0)),
+                     ("gano", dict(success=1.0, speed_m_s=0.04, distance_m=0.8, cost=0.4, slip_events_per_m=0.1))):
+            recs.append(TrialRecord(campaign="m", controller=c, scenario_id=f"s{i}", seed=0,
+                                    scenario={"fixture": "straight"}, metrics=m, code_version="t"))
+    with ResultsStore(tmp_path / "p.sqlite") as st:
+        st.insert_many(recs)
+    return tmp_path / "p.sqlite"
+
+
+def test_paired_table_cells_carry_their_n_absolute_units_and_holm_adjusted_p(tmp_path):
+    path = _paired_store(tmp_path)
+    with ResultsStore(path, readonly=True) as st:
+        rows = st.rows()
+    tab = {d["metric"]: d for d in paired_table(rows, "gano", ["fixed"], n_boot=200)}
+    # n: success, speed and progress over all 6 pairs; cost and slip over the 2 where both succeeded
+    assert {k: d["n"] for k, d in tab.items()} == {"success": 6, "speed_m_s": 6, "distance_m": 6, "cost": 2,
+                                                  "slip_events_per_m": 2}
+    # exact sign-flip p-values by hand: success differences (0, 0, 1, 1, 1, 1): the 4 nonzero
+    # ones must share a sign, 2 * 2^2 of 2^6 patterns; constant differences over 6 pairs:
+    # 2/64; over 2 pairs: 2/4
+    hand_p = {"success": 8 / 64, "speed_m_s": 2 / 64, "distance_m": 2 / 64, "cost": 0.5, "slip_events_per_m": 0.5}
+    for k, p in hand_p.items():
+        assert tab[k]["p"] == pytest.approx(p, abs=1e-12), k
+    # Holm over the 5: sorted 1/32, 1/32, 1/8, 1/2, 1/2 times 5, 4, 3, 2, 1 -> 0.15625, 0.125,
+    # 0.375, 1, 0.5, running max 0.15625, 0.15625, 0.375, 1, 1 (unadjusted, speed would pass 5%)
+    hand_holm = {"speed_m_s": 0.15625, "distance_m": 0.15625, "success": 0.375, "cost": 1.0,
+                 "slip_events_per_m": 1.0}
+    for k, p in hand_holm.items():
+        assert tab[k]["p_holm"] == pytest.approx(p, abs=1e-12), k
+    md = write_report(path, tmp_path / "o", n_boot=200).report_md.read_text()
+    paired = md.split("## Paired comparisons")[1].split("\n## ")[0]
+    assert "Holm-adjusted over all 5 tests" in paired
+    row = next(ln for ln in paired.splitlines() if ln.startswith("| Fixed serpenoid |"))
+    cells = [c.strip() for c in row.strip("|").split("|")][1:]
+    assert cells[0].startswith("+66.7 pp [") and cells[0].endswith("(n=6, p_Holm=0.38)")
+    # speed: +1 cm/s in absolute units, and the relative change because the baseline is positive
+    assert cells[1] == "+1 [+1, +1]; rel. +33.3% [+33.3, +33.3] (n=6, p_Holm=0.16)"
+    assert cells[2] == "+30 [+30, +30] (n=6, p_Holm=0.16)"  # progress, cm
+    assert cells[3] == "-20.0% [-20.0, -20.0] (n=2, p_Holm=1)"  # cost over both-succeeded pairs
+    assert cells[4] == "+0.1 [+0.1, +0.1] (abs.) (n=2, p_Holm=1)"  # zero baseline: absolute
+    assert "*" not in row
+    # Table 1 cells carry their own n: cost and slip over the fixed gait's 2 successes
+    t1 = md.split("## Table 1")[1].split("\n## ")[0]
+    fixed = next(ln for ln in t1.splitlines() if ln.startswith("| Fixed serpenoid |"))
+    # success and speed over all 6, cost and slip over 2, latency absent (n=0)
+    assert fixed.count("(n=6)") == 2 and fixed.count("(n=2)") == 2 and fixed.count("(n=0)") == 1
+
+
+def test_write_report_never_writes_its_store(tmp_path):
+    path = _paired_store(tmp_path)
+    before = path.read_bytes()
+    listing = sorted(p.name for p in tmp_path.iterdir())
+    write_report(path, tmp_path / "o", n_boot=50)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(listing + ["o"])  # no -wal, -shm or journal
+
+
+def test_label_acceptance_counts_solves_and_windows_separately():
+    # solve A accepted and followed: 5 windows; B and C rejected: 1 window each; D accepted,
+    # not followed: 1 window. Windows: 6 of 8 accepted; labels: 2 of 4.
+    solves = {"A": (True, 5), "B": (False, 1), "C": (False, 1), "D": (True, 1)}
+    acc, obj, tim, u = [], [], [], []
+    for j, (name, (ok, n_win)) in enumerate(solves.items()):
+        for _ in range(n_win):
+            acc.append(ok)
+            obj.append(float(j))
+            tim.append(0.5 + j)
+            u.append(np.full((3, 4), j, np.float32))
+    arrays = {"accepted": np.array(acc), "solver_objective": np.array(obj), "solver_time_s": np.array(tim),
+              "target_u": np.array(u), "ctx_scene_hash": np.array([b"h"] * len(acc))}
+    res = label_acceptance(arrays)
+    assert res == {"n_windows": 8.0, "n_windows_accepted": 6.0, "window_acceptance": 0.75,
+                   "n_labels": 4.0, "n_labels_accepted": 2.0, "label_acceptance": 0.5}
+    # the same record in two chunks (episodes) is two labels
+    two = label_acceptance(arrays, chunk=np.r_[np.zeros(5, int), np.ones(3, int)])
+    assert two["n_labels"] == 4.0
+    two = label_acceptance({k: np.concatenate([v, v]) for k, v in arrays.items()}, chunk=np.repeat([0, 1], 8))
+    assert two["n_labels"] == 8.0 and two["n_labels_accepted"] == 4.0 and two["n_windows"] == 16.0
+    # an explicit label id wins
+    ids = label_acceptance({"accepted": np.array([True, True, False]), "label_id": np.array([7, 7, 8])})
+    assert ids["n_labels"] == 2.0 and ids["label_acceptance"] == 0.5 and ids["window_acceptance"] == pytest.approx(2 / 3)
+    with pytest.raises(ValueError, match="disagree"):
+        label_acceptance({"accepted": np.array([True, False]), "label_id": np.array([1, 1])})
+    with pytest.raises(ValueError, match="accepted"):
+        label_acceptance({"label_id": np.array([1])})

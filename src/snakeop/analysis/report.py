@@ -17,9 +17,18 @@ Table 1 columns, per controller (definitions in `snakeop.analysis.metrics`):
 * slip events/m: mean ``slip_events_per_m`` over successful traversals;
 * latency (ms): mean of each run's mean control-step time.
 
-CIs are per-controller bootstrap percentile intervals of the mean; comparisons between
-controllers use the paired bootstrap of `snakeop.analysis.stats` (pairs: same
-scenario id and seed).
+CIs are per-controller bootstrap percentile intervals of the mean; every cell carries
+the n it used. Comparisons between controllers use the paired bootstrap of
+`snakeop.analysis.stats` (pairs: same scenario id and seed): success in percentage
+points, speed in cm/s and progress (centreline distance) in cm as absolute
+differences, with the relative speed change added only where the baseline's mean
+speed is positive; cost and slip over the pairs where both succeeded. The paired
+table's tests (sign-flip test of a zero mean difference) are one family, Holm-adjusted.
+The input store is opened read-only and never written.
+
+``dataset_acceptance(path)`` (and ``write_report(..., dataset=path)``) reports the
+teacher's MuJoCo acceptance per label (distinct teacher solves) and per window
+separately: one solve labels several windows when the student follows it.
 """
 
 from __future__ import annotations
@@ -44,16 +53,23 @@ from snakeop.analysis.figures import (
 )
 from snakeop.analysis.stats import (
     BREAKDOWN_KEYS,
+    PairedCI,
     as_float,
     bootstrap_mean_ci,
     fit_slope,
     group_rows,
+    holm,
+    pair_values,
     paired_bootstrap,
     paired_change,
+    paired_sign_flip_p,
 )
 from snakeop.analysis.store import ResultsStore
+from snakeop.operator.dataset import DatasetReader
+from snakeop.operator.dataset.schema import ACCEPT_KEY
 
-__all__ = ["PAPER_TABLE1", "PAPER_CLAIMS", "TABLE1_METRICS", "ReportResult", "table1", "write_table1", "write_report"]
+__all__ = ["PAPER_TABLE1", "PAPER_CLAIMS", "TABLE1_METRICS", "ReportResult", "table1", "write_table1", "write_report",
+           "paired_table", "label_acceptance", "dataset_acceptance", "LABEL_KEY_FIELDS"]
 
 # The paper's Table 1: success %, speed cm/s, cost, slip events/m, latency ms.
 PAPER_TABLE1: dict[str, dict[str, float]] = {
@@ -117,7 +133,8 @@ def table1(rows: Sequence[Mapping[str, Any]], *, n_boot: int = 2000, seed: int =
 
     Returns:
         dicts with ``controller``, ``label``, ``n``, ``n_success``, for each column of
-        `TABLE1_METRICS` its mean and ``<col>_lo`` / ``<col>_hi`` (95% CI), plus
+        `TABLE1_METRICS` its mean, ``<col>_lo`` / ``<col>_hi`` (95% CI) and ``<col>_n``
+        (the finite values it averaged), plus
         ``current_limit_pct`` (runs with any current-limit trigger), ``latency_p99_ms``
         (mean of per-run p99), and ``paper_<col>`` where the paper has the controller.
     """
@@ -129,8 +146,9 @@ def table1(rows: Sequence[Mapping[str, Any]], *, n_boot: int = 2000, seed: int =
                                  n=len(rc), n_success=len(rs))
         for col, metric, scale, which in TABLE1_METRICS:
             src = rc if which == "all" else rs
-            m, lo, hi, _ = bootstrap_mean_ci([as_float(r.get(metric)) * scale for r in src], n_boot=n_boot, seed=seed)
-            d[col], d[f"{col}_lo"], d[f"{col}_hi"] = m, lo, hi
+            m, lo, hi, n_used = bootstrap_mean_ci([as_float(r.get(metric)) * scale for r in src], n_boot=n_boot,
+                                                  seed=seed)
+            d[col], d[f"{col}_lo"], d[f"{col}_hi"], d[f"{col}_n"] = m, lo, hi, n_used
         cl = [as_float(r.get("current_limit_any")) for r in rc]
         cl = [x for x in cl if math.isfinite(x)]
         d["current_limit_pct"] = 100 * float(np.mean(cl)) if cl else math.nan
@@ -158,7 +176,7 @@ def _table_md(tab: Sequence[Mapping[str, Any]], paper_reference: bool) -> str:
         cells = [d["label"], str(d["n"])]
         for col, *_ in TABLE1_METRICS:
             nd = _NDIG[col]
-            s = f"{_fmt(d[col], nd)} [{_fmt(d[col + '_lo'], nd)}, {_fmt(d[col + '_hi'], nd)}]"
+            s = f"{_fmt(d[col], nd)} [{_fmt(d[col + '_lo'], nd)}, {_fmt(d[col + '_hi'], nd)}] (n={d[col + '_n']})"
             if paper_reference and math.isfinite(d[f"paper_{col}"]):
                 s += f" (paper {d[f'paper_{col}']:g})"
             cells.append(s)
@@ -171,9 +189,10 @@ def _table_md(tab: Sequence[Mapping[str, Any]], paper_reference: bool) -> str:
                 lines.append("| " + " | ".join([f"{CONTROLLER_LABELS[k]} (paper only)", "–"]
                                                + [f"(paper {p[c]:g})" for c, *_ in TABLE1_METRICS]) + " |")
     lines.append("")
-    lines.append("Mean [bootstrap 95% CI]. Success and speed over all traversals (a failure's speed is "
-                 "distance ÷ elapsed); cost and slip events/m over successful traversals; latency: mean "
-                 "control-step time.")
+    lines.append("Mean [bootstrap 95% CI] (n = the traversals with a finite value that the cell averages). "
+                 "Success and speed over all traversals (a failure's speed is distance ÷ elapsed); cost and "
+                 "slip events/m over successful traversals; latency: mean control-step time. A slip event is "
+                 "a loss of traction (a link sliding backward while it pushes on a wall, `docs/design.md`).")
     return "\n".join(lines) + "\n"
 
 
@@ -185,7 +204,7 @@ def write_table1(tab: Sequence[Mapping[str, Any]], out_dir: str | Path, *, paper
     md.write_text("# Table 1 — aggregate performance\n\n" + _table_md(tab, paper_reference))
     cols = ["controller", "label", "n", "n_success"]
     for col, *_ in TABLE1_METRICS:
-        cols += [col, f"{col}_lo", f"{col}_hi"]
+        cols += [col, f"{col}_lo", f"{col}_hi", f"{col}_n"]
     cols += ["current_limit_pct", "latency_p99_ms"]
     if paper_reference:
         cols += [f"paper_{c}" for c, *_ in TABLE1_METRICS]
@@ -204,30 +223,95 @@ def _pp(ci) -> str:
     return f"{100 * ci.point:+.1f} pp [{100 * ci.lo:+.1f}, {100 * ci.hi:+.1f}]"
 
 
+def _abs(ci, scale: float = 1.0, unit: str = "") -> str:
+    u = f" {unit}" if unit else ""
+    return f"{scale * ci.point:+.3g} [{scale * ci.lo:+.3g}, {scale * ci.hi:+.3g}]{u}"
+
+
 def _rel(ci) -> str:
     if not ci.relative:  # the baseline's mean was not positive: the absolute difference
         return f"{ci.point:+.3g} [{ci.lo:+.3g}, {ci.hi:+.3g}] (abs.)"
     return f"{100 * ci.point:+.1f}% [{100 * ci.lo:+.1f}, {100 * ci.hi:+.1f}]"
 
 
-def _comparisons(rows, focus: str, others: Sequence[str], n_boot: int, seed: int) -> list[str]:
-    lines = [f"## Paired comparisons: {CONTROLLER_LABELS.get(canonical_controller(focus), focus)} vs baselines", "",
-             "Paired bootstrap over traversals with the same scenario and seed; success as a difference in "
-             "percentage points, the others as relative change of the mean (cost and slip over pairs where "
-             "both succeeded; an absolute difference, marked abs., where the baseline's mean is not positive).", "",
-             "| vs | pairs | Δ success | Δ speed | Δ cost | Δ slip/m |", "|---|---|---|---|---|---|"]
+def _sign_flip(rows, metric: str, a: str, b: str, seed: int) -> float:
+    xa, xb, _ = pair_values(rows, metric, a, b)
+    return paired_sign_flip_p(xa - xb, seed=seed) if xa.size else math.nan
+
+
+# (column head, metric, rows: "all" or "both succeeded", kind)
+_PAIRED_COLS = (
+    ("Δ success (pp)", "success", "all", "pp"),
+    ("Δ speed (cm/s)", "speed_m_s", "all", "speed"),
+    ("Δ progress (cm)", "distance_m", "all", "cm"),
+    ("Δ cost", "cost", "both", "change"),
+    ("Δ slip events/m", "slip_events_per_m", "both", "change"),
+)
+
+
+def paired_table(rows, focus: str, others: Sequence[str], *, n_boot: int = 2000,
+                 seed: int = 0) -> list[dict[str, Any]]:
+    """The paired comparisons of ``focus`` against each of ``others``, Holm-adjusted.
+
+    Returns:
+        One dict per (baseline, metric) with ``vs``, ``metric``, ``ci`` (`PairedCI`;
+        success, speed and progress as absolute differences), ``rel`` (the relative speed
+        change where the baseline's mean speed is positive, else None), ``n`` (the pairs
+        used), ``p`` (two-sided sign-flip p-value) and ``p_holm`` (Holm-adjusted over
+        every test of the table: one family).
+    """
+    out: list[dict[str, Any]] = []
     for b in others:
-        s = paired_bootstrap(rows, "success", focus, b, n_boot=n_boot, seed=seed)
-        v = paired_change(rows, "speed_m_s", focus, b, n_boot=n_boot, seed=seed)
         both = _both_succeeded(rows, focus, b)
-        c = paired_change(both, "cost", focus, b, n_boot=n_boot, seed=seed)
-        sl = paired_change(both, "slip_events_per_m", focus, b, n_boot=n_boot, seed=seed)
-        cells = [_pp(s) if s.n_pairs else "–", _rel(v) if v.n_pairs else "–",
-                 _rel(c) if c.n_pairs else "–", _rel(sl) if sl.n_pairs else "–"]
+        for _, metric, which, kind in _PAIRED_COLS:
+            src = rows if which == "all" else both
+            ci = (paired_change(src, metric, focus, b, n_boot=n_boot, seed=seed) if kind == "change"
+                  else paired_bootstrap(src, metric, focus, b, n_boot=n_boot, seed=seed))
+            rel = None
+            if kind == "speed" and ci.n_pairs:
+                try:
+                    rel = paired_bootstrap(src, metric, focus, b, n_boot=n_boot, seed=seed, relative=True)
+                except ValueError:
+                    rel = None  # a baseline that backs up or stands still has no relative change
+            p = _sign_flip(src, metric, focus, b, seed) if ci.n_pairs else math.nan
+            out.append(dict(vs=b, metric=metric, kind=kind, ci=ci, rel=rel, n=ci.n_pairs, p=p))
+    for d, ph in zip(out, holm([d["p"] for d in out])):
+        d["p_holm"] = ph
+    return out
+
+
+def _cell(d: Mapping[str, Any]) -> str:
+    ci: PairedCI = d["ci"]
+    if not d["n"]:
+        return "– (n=0)"
+    kind = d["kind"]
+    val = (_pp(ci) if kind == "pp" else _abs(ci, 100.0) if kind in ("speed", "cm") else _rel(ci))
+    if d["rel"] is not None:
+        r = d["rel"]
+        val += f"; rel. {100 * r.point:+.1f}% [{100 * r.lo:+.1f}, {100 * r.hi:+.1f}]"
+    star = " *" if math.isfinite(d["p_holm"]) and d["p_holm"] < 0.05 else ""
+    return f"{val} (n={d['n']}, p_Holm={d['p_holm']:.2g}){star}"
+
+
+def _comparisons(rows, focus: str, others: Sequence[str], n_boot: int, seed: int) -> list[str]:
+    tab = paired_table(rows, focus, others, n_boot=n_boot, seed=seed)
+    m = sum(math.isfinite(d["p"]) for d in tab)
+    lines = [f"## Paired comparisons: {CONTROLLER_LABELS.get(canonical_controller(focus), focus)} vs baselines", "",
+             "Paired bootstrap 95% CIs over traversals with the same scenario and seed, focus minus baseline. "
+             "Success in percentage points; speed (cm/s) and progress (centreline distance, cm) as absolute "
+             "differences over all pairs, with the relative speed change (rel.) added only where the "
+             "baseline's mean speed is positive; cost and slip events/m over the pairs where both succeeded, "
+             "as relative change of the mean where the baseline's mean is positive, else an absolute "
+             "difference marked abs. Each cell gives the n of pairs it used and its p-value (two-sided "
+             f"sign-flip test of a zero mean difference), Holm-adjusted over all {m} tests of this table "
+             "(one family, family-wise error 5%); * marks p_Holm < 0.05.", "",
+             "| vs | " + " | ".join(h for h, *_ in _PAIRED_COLS) + " |", "|---|" + "---|" * len(_PAIRED_COLS)]
+    k = len(_PAIRED_COLS)
+    for i, b in enumerate(others):
+        cells = [_cell(d) for d in tab[i * k:(i + 1) * k]]
         lab = CONTROLLER_LABELS.get(canonical_controller(b), b)
         ref = " (reference)" if is_reference(b) and "reference" not in lab.lower() else ""
-        lines.append(f"| {lab}{ref} | {s.n_pairs} | "
-                     + " | ".join(cells) + " |")
+        lines.append(f"| {lab}{ref} | " + " | ".join(cells) + " |")
     lines.append("")
     return lines
 
@@ -272,15 +356,15 @@ def _where_focus_loses(rows, focus: str, others: Sequence[str], n_boot: int, see
     others = [b for b in others if not is_reference(b)]
     lines = [f"## Where {name} loses", "",
              f"Scenario cells (one factor level at a time) where {name}'s paired mean success or speed is below "
-             "a competing controller's (privileged references excluded); * marks a paired 95% CI that excludes "
-             "zero.", ""]
+             "a competing controller's: only cells whose paired difference (focus minus baseline; success in "
+             "pp, speed in cm/s, absolute) is negative; privileged references excluded. * marks a paired 95% "
+             "CI that excludes zero (not adjusted for the many cells: exploratory).", ""]
     found = []
     for key in BREAKDOWN_KEYS:
         for level, grp in group_rows(rows, key).items():
             for b in others:
                 for metric in ("success", "speed_m_s"):
-                    ci = (paired_bootstrap(grp, metric, focus, b, n_boot=n_boot, seed=seed) if metric == "success"
-                          else paired_change(grp, metric, focus, b, n_boot=n_boot, seed=seed))
+                    ci = paired_bootstrap(grp, metric, focus, b, n_boot=n_boot, seed=seed)
                     if ci.n_pairs and math.isfinite(ci.point) and ci.point < 0:
                         found.append((key, level, b, metric, ci))
     if not found:
@@ -289,7 +373,7 @@ def _where_focus_loses(rows, focus: str, others: Sequence[str], n_boot: int, see
     found.sort(key=lambda x: (not x[4].excludes_zero, x[4].point))
     lines += ["| factor | level | vs | metric | Δ (paired 95% CI) | pairs |", "|---|---|---|---|---|---|"]
     for key, level, b, metric, ci in found[:25]:
-        val = _pp(ci) if metric == "success" else _rel(ci)
+        val = _pp(ci) if metric == "success" else _abs(ci, 100.0, "cm/s")
         star = " *" if ci.excludes_zero else ""
         lines.append(f"| {key} | {level} | {CONTROLLER_LABELS.get(canonical_controller(b), b)} | {metric} | "
                      f"{val}{star} | {ci.n_pairs} |")
@@ -385,9 +469,97 @@ def _paper_lines(rows) -> list[str]:
     return lines
 
 
+# Fields that identify one teacher solve (a label) among a dataset's windows: every
+# window of a solve copies the solve's record (`snakeop.experiments.targets`), so the
+# scene, the initial phase, the DAgger round, the solver's objective and wall time and
+# the target field itself together tell solves apart; ``label_id`` wins where present.
+LABEL_KEY_FIELDS = ("ctx_scene_hash", "ctx_scene_seed", "ctx_initial_phase_rad", "dagger_round",
+                    "solver_objective", "solver_time_s", "target_u")
+
+
+def _label_keys(arrays: Mapping[str, np.ndarray], n: int) -> list[tuple]:
+    if "label_id" in arrays:
+        return [(np.asarray(arrays["label_id"])[i].tobytes(),) for i in range(n)]
+    fields = [f for f in LABEL_KEY_FIELDS if f in arrays]
+    if not fields:
+        raise ValueError(f"no field identifies a label: need 'label_id' or some of {list(LABEL_KEY_FIELDS)}")
+    cols = [np.asarray(arrays[f]) for f in fields]
+    return [tuple(np.ascontiguousarray(c[i]).tobytes() for c in cols) for i in range(n)]
+
+
+def label_acceptance(arrays: Mapping[str, np.ndarray], *, chunk: Sequence[int] | np.ndarray | None = None
+                     ) -> dict[str, float]:
+    """The teacher's MuJoCo acceptance per label and per window.
+
+    A label is one teacher solve; when the student follows it, the solve labels several
+    windows, so the window count over-weights followed (accepted) solves. Both are
+    reported: labels (distinct solves) and windows.
+
+    Args:
+        arrays: per-window dataset arrays with ``accepted`` and the fields of
+            `LABEL_KEY_FIELDS` (or ``label_id``).
+        chunk: per-window chunk (episode) id; labels never span chunks.
+
+    Returns:
+        ``n_windows``, ``n_windows_accepted``, ``window_acceptance``, ``n_labels``,
+        ``n_labels_accepted``, ``label_acceptance`` (fractions NaN when empty).
+
+    Raises:
+        ValueError: no ``accepted`` field, no label key, or windows of one label that
+            disagree on acceptance.
+    """
+    if ACCEPT_KEY not in arrays:
+        raise ValueError(f"the dataset has no {ACCEPT_KEY!r} field")
+    acc = np.asarray(arrays[ACCEPT_KEY], dtype=bool).reshape(-1)
+    n = acc.size
+    keys = _label_keys(arrays, n)
+    ch = np.zeros(n, dtype=int) if chunk is None else np.asarray(chunk).reshape(-1)
+    if ch.size != n:
+        raise ValueError(f"chunk has {ch.size} entries for {n} windows")
+    labels: dict[tuple, bool] = {}
+    for i in range(n):
+        k = (int(ch[i]),) + keys[i]
+        if k in labels and labels[k] != bool(acc[i]):
+            raise ValueError("windows of one label disagree on its acceptance: the label key does not identify solves")
+        labels[k] = bool(acc[i])
+    n_lab, n_lab_acc, n_win_acc = len(labels), sum(labels.values()), int(acc.sum())
+    return {
+        "n_windows": float(n), "n_windows_accepted": float(n_win_acc),
+        "window_acceptance": n_win_acc / n if n else math.nan,
+        "n_labels": float(n_lab), "n_labels_accepted": float(n_lab_acc),
+        "label_acceptance": n_lab_acc / n_lab if n_lab else math.nan,
+    }
+
+
+def dataset_acceptance(path: str | Path) -> dict[str, float]:
+    """`label_acceptance` of a target dataset on disk (every sample, accepted or not)."""
+    rd = DatasetReader(path)
+    fields = [f for f in ("label_id", *LABEL_KEY_FIELDS) if rd.schema.get(f) is not None]
+    parts: dict[str, list[np.ndarray]] = {}
+    chunk: list[np.ndarray] = []
+    for info, arrs in rd.iter_chunks([ACCEPT_KEY, *fields], accepted_only=False):
+        for k, v in arrs.items():
+            parts.setdefault(k, []).append(np.asarray(v))
+        chunk.append(np.full(len(arrs[ACCEPT_KEY]), info.chunk_id))
+    if not chunk:
+        return label_acceptance({ACCEPT_KEY: np.zeros(0, bool), "label_id": np.zeros(0)})
+    return label_acceptance({k: np.concatenate(v) for k, v in parts.items()}, chunk=np.concatenate(chunk))
+
+
+def _acceptance_lines(acc: Mapping[str, float], source: str) -> list[str]:
+    return ["## Teacher labels", "",
+            f"Dataset `{source}`: the teacher's MuJoCo acceptance per label (distinct teacher solves) and per "
+            "window (a followed solve labels several windows, so windows over-weight followed solves).", "",
+            "| counted by | accepted | total | acceptance (%) |", "|---|---|---|---|",
+            f"| labels (solves) | {int(acc['n_labels_accepted'])} | {int(acc['n_labels'])} | "
+            f"{_fmt(100 * acc['label_acceptance'], 1)} |",
+            f"| windows | {int(acc['n_windows_accepted'])} | {int(acc['n_windows'])} | "
+            f"{_fmt(100 * acc['window_acceptance'], 1)} |", ""]
+
+
 def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference: bool = True,
                  campaign: str | None = None, focus: str | None = None, n_boot: int = 2000,
-                 seed: int = 0) -> ReportResult:
+                 seed: int = 0, dataset: str | Path | None = None) -> ReportResult:
     """Write Table 1, the figures and ``report.md`` for a results store.
 
     Args:
@@ -399,6 +571,11 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
             canonical name is ``gano``).
         n_boot: bootstrap resamples.
         seed: bootstrap seed.
+        dataset: a target dataset whose label acceptance the report adds (per label and
+            per window).
+
+    The store is opened read-only (``ResultsStore(path, readonly=True)``): the report
+    never writes its input.
 
     Returns:
         The `ReportResult`.
@@ -409,7 +586,7 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
     store_path, out_dir = Path(store_path), Path(out_dir)
     if not store_path.exists():
         raise ValueError(f"store_path {store_path} does not exist")
-    with ResultsStore(store_path) as st:
+    with ResultsStore(store_path, readonly=True) as st:
         rows = st.rows(campaign=campaign)
         limits = st.physical_limits()
     if not rows:
@@ -455,6 +632,8 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
                   "No operator controller (canonical name `gano`) in the store, or no baseline: comparisons skipped.", ""]
     if paper_reference:
         lines += _paper_lines(rows)
+    if dataset is not None:
+        lines += _acceptance_lines(dataset_acceptance(dataset), Path(dataset).name)
     lines += _breakdowns(rows, ctrls)
     lines += ["## Figures", ""]
     for fr in figs:
@@ -482,9 +661,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--n-boot", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-paper", action="store_true", help="leave the paper's numbers out")
+    ap.add_argument("--dataset", type=Path, default=None, help="a target dataset: add its label acceptance")
     a = ap.parse_args(argv)
     res = write_report(a.store, a.out_dir, paper_reference=not a.no_paper, campaign=a.campaign, focus=a.focus,
-                       n_boot=a.n_boot, seed=a.seed)
+                       n_boot=a.n_boot, seed=a.seed, dataset=a.dataset)
     print(res.report_md)
     return 0
 
