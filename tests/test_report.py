@@ -11,6 +11,8 @@ import pytest
 from snakeop.analysis import figures as F
 from snakeop.analysis.report import PAPER_TABLE1, label_acceptance, paired_table, table1, write_report
 from snakeop.analysis.store import ResultsStore, TrialRecord
+from snakeop.core.spec import SnakeSpec
+from snakeop.operator.dataset import DatasetWriter, target_field_schema
 
 FIXTURES = ("straight", "elbow", "rubble", "tray")
 CLEAR = (1.05, 1.10, 1.40)
@@ -357,3 +359,34 @@ def test_label_acceptance_counts_solves_and_windows_separately():
         label_acceptance({"accepted": np.array([True, False]), "label_id": np.array([1, 1])})
     with pytest.raises(ValueError, match="accepted"):
         label_acceptance({"label_id": np.array([1])})
+
+
+def test_report_adds_dataset_acceptance_per_label_and_per_window(tmp_path):
+    # chunk 0: solve A (accepted, followed: 3 windows), solve B (rejected, 1 window);
+    # chunk 1: solve C (accepted, 2 windows) whose record equals A's: another episode,
+    # another label. Labels: 2 of 3 accepted; windows: 5 of 6.
+    spec = SnakeSpec()
+    schema = target_field_schema(spec, window_ticks=3, s_grid=np.linspace(0, 1, 6), baseline_names=("a", "b"))
+
+    def chunk(solves):
+        n = sum(k for _, k, _ in solves)
+        out = {}
+        for f in schema.fields:
+            dt = "S8" if f.dtype.startswith("S") else f.dtype
+            out[f.name] = np.zeros((n, *f.shape), dtype=dt)
+        i = 0
+        for obj, k, ok in solves:
+            out["solver_objective"][i:i + k] = obj
+            out["target_u"][i:i + k] = obj
+            out["accepted"][i:i + k] = ok
+            i += k
+        return out
+
+    ds = tmp_path / "ds"
+    with DatasetWriter(ds, schema=schema, spec=spec, config={}, code_version="t") as w:
+        w.write_chunk(0, chunk([(1.0, 3, True), (2.0, 1, False)]))
+        w.write_chunk(1, chunk([(1.0, 2, True)]))
+    md = write_report(_paired_store(tmp_path), tmp_path / "o", n_boot=50, dataset=ds).report_md.read_text()
+    sec = md.split("## Teacher labels")[1].split("\n## ")[0]
+    assert "| labels (solves) | 2 | 3 | 66.7 |" in sec
+    assert "| windows | 5 | 6 | 83.3 |" in sec
