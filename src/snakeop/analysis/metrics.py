@@ -78,19 +78,20 @@ Definitions (t0 = t[0]; all times relative to it):
   logged but not used: the rig's body is planar (the head carries the only vertical
   freedom, the joints are yaw hinges), so how the weight is shared between links is
   statically indeterminate and its per-link value is the contact solver's arbitrary
-  split (at the 80 Hz samples the summed floor load ranges over 0 to about 2.5 m g).
+  split (at the 80 Hz samples the summed floor load ranges from 0 to 2–3 m g).
   Consequently a link in free space (no wall contact) never counts: in open space the
   measure reads zero, and backing up shows in the speed instead.
 
-  Thresholds, from the rig (the fixed nominal gait, 12 s on the straight passage,
-  ``docs/design.md``): loaded links of a progressing run (κ 1.8, 2 cm/s) never move
-  backward faster than 0.1 mm/s, while in a run that backs up (κ 1.2, −0.4 cm/s)
-  loaded links creep backward at a median of 1.7 mm/s. Hence 2 mm/s (a tenth of the
-  progressing speed); 0.5 N is a sixth of a link's weight and below the 10th
-  percentile of wall loads in contact (0.7–2.2 N), so it separates a push from a
-  graze; 0.125 s (10 control ticks, 1/16 of the 2 s gait period) keeps the instant a
-  contact changes sides from counting. That run gives 19 events in 12 s, the
-  progressing one 0.
+  Thresholds, from the rig (the fixed nominal gait on the straight passage, measured
+  as stated in ``docs/design.md``): in a progressing run (κ 1.8, 2 cm/s) 99% of the
+  loaded link-samples move forward or back by less than 1 mm/s, and the 0.7% that
+  slide back faster than 2 mm/s do so for a tick or two; in a run that backs up
+  (κ 1.2, −0.4 cm/s) loaded links creep backward at a median of 1.7 mm/s, 45% of them
+  faster than 2 mm/s. Hence 2 mm/s (a tenth of the progressing speed); 0.5 N is a
+  sixth of a link's weight and below the 10th percentile of wall loads in contact
+  (0.7–2.2 N), so it separates a push from a graze; 0.125 s (10 control ticks, 1/16 of
+  the 2 s gait period) keeps the instant a contact changes sides from counting. After
+  the first 2 s, the backing-up run has 19 events in 10 s, the progressing one none.
 * **Transverse slip events** (``transverse_slip_events``, ``_per_m``, ``_fraction``):
   the former count, kept for comparison: runs of ``slip_speed`` above
   ``slip_speed_threshold_m_s`` lasting ``slip_min_duration_s``. Lateral undulation slips

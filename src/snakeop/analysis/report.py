@@ -14,7 +14,7 @@ Table 1 columns, per controller (definitions in `snakeop.analysis.metrics`):
   distance ÷ elapsed time);
 * cost: mean normalised transport cost over *successful* traversals (full distance,
   so runs are comparable; a run that went nowhere has no finite cost);
-* slip events/m: mean ``slip_events_per_m`` over successful traversals;
+* slip events/m: mean ``slip_events_per_m`` (losses of traction) over successful traversals;
 * latency (ms): mean of each run's mean control-step time.
 
 CIs are per-controller bootstrap percentile intervals of the mean; every cell carries
