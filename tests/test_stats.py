@@ -100,8 +100,11 @@ def test_breakdown_and_seed_reproducibility():
     r1 = S.paired_bootstrap(rows, "speed_m_s", "a", "b", n_boot=300, seed=5)
     r2 = S.paired_bootstrap(rows, "speed_m_s", "a", "b", n_boot=300, seed=5)
     assert r1 == r2
-    cmp = S.compare_controllers(rows, "a", "b", metrics=("success", "speed_m_s"), n_boot=100)
-    assert not cmp["success"].relative and cmp["speed_m_s"].relative
+    cmp = S.compare_controllers(rows, "a", "b", metrics=("success", "speed_m_s", "cost"), n_boot=100)
+    # success and speed are absolute differences even against a positive baseline
+    assert not cmp["success"].relative and not cmp["speed_m_s"].relative
+    assert cmp["speed_m_s"].point == pytest.approx(np.mean(x) - np.mean(x[::-1]), abs=1e-15)
+    assert cmp["cost"].n_pairs == 0  # no such metric in these rows
 
 
 def test_bootstrap_mean_ci_and_slope():

@@ -23,9 +23,11 @@ from snakeop.analysis.stats import (
     bootstrap_mean_ci,
     breakdown,
     compare_controllers,
+    holm,
     paired_bootstrap,
     paired_breakdown,
     paired_change,
+    paired_sign_flip_p,
     relative_change,
 )
 from snakeop.analysis.store import MAIN_METRICS, SCENARIO_KEYS, ResultsStore, TrialRecord, code_version, make_trial_key
@@ -43,9 +45,11 @@ __all__ = [
     "bootstrap_mean_ci",
     "breakdown",
     "compare_controllers",
+    "holm",
     "paired_bootstrap",
     "paired_breakdown",
     "paired_change",
+    "paired_sign_flip_p",
     "relative_change",
     "MAIN_METRICS",
     "SCENARIO_KEYS",

@@ -13,7 +13,8 @@ difference of means ``mean(a) − mean(b)`` or, with ``relative=True``, the rela
 change ``mean(a) / mean(b) − 1``, defined only against a positive baseline mean
 (`relative_change` refuses a baseline <= 0: a speed that backs up, or a slip rate of
 zero, has no meaningful percentage change; `paired_change` then reports the absolute
-difference instead). Success is a 0/1 metric, so its mean is the success
+difference instead). Success, speed and progress (`ABSOLUTE_METRICS`) are always
+compared as absolute differences. Success is a 0/1 metric, so its mean is the success
 rate and the difference is in rate units (×100 for percentage points).
 
 Significance: `paired_sign_flip_p` is the two-sided sign-flip (paired permutation)
@@ -35,6 +36,7 @@ import numpy as np
 from snakeop.core.errors import check_int, check_range
 
 __all__ = [
+    "ABSOLUTE_METRICS",
     "as_float",
     "BREAKDOWN_KEYS",
     "COMPARE_METRICS",
@@ -54,7 +56,9 @@ __all__ = [
 ]
 
 BREAKDOWN_KEYS = ("fixture", "clearance", "friction", "payload_kg", "sensor_condition")
-COMPARE_METRICS = ("success", "speed_m_s", "cost", "slip_events_per_m")
+COMPARE_METRICS = ("success", "speed_m_s", "distance_m", "cost", "slip_events_per_m")
+# compared as absolute differences whatever the baseline (rates, speeds, distances)
+ABSOLUTE_METRICS = ("success", "speed_m_s", "distance_m", "progress_frac")
 _PAIR_KEYS = ("scenario_id", "seed")
 _MAX_BOOT_CELLS = 4_000_000  # resampled values held in memory at once
 
@@ -230,9 +234,11 @@ def paired_change(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: str
 def compare_controllers(rows: Sequence[Mapping[str, Any]], a: str, b: str, *,
                         metrics: Sequence[str] = COMPARE_METRICS, n_boot: int = 2000, seed: int = 0,
                         ci: float = 0.95) -> dict[str, PairedCI]:
-    """Paired CIs of a vs b: success as a rate difference, the others as relative changes
-    (absolute differences where the baseline's mean is not positive, see `paired_change`)."""
-    return {m: (paired_bootstrap(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci) if m == "success"
+    """Paired CIs of a vs b. The metrics of `ABSOLUTE_METRICS` (success as a rate
+    difference, speed and progress: a baseline that backs up makes a percentage
+    meaningless) are absolute differences; the others relative changes where the
+    baseline's mean is positive, else absolute differences (see `paired_change`)."""
+    return {m: (paired_bootstrap(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci) if m in ABSOLUTE_METRICS
                 else paired_change(rows, m, a, b, n_boot=n_boot, seed=seed, ci=ci))
             for m in metrics}
 
