@@ -113,15 +113,16 @@ def emit(name: str, result: dict, *, machine: dict, save: bool, indent: int | No
     return path
 
 
-def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
+def _tick_profile(d, rig, make_controller, cfg, bare_s: float, repeats: int) -> dict:
     """Per control tick (microseconds): where the closed loop's time goes.
 
     Physics parts come from MuJoCo's own timers of the bare replay ``d`` (constraint
-    solve, collision, the rest of the step). One more closed-loop run is made with the
-    rig's ``apply``/``observe``/``truth`` wrapped in timers (on the instance, restored
-    after); ``apply`` beyond the bare physics is the plant's Python actuation, the
-    controller step comes from the loop's own log, and the remainder of the tick is the
-    loop's logging and referee. All parts of one run, so they add up to its tick.
+    solve, collision, the rest of the step). ``repeats`` more closed-loop runs are made
+    with the rig's ``apply``/``observe``/``truth`` wrapped in timers (on the instance,
+    restored after) and the fastest counts; ``apply`` beyond the bare physics is the
+    plant's Python actuation, the controller step comes from the loop's own log, and
+    the remainder of the tick is the loop's logging and referee. All parts come from
+    one run, so they add up to its tick.
     """
     import mujoco
 
@@ -133,6 +134,7 @@ def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
     coll = d.timer[T.mjTIMER_POS_COLLISION].duration
     spent = {"apply": 0.0, "observe": 0.0, "truth": 0.0}
     clock = time.perf_counter
+    best: tuple | None = None
 
     def timed(name, fn):
         def call(*a, **kw):
@@ -145,12 +147,18 @@ def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
     for name in spent:
         setattr(rig, name, timed(name, getattr(rig, name)))
     try:
-        t0 = clock()
-        tr = run_traversal(rig, controller, config=cfg)
-        wall = clock() - t0
+        for _ in range(repeats):
+            for name in spent:
+                spent[name] = 0.0
+            t0 = clock()
+            tr = run_traversal(rig, make_controller(), config=cfg)
+            wall = clock() - t0
+            if best is None or wall < best[0]:
+                best = (wall, dict(spent), tr)
     finally:
         for name in spent:
             delattr(rig, name)
+    wall, spent, tr = best
     n = tr.log["t"].shape[0]
     us = 1e6 / n
     bare = bare_s * us
@@ -243,7 +251,7 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
             "real_time_factor_cpu": round(sim_s / loop_cpu, 2),
             "bare_real_time_factor_cpu": round(sim_s / bare_cpu, 2),
             "loop_over_bare_cpu": round(loop_cpu / bare_cpu, 3),
-            "profile": {**_tick_profile(d, rig, OpenLoopSerpenoid(), cfg, bare_s),
+            "profile": {**_tick_profile(d, rig, OpenLoopSerpenoid, cfg, bare_s, repeats),
                         "mean_contacts": round(ncon / n_ticks, 1), "mean_constraint_rows": round(nefc / n_ticks, 1),
                         "mean_solver_iterations": round(iters / n_ticks, 2), "nv": int(m.nv), "ngeom": int(m.ngeom)},
         }
