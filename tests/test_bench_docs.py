@@ -22,7 +22,7 @@ from snakeop.benchmarks_impl import MACHINE_KEYS, emit, machine_info
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results.md"
-NUM = re.compile(r"(?<![\w.])-?\d+(?:\.\d+)?")
+NUM = re.compile(r"(?<![\w.])-?\d+(?:\.\d+)?(?:e-?\d+)?")
 
 
 def _get(obj, path: str):
@@ -32,8 +32,13 @@ def _get(obj, path: str):
 
 
 def _matches(quoted: str, value) -> bool:
-    dec = len(quoted.split(".")[1]) if "." in quoted else 0
-    return isinstance(value, (int, float)) and round(float(value), dec) == pytest.approx(float(quoted), abs=1e-12)
+    """``value`` rounded as ``quoted`` is written (decimals of the mantissa in e-notation)."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return False
+    mant, _, exp = quoted.partition("e")
+    scale = 10.0 ** int(exp) if exp else 1.0
+    dec = len(mant.split(".")[1]) if "." in mant else 0
+    return round(float(value) / scale, dec) == pytest.approx(float(mant), abs=1e-12)
 
 
 def _cells(line: str) -> list[str]:
@@ -105,4 +110,6 @@ def test_the_citation_parser_rejects_a_wrong_number():
     (row,) = cited_rows(text)
     assert row["measured"] == "2.5"
     assert _matches("2.5", 2.5) and _matches("2.5", 2.46) and not _matches("2.5", 2.56)
-    assert not _matches("2", "2")
+    assert not _matches("2", "2") and not _matches("1", True)
+    assert _matches("2.4e-05", 2.404e-05) and not _matches("2.4e-05", 2.404e-09)
+    assert NUM.findall("14.28–21.78, 2.4e-05 (load 1.2)") == ["14.28", "21.78", "2.4e-05", "1.2"]

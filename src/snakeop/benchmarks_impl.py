@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bench_sim", "machine_info", "emit", "bench_dir", "MACHINE_KEYS"]
+__all__ = ["bench_sim", "bench_sim_levers", "machine_info", "emit", "bench_dir", "MACHINE_KEYS"]
 
 #: The keys of the machine description every saved benchmark carries.
 MACHINE_KEYS = ("cpu_model", "cpu_count", "loadavg_at_start", "python", "versions", "git_commit", "date_utc")
@@ -262,4 +262,80 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
     out["min_real_time_factor_cpu"] = float(np.min([v["real_time_factor_cpu"] for v in out["fixtures"].values()]))
     out["max_loop_over_bare_cpu"] = float(np.max([v["loop_over_bare_cpu"] for v in out["fixtures"].values()]))
     out["goal"] = {"real_time_factor": ">= 20", "loop_over_bare": "<= 1.5"}
+    return out
+
+
+def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("straight", "rubble"),
+                     clearance: float = 1.4, repeats: int = 2) -> dict:
+    """Solver and collision options measured on bare physics: speed and trajectory change.
+
+    The commands of a closed-loop nominal-gait run (``duration_s``) are replayed through
+    bare ``mj_step`` calls on the fixture's model as built (the reference) and with one
+    option changed at a time. Per lever: process-CPU-time speed relative to the dense
+    constraint Jacobian (the model before this project switched to sparse) and to the
+    reference, and the largest distance of the head link's origin from the reference
+    trajectory over the run (m). An option that changes the physics by more than
+    round-off needs the physics validation to accept it; one that does not is free.
+    """
+    import mujoco
+
+    from snakeop.control.fixed import OpenLoopSerpenoid
+    from snakeop.control.loop import LoopConfig, run_traversal
+    from snakeop.dynamics.rig import Rig
+    from snakeop.dynamics.scene import SceneParams, build_scene
+
+    S, J, C = mujoco.mjtSolver, mujoco.mjtJacobian, mujoco.mjtCone
+    D, E = mujoco.mjtDisableBit, mujoco.mjtEnableBit
+    levers: dict[str, dict] = {
+        "as_built": {},
+        "dense_jacobian": {"jacobian": J.mjJAC_DENSE},
+        "tolerance_1e-6": {"tolerance": 1e-6},
+        "ls_iterations_5": {"ls_iterations": 5},
+        "solver_cg": {"solver": S.mjSOL_CG},
+        "solver_pgs": {"solver": S.mjSOL_PGS},
+        "newton_iterations_3": {"iterations": 3},
+        "pyramidal_cone": {"cone": C.mjCONE_PYRAMIDAL},
+        "sensors_off": {"disableflags": D.mjDSBL_SENSOR},
+        "islands_off": {"disableflags": D.mjDSBL_ISLAND},
+        "warmstart_off": {"disableflags": D.mjDSBL_WARMSTART},
+        "parent_filter_off": {"disableflags": D.mjDSBL_FILTERPARENT},
+        "sleep": {"enableflags": E.mjENBL_SLEEP},
+    }
+    out: dict = {"benchmark": "sim_levers", "duration_s": duration_s, "clearance": clearance, "repeats": repeats,
+                 "fixtures": {}}
+    for fx in fixtures:
+        scene = build_scene(SceneParams(fixture=fx, clearance=clearance, length_m=5.0))
+        rig = Rig(scene, seed=0)
+        tr = run_traversal(rig, OpenLoopSerpenoid(),
+                           config=LoopConfig(time_limit_s=duration_s, jam_window_s=2 * duration_s, jam_eps_m=1e-9))
+        ctrl = tr.log["q_cmd"]
+        rig.reset(seed=0)
+        m, n, xy = rig.model, rig.spec.substeps, rig.root_qadr[:2]
+        rows, ref = {}, None
+        for name, change in levers.items():
+            saved = {k: getattr(m.opt, k) for k in change}
+            for k, v in change.items():
+                setattr(m.opt, k, (saved[k] | v) if k.endswith("flags") else v)
+            try:
+                cpu = math.inf
+                for _ in range(repeats):
+                    d = mujoco.MjData(m)
+                    path = np.empty((ctrl.shape[0], 2))
+                    c0 = time.process_time()
+                    for k in range(ctrl.shape[0]):
+                        d.ctrl[:] = ctrl[k]
+                        mujoco.mj_step(m, d, nstep=n)
+                        path[k] = d.qpos[xy]
+                    cpu = min(cpu, time.process_time() - c0)
+            finally:
+                for k, v in saved.items():
+                    setattr(m.opt, k, v)
+            if ref is None:
+                ref = path
+            dev = float(np.nanmax(np.linalg.norm(path - ref, axis=1))) if np.isfinite(path).all() else float("inf")
+            rows[name] = {"cpu_s": round(cpu, 4), "head_deviation_m": dev}
+        for r in rows.values():
+            r["speed_vs_dense"] = round(rows["dense_jacobian"]["cpu_s"] / r["cpu_s"], 3)
+            r["speed_vs_as_built"] = round(rows["as_built"]["cpu_s"] / r["cpu_s"], 3)
+        out["fixtures"][fx] = {"nv": int(m.nv), "levers": rows}
     return out
