@@ -40,11 +40,16 @@ def _cpu_model() -> str:
 
 
 def _git_commit(root: Path) -> str:
-    """HEAD of the checkout the benchmark ran from, with ``-dirty`` when tracked files differ."""
+    """HEAD of the checkout the benchmark ran from, ``-dirty`` when tracked files outside ``docs/`` differ.
+
+    ``docs/`` is left out: the kept results and the pages citing them are written after
+    the run they describe, and do not change what a benchmark measures.
+    """
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+                                ".", ":(exclude)docs"],
                                capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
