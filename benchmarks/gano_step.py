@@ -14,6 +14,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -46,7 +47,9 @@ def main():
     for _ in range(a.n + a.warmup):
         rig.apply(drv.step(obs[-1]))
         obs.append(rig.observe())
-    out = {"benchmark": "gano_step", "checkpoint": a.checkpoint, "n": a.n, "backends": {}}
+    shipped = Path(a.checkpoint).resolve().parent == asset_checkpoint("gano_w48").resolve().parent
+    label = f"shipped:{Path(a.checkpoint).name}" if shipped else a.checkpoint  # no machine paths in kept results
+    out = {"benchmark": "gano_step", "checkpoint": label, "n": a.n, "backends": {}}
     period = scene.snake.control_period_s
     for backend in ("fast", "torch", "onnx"):
         ctrl = GANOController(a.checkpoint, backend=backend)
