@@ -10,7 +10,7 @@ description to ``docs/bench/<name>.json``. ``docs/results.md`` cites those files
 from __future__ import annotations
 
 import datetime as _dt
-import importlib
+import importlib.metadata
 import json
 import math
 import os
@@ -69,15 +69,15 @@ def machine_info() -> dict:
     """Describe the machine and software now (call at the start of a benchmark).
 
     Returns cpu model, logical cores, the 1/5/15-minute load average at this moment,
-    the Python version, the versions of mujoco, torch, osqp, numpy (those that import),
+    the Python version, the installed versions of mujoco, torch, osqp, numpy,
     the git commit of the source checkout and the UTC date.
     """
     versions = {}
-    for mod in ("mujoco", "torch", "osqp", "numpy"):
-        try:
-            versions[mod] = str(importlib.import_module(mod).__version__)
-        except ImportError:
-            versions[mod] = None
+    for dist in ("mujoco", "torch", "osqp", "numpy"):
+        try:  # package metadata: no import, so no import-time side effects in the benchmark
+            versions[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            versions[dist] = None
     return {
         "cpu_model": _cpu_model(),
         "cpu_count": os.cpu_count(),

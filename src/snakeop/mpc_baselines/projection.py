@@ -48,7 +48,9 @@ the box-clipped ``q_des`` already meets the (linearised) clearance rows it is th
 exact optimum (it solves a relaxation and is feasible), so the solve is skipped
 (``closed_form_shortcut``). Any OSQP outcome other than solved (or solved-inaccurate
 within ``inaccurate_tol``) falls back to ``clip(q_des, B)``: counted in
-``n_fallbacks``, recorded in ``events`` and logged at DEBUG.
+``n_fallbacks``, recorded in ``events`` and logged at DEBUG. With
+``solver="active_set"`` a tick that needs a solve goes first to an exact active-set
+method (`CommandProjector._solve_active_set`), and to OSQP only if that does not settle.
 
 OSQP layout: ``z = [x (n), s (p)]``, ``p = n_links + 1`` link ends, ``m = n + p``
 rows; rows ``[0, n)`` are the box ``B`` on ``x``, rows ``[n, n + p)`` are
@@ -145,9 +147,10 @@ class ProjectionConfig:
         inaccurate_tol: accept "solved inaccurate" when both OSQP residuals are below it.
         max_events: how many fallback events `CommandProjector.events` keeps (the count
             `n_fallbacks` is always exact).
-        solver: "osqp" (ADMM, the default) or "active_set": an exact primal-dual active-set
-            method on the slack-eliminated problem (see `CommandProjector`), with OSQP as
-            its fallback when it does not settle within ``active_set_max_iter`` steps.
+        solver: "osqp" (ADMM, the default) or "active_set": an exact active-set
+            (projected Newton) method on the slack-eliminated problem, with OSQP as its
+            fallback when it does not settle within ``active_set_max_iter`` steps
+            (docs/performance.md has the timings).
         active_set_max_iter: active-set steps before handing the tick to OSQP.
     """
 
@@ -223,7 +226,7 @@ class ProjectionResult:
         source: "closed_form" (clip was optimal), "osqp", "active_set" or "fallback".
         status: OSQP's status name ("solved", "max_iter_reached", ...), or
             "closed_form", or "error" when OSQP raised.
-        iterations: OSQP iterations (0 when OSQP was not run).
+        iterations: OSQP iterations, or active-set steps (0 when no solver ran).
         slack: clearance violation |s| (n_links + 1,) m; zeros when none.
         half_width_m: clearance half-width h (m), or None when no constraint.
         lateral_m: linearised lateral offsets y0 + J (q_cmd - q) (n_links + 1,) m, or
@@ -606,30 +609,33 @@ class CommandProjector:
             # is the QP's exact optimum (without clearance rows the QP is separable).
             return self._finish(x_clip, "closed_form", "closed_form", 0, None, h, lat, b_lo, b_hi,
                                 h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
-        # Polishing needs an active constraint (OSQP prints to stdout when it finds none):
-        # only polish when the clip clearly violates a clearance row, so that the optimum
-        # has a clearance multiplier OSQP can detect. Otherwise ADMM's eps accuracy stands.
         if self.config.solver == "active_set":
             res = self._solve_active_set(qdes, qm, x_clip, lat, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
                                          repaired)
             if res is not None:
                 return res
+        # Polishing needs an active constraint (OSQP prints to stdout when it finds none):
+        # only polish when the clip clearly violates a clearance row, so that the optimum
+        # has a clearance multiplier OSQP can detect. Otherwise ADMM's eps accuracy stands.
         self._set_polish(self.config.polish and excess > _POLISH_MIN_EXCESS_M)
         return self._solve(qdes, qm, x_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, repaired)
 
     def _solve_active_set(self, qdes, qm, x_clip, lat_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
                           repaired):
-        """The QP solved exactly by a primal-dual active-set method, or None (then OSQP runs).
+        """The QP solved exactly by an active-set (projected Newton) method, or None (then OSQP runs).
 
         Eliminating the slack (for fixed x the best s_j is the distance of row j from its
-        interval) leaves ``min_x 1/2 |x - q_des|_W^2 + rho/2 sum_j dist(g_j(x), [-h, h])^2``
-        over the box B, with ``g = J x - (J q - y0)``: strongly convex and piecewise
-        quadratic. A state fixes, per joint, lower bound / free / upper bound and, per
-        row, below / inside / above the interval; for a state the minimiser is one SPD
-        solve (Cholesky, n x n). The next state is read off that minimiser (rows from
-        g, joints from the bounds and the sign of the gradient) until it repeats, which
-        makes the point a KKT point of the QP itself, i.e. the exact optimum. Duals are
-        returned in OSQP's convention so `ProjectionResult` reads the same.
+        interval) leaves ``F(x) = 1/2 |x - q_des|_W^2 + rho/2 sum_j dist(g_j(x), [-h, h])^2``
+        over the box B, with ``g = J x - (J q - y0)``: strongly convex, C1 and piecewise
+        quadratic. At the current point, each row is below / inside / above its interval
+        (the quadratic piece) and the joints on a bound whose gradient pushes outward are
+        held. The piece's minimiser over the other joints is one SPD solve (Cholesky,
+        n x n). If it stays inside the box and on the same piece and the held joints'
+        gradients still push outward, it satisfies the QP's KKT conditions: the exact
+        optimum. Otherwise a projected step towards it with Armijo backtracking decreases
+        F (so no state repeats) and the next piece is read off the new point. At most
+        ``active_set_max_iter`` steps; None on a failed factorisation or no settlement.
+        Duals are returned in OSQP's convention so `ProjectionResult` reads the same.
         """
         n = self.n
         w = self._w
