@@ -10,7 +10,7 @@ description to ``docs/bench/<name>.json``. ``docs/results.md`` cites those files
 from __future__ import annotations
 
 import datetime as _dt
-import importlib
+import importlib.metadata
 import json
 import math
 import os
@@ -26,7 +26,7 @@ from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 
-__all__ = ["bench_sim", "machine_info", "emit", "bench_dir", "MACHINE_KEYS"]
+__all__ = ["bench_sim", "bench_sim_levers", "machine_info", "emit", "bench_dir", "MACHINE_KEYS"]
 
 #: The keys of the machine description every saved benchmark carries.
 MACHINE_KEYS = ("cpu_model", "cpu_count", "loadavg_at_start", "python", "versions", "git_commit", "date_utc")
@@ -44,11 +44,16 @@ def _cpu_model() -> str:
 
 
 def _git_commit(root: Path) -> str:
-    """HEAD of the checkout the benchmark ran from, with ``-dirty`` when tracked files differ."""
+    """HEAD of the checkout the benchmark ran from, ``-dirty`` when tracked files outside ``docs/`` differ.
+
+    ``docs/`` is left out: the kept results and the pages citing them are written after
+    the run they describe, and do not change what a benchmark measures.
+    """
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+                                ".", ":(exclude)docs"],
                                capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -68,15 +73,15 @@ def machine_info() -> dict:
     """Describe the machine and software now (call at the start of a benchmark).
 
     Returns cpu model, logical cores, the 1/5/15-minute load average at this moment,
-    the Python version, the versions of mujoco, torch, osqp, numpy (those that import),
+    the Python version, the installed versions of mujoco, torch, osqp, numpy,
     the git commit of the source checkout and the UTC date.
     """
     versions = {}
-    for mod in ("mujoco", "torch", "osqp", "numpy"):
-        try:
-            versions[mod] = str(importlib.import_module(mod).__version__)
-        except ImportError:
-            versions[mod] = None
+    for dist in ("mujoco", "torch", "osqp", "numpy"):
+        try:  # package metadata: no import, so no import-time side effects in the benchmark
+            versions[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            versions[dist] = None
     return {
         "cpu_model": _cpu_model(),
         "cpu_count": os.cpu_count(),
@@ -117,15 +122,16 @@ def emit(name: str, result: dict, *, machine: dict, save: bool, indent: int | No
     return path
 
 
-def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
+def _tick_profile(d, rig, make_controller, cfg, bare_s: float, repeats: int) -> dict:
     """Per control tick (microseconds): where the closed loop's time goes.
 
     Physics parts come from MuJoCo's own timers of the bare replay ``d`` (constraint
-    solve, collision, the rest of the step). One more closed-loop run is made with the
-    rig's ``apply``/``observe``/``truth`` wrapped in timers (on the instance, restored
-    after); ``apply`` beyond the bare physics is the plant's Python actuation, the
-    controller step comes from the loop's own log, and the remainder of the tick is the
-    loop's logging and referee. All parts of one run, so they add up to its tick.
+    solve, collision, the rest of the step). ``repeats`` more closed-loop runs are made
+    with the rig's ``apply``/``observe``/``truth`` wrapped in timers (on the instance,
+    restored after) and the fastest counts; ``apply`` beyond the bare physics is the
+    plant's Python actuation, the controller step comes from the loop's own log, and
+    the remainder of the tick is the loop's logging and referee. All parts come from
+    one run, so they add up to its tick.
     """
     import mujoco
 
@@ -135,6 +141,7 @@ def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
     coll = d.timer[T.mjTIMER_POS_COLLISION].duration
     spent = {"apply": 0.0, "observe": 0.0, "truth": 0.0}
     clock = time.perf_counter
+    best: tuple | None = None
 
     def timed(name, fn):
         def call(*a, **kw):
@@ -147,12 +154,18 @@ def _tick_profile(d, rig, controller, cfg, bare_s: float) -> dict:
     for name in spent:
         setattr(rig, name, timed(name, getattr(rig, name)))
     try:
-        t0 = clock()
-        tr = run_traversal(rig, controller, config=cfg)
-        wall = clock() - t0
+        for _ in range(repeats):
+            for name in spent:
+                spent[name] = 0.0
+            t0 = clock()
+            tr = run_traversal(rig, make_controller(), config=cfg)
+            wall = clock() - t0
+            if best is None or wall < best[0]:
+                best = (wall, dict(spent), tr)
     finally:
         for name in spent:
             delattr(rig, name)
+    wall, spent, tr = best
     n = tr.log["t"].shape[0]
     us = 1e6 / n
     bare = bare_s * us
@@ -241,7 +254,7 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
             "real_time_factor_cpu": round(sim_s / loop_cpu, 2),
             "bare_real_time_factor_cpu": round(sim_s / bare_cpu, 2),
             "loop_over_bare_cpu": round(loop_cpu / bare_cpu, 3),
-            "profile": {**_tick_profile(d, rig, OpenLoopSerpenoid(), cfg, bare_s),
+            "profile": {**_tick_profile(d, rig, OpenLoopSerpenoid, cfg, bare_s, repeats),
                         "mean_contacts": round(ncon / n_ticks, 1), "mean_constraint_rows": round(nefc / n_ticks, 1),
                         "mean_solver_iterations": round(iters / n_ticks, 2), "nv": int(m.nv), "ngeom": int(m.ngeom)},
         }
@@ -252,4 +265,80 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
     out["min_real_time_factor_cpu"] = float(np.min([v["real_time_factor_cpu"] for v in out["fixtures"].values()]))
     out["max_loop_over_bare_cpu"] = float(np.max([v["loop_over_bare_cpu"] for v in out["fixtures"].values()]))
     out["goal"] = {"real_time_factor": ">= 20", "loop_over_bare": "<= 1.5"}
+    return out
+
+
+def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("straight", "rubble"),
+                     clearance: float = 1.4, repeats: int = 2) -> dict:
+    """Solver and collision options measured on bare physics: speed and trajectory change.
+
+    The commands of a closed-loop nominal-gait run (``duration_s``) are replayed through
+    bare ``mj_step`` calls on the fixture's model as built (the reference) and with one
+    option changed at a time. Per lever: process-CPU-time speed relative to the dense
+    constraint Jacobian (the model before this project switched to sparse) and to the
+    reference, and the largest distance of the head link's origin from the reference
+    trajectory over the run (m). An option that changes the physics by more than
+    round-off needs the physics validation to accept it; one that does not is free.
+    """
+    import mujoco
+
+    from snakeop.control.fixed import OpenLoopSerpenoid
+    from snakeop.control.loop import LoopConfig, run_traversal
+    from snakeop.dynamics.rig import Rig
+    from snakeop.dynamics.scene import SceneParams, build_scene
+
+    S, J, C = mujoco.mjtSolver, mujoco.mjtJacobian, mujoco.mjtCone
+    D, E = mujoco.mjtDisableBit, mujoco.mjtEnableBit
+    levers: dict[str, dict] = {
+        "as_built": {},
+        "dense_jacobian": {"jacobian": J.mjJAC_DENSE},
+        "tolerance_1e-6": {"tolerance": 1e-6},
+        "ls_iterations_5": {"ls_iterations": 5},
+        "solver_cg": {"solver": S.mjSOL_CG},
+        "solver_pgs": {"solver": S.mjSOL_PGS},
+        "newton_iterations_3": {"iterations": 3},
+        "pyramidal_cone": {"cone": C.mjCONE_PYRAMIDAL},
+        "sensors_off": {"disableflags": D.mjDSBL_SENSOR},
+        "islands_off": {"disableflags": D.mjDSBL_ISLAND},
+        "warmstart_off": {"disableflags": D.mjDSBL_WARMSTART},
+        "parent_filter_off": {"disableflags": D.mjDSBL_FILTERPARENT},
+        "sleep": {"enableflags": E.mjENBL_SLEEP},
+    }
+    out: dict = {"benchmark": "sim_levers", "duration_s": duration_s, "clearance": clearance, "repeats": repeats,
+                 "fixtures": {}}
+    for fx in fixtures:
+        scene = build_scene(SceneParams(fixture=fx, clearance=clearance, length_m=5.0))
+        rig = Rig(scene, seed=0)
+        tr = run_traversal(rig, OpenLoopSerpenoid(),
+                           config=LoopConfig(time_limit_s=duration_s, jam_window_s=2 * duration_s, jam_eps_m=1e-9))
+        ctrl = tr.log["q_cmd"]
+        rig.reset(seed=0)
+        m, n, xy = rig.model, rig.spec.substeps, rig.root_qadr[:2]
+        rows, ref = {}, None
+        for name, change in levers.items():
+            saved = {k: getattr(m.opt, k) for k in change}
+            for k, v in change.items():
+                setattr(m.opt, k, (saved[k] | v) if k.endswith("flags") else v)
+            try:
+                cpu = math.inf
+                for _ in range(repeats):
+                    d = mujoco.MjData(m)
+                    path = np.empty((ctrl.shape[0], 2))
+                    c0 = time.process_time()
+                    for k in range(ctrl.shape[0]):
+                        d.ctrl[:] = ctrl[k]
+                        mujoco.mj_step(m, d, nstep=n)
+                        path[k] = d.qpos[xy]
+                    cpu = min(cpu, time.process_time() - c0)
+            finally:
+                for k, v in saved.items():
+                    setattr(m.opt, k, v)
+            if ref is None:
+                ref = path
+            dev = float(np.nanmax(np.linalg.norm(path - ref, axis=1))) if np.isfinite(path).all() else float("inf")
+            rows[name] = {"cpu_s": round(cpu, 4), "head_deviation_m": dev}
+        for r in rows.values():
+            r["speed_vs_dense"] = round(rows["dense_jacobian"]["cpu_s"] / r["cpu_s"], 3)
+            r["speed_vs_as_built"] = round(rows["as_built"]["cpu_s"] / r["cpu_s"], 3)
+        out["fixtures"][fx] = {"nv": int(m.nv), "levers": rows}
     return out
