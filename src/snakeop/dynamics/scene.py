@@ -1,7 +1,11 @@
 """Scene parameters and the confined-space fixtures, as pure functions to `mujoco.MjSpec`.
 
-A scene is a fixture (straight pipe, 90° elbow, rubble slot, cable tray) built from
-its parameters, with the snake of a `SnakeSpec` placed in its entry straight. The
+A scene is a passage (`snakeop.dynamics.passage.PassageParams`: a centreline of
+straights and arcs, a width profile, a wall kind, a liner) built from its parameters,
+with the snake of a `SnakeSpec` placed in its entry straight. The four paper fixtures
+(straight pipe, 90° elbow, rubble slot, cable tray; `SceneParams`) are presets of it
+(`SceneParams.to_passage`), and build the same MJCF as before the general builder
+(tests/golden/scene_mjcf.json). The
 planar rig: the snake's head link carries x, y, z (vertical, so the floor carries the
 weight) and yaw; each further link hangs from its predecessor by an actuated yaw
 hinge. Contacts:
@@ -30,12 +34,14 @@ import numpy as np
 from snakeop.core.config import known_kwargs
 from snakeop.core.provenance import short_hash
 from snakeop.core.spec import SnakeSpec, SpecError
+from snakeop.dynamics.passage import Arc, PassageParams, PassagePath, Straight
 
 __all__ = [
     "FIXTURES",
     "CLEARANCE_LEVELS",
     "FRICTION_LEVELS",
     "SceneParams",
+    "PassageParams",
     "Centreline",
     "Scene",
     "build_scene",
@@ -51,6 +57,8 @@ _SNAKE, _WALL, _FLOOR, _BLOCK = 1, 2, 4, 8
 _WALL_HEIGHT_FACTOR = 1.6  # wall height in body diameters
 _WALL_THICKNESS_M = 0.02
 _LEAD_IN_M = 0.06  # centreline distance ahead of the head at the start
+_RUN_OUT_M = 0.4  # straight centreline past the exit of the straight, rubble and tray fixtures
+_ELBOW_CHORDS = 48  # the elbow's polygonal arc (its walls are one box per chord)
 
 
 @dataclass(frozen=True)
@@ -117,6 +125,44 @@ class SceneParams:
     def from_dict(cls, d: dict[str, Any]) -> "SceneParams":
         return cls(**known_kwargs(cls, d))
 
+    def to_passage(self, snake: SnakeSpec) -> PassageParams:
+        """The fixture as a passage preset (the elbow's exit straight depends on the body length).
+
+        Raises:
+            SpecError: an elbow too tight for the links, or with its exit inside the bend.
+        """
+        common = dict(name=self.fixture, clearance=self.clearance, friction=self.friction, seed=self.seed,
+                      loose_fraction=self.loose_fraction, support_pitch_m=self.support_pitch_m,
+                      payload_kg=self.payload_kg, payload_link=self.payload_link,
+                      payload_offset_m=self.payload_offset_m, isotropic_floor=self.isotropic_floor)
+        wall = {"straight": "continuous", "elbow": "continuous", "rubble": "blocks", "tray": "tray"}[self.fixture]
+        wall = wall if self.walls else "open"
+        if self.fixture != "elbow":
+            return PassageParams(pieces=(Straight(self.length_m),), exit_m=self.length_m, run_out_m=_RUN_OUT_M,
+                                 wall=wall, **common)
+        # a rigid link (segment of length l, radius r) must fit in the annulus: with its
+        # ends on the outer wall, its middle must clear the inner wall
+        half_w = 0.5 * self.width_m(snake)
+        r, half_l = snake.radius_m, 0.5 * snake.link_length_m
+        r_out, r_in = self.bend_radius_m + half_w, self.bend_radius_m - half_w
+        mid = math.sqrt(max(0.0, (r_out - r) ** 2 - half_l**2))
+        if r_in <= r or mid < r_in + r:
+            raise SpecError(
+                f"bend_radius_m={self.bend_radius_m} is outside its valid range for clearance "
+                f"{self.clearance}: a {snake.link_length_m} m link of diameter {snake.diameter_m} m "
+                f"does not fit the bend (needs bend_radius_m >= {_min_bend_radius(snake, half_w):.3f})"
+            )
+        arc_m = 0.5 * math.pi * self.bend_radius_m
+        if self.length_m < arc_m + 0.05:
+            raise SpecError(
+                f"length_m={self.length_m} is outside its valid range for the elbow: the exit must lie past "
+                f"the bend (length_m ≥ {arc_m + 0.05:.3f} for bend_radius_m={self.bend_radius_m})"
+            )
+        exit_len = max(0.0, self.length_m - _LEAD_IN_M - arc_m) + snake.body_length_m + 0.3
+        return PassageParams(pieces=(Arc(0.5 * math.pi, self.bend_radius_m, segments=_ELBOW_CHORDS),
+                                     Straight(exit_len)),
+                             exit_m=self.length_m, run_out_m=0.0, wall=wall, **common)
+
 
 def _num(name: str, v: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:
     if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
@@ -130,7 +176,9 @@ class Centreline:
     """The passage centreline as a dense polyline with arc length (metres).
 
     ``project`` maps world (x, y) points to arc length s, lateral offset (left
-    positive) and the local tangent heading.
+    positive) and the local tangent heading. ``s`` holds the vertices' arc lengths: the
+    exact ones of the passage (an arc's, not its chords'), so that progress along a bend
+    is its true length; within a chord, s is linear in the chord parameter.
     """
 
     points: np.ndarray  # (N, 2)
@@ -139,27 +187,32 @@ class Centreline:
     s_exit: float
 
     @staticmethod
-    def from_points(points: np.ndarray, s_start_head: float, s_exit: float) -> "Centreline":
-        seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-        return Centreline(points, np.concatenate([[0.0], np.cumsum(seg)]), s_start_head, s_exit)
+    def from_points(points: np.ndarray, s_start_head: float, s_exit: float,
+                    s: np.ndarray | None = None) -> "Centreline":
+        """From vertices (N, 2) and their arc lengths ``s`` (default: the chords' cumulative length)."""
+        if s is None:
+            seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+            s = np.concatenate([[0.0], np.cumsum(seg)])
+        return Centreline(points, np.asarray(s, dtype=float), s_start_head, s_exit)
 
     @cached_property
     def _segments(self) -> tuple[np.ndarray, ...]:
-        """Segment starts, directions and squared lengths as contiguous columns (computed once)."""
+        """Segment starts, directions, squared lengths and arc lengths as contiguous columns (computed once)."""
         a, d = self.points[:-1], np.diff(self.points, axis=0)
         dx, dy = np.ascontiguousarray(d[:, 0]), np.ascontiguousarray(d[:, 1])
-        return np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]), dx, dy, dx * dx + dy * dy
+        return (np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]), dx, dy, dx * dx + dy * dy,
+                np.diff(self.s))
 
     def project_point(self, x: float, y: float) -> tuple[float, float, float]:
         """`project` for one point, without array overhead (used every control tick)."""
-        ax, ay, dx, dy, L2 = self._segments
+        ax, ay, dx, dy, L2, ds = self._segments
         rx, ry = x - ax, y - ay
         t = np.minimum(np.maximum((rx * dx + ry * dy) / L2, 0.0), 1.0)  # = np.clip, cheaper per call
         ex, ey = rx - t * dx, ry - t * dy
         k = int(np.argmin(ex * ex + ey * ey))
         L = math.sqrt(L2[k])
         tx, ty = dx[k] / L, dy[k] / L
-        return float(self.s[k] + t[k] * L), float(tx * ey[k] - ty * ex[k]), math.atan2(ty, tx)
+        return float(self.s[k] + t[k] * ds[k]), float(tx * ey[k] - ty * ex[k]), math.atan2(ty, tx)
 
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length, signed lateral offset and tangent heading of points ``xy`` (..., 2)."""
@@ -175,7 +228,7 @@ class Centreline:
         k = np.argmin(dist2, axis=1)
         n = np.arange(flat.shape[0])
         seg_len = np.sqrt(L2[k])
-        s = self.s[k] + t[n, k] * seg_len
+        s = self.s[k] + t[n, k] * np.diff(self.s)[k]
         tan = d[k] / seg_len[:, None]
         r = flat - proj[n, k]
         lat = tan[:, 0] * r[:, 1] - tan[:, 1] * r[:, 0]
@@ -188,8 +241,7 @@ class Centreline:
         s = float(np.clip(s, 0.0, self.s[-1]))
         k = int(np.clip(np.searchsorted(self.s, s) - 1, 0, len(self.s) - 2))
         d = self.points[k + 1] - self.points[k]
-        L = float(np.linalg.norm(d))
-        t = (s - self.s[k]) / L
+        t = (s - self.s[k]) / (self.s[k + 1] - self.s[k])
         return self.points[k] + t * d, math.atan2(d[1], d[0])
 
 
@@ -200,19 +252,28 @@ class Scene:
     ``walls`` lists every wall and support as oriented boxes (cx, cy, heading, half
     length, half thickness) for the teacher's signed distances; ``loose`` marks which
     rubble blocks are free bodies. Ground truth only: never handed to a controller.
+    ``params`` is what the scene was built from (`SceneParams` or `PassageParams`);
+    ``passage`` the passage it was built as (a fixture's preset).
     """
 
     spec: mujoco.MjSpec
-    params: SceneParams
+    params: SceneParams | PassageParams
     snake: SnakeSpec
     centreline: Centreline
     walls: np.ndarray  # (M, 5)
     loose: np.ndarray  # (M,) bool
     xml: str = field(repr=False, default="")
+    passage: PassageParams | None = field(repr=False, default=None)
 
     @property
     def width_m(self) -> float:
+        """The passage width (m); the narrowest one where the width changes along it."""
         return self.params.width_m(self.snake)
+
+    def width_at(self, head_s_m: float | np.ndarray) -> float | np.ndarray:
+        """The passage width (m) at head progress ``head_s_m`` (the rig's ``head_s``)."""
+        assert self.passage is not None
+        return self.passage.clearance_at(head_s_m) * self.snake.diameter_m
 
     def compile(self) -> mujoco.MjModel:
         """Compile the saved MJCF (not the live `MjSpec`), so that every simulation is
@@ -231,7 +292,7 @@ def mjcf_hash(xml: str) -> str:
 # ---------------------------------------------------------------------------------
 
 
-def _add_snake(spec: mujoco.MjSpec, snake: SnakeSpec, params: SceneParams, x0: float, y0: float, yaw0: float) -> None:
+def _add_snake(spec: mujoco.MjSpec, snake: SnakeSpec, params: PassageParams, x0: float, y0: float, yaw0: float) -> None:
     r, ell = snake.radius_m, snake.link_length_m
     act = snake.actuator
     ixx, iyy, izz = snake.link_inertia_kgm2
@@ -369,12 +430,17 @@ def _wall_box(spec: mujoco.MjSpec, name: str, cx: float, cy: float, heading: flo
     walls.append((cx, cy, heading, half_len, half_thick))
 
 
-def _side_walls_along(spec, centre_pts: np.ndarray, half_width: float, params: SceneParams, height: float,
+def _side_walls_along(spec, pts: np.ndarray, ss: np.ndarray, offset, friction: float, height: float,
                       walls: list, tag: str, rgba: list[float]) -> None:
-    """Two walls (left, right) along a polyline, inner faces at ±half_width."""
+    """Two walls (left, right) along a polyline, inner faces at ±offset(s) from it.
+
+    Where the offset is the same at both ends of a segment, the box lies along it (the
+    fixtures' construction); where it changes, the box's inner face runs between the two
+    offset points, so a linear width profile is followed exactly.
+    """
     ht = 0.5 * _WALL_THICKNESS_M
-    for i in range(len(centre_pts) - 1):
-        a, b = centre_pts[i], centre_pts[i + 1]
+    for i in range(len(pts) - 1):
+        a, b = pts[i], pts[i + 1]
         d = b - a
         L = float(np.linalg.norm(d))
         if L < 1e-9:
@@ -382,24 +448,54 @@ def _side_walls_along(spec, centre_pts: np.ndarray, half_width: float, params: S
         h = math.atan2(d[1], d[0])
         nrm = np.array([-d[1], d[0]]) / L
         mid = 0.5 * (a + b)
+        oa, ob = offset(float(ss[i])), offset(float(ss[i + 1]))
         for sgn, side in ((1, "L"), (-1, "R")):
-            # a short overlap hides the seams of polygonal arcs
-            c = mid + sgn * nrm * (half_width + ht)
-            _wall_box(spec, f"{tag}{side}{i}", c[0], c[1], h, 0.5 * L + 0.6 * ht, ht, height,
-                      params.friction, rgba, walls)
+            if oa == ob:
+                # a short overlap hides the seams of polygonal arcs
+                c = mid + sgn * nrm * (oa + ht)
+                _wall_box(spec, f"{tag}{side}{i}", c[0], c[1], h, 0.5 * L + 0.6 * ht, ht, height,
+                          friction, rgba, walls)
+            else:
+                fa, fb = a + sgn * oa * nrm, b + sgn * ob * nrm
+                e = fb - fa
+                Le = float(np.linalg.norm(e))
+                out = sgn * np.array([-e[1], e[0]]) / Le
+                c = 0.5 * (fa + fb) + ht * out
+                _wall_box(spec, f"{tag}{side}{i}", c[0], c[1], math.atan2(e[1], e[0]), 0.5 * Le + 0.6 * ht, ht,
+                          height, friction, rgba, walls)
 
 
-def _straight_centreline(total: float) -> np.ndarray:
-    return np.array([[0.0, 0.0], [total, 0.0]])
+def _side_pose(path: PassagePath, s_mid: float, half_len: float, sgn: int,
+               extras: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """Pose (cx, cy, heading) and half length of a box on side ``sgn`` (+1 left) whose inner
+    face spans centreline arc length [s_mid ± half_len], set ``sum(extras)`` behind the wall
+    line (centreline ± half-width) and never inside it.
 
+    On a straight stretch of constant width this is the fixtures' own arithmetic (so the
+    presets' MJCF is unchanged); elsewhere the face is the chord of the wall line, moved
+    out by the chord's bulge (inner side of a bend, a narrowing stretch).
+    """
+    sp = path.span_at(s_mid)
+    s0, s1 = s_mid - half_len, s_mid + half_len
+    first, last = sp is path.spans[0], sp is path.spans[-1]
+    if sp.straight and (first or s0 >= sp.s0) and (last or s1 <= sp.s1) and path.width_constant_on(s0, s1):
+        ly = path.half_width(s_mid)
+        for e in extras:
+            ly = ly + e
+        cx, cy = sp.world(s_mid - sp.s0, sgn * ly)
+        return cx, cy, sp.h0, half_len
 
-def _elbow_centreline(entry: float, radius: float, exit_len: float, n_arc: int = 48) -> np.ndarray:
-    pts = [[0.0, 0.0], [entry, 0.0]]
-    for j in range(1, n_arc + 1):
-        th = 0.5 * math.pi * j / n_arc
-        pts.append([entry + radius * math.sin(th), radius * (1 - math.cos(th))])
-    pts.append([entry + radius, radius + exit_len])
-    return np.array(pts)
+    def wall_point(s: float) -> np.ndarray:
+        x, y, h = path.pose(s)
+        return np.array([x, y]) + sgn * path.half_width(s) * np.array([-math.sin(h), math.cos(h)])
+
+    a, b = wall_point(s0), wall_point(s1)
+    d = b - a
+    L = float(np.linalg.norm(d))
+    out = sgn * np.array([-d[1], d[0]]) / L
+    bulge = max(0.0, max(float(np.dot(wall_point(s) - a, out)) for s in np.linspace(s0, s1, 9)))
+    c = 0.5 * (a + b) + (bulge + sum(extras)) * out
+    return float(c[0]), float(c[1]), math.atan2(d[1], d[0]), 0.5 * L
 
 
 def _min_bend_radius(snake: SnakeSpec, half_w: float) -> float:
@@ -412,25 +508,50 @@ def _min_bend_radius(snake: SnakeSpec, half_w: float) -> float:
     return hi
 
 
-def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
+def _check_arcs_fit(path: PassagePath, snake: SnakeSpec) -> None:
+    """Every arc must let a rigid link through at its narrowest width (as the elbow's check)."""
+    r, half_l = snake.radius_m, 0.5 * snake.link_length_m
+    arcs = [sp for sp in path.spans if not sp.straight]
+    for i, sp in enumerate(arcs):
+        ss = np.concatenate([[sp.s0, sp.s1], path._bp[(path._bp > sp.s0) & (path._bp < sp.s1)]])
+        half_w = float(np.min(path.half_width(ss)))
+        R = sp.radius_m
+        mid = math.sqrt(max(0.0, (R + half_w - r) ** 2 - half_l**2))
+        if R - half_w <= r or mid < R - half_w + r:
+            raise SpecError(
+                f"radius_m={R} of arc {i + 1} is outside its valid range for its width {2 * half_w:.4f} m: "
+                f"a {snake.link_length_m} m link of diameter {snake.diameter_m} m does not fit the bend "
+                f"(needs radius_m >= {_min_bend_radius(snake, half_w):.3f})"
+            )
+
+
+def build_scene(params: SceneParams | PassageParams, snake: SnakeSpec | None = None) -> Scene:
     """Build the `MjSpec` of a scene: a pure function of ``params`` and ``snake``.
 
+    Args:
+        params: a paper fixture (`SceneParams`, built as its passage preset) or any passage.
+        snake: the robot (default `SnakeSpec()`).
+
     Raises:
-        SpecError: the scene cannot be built (e.g. an elbow too tight for the links).
+        SpecError: the scene cannot be built (e.g. a bend too tight for the links).
     """
     snake = snake or SnakeSpec()
+    if not isinstance(params, (SceneParams, PassageParams)):
+        raise SpecError(f"build_scene needs SceneParams or PassageParams, got {type(params).__name__}")
     if params.payload_link >= snake.n_links:
         raise SpecError(f"payload_link={params.payload_link} is outside its valid range [0, {snake.n_links - 1}]")
-    width = params.width_m(snake)
-    half_w = 0.5 * width
+    passage = params.to_passage(snake) if isinstance(params, SceneParams) else params
     height = _WALL_HEIGHT_FACTOR * snake.diameter_m
-    rng = np.random.default_rng(params.seed)
-    body_len = snake.body_length_m
-    s_head0 = body_len + _LEAD_IN_M
-    s_exit = s_head0 + params.length_m
+    rng = np.random.default_rng(passage.seed)
+    s_head0 = snake.body_length_m + _LEAD_IN_M
+    path = PassagePath(passage, s_head0, snake.diameter_m)
+    if passage.walls:
+        _check_arcs_fit(path, snake)
+    pts, ss = path.polyline()
+    centre = Centreline.from_points(pts, s_head0, path.s_exit, s=ss)
 
     spec = mujoco.MjSpec()
-    spec.modelname = f"snakeop_{params.fixture}"
+    spec.modelname = f"snakeop_{passage.name}"
     spec.compiler.degree = False
     spec.compiler.autolimits = True
     opt = spec.option
@@ -448,6 +569,7 @@ def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
     spec.visual.global_.offwidth = 640
     spec.visual.global_.offheight = 480
     tc, dr = snake.contact_timeconst_s, snake.contact_dampratio
+    mu = passage.friction
 
     spec.worldbody.add_geom(
         name="floor",
@@ -456,7 +578,7 @@ def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
         contype=_FLOOR,
         conaffinity=0,
         condim=3,
-        friction=[params.friction, 0.005, 0.0001],
+        friction=[mu, 0.005, 0.0001],
         priority=1,
         rgba=[0.8, 0.8, 0.75, 1],
     )
@@ -464,95 +586,65 @@ def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
 
     walls: list = []
     loose: list = []
-    fx = params.fixture
     wall_rgba = [0.55, 0.7, 0.8, 0.9]
-    if fx == "elbow":
-        # a rigid link (segment of length l, radius r) must fit in the annulus: with its
-        # ends on the outer wall, its middle must clear the inner wall
-        r, half_l = snake.radius_m, 0.5 * snake.link_length_m
-        r_out, r_in = params.bend_radius_m + half_w, params.bend_radius_m - half_w
-        mid = math.sqrt(max(0.0, (r_out - r) ** 2 - half_l**2))
-        if r_in <= r or mid < r_in + r:
-            raise SpecError(
-                f"bend_radius_m={params.bend_radius_m} is outside its valid range for clearance "
-                f"{params.clearance}: a {snake.link_length_m} m link of diameter {snake.diameter_m} m "
-                f"does not fit the bend (needs bend_radius_m >= {_min_bend_radius(snake, half_w):.3f})"
-            )
-        exit_len = max(0.0, params.length_m - _LEAD_IN_M - 0.5 * math.pi * params.bend_radius_m) + body_len + 0.3
-        pts = _elbow_centreline(s_head0, params.bend_radius_m, exit_len)
-        s_exit = s_head0 + params.length_m
-        arc_len = s_head0 + 0.5 * math.pi * params.bend_radius_m
-        if s_exit < arc_len + 0.05:
-            raise SpecError(
-                f"length_m={params.length_m} is outside its valid range for the elbow: the exit must lie past "
-                f"the bend (length_m ≥ {arc_len + 0.05 - s_head0:.3f} for bend_radius_m={params.bend_radius_m})"
-            )
-    else:
-        pts = _straight_centreline(s_exit + 0.4)
-    centre = Centreline.from_points(pts, s_head0, s_exit)
-
-    if params.walls:
-        if fx in ("straight", "elbow"):
-            _side_walls_along(spec, pts, half_w, params, height, walls, "wall", wall_rgba)
-            loose = [False] * len(walls)
-        elif fx == "tray":
-            setback = 0.15 * snake.diameter_m
-            _side_walls_along(spec, pts, half_w + setback, params, height, walls, "rail", wall_rgba)
-            loose = [False] * len(walls)
-            x = 0.5 * params.support_pitch_m
-            i = 0
-            ht = 0.5 * _WALL_THICKNESS_M
-            post_half = 0.5 * (setback + 2 * ht)
-            while x < pts[-1, 0]:
-                for sgn, side in ((1, "L"), (-1, "R")):
-                    _wall_box(spec, f"post{side}{i}", x, sgn * (half_w + post_half), 0.0, 0.012, post_half,
-                              height, params.friction, [0.4, 0.5, 0.6, 1], walls)
-                    loose.append(False)
-                x += params.support_pitch_m
-                i += 1
-        elif fx == "rubble":
-            x = 0.0
-            i = 0
-            ht = 0.5 * _WALL_THICKNESS_M
-            total = pts[-1, 0]
-            while x < total:
-                seg = float(rng.uniform(0.10, 0.22))
-                for sgn, side in ((1, "L"), (-1, "R")):
-                    gap = float(rng.uniform(0.02, 0.07))
-                    L = max(0.04, seg - gap)
-                    cx = x + 0.5 * L
-                    jitter = float(rng.uniform(0.0, 0.01)) * snake.diameter_m  # faces set back, never inward
-                    cy = sgn * (half_w + ht + jitter)
-                    heading = float(rng.uniform(-0.03, 0.03))
-                    is_loose = bool(rng.random() < params.loose_fraction) and x > 0.1
-                    if is_loose:
-                        blk = spec.worldbody.add_body(name=f"block{side}{i}", pos=[cx, cy, 0.5 * height],
-                                                      quat=_yaw_quat(heading))
-                        blk.add_freejoint(name=f"block{side}{i}_free")
-                        blk.add_geom(
-                            name=f"blockgeom{side}{i}",
-                            type=mujoco.mjtGeom.mjGEOM_BOX,
-                            size=[0.5 * L, ht, 0.5 * height],
-                            density=600.0,
-                            contype=_BLOCK,
-                            conaffinity=_FLOOR | _WALL | _BLOCK,
-                            condim=3,
-                            friction=[params.friction, 0.005, 0.0001],
-                            priority=1,
-                            rgba=[0.6, 0.5, 0.35, 1],
-                        )
-                        walls.append((cx, cy, heading, 0.5 * L, ht))
-                    else:
-                        _wall_box(spec, f"rock{side}{i}", cx, cy, heading, 0.5 * L, ht, height,
-                                  params.friction, [0.5, 0.45, 0.4, 1], walls)
-                    loose.append(is_loose)
-                x += seg
-                i += 1
+    ht = 0.5 * _WALL_THICKNESS_M
+    if passage.wall == "continuous":
+        _side_walls_along(spec, pts, ss, path.half_width, mu, height, walls, "wall", wall_rgba)
+        loose = [False] * len(walls)
+    elif passage.wall == "tray":
+        setback = 0.15 * snake.diameter_m
+        _side_walls_along(spec, pts, ss, lambda s: path.half_width(s) + setback, mu, height, walls, "rail",
+                          wall_rgba)
+        loose = [False] * len(walls)
+        x = 0.5 * passage.support_pitch_m
+        i = 0
+        post_half = 0.5 * (setback + 2 * ht)
+        while x < path.s_end:
+            for sgn, side in ((1, "L"), (-1, "R")):
+                cx, cy, h, hl = _side_pose(path, x, 0.012, sgn, (post_half,))
+                _wall_box(spec, f"post{side}{i}", cx, cy, h, hl, post_half, height, mu, [0.4, 0.5, 0.6, 1], walls)
+                loose.append(False)
+            x += passage.support_pitch_m
+            i += 1
+    elif passage.wall == "blocks":
+        x = 0.0
+        i = 0
+        while x < path.s_end:
+            seg = float(rng.uniform(0.10, 0.22))
+            for sgn, side in ((1, "L"), (-1, "R")):
+                gap = float(rng.uniform(0.02, 0.07))
+                L = max(0.04, seg - gap)
+                jitter = float(rng.uniform(0.0, 0.01)) * snake.diameter_m  # faces set back, never inward
+                cx, cy, h, hl = _side_pose(path, x + 0.5 * L, 0.5 * L, sgn, (ht, jitter))
+                heading = h + float(rng.uniform(-0.03, 0.03))
+                is_loose = bool(rng.random() < passage.loose_fraction) and x > 0.1
+                if is_loose:
+                    blk = spec.worldbody.add_body(name=f"block{side}{i}", pos=[cx, cy, 0.5 * height],
+                                                  quat=_yaw_quat(heading))
+                    blk.add_freejoint(name=f"block{side}{i}_free")
+                    blk.add_geom(
+                        name=f"blockgeom{side}{i}",
+                        type=mujoco.mjtGeom.mjGEOM_BOX,
+                        size=[hl, ht, 0.5 * height],
+                        density=600.0,
+                        contype=_BLOCK,
+                        conaffinity=_FLOOR | _WALL | _BLOCK,
+                        condim=3,
+                        friction=[mu, 0.005, 0.0001],
+                        priority=1,
+                        rgba=[0.6, 0.5, 0.35, 1],
+                    )
+                    walls.append((cx, cy, heading, hl, ht))
+                else:
+                    _wall_box(spec, f"rock{side}{i}", cx, cy, heading, hl, ht, height, mu, [0.5, 0.45, 0.4, 1], walls)
+                loose.append(is_loose)
+            x += seg
+            i += 1
 
     # snake: straight, head at s_head0, tail towards the entrance
     head_xy, head_yaw = centre.point_at(s_head0)
     tip = head_xy - snake.radius_m * np.array([math.cos(head_yaw), math.sin(head_yaw)])
-    _add_snake(spec, snake, params, float(tip[0]), float(tip[1]), head_yaw)
+    _add_snake(spec, snake, passage, float(tip[0]), float(tip[1]), head_yaw)
 
     # every contact uses the spec's contact time constant (solref) for stability
     for g in spec.geoms:
@@ -569,4 +661,5 @@ def build_scene(params: SceneParams, snake: SnakeSpec | None = None) -> Scene:
         walls=np.asarray(walls, dtype=float).reshape(-1, 5),
         loose=np.asarray(loose, dtype=bool),
         xml=xml,
+        passage=passage,
     )
