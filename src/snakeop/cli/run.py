@@ -6,7 +6,8 @@ import argparse
 import json
 import math
 
-from snakeop.cli._common import UserError, load_gait_arg, scene_arguments, scene_from, writable_dir
+from snakeop.cli._common import UserError, load_gait_arg, scene_arguments, writable_dir
+from snakeop.cli.scene import passage_argument, scene_from_args
 from snakeop.control.loop import LoopConfig
 from snakeop.control.registry import make_controller
 from snakeop.experiments.runlog import run_and_save
@@ -15,6 +16,7 @@ from snakeop.experiments.runlog import run_and_save
 def add_arguments(p: argparse.ArgumentParser) -> None:
 
     scene_arguments(p)
+    passage_argument(p)
     p.add_argument("--controller", default="fixed", help="a registered controller name (see `snakeop evaluate`)")
     p.add_argument("--controller-kwargs", default=None,
                    help='JSON arguments of the controller, e.g. \'{"checkpoint": "runs/train/operator"}\'')
@@ -43,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     if nominal is not None:
         kw["nominal"] = nominal
     out = writable_dir(args.out, "--out")  # before simulating: a bad --out costs nothing
-    scene = scene_from(args)
+    scene = scene_from_args(args)
     try:
         ctrl = make_controller(args.controller, scene.snake, **kw)
     except TypeError as exc:

@@ -49,7 +49,7 @@ def draw_scene(ax, scene: Scene, link_pose: np.ndarray | None = None, *, block_x
     ax.plot(c.points[:, 0], c.points[:, 1], ls="--", lw=0.6, color="0.5")
     (ex, ey), eh = c.point_at(c.s_exit)
     nx, ny = -math.sin(eh), math.cos(eh)
-    w = scene.width_m
+    w = _width_at_exit(scene)
     ax.plot([ex - nx * w, ex + nx * w], [ey - ny * w, ey + ny * w], color="green", lw=1.5)
     if link_pose is not None:
         pts = body_polyline(link_pose, scene.snake.link_length_m)
@@ -61,8 +61,27 @@ def draw_scene(ax, scene: Scene, link_pose: np.ndarray | None = None, *, block_x
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     p = scene.params
-    ax.set_title(title or f"{p.fixture}  κ={p.clearance:.2f} (w={w * 1000:.0f} mm)  μ={p.friction:.2f}", fontsize=9)
+    ax.set_title(title or f"{p.fixture}  {_kappa_label(scene)} (w={scene.width_m * 1000:.0f} mm)  μ={p.friction:.2f}",
+                 fontsize=9)
     return ax
+
+
+def _kappa_label(scene: Scene) -> str:
+    """κ, or its range where the width changes along the passage."""
+    ks = [k for _, k in scene.passage.profile] if scene.passage is not None else [scene.params.clearance]
+    lo, hi = min(ks), max(ks)
+    return f"κ={lo:.2f}" if lo == hi else f"κ={ks[0]:.2f}→{ks[-1]:.2f}" if len(ks) == 2 else f"κ={lo:.2f}–{hi:.2f}"
+
+
+def _width_at_exit(scene: Scene) -> float:
+    c = scene.centreline
+    return float(scene.width_at(c.s_exit - c.s_start_head)) if scene.passage is not None else scene.width_m
+
+
+def _widest_m(scene: Scene) -> float:
+    if scene.passage is None:
+        return scene.width_m
+    return max(k for _, k in scene.passage.profile) * scene.snake.diameter_m
 
 
 def _diameter_in_points(ax, d_m: float) -> float:
@@ -75,7 +94,7 @@ def _diameter_in_points(ax, d_m: float) -> float:
 
 def _limits(scene: Scene, margin: float = 0.1) -> tuple[tuple[float, float], tuple[float, float]]:
     pts = scene.centreline.points
-    w = scene.width_m + 0.1
+    w = _widest_m(scene) + 0.1
     return ((pts[:, 0].min() - margin, pts[:, 0].max() + margin),
             (pts[:, 1].min() - w - margin, pts[:, 1].max() + w + margin))
 
@@ -122,7 +141,7 @@ def save_traversal_gif(scene: Scene, link_pose: np.ndarray, path: str | Path, *,
         ax.set_xlim(x0, x1)
         ax.set_ylim(y0, y1)
         tt = t[k] if t is not None else k / control_hz
-        draw_scene(ax, scene, link_pose[k], title=f"{scene.params.fixture} κ={scene.params.clearance:.2f}  t={tt:5.1f} s")
+        draw_scene(ax, scene, link_pose[k], title=f"{scene.params.fixture} {_kappa_label(scene)}  t={tt:5.1f} s")
         fig.tight_layout()
         fig.canvas.draw()
         rgba = np.asarray(fig.canvas.buffer_rgba())
