@@ -300,3 +300,11 @@ def test_cli_scene_and_run_take_a_passage(tmp_path, capsys):
     f.write_text(S_BEND_TOML.replace("radius_m = 0.5", "radius = 0.5"))
     assert main(["run", "--passage", str(f), "--out", str(out)]) == 2
     assert "radius" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["s_bend", "bend_135", "narrowing"])
+def test_documented_passage_files_build(name):
+    p = load_passage(Path(__file__).parents[1] / "docs" / "passages" / f"{name}.toml")
+    scene = build_scene(p)
+    assert p.name == name and scene.spec.modelname == f"snakeop_{name}"
+    assert scene.compile().nu == 15
