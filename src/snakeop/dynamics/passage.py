@@ -372,8 +372,12 @@ class PassagePath:
         """Half-width (m) at absolute arc length s (as the fixtures computed it: ½ (κ d))."""
         return 0.5 * (self.params.clearance_at(np.asarray(s, dtype=float) - self.s_head0) * self.diameter_m)
 
+    def breakpoints_in(self, s0: float, s1: float) -> np.ndarray:
+        """Arc lengths strictly inside (s0, s1) where the width's slope changes."""
+        return self._bp[(self._bp > s0) & (self._bp < s1)]
+
     def width_constant_on(self, s0: float, s1: float) -> bool:
-        inside = self._bp[(self._bp > s0) & (self._bp < s1)]
+        inside = self.breakpoints_in(s0, s1)
         hs = [self.half_width(s0), self.half_width(s1), *(self.half_width(b) for b in inside)]
         return all(h == hs[0] for h in hs)
 

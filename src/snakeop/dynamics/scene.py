@@ -513,7 +513,7 @@ def _check_arcs_fit(path: PassagePath, snake: SnakeSpec) -> None:
     r, half_l = snake.radius_m, 0.5 * snake.link_length_m
     arcs = [sp for sp in path.spans if not sp.straight]
     for i, sp in enumerate(arcs):
-        ss = np.concatenate([[sp.s0, sp.s1], path._bp[(path._bp > sp.s0) & (path._bp < sp.s1)]])
+        ss = np.concatenate([[sp.s0, sp.s1], path.breakpoints_in(sp.s0, sp.s1)])
         half_w = float(np.min(path.half_width(ss)))
         R = sp.radius_m
         mid = math.sqrt(max(0.0, (R + half_w - r) ** 2 - half_l**2))
