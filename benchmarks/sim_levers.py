@@ -1,13 +1,13 @@
 """Solver/collision options on bare physics, speed and trajectory change: prints one JSON object.
 
-See snakeop.benchmarks_impl.bench_sim_levers; docs/performance.md discusses the result.
+See snakeop.experiments.bench.bench_sim_levers; docs/performance.md discusses the result.
 
     OMP_NUM_THREADS=1 python benchmarks/sim_levers.py [DURATION_S] [--save]
 """
 
 import argparse
 
-from snakeop.benchmarks_impl import bench_sim_levers, emit, machine_info
+from snakeop.experiments.bench import bench_sim_levers, emit, machine_info
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
