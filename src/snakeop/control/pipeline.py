@@ -1,7 +1,8 @@
 """The one gait pipeline every gait-based controller, the Gym env, DAgger and the analysis use.
 
-    policy(obs) -> Corrections (ΔA, Δφ, Δk per joint)
+    policy(obs) -> Corrections (ΔA, Δφ, Δk per joint; b_0 at the head)
         -> safety supervisor (current saturation, pressure concentration, no progress)
+        -> travelling offset (b_0 carried down the body as it advances, `TravellingOffset`)
         -> Eq. 3 with a phase accumulator (`CorrectedGait`, smooth saturation)
         -> impedance map (Δk -> servo stiffness and damping)
         -> OSQP projection (angle, rate, torque, clearance bounds)
@@ -11,6 +12,12 @@ Controllers differ only in their policy (composition, not inheritance): the nomi
 gait, the bounds, the supervisor and the projection are the same objects for all of
 them, so comparisons are fair. The nominal gait is an input (`SerpenoidParams`, e.g.
 a tuned gait file); the wave is ramped in from a straight body.
+
+Turning: the head offset b_0 (``Corrections.head_offset_rad``, bounded by
+``CorrectionBounds.head_offset_rad`` and its rate) travels down the body at the
+proprioceptive forward-speed estimate `gait_speed_m_s` of the wave being applied
+(no-slip speed × the open-ground slip factor; ``speed_source="command"`` uses the task
+command ``SceneInfo.forward_speed_m_s`` instead). It adds to the nominal offsets b_i.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.contract import Command, Controller, Corrections, Observation, Policy, SceneInfo
 from snakeop.core.errors import SpecError
 from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
+from snakeop.serpenoid.steering import OPEN_GROUND_SLIP_FACTOR, TravellingOffset, gait_speed_m_s
 
 __all__ = ["GaitPipeline", "ZeroPolicy", "sanitise_observation"]
 
@@ -104,11 +112,22 @@ class GaitPipeline(Controller):
         projection: True for the standard OSQP projection, a `ProjectionConfig`, or
             False to send Eq. 3's command unprojected (experiments only).
         name: report name (default: the policy's).
+        speed_source: forward speed at which the head offset travels: ``"gait"`` (the
+            applied wave's no-slip speed × ``slip_factor``) or ``"command"`` (the task
+            command).
+        slip_factor: measured ÷ no-slip speed for ``"gait"`` (default: open ground).
     """
 
     def __init__(self, policy: Policy, *, nominal: SerpenoidParams | None = None,
                  bounds: CorrectionBounds | None = None, supervisor: bool | SupervisorConfig = True,
-                 projection: bool | ProjectionConfig = True, name: str | None = None) -> None:
+                 projection: bool | ProjectionConfig = True, name: str | None = None,
+                 speed_source: str = "gait", slip_factor: float = OPEN_GROUND_SLIP_FACTOR) -> None:
+        if speed_source not in ("gait", "command"):
+            raise SpecError(f"speed_source={speed_source!r}: valid sources are 'gait', 'command'")
+        if not (isinstance(slip_factor, (int, float)) and 0.0 <= slip_factor <= 2.0):
+            raise SpecError(f"slip_factor={slip_factor!r} is outside its valid range [0, 2]")
+        self.speed_source = speed_source
+        self.slip_factor = float(slip_factor)
         pb = getattr(policy, "bounds", None)
         if bounds is None:
             bounds = pb if isinstance(pb, CorrectionBounds) else CorrectionBounds()
@@ -146,6 +165,9 @@ class GaitPipeline(Controller):
         self.gait = CorrectedGait(sp, nominal, bounds=b)
         self.gait.reset(start_amplitude_rad=0.0)
         self.impedance = ImpedanceMap(sp, bounds=b)
+        self.travel = TravellingOffset.from_spec(sp, max_offset_rad=b.head_offset_rad,
+                                                 max_rate_rad_s=b.head_offset_rate_rad_s)
+        self.speed_m_s = 0.0
         pc = self._proj_cfg
         self.projector = (CommandProjector(sp, config=pc if isinstance(pc, ProjectionConfig) else ProjectionConfig())
                           if pc else None)
@@ -203,7 +225,13 @@ class GaitPipeline(Controller):
             amp_scale, stiff_scale = act.amp_scale, act.stiffness_scale
             info["current_limit"] = bool(self.supervisor.current_limit_active)
             info["supervisor_active"] = bool(act.active)
-        q_star = self.gait.step(sp.control_period_s, da, dp, amp_scale=amp_scale)
+        g = self.gait
+        if self.speed_source == "gait":
+            self.speed_m_s = gait_speed_m_s(g.amp, g.psi, g.params.omega_rad_s, sp.link_length_m, self.slip_factor)
+        else:
+            self.speed_m_s = float(self.info.forward_speed_m_s)
+        b_travel = self.travel.step(sp.control_period_s, corr.head_offset_rad, self.speed_m_s)
+        q_star = g.step(sp.control_period_s, da, dp, amp_scale=amp_scale, travel_offsets=b_travel)
         k, c = self.impedance.gains(dk, stiff_scale)
         t0 = time.perf_counter()
         if self.projector is not None:
@@ -219,6 +247,7 @@ class GaitPipeline(Controller):
                     phase_corr=np.clip(np.nan_to_num(np.asarray(dp, dtype=float)), -self.bounds.phase_rad,
                                        self.bounds.phase_rad),
                     stiff_corr=np.log(k / self._k_nom),
+                    head_offset=self.travel.head_rad,
                     sat_active=self.gait.saturating)
         return Command(q_target=q_cmd, stiffness=k, damping=c, info=info)
 
@@ -235,9 +264,10 @@ class GaitPipeline(Controller):
             "gait": self.gait.get_state(),
             "supervisor": copy.deepcopy(self.supervisor.__dict__) if self.supervisor is not None else None,
             "projector": self.projector.get_state() if self.projector is not None else None,
+            "travel": self.travel.get_state(),
             "policy": pol,
             "pipeline": {"q_prev": self._q_prev.copy(), "ms_q": self._ms_q, "ms_cmd": self._ms_cmd,
-                         "n_malformed": self.n_malformed},
+                         "n_malformed": self.n_malformed, "speed_m_s": self.speed_m_s},
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -247,7 +277,9 @@ class GaitPipeline(Controller):
             self.supervisor.__dict__.update(copy.deepcopy(state["supervisor"]))
         if self.projector is not None:
             self.projector.set_state(state["projector"])
+        self.travel.set_state(state["travel"])
         self.policy.set_state(state["policy"])
         p = state["pipeline"]
         self._q_prev = p["q_prev"].copy()
         self._ms_q, self._ms_cmd, self.n_malformed = p["ms_q"], p["ms_cmd"], p["n_malformed"]
+        self.speed_m_s = p["speed_m_s"]

@@ -35,6 +35,8 @@ _ROWS = (
                     "the nominal serpenoid, never adapted (the fixed baseline)"),
     ControllerEntry("impedance", "snakeop.control.impedance_baseline:impedance_adaptive", False,
                     "impedance-only adaptation of amplitude and stiffness"),
+    ControllerEntry("steering", "snakeop.control.steering:steering", False,
+                    "the turning channel's baseline: head pressure imbalance sets a travelling bend"),
     ControllerEntry("gano", "snakeop.operator.policies:gano", False, "the neural operator (width 48)"),
     ControllerEntry("gano_w24", "snakeop.operator.policies:gano_w24", False, "the neural operator (width 24)"),
     ControllerEntry("gano_no_pressure", "snakeop.operator.policies:gano_no_pressure", False,

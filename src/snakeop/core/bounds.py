@@ -28,6 +28,12 @@ class CorrectionBounds:
         impedance: |Δk_i| bound (dimensionless; Δk = ±1 scales stiffness by e^{±α}).
         amp_rate_rad_s, phase_rate_rad_s: rate limits of the applied amplitude and
             per-joint phase offsets (phase continuity), rad/s.
+        head_offset_rad: |b_0| bound of the travelling curvature offset the policy sets at
+            the head (rad per joint; a bend of b per joint is a mean-axis curvature of about
+            b / (l J0(alpha)), see `snakeop.serpenoid.steering`). The gait further clips each
+            joint's travelling offset to the room its joint range leaves beside the wave.
+        head_offset_rate_rad_s: |db_0/dt| limit of the head offset, and of each joint's
+            travelling offset (rad/s).
     """
 
     amp_rad: float = 0.45
@@ -35,11 +41,13 @@ class CorrectionBounds:
     impedance: float = 1.0
     amp_rate_rad_s: float = 0.5
     phase_rate_rad_s: float = 1.5
+    head_offset_rad: float = 0.4
+    head_offset_rate_rad_s: float = 0.5
 
     def __post_init__(self) -> None:
-        for nm in ("amp_rad", "phase_rad", "impedance"):
+        for nm in ("amp_rad", "phase_rad", "impedance", "head_offset_rad"):
             check_nonnegative(f"bounds.{nm}", getattr(self, nm))
-        for nm in ("amp_rate_rad_s", "phase_rate_rad_s"):
+        for nm in ("amp_rate_rad_s", "phase_rate_rad_s", "head_offset_rate_rad_s"):
             check_positive(f"bounds.{nm}", getattr(self, nm))
 
     @property

@@ -2,6 +2,13 @@
 
 Eq. 3:  q*_i(t) = sat([A + dA_i] sin(omega t + i [phi + dphi_i]) + b_i).
 
+The offsets are two terms, b_i = b_slow_i + b_travel_i: the slow imbalance rule
+(`OffsetAdapter`, or the nominal b) and the travelling curvature offset of turning
+(`snakeop.serpenoid.steering.TravellingOffset`). Each has its own rate limit; the
+travelling term is also clipped per joint to the room the joint range leaves beside
+the wave, |b_travel_i| <= max(0, knee L - a_i - |b_slow_i|), so a bend never pushes
+the command into sat's knee on its own.
+
 Written literally, changing dphi_i (or omega) at time t jumps the phase by i * ddphi
 (or t * domega): a tail joint would snap. `CorrectedGait` therefore keeps the phase in
 an accumulator,
@@ -16,7 +23,7 @@ Continuity bound (exact, stated for the tests): sat is 1-Lipschitz, and
 a' sin th' - a sin th = (a' - a) sin th' + a (sin th' - sin th), so every step obeys
 
     |q*_i(t + dt) - q*_i(t)| <= (A_max omega + max_amp_rate + A_max max_phase_rate
-                                 + max_offset_rate) dt,
+                                 + max_offset_rate + max_travel_rate) dt,
 
 with A_max = ``max_amplitude_rad`` the largest applied amplitude and omega the
 frequency of that step.
@@ -215,7 +222,9 @@ class CorrectedGait:
         params: nominal gait (A, omega, phi, b); ``set_params`` swaps it without a jump.
         max_amp_rate: rate limit of the applied amplitude a_i (rad/s), > 0.
         max_phase_rate: rate limit of each joint's phase offset psi_i (rad/s), > 0.
-        max_offset_rate: rate limit of the applied offsets b_i (rad/s), > 0.
+        max_offset_rate: rate limit of the applied (slow) offsets b_i (rad/s), > 0.
+        max_travel_rate: rate limit of the applied travelling offsets (rad/s), > 0;
+            None = ``bounds.head_offset_rate_rad_s``.
         max_delta_amp: |dA_i| is clipped to this (rad), >= 0.
         max_delta_phase: |dphi_i| is clipped to this (rad), >= 0.
         max_amplitude_rad: A_max, the applied amplitude is clipped into [0, A_max];
@@ -225,7 +234,7 @@ class CorrectedGait:
 
     def __init__(self, spec: SnakeSpec, params: SerpenoidParams, *, bounds: CorrectionBounds | None = None,
                  max_amp_rate: float | None = None, max_phase_rate: float | None = None,
-                 max_offset_rate: float = 0.05, max_delta_amp: float | None = None,
+                 max_offset_rate: float = 0.05, max_travel_rate: float | None = None, max_delta_amp: float | None = None,
                  max_delta_phase: float | None = None, max_amplitude_rad: float | None = None,
                  limits: SaturationLimits | None = None) -> None:
         # The correction limits come from the one bounds object; an explicit keyword
@@ -235,8 +244,9 @@ class CorrectedGait:
         max_phase_rate = b.phase_rate_rad_s if max_phase_rate is None else max_phase_rate
         max_delta_amp = b.amp_rad if max_delta_amp is None else max_delta_amp
         max_delta_phase = b.phase_rad if max_delta_phase is None else max_delta_phase
+        max_travel_rate = b.head_offset_rate_rad_s if max_travel_rate is None else max_travel_rate
         for nm, v in (("max_amp_rate", max_amp_rate), ("max_phase_rate", max_phase_rate),
-                      ("max_offset_rate", max_offset_rate)):
+                      ("max_offset_rate", max_offset_rate), ("max_travel_rate", max_travel_rate)):
             if not (math.isfinite(v) and v > 0.0):
                 raise SpecError(f"{nm}={v!r} must be a positive finite number (rad/s)")
         for nm, v in (("max_delta_amp", max_delta_amp), ("max_delta_phase", max_delta_phase)):
@@ -251,6 +261,7 @@ class CorrectedGait:
         self.max_amp_rate = float(max_amp_rate)
         self.max_phase_rate = float(max_phase_rate)
         self.max_offset_rate = float(max_offset_rate)
+        self.max_travel_rate = float(max_travel_rate)
         self.max_delta_amp = float(max_delta_amp)
         self.max_delta_phase = float(max_delta_phase)
         self.max_amplitude_rad = float(a_max)
@@ -281,6 +292,7 @@ class CorrectedGait:
         self.psi = self._i * p.phase_lag_rad
         self.amp = np.full(self.n, min(a0, self.max_amplitude_rad))
         self.offsets = self._b_nominal.copy()
+        self.travel = np.zeros(self.n)
         self.q_star = self._output()
         self.qd_ff = np.zeros(self.n)
 
@@ -302,9 +314,10 @@ class CorrectedGait:
     def continuity_bound(self, dt: float, omega_rad_s: float | None = None) -> float:
         """Largest possible |q*_i(t + dt) - q*_i(t)| of one step (rad); see module docstring."""
         w = self.params.omega_rad_s if omega_rad_s is None else omega_rad_s
-        return (self.max_amplitude_rad * (w + self.max_phase_rate) + self.max_amp_rate + self.max_offset_rate) * dt
+        return (self.max_amplitude_rad * (w + self.max_phase_rate) + self.max_amp_rate + self.max_offset_rate
+                + self.max_travel_rate) * dt
 
-    _STATE_FIELDS = ("t", "base_phase", "psi", "amp", "offsets", "q_star", "qd_ff", "_x")
+    _STATE_FIELDS = ("t", "base_phase", "psi", "amp", "offsets", "travel", "q_star", "qd_ff", "_x")
 
     def get_state(self) -> dict:
         """Everything that determines the future commands (copies): for rewinding and analysis."""
@@ -341,11 +354,13 @@ class CorrectedGait:
         np.sin(self.base_phase + self.psi, out=self._x)
         self._x *= self.amp
         self._x += self.offsets
+        self._x += self.travel
         return sat(self._x, self.limits)
 
     def step(self, dt: float, delta_amp: np.ndarray | None = None, delta_phase: np.ndarray | None = None, *,
              offsets: np.ndarray | None = None, omega_rad_s: float | None = None,
-             amp_scale: np.ndarray | float | None = None) -> np.ndarray:
+             amp_scale: np.ndarray | float | None = None,
+             travel_offsets: np.ndarray | None = None) -> np.ndarray:
         """Advance the gait by dt and return the joint command q* (rad), (n_joints,).
 
         Args:
@@ -357,6 +372,9 @@ class CorrectedGait:
                 changing it never jumps the phase.
             amp_scale: multiplies the amplitude target (e.g. `SafetySupervisor`'s
                 ``amp_scale``), in [0, 1]; None = 1.
+            travel_offsets: the travelling curvature offsets (rad), (n_joints,), e.g.
+                from `TravellingOffset`, added to b_i: clipped to the joint's room
+                beside the wave and rate-limited at ``max_travel_rate``; None/NaN = 0.
 
         Returns:
             q* (rad), strictly within +-limits.limit_rad. ``self.qd_ff`` holds the
@@ -387,6 +405,10 @@ class CorrectedGait:
             b_target = np.clip(_clean(offsets, self.n, "offsets"), -self.limits.limit_rad, self.limits.limit_rad)
         step_b = self.max_offset_rate * dt
         self.offsets += np.clip(b_target - self.offsets, -step_b, step_b)
+        room = np.maximum(self.limits.knee * self.limits.limit_rad - self.amp - np.abs(self.offsets), 0.0)
+        t_target = np.clip(_clean(travel_offsets, self.n, "travel_offsets"), -room, room)
+        step_t = self.max_travel_rate * dt
+        self.travel += np.clip(t_target - self.travel, -step_t, step_t)
         self.base_phase = (self.base_phase + w * dt) % _TWO_PI
         self.t += dt
         self.q_star = self._output()
