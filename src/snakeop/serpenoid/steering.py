@@ -47,11 +47,11 @@ from snakeop.serpenoid.gait import axial_projection_factor
 __all__ = ["OPEN_GROUND_SLIP_FACTOR", "TravellingOffset", "bend_radius_m", "gait_speed_m_s", "offset_for_radius"]
 
 #: Measured forward speed ÷ no-slip speed of the spec's default gait on open ground
-#: (friction 0.45, 20 s): 0.72. Regenerate with ``python -m snakeop.serpenoid.steering``?
-#: No: measuring needs the rig (a higher layer); the number comes from
-#: ``tests/test_steering.py::test_open_ground_speed_matches_the_slip_factor``, which
-#: measures it and checks this constant against the rig.
-OPEN_GROUND_SLIP_FACTOR = 0.72
+#: (the rig's default floor, friction 0.45; head displacement over whole gait cycles
+#: after 6 s). Measuring needs the rig, a higher layer:
+#: ``tests/test_steering.py::test_open_ground_speed_matches_the_slip_factor`` measures
+#: it and checks this constant against the rig.
+OPEN_GROUND_SLIP_FACTOR = 0.74
 
 _TWO_PI = 2.0 * math.pi
 
@@ -108,18 +108,20 @@ class TravellingOffset:
     """The follow-the-leader delay line: b_0 at the head, b_i = b_0 from i l of travel ago.
 
     The head value is clipped to ±``max_offset_rad`` and rate-limited to
-    ``max_rate_rad_s``; its history is stored against the travelled arclength s. A
-    sample is appended each tick the body advanced at least ``resolution_m`` (else the
-    last sample's value is overwritten), and history older than the body's length is
-    dropped, so memory is bounded (at most (n-1) l / resolution_m + 2 samples) whatever
-    the speed; the lookup error this costs is below ``resolution_m`` of arclength.
+    ``max_rate_rad_s``; its history is stored against the travelled arclength s. A tick
+    whose head value equals the last sample's stores nothing (the hold is exact); a new
+    value is appended if the body advanced at least ``resolution_m`` since the last
+    sample, else it overwrites that sample's value (moving the change back by less than
+    ``resolution_m`` of travel). History older than the body's length is dropped, so
+    memory is bounded (at most (n-1) l / resolution_m + 4 samples) whatever the speed.
 
     Args:
         n_joints: n; joint i is i l behind joint 0.
         link_length_m: l (m), > 0.
         max_offset_rad: |b_0| bound (rad), >= 0.
         max_rate_rad_s: |db_0/dt| bound (rad/s), > 0.
-        resolution_m: arclength resolution of the history (m), > 0; default l / 64.
+        resolution_m: arclength resolution of the history (m), > 0; default l / 128
+            (0.6 mm for the spec: 0.05 s of travel at 1.25 cm/s).
     """
 
     def __init__(self, n_joints: int, link_length_m: float, *, max_offset_rad: float, max_rate_rad_s: float,
@@ -130,7 +132,7 @@ class TravellingOffset:
         self.link_length_m = check_positive("link_length_m", link_length_m)
         self.max_offset_rad = check_nonnegative("max_offset_rad", max_offset_rad)
         self.max_rate_rad_s = check_positive("max_rate_rad_s", max_rate_rad_s)
-        self.resolution_m = check_positive("resolution_m", link_length_m / 64.0 if resolution_m is None
+        self.resolution_m = check_positive("resolution_m", link_length_m / 128.0 if resolution_m is None
                                            else resolution_m)
         self._span_m = (self.n - 1) * self.link_length_m
         self._cap = int(math.ceil(self._span_m / self.resolution_m)) + 4
@@ -170,14 +172,15 @@ class TravellingOffset:
         if math.isfinite(v) and v > 0.0:
             self.s_m += v * dt
         n = self._len
-        if self.s_m - self._s[n - 1] >= self.resolution_m:
-            if n == self._cap:  # cannot happen after pruning; kept as a guard
-                self._drop(1)
-                n = self._len
-            self._s[n], self._b[n] = self.s_m, self.head_rad
-            self._len = n + 1
-        else:
-            self._b[n - 1] = self.head_rad
+        if self.head_rad != self._b[n - 1]:  # an unchanged value needs no sample (hold)
+            if self.s_m - self._s[n - 1] >= self.resolution_m:
+                if n == self._cap:  # cannot happen after pruning; kept as a guard
+                    self._drop(1)
+                    n = self._len
+                self._s[n], self._b[n] = self.s_m, self.head_rad
+                self._len = n + 1
+            else:  # moves this change back by less than resolution_m of travel
+                self._b[n - 1] = self.head_rad
         # drop samples shadowed for every joint: keep the last one at or before s - span
         k = int(np.searchsorted(self._s[:self._len], self.s_m - self._span_m, side="right")) - 1
         if k > 0:
