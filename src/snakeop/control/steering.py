@@ -42,8 +42,10 @@ from snakeop.core.errors import SpecError, check_nonnegative, check_positive
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.serpenoid import SerpenoidParams
+from snakeop.serpenoid.steering import OPEN_GROUND_SLIP_FACTOR
 
-__all__ = ["SteeringGains", "SteeringPolicy", "steering", "TRAINING_ELBOWS", "TUNING_NOMINAL", "tune_steering"]
+__all__ = ["SteeringGains", "SteeringPolicy", "steering", "TRAINING_ELBOWS", "EVAL_ELBOWS", "TUNING_NOMINAL",
+           "tune_steering", "compare_with_fixed", "STEERING_SLIP_FACTOR"]
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,7 @@ class SteeringGains(ConfigMixin):
         sign: +1 (more load on the left turns right) or -1.
     """
 
-    gain_rad: float = 0.3
+    gain_rad: float = 0.6
     filter_cycles: float = 1.0
     p_ref_n: float = 2.0
     n_head_links: int = 2
@@ -115,9 +117,17 @@ class SteeringPolicy:
         self.imbalance = float(state["imbalance"])
 
 
+#: The slip factor the steering baseline's bend travels with (``GaitPipeline(slip_factor=)``):
+#: tuned with the gain (`tune_steering`). In these passages the body advances at 1–2 cm/s,
+#: ~0.05–0.1 of the wave's no-slip speed, far below the open-ground 0.74: with 0.74 the bend
+#: runs down the body ahead of the body's own progress.
+STEERING_SLIP_FACTOR = 0.2
+
+
 def steering(spec=None, *, gains: SteeringGains | dict = SteeringGains(), **kw) -> GaitPipeline:
     """The steering baseline behind the shared pipeline (``kw``: `GaitPipeline` options)."""
     kw.setdefault("name", "steering")
+    kw.setdefault("slip_factor", STEERING_SLIP_FACTOR)
     g = gains if isinstance(gains, SteeringGains) else SteeringGains.from_dict(gains)
     return GaitPipeline(SteeringPolicy(g), **kw)
 
@@ -144,25 +154,49 @@ def _trial(controller, params: SceneParams, time_limit_s: float) -> dict:
             "max_progress_m": float(np.max(tr.log["head_s"])), "t_s": float(tr.log["t"][-1])}
 
 
-def tune_steering(*, gains_rad=(0.15, 0.3, 0.45, 0.6), scenes=TRAINING_ELBOWS, nominal=TUNING_NOMINAL,
-                  time_limit_s: float = 40.0) -> dict:
-    """Grid over ``gains_rad`` (budget: len(gains) × len(scenes) traversals) plus the fixed gait.
+#: Held-out elbows for the report (seeds 20 101+): other clearances, radii and liners.
+EVAL_ELBOWS = (
+    SceneParams(fixture="elbow", clearance=1.6, friction=0.56, length_m=1.2, bend_radius_m=0.55, seed=20_101),
+    SceneParams(fixture="elbow", clearance=1.7, friction=0.45, length_m=1.2, bend_radius_m=0.5, seed=20_102),
+    SceneParams(fixture="elbow", clearance=1.8, friction=0.32, length_m=1.2, bend_radius_m=0.6, seed=20_103),
+    SceneParams(fixture="elbow", clearance=1.65, friction=0.45, length_m=1.2, bend_radius_m=0.65, seed=20_104),
+)
 
+
+def compare_with_fixed(*, gains: SteeringGains = SteeringGains(), slip_factor: float | None = None,
+                       scenes=EVAL_ELBOWS, nominal=TUNING_NOMINAL, time_limit_s: float = 40.0) -> dict:
+    """Steering vs the fixed gait (same nominal, same pipeline) on ``scenes``."""
+    kw = {} if slip_factor is None else {"slip_factor": float(slip_factor)}
+    fixed = [_trial(GaitPipeline(_Zero(), nominal=nominal, name="fixed"), p, time_limit_s) for p in scenes]
+    steer = [_trial(steering(gains=gains, nominal=nominal, **kw), p, time_limit_s) for p in scenes]
+    return {"scenes": [p.to_dict() for p in scenes], "time_limit_s": time_limit_s,
+            "fixed": _summary(fixed), "steering": _summary(steer)}
+
+
+def _summary(trials: list[dict]) -> dict:
+    return {"trials": trials, "success_rate": float(np.mean([t["outcome"] == "success" for t in trials])),
+            "mean_progress_m": float(np.mean([t["progress_m"] for t in trials]))}
+
+
+def tune_steering(*, gains_rad=(0.3, 0.45, 0.6), slip_factors=(OPEN_GROUND_SLIP_FACTOR, 0.2, 0.07),
+                  scenes=TRAINING_ELBOWS, nominal=TUNING_NOMINAL, time_limit_s: float = 40.0) -> dict:
+    """Grid over ``gains_rad`` × ``slip_factors`` plus the fixed gait on the same scenes.
+
+    Budget: len(gains) × len(slip_factors) × len(scenes) traversals of ≤ ``time_limit_s``.
     Ranked by success rate, then mean final progress. Runs serially (single thread).
     """
     fixed = [_trial(GaitPipeline(_Zero(), nominal=nominal, name="fixed"), p, time_limit_s) for p in scenes]
     rows = []
     for g in gains_rad:
-        gains = SteeringGains(gain_rad=float(g))
-        r = [_trial(steering(gains=gains, nominal=nominal), p, time_limit_s) for p in scenes]
-        rows.append({"gains": asdict(gains), "trials": r,
-                     "success_rate": float(np.mean([t["outcome"] == "success" for t in r])),
-                     "mean_progress_m": float(np.mean([t["progress_m"] for t in r]))})
+        for sf in slip_factors:
+            gains = SteeringGains(gain_rad=float(g))
+            r = [_trial(steering(gains=gains, nominal=nominal, slip_factor=float(sf)), p, time_limit_s)
+                 for p in scenes]
+            rows.append({"gains": asdict(gains), "slip_factor": float(sf), **_summary(r)})
     rows.sort(key=lambda d: (d["success_rate"], d["mean_progress_m"]), reverse=True)
-    return {"budget_traversals": len(gains_rad) * len(scenes), "time_limit_s": time_limit_s,
+    return {"budget_traversals": len(gains_rad) * len(slip_factors) * len(scenes), "time_limit_s": time_limit_s,
             "scenes": [p.to_dict() for p in scenes], "nominal": nominal.to_dict(),
-            "fixed": {"trials": fixed, "success_rate": float(np.mean([t["outcome"] == "success" for t in fixed])),
-                      "mean_progress_m": float(np.mean([t["progress_m"] for t in fixed]))},
+            "fixed": _summary(fixed),
             "best": rows[0], "all": rows}
 
 
@@ -175,7 +209,9 @@ class _Zero(SteeringPolicy):
         super().__init__(SteeringGains(gain_rad=0.0))
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # python -m snakeop.control.steering [tune|compare]: JSON on stdout
     import json
+    import sys
 
-    print(json.dumps(tune_steering(), indent=1))
+    what = sys.argv[1] if len(sys.argv) > 1 else "tune"
+    print(json.dumps(tune_steering() if what == "tune" else compare_with_fixed(), indent=1))
