@@ -14,7 +14,7 @@ from snakeop.core.contract import Corrections, Observation, SceneInfo
 from snakeop.core.spec import SnakeSpec
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.serpenoid import SerpenoidParams, heading_amplitude, no_slip_speed
+from snakeop.serpenoid import CorrectedGait, SerpenoidParams, heading_amplitude, no_slip_speed
 from snakeop.serpenoid.steering import (OPEN_GROUND_SLIP_FACTOR, TravellingOffset, bend_radius_m, gait_speed_m_s,
                                         offset_for_radius)
 
@@ -123,6 +123,24 @@ def test_history_memory_is_bounded_and_the_lookup_exact_to_its_resolution():
     s_step = s_at[10][0]
     s_first = next(s for s, b1 in s_at if b1 > 0)
     assert abs((s_first - s_step) - L) <= tr2.resolution_m + 0.01 * 2 * DT
+
+
+def test_gait_rate_limits_and_clips_the_travelling_term_to_the_room_beside_the_wave():
+    p = SerpenoidParams.from_spec(SPEC)
+    g = CorrectedGait(SPEC, p)
+    g.reset()
+    lim = g.limits
+    room = lim.knee * lim.limit_rad - p.amplitude_rad  # 0.9 - 0.5 rad for the spec
+    assert room == pytest.approx(0.4)
+    prev, travel = g.q_star.copy(), []
+    for k in range(200):
+        q = g.step(DT, travel_offsets=np.full(SPEC.n_joints, 1.0 if k < 150 else -1.0))
+        assert np.max(np.abs(q - prev)) <= g.continuity_bound(DT) + 1e-12
+        prev = q
+        travel.append(g.travel.copy())
+    travel = np.array(travel)
+    assert np.max(np.abs(np.diff(travel, axis=0))) <= CorrectionBounds().head_offset_rate_rad_s * DT + 1e-12
+    np.testing.assert_allclose(travel[120], room)  # reached after 0.4 / 0.5 s = 64 ticks, held at the room
 
 
 # ---- the speed estimate ------------------------------------------------------------------

@@ -10,6 +10,8 @@ Public API (modules are split one concept each and re-exported here):
   `joint_imbalance`.
 * `impedance`: `ImpedanceMap`, `ImpedanceConfig`, `joint_inertia_kgm2`.
 * `task`: `TaskCommand`, `WaveFamily`, `choose_nominal_gait`.
+* `steering`: `TravellingOffset` (the follow-the-leader delay line of turning),
+  `gait_speed_m_s`, `bend_radius_m`, `offset_for_radius`, `OPEN_GROUND_SLIP_FACTOR`.
 """
 
 from snakeop.serpenoid.corrected import (
@@ -36,11 +38,23 @@ from snakeop.serpenoid.gait import (
     waves_on_body,
 )
 from snakeop.serpenoid.impedance import ImpedanceConfig, ImpedanceMap, joint_inertia_kgm2
+from snakeop.serpenoid.steering import (
+    OPEN_GROUND_SLIP_FACTOR,
+    TravellingOffset,
+    bend_radius_m,
+    gait_speed_m_s,
+    offset_for_radius,
+)
 from snakeop.serpenoid.task import DESIGN_HEADING_AMPLITUDE_RAD, TaskCommand, WaveFamily, choose_nominal_gait
 
 __all__ = [
     "BESSEL_J0_FIRST_ZERO",
     "DESIGN_HEADING_AMPLITUDE_RAD",
+    "OPEN_GROUND_SLIP_FACTOR",
+    "TravellingOffset",
+    "bend_radius_m",
+    "gait_speed_m_s",
+    "offset_for_radius",
     "CorrectedGait",
     "FieldSampler",
     "ImpedanceConfig",
