@@ -134,7 +134,7 @@ def steering(spec=None, *, gains: SteeringGains | dict = SteeringGains(), **kw) 
 
 # ---- tuning --------------------------------------------------------------------------
 #: Training elbows (seeds 20 001+, disjoint from campaign designs and from the impedance
-#: baseline's validation seeds): a 90° bend of radius 0.5 m that starts at the head.
+#: baseline's validation seeds): 90° bends of radius 0.5–0.6 m that start at the head.
 TRAINING_ELBOWS = (
     SceneParams(fixture="elbow", clearance=1.6, friction=0.45, length_m=1.2, bend_radius_m=0.5, seed=20_001),
     SceneParams(fixture="elbow", clearance=1.8, friction=0.45, length_m=1.2, bend_radius_m=0.5, seed=20_002),
