@@ -101,7 +101,7 @@ def test_project_point_matches_a_per_segment_loop():
             if best is None or dist < best[0] - 1e-15:
                 L = math.hypot(*d)
                 lat = (d[0] * (y - py) - d[1] * (x - px)) / L
-                best = (dist, cl.s[k] + t * L, lat, math.atan2(d[1], d[0]))
+                best = (dist, cl.s[k] + t * (cl.s[k + 1] - cl.s[k]), lat, math.atan2(d[1], d[0]))  # s: arc length
         s, lat, head = cl.project_point(float(x), float(y))
         assert (s, lat, head) == pytest.approx(best[1:], abs=1e-12)
 

@@ -282,11 +282,6 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
     """
     import mujoco
 
-    from snakeop.control.fixed import OpenLoopSerpenoid
-    from snakeop.control.loop import LoopConfig, run_traversal
-    from snakeop.dynamics.rig import Rig
-    from snakeop.dynamics.scene import SceneParams, build_scene
-
     S, J, C = mujoco.mjtSolver, mujoco.mjtJacobian, mujoco.mjtCone
     D, E = mujoco.mjtDisableBit, mujoco.mjtEnableBit
     levers: dict[str, dict] = {
