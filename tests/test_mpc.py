@@ -10,7 +10,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 import pytest
 
-from snakeop.control.fixed import fixed_serpenoid
+from snakeop.control.fixed import fixed_open_space
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import CONTROLLERS, make_controller
 from snakeop.dynamics import casadi_dynamics as cd
@@ -89,9 +89,9 @@ def test_privileged_mpc_short_traversal(scene):
     assert all(p["used"] for p in ctrl.policy.plans)
     _check_plans_are_applied(tr, ctrl, spec)
     assert np.abs(_phase_field(ctrl.policy.plans[0]["coefs"], spec, ctrl.bounds.phase_rad)).max() > 0.1
-    # against the fixed gait on the same scene and seed: the open-space gait backs up in
+    # against the open-space fixed gait on the same scene and seed: it backs up in
     # this pipe, the re-planning reference loses less ground (measured -1.1 vs -3.0 cm in 4 s)
-    fixed = run_traversal(Rig(scene, seed=0), fixed_serpenoid(), config=LoopConfig(time_limit_s=4.0))
+    fixed = run_traversal(Rig(scene, seed=0), fixed_open_space(), config=LoopConfig(time_limit_s=4.0))
     assert fixed.log["head_s"][-1] < -0.01
     assert tr.log["head_s"][-1] > fixed.log["head_s"][-1] + 0.01
 

@@ -16,7 +16,8 @@ CHEAP = {"mpc_privileged": {"population": 4, "iterations": 1, "horizon_s": 0.5},
          "mpc_proprio": {"population": 4, "iterations": 1, "horizon_s": 0.5}}
 
 
-@pytest.mark.parametrize("name", CONTROLLERS())
+# reference rows with a fixed gait of their own (fixed_open_space) take no nominal: tests/test_tuning.py
+@pytest.mark.parametrize("name", [c for c in CONTROLLERS() if not REGISTRY[c].own_gait])
 def test_every_controller_corrects_the_nominal_it_is_given(name):
     ctrl = make_controller(name, nominal=GAIT, **CHEAP.get(name, {}))
     scene = build_scene(SceneParams(fixture="straight", clearance=1.6, length_m=1.5))

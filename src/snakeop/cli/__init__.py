@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("snakeop.cli.bench", "benchmarks (print JSON)"),
     "targets": ("snakeop.cli.targets", "generate (or resume) a teacher-labelled target-field dataset"),
     "train": ("snakeop.cli.train", "train the operator (and the recurrent baseline) on teacher datasets"),
+    "tune": ("snakeop.cli.tune", "tune the nominal gait (A, φ, f, stiffness) on the training scenes"),
     "limit": ("snakeop.cli.limit", "search the physical-limit speed per fixture × clearance into a store"),
     "evaluate": ("snakeop.cli.evaluate", "run an evaluation campaign (paired, resumable) into a results store"),
     "report": ("snakeop.cli.report", "write Table 1, the figures and report.md from a results store"),

@@ -9,8 +9,10 @@
 
 Controllers differ only in their policy (composition, not inheritance): the nominal
 gait, the bounds, the supervisor and the projection are the same objects for all of
-them, so comparisons are fair. The nominal gait is an input (`SerpenoidParams`, e.g.
-a tuned gait file); the wave is ramped in from a straight body.
+them, so comparisons are fair. The nominal gait is an input (`SerpenoidParams`, or a
+`NominalGait` that also fixes the constant stiffness the impedance corrections are
+around); by default it is the shipped tuned gait (`snakeop.control.nominal.shipped_nominal`).
+The wave is ramped in from a straight body.
 """
 
 from __future__ import annotations
@@ -22,12 +24,14 @@ from typing import Any
 
 import numpy as np
 
+from snakeop.control.nominal import shipped_nominal
 from snakeop.control.projection import CommandProjector, ProjectionConfig
 from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.contract import Command, Controller, Corrections, Observation, Policy, SceneInfo
 from snakeop.core.errors import SpecError
 from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
+from snakeop.serpenoid.gait_file import NominalGait
 
 __all__ = ["GaitPipeline", "ZeroPolicy", "sanitise_observation"]
 
@@ -94,8 +98,10 @@ class GaitPipeline(Controller):
 
     Args:
         policy: observation -> `Corrections` (see `snakeop.core.contract.Policy`).
-        nominal: the nominal gait every correction is around (None: the spec's
-            open-space default). A tuned gait file gives the fair-comparison nominal.
+        nominal: the nominal gait every correction is around (None: the shipped tuned
+            gait, `shipped_nominal`). A `NominalGait` also sets the constant stiffness
+            k0 the impedance corrections dk are around (it must lie in the spec's servo
+            range); a plain `SerpenoidParams` runs at the spec's nominal stiffness.
         bounds: correction bounds (None: the policy's own ``bounds`` if it has them,
             e.g. a trained operator's output scaling, else the defaults). If both are
             given they must agree.
@@ -118,7 +124,7 @@ class GaitPipeline(Controller):
         if nominal is not None and not isinstance(nominal, SerpenoidParams):
             raise SpecError(f"nominal must be a SerpenoidParams (see snakeop.serpenoid), got {type(nominal).__name__}")
         self.policy = policy
-        self.nominal = nominal
+        self.nominal = shipped_nominal() if nominal is None else nominal
         self.bounds = bounds
         self._sup_cfg = supervisor
         self._proj_cfg = projection
@@ -142,10 +148,16 @@ class GaitPipeline(Controller):
         self.spec = sp
         self.info = info
         b = self.bounds
-        nominal = self.nominal or SerpenoidParams.from_spec(sp)
+        nominal = self.nominal
+        k_lo, k_hi = sp.actuator.stiffness_range_nm_per_rad
+        k0 = nominal.stiffness_nm_per_rad if isinstance(nominal, NominalGait) else sp.actuator.stiffness_nm_per_rad
+        if not k_lo <= k0 <= k_hi:
+            raise SpecError(f"nominal stiffness {k0:g} N m/rad is outside the spec's servo range [{k_lo:g}, {k_hi:g}]")
         self.gait = CorrectedGait(sp, nominal, bounds=b)
         self.gait.reset(start_amplitude_rad=0.0)
         self.impedance = ImpedanceMap(sp, bounds=b)
+        # k0 of the map is the gait's constant stiffness (damping keeps the spec's ratio zeta)
+        self.impedance.k0 = float(k0)
         pc = self._proj_cfg
         self.projector = (CommandProjector(sp, config=pc if isinstance(pc, ProjectionConfig) else ProjectionConfig())
                           if pc else None)
@@ -161,7 +173,7 @@ class GaitPipeline(Controller):
         self._ms_q = 0.0
         self._ms_cmd = 0.0
         self._ema = sp.control_period_s / (1.0 / nominal.frequency_hz)
-        self._k_nom = sp.actuator.stiffness_nm_per_rad
+        self._k_nom = float(k0)
         self.info = dataclasses.replace(info, nominal=nominal)
         if hasattr(self.policy, "bind_gait"):  # planners read a copy of the gait they correct
             self.policy.bind_gait(lambda: copy.deepcopy(self.gait))

@@ -6,6 +6,10 @@ path and declares whether the controller is *privileged* (sees the scene geometr
 a reference, never a competitor). Nothing registers itself on import; an entry whose
 module or factory is missing fails loudly with its name, and a built controller whose
 ``privileged`` flag contradicts the table is refused.
+
+Every factory's ``nominal=`` defaults to the shipped tuned gait
+(`snakeop.control.nominal.shipped_nominal`, through `GaitPipeline`); only
+``fixed_open_space`` runs the spec's open-space default.
 """
 
 from __future__ import annotations
@@ -22,17 +26,24 @@ __all__ = ["ControllerEntry", "REGISTRY", "CONTROLLERS", "controller_entry", "is
 
 @dataclass(frozen=True)
 class ControllerEntry:
-    """One registry row: ``target`` is ``"module:factory"``; ``privileged`` is declared here."""
+    """One registry row: ``target`` is ``"module:factory"``; ``privileged`` is declared here.
+
+    ``own_gait``: the controller runs a fixed gait of its own (a reference row) and takes
+    no ``nominal=``; campaigns do not hand it theirs.
+    """
 
     name: str
     target: str
     privileged: bool
     summary: str
+    own_gait: bool = False
 
 
 _ROWS = (
     ControllerEntry("fixed", "snakeop.control.fixed:fixed_serpenoid", False,
-                    "the nominal serpenoid, never adapted (the fixed baseline)"),
+                    "the tuned nominal serpenoid and stiffness, never adapted (the fixed baseline)"),
+    ControllerEntry("fixed_open_space", "snakeop.control.fixed:fixed_open_space", False,
+                    "the spec's open-space default wave, never adapted (a reference row)", own_gait=True),
     ControllerEntry("impedance", "snakeop.control.impedance_baseline:impedance_adaptive", False,
                     "impedance-only adaptation of amplitude and stiffness"),
     ControllerEntry("gano", "snakeop.operator.policies:gano", False, "the neural operator (width 48)"),
@@ -76,6 +87,8 @@ def is_privileged(name: str) -> bool:
 def make_controller(name: str, spec: SnakeSpec | None = None, **kw) -> Controller:
     """Build a registered controller; ``kw`` go to its factory (e.g. ``nominal``, ``checkpoint``)."""
     entry = controller_entry(name)
+    if entry.own_gait and "nominal" in kw:
+        raise SpecError(f"controller {name!r} runs its own fixed gait and takes no nominal=")
     mod_name, _, attr = entry.target.partition(":")
     try:
         factory = getattr(importlib.import_module(mod_name), attr)

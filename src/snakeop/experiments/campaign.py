@@ -46,7 +46,8 @@ from snakeop.analysis.metrics import summarise
 from snakeop.core.provenance import package_versions
 from snakeop.analysis.store import SCENARIO_KEYS, ResultsStore, TrialRecord, claim_owner, code_version, make_trial_key
 from snakeop.control.loop import LoopConfig, run_traversal
-from snakeop.control.registry import CONTROLLERS, make_controller
+from snakeop.control.nominal import shipped_nominal
+from snakeop.control.registry import CONTROLLERS, controller_entry, make_controller
 from snakeop.core.spec import SnakeSpec, SpecError
 from snakeop.dynamics.disturbances import ChannelDropout, LoadPush, SensorNoise, YawImpulse, disturbance_from_dict
 from snakeop.dynamics.rig import Rig
@@ -54,6 +55,7 @@ from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, FRICTION_LEVELS, 
 from snakeop.experiments.parallel import BACKENDS, ProgressArg, make_backend
 from snakeop.experiments.physical_limit import search_physical_limit
 from snakeop.serpenoid.gait import SerpenoidParams
+from snakeop.serpenoid.gait_file import gait_from_dict
 
 __all__ = [
     "SENSOR_CONDITIONS",
@@ -462,8 +464,11 @@ class CampaignConfig:
         out_dir: where the design file and traces go.
         controller_kwargs: per-controller keyword arguments for `make_controller`
             (e.g. ``{"gano": {"checkpoint": "runs/train/operator"}}``); JSON data only.
-        nominal: the nominal gait of every controller (`SerpenoidParams.to_dict` data;
-            None: each controller's default, the spec's gait).
+        nominal: the nominal gait every controller corrects (`NominalGait.to_dict` or
+            `SerpenoidParams.to_dict` data; default: the shipped tuned gait,
+            `snakeop.control.nominal.shipped_nominal`; None: each controller's default).
+            Reference rows with a fixed gait of their own (``fixed_open_space``) are not
+            handed it.
         space: the `ScenarioSpace`.
         traces: save the correction fields of one elbow scenario per controller.
         trace_hz: sample rate of the saved traces (Hz, ≤ the 80 Hz control rate).
@@ -482,7 +487,7 @@ class CampaignConfig:
     store_path: str = "runs/campaign/results.sqlite"
     out_dir: str = "runs/campaign"
     controller_kwargs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
-    nominal: Mapping[str, Any] | None = None
+    nominal: Mapping[str, Any] | None = field(default_factory=lambda: shipped_nominal().to_dict())
     space: ScenarioSpace = field(default_factory=ScenarioSpace)
     traces: bool = True
     trace_hz: float = 10.0
@@ -532,8 +537,7 @@ class CampaignConfig:
             if "nominal" in d:
                 raise ValueError(f"controller_kwargs[{c!r}] sets 'nominal': give the gait as nominal= (--gait) instead")
         if self.nominal is not None:
-            g = self.nominal if isinstance(self.nominal, SerpenoidParams) else SerpenoidParams.from_dict(
-                dict(self.nominal))
+            g = self.nominal if isinstance(self.nominal, SerpenoidParams) else gait_from_dict(dict(self.nominal))
             put("nominal", g.to_dict())
         if isinstance(self.space, Mapping):
             put("space", ScenarioSpace.from_dict(self.space))
@@ -567,7 +571,7 @@ class CampaignConfig:
 
     def controller_kw(self, controller: str) -> dict[str, Any]:
         """`make_controller` keyword arguments of one controller (its JSON kwargs plus the nominal gait)."""
-        return _controller_kw(dict(self.controller_kwargs.get(controller, {})), self.nominal)
+        return _controller_kw(dict(self.controller_kwargs.get(controller, {})), self.nominal, controller)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "CampaignConfig":
@@ -618,9 +622,9 @@ def preset(name: str, /, **overrides: Any) -> CampaignConfig:
 # trials and the worker
 
 
-def _controller_kw(kw: dict[str, Any], nominal: Mapping[str, Any] | None) -> dict[str, Any]:
-    if nominal is not None:
-        kw["nominal"] = SerpenoidParams.from_dict(dict(nominal))
+def _controller_kw(kw: dict[str, Any], nominal: Mapping[str, Any] | None, controller: str) -> dict[str, Any]:
+    if nominal is not None and not controller_entry(controller).own_gait:
+        kw["nominal"] = gait_from_dict(dict(nominal))
     return kw
 
 
@@ -745,7 +749,8 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
         seed = int(task["seed"])
         rig = Rig(scene, seed=seed, disturbances=dists)
         ctrl = make_controller(task["controller"], scene.snake,
-                               **_controller_kw(dict(task["controller_kwargs"]), task.get("nominal")))
+                               **_controller_kw(dict(task["controller_kwargs"]), task.get("nominal"),
+                                                task["controller"]))
         tr = run_traversal(rig, ctrl, config=LoopConfig(**task["loop"]), seed=seed)
         metrics = dict(summarise(tr.log, tr.meta, spec=scene.snake))
         t = tr.log["t"]
