@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from snakeop.control.nominal import open_space_nominal
 from snakeop.control.pipeline import GaitPipeline, ZeroPolicy
 from snakeop.control.registry import make_controller
 from snakeop.core.bounds import CorrectionBounds
@@ -53,7 +54,9 @@ def test_shipped_checkpoints_scale_outputs_by_the_pipeline_bounds(ckpt, kind):
 
 def test_env_phase_action_reaches_the_full_bound():
     """The first landing's env scaled Δφ to ±1.2 rad but clipped it at 0.5 rad in Eq. 3."""
-    env = gym.make("snakeop/SnakeConfined-v0", scene={"walls": False, "length_m": 3.0}).unwrapped
+    # around the spec's open-space gait (its phase lag is what `want` below is built from)
+    env = gym.make("snakeop/SnakeConfined-v0", scene={"walls": False, "length_m": 3.0},
+                   nominal=open_space_nominal(SPEC)).unwrapped
     env.reset(seed=0)
     nj = SPEC.n_joints
     a = np.zeros(3 * nj)
@@ -68,7 +71,9 @@ def test_env_phase_action_reaches_the_full_bound():
 
 
 def test_the_gait_refuses_nothing_silently_beyond_the_bounds():
-    pipe = GaitPipeline(ZeroPolicy(), bounds=CorrectionBounds(amp_rad=0.1, phase_rad=0.2, impedance=0.3))
+    # the spec's stiffness (mid-range), so the +0.3 clip shows in k (the tuned nominal sits at the top)
+    pipe = GaitPipeline(ZeroPolicy(), bounds=CorrectionBounds(amp_rad=0.1, phase_rad=0.2, impedance=0.3),
+                        nominal=open_space_nominal(SPEC))
     layers = _layers(pipe)
     assert layers["eq3_clip"] == (0.1, 0.2, 0.3)
     k, _ = pipe.impedance.gains(np.full(SPEC.n_joints, 5.0))

@@ -4,6 +4,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import snakeop  # noqa: F401  (registers the environment)
+from snakeop.control.nominal import open_space_nominal
 from snakeop.experiments.env import ENV_ID, SnakeConfinedEnv
 from snakeop.core.spec import SpecError
 
@@ -35,7 +36,7 @@ def test_registered_and_deterministic():
 
 
 def test_zero_gait_action_is_the_nominal_gait_and_progress_is_the_reward():
-    env = SnakeConfinedEnv(scene={"walls": False, "length_m": 5.0})
+    env = SnakeConfinedEnv(scene={"walls": False, "length_m": 5.0}, nominal=open_space_nominal())
     env.reset(seed=0)
     total = 0.0
     for _ in range(400):

@@ -17,7 +17,7 @@ from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
 from snakeop.dynamics.disturbances import disturbance_from_dict
 from snakeop.dynamics.rig import Rig
-from snakeop.dynamics.scene import build_scene
+from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.experiments.campaign import CampaignConfig, ScenarioSpace, sample_design, scene_params
 from snakeop.experiments.tuning import TRAINING_DESIGN_SEEDS, NominalTuningConfig, tune_nominal
 from snakeop.serpenoid import ImpedanceMap
@@ -115,7 +115,8 @@ def test_sidecar_best_is_the_top_verified_candidate_and_scenes_are_training_draw
 def test_every_registry_factory_defaults_to_the_shipped_nominal(name):
     a = _asset()
     ctrl = make_controller(name, **CHEAP.get(name, {}))
-    ctrl.reset(SceneInfo(spec=SPEC))
+    scene = build_scene(SceneParams(fixture="straight", clearance=1.6, length_m=1.5)) if REGISTRY[name].privileged else None
+    ctrl.reset(SceneInfo(spec=SPEC, privileged=scene))
     p = ctrl.gait.params
     assert (p.amplitude_rad, p.omega_rad_s, p.phase_lag_rad) == (a["amplitude_rad"], a["omega_rad_s"],
                                                                  a["phase_lag_rad"])

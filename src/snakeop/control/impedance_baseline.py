@@ -15,12 +15,18 @@ the phase lag (that is what separates it from the operator). Spatial smoothing a
 the body (a 3-tap kernel) keeps neighbouring joints consistent. Missing (NaN)
 channels count as unloaded.
 
-Tuning (`snakeop.experiments.tuning`, ``python -m snakeop.experiments.tuning``): a grid of
-3 × 2 × 2 = 12 (g_k, g_a, L0) configurations on 6 validation scenes (seeds 10 001+,
-never in a campaign design), 72 traversals of ≤ 25 s. The defaults below are the best
-(g_k = 2, g_a = 0.8, L0 = 0.2: mean progress +1.8 cm, vs −6.8 cm for the worst); no
-configuration reached the exit of any validation scene — without a phase change the
-body wave stays too long for the passages.
+Tuning (`snakeop.experiments.tuning.tune_impedance_baseline`, ``python -m
+snakeop.experiments.tuning``): a grid of 3 × 2 × 2 = 12 (g_k, g_a, L0) configurations on
+6 validation scenes (seeds 10 001+, never in a campaign design), 72 traversals of ≤ 25 s,
+around the nominal the baseline corrects — the shipped tuned gait
+(`snakeop.control.nominal`, A 0.28 rad, φ −1.51 rad, 0.97 Hz, k0 25 N m/rad). The
+defaults below are the best by the stated rank (success rate, then mean progress):
+g_k = 0, g_a = 0.4, L0 = 0.4, success 3/6, mean progress +0.347 m. Every configuration
+passed the same 3 of 6 scenes and the grid spans only +0.341 to +0.347 m, so the gains
+are practically indistinguishable at this budget; with k0 at the top of the servo range
+the stiffness law can only soften, and the search found no gain from it. (Around the
+spec's open-space wave the same grid picked g_k = 2, g_a = 0.8, L0 = 0.2, +1.8 cm, no
+scene passed.)
 """
 
 from __future__ import annotations
@@ -41,9 +47,9 @@ __all__ = ["ImpedanceGains", "ImpedancePolicy", "impedance_adaptive"]
 class ImpedanceGains(ConfigMixin):
     """Admittance gains of the impedance-only baseline (dimensionless, ``tau_s`` in s)."""
 
-    g_k: float = 2.0
-    g_a: float = 0.8
-    load_threshold: float = 0.2
+    g_k: float = 0.0
+    g_a: float = 0.4
+    load_threshold: float = 0.4
     tau_s: float = 0.4
 
     def __post_init__(self) -> None:
