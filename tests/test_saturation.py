@@ -108,13 +108,13 @@ def test_pooling_open_ground_and_errors(tmp_path):
 
 
 def test_real_traversal_matches_rig_geometry():
-    from snakeop.control.fixed import fixed_serpenoid
+    from snakeop.control.fixed import fixed_open_space
     from snakeop.control.loop import LoopConfig, run_traversal
     from snakeop.dynamics.rig import Rig
 
     scene = build_scene(SceneParams(clearance=1.4, length_m=1.0), SP)
     rig = Rig(scene, sensor_noise=False)
-    tr = run_traversal(rig, fixed_serpenoid(), config=LoopConfig(time_limit_s=2.0))
+    tr = run_traversal(rig, fixed_open_space(), config=LoopConfig(time_limit_s=2.0))  # the measured gait below
     rep = saturation_report({"fixed": tr})["fixed"]
     log = tr.log
     assert rep["projection"]["active_frac"] == pytest.approx(float(np.mean(log["proj_active"])))

@@ -19,7 +19,7 @@ from snakeop.analysis.stability import (
     operator_lipschitz_estimate,
     parse_reduced,
 )
-from snakeop.control.fixed import fixed_serpenoid, OpenLoopSerpenoid
+from snakeop.control.fixed import fixed_open_space, OpenLoopSerpenoid
 from snakeop.dynamics.scene import SceneParams
 from snakeop.core.spec import SnakeSpec
 from snakeop.serpenoid.corrected import sample_field
@@ -111,7 +111,8 @@ def test_parse_reduced():
 # ---- MuJoCo --------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def open_ground_map():
-    return RigPeriodMap(SceneParams(walls=False, length_m=3.0), fixed_serpenoid, n_settle_cycles=8,
+    # the open-space gait (the measured multipliers below are its own)
+    return RigPeriodMap(SceneParams(walls=False, length_m=3.0), fixed_open_space, n_settle_cycles=8,
                         reduced="x+y+heading+shape+velocity")
 
 
@@ -160,9 +161,9 @@ def test_straight_pipe_axial_translation_is_neutral():
 
 def test_rig_period_map_validates():
     with pytest.raises(ValueError, match="period_s"):
-        RigPeriodMap(SceneParams(walls=False), fixed_serpenoid, n_settle_cycles=1, period_s=0.01)
+        RigPeriodMap(SceneParams(walls=False), fixed_open_space, n_settle_cycles=1, period_s=0.01)
     with pytest.raises(ValueError, match="n_settle_cycles"):
-        RigPeriodMap(SceneParams(walls=False), fixed_serpenoid, n_settle_cycles=0)
+        RigPeriodMap(SceneParams(walls=False), fixed_open_space, n_settle_cycles=0)
 
 
 # ---- incremental gain ---------------------------------------------------------------------

@@ -5,7 +5,7 @@ import pytest
 from _replay import replay_check
 
 from snakeop.core.contract import SceneInfo
-from snakeop.control.fixed import fixed_serpenoid
+from snakeop.control.fixed import fixed_open_space
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
@@ -33,7 +33,7 @@ def test_basis_fit_round_trip():
 def _state_after(fixture, kappa, ticks=160):
     scene = build_scene(SceneParams(fixture=fixture, clearance=kappa, length_m=2.0))
     rig = Rig(scene, sensor_noise=False)
-    ctrl = fixed_serpenoid(supervisor=False, projection=False)
+    ctrl = fixed_open_space(supervisor=False, projection=False)  # the open-space gait: it backs up in pipes
     ctrl.reset(SceneInfo(spec=scene.snake))
     obs = rig.observe()
     for _ in range(ticks):
