@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from snakeop.control.fixed import fixed_open_space
+from snakeop.control.nominal import open_space_nominal
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import CONTROLLERS, make_controller
 from snakeop.dynamics import casadi_dynamics as cd
@@ -77,7 +78,10 @@ def _check_plans_are_applied(tr, ctrl, spec):
 
 def test_privileged_mpc_short_traversal(scene):
     spec = scene.snake
-    ctrl = mpc_privileged(scene.snake, config=MPCConfig(replan_s=1.0, teacher_config=SMALL))
+    # around the open-space gait, whose measured numbers follow (around the tuned nominal the
+    # first plan keeps the nominal's phase: see tests/test_tuning.py for that gait)
+    ctrl = mpc_privileged(scene.snake, config=MPCConfig(replan_s=1.0, teacher_config=SMALL),
+                          nominal=open_space_nominal(spec))
     tr = run_traversal(Rig(scene, seed=0), ctrl, config=LoopConfig(time_limit_s=4.0))
     _check_bounds(tr, spec)
     assert len(ctrl.policy.plans) == 4  # t = 0, 1, 2, 3 s
@@ -106,7 +110,10 @@ def test_privileged_mpc_needs_scene_and_rig(scene):
 
 def test_proprio_mpc_traversal_and_width(scene):
     spec = scene.snake
-    ctrl = mpc_proprio(scene.snake, config=MPCConfig(replan_s=2.0, teacher_config=SMALL))
+    # the open-space gait presses the body on both walls, which the width estimate needs (the
+    # tuned nominal's short, low wave touches them too rarely in 6 s to give a sample)
+    ctrl = mpc_proprio(scene.snake, config=MPCConfig(replan_s=2.0, teacher_config=SMALL),
+                       nominal=open_space_nominal(spec))
     tr = run_traversal(Rig(scene, seed=1), ctrl, config=LoopConfig(time_limit_s=6.0))
     _check_bounds(tr, spec)
     w = ctrl.policy.width_estimate_m

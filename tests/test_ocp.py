@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from _replay import replay_check
 
+from snakeop.control.fixed import fixed_open_space
 from snakeop.dynamics import casadi_dynamics as cd
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import PlantState
@@ -30,7 +31,8 @@ SMALL = OCPConfig(horizon_s=0.6, n_knots=6, skip_s=0.2, codegen=False, max_iter=
 @pytest.fixture(scope="module")
 def setup():
     scene = build_scene(SceneParams(fixture="straight", clearance=1.4, length_m=1.0))
-    state = sample_plant_state(scene, t_s=2.0, seed=0)
+    # a state of the open-space gait: the derivative and KKT tolerances below were measured there
+    state = sample_plant_state(scene, t_s=2.0, seed=0, controller=fixed_open_space())
     teacher = OCPTeacher(scene, config=TeacherConfig(horizon_s=0.8, skip_s=0.2), ocp=SMALL)
     return scene, state, teacher
 
