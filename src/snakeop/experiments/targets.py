@@ -181,8 +181,8 @@ def generate_episode(task: dict) -> dict:
     pipe.reset(SceneInfo(spec=spec), seed=ep)
     pipe.gait.reset(phase0_rad=phase0, start_amplitude_rad=0.0)
     if cfg.teacher == "ocp":
-
-        teacher = OCPTeacher(scene, config=cfg.teacher_config, basis=basis)
+        teacher = OCPTeacher(scene, config=cfg.teacher_config, basis=basis,
+                             nominal_stiffness_nm_per_rad=pipe.impedance.k0)
     else:
         teacher = ShootingTeacher(scene, config=cfg.teacher_config, basis=basis)
     W = cfg.window_ticks
@@ -209,7 +209,7 @@ def generate_episode(task: dict) -> dict:
     for _ in range(cfg.solves_per_episode):
         while len(hist) < W:
             tick()
-        state = PlantState.capture(rig, pipe.gait)
+        state = PlantState.capture(rig, pipe.gait, nominal_stiffness_nm_per_rad=pipe.impedance.k0)
         res = teacher.solve(state)
         u = basis.field(res.coefs, s_grid).astype(np.float32)
         chk = res.check

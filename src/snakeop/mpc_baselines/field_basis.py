@@ -70,15 +70,18 @@ class PlantState:
     t: float
     warmstart: np.ndarray | None = None  # the solver's qacc_warmstart
     torque_limit_nm: np.ndarray | None = None  # the drives' (temperature-derated) limits
+    # the nominal gait's constant stiffness the Δk corrections are around (None: the spec's)
+    nominal_stiffness_nm_per_rad: float | None = None
 
     @staticmethod
-    def capture(rig, gait: CorrectedGait) -> "PlantState":
+    def capture(rig, gait: CorrectedGait, *, nominal_stiffness_nm_per_rad: float | None = None) -> "PlantState":
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         st = np.empty(mujoco.mj_stateSize(rig.model, spec))
         mujoco.mj_getState(rig.model, rig.data, st, spec)
         return PlantState(mj_state=st, gait=copy.deepcopy(gait), t=rig.t,
                           warmstart=rig.data.qacc_warmstart.copy(),
-                          torque_limit_nm=rig.model.actuator_forcerange[:, 1].copy())
+                          torque_limit_nm=rig.model.actuator_forcerange[:, 1].copy(),
+                          nominal_stiffness_nm_per_rad=nominal_stiffness_nm_per_rad)
 
 
 class FieldEvaluator:
@@ -142,6 +145,8 @@ class FieldEvaluator:
         n_ticks = int(round(horizon_s / sp.control_period_s))
         ctrl = self.controls(state, corr, n_ticks)
         models = self.models[:B]
+        k0 = state.nominal_stiffness_nm_per_rad
+        self.impedance.k0 = float(sp.actuator.stiffness_nm_per_rad if k0 is None else k0)
         for b, m in enumerate(models):
             k, c = self.impedance.gains(corr[b, 2])
             m.actuator_gainprm[:, 0] = k

@@ -96,10 +96,11 @@ class MPCConfig:
             OCPConfig.from_dict(dict(self.ocp))  # validates the keys
 
 
-def _make_teacher(scene: Scene, cfg: MPCConfig):
+def _make_teacher(scene: Scene, cfg: MPCConfig, k0: float | None = None):
     basis = FieldBasis(n_coef=cfg.n_coef)
     if cfg.teacher == "ocp":
-        return OCPTeacher(scene, config=cfg.teacher_config, basis=basis, ocp=OCPConfig.from_dict(dict(cfg.ocp)))
+        return OCPTeacher(scene, config=cfg.teacher_config, basis=basis, ocp=OCPConfig.from_dict(dict(cfg.ocp)),
+                          nominal_stiffness_nm_per_rad=k0)
     return ShootingTeacher(scene, config=cfg.teacher_config, basis=basis)
 
 
@@ -128,6 +129,10 @@ class _PlanningMixin:
             self._corr = teacher.evaluator.joint_corrections(coefs)
         self.plans.append({"t": t, "status": status, "solve_s": dt, "coefs": np.asarray(coefs).tolist(), "used": ok})
         self._t_infer = dt
+
+    def _nominal_k0(self, info: SceneInfo) -> float | None:
+        """The nominal gait's constant stiffness (what the plan's Δk is around), if it sets one."""
+        return getattr(info.nominal, "stiffness_nm_per_rad", None)
 
     def bind_gait(self, snapshot) -> None:
         """The pipeline hands a planner a function returning a copy of its gait (read-only view)."""
@@ -164,8 +169,9 @@ class PrivilegedMPC(_PlanningMixin):
                              "(run_traversal(..., privileged=True))")
         key = scene.xml
         if key not in self._teachers:
-            self._teachers = {key: _make_teacher(scene, self.config)}
+            self._teachers = {key: _make_teacher(scene, self.config, self._nominal_k0(info))}
         self.teacher = self._teachers[key]
+        self._k0 = self._nominal_k0(info)
         self._init_plan(info.spec.n_joints)
 
     def __call__(self, obs: Observation) -> Corrections:
@@ -173,7 +179,7 @@ class PrivilegedMPC(_PlanningMixin):
         if obs.t + 1e-9 >= self._next_plan_t:
             if self._rig is None:
                 raise RuntimeError("PrivilegedMPC needs attach(rig) before it can plan")
-            state = PlantState.capture(self._rig, self._gait_snapshot())
+            state = PlantState.capture(self._rig, self._gait_snapshot(), nominal_stiffness_nm_per_rad=self._k0)
             self._apply_plan(self.teacher, state, obs.t)
             self._next_plan_t = obs.t + self.config.replan_s
         return self._corrections()
@@ -223,7 +229,7 @@ def principal_axis_width(q_joints: np.ndarray, spec) -> float:
 
 
 def proprioceptive_state(model: mujoco.MjModel, scene: Scene, q_joints: np.ndarray, qd_joints: np.ndarray,
-                         gait, t: float) -> PlantState:
+                         gait, t: float, *, nominal_stiffness_nm_per_rad: float | None = None) -> PlantState:
     """A `PlantState` of a straight-channel scene reconstructed from proprioception.
 
     The body takes the measured joint angles and rates; its principal axis is laid along
@@ -276,7 +282,8 @@ def proprioceptive_state(model: mujoco.MjModel, scene: Scene, q_joints: np.ndarr
     spec_ = mujoco.mjtState.mjSTATE_FULLPHYSICS
     st = np.empty(mujoco.mj_stateSize(model, spec_))
     mujoco.mj_getState(model, d, st, spec_)
-    return PlantState(mj_state=st, gait=copy.deepcopy(gait), t=t)
+    return PlantState(mj_state=st, gait=copy.deepcopy(gait), t=t,
+                      nominal_stiffness_nm_per_rad=nominal_stiffness_nm_per_rad)
 
 
 class ProprioceptiveMPC(_PlanningMixin):
@@ -296,6 +303,7 @@ class ProprioceptiveMPC(_PlanningMixin):
     def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         sp = info.spec
         self.spec = sp
+        self._k0 = self._nominal_k0(info)
         self._init_plan(sp.n_joints)
         self._widths: deque = deque(maxlen=self.config.width_window)
         self._w_est: float | None = None
@@ -330,7 +338,7 @@ class ProprioceptiveMPC(_PlanningMixin):
                 self._teachers.pop(next(iter(self._teachers)))
             scene = build_scene(SceneParams(fixture="straight", clearance=kap, friction=cfg.friction_guess,
                                             length_m=1.0), sp)
-            teacher = _make_teacher(scene, cfg)
+            teacher = _make_teacher(scene, cfg, self._k0)
             self._teachers[kap] = (scene, teacher, scene.compile())
         return self._teachers[kap]
 
@@ -341,7 +349,7 @@ class ProprioceptiveMPC(_PlanningMixin):
             q = np.nan_to_num(np.asarray(obs.q, dtype=float))
             scene, teacher, model = self._teacher_for(self._w_est, q)
             state = proprioceptive_state(model, scene, q, np.asarray(obs.qd, dtype=float), self._gait_snapshot(),
-                                         obs.t)
+                                         obs.t, nominal_stiffness_nm_per_rad=self._k0)
             self._apply_plan(teacher, state, obs.t)
             self._next_plan_t = obs.t + self.config.replan_s
         return self._corrections(self._w_est)

@@ -69,6 +69,7 @@ import numpy as np
 
 from snakeop.control.fixed import fixed_serpenoid
 from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.errors import SpecError
 from snakeop.core.contract import SceneInfo
 from snakeop.dynamics import casadi_dynamics as cd
 from snakeop.dynamics.contact import wall_sdf
@@ -119,7 +120,7 @@ def sample_plant_state(scene: Scene, *, t_s: float, seed: int = 0, controller=No
     for _ in range(int(round(t_s / scene.snake.control_period_s))):
         rig.apply(ctrl.step(obs))
         obs = rig.observe()
-    return PlantState.capture(rig, ctrl.gait)
+    return PlantState.capture(rig, ctrl.gait, nominal_stiffness_nm_per_rad=ctrl.impedance.k0)
 
 
 # ---------------------------------------------------------------------------------
@@ -138,12 +139,15 @@ class OCPTeacher:
         gait_template: a `CorrectedGait` whose rate limits and saturation the OCP freezes
             (default: the `CorrectionBounds` defaults); solves of states whose gait has other
             settings raise ValueError.
+        nominal_stiffness_nm_per_rad: the nominal gait's constant stiffness the Δk field is
+            around (None: the spec's); solves of states captured around another raise.
     """
 
     name = "ocp"
 
     def __init__(self, scene: Scene, *, config: TeacherConfig = TeacherConfig(), basis: FieldBasis | None = None,
-                 ocp: OCPConfig = OCPConfig(), gait_template=None) -> None:
+                 ocp: OCPConfig = OCPConfig(), gait_template=None,
+                 nominal_stiffness_nm_per_rad: float | None = None) -> None:
         self.scene = scene
         self.spec = scene.snake
         self.config = config
@@ -157,7 +161,8 @@ class OCPTeacher:
         self.model = SmoothModel(self.spec, self.basis, n_walls_per_point=ocp.n_walls_per_point,
                                  gait_limits=(g.limits.limit_rad, g.limits.knee),
                                  gait_rates=(g.max_amp_rate, g.max_phase_rate, g.max_delta_amp, g.max_delta_phase,
-                                             g.max_amplitude_rad), pen_tol_m=ocp.pen_tol_m, scheme=ocp.scheme)
+                                             g.max_amplitude_rad), pen_tol_m=ocp.pen_tol_m, scheme=ocp.scheme,
+                                 nominal_stiffness_nm_per_rad=nominal_stiffness_nm_per_rad)
         self.mj_model = scene.compile()
         self.evaluator = FieldEvaluator(scene, basis=self.basis, max_batch=2 + len(config.const_amp_grid))
         self.R = roughness_matrix(self.basis)
@@ -418,6 +423,10 @@ class OCPTeacher:
         """
         t0 = time.perf_counter()
         o, m, nb = self.ocp, self.model, self.basis.n_coef
+        k0 = state.nominal_stiffness_nm_per_rad
+        if k0 is not None and abs(float(k0) - m.k0) > 1e-9:
+            raise SpecError(f"state captured around a nominal stiffness of {k0:g} N m/rad, but this OCP was built "
+                            f"for {m.k0:g}: pass nominal_stiffness_nm_per_rad={k0:g} to OCPTeacher")
         if warm is not None:
             c0 = np.asarray(warm, dtype=float).reshape(3, nb)
         elif self._warm is not None:

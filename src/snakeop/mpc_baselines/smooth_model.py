@@ -177,7 +177,7 @@ class SmoothModel:
 
     def __init__(self, spec, basis: FieldBasis, *, n_walls_per_point: int, gait_limits: tuple[float, float],
                  gait_rates: tuple[float, float, float, float, float], pen_tol_m: float = 3e-3,
-                 scheme: str = "trapezoidal") -> None:
+                 scheme: str = "trapezoidal", nominal_stiffness_nm_per_rad: float | None = None) -> None:
         if scheme not in SCHEMES:
             raise ValueError(f"scheme={scheme!r} must be one of {SCHEMES}")
         self.scheme = scheme
@@ -197,6 +197,9 @@ class SmoothModel:
         self.gait_rates = tuple(float(x) for x in gait_rates)
         self.pen_tol_m = float(pen_tol_m)
         imp = ImpedanceMap(spec)
+        if nominal_stiffness_nm_per_rad is not None:  # Δk corrections are around the nominal's stiffness
+            imp.k0 = float(nominal_stiffness_nm_per_rad)
+        self.k0 = float(imp.k0)
         self._imp = (imp.k0, imp.k_range, imp.c_range, imp._two_zeta_sqrt_j, imp.config.alpha)
         # parameter layout
         nj = self.nj
