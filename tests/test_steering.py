@@ -7,6 +7,7 @@ import pytest
 
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.pipeline import GaitPipeline
+from snakeop.control.nominal import open_space_nominal
 from snakeop.control.registry import is_privileged, make_controller
 from snakeop.control.steering import SteeringGains, SteeringPolicy
 from snakeop.core.bounds import CorrectionBounds
@@ -54,8 +55,9 @@ def _fit_circle(xy):
 
 
 def _open_ground(b0, t_s=30.0):
+    # the open-space default gait: the one the radius formula's J0 and the slip factor were measured for
     rig = Rig(build_scene(SceneParams(walls=False, length_m=5.0)))
-    return run_traversal(rig, GaitPipeline(ConstantTurn(b0)),
+    return run_traversal(rig, GaitPipeline(ConstantTurn(b0), nominal=open_space_nominal()),
                          config=LoopConfig(time_limit_s=t_s, stop_at_exit=False, jam_window_s=60.0, log_sensors=False))
 
 
@@ -216,7 +218,8 @@ def test_zero_offset_walks_straight():
 # ---- the pipeline ------------------------------------------------------------------------
 def test_pipeline_carries_b0_to_joint_i_at_the_commanded_speed():
     v = 0.1
-    pipe = GaitPipeline(ConstantTurn(0.1), speed_source="command", projection=False, supervisor=False)
+    pipe = GaitPipeline(ConstantTurn(0.1), nominal=open_space_nominal(), speed_source="command", projection=False,
+                        supervisor=False)
     pipe.reset(SceneInfo(spec=SPEC, forward_speed_m_s=v))
     z = np.zeros(SPEC.n_joints)
     obs = Observation(t=0.0, q=z, qd=z, current=z, accel=np.zeros((SPEC.n_links, 3)),
