@@ -14,7 +14,8 @@
 # %% [markdown]
 # # Saturation statistics: where `sat` and the projection act, and the margins left
 #
-# Short traversals of the fixed serpenoid and the impedance-only baseline in a straight
+# Short traversals of the open-space default wave, the tuned nominal (the fixed baseline)
+# and the impedance-only baseline in a straight
 # pipe (κ = 1.4 and 1.8), then `snakeop.analysis.saturation.saturation_report`: how
 # often and where the smooth saturation and the OSQP projection are active, the torque
 # margin (peak − |τ|) and the clearance margin (half width − |lateral offset| − radius of
@@ -33,9 +34,8 @@ import matplotlib
 matplotlib.use("Agg")
 
 from snakeop.analysis.saturation import plot_saturation, saturation_report
-from snakeop.control.fixed import fixed_serpenoid
-from snakeop.control.impedance_baseline import impedance_adaptive
 from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.control.registry import make_controller
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 
@@ -50,8 +50,10 @@ reports = {}
 for kappa in (1.4, 1.8):
     scene = build_scene(SceneParams(clearance=kappa, length_m=1.0))
     logs = {}
-    for name, ctrl in (("fixed", fixed_serpenoid()), ("impedance", impedance_adaptive())):
-        logs[name] = run_traversal(Rig(scene, seed=1), ctrl, config=LoopConfig(time_limit_s=SECONDS), seed=1)
+    # the open-space default wave, the tuned nominal (the fixed baseline) and the impedance baseline
+    for name in ("fixed_open_space", "fixed", "impedance"):
+        logs[name] = run_traversal(Rig(scene, seed=1), make_controller(name), config=LoopConfig(time_limit_s=SECONDS),
+                                   seed=1)
     reports[kappa] = saturation_report(logs)
 print(f"{time.time() - t0:.1f} s")
 

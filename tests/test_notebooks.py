@@ -56,20 +56,21 @@ def test_saturation_notebook(tmp_path, monkeypatch):
     peak = sp.actuator.peak_torque_nm
     knee_rad = SaturationLimits.from_spec(sp).knee * SaturationLimits.from_spec(sp).limit_rad
     for rep in s.values():
-        assert set(rep) == {"fixed", "impedance"}
+        assert set(rep) == {"fixed_open_space", "fixed", "impedance"}
         for r in rep.values():
             assert r["n_ticks"] == 3 * 80  # 3 s at the 80 Hz control rate, no early stop
-            # the nominal amplitude (0.5 rad) and these corrections stay inside sat's
-            # identity region: the smooth saturation never acts
-            assert sp.gait.amplitude_rad < knee_rad
+            # both nominal amplitudes (0.5 and 0.28 rad) and these corrections stay inside
+            # sat's identity region: the smooth saturation never acts
             assert r["sat"]["any_frac"] == 0.0
-        # the stiff fixed gait drives joints into the (derated) torque limit, while the
-        # impedance baseline's softer servo keeps a margin (measured ~2e-4 N m vs 0.94 N m)
-        fx, im = rep["fixed"]["torque"], rep["impedance"]["torque"]
-        assert 0.0 <= fx["min_margin_nm"] < 0.01 * peak and fx["near_limit_frac"] > 0.01
-        assert im["min_margin_nm"] > 0.2 * peak and im["near_limit_frac"] == 0.0
-    # a narrower pipe keeps the body on its walls more of the time (measured 0.89 vs 0.81)
-    for name in ("fixed", "impedance"):
+        assert sp.gait.amplitude_rad < knee_rad
+        # the open-space wave is pressed into the walls and drives joints into the (derated)
+        # torque limit; the tuned short, small wave keeps a wide margin (measured ~2e-4 vs 2.26 N m)
+        op, fx = rep["fixed_open_space"]["torque"], rep["fixed"]["torque"]
+        assert 0.0 <= op["min_margin_nm"] < 0.01 * peak and op["near_limit_frac"] > 0.01
+        assert fx["min_margin_nm"] > 0.5 * peak and fx["near_limit_frac"] == 0.0
+    # a narrower pipe keeps the body on its walls more of the time (measured 0.90 vs 0.81 for
+    # the open-space wave, 0.08 vs 0.00 for the tuned one)
+    for name in ("fixed_open_space", "fixed"):
         assert s["1.4"][name]["wall"]["contact_frac"] > s["1.8"][name]["wall"]["contact_frac"] + 0.03
     assert len(list(tmp_path.glob("saturation_k*.png"))) == 6
 
