@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "targets": ("snakeop.cli.targets", "generate (or resume) a teacher-labelled target-field dataset"),
     "train": ("snakeop.cli.train", "train the operator (and the recurrent baseline) on teacher datasets"),
     "limit": ("snakeop.cli.limit", "search the physical-limit speed per fixture × clearance into a store"),
+    "ceiling": ("snakeop.cli.ceiling", "search the reachable ceiling (best gait, passable?) of every scene cell"),
     "evaluate": ("snakeop.cli.evaluate", "run an evaluation campaign (paired, resumable) into a results store"),
     "report": ("snakeop.cli.report", "write Table 1, the figures and report.md from a results store"),
     "demo": ("snakeop.cli.demo", "scenes, physical limit, the quick campaign and the report, end to end"),

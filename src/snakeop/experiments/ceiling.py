@@ -1,0 +1,445 @@
+"""The reachable ceiling per scene cell: the best progress any gait of a rich family reaches.
+
+For every cell of a campaign design (fixture × clearance κ × friction μ; elbows also
+× bend radius) a privileged search looks for the best gait of the family
+
+    q_i(t) = A (1 + m (s_i - 1/2)) sin(2 pi f t + i phi) + b_i(t),   stiffness k,
+    b_i(t) = -g l c(sigma_i(t))     (elbows only; g = 0 elsewhere),
+
+i.e. the serpenoid with a travelling amplitude modulation m and the impedance k
+(`snakeop.experiments.physical_limit.GaitFamily`), plus a privileged steering term
+for bends: joint i gets the offset that bends the body along the centreline, with
+c the centreline curvature at the arclength sigma_i where joint i currently is
+(closed loop on the true link positions: "follow the leader") and g a gain of the
+search. The sign: joint angle q_i turns link i+1 counter-clockwise relative to link
+i, and a body lying on an arc of curvature c (counter-clockwise positive) has
+heading_{i+1} = heading_i - l c.
+
+Per cell, two stages:
+
+1. **screen** (cheap): CEM on the mean head progress rate over a short horizon. The
+   open-loop family (g = 0) runs as batched `mujoco.rollout` calls; elbows (the
+   steering closes a loop) run a Python loop on a `Rig`.
+2. **verify**: the best ``verify_top`` screened gaits run the full traversal through
+   `snakeop.control.loop.run_traversal` (the campaign's referee: exit at
+   ``length_m`` along the centreline within ``time_limit_s``, jam = under 2 cm of
+   progress in 10 s). The cell is *passable* iff a verification run succeeds.
+
+One row per cell is appended to a CSV (schema `snakeop.analysis.ceiling.COLUMNS`) as
+each cell finishes; a rerun skips the cells already in it. A JSON beside it records
+each run's budget, code version and package versions.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from snakeop.analysis.ceiling import COLUMNS, PARAM_KEYS, CeilingRow, cell_id, read_rows
+from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.core.contract import Command, Controller, Observation, SceneInfo
+from snakeop.core.errors import SpecError
+from snakeop.core.provenance import code_version, package_versions
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, FRICTION_LEVELS, Centreline, Scene, SceneParams
+from snakeop.dynamics.scene import build_scene
+from snakeop.experiments.parallel import ProgressArg, make_backend
+from snakeop.experiments.physical_limit import GaitFamily, rollout_progress
+
+__all__ = ["CeilingConfig", "CeilingGait", "CeilingRun", "centreline_curvature", "run_ceiling", "search_cell",
+           "append_rows", "verify_gait"]
+
+_RAMP_S = 1.0  # amplitude ramp of every gait (as `physical_limit`)
+_SKIP_S = 2.0  # the screen's progress rate ignores the first seconds (start-up transient)
+
+
+# --------------------------------------------------------------------------------------
+# the privileged gait
+
+
+def centreline_curvature(centreline: Centreline) -> tuple[np.ndarray, np.ndarray]:
+    """Signed curvature (1/m, counter-clockwise positive) at the polyline's vertices.
+
+    Interior vertex k: the turn between its two segments over the mean of their
+    lengths; the end vertices have none. Returns (arclength, curvature), for `np.interp`.
+    """
+    d = np.diff(centreline.points, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    L = np.linalg.norm(d, axis=1)
+    c = np.zeros(len(centreline.points))
+    turn = np.angle(np.exp(1j * np.diff(h)))  # wrapped to (-pi, pi]
+    c[1:-1] = turn / (0.5 * (L[:-1] + L[1:]))
+    return centreline.s.copy(), c
+
+
+class CeilingGait(Controller):
+    """The searched family as a privileged controller (it reads the rig's true link positions).
+
+    Args:
+        params: `PARAM_KEYS` values (``steer_gain`` 0 needs no rig).
+    """
+
+    name = "ceiling_gait"
+    privileged = True
+
+    def __init__(self, params: Mapping[str, float]) -> None:
+        missing = [k for k in PARAM_KEYS if k not in params]
+        if missing:
+            raise SpecError(f"gait parameters missing: {', '.join(missing)}")
+        self.params = {k: float(params[k]) for k in PARAM_KEYS}
+        self._rig: Rig | None = None
+
+    def attach(self, rig: Rig) -> None:
+        self._rig = rig
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:  # noqa: ARG002 - deterministic
+        sp = info.spec
+        p = self.params
+        self._dt = sp.control_period_s
+        self._lim = sp.joint_limit_rad
+        self._shape = p["amplitude_rad"] * (1 + p["modulation"] * (np.asarray(sp.joint_s) - 0.5))
+        self._phase = np.arange(sp.n_joints) * p["phase_lag_rad"]
+        self._w = 2 * math.pi * p["frequency_hz"]
+        k = math.exp(p["log_stiffness"])
+        act = sp.actuator
+        c = float(np.clip(act.damping_nms_per_rad * math.sqrt(k / act.stiffness_nm_per_rad),
+                          *act.damping_range_nms_per_rad))
+        self._k = np.full(sp.n_joints, k)
+        self._c = np.full(sp.n_joints, c)
+        self._steer = p["steer_gain"] * sp.link_length_m
+        self._n = 0
+        if self._steer != 0.0:
+            scene = info.privileged
+            if scene is None or self._rig is None:
+                raise SpecError("a steering gait (steer_gain != 0) needs the scene and the rig (privileged)")
+            self._centre = scene.centreline
+            self._s_tab, self._c_tab = centreline_curvature(scene.centreline)
+
+    def offsets(self) -> np.ndarray:
+        """b_i = -g l c(sigma_i): the steering offset of every joint from the true joint positions."""
+        xy = self._rig.link_poses()[1:, :2]  # joint i is link i+1's front joint
+        s, _, _ = self._centre.project(xy)
+        return -self._steer * np.interp(s, self._s_tab, self._c_tab)
+
+    def step(self, obs: Observation) -> Command:  # noqa: ARG002 - open loop but for the steering
+        t = self._n * self._dt
+        self._n += 1
+        q = min(1.0, t / _RAMP_S) * self._shape * np.sin(self._w * t + self._phase)
+        if self._steer != 0.0:
+            q = q + self.offsets()
+        return Command(np.clip(q, -self._lim, self._lim), self._k.copy(), self._c.copy())
+
+
+def _x_to_params(x: np.ndarray) -> dict[str, float]:
+    return {k: float(v) for k, v in zip(PARAM_KEYS, x)}
+
+
+def rig_progress(scene: Scene, xs: np.ndarray, *, horizon_s: float, skip_s: float = _SKIP_S) -> np.ndarray:
+    """Mean head speed along the centreline (m/s) after ``skip_s`` of each gait (rows of ``xs``, 6 columns),
+    closed loop on one `Rig` (ideal sensors; the gait reads only ground truth)."""
+    rig = Rig(scene, sensor_noise=False)
+    sp = scene.snake
+    n_ticks = int(round(horizon_s / sp.control_period_s))
+    i0 = int(round(skip_s / sp.control_period_s))
+    info = SceneInfo(spec=sp, forward_speed_m_s=0.0, privileged=scene)
+    c = scene.centreline
+    out = np.empty(len(xs))
+    for b, x in enumerate(np.atleast_2d(xs)):
+        obs = rig.reset()
+        g = CeilingGait(_x_to_params(x))
+        g.attach(rig)
+        g.reset(info)
+        s0 = math.nan
+        for n in range(n_ticks):
+            rig.apply(g.step(obs))
+            if n + 1 == i0:
+                s0 = c.project_point(*rig.data.site_xpos[rig.head_site, :2])[0]
+        s1 = c.project_point(*rig.data.site_xpos[rig.head_site, :2])[0]
+        out[b] = (s1 - s0) / ((n_ticks - i0) * sp.control_period_s)
+    return out
+
+
+def verify_gait(scene: Scene, params: Mapping[str, float], *, time_limit_s: float) -> dict[str, Any]:
+    """A full traversal of one gait under the campaign's referee; returns the evidence."""
+    rig = Rig(scene, sensor_noise=False)
+    tr = run_traversal(rig, CeilingGait(params), config=LoopConfig(time_limit_s=time_limit_s, log_sensors=False))
+    hs = tr.log["head_s"]
+    outcome = tr.meta["outcome"]
+    return {"outcome": outcome, "success": outcome == "success",
+            "time_to_exit_s": float(tr.log["t"][-1]) if outcome == "success" else math.nan,
+            "progress_m": float(np.max(hs)), "jam_head_s": float(np.max(hs)) if outcome == "jam" else math.nan,
+            "sim_s": float(tr.log["t"][-1])}
+
+
+# --------------------------------------------------------------------------------------
+# the search of one cell
+
+
+@dataclass(frozen=True)
+class CeilingConfig:
+    """Cells and budget of a ceiling search.
+
+    Attributes:
+        fixtures, clearances, frictions: the cells (every combination).
+        bend_radii_m: elbow radii (every elbow cell is searched at each; one that does
+            not fit its κ is recorded ``unbuildable``).
+        length_m: exit distance (m); elbows get at least the bend plus ``elbow_exit_margin_m``
+            (as campaigns, `snakeop.experiments.campaign.elbow_length_m`).
+        time_limit_s: the verification run's time limit (s).
+        population, iterations, horizon_s: the screen's CEM budget per cell.
+        verify_top: full-length runs of the best screened gaits per cell (best first;
+            later ones only while none passed).
+        steer_gain: search range of the steering gain g (elbows).
+        seed: CEM seed.
+    """
+
+    fixtures: tuple[str, ...] = FIXTURES
+    clearances: tuple[float, ...] = CLEARANCE_LEVELS
+    frictions: tuple[float, ...] = FRICTION_LEVELS
+    bend_radii_m: tuple[float, ...] = (0.4, 0.5, 0.7)
+    length_m: float = 1.0
+    elbow_exit_margin_m: float = 0.15
+    time_limit_s: float = 60.0
+    population: int = 8
+    iterations: int = 2
+    horizon_s: float = 6.0
+    verify_top: int = 2
+    steer_gain: tuple[float, float] = (0.0, 2.0)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass normalisation
+        put("fixtures", tuple(self.fixtures))
+        for f in self.fixtures:
+            if f not in FIXTURES:
+                raise SpecError(f"fixtures: unknown fixture {f!r} (valid: {', '.join(FIXTURES)})")
+        for name in ("clearances", "frictions", "bend_radii_m", "steer_gain"):
+            put(name, tuple(float(v) for v in getattr(self, name)))
+        if not (self.fixtures and self.clearances and self.frictions and self.bend_radii_m):
+            raise SpecError("fixtures, clearances, frictions and bend_radii_m must each name at least one level")
+        if len(self.steer_gain) != 2 or self.steer_gain[0] > self.steer_gain[1]:
+            raise SpecError(f"steer_gain must be a (low, high) range, got {self.steer_gain}")
+        for name, lo in (("population", 2), ("iterations", 1), ("verify_top", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise SpecError(f"{name} must be an integer >= {lo}, got {v!r}")
+        if not self.horizon_s > _SKIP_S + 0.5:
+            raise SpecError(f"horizon_s must exceed {_SKIP_S + 0.5} s (the screen skips the first {_SKIP_S} s)")
+        if not self.time_limit_s > 0:
+            raise SpecError(f"time_limit_s must be positive, got {self.time_limit_s}")
+
+    def cells(self) -> list[dict[str, Any]]:
+        """One task per cell (plain data), in fixture, κ, μ, radius order."""
+        out = []
+        budget = dict(population=self.population, iterations=self.iterations, horizon_s=self.horizon_s,
+                      verify_top=self.verify_top, steer_gain=list(self.steer_gain), seed=self.seed,
+                      time_limit_s=self.time_limit_s)
+        for f in self.fixtures:
+            for k in self.clearances:
+                for mu in self.frictions:
+                    for r in (self.bend_radii_m if f == "elbow" else (None,)):
+                        length = self.length_m if r is None else round(
+                            max(self.length_m, 0.5 * math.pi * r + self.elbow_exit_margin_m), 3)
+                        out.append({"cell_id": cell_id(f, k, mu, r), "fixture": f, "clearance": k, "friction": mu,
+                                    "bend_radius_m": r, "length_m": length, **budget})
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def _cem(score: Callable[[np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarray, seeds: np.ndarray, *,
+         population: int, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-entropy maximisation; the first population starts with ``seeds``. Returns every (x, score)."""
+    mu, sigma = 0.5 * (lo + hi), 0.35 * (hi - lo)
+    n_elite = max(2, population // 4)
+    X, V = [], []
+    for it in range(iterations):
+        xs = np.clip(mu + sigma * rng.standard_normal((population, len(mu))), lo, hi)
+        if it == 0:
+            k = min(len(seeds), population)
+            xs[:k] = np.clip(seeds[:k], lo, hi)
+        v = np.nan_to_num(score(xs), nan=-np.inf)
+        X.append(xs)
+        V.append(v)
+        elite = xs[np.argsort(-v)[:n_elite]]
+        mu = 0.3 * mu + 0.7 * elite.mean(axis=0)
+        sigma = np.maximum(0.3 * sigma + 0.7 * elite.std(axis=0), 0.03 * (hi - lo))
+    return np.concatenate(X), np.concatenate(V)
+
+
+def _seeds(scene: Scene, steer: bool, warm: Sequence[Mapping[str, float]]) -> np.ndarray:
+    sp = scene.snake
+    g = 1.0 if steer else 0.0
+    logk = math.log(sp.actuator.stiffness_nm_per_rad)
+    rows = [[sp.gait.amplitude_rad, sp.gait.phase_lag_rad, sp.gait.frequency_hz, 0.0, logk, g],
+            [0.25, -1.5, sp.gait.frequency_hz, 0.0, logk, g]]  # a low, long-wave gait that takes elbows
+    rows += [[float(w[k]) for k in PARAM_KEYS] for w in warm]
+    out = np.array(rows, dtype=float)
+    if not steer:
+        out[:, 5] = 0.0
+    return out
+
+
+def search_cell(task: Mapping[str, Any], *, family: GaitFamily = GaitFamily()) -> dict[str, Any]:
+    """Screen and verify one cell; returns its CSV record values (`COLUMNS`)."""
+    t0 = time.perf_counter()
+    fixture = task["fixture"]
+    r = task.get("bend_radius_m")
+    row: dict[str, Any] = {c: math.nan for c in COLUMNS}
+    row.update(cell_id=task["cell_id"], fixture=fixture, clearance=float(task["clearance"]),
+               friction=float(task["friction"]), bend_radius_m=math.nan if r is None else float(r),
+               length_m=float(task["length_m"]), time_limit_s=float(task["time_limit_s"]), passable=False,
+               outcome="", population=int(task["population"]), iterations=int(task["iterations"]),
+               horizon_s=float(task["horizon_s"]), n_screen=0, screen_sim_s=0.0, n_verify=0, verify_sim_s=0.0,
+               seed=int(task["seed"]), code_version=code_version(), note="")
+    kw = dict(fixture=fixture, clearance=float(task["clearance"]), friction=float(task["friction"]),
+              length_m=float(task["length_m"]))
+    if r is not None:
+        kw["bend_radius_m"] = float(r)
+    try:
+        scene = build_scene(SceneParams(**kw))
+    except SpecError as exc:
+        row.update(status="unbuildable", note=str(exc).split("\n")[0], wall_s=time.perf_counter() - t0)
+        return row
+    steer = r is not None
+    b = family.bounds()
+    g_lo, g_hi = task["steer_gain"] if steer else (0.0, 0.0)
+    lo = np.concatenate([b[:, 0], [g_lo]])
+    hi = np.concatenate([b[:, 1], [g_hi]])
+    H = float(task["horizon_s"])
+    if steer:
+        score = lambda xs: rig_progress(scene, xs, horizon_s=H)  # noqa: E731
+    else:
+        score = lambda xs: rollout_progress(scene, xs[:, :5], horizon_s=H, skip_s=_SKIP_S)  # noqa: E731
+    rng = np.random.default_rng(int(task["seed"]))
+    X, V = _cem(score, lo, hi, _seeds(scene, steer, task.get("warm", ())), population=int(task["population"]),
+                iterations=int(task["iterations"]), rng=rng)
+    row.update(n_screen=len(V), screen_sim_s=len(V) * H)
+    order = np.argsort(-V)
+    best: tuple[dict, dict, float] | None = None
+    for j in order[: int(task["verify_top"])]:
+        p = _x_to_params(X[j])
+        ev = verify_gait(scene, p, time_limit_s=float(task["time_limit_s"]))
+        row["n_verify"] += 1
+        row["verify_sim_s"] += ev["sim_s"]
+        better = (best is None or (ev["success"], -ev["time_to_exit_s"] if ev["success"] else ev["progress_m"])
+                  > (best[1]["success"], -best[1]["time_to_exit_s"] if best[1]["success"] else best[1]["progress_m"]))
+        if better:
+            best = (p, ev, float(V[j]))
+        if ev["success"]:
+            break
+    p, ev, v = best
+    row.update(p)
+    row.update(status="ok", passable=bool(ev["success"]), outcome=ev["outcome"], time_to_exit_s=ev["time_to_exit_s"],
+               progress_m=ev["progress_m"], jam_head_s=ev["jam_head_s"], screen_speed_m_s=v,
+               wall_s=time.perf_counter() - t0)
+    return row
+
+
+def _cell_task(task: Mapping[str, Any]) -> dict[str, Any]:
+    """Worker: one cell; an unexpected failure becomes an ``error`` row (the run goes on)."""
+    try:
+        return search_cell(task)
+    except Exception as exc:  # noqa: BLE001 - recorded per cell
+        row = {c: math.nan for c in COLUMNS}
+        row.update({k: task[k] for k in ("cell_id", "fixture", "clearance", "friction", "length_m", "time_limit_s",
+                                         "population", "iterations", "horizon_s", "seed")})
+        row.update(bend_radius_m=math.nan if task.get("bend_radius_m") is None else task["bend_radius_m"],
+                   status="error", passable=False, outcome="", n_screen=0, n_verify=0, code_version=code_version(),
+                   note=f"{type(exc).__name__}: {exc}".split("\n")[0])
+        return row
+
+
+# --------------------------------------------------------------------------------------
+# the table writer and the resumable run
+
+
+def append_rows(path: str | Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    """Append rows to a ceiling CSV (header first if the file is new), flushed to disk."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = not path.exists() or path.stat().st_size == 0
+    with path.open("a", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(COLUMNS))
+        if new:
+            w.writeheader()
+        for r in rows:
+            w.writerow(CeilingRow.from_record(r).to_record())
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+@dataclass(frozen=True)
+class CeilingRun:
+    """What one `run_ceiling` call did."""
+
+    csv_path: str
+    n_cells: int
+    n_skipped: int
+    rows: tuple[CeilingRow, ...] = field(default=())  # the rows this call added
+    wall_s: float = 0.0
+
+    @property
+    def n_new(self) -> int:
+        return len(self.rows)
+
+
+def _warm_starts(done: Sequence[CeilingRow], task: Mapping[str, Any], k: int = 2) -> list[dict[str, float]]:
+    """The best gaits of finished passable cells of the same fixture (and radius), nearest in (κ, μ) first."""
+    same = [r for r in done if r.status == "ok" and r.passable and r.fixture == task["fixture"]
+            and (task["bend_radius_m"] is None or r.bend_radius_m == task["bend_radius_m"])]
+    same.sort(key=lambda r: abs(r.clearance - task["clearance"]) / 0.1 + abs(r.friction - task["friction"]) / 0.1)
+    return [r.params for r in same[:k]]
+
+
+def run_ceiling(config: CeilingConfig, *, csv_path: str | Path, backend: str = "local", workers: int | None = 1,
+                address: str | None = None, progress: ProgressArg = None, command: str = "") -> CeilingRun:
+    """Search every cell of ``config`` not yet in ``csv_path``; one row is appended per finished cell.
+
+    ``ceiling.json`` beside the CSV gets one entry per call: the budget, the cells it
+    ran, the code version, the package versions and (if given) the command line.
+    """
+    t0 = time.perf_counter()
+    csv_path = Path(csv_path)
+    done = read_rows(csv_path)
+    have = {r.cell_id for r in done}
+    cells = config.cells()
+    todo = [dict(c, warm=_warm_starts(done, c)) for c in cells if c["cell_id"] not in have]
+    added: list[CeilingRow] = []
+    if todo:
+        if backend == "local":
+            workers = min(workers or os.cpu_count() or 1, len(todo))
+        be = make_backend(backend, workers=workers, address=address)
+        try:
+            for rec in be.map_unordered(_cell_task, todo, progress=progress):
+                append_rows(csv_path, [rec])
+                added.append(CeilingRow.from_record(rec))
+        finally:
+            be.close()
+        _record_run(csv_path.with_suffix(".json"), config, todo, added, time.perf_counter() - t0, command)
+    return CeilingRun(csv_path=str(csv_path), n_cells=len(cells), n_skipped=len(cells) - len(todo),
+                      rows=tuple(added), wall_s=time.perf_counter() - t0)
+
+
+def _record_run(path: Path, config: CeilingConfig, todo: list, added: list[CeilingRow], wall_s: float,
+                command: str) -> None:
+    meta = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {"table": path.with_suffix(".csv").name,
+                                                                               "columns": list(COLUMNS), "runs": []}
+    meta["runs"].append({
+        "config": config.to_dict(), "command": command, "cells": [t["cell_id"] for t in todo],
+        "n_new": len(added), "wall_s": round(wall_s, 1),
+        "screen_sim_s": sum(r.screen_sim_s for r in added), "verify_sim_s": sum(r.verify_sim_s for r in added),
+        "code_version": code_version(), "package_versions": package_versions(),
+    })
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
+    tmp.replace(path)
