@@ -419,24 +419,28 @@ def run_ceiling(config: CeilingConfig, *, csv_path: str | Path, backend: str = "
         if backend == "local":
             workers = min(workers or os.cpu_count() or 1, len(todo))
         be = make_backend(backend, workers=workers, address=address)
+        complete = False
         try:
             for rec in be.map_unordered(_cell_task, todo, progress=progress):
                 append_rows(csv_path, [rec])
                 added.append(CeilingRow.from_record(rec))
+            complete = True
         finally:
             be.close()
-        _record_run(csv_path.with_suffix(".json"), config, todo, added, time.perf_counter() - t0, command)
+            if added:  # an interrupted run still records the budget of the rows it wrote
+                _record_run(csv_path.with_suffix(".json"), config, todo, added, time.perf_counter() - t0, command,
+                            complete)
     return CeilingRun(csv_path=str(csv_path), n_cells=len(cells), n_skipped=len(cells) - len(todo),
                       rows=tuple(added), wall_s=time.perf_counter() - t0)
 
 
 def _record_run(path: Path, config: CeilingConfig, todo: list, added: list[CeilingRow], wall_s: float,
-                command: str) -> None:
+                command: str, complete: bool) -> None:
     meta = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {"table": path.with_suffix(".csv").name,
                                                                                "columns": list(COLUMNS), "runs": []}
     meta["runs"].append({
-        "config": config.to_dict(), "command": command, "cells": [t["cell_id"] for t in todo],
-        "n_new": len(added), "wall_s": round(wall_s, 1),
+        "config": config.to_dict(), "command": command, "cells": [r.cell_id for r in added],
+        "n_new": len(added), "complete": complete, "wall_s": round(wall_s, 1),
         "screen_sim_s": sum(r.screen_sim_s for r in added), "verify_sim_s": sum(r.verify_sim_s for r in added),
         "code_version": code_version(), "package_versions": package_versions(),
     })

@@ -1,0 +1,205 @@
+"""The reachable-ceiling search, its table, and the shipped table.
+
+References independent of the code under test: the elbow's curvature 1/R (geometry),
+the referee's verdict on a traversal this file drives itself (its own serpenoid
+formula on a `Rig`), and the steering's known effect (the follow-the-leader term takes
+a 0.7 m elbow that the same gait without it jams in).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from snakeop.analysis.ceiling import COLUMNS, CeilingRow, CeilingTable, DEFAULT_PATH, cell_id, load_ceiling
+from snakeop.cli import main
+from snakeop.control.referee import RefereeConfig, judge
+from snakeop.core.contract import Command
+from snakeop.core.errors import SpecError
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.experiments import ceiling as ce
+
+
+def _direct_traversal(params: SceneParams, p: dict, time_limit_s: float) -> tuple[str, float, float]:
+    """(verdict, time of the verdict, best head_s): this file's own open-loop gait on a Rig, judged offline."""
+    scene = build_scene(params)
+    rig = Rig(scene, sensor_noise=False)
+    sp = scene.snake
+    dt = sp.control_period_s
+    s = np.asarray(sp.joint_s)
+    i = np.arange(sp.n_joints)
+    k = math.exp(p["log_stiffness"])
+    act = sp.actuator
+    c = min(max(act.damping_nms_per_rad * math.sqrt(k / act.stiffness_nm_per_rad), act.damping_range_nms_per_rad[0]),
+            act.damping_range_nms_per_rad[1])
+    K, C = np.full(sp.n_joints, k), np.full(sp.n_joints, c)
+    head = []
+    for n in range(int(round(time_limit_s / dt))):
+        t = n * dt
+        q = min(1.0, t) * p["amplitude_rad"] * (1 + p["modulation"] * (s - 0.5)) * np.sin(
+            2 * math.pi * p["frequency_hz"] * t + i * p["phase_lag_rad"])
+        rig.apply(Command(np.clip(q, -sp.joint_limit_rad, sp.joint_limit_rad), K, C))
+        head.append(rig.truth()["head_s"])
+        if head[-1] >= rig.exit_distance_m:
+            break
+    verdict, tick = judge(np.array(head), exit_s=rig.exit_distance_m, dt=dt, config=RefereeConfig(time_limit_s))
+    return verdict, (tick + 1) * dt, float(np.max(head[: tick + 1]))
+
+
+def _params_of(row: CeilingRow) -> SceneParams:
+    kw = dict(fixture=row.fixture, clearance=row.clearance, friction=row.friction, length_m=row.length_m)
+    if not math.isnan(row.bend_radius_m):
+        kw["bend_radius_m"] = row.bend_radius_m
+    return SceneParams(**kw)
+
+
+_TINY = ["ceiling", "--fixtures", "straight", "--clearances", "1.05,1.8", "--frictions", "0.68",
+         "--length", "0.25", "--time-limit", "30", "--population", "4", "--iterations", "1", "--horizon", "4",
+         "--verify-top", "1", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ceiling") / "ceiling.csv"
+    assert main([*_TINY, "--out", str(out)]) == 0
+    return out
+
+
+def test_tiny_search_is_resumable(tiny, monkeypatch):
+    before = tiny.read_bytes()
+    meta = json.loads(tiny.with_suffix(".json").read_text())
+    assert len(meta["runs"]) == 1 and meta["runs"][0]["n_new"] == 2
+    assert meta["runs"][0]["package_versions"]["mujoco"] and meta["runs"][0]["code_version"]
+    assert meta["runs"][0]["config"]["population"] == 4
+
+    def no_work(*a, **k):
+        raise AssertionError("a rerun over finished cells must not start a backend")
+
+    monkeypatch.setattr(ce, "make_backend", no_work)
+    cfg = ce.CeilingConfig(fixtures=("straight",), clearances=(1.05, 1.8), frictions=(0.68,), length_m=0.25,
+                           time_limit_s=30.0, population=4, iterations=1, horizon_s=4.0, verify_top=1)
+    res = ce.run_ceiling(cfg, csv_path=tiny)
+    assert (res.n_cells, res.n_skipped, res.n_new) == (2, 2, 0)
+    assert tiny.read_bytes() == before
+    assert len(json.loads(tiny.with_suffix(".json").read_text())["runs"]) == 1
+
+
+def test_passable_flag_agrees_with_a_direct_run(tiny):
+    tab = load_ceiling(tiny)
+    row = tab.lookup("straight", 1.8, 0.68)
+    assert row.status == "ok" and row.n_verify == 1
+    verdict, t, best = _direct_traversal(_params_of(row), row.params, row.time_limit_s)
+    assert row.passable == (verdict == "success")
+    assert row.passable, "κ 1.8, μ 0.68 over 0.25 m is an easy cell"
+    assert row.time_to_exit_s == pytest.approx(t, abs=1e-9)
+    assert row.outcome == "success" and math.isnan(row.jam_head_s)
+
+
+def test_nothing_moves_at_kappa_1_05_and_the_row_says_why(tiny):
+    row = load_ceiling(tiny).lookup("straight", 1.05, 0.68)
+    assert row.status == "ok" and row.passable is False
+    assert row.outcome == "jam"
+    assert row.jam_head_s < 0.02 and row.progress_m == row.jam_head_s
+    assert math.isnan(row.time_to_exit_s)
+    assert 10.0 <= row.verify_sim_s < 11.0  # the referee's 10 s no-progress window, nothing more
+    assert row.screen_speed_m_s < 0.002  # no candidate of the screen moved (m/s)
+    verdict, _, best = _direct_traversal(_params_of(row), row.params, row.time_limit_s)
+    assert verdict == "jam" and best == pytest.approx(row.jam_head_s, abs=1e-9)
+
+
+def test_reader_round_trips_the_csv(tmp_path, tiny):
+    rows = list(load_ceiling(tiny).rows.values())
+    rec = rows[0].to_record()
+    rec.update(cell_id=cell_id("elbow", 1.4, 0.32, 0.5), fixture="elbow", bend_radius_m="0.5", steer_gain="1.25",
+               passable="True", time_to_exit_s="41.2", jam_head_s="")
+    elbow = CeilingRow.from_record(rec)
+    path = tmp_path / "t.csv"
+    ce.append_rows(path, [r.to_record() for r in rows])
+    ce.append_rows(path, [elbow.to_record()])
+    assert path.read_text().splitlines()[0] == ",".join(COLUMNS)
+    tab = load_ceiling(path)
+    assert len(tab) == 3
+    for r in rows:
+        back = tab.rows[r.cell_id]
+        for c in COLUMNS:
+            a, b = getattr(r, c), getattr(back, c)
+            assert (isinstance(a, float) and math.isnan(a) and math.isnan(b)) or a == b, c
+    got = tab.lookup("elbow", 1.4, 0.32, 0.5)
+    assert got.steer_gain == 1.25 and got.time_to_exit_s == 41.2 and math.isnan(got.jam_head_s)
+    assert tab.passable("elbow", 1.4, 0.32, 0.5) is True
+    assert tab.lookup("elbow", 1.4, 0.32, 0.7) is None
+    with pytest.raises(SpecError, match="no cell"):
+        tab.passable("tray", 1.4, 0.32)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("cell_id,fixture\nx,straight\n")
+    with pytest.raises(SpecError, match="columns"):
+        load_ceiling(bad)
+
+
+def test_centreline_curvature_of_an_elbow_is_one_over_r():
+    R = 0.5
+    scene = build_scene(SceneParams(fixture="elbow", clearance=1.4, length_m=1.0, bend_radius_m=R))
+    s, c = ce.centreline_curvature(scene.centreline)
+    arc0 = scene.centreline.s_start_head
+    on_arc = (s > arc0 + 0.02) & (s < arc0 + 0.5 * math.pi * R - 0.02)
+    assert on_arc.sum() > 40
+    np.testing.assert_allclose(c[on_arc], 1.0 / R, rtol=1e-3)
+    straight = (s < arc0 - 0.01) | (s > arc0 + 0.5 * math.pi * R + 0.01)
+    np.testing.assert_allclose(c[straight], 0.0, atol=1e-12)
+
+
+def test_follow_the_leader_steering_takes_an_elbow_the_plain_gait_jams_in():
+    scene = build_scene(SceneParams(fixture="elbow", clearance=1.8, friction=0.24, length_m=1.25, bend_radius_m=0.7))
+    gait = dict(amplitude_rad=0.25, phase_lag_rad=-1.5, frequency_hz=0.5, modulation=0.0,
+                log_stiffness=math.log(10.0))
+    steered = ce.verify_gait(scene, {**gait, "steer_gain": 1.0}, time_limit_s=60.0)
+    plain = ce.verify_gait(scene, {**gait, "steer_gain": 0.0}, time_limit_s=60.0)
+    assert steered["outcome"] == "success" and steered["time_to_exit_s"] < 60.0
+    assert plain["outcome"] == "jam" and plain["progress_m"] < 0.6  # stuck in the bend (it starts at 0)
+
+
+def test_shipped_table_rows_are_consistent_and_one_verifies():
+    if not DEFAULT_PATH.exists():
+        pytest.skip("no shipped ceiling table")
+    tab = load_ceiling()
+    assert len(tab) > 0
+    meta = json.loads(DEFAULT_PATH.with_suffix(".json").read_text())
+    assert meta["runs"] and all(r["package_versions"]["mujoco"] for r in meta["runs"])
+    for r in tab.rows.values():
+        if r.status != "ok":
+            assert not r.passable and r.note
+            continue
+        assert r.passable == (r.outcome == "success")
+        assert (r.time_to_exit_s <= r.time_limit_s) if r.passable else math.isnan(r.time_to_exit_s)
+    # the quickest passable open-loop (non-elbow) cell and one jammed one, re-run by this file's own loop
+    open_loop = [r for r in tab.rows.values() if r.status == "ok" and r.fixture != "elbow"]
+    picks = [min((r for r in open_loop if r.passable), key=lambda r: r.time_to_exit_s, default=None),
+             next((r for r in open_loop if r.outcome == "jam"), None)]
+    for row in (p for p in picks if p is not None):
+        verdict, t, best = _direct_traversal(_params_of(row), row.params, row.time_limit_s)
+        assert (verdict == "success") == row.passable, row.cell_id
+        if row.passable:
+            assert t == pytest.approx(row.time_to_exit_s, abs=1e-9)
+        else:
+            assert best == pytest.approx(row.jam_head_s, abs=1e-9)
+
+
+def test_bad_cells_are_one_line_errors(tmp_path, capsys):
+    assert main(["ceiling", "--fixtures", "pipe", "--out", str(tmp_path / "c.csv")]) == 2
+    assert "unknown fixture 'pipe'" in capsys.readouterr().err
+    with pytest.raises(SpecError):
+        ce.CeilingConfig(horizon_s=2.0)
+
+
+def test_too_tight_elbow_is_recorded_unbuildable(tmp_path):
+    cfg = ce.CeilingConfig(fixtures=("elbow",), clearances=(1.05,), frictions=(0.45,), bend_radii_m=(0.15,),
+                           population=2, iterations=1, horizon_s=3.0, verify_top=1)
+    res = ce.run_ceiling(cfg, csv_path=tmp_path / "c.csv")
+    (row,) = res.rows
+    assert row.status == "unbuildable" and not row.passable and "does not fit the bend" in row.note
+    assert row.n_screen == 0 and row.n_verify == 0
+    assert isinstance(load_ceiling(tmp_path / "c.csv"), CeilingTable)
