@@ -22,6 +22,7 @@ from snakeop.core.errors import SpecError
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.experiments import ceiling as ce
+from snakeop.experiments.campaign import elbow_length_m, preset, sample_design
 
 
 def _direct_traversal(params: SceneParams, p: dict, time_limit_s: float) -> tuple[str, float, float]:
@@ -203,3 +204,16 @@ def test_too_tight_elbow_is_recorded_unbuildable(tmp_path):
     assert row.status == "unbuildable" and not row.passable and "does not fit the bend" in row.note
     assert row.n_screen == 0 and row.n_verify == 0
     assert isinstance(load_ceiling(tmp_path / "c.csv"), CeilingTable)
+
+
+def test_default_cells_cover_the_paper_campaign_design():
+    cfg = preset("paper")
+    design = sample_design(cfg.space, cfg.n_scenarios, cfg.seed)
+    cells = {c["cell_id"]: c for c in ce.CeilingConfig().cells()}
+    assert len(cells) == 3 * 6 * 5 + 6 * 5 * 3
+    for sc in design:
+        c = cells[cell_id(sc["fixture"], sc["clearance"], sc["friction"], sc["bend_radius_m"])]
+        assert c["length_m"] == pytest.approx(sc["length_m"], abs=1e-9)
+        if sc["fixture"] == "elbow":
+            assert c["length_m"] == elbow_length_m(cfg.space.length_m, sc["bend_radius_m"],
+                                                   cfg.space.elbow_exit_margin_m)

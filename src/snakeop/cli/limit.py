@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 from snakeop.cli._common import backend_arguments, csv, floats, progress, writable_dir
-from snakeop.experiments.campaign import LimitConfig
 from snakeop.experiments.campaign import LimitConfig, run_physical_limit
 
 
