@@ -109,7 +109,7 @@ def test_nothing_moves_at_kappa_1_05_and_the_row_says_why(tiny):
     assert 10.0 <= row.verify_sim_s < 11.0  # the referee's 10 s no-progress window, nothing more
     assert row.screen_speed_m_s < 0.002  # no candidate of the screen moved (m/s)
     verdict, _, best = _direct_traversal(_params_of(row), row.params, row.time_limit_s)
-    assert verdict == "jam" and best == pytest.approx(row.jam_head_s, abs=1e-9)
+    assert verdict == "jam" and best == pytest.approx(row.jam_head_s, abs=1e-5)
 
 
 def test_reader_round_trips_the_csv(tmp_path, tiny):
@@ -186,7 +186,9 @@ def test_shipped_table_rows_are_consistent_and_one_verifies():
         if row.passable:
             assert t == pytest.approx(row.time_to_exit_s, abs=1e-9)
         else:
-            assert best == pytest.approx(row.jam_head_s, abs=1e-9)
+            # the same gait up to floating-point association: contact-bound jams amplify 1-ulp
+            # differences to ~1e-7 m, so agreement is asked to 10 µm
+            assert best == pytest.approx(row.jam_head_s, abs=1e-5)
 
 
 def test_bad_cells_are_one_line_errors(tmp_path, capsys):
