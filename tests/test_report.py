@@ -110,7 +110,7 @@ def test_report_files_and_table_values(store, tmp_path):
 
     fails = [r for r in rows if r["controller"] == "fixed" and r["success"] == 0.0]
     share = 100 * sum(r["failure_mode"] == "jam" for r in fails) / len(fails)
-    assert f"| jam share of failures (%) | Fixed serpenoid | {share:.2f} | 24.1 |" in md
+    assert f"| jam share of failures (%) | Fixed serpenoid (tuned nominal) | {share:.2f} | 24.1 |" in md
     k110 = [r["success"] for r in rows if r["controller"] == "gano" and r["clearance"] == 1.10]
     assert f"| success at κ = 1.10 (%) | Proposed neural operator | {100 * np.mean(k110):.2f} | 91.7 |" in md
     assert "| runs with a current-limit trigger (%) | Recurrent policy | – | 9.8 |" in md
@@ -205,9 +205,9 @@ def test_where_focus_loses_lists_competitor_cells_only(tmp_path):
         st.insert_many(recs)
     md = write_report(tmp_path / "w.sqlite", tmp_path / "o", n_boot=200).report_md.read_text()
     loses = md.split("## Where Proposed neural operator loses")[1].split("\n## ")[0]
-    assert "| fixture | elbow | Fixed serpenoid | success | -100.0 pp [-100.0, -100.0] * | 4 |" in loses
+    assert "| fixture | elbow | Fixed serpenoid (tuned nominal) | success | -100.0 pp [-100.0, -100.0] * | 4 |" in loses
     # speed, absolute cm/s: 0.01 - 0.04 m/s in the elbow pairs
-    assert "| fixture | elbow | Fixed serpenoid | speed_m_s | -3 [-3, -3] cm/s * | 4 |" in loses
+    assert "| fixture | elbow | Fixed serpenoid (tuned nominal) | speed_m_s | -3 [-3, -3] cm/s * | 4 |" in loses
     table = [ln for ln in loses.splitlines() if ln.startswith("| fixture |")]
     assert len(table) == 2 and all(ln.split("|")[5].strip().startswith("-") for ln in table)
     assert "straight" not in loses and "MPC" not in loses
@@ -261,7 +261,7 @@ def test_paired_speed_against_a_backing_up_baseline_is_an_absolute_difference(tm
         st.insert_many(recs)
     md = write_report(tmp_path / "b.sqlite", tmp_path / "o", n_boot=100).report_md.read_text()
     paired = md.split("## Paired comparisons")[1].split("\n## ")[0]
-    row = [ln for ln in paired.splitlines() if ln.startswith("| Fixed serpenoid |")]
+    row = [ln for ln in paired.splitlines() if ln.startswith("| Fixed serpenoid (tuned nominal) |")]
     assert len(row) == 1, paired
     # +4 cm/s in all 6 pairs; exact sign-flip p = 2/64, Holm over the 2 tests with pairs
     # (success: all differences 0, p = 1): max(2 * 2/64, 1) = 1 for success, 2 * 2/64 for speed
@@ -306,7 +306,7 @@ def test_paired_table_cells_carry_their_n_absolute_units_and_holm_adjusted_p(tmp
     md = write_report(path, tmp_path / "o", n_boot=200).report_md.read_text()
     paired = md.split("## Paired comparisons")[1].split("\n## ")[0]
     assert "Holm-adjusted over all 5 tests" in paired
-    row = next(ln for ln in paired.splitlines() if ln.startswith("| Fixed serpenoid |"))
+    row = next(ln for ln in paired.splitlines() if ln.startswith("| Fixed serpenoid (tuned nominal) |"))
     cells = [c.strip() for c in row.strip("|").split("|")][1:]
     assert cells[0].startswith("+66.7 pp [") and cells[0].endswith("(n=6, p_Holm=0.38)")
     # speed: +1 cm/s in absolute units, and the relative change because the baseline is positive
@@ -317,7 +317,7 @@ def test_paired_table_cells_carry_their_n_absolute_units_and_holm_adjusted_p(tmp
     assert "*" not in row
     # Table 1 cells carry their own n: cost and slip over the fixed gait's 2 successes
     t1 = md.split("## Table 1")[1].split("\n## ")[0]
-    fixed = next(ln for ln in t1.splitlines() if ln.startswith("| Fixed serpenoid |"))
+    fixed = next(ln for ln in t1.splitlines() if ln.startswith("| Fixed serpenoid (tuned nominal) |"))
     # success and speed over all 6, cost and slip over 2, latency absent (n=0)
     assert fixed.count("(n=6)") == 2 and fixed.count("(n=2)") == 2 and fixed.count("(n=0)") == 1
 

@@ -55,7 +55,9 @@ __all__ = [
 
 PAPER_CONTROLLERS = ("fixed", "impedance", "recurrent", "gano", "gano_no_pressure")
 CONTROLLER_LABELS = {
-    "fixed": "Fixed serpenoid",
+    "fixed": "Fixed serpenoid (tuned nominal)",
+    "fixed_open_space": "Fixed, open-space default (reference row)",
+    "steering": "Steering baseline (pressure imbalance)",
     "impedance": "Impedance-only adaptive",
     "recurrent": "Recurrent policy",
     "gano": "Proposed neural operator",

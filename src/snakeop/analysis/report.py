@@ -34,6 +34,7 @@ separately: one solve labels several windows when the student follows it.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -42,6 +43,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from snakeop.analysis.ceiling import CeilingTable, load_ceiling
 from snakeop.analysis.figures import (
     CONTROLLER_LABELS,
     PAPER_CONTROLLERS,
@@ -557,9 +559,85 @@ def _acceptance_lines(acc: Mapping[str, float], source: str) -> list[str]:
             f"{_fmt(100 * acc['window_acceptance'], 1)} |", ""]
 
 
+def _row_time_limit(r: Mapping[str, Any]) -> float:
+    cfg = r.get("config")
+    if isinstance(cfg, str):
+        try:
+            cfg = json.loads(cfg)
+        except ValueError:
+            cfg = None
+    loop = cfg.get("loop", {}) if isinstance(cfg, Mapping) else {}
+    return as_float(loop.get("time_limit_s"))
+
+
+def passable_cells(rows: Sequence[Mapping[str, Any]], table: CeilingTable) -> list[Mapping[str, Any] | None]:
+    """The ceiling row of each traversal's scene cell (None where the table has no such cell).
+
+    A cell is fixture × κ × μ (× bend radius for elbows); payload, sensor condition and
+    disturbances are not factors of the table.
+    """
+    out = []
+    for r in rows:
+        rb = as_float(r.get("bend_radius_m"))
+        row = table.lookup(str(r["fixture"]), float(r["clearance"]), float(r["friction"]),
+                           rb if math.isfinite(rb) else None)
+        out.append(row)
+    return out
+
+
+def ceiling_summary(rows: Sequence[Mapping[str, Any]], table: CeilingTable, *, n_boot: int = 2000,
+                    seed: int = 0) -> dict[str, Any]:
+    """Success over passable cells and speed as a fraction of each cell's ceiling, per controller.
+
+    Only traversals whose time limit equals the table's (the cells were judged under it)
+    count; the ceiling speed of a passable cell is its exit distance ÷ the best gait's time
+    to the exit.
+
+    Returns:
+        ``{"n_rows", "n_matched", "n_passable", "controllers": {name: {...}}}`` with, per
+        controller, ``n`` (traversals in passable cells), ``success_pct`` (+ ``_lo``/``_hi``),
+        ``speed_frac`` (+ CI) and ``n_speed``.
+    """
+    cells = passable_cells(rows, table)
+    match = [(r, c) for r, c in zip(rows, cells)
+             if c is not None and c.status == "ok" and math.isclose(_row_time_limit(r), c.time_limit_s, rel_tol=1e-9)]
+    pas = [(r, c) for r, c in match if c.passable]
+    out: dict[str, Any] = {"n_rows": len(rows), "n_matched": len(match), "n_passable": len(pas), "controllers": {}}
+    for ctrl in order_controllers({str(r["controller"]) for r, _ in pas}):
+        rc = [(r, c) for r, c in pas if str(r["controller"]) == ctrl]
+        m, lo, hi, n = bootstrap_mean_ci([100.0 * as_float(r.get("success")) for r, _ in rc], n_boot=n_boot, seed=seed)
+        fr = [as_float(r.get("speed_m_s")) / (c.length_m / c.time_to_exit_s) for r, c in rc
+              if math.isfinite(c.time_to_exit_s) and c.time_to_exit_s > 0]
+        fm, flo, fhi, fn = bootstrap_mean_ci(fr, n_boot=n_boot, seed=seed)
+        out["controllers"][ctrl] = dict(n=len(rc), success_pct=m, success_pct_lo=lo, success_pct_hi=hi,
+                                        speed_frac=fm, speed_frac_lo=flo, speed_frac_hi=fhi, n_speed=fn)
+    return out
+
+
+def _ceiling_lines(rows: Sequence[Mapping[str, Any]], table: CeilingTable, n_boot: int, seed: int) -> list[str]:
+    summ = ceiling_summary(rows, table, n_boot=n_boot, seed=seed)
+    lines = ["## Over passable cells (the reachable ceiling)", ""]
+    if not summ["n_matched"]:
+        return lines + ["No traversal matches a cell of the ceiling table under the table's time limit "
+                        "(the shipped table is for the paper preset: 60 s, 1 m exit).", ""]
+    scen = {(r["scenario_id"], r["seed"]) for r, c in zip(rows, passable_cells(rows, table)) if c is not None}
+    lines += [f"{summ['n_passable']} of {summ['n_matched']} traversals ({100 * summ['n_passable'] / summ['n_matched']:.1f}%) "
+              f"are in cells a privileged search passes (`snakeop ceiling`, {len(table)} cells; {len(scen)} scenarios "
+              "looked up). Success over those cells, and speed as a fraction of each cell's ceiling speed "
+              "(exit distance ÷ the best gait's time to the exit); a controller's failure elsewhere is physics.", "",
+              "| Controller | n | Success over passable cells (%) | Speed ÷ ceiling speed (n) |", "|---|---|---|---|"]
+    for ctrl, d in summ["controllers"].items():
+        lab = CONTROLLER_LABELS.get(canonical_controller(ctrl), ctrl) + (" (reference)" if is_reference(ctrl) else "")
+        lines.append(f"| {lab} | {d['n']} | {_fmt(d['success_pct'], 1)} [{_fmt(d['success_pct_lo'], 1)}, "
+                     f"{_fmt(d['success_pct_hi'], 1)}] | {_fmt(d['speed_frac'], 2)} [{_fmt(d['speed_frac_lo'], 2)}, "
+                     f"{_fmt(d['speed_frac_hi'], 2)}] (n={d['n_speed']}) |")
+    return lines + [""]
+
+
 def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference: bool = True,
                  campaign: str | None = None, focus: str | None = None, n_boot: int = 2000,
-                 seed: int = 0, dataset: str | Path | None = None) -> ReportResult:
+                 seed: int = 0, dataset: str | Path | None = None,
+                 ceiling: CeilingTable | str | Path | None = None) -> ReportResult:
     """Write Table 1, the figures and ``report.md`` for a results store.
 
     Args:
@@ -573,6 +651,8 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
         seed: bootstrap seed.
         dataset: a target dataset whose label acceptance the report adds (per label and
             per window).
+        ceiling: the reachable-ceiling table (a `CeilingTable` or a CSV path; default the
+            shipped one): success over passable cells and speed as a fraction of the ceiling.
 
     The store is opened read-only (``ResultsStore(path, readonly=True)``): the report
     never writes its input.
@@ -630,6 +710,9 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
     else:
         lines += ["## Paired comparisons", "",
                   "No operator controller (canonical name `gano`) in the store, or no baseline: comparisons skipped.", ""]
+    table = ceiling if isinstance(ceiling, CeilingTable) else load_ceiling(ceiling)
+    if len(table):
+        lines += _ceiling_lines(rows, table, n_boot, seed)
     if paper_reference:
         lines += _paper_lines(rows)
     if dataset is not None:
