@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 
+from snakeop.analysis.report import dataset_acceptance
 from snakeop.cli._common import backend_arguments, writable_dir
-from snakeop.experiments.targets import TargetsConfig
 from snakeop.experiments.targets import TargetsConfig, generate_targets
 from snakeop.operator.dataset import DatasetReader
 
@@ -33,9 +34,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-
     d = TargetsConfig()
     tc = replace(d.teacher_config, horizon_s=args.horizon, skip_s=min(d.teacher_config.skip_s, 0.3 * args.horizon),
                  population=args.population, iterations=args.iterations, seed=args.seed)
@@ -47,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     res = generate_targets(args.out, cfg, backend=args.backend, workers=args.workers, address=args.address,
                            progress=progress)
     rd = DatasetReader(args.out)
-    res.update(total_samples=rd.n_samples, accepted_samples=rd.n_accepted)
+    # windows and labels counted apart: a followed label contributes many windows
+    res.update(total_windows=rd.n_samples, accepted_windows=rd.n_accepted, acceptance=dataset_acceptance(args.out))
     print(json.dumps(res, indent=2))
     return 0
