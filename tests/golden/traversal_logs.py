@@ -1,0 +1,115 @@
+"""Golden hashes of short traversals' logs, recorded before the per-tick speed work.
+
+``traversal_logs.json`` holds one SHA-256 per log array (timing columns excluded: they
+are wall clock) of a few short closed-loop traversals that go through every per-tick
+path the speed work touched: the rig's apply/observe/truth and motor model, the loop's
+logging, the gait pipeline (supervisor, corrected gait, impedance map, projection with
+OSQP solves), with disturbances that write commands, physics and sensors. The hashes
+were recorded at commit 76e012e, before the round-2 speed changes, so
+``tests/test_bench_golden.py`` proves the logs are bit-identical after them.
+Regenerate only when behaviour is meant to change (a new MuJoCo version, a new default):
+
+    PYTHONPATH=src python tests/golden/traversal_logs.py --write
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.control.projection import CommandProjector, ProjectionConfig
+from snakeop.control.registry import make_controller
+from snakeop.core.spec import SnakeSpec
+from snakeop.dynamics.disturbances import ActuatorHeating, DisabledModule, LoadPush, Spikes, YawImpulse
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
+
+GOLDEN = Path(__file__).with_suffix(".json")
+TIMING_KEYS = ("step_time", "time_field", "time_inference", "time_projection")
+
+
+def cases() -> dict[str, dict]:
+    """Name -> scene, controller, disturbances, duration of each recorded traversal."""
+    return {
+        "straight_fixed": dict(scene=dict(fixture="straight", clearance=1.4, length_m=2.0),
+                               controller="fixed", disturbances=(), time_limit_s=2.0),
+        "rubble_impedance": dict(scene=dict(fixture="rubble", clearance=1.2, length_m=2.0),
+                                 controller="impedance",
+                                 disturbances=(YawImpulse(start_s=0.5, end_s=0.8),
+                                               LoadPush(start_s=1.0, end_s=1.3)),
+                                 time_limit_s=2.0),
+        "elbow_gano": dict(scene=dict(fixture="elbow", clearance=1.2, length_m=2.0),
+                           controller="gano",
+                           disturbances=(ActuatorHeating(extra_heat_w=20.0),
+                                         Spikes(channel="pressure", rate_hz=4.0),
+                                         DisabledModule(start_s=1.0, link=4, mode="dead_sensor")),
+                           time_limit_s=3.0),
+        "tray_gano_locked": dict(scene=dict(fixture="tray", clearance=1.05, length_m=2.0),
+                                 controller="gano",
+                                 disturbances=(DisabledModule(start_s=0.5, link=6, mode="locked"),),
+                                 time_limit_s=2.0),
+    }
+
+
+def log_hashes(case: dict) -> dict[str, str]:
+    scene = build_scene(SceneParams(**case["scene"]))
+    rig = Rig(scene, seed=3, disturbances=case["disturbances"])
+    ctrl = make_controller(case["controller"], scene.snake)
+    tr = run_traversal(rig, ctrl, config=LoopConfig(time_limit_s=case["time_limit_s"]), seed=3)
+    out = {k: hashlib.sha256(np.ascontiguousarray(v).tobytes()).hexdigest()
+           for k, v in sorted(tr.log.items()) if k not in TIMING_KEYS}
+    out["_energy_j"] = repr(tr.meta["energy_j"])
+    out["_n_ticks"] = str(len(tr.log["t"]))
+    return out
+
+
+def projection_hashes(solver: str, n_ticks: int = 1500) -> dict[str, str]:
+    """Hashes of the commands, sources and iteration counts of the projection benchmark's ticks.
+
+    The ticks come from ``benchmarks/projection.py`` (a random walk in which the clearance
+    binds on about a third of the ticks, so OSQP and the active-set method really run).
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    try:
+        import projection as bench_projection  # the benchmark script's tick generator
+    finally:
+        sys.path.pop(0)
+    spec = SnakeSpec()
+    pr = CommandProjector(spec, config=ProjectionConfig(solver=solver))
+    res = [pr.project(**tk) for tk in bench_projection.make_ticks(spec, n_ticks, 0)]
+    h = lambda b: hashlib.sha256(b).hexdigest()  # noqa: E731
+    return {"q_cmd": h(np.stack([r.q_cmd for r in res]).tobytes()),
+            "source": h(" ".join(r.source for r in res).encode()),
+            "slack": h(np.stack([r.slack for r in res]).tobytes()),
+            "lateral_m": h(np.stack([np.full(spec.n_links + 1, np.nan) if r.lateral_m is None else r.lateral_m
+                                     for r in res]).tobytes()),
+            "half_width_m": h(np.array([np.nan if r.half_width_m is None else r.half_width_m
+                                        for r in res]).tobytes()),
+            "iterations": h(np.array([r.iterations for r in res], dtype=np.int64).tobytes()),
+            "_n_solved": str(sum(r.source != "closed_form" for r in res))}
+
+
+def all_hashes() -> dict[str, dict[str, str]]:
+    got = {name: log_hashes(c) for name, c in cases().items()}
+    got.update({f"projection_{s}": projection_hashes(s) for s in ("osqp", "active_set")})
+    return got
+
+
+def main() -> int:
+    got = all_hashes()
+    if "--write" in sys.argv:
+        GOLDEN.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
+        return 0
+    want = json.loads(GOLDEN.read_text())
+    bad = [(n, k) for n in want for k in want[n] if got[n].get(k) != want[n][k]]
+    print("OK" if not bad else f"differ: {bad}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,37 @@
+"""The per-tick speed work changes no result: logs and projections are bit-identical.
+
+The golden hashes in ``tests/golden/traversal_logs.json`` were recorded before the
+round-2 speed changes (see that directory's ``traversal_logs.py``): four short
+closed-loop traversals (fixed, impedance and GANO controllers; straight, rubble, elbow
+and tray; disturbances acting on commands, physics and sensors) and the projection
+benchmark's ticks through OSQP and the active-set method.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent / "golden"))
+import traversal_logs as golden  # noqa: E402
+
+WANT = json.loads(golden.GOLDEN.read_text())
+
+
+@pytest.mark.parametrize("name", sorted(golden.cases()))
+def test_traversal_log_is_bit_identical(name):
+    got = golden.log_hashes(golden.cases()[name])
+    want = WANT[name]
+    assert sorted(got) == sorted(want)
+    assert [k for k in want if got[k] != want[k]] == []
+
+
+@pytest.mark.parametrize("solver", ["osqp", "active_set"])
+def test_projection_is_bit_identical(solver):
+    got = golden.projection_hashes(solver)
+    want = WANT[f"projection_{solver}"]
+    assert int(want["_n_solved"]) > 300  # the solver really runs on these ticks
+    assert [k for k in want if got[k] != want[k]] == []
