@@ -88,6 +88,8 @@ def run_traversal(rig: Rig, controller: Controller, *, config: LoopConfig = Loop
     n_max = int(round(config.time_limit_s / dt))
     nj, nl, ns = sp.n_joints, sp.n_links, len(sp.strip_names)
     log = _alloc(n_max, nj, nl, ns, config.log_sensors)
+    record = _recorder(log, config.log_sensors)
+    log_obs = config.log_sensors
     exit_s = rig.exit_distance_m
     referee = Referee(config.referee, exit_s=exit_s, dt=dt)
     n = 0
@@ -99,7 +101,7 @@ def run_traversal(rig: Rig, controller: Controller, *, config: LoopConfig = Loop
         rig.apply(cmd)
         obs_next = rig.observe()
         tr = rig.truth()
-        _record(log, n, tr, cmd, rig, obs if config.log_sensors else None, t_ctrl, controller.timing())
+        record(n, tr, cmd, rig, obs if log_obs else None, t_ctrl, controller.timing())
         obs = obs_next
         if progress is not None and n % 80 == 0:
             progress(tr["t"])
@@ -159,40 +161,65 @@ def _alloc(n: int, nj: int, nl: int, ns: int, sensors: bool) -> dict[str, np.nda
     return log
 
 
-def _record(log: dict, n: int, tr: dict, cmd: Command, rig: Rig, obs, t_ctrl: float, timing: dict) -> None:
-    log["t"][n] = tr["t"]
-    log["head_s"][n] = tr["head_s"]
-    log["head_lat"][n] = tr["head_lat"]
-    log["head_xy"][n] = tr["head_xy"]
-    log["heading_err"][n] = tr["head_heading_err"]
-    log["z"][n] = tr["z"]
-    log["q"][n] = tr["q"]
-    log["qd"][n] = tr["qd"]
-    log["q_cmd"][n] = rig.commanded
-    log["stiffness"][n] = rig.stiffness
-    log["tau"][n] = tr["tau"]
-    log["current"][n] = tr["current"]
-    log["elec_power"][n] = tr["elec_power"]
-    log["slip_speed"][n] = tr["slip_speed"]
-    log["long_slip"][n] = tr["long_slip"]
-    log["wall_force"][n] = tr["wall_force"]
-    log["floor_force"][n] = tr["floor_force"]
-    log["pressure"][n] = tr["pressure"]
-    log["temp_c"][n] = tr["temp_c"]
-    log["link_pose"][n] = rig.link_poses()
-    info = cmd.info
-    for key in ("amp_corr", "phase_corr", "stiff_corr", "sat_active"):
-        if key in info:
-            log[key][n] = info[key]
-    log["proj_active"][n] = bool(info.get("proj_active", False))
-    log["current_limit"][n] = bool(info.get("current_limit", False))
-    log["step_time"][n] = t_ctrl
-    log["time_field"][n] = timing.get("field", 0.0)
-    log["time_inference"][n] = timing.get("inference", 0.0)
-    log["time_projection"][n] = timing.get("projection", 0.0)
-    if obs is not None:
-        log["obs_q"][n] = obs.q
-        log["obs_qd"][n] = obs.qd
-        log["obs_current"][n] = obs.current
-        log["obs_accel"][n] = obs.accel
-        log["obs_pressure"][n] = obs.pressure
+def _recorder(log: dict[str, np.ndarray], sensors: bool) -> Callable[..., None]:
+    """``record(n, tr, cmd, rig, obs, t_ctrl, timing)``: write tick ``n`` into ``log``.
+
+    The log arrays are bound once per traversal (closure cells, not a dict lookup per
+    column per tick); the values written are exactly those of the ground truth, the
+    command's info, the controller's timing and (``sensors``) the observation.
+    """
+    t_, head_s, head_lat, head_xy, heading_err, z = (log[k] for k in ("t", "head_s", "head_lat", "head_xy",
+                                                                       "heading_err", "z"))
+    q_, qd_, q_cmd, stiffness, tau, current, elec_power = (log[k] for k in ("q", "qd", "q_cmd", "stiffness", "tau",
+                                                                           "current", "elec_power"))
+    slip, long_slip, wall, floor, pressure, temp_c, link_pose = (log[k] for k in (
+        "slip_speed", "long_slip", "wall_force", "floor_force", "pressure", "temp_c", "link_pose"))
+    corr = tuple((k, log[k]) for k in ("amp_corr", "phase_corr", "stiff_corr", "sat_active"))
+    proj_active, current_limit, step_time = log["proj_active"], log["current_limit"], log["step_time"]
+    t_field, t_inference, t_projection = log["time_field"], log["time_inference"], log["time_projection"]
+    if sensors:
+        o_q, o_qd, o_cur, o_acc, o_pres = (log[k] for k in ("obs_q", "obs_qd", "obs_current", "obs_accel",
+                                                              "obs_pressure"))
+
+    def record(n: int, tr: dict, cmd: Command, rig: Rig, obs, t_ctrl: float, timing: dict) -> None:
+        t_[n] = tr["t"]
+        head_s[n] = tr["head_s"]
+        head_lat[n] = tr["head_lat"]
+        head_xy[n] = tr["head_xy"]
+        heading_err[n] = tr["head_heading_err"]
+        z[n] = tr["z"]
+        q_[n] = tr["q"]
+        qd_[n] = tr["qd"]
+        q_cmd[n] = rig.commanded
+        stiffness[n] = rig.stiffness
+        tau[n] = tr["tau"]
+        current[n] = tr["current"]
+        elec_power[n] = tr["elec_power"]
+        slip[n] = tr["slip_speed"]
+        long_slip[n] = tr["long_slip"]
+        wall[n] = tr["wall_force"]
+        floor[n] = tr["floor_force"]
+        pressure[n] = tr["pressure"]
+        temp_c[n] = tr["temp_c"]
+        link_pose[n] = rig.link_poses()
+        info = cmd.info
+        if info:
+            for key, arr in corr:
+                if key in info:
+                    arr[n] = info[key]
+            proj_active[n] = bool(info.get("proj_active", False))
+            current_limit[n] = bool(info.get("current_limit", False))
+        # else: the preallocated False/0 already stand
+        step_time[n] = t_ctrl
+        get = timing.get
+        t_field[n] = get("field", 0.0)
+        t_inference[n] = get("inference", 0.0)
+        t_projection[n] = get("projection", 0.0)
+        if obs is not None:
+            o_q[n] = obs.q
+            o_qd[n] = obs.qd
+            o_cur[n] = obs.current
+            o_acc[n] = obs.accel
+            o_pres[n] = obs.pressure
+
+    return record

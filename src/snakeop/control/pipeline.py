@@ -210,14 +210,22 @@ class GaitPipeline(Controller):
             res = self.projector.project(q_des=q_star, q=obs.q, qd=obs.qd, q_prev=self._q_prev,
                                          stiffness=k, damping=c, w_est=corr.width_estimate_m)
             q_cmd = res.q_cmd
-            info["proj_active"] = bool(np.max(np.abs(q_cmd - q_star)) > 1e-6)
+            dq = np.subtract(q_cmd, q_star)
+            info["proj_active"] = bool(np.maximum.reduce(np.abs(dq, out=dq)) > 1e-6)  # = np.max, no wrapper
         else:
             q_cmd = q_star
         self._timing["projection"] = time.perf_counter() - t0
         self._q_prev = q_cmd
+        dpa = np.asarray(dp, dtype=float)
+        b_ph = self.bounds.phase_rad
+        ss = dpa.dot(dpa)
+        if b_ph > 0.0 and ss - ss == 0.0:  # ss finite (inf - inf and NaN - NaN are NaN)
+            # all finite: nan_to_num is a copy, and with non-zero bounds np.clip is minimum(maximum(.))
+            phase_corr = np.minimum(np.maximum(dpa, -b_ph), b_ph)
+        else:
+            phase_corr = np.clip(np.nan_to_num(dpa), -b_ph, b_ph)
         info.update(amp_corr=self.gait.amp - self.gait.params.amplitude_rad,
-                    phase_corr=np.clip(np.nan_to_num(np.asarray(dp, dtype=float)), -self.bounds.phase_rad,
-                                       self.bounds.phase_rad),
+                    phase_corr=phase_corr,
                     stiff_corr=np.log(k / self._k_nom),
                     sat_active=self.gait.saturating)
         return Command(q_target=q_cmd, stiffness=k, damping=c, info=info)

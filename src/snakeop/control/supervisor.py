@@ -171,6 +171,8 @@ class SafetySupervisor:
         r = config.neighbourhood_joints
         d = np.abs(np.arange(nj)[:, None] - np.arange(nj)[None, :]).astype(float)
         self._kernel = 0.5 * (1.0 + np.cos(np.pi * d / (r + 1))) * (d <= r)  # (joint, offender)
+        self._zeros = np.zeros(nj)
+        self._zeros_strips = np.zeros(w.shape[1])
         self.reset()
 
     def reset(self) -> None:
@@ -277,11 +279,16 @@ class SafetySupervisor:
             cur = np.abs(np.asarray(current_norm, dtype=float).reshape(-1))
             if cur.shape != (self.n,):
                 raise ValueError(f"current_norm must have shape ({self.n},), got {cur.shape}")
-            ok = np.isfinite(cur)
-            if ok.any():
-                m = float(np.max(cur[ok]))
+            if cur.dot(self._zeros) == 0.0:  # every joint finite (0 * x is NaN for NaN and inf)
+                m = float(np.maximum.reduce(cur))
                 enter, exit_ok = m > c.current_enter, m < c.current_exit
-                offenders = ok & (np.where(ok, cur, 0.0) > c.current_enter)
+                offenders = cur > c.current_enter
+            else:
+                ok = np.isfinite(cur)
+                if ok.any():
+                    m = float(np.max(cur[ok]))
+                    enter, exit_ok = m > c.current_enter, m < c.current_exit
+                    offenders = ok & (np.where(ok, cur, 0.0) > c.current_enter)
         self._update("current", dt, enter, exit_ok, offenders, t)
 
         # pressure
@@ -291,12 +298,20 @@ class SafetySupervisor:
             p = np.asarray(pressure_norm, dtype=float).reshape(-1)
             if p.shape != (len(self._strip_joints),):
                 raise ValueError(f"pressure_norm must have shape ({len(self._strip_joints)},), got {p.shape}")
-            pmax, share, k = peak_strip_load(p)
+            finite = p.size > 0 and p.dot(self._zeros_strips) == 0.0
+            if finite:  # peak_strip_load's arithmetic without its NaN handling
+                p0 = np.maximum(p, 0.0)
+                k = int(p0.argmax())
+                tot = float(np.add.reduce(p0))
+                pmax = float(p0[k])
+                share = pmax / tot if tot > 0.0 else 0.0
+            else:
+                pmax, share, k = peak_strip_load(p)
             if k >= 0:
                 enter = pmax > c.pressure_enter or (pmax >= c.share_min_load and share > c.share_enter)
                 exit_ok = pmax < c.pressure_exit and (share < c.share_exit or pmax < c.share_min_load)
                 offenders = np.zeros(self.n, dtype=bool)
-                pp = np.where(np.isfinite(p), p, 0.0)
+                pp = p if finite else np.where(np.isfinite(p), p, 0.0)
                 hot = np.flatnonzero(pp > c.pressure_enter)
                 for s_idx in (hot if hot.size else [k]):
                     offenders[self._strip_joints[s_idx]] = True

@@ -115,6 +115,17 @@ class Rig:
         act = sp.actuator
         self._k_lo, self._k_hi = act.stiffness_range_nm_per_rad
         self._c_lo, self._c_hi = act.damping_range_nms_per_rad
+        self._zeros_j = np.zeros(sp.n_joints)
+        s = sp.sensors
+        nj, nl, ns = sp.n_joints, sp.n_links, len(sp.strip_names)
+        self._noise_scale = np.concatenate([np.full(nj, s.velocity_noise_rad_s), np.full(nj, s.current_noise_a),
+                                            np.full(3 * nl, s.accel_noise_m_s2), np.full(ns, s.pressure_noise_n)])
+        self._noise = np.empty_like(self._noise_scale)
+        self._noise_accel_end = 2 * nj + 3 * nl
+        self._p_safe = s.max_safe_skin_load_n
+        self._head_body = int(self.link_body_ids[0])
+        cls = np.where(self.geom_is_obstacle, 1, 0) | np.where(self.geom_is_floor, 2, 0)
+        self._geom_class = None if cls[self.link_geom_ids].any() else cls
 
     def reset(self, *, seed: int | None = None) -> Observation:
         """Back to the initial state; re-seed noise, drift, offsets and disturbances."""
@@ -163,21 +174,23 @@ class Rig:
         sp = self.spec
         nj = sp.n_joints
         lim = sp.joint_limit_rad
+        zeros = self._zeros_j
         q_t = np.array(command.q_target, dtype=float).reshape(nj)  # always a fresh copy
-        if not np.isfinite(q_t).all():
+        if q_t.dot(zeros) != 0.0:  # 0 * x is 0 for every finite x, NaN for NaN and inf
             bad = ~np.isfinite(q_t)
             q_t[bad] = self._last_cmd[bad]
         np.minimum(np.maximum(q_t, -lim, out=q_t), lim, out=q_t)
         k = np.array(command.stiffness, dtype=float).reshape(nj)
-        if not np.isfinite(k).all():
+        if k.dot(zeros) != 0.0:
             k[~np.isfinite(k)] = sp.actuator.stiffness_nm_per_rad
         c = np.array(command.damping, dtype=float).reshape(nj)
-        if not np.isfinite(c).all():
+        if c.dot(zeros) != 0.0:
             c[~np.isfinite(c)] = sp.actuator.damping_nms_per_rad
         for dist in self.disturbances:
             dist.command(q_t, k, self, self.t)
         self.set_gains(k, c)
-        tl = self.motor.torque_limit()
+        motor = self.motor
+        tl = motor.torque_limit_view()
         np.negative(tl, out=self._frc_lo)
         self._frc_hi[:] = tl
         self._ctrl[:] = q_t
@@ -188,15 +201,15 @@ class Rig:
                 dist.physics(self, self.t)
         mujoco.mj_step(self.model, self.data, nstep=sp.substeps)
         self.n_ticks += 1
-        self.t = self.n_ticks * sp.control_period_s
+        dt = sp.control_period_s
+        self.t = self.n_ticks * dt
         # drive electrics and heating at the control rate
-        tau = self._act_force
-        qd = self._qvel[self._dsl]
-        power, i = self.motor.electrical_power(tau, qd)
-        self.energy_j += float(power.sum()) * sp.control_period_s
+        power, i = motor.electrical_power(self._act_force, self._qvel[self._dsl])
+        p_sum = float(np.add.reduce(power))  # = power.sum(), without the method's wrapper
+        self.energy_j += p_sum * dt
         self._current = i
-        self._elec_power = float(power.sum())
-        self.motor.advance(i, sp.control_period_s)
+        self._elec_power = p_sum
+        motor.advance(i, dt)
 
     @property
     def stiffness(self) -> np.ndarray:
@@ -216,24 +229,35 @@ class Rig:
     # ---- sensing -----------------------------------------------------------------
     def observe(self) -> Observation:
         """The sensor streams at the current tick (never ground truth)."""
-        sp, s = self.spec, self.spec.sensors
+        sp = self.spec
         rng = self.rng
         q_true = self._qpos[self._qsl]
         qd_true = self._qvel[self._dsl]
         quantum = self._quantum
-        q = np.round((q_true + self.enc_drift * self.t) / quantum) * quantum
+        q = np.multiply(self.enc_drift, self.t)
+        q += q_true
+        q /= quantum
+        np.rint(q, out=q)  # = np.round(., 0): round half to even
+        q *= quantum
         current = self.motor.current(self._act_force, qd_true)
         sd = self._sensordata
-        accel = sd[self.acc_slice].reshape(sp.n_links, 3).copy()
-        pressure = sd[self.touch_slice] + self.strip_offset
+        accel = sd[self.acc_slice].reshape(sp.n_links, 3)
+        pressure = np.add(sd[self.touch_slice], self.strip_offset)
         if self.sensor_noise:
-            qd = qd_true + rng.normal(0.0, s.velocity_noise_rad_s, sp.n_joints)
-            current = current + rng.normal(0.0, s.current_noise_a, sp.n_joints)
-            accel += rng.normal(0.0, s.accel_noise_m_s2, accel.shape)
-            pressure = pressure + rng.normal(0.0, s.pressure_noise_n, pressure.shape)
+            # One draw for the four channels: Generator.normal(0, s, n) is 0 + s * z with
+            # z its standard normals, taken one after the other from the same stream.
+            z = rng.standard_normal(out=self._noise)
+            z *= self._noise_scale
+            z += 0.0
+            nj, na = sp.n_joints, self._noise_accel_end
+            qd = np.add(qd_true, z[:nj])
+            current += z[nj:2 * nj]
+            accel = accel + z[2 * nj:na].reshape(accel.shape)
+            pressure += z[na:]
         else:
             qd = qd_true.copy()
-        pressure = np.minimum(np.maximum(pressure, 0.0), s.max_safe_skin_load_n)  # = np.clip, NaN included
+            accel = accel.copy()
+        np.minimum(np.maximum(pressure, 0.0, out=pressure), self._p_safe, out=pressure)  # = np.clip, NaN included
         obs = Observation(t=self.t, q=q, qd=qd, current=current, accel=accel, pressure=pressure,
                           module_ok=np.ones(sp.n_links, dtype=bool))
         for dist in self.disturbances:
@@ -305,32 +329,58 @@ class Rig:
             out += np.bincount(link[sel], weights=d.efc_force[adr[sel]], minlength=n)
         return out
 
+    def _contact_normals(self) -> tuple[np.ndarray, np.ndarray]:
+        """`wall_forces` and `floor_forces` from one pass over the contacts (the same sums).
+
+        Each contact of a link with an obstacle (class 1) or the floor (class 2) goes to bin
+        ``link + n_links * (class - 1)`` of one `np.bincount`, which adds every bin's
+        weights in contact order, as the two separate sums do.
+        """
+        d, n = self.data, self.spec.n_links
+        if d.ncon == 0:
+            return np.zeros(n), np.zeros(n)
+        if self._geom_class is None:  # a link geom is itself a floor or obstacle: the general path
+            return self.wall_forces(), self.floor_forces()
+        con = d.contact
+        g = con.geom
+        adr = con.efc_address
+        L = self.geom_link[g]
+        link = np.maximum(L[:, 0], L[:, 1])  # at most one of the pair is a link where it counts
+        C = self._geom_class[g]
+        code = C[:, 0] | C[:, 1]
+        sel = (link >= 0) & (adr >= 0) & (code > 0)
+        key = (code[sel] - 1) * n
+        key += link[sel]
+        both = np.bincount(key, weights=d.efc_force[adr[sel]], minlength=2 * n)
+        return both[:n] + 0.0, both[n:] + 0.0  # = zeros(n) + sum, as the single-class path adds
+
     def truth(self) -> dict[str, np.ndarray | float]:
         """Ground truth at the current tick (for logs and referees only)."""
         d = self.data
         head = d.site_xpos[self.head_site, :2].copy()
-        s, lat, heading = self.scene.centreline.project_point(float(head[0]), float(head[1]))
-        R0 = d.xmat[self.link_body_ids[0]]
-        tau = self._act_force.copy()
-        qd = self._qvel[self._dsl].copy()
-        cur = getattr(self, "_current", np.zeros(self.spec.n_joints))
+        cl = self.scene.centreline
+        s, lat, heading = cl.project_point(float(head[0]), float(head[1]))
+        R0 = d.xmat[self._head_body]
+        cur = getattr(self, "_current", None)
+        vx, vy, R = self._link_velocity()
+        wall, floor = self._contact_normals()
         return {
             "t": self.t,
             "head_xy": head,
-            "head_s": float(s) - self.scene.centreline.s_start_head,
+            "head_s": float(s) - cl.s_start_head,
             "head_lat": float(lat),
             "head_heading_err": _wrap(math.atan2(R0[3], R0[0]) - heading),
             "q": self._qpos[self._qsl].copy(),
-            "qd": qd,
-            "tau": tau,
-            "current": np.asarray(cur).copy(),
+            "qd": self._qvel[self._dsl].copy(),
+            "tau": self._act_force.copy(),
+            "current": np.zeros(self.spec.n_joints) if cur is None else np.array(cur),
             "elec_power": getattr(self, "_elec_power", 0.0),
-            "slip_speed": self.slip_speed(),
-            "long_slip": self.long_slip_velocity(),
-            "wall_force": self.wall_forces(),
-            "floor_force": self.floor_forces(),
+            "slip_speed": np.abs(vx * R[:, 1] + vy * R[:, 4]),  # = slip_speed()
+            "long_slip": vx * R[:, 0] + vy * R[:, 3],  # = long_slip_velocity()
+            "wall_force": wall,
+            "floor_force": floor,
             "pressure": self._sensordata[self.touch_slice].copy(),
-            "temp_c": self.motor.temp_c.copy(),
+            "temp_c": np.array(self.motor.temp_c),  # a writeable copy
             "z": float(d.qpos[self.root_qadr[2]]),
         }
 

@@ -29,6 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+try:  # np.clip's own ufunc, without the Python dispatch around it (the same result, bit for bit)
+    from numpy._core.umath import clip as _uclip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _uclip
+
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
@@ -366,31 +371,49 @@ class CorrectedGait:
             raise ValueError(f"dt={dt!r} must be a positive finite number (s)")
         p = self.params
         w = p.omega_rad_s if omega_rad_s is None or not math.isfinite(omega_rad_s) else max(0.0, omega_rad_s)
-        da = np.clip(_clean(delta_amp, self.n, "delta_amp"), -self.max_delta_amp, self.max_delta_amp)
-        dp = np.clip(_clean(delta_phase, self.n, "delta_phase"), -self.max_delta_phase, self.max_delta_phase)
-        a_target = p.amplitude_rad + da
+        # np.clip's ufunc called directly, in place on fresh arrays: the same arithmetic,
+        # without the Python dispatch (docs/performance.md)
+        clip = _uclip
+        da = clip(_clean(delta_amp, self.n, "delta_amp"), -self.max_delta_amp, self.max_delta_amp)
+        dp = _clean(delta_phase, self.n, "delta_phase")
+        clip(dp, -self.max_delta_phase, self.max_delta_phase, out=dp)
+        a_target = da
+        a_target += p.amplitude_rad
         if amp_scale is not None:
             sc = np.asarray(amp_scale, dtype=float)
-            a_target = a_target * np.clip(np.where(np.isfinite(sc), sc, 1.0), 0.0, 1.0)
-        np.clip(a_target, 0.0, self.max_amplitude_rad, out=a_target)
+            sc = np.where(np.isfinite(sc), sc, 1.0)
+            a_target = a_target * clip(sc, 0.0, 1.0, out=sc if sc.ndim else None)
+        clip(a_target, 0.0, self.max_amplitude_rad, out=a_target)
         step_a = self.max_amp_rate * dt
-        self.amp += np.clip(a_target - self.amp, -step_a, step_a)
-        psi_target = self._i * (p.phase_lag_rad + dp)
+        a_target -= self.amp
+        self.amp += clip(a_target, -step_a, step_a, out=a_target)
+        dp += p.phase_lag_rad
+        psi_target = np.multiply(self._i, dp, out=dp)
         step_p = self.max_phase_rate * dt
         # only psi mod 2 pi matters: move each joint's phase along the shorter way round,
         # so a lag change reaches the tail (i * dphi, many radians) in at most pi / rate
-        err = (psi_target - self.psi + math.pi) % _TWO_PI - math.pi
-        self.psi += np.clip(err, -step_p, step_p)
+        err = psi_target
+        err -= self.psi
+        err += math.pi
+        np.remainder(err, _TWO_PI, out=err)
+        err -= math.pi
+        self.psi += clip(err, -step_p, step_p, out=err)
         if offsets is None:
             b_target = self._b_nominal
         else:
             b_target = np.clip(_clean(offsets, self.n, "offsets"), -self.limits.limit_rad, self.limits.limit_rad)
         step_b = self.max_offset_rate * dt
-        self.offsets += np.clip(b_target - self.offsets, -step_b, step_b)
+        db = np.subtract(b_target, self.offsets)
+        self.offsets += clip(db, -step_b, step_b, out=db)
         self.base_phase = (self.base_phase + w * dt) % _TWO_PI
         self.t += dt
         self.q_star = self._output()
-        self.qd_ff = sat_derivative(self._x, self.limits) * self.amp * w * np.cos(self.base_phase + self.psi)
+        qd = sat_derivative(self._x, self.limits)
+        qd *= self.amp
+        qd *= w
+        th = np.add(self.base_phase, self.psi)
+        qd *= np.cos(th, out=th)
+        self.qd_ff = qd
         return self.q_star.copy()
 
 

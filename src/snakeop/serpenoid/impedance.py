@@ -18,6 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+try:  # np.clip's own ufunc, without the Python dispatch around it (the same result, bit for bit)
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _clip
+
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.spec import SnakeSpec
 
@@ -90,13 +95,28 @@ class ImpedanceMap:
             the spec's ranges.
         """
         dk = np.asarray(delta_k, dtype=float)
-        dk = np.clip(np.where(np.isnan(dk), 0.0, dk), -self.max_delta_k, self.max_delta_k)
-        k = self.k0 * np.exp(self.config.alpha * dk)
+        if dk.ndim == 0:  # a scalar: the plain formulas (the in-place ones below need arrays)
+            dk = np.clip(np.where(np.isnan(dk), 0.0, dk), -self.max_delta_k, self.max_delta_k)
+            k = self.k0 * np.exp(self.config.alpha * dk)
+            if stiffness_scale is not None:
+                sc = np.asarray(stiffness_scale, dtype=float)
+                k = k * np.clip(np.where(np.isfinite(sc), sc, 1.0), 0.0, 1e3)
+            k = np.clip(k, *self.k_range)
+            return k, np.clip(self._two_zeta_sqrt_j * np.sqrt(k), *self.c_range)
+        dk = np.where(np.isnan(dk), 0.0, dk)
+        _clip(dk, -self.max_delta_k, self.max_delta_k, out=dk)
+        dk *= self.config.alpha
+        k = np.exp(dk, out=dk)
+        k *= self.k0
         if stiffness_scale is not None:
             sc = np.asarray(stiffness_scale, dtype=float)
-            k = k * np.clip(np.where(np.isfinite(sc), sc, 1.0), 0.0, 1e3)
-        k = np.clip(k, *self.k_range)
-        c = np.clip(self._two_zeta_sqrt_j * np.sqrt(k), *self.c_range)
+            sc = np.where(np.isfinite(sc), sc, 1.0)
+            k = k * _clip(sc, 0.0, 1e3, out=sc)
+        lo, hi = self.k_range
+        _clip(k, lo, hi, out=k)
+        c = np.sqrt(k)
+        c *= self._two_zeta_sqrt_j
+        _clip(c, *self.c_range, out=c)
         return k, c
 
     def damping_ratio_of(self, stiffness: np.ndarray, damping: np.ndarray) -> np.ndarray:
