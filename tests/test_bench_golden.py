@@ -35,3 +35,11 @@ def test_projection_is_bit_identical(solver):
     want = WANT[f"projection_{solver}"]
     assert int(want["_n_solved"]) > 300  # the solver really runs on these ticks
     assert [k for k in want if got[k] != want[k]] == []
+
+
+def test_components_are_bit_identical():
+    """Gait (saturating and not), impedance map, supervisor, projection box, motor model on random inputs."""
+    got = golden.component_hashes()
+    want = WANT["components"]
+    assert sorted(got) == sorted(want)
+    assert [k for k in want if got[k] != want[k]] == []

@@ -4,8 +4,10 @@
 are wall clock) of a few short closed-loop traversals that go through every per-tick
 path the speed work touched: the rig's apply/observe/truth and motor model, the loop's
 logging, the gait pipeline (supervisor, corrected gait, impedance map, projection with
-OSQP solves), with disturbances that write commands, physics and sensors. The hashes
-were recorded at commit 76e012e, before the round-2 speed changes, so
+OSQP solves), with disturbances that write commands, physics and sensors; then the projection
+benchmark's ticks (OSQP and the active-set method) and the per-tick components on
+random inputs that reach their rare branches (`component_hashes`). The hashes were
+recorded from the code of commit 76e012e, before the round-2 speed changes, so
 ``tests/test_bench_golden.py`` proves the logs are bit-identical after them.
 Regenerate only when behaviour is meant to change (a new MuJoCo version, a new default):
 
@@ -14,6 +16,7 @@ Regenerate only when behaviour is meant to change (a new MuJoCo version, a new d
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sys
@@ -24,10 +27,13 @@ import numpy as np
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.projection import CommandProjector, ProjectionConfig
 from snakeop.control.registry import make_controller
+from snakeop.control.supervisor import SafetySupervisor
 from snakeop.core.spec import SnakeSpec
+from snakeop.dynamics.actuator import MotorModel
 from snakeop.dynamics.disturbances import ActuatorHeating, DisabledModule, LoadPush, Spikes, YawImpulse
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
 
 GOLDEN = Path(__file__).with_suffix(".json")
 TIMING_KEYS = ("step_time", "time_field", "time_inference", "time_projection")
@@ -94,9 +100,67 @@ def projection_hashes(solver: str, n_ticks: int = 1500) -> dict[str, str]:
             "_n_solved": str(sum(r.source != "closed_form" for r in res))}
 
 
+def component_hashes(n_ticks: int = 1500) -> dict[str, str]:
+    """The per-tick components on random inputs that reach their rare branches.
+
+    The gait beyond its saturation knee, NaN and inf corrections and amplitude scales;
+    impedance corrections and stiffness scales with NaN/inf; the supervisor with
+    currents and pressures over its thresholds and NaN joints/strips; the projection's
+    box with zero stiffness and repaired (non-finite) inputs; the motor model warming.
+    """
+    rng = np.random.default_rng(11)
+    spec = SnakeSpec()
+    n, ns, dt = spec.n_joints, len(spec.strip_names), spec.control_period_s
+
+    def noisy(size, scale, p_bad=0.03):
+        x = rng.normal(0.0, scale, size)
+        bad = rng.random(size) < p_bad
+        x[bad] = rng.choice([np.nan, np.inf, -np.inf], int(bad.sum()))
+        return x
+
+    nominal = SerpenoidParams.from_spec(spec)
+    gaits = (CorrectedGait(spec, nominal),  # stays inside sat's knee
+             CorrectedGait(spec, dataclasses.replace(nominal, amplitude_rad=0.85)))  # often beyond it
+    imp = ImpedanceMap(spec)
+    sup = SafetySupervisor(spec)
+    motor = MotorModel(spec.actuator, n)
+    proj = CommandProjector(spec)
+    rows: dict[str, list] = {k: [] for k in ("gait", "impedance", "supervisor", "projection", "motor")}
+    for t in range(n_ticks):
+        bias = 0.4 if (t // 200) % 2 else 0.0  # alternate spells beyond and inside the knee
+        scale = None if t % 3 else noisy(n, 0.5) + 0.5
+        for gait in gaits:
+            q = gait.step(dt, noisy(n, 0.3) + bias, noisy(n, 0.5), amp_scale=scale)
+            rows["gait"] += [q, gait.qd_ff, gait.saturating]
+        k, c = imp.gains(noisy(n, 1.0), None if t % 2 else noisy(n, 2.0))
+        rows["impedance"] += [k, c]
+        k0, c0 = imp.gains(float(rng.normal()), float(rng.normal()))
+        rows["impedance"].append(np.array([k0, c0]))
+        act = sup.step(t * dt, current_norm=np.abs(noisy(n, 0.7)), pressure_norm=np.abs(noisy(ns, 0.6)),
+                       progress=float(rng.uniform(-0.2, 1.0)))
+        rows["supervisor"] += [act.amp_scale, act.stiffness_scale, np.array([act.active])]
+        stiff = np.abs(noisy(n, 20.0, 0.02))
+        stiff[rng.random(n) < 0.1] = 0.0
+        r = proj.project(q_des=noisy(n, 0.6, 0.01), q=noisy(n, 0.5, 0.01), qd=noisy(n, 1.0, 0.01),
+                         q_prev=q, stiffness=stiff, damping=np.abs(noisy(n, 0.1, 0.01)),
+                         w_est=float(rng.uniform(0.05, 0.3)) if t % 4 else None)
+        rows["projection"] += [r.q_cmd, r.box_lo, r.box_hi, r.torque_lo, r.torque_hi, r.slack,
+                               np.array([r.repaired, r.iterations])]
+        tau, qd = rng.normal(0.0, 2.0, n), rng.normal(0.0, 2.0, n)
+        motor.extra_heat_w[:] = 10.0 if (t // 100) % 2 else 0.0
+        lim = motor.torque_limit()
+        power, i = motor.electrical_power(tau, qd)
+        motor.advance(i, dt)
+        rows["motor"] += [lim, power, i, motor.current(tau, qd), motor.temp_c, motor.resistance_ohm(),
+                          motor.torque_per_amp()]
+    h = lambda arrs: hashlib.sha256(b"".join(np.asarray(a, dtype=float).tobytes() for a in arrs)).hexdigest()  # noqa: E731
+    return {k: h(v) for k, v in rows.items()}
+
+
 def all_hashes() -> dict[str, dict[str, str]]:
     got = {name: log_hashes(c) for name, c in cases().items()}
     got.update({f"projection_{s}": projection_hashes(s) for s in ("osqp", "active_set")})
+    got["components"] = component_hashes()
     return got
 
 

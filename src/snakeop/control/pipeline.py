@@ -218,8 +218,7 @@ class GaitPipeline(Controller):
         self._q_prev = q_cmd
         dpa = np.asarray(dp, dtype=float)
         b_ph = self.bounds.phase_rad
-        ss = dpa.dot(dpa)
-        if b_ph > 0.0 and ss - ss == 0.0:  # ss finite (inf - inf and NaN - NaN are NaN)
+        if b_ph > 0.0 and np.logical_and.reduce(np.isfinite(dpa), axis=None):  # = .all(), no wrapper
             # all finite: nan_to_num is a copy, and with non-zero bounds np.clip is minimum(maximum(.))
             phase_corr = np.minimum(np.maximum(dpa, -b_ph), b_ph)
         else:

@@ -300,13 +300,18 @@ def box_bounds(
     """
     h_lo = np.maximum(q_prev - rate_step_rad, -angle_limit_rad)
     h_hi = np.minimum(q_prev + rate_step_rad, angle_limit_rad)
-    ok = stiffness > _MIN_STIFFNESS_NM_PER_RAD
-    inv_k = 1.0 / np.maximum(stiffness, _MIN_STIFFNESS_NM_PER_RAD)
-    centre = q + damping * qd * inv_k
-    half = torque_max_nm * inv_k
+    inv_k = np.maximum(stiffness, _MIN_STIFFNESS_NM_PER_RAD)
+    np.divide(1.0, inv_k, out=inv_k)
+    centre = np.multiply(damping, qd)
+    centre *= inv_k
+    centre += q  # = q + c qd / k
+    half = np.multiply(torque_max_nm, inv_k)
     t_lo = centre - half
-    t_hi = centre + half
-    if not ok.all():  # the usual tick has every joint stiff: skip the two selects
+    centre += half
+    t_hi = centre
+    # the usual tick has every joint stiff: skip the two selects (min > floor = all(k > floor))
+    if not np.minimum.reduce(stiffness) > _MIN_STIFFNESS_NM_PER_RAD:
+        ok = stiffness > _MIN_STIFFNESS_NM_PER_RAD
         t_lo = np.where(ok, t_lo, -np.inf)
         t_hi = np.where(ok, t_hi, np.inf)
     b_lo = np.minimum(np.maximum(t_lo, h_lo), h_hi)
@@ -579,7 +584,7 @@ class CommandProjector:
             if shape != (self.n,):
                 raise ValueError(f"{name} must have shape ({self.n},), got {shape}")
             buf[row] = val
-        if np.isfinite(buf).all():
+        if np.logical_and.reduce(np.isfinite(buf), axis=None):  # = np.isfinite(buf).all(), without its wrapper
             repaired = False
             clean = np.minimum(np.maximum(buf, self._in_lo), self._in_hi)
             qp, qm, qdes, qdm, k, c = clean
@@ -612,13 +617,21 @@ class CommandProjector:
         excess = 0.0
         if h is not None:
             y0, jac = lateral_offsets(qm, self._link, _mask=self._mask)
-            lat = y0 + jac @ (x_clip - qm)
-            excess = float(np.max(np.abs(lat))) - h
+            lat = jac @ (x_clip - qm)
+            lat += y0  # = y0 + J dx
+            abs_lat = np.abs(lat)
+            excess = float(np.maximum.reduce(abs_lat)) - h  # = np.max, without its wrapper
             clip_ok = excess <= 0.0
         if clip_ok and self.config.closed_form_shortcut:
             # The clip solves the box-only relaxation and meets the clearance rows, so it
             # is the QP's exact optimum (without clearance rows the QP is separable).
-            return self._finish(x_clip, "closed_form", "closed_form", 0, None, h, lat, b_lo, b_hi,
+            if lat is None:
+                slack = np.zeros(self.p)
+            else:  # = _finish's max(|lat| - h, 0), reusing |lat|
+                slack = abs_lat
+                slack -= h
+                np.maximum(slack, 0.0, out=slack)
+            return self._finish(x_clip, "closed_form", "closed_form", 0, slack, h, lat, b_lo, b_hi,
                                 h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
         if self.config.solver == "active_set":
             res = self._solve_active_set(qdes, qm, x_clip, lat, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,

@@ -171,8 +171,6 @@ class SafetySupervisor:
         r = config.neighbourhood_joints
         d = np.abs(np.arange(nj)[:, None] - np.arange(nj)[None, :]).astype(float)
         self._kernel = 0.5 * (1.0 + np.cos(np.pi * d / (r + 1))) * (d <= r)  # (joint, offender)
-        self._zeros = np.zeros(nj)
-        self._zeros_strips = np.zeros(w.shape[1])
         self.reset()
 
     def reset(self) -> None:
@@ -279,7 +277,7 @@ class SafetySupervisor:
             cur = np.abs(np.asarray(current_norm, dtype=float).reshape(-1))
             if cur.shape != (self.n,):
                 raise ValueError(f"current_norm must have shape ({self.n},), got {cur.shape}")
-            if cur.dot(self._zeros) == 0.0:  # every joint finite (0 * x is NaN for NaN and inf)
+            if np.logical_and.reduce(np.isfinite(cur)):  # every joint finite (= .all(), no wrapper)
                 m = float(np.maximum.reduce(cur))
                 enter, exit_ok = m > c.current_enter, m < c.current_exit
                 offenders = cur > c.current_enter
@@ -298,7 +296,7 @@ class SafetySupervisor:
             p = np.asarray(pressure_norm, dtype=float).reshape(-1)
             if p.shape != (len(self._strip_joints),):
                 raise ValueError(f"pressure_norm must have shape ({len(self._strip_joints)},), got {p.shape}")
-            finite = p.size > 0 and p.dot(self._zeros_strips) == 0.0
+            finite = p.size > 0 and bool(np.logical_and.reduce(np.isfinite(p)))
             if finite:  # peak_strip_load's arithmetic without its NaN handling
                 p0 = np.maximum(p, 0.0)
                 k = int(p0.argmax())

@@ -115,7 +115,6 @@ class Rig:
         act = sp.actuator
         self._k_lo, self._k_hi = act.stiffness_range_nm_per_rad
         self._c_lo, self._c_hi = act.damping_range_nms_per_rad
-        self._zeros_j = np.zeros(sp.n_joints)
         s = sp.sensors
         nj, nl, ns = sp.n_joints, sp.n_links, len(sp.strip_names)
         self._noise_scale = np.concatenate([np.full(nj, s.velocity_noise_rad_s), np.full(nj, s.current_noise_a),
@@ -174,17 +173,17 @@ class Rig:
         sp = self.spec
         nj = sp.n_joints
         lim = sp.joint_limit_rad
-        zeros = self._zeros_j
         q_t = np.array(command.q_target, dtype=float).reshape(nj)  # always a fresh copy
-        if q_t.dot(zeros) != 0.0:  # 0 * x is 0 for every finite x, NaN for NaN and inf
+        all_finite = np.logical_and.reduce  # of np.isfinite: = .all(), without the method's wrapper
+        if not all_finite(np.isfinite(q_t)):
             bad = ~np.isfinite(q_t)
             q_t[bad] = self._last_cmd[bad]
         np.minimum(np.maximum(q_t, -lim, out=q_t), lim, out=q_t)
         k = np.array(command.stiffness, dtype=float).reshape(nj)
-        if k.dot(zeros) != 0.0:
+        if not all_finite(np.isfinite(k)):
             k[~np.isfinite(k)] = sp.actuator.stiffness_nm_per_rad
         c = np.array(command.damping, dtype=float).reshape(nj)
-        if c.dot(zeros) != 0.0:
+        if not all_finite(np.isfinite(c)):
             c[~np.isfinite(c)] = sp.actuator.damping_nms_per_rad
         for dist in self.disturbances:
             dist.command(q_t, k, self, self.t)

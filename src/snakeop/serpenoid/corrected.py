@@ -407,10 +407,21 @@ class CorrectedGait:
         self.offsets += clip(db, -step_b, step_b, out=db)
         self.base_phase = (self.base_phase + w * dt) % _TWO_PI
         self.t += dt
-        self.q_star = self._output()
-        qd = sat_derivative(self._x, self.limits)
-        qd *= self.amp
-        qd *= w
+        # self._output(), with a shortcut for the usual tick where no joint reaches sat's
+        # knee: there sat(x) is x and sat'(x) is 1.0, bit for bit (NaN takes the full path)
+        x = self._x
+        np.sin(np.add(self.base_phase, self.psi), out=x)
+        x *= self.amp
+        x += self.offsets
+        lim = self.limits
+        if np.maximum.reduce(np.abs(x)) <= lim.knee * lim.limit_rad:
+            self.q_star = x.copy()
+            qd = self.amp * w  # = sat'(x) * amp * w with sat'(x) = 1.0
+        else:
+            self.q_star = sat(x, lim)
+            qd = sat_derivative(x, lim)
+            qd *= self.amp
+            qd *= w
         th = np.add(self.base_phase, self.psi)
         qd *= np.cos(th, out=th)
         self.qd_ff = qd
