@@ -127,3 +127,81 @@ def test_bench_sim_profile_adds_up():
     assert physics == pytest.approx(prof["physics_us"], abs=0.5)
     assert fx["sim_s"] == pytest.approx(0.5, abs=0.0125)
     assert prof["mean_contacts"] > 0 and prof["nv"] == 19
+
+
+def test_truth_contact_forces_match_mj_contact_force_in_rubble():
+    """`Rig.truth`'s one-pass wall and floor sums against MuJoCo's own contact forces.
+
+    The rubble has loose blocks resting on the floor (block-floor contacts, which belong
+    to no link) and link contacts with the floor, walls and blocks.
+    """
+    scene = build_scene(SceneParams(fixture="rubble", clearance=1.2, length_m=2.0))
+    rig = Rig(scene, seed=0, sensor_noise=False)
+    sp = rig.spec
+    k = np.full(sp.n_joints, sp.actuator.stiffness_nm_per_rad)
+    c = np.full(sp.n_joints, sp.actuator.damping_nms_per_rad)
+    f6 = np.zeros(6)
+    seen = {"wall": 0.0, "floor": 0.0, "unowned": 0}
+    for q in _serpenoid_commands(sp, 60):
+        rig.apply(Command(q, k, c))
+        m, d = rig.model, rig.data
+        ref = {"wall": np.zeros(sp.n_links), "floor": np.zeros(sp.n_links)}
+        for i in range(d.ncon):
+            names = [m.geom(int(g)).name for g in d.contact.geom[i]]
+            links = [int(nm[7:]) for nm in names if nm.startswith("capsule")]
+            others = [nm for nm in names if not nm.startswith("capsule")]
+            if len(links) != 1:
+                seen["unowned"] += len(links) == 0
+                continue
+            mujoco.mj_contactForce(m, d, i, f6)
+            ref["floor" if others[0] == "floor" else "wall"][links[0]] += f6[0]
+        tr = rig.truth()
+        np.testing.assert_allclose(tr["wall_force"], ref["wall"], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(tr["floor_force"], ref["floor"], rtol=1e-12, atol=1e-12)
+        seen["wall"] = max(seen["wall"], ref["wall"].max())
+        seen["floor"] = max(seen["floor"], ref["floor"].max())
+    assert seen["wall"] > 0.1 and seen["floor"] > 0.1 and seen["unowned"] > 0
+
+
+def test_motor_model_follows_its_temperature_through_state_restores():
+    """The motor's cached per-temperature terms against the module formulas, evaluated here."""
+    from snakeop.dynamics.actuator import MotorModel
+
+    scene = build_scene(SceneParams(walls=False))
+    rig = Rig(scene, seed=0)
+    a, n = rig.spec.actuator, rig.spec.n_joints
+    motor = rig.motor
+    with pytest.raises(ValueError):
+        motor.temp_c[0] = 99.0  # read-only: a new temperature is a new array
+
+    def expected(temp):
+        dT = temp - a.ambient_temp_c
+        r = a.winding_resistance_ohm * (1 + a.resistance_tempco_per_k * dT)
+        tpa = a.gear_ratio * a.efficiency * a.torque_constant_nm_per_a * np.maximum(
+            0.2, 1 - a.torque_constant_tempco_per_k * dT)
+        lim = np.minimum(a.peak_torque_nm, tpa * (a.peak_current_a - a.no_load_current_a))
+        return r, tpa, lim
+
+    tau, qd = np.linspace(-2, 2, n), np.linspace(1, -1, n)
+    snap = None
+    for step in range(200):
+        motor.extra_heat_w[:] = 30.0
+        i = motor.current(tau, qd)
+        motor.advance(i, 0.05)
+        if step == 50:
+            snap = rig.get_state()
+    for m in (motor, None):
+        if m is None:  # back to the tick-50 snapshot: the cached terms must follow
+            rig.set_state(snap)
+            m = rig.motor
+        r, tpa, lim = expected(m.temp_c)
+        assert m.temp_c.max() > a.ambient_temp_c + 1.0
+        np.testing.assert_allclose(m.resistance_ohm(), r, rtol=1e-14)
+        np.testing.assert_allclose(m.torque_per_amp(), tpa, rtol=1e-14)
+        np.testing.assert_allclose(m.torque_limit(), lim, rtol=1e-14)
+        i0 = a.no_load_current_a * np.tanh(qd / 0.05)
+        np.testing.assert_allclose(m.current(tau, qd), tau / tpa + i0, rtol=1e-14)
+        power, i = m.electrical_power(tau, qd)
+        np.testing.assert_allclose(power, i * i * r + np.maximum(tau * qd, 0), rtol=1e-14)
+    fresh = MotorModel(a, n)
+    np.testing.assert_allclose(fresh.torque_limit(), expected(np.full(n, a.ambient_temp_c))[2], rtol=1e-14)
