@@ -113,3 +113,17 @@ def test_the_citation_parser_rejects_a_wrong_number():
     assert not _matches("2", "2") and not _matches("1", True)
     assert _matches("2.4e-05", 2.404e-05) and not _matches("2.4e-05", 2.404e-09)
     assert NUM.findall("14.28–21.78, 2.4e-05 (load 1.2)") == ["14.28", "21.78", "2.4e-05", "1.2"]
+
+
+def test_cli_bench_sim_save_keeps_the_result_with_the_machine(tmp_path, monkeypatch, capsys):
+    import snakeop.experiments.bench as bench
+    from snakeop.cli import main
+
+    monkeypatch.setattr(bench, "bench_dir", lambda: tmp_path)
+    assert main(["bench", "sim", "--json", "--duration", "0.3", "--repeats", "1", "--save"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    kept = json.loads((tmp_path / "sim.json").read_text())
+    assert kept == printed and set(MACHINE_KEYS) <= set(kept["machine"])
+    assert kept["repeats"] == 1 and kept["fixtures"]["straight"]["sim_s"] == pytest.approx(0.3, abs=0.0125)
+    assert main(["bench", "sim", "--repeats", "0"]) != 0
+    assert "--repeats" in capsys.readouterr().err
