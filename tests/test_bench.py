@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from snakeop.core.contract import Command
+from snakeop.dynamics.actuator import MotorModel
 from snakeop.dynamics.rig import Rig, _as_slice
 from snakeop.dynamics.scene import SceneParams, build_scene
 
@@ -165,8 +166,6 @@ def test_truth_contact_forces_match_mj_contact_force_in_rubble():
 
 def test_motor_model_follows_its_temperature_through_state_restores():
     """The motor's cached per-temperature terms against the module formulas, evaluated here."""
-    from snakeop.dynamics.actuator import MotorModel
-
     scene = build_scene(SceneParams(walls=False))
     rig = Rig(scene, seed=0)
     a, n = rig.spec.actuator, rig.spec.n_joints

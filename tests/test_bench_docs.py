@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+import snakeop.experiments.bench as bench
+from snakeop.cli import main
 from snakeop.experiments.bench import MACHINE_KEYS, emit, machine_info
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,9 +118,6 @@ def test_the_citation_parser_rejects_a_wrong_number():
 
 
 def test_cli_bench_sim_save_keeps_the_result_with_the_machine(tmp_path, monkeypatch, capsys):
-    import snakeop.experiments.bench as bench
-    from snakeop.cli import main
-
     monkeypatch.setattr(bench, "bench_dir", lambda: tmp_path)
     assert main(["bench", "sim", "--json", "--duration", "0.3", "--repeats", "1", "--save"]) == 0
     printed = json.loads(capsys.readouterr().out)
