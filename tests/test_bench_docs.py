@@ -126,3 +126,8 @@ def test_cli_bench_sim_save_keeps_the_result_with_the_machine(tmp_path, monkeypa
     assert kept["repeats"] == 1 and kept["fixtures"]["straight"]["sim_s"] == pytest.approx(0.3, abs=0.0125)
     assert main(["bench", "sim", "--repeats", "0"]) != 0
     assert "--repeats" in capsys.readouterr().err
+
+
+def test_bench_dir_is_this_checkouts_docs_bench():
+    assert bench.bench_dir() == ROOT / "docs" / "bench"
+    assert (bench.bench_dir() / "sim.json").is_file()

@@ -61,7 +61,7 @@ def _git_commit(root: Path) -> str:
 
 
 def _repo_root() -> Path:
-    return Path(__file__).resolve().parents[2]
+    return Path(__file__).resolve().parents[3]  # src/snakeop/experiments/bench.py -> the checkout
 
 
 def bench_dir() -> Path:
