@@ -3,8 +3,8 @@
 ``traversal_logs.json`` holds one SHA-256 per log array (timing columns excluded: they
 are wall clock) of a few short closed-loop traversals that go through every per-tick
 path the speed work touched: the rig's apply/observe/truth and motor model, the loop's
-logging, the gait pipeline (supervisor, corrected gait, impedance map, projection with
-OSQP solves), with disturbances that write commands, physics and sensors; then the projection
+logging, the gait pipeline (supervisor, corrected gait, impedance map, the projection's
+box and closed-form path), with disturbances that write commands, physics and sensors; then the projection
 benchmark's ticks (OSQP and the active-set method) and the per-tick components on
 random inputs that reach their rare branches (`component_hashes`). The hashes were
 recorded from the code of commit 76e012e, before the round-2 speed changes, so
