@@ -3,7 +3,9 @@
 Observations are recorded from a real traversal (elbow, κ = 1.2); the GANO controller
 (shipped checkpoint, or ``--checkpoint``) steps through them single-threaded after a
 warm-up, per backend; reported: p50/p99/max (ms) of the whole step and of its parts
-(field update, inference, projection) and deadline misses at 80 Hz.
+(field update, inference, projection) and deadline misses at 80 Hz, all wall clock, and
+the whole step on this thread's CPU time (``step_thread_cpu``: on a shared machine the
+wall-clock tail includes the time other jobs took the core).
 
     OMP_NUM_THREADS=1 python benchmarks/gano_step.py [--checkpoint DIR] [--n 3000] [--save]
 """
@@ -54,13 +56,14 @@ def main():
     for backend in ("fast", "torch", "onnx"):
         ctrl = gano(scene.snake, checkpoint=a.checkpoint, backend=backend)
         ctrl.reset(SceneInfo(spec=scene.snake))
-        rows = {"step": [], "field": [], "inference": [], "projection": []}
+        rows = {"step": [], "step_thread_cpu": [], "field": [], "inference": [], "projection": []}
         for k, o in enumerate(obs[: a.n + a.warmup]):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             ctrl.step(o)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.thread_time() - c0
             if k >= a.warmup:
                 rows["step"].append(dt)
+                rows["step_thread_cpu"].append(dc)
                 for key in ("field", "inference", "projection"):
                     rows[key].append(ctrl.timing()[key])
         res = {k: _st(v) for k, v in rows.items()}
