@@ -26,6 +26,8 @@ import numpy as np
 
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.projection import CommandProjector, ProjectionConfig
+from snakeop.control.impedance_baseline import ImpedanceGains
+from snakeop.control.nominal import open_space_nominal
 from snakeop.control.registry import make_controller
 from snakeop.control.supervisor import SafetySupervisor
 from snakeop.core.spec import SnakeSpec
@@ -65,7 +67,12 @@ def cases() -> dict[str, dict]:
 def log_hashes(case: dict) -> dict[str, str]:
     scene = build_scene(SceneParams(**case["scene"]))
     rig = Rig(scene, seed=3, disturbances=case["disturbances"])
-    ctrl = make_controller(case["controller"], scene.snake)
+    # the open-space default nominal the hashes were recorded with (the shipped tuned gait
+    # is a separate choice of operating point, not a change of the code path)
+    kw = {"nominal": open_space_nominal(scene.snake)}
+    if case["controller"] == "impedance":  # the gains the hashes were recorded with (before their re-tuning)
+        kw["gains"] = ImpedanceGains(g_k=2.0, g_a=0.8, load_threshold=0.2, tau_s=0.4)
+    ctrl = make_controller(case["controller"], scene.snake, **kw)
     tr = run_traversal(rig, ctrl, config=LoopConfig(time_limit_s=case["time_limit_s"]), seed=3)
     out = {k: hashlib.sha256(np.ascontiguousarray(v).tobytes()).hexdigest()
            for k, v in sorted(tr.log.items()) if k not in TIMING_KEYS}
