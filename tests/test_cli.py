@@ -262,3 +262,35 @@ def test_sigterm_of_a_ray_run_leaves_no_ray_processes(tmp_path):
     assert proc.returncode == 130, proc.stderr.read()[-2000:]
     _, still = psutil.wait_procs(family, timeout=30)
     assert not [p for p in still if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+
+@pytest.mark.slow
+def test_kill_9_of_a_ray_run_leaves_no_ray_processes(tmp_path):
+    """No handler runs on SIGKILL: the watchdog the backend spawned reaps what ray.init started."""
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("ray")
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_ADDRESS", None)
+    proc = subprocess.Popen([sys.executable, "-m", "snakeop.cli", "evaluate", "--controllers", "fixed",
+                             "--scenarios", "4", "--time-limit", "20", "--backend", "ray", "--workers", "1",
+                             "--out", str(tmp_path / "ev"), "--no-progress", "--no-traces"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        me = psutil.Process(proc.pid)
+        deadline = time.monotonic() + 120
+        kids: list = []
+        while time.monotonic() < deadline and proc.poll() is None:
+            kids = [k for k in me.children(recursive=True) if "ray::_ray_task" in " ".join(k.cmdline())]
+            if kids:
+                break
+            time.sleep(0.5)
+        assert kids, "no Ray task ever ran"
+        family = me.children(recursive=True)
+        proc.kill()
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    _, still = psutil.wait_procs(family, timeout=40)
+    assert not [p for p in still if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]

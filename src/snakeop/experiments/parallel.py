@@ -42,9 +42,10 @@ import multiprocessing
 import os
 import pickle
 import socket
+import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Protocol, TextIO, runtime_checkable
 
 __all__ = [
@@ -454,6 +455,8 @@ class RayBackend:
                 raise
             self._owns_ray = True
             self._prev_sigterm = _unwind_on_sigterm()
+            # a kill -9 of this process runs no handler: a watchdog reaps what ray.init started
+            self._reaper = reap_on_death(_descendants())
         elif init_kwargs:
             raise ValueError("init_kwargs given but Ray is already initialised; call ray.shutdown() first")
         self.address = address
@@ -524,6 +527,11 @@ class RayBackend:
         """Shut Ray down if this backend started it (idempotent)."""
         if self._owns_ray and self._ray.is_initialized():
             self._ray.shutdown()
+        reaper = getattr(self, "_reaper", None)
+        if reaper is not None:
+            reaper.kill()
+            reaper.wait()
+            self._reaper = None
         if self._owns_ray and getattr(self, "_prev_sigterm", None) is not None:
             import signal
 
@@ -546,6 +554,60 @@ def _unwind_on_sigterm() -> Any:
     if threading.current_thread() is not threading.main_thread():
         return None
     return signal.signal(signal.SIGTERM, _sigterm_to_interrupt)
+
+
+_REAPER_CODE = """
+import os, signal, sys, time
+parent, pids = int(sys.argv[1]), [int(x) for x in sys.argv[2:]]
+while True:
+    try:
+        os.kill(parent, 0)
+    except ProcessLookupError:
+        break
+    time.sleep(0.5)
+for pid in pids:
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+"""
+
+
+def _descendants() -> list[int]:
+    """PIDs of every process below this one (Linux ``/proc``; empty where it is unavailable)."""
+    me = os.getpid()
+    kids: dict[int, list[int]] = {}
+    try:
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    with open(f"/proc/{d}/stat", encoding="ascii", errors="replace") as fh:
+                        ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+                except (OSError, ValueError, IndexError):
+                    continue
+                kids.setdefault(ppid, []).append(int(d))
+    except OSError:
+        return []
+    out, todo = [], [me]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def reap_on_death(pids: Sequence[int]) -> subprocess.Popen | None:
+    """A detached watchdog that SIGKILLs ``pids`` when this process dies, however it dies.
+
+    Ray's local processes (GCS, raylet, dashboard) outlive a driver killed with ``kill -9``;
+    the watchdog polls this process and reaps them. Kill the returned process on a normal
+    shutdown. None when there is nothing to watch.
+    """
+    if not pids:
+        return None
+    return subprocess.Popen([sys.executable, "-c", _REAPER_CODE, str(os.getpid()), *map(str, pids)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
 
 
 def probe_address(address: str, *, timeout_s: float = 10.0) -> None:
