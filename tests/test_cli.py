@@ -230,38 +230,45 @@ def test_help_is_fast_and_lazy():
     assert r.stdout.strip().splitlines()[-1] == "[]"
 
 
-@pytest.mark.slow
-def test_sigterm_of_a_ray_run_leaves_no_ray_processes(tmp_path):
-    psutil = pytest.importorskip("psutil")
-    pytest.importorskip("ray")
-    import signal
-
+def _ray_campaign_under_way(tmp_path, psutil):
+    """A Ray-backed `snakeop evaluate` subprocess, returned once a Ray task of it is running."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
     proc = subprocess.Popen([sys.executable, "-m", "snakeop.cli", "evaluate", "--controllers", "fixed",
                              "--scenarios", "4", "--time-limit", "20", "--backend", "ray", "--workers", "1",
                              "--out", str(tmp_path / "ev"), "--no-progress", "--no-traces"],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    me = psutil.Process(proc.pid)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        # a worker running our task: ray.init has returned and the campaign is under way
+        if any("ray::_ray_task" in " ".join(k.cmdline()) for k in me.children(recursive=True)):
+            return proc, me.children(recursive=True)
+        time.sleep(0.5)
+    proc.kill()
+    raise AssertionError("no Ray task ever ran")
+
+
+def _all_gone(psutil, family) -> bool:
+    _, still = psutil.wait_procs(family, timeout=40)
+    return not [p for p in still if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+
+@pytest.mark.slow
+def test_sigterm_of_a_ray_run_leaves_no_ray_processes(tmp_path):
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("ray")
+    import signal
+
+    proc, family = _ray_campaign_under_way(tmp_path, psutil)
     try:
-        me = psutil.Process(proc.pid)
-        deadline = time.monotonic() + 120
-        kids: list = []
-        while time.monotonic() < deadline and proc.poll() is None:
-            # a worker running our task: ray.init has returned and the campaign is under way
-            kids = [k for k in me.children(recursive=True) if "ray::_ray_task" in " ".join(k.cmdline())]
-            if kids:
-                break
-            time.sleep(0.5)
-        assert kids, "no Ray task ever ran"
-        family = me.children(recursive=True)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, proc.stderr.read()[-2000:]
-    _, still = psutil.wait_procs(family, timeout=30)
-    assert not [p for p in still if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+    assert _all_gone(psutil, family)
 
 
 @pytest.mark.slow
@@ -269,28 +276,7 @@ def test_kill_9_of_a_ray_run_leaves_no_ray_processes(tmp_path):
     """No handler runs on SIGKILL: the watchdog the backend spawned reaps what ray.init started."""
     psutil = pytest.importorskip("psutil")
     pytest.importorskip("ray")
-
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
-    env.pop("RAY_ADDRESS", None)
-    proc = subprocess.Popen([sys.executable, "-m", "snakeop.cli", "evaluate", "--controllers", "fixed",
-                             "--scenarios", "4", "--time-limit", "20", "--backend", "ray", "--workers", "1",
-                             "--out", str(tmp_path / "ev"), "--no-progress", "--no-traces"],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        me = psutil.Process(proc.pid)
-        deadline = time.monotonic() + 120
-        kids: list = []
-        while time.monotonic() < deadline and proc.poll() is None:
-            kids = [k for k in me.children(recursive=True) if "ray::_ray_task" in " ".join(k.cmdline())]
-            if kids:
-                break
-            time.sleep(0.5)
-        assert kids, "no Ray task ever ran"
-        family = me.children(recursive=True)
-        proc.kill()
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    _, still = psutil.wait_procs(family, timeout=40)
-    assert not [p for p in still if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+    proc, family = _ray_campaign_under_way(tmp_path, psutil)
+    proc.kill()
+    proc.wait(timeout=30)
+    assert _all_gone(psutil, family)
