@@ -18,8 +18,10 @@ those through a `snakeop.experiments.parallel` backend with the module-level wor
 inserts each row as it arrives. Killing the parent at any instant (``kill -9``
 included) loses at most the trials in flight and, on rerun, duplicates none.
 
-Two named presets: `preset("quick")` (minutes on a laptop) and `preset("paper")`
-(280 traversals per controller, 60 s time limit, the paper's protocol).
+Three named presets: `preset("quick")` (minutes on a laptop), `preset("paper")`
+(280 traversals per controller, 60 s time limit, the paper's protocol) and
+`preset("heldout")` (generalisation: shipped passages and off-grid κ and friction that
+no controller was tuned or trained on).
 
 Modules: `snakeop.experiments.scenarios` (the design), `snakeop.experiments.trial` (the
 worker), `snakeop.experiments.limit_search` (the physical-limit reference); this module
@@ -48,14 +50,14 @@ from snakeop.experiments.limit_search import LimitConfig, run_physical_limit
 from snakeop.experiments.parallel import BACKENDS, ProgressArg, make_backend
 from snakeop.experiments.scenarios import (  # the design's public names are re-exported here
     _MAX_SCENARIOS, _SEED_MAX, DISTURBANCE_KINDS, PRESETS, SENSOR_CONDITIONS, Design, Payload, ScenarioSpace,
-    _chk_int, _chk_num, _from_dict, _replace, _tuple, elbow_length_m, sample_design, scenario_id, scene_params,
-    stratified_subset,
+    _chk_int, _chk_num, _from_dict, _replace, _tuple, elbow_length_m, passage_fixtures, sample_design,
+    scenario_id, scene_params, stratified_subset,
 )
 from snakeop.experiments.trial import _controller_kw, _write_json_atomic, run_trial, trace_filename
 from snakeop.serpenoid.gait import SerpenoidParams
 from snakeop.serpenoid.gait_file import gait_from_dict
 
-__all__ = ["CampaignConfig", "CampaignResult", "preset", "check_controllers", "build_trials", "run_campaign", "SENSOR_CONDITIONS", "DISTURBANCE_KINDS", "PRESETS", "Payload", "ScenarioSpace", "Design", "sample_design", "scenario_id", "scene_params", "elbow_length_m", "stratified_subset", "run_trial", "trace_filename", "LimitConfig", "run_physical_limit"]
+__all__ = ["CampaignConfig", "CampaignResult", "preset", "HELDOUT_FIXTURES", "HELDOUT_SEED", "HELDOUT_SPACE", "check_controllers", "build_trials", "run_campaign", "SENSOR_CONDITIONS", "DISTURBANCE_KINDS", "PRESETS", "Payload", "ScenarioSpace", "Design", "sample_design", "scenario_id", "scene_params", "elbow_length_m", "stratified_subset", "passage_fixtures", "run_trial", "trace_filename", "LimitConfig", "run_physical_limit"]
 
 
 # --------------------------------------------------------------------------------------
@@ -211,12 +213,26 @@ class CampaignConfig:
         return _from_dict(cls, d)
 
 
+#: The held-out campaign's passages (``snakeop/assets/passages/``).
+HELDOUT_FIXTURES = ("passage:s_bend", "passage:bend_60", "passage:bend_135", "passage:narrowing",
+                    "passage:straight_085")
+#: Its design seed: quick and paper draw with seed 0, training scenes with seeds >= 7 000 000.
+HELDOUT_SEED = 4_100_001
+HELDOUT_SPACE = ScenarioSpace(fixtures=HELDOUT_FIXTURES, clearances=(1.5, 1.7), frictions=(0.38, 0.5),
+                              payloads=(Payload(0.0, 8, 0.0),), sensor_conditions=("nominal",),
+                              disturbances=("none",), disturbance_weights=None)
+
+
 def preset(name: str, /, **overrides: Any) -> CampaignConfig:
     """A named campaign configuration, with optional field overrides.
 
     * ``quick``: 8 scenarios × every registered controller, time limit 25 s, exit at
       0.6 m (elbows longer, see the module docstring), all CPUs: a few minutes on 2 cores.
     * ``paper``: 280 scenarios (280 traversals per controller), time limit 60 s, exit at 1 m.
+    * ``heldout``: 20 scenarios over the shipped passages (`HELDOUT_FIXTURES`: s_bend,
+      bend_60, bend_135, narrowing, straight_085) × κ (1.5, 1.7) × friction (0.38, 0.5),
+      all off the paper's grids; no payload, nominal sensors, no disturbances, time
+      limit 60 s, each passage's own exit; design seed `HELDOUT_SEED`.
 
     Args:
         name: one of `PRESETS`.
@@ -231,8 +247,11 @@ def preset(name: str, /, **overrides: Any) -> CampaignConfig:
     overrides = dict(overrides)
     out_name = overrides.get("name", name)
     length = overrides.pop("length_m", None)
-    if name == "quick":
-        base: dict[str, Any] = dict(name="quick", n_scenarios=8, time_limit_s=25.0,
+    if name == "heldout":
+        base: dict[str, Any] = dict(name="heldout", n_scenarios=20, seed=HELDOUT_SEED, time_limit_s=60.0,
+                                    space=HELDOUT_SPACE, workers=None)
+    elif name == "quick":
+        base = dict(name="quick", n_scenarios=8, time_limit_s=25.0,
                                     space=ScenarioSpace(length_m=0.6), workers=None)
     else:
         base = dict(name="paper", n_scenarios=280, time_limit_s=60.0, space=ScenarioSpace(length_m=1.0),

@@ -6,6 +6,16 @@ elbow bend radius) is turned by `sample_design` into a `Design`, a stratified
 weights and shuffled independently; the design is a pure function of (space, n, seed).
 Elbow scenes get a centreline length of ``max(length_m, π R / 2 + elbow_exit_margin_m)``;
 bend radii too tight for a clearance are redrawn and counted in `Design.n_rejected`.
+
+Besides the paper's fixtures (`snakeop.dynamics.scene.FIXTURES`), a fixture may be a
+shipped passage, ``passage:<name>``, read from ``snakeop/assets/passages/<name>.toml``
+(`PASSAGE_DIR`, `passage_fixtures`). Its scene is the file's passage with the scenario's
+clearance, friction, scene seed and payload in place of the file's: a constant κ is
+replaced by the scenario's κ; a κ profile is scaled (every breakpoint by the same factor)
+so that its narrowest point is the scenario's κ. The scenario's ``length_m`` is the
+passage's own exit distance (`ScenarioSpace.length_m` does not apply), its
+``bend_radius_m`` is None, and ``passage_sha256`` pins the file's text (12 hex digits):
+`scene_params` refuses a scenario whose file has since changed.
 """
 
 from __future__ import annotations
@@ -15,21 +25,26 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from snakeop.core.spec import SnakeSpec, SpecError
 from snakeop.dynamics.disturbances import ChannelDropout, LoadPush, SensorNoise, YawImpulse
+from snakeop.dynamics.passage import PassageParams, load_passage
 from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, FRICTION_LEVELS, SceneParams, build_scene
 
 
-__all__ = ["SENSOR_CONDITIONS", "DISTURBANCE_KINDS", "PRESETS", "Payload", "ScenarioSpace", "Design", "sample_design", "scenario_id", "scene_params", "elbow_length_m", "stratified_subset"]
+__all__ = ["SENSOR_CONDITIONS", "DISTURBANCE_KINDS", "PRESETS", "Payload", "ScenarioSpace", "Design", "sample_design", "scenario_id", "scene_params", "elbow_length_m", "stratified_subset",
+           "PASSAGE_DIR", "PASSAGE_PREFIX", "passage_fixtures", "fixture_passage"]
 
 
 SENSOR_CONDITIONS = ("nominal", "noisy")
 DISTURBANCE_KINDS = ("none", "yaw_impulse", "load_push")
-PRESETS = ("quick", "paper")
+PRESETS = ("quick", "paper", "heldout")
+PASSAGE_DIR = Path(__file__).resolve().parents[1] / "assets" / "passages"
+PASSAGE_PREFIX = "passage:"
 _SEED_MAX = 2**31 - 1
 _MAX_SCENARIOS = 100_000
 _MAX_RESAMPLE = 64  # scene-seed redraws for a scenario-id collision before giving up
@@ -71,6 +86,49 @@ def _from_dict(cls, d: Mapping[str, Any]):
 
 
 # --------------------------------------------------------------------------------------
+# shipped passages as fixtures
+
+
+def passage_fixtures() -> tuple[str, ...]:
+    """The fixture names of the shipped passages, ``passage:<name>``, sorted."""
+    return tuple(PASSAGE_PREFIX + f.stem for f in sorted(PASSAGE_DIR.glob("*.toml")))
+
+
+def _passage_file(fixture: str) -> Path:
+    name = fixture[len(PASSAGE_PREFIX):]
+    path = PASSAGE_DIR / f"{name}.toml"
+    if not name or "/" in name or "\\" in name or not path.is_file():
+        raise SpecError(f"fixture {fixture!r}: no shipped passage {name!r} "
+                        f"(valid: {', '.join(passage_fixtures())})")
+    return path
+
+
+def _passage_sha(fixture: str) -> str:
+    return hashlib.sha256(_passage_file(fixture).read_bytes()).hexdigest()[:12]
+
+
+def fixture_passage(fixture: str, clearance: float | None = None) -> PassageParams:
+    """The shipped passage of fixture ``passage:<name>``; with ``clearance``, its κ set to it.
+
+    A constant κ becomes ``clearance``; a profile is scaled so that its minimum is ``clearance``.
+
+    Raises:
+        SpecError: not a shipped passage, or an invalid file.
+    """
+    pp = load_passage(_passage_file(fixture))
+    if clearance is None:
+        return pp
+    if isinstance(pp.clearance, tuple):
+        k = float(clearance) / pp.clearance_min
+        return pp.with_(clearance=tuple((s, round(c * k, 9)) for s, c in pp.clearance))
+    return pp.with_(clearance=float(clearance))
+
+
+def _is_fixture(f: Any) -> bool:
+    return f in FIXTURES or (isinstance(f, str) and f in passage_fixtures())
+
+
+# --------------------------------------------------------------------------------------
 # the scenario space and its design
 
 
@@ -95,7 +153,8 @@ class ScenarioSpace:
     """The factors a campaign samples, with the disturbance settings.
 
     Attributes:
-        fixtures: fixture names (subset of `snakeop.dynamics.scene.FIXTURES`).
+        fixtures: fixture names: `snakeop.dynamics.scene.FIXTURES` or shipped passages
+            (`passage_fixtures`, ``passage:<name>``).
         clearances: clearance ratios κ (> 1).
         frictions: liner friction coefficients (0, 2].
         payloads: `Payload` settings (or dicts of its fields).
@@ -137,8 +196,9 @@ class ScenarioSpace:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass normalisation
         fx = _tuple("fixtures", self.fixtures)
         for f in fx:
-            if f not in FIXTURES:
-                raise ValueError(f"fixtures: unknown fixture {f!r} (valid: {', '.join(FIXTURES)})")
+            if not _is_fixture(f):
+                raise ValueError(f"fixtures: unknown fixture {f!r} "
+                                 f"(valid: {', '.join(FIXTURES + passage_fixtures())})")
         put("fixtures", fx)
         put("clearances", tuple(_chk_num("clearances", c, 1.0, 20.0, lo_open=True)
                                 for c in _tuple("clearances", self.clearances)))
@@ -230,8 +290,27 @@ def scenario_id(scenario: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-def scene_params(scenario: Mapping[str, Any]):
-    """The `SceneParams` of a scenario dict (from `sample_design`)."""
+def scene_params(scenario: Mapping[str, Any]) -> SceneParams | PassageParams:
+    """The scene parameters of a scenario dict (from `sample_design`).
+
+    A paper fixture gives its `SceneParams`; a ``passage:<name>`` fixture the shipped
+    passage's `PassageParams` with the scenario's κ, friction, scene seed and payload
+    (module docstring).
+
+    Raises:
+        SpecError: a passage fixture whose file is missing or no longer the one the
+            scenario was drawn from (``passage_sha256``).
+    """
+    fixture = scenario["fixture"]
+    if isinstance(fixture, str) and fixture.startswith(PASSAGE_PREFIX):
+        want = scenario.get("passage_sha256")
+        if want is not None and _passage_sha(fixture) != want:
+            raise SpecError(f"fixture {fixture!r}: the shipped passage file has changed since this scenario "
+                            f"was drawn (sha256 {want}…, now {_passage_sha(fixture)}…): draw the design again")
+        return fixture_passage(fixture, float(scenario["clearance"])).with_(
+            friction=float(scenario["friction"]), seed=int(scenario["scene_seed"]),
+            payload_kg=float(scenario["payload_kg"]), payload_link=int(scenario["payload_link"]),
+            payload_offset_m=float(scenario["payload_offset_m"]))
     kw = dict(fixture=scenario["fixture"], clearance=float(scenario["clearance"]),
               friction=float(scenario["friction"]), length_m=float(scenario["length_m"]),
               payload_kg=float(scenario["payload_kg"]), payload_link=int(scenario["payload_link"]),
@@ -355,6 +434,9 @@ def sample_design(space: ScenarioSpace, n_scenarios: int, seed: int) -> Design:
             "scene_seed": int(seeds[i, 1]),
         }
         sc["disturbances"] = space.disturbance_dicts(sc["sensor_condition"], sc["disturbance"])
+        if fixture.startswith(PASSAGE_PREFIX):
+            sc["length_m"] = round(fixture_passage(fixture).exit_distance_m, 9)  # the passage's exit
+            sc["passage_sha256"] = _passage_sha(fixture)
         if fixture == "elbow":
             # preferred radius first, then the others in a seeded order
             first = int(bend[i])
