@@ -185,3 +185,10 @@ def _one(fixture: str, kappa: float) -> dict:
     space = ScenarioSpace(fixtures=(fixture,), clearances=(kappa,), frictions=(0.38,), sensor_conditions=("nominal",),
                           disturbances=("none",), disturbance_weights=None)
     return dict(sample_design(space, 1, 11)[0])
+
+
+def test_heldout_refuses_a_length(capsys):
+    with pytest.raises(ValueError, match="each passage has its own exit"):
+        preset("heldout", length_m=1.0)
+    assert main(["evaluate", "--preset", "heldout", "--length", "1.0", "--controllers", "fixed"]) == 2
+    assert "each passage has its own exit" in capsys.readouterr().err

@@ -237,7 +237,8 @@ def preset(name: str, /, **overrides: Any) -> CampaignConfig:
     Args:
         name: one of `PRESETS`.
         **overrides: `CampaignConfig` fields (``name`` included; ``controllers`` as a
-            sequence or a comma-separated string); ``length_m`` sets ``space.length_m``.
+            sequence or a comma-separated string); ``length_m`` sets ``space.length_m``
+            (refused for ``heldout``: a passage's exit is its own).
 
     Raises:
         ValueError: unknown preset or field, or an invalid value.
@@ -247,6 +248,8 @@ def preset(name: str, /, **overrides: Any) -> CampaignConfig:
     overrides = dict(overrides)
     out_name = overrides.get("name", name)
     length = overrides.pop("length_m", None)
+    if name == "heldout" and length is not None:
+        raise ValueError("length_m does not apply to the heldout preset: each passage has its own exit")
     if name == "heldout":
         base: dict[str, Any] = dict(name="heldout", n_scenarios=20, seed=HELDOUT_SEED, time_limit_s=60.0,
                                     space=HELDOUT_SPACE, workers=None)
