@@ -263,3 +263,56 @@ def test_training_set_keys_exist_in_the_target_dataset_schema():
     need = {"obs_t", "obs_q", "obs_qd", "obs_current", "obs_accel", "obs_pressure", "obs_module_ok", "target_u"}
     assert need <= names
     assert set(_CTX_FROM_ARRAYS) <= names
+
+
+def test_reference_predictors_against_hand_computed_values():
+    from snakeop.operator.train import reference_predictors
+
+    S = 2
+    # training: scene a (straight, κ 1.2) labels 0.1 and 0.3 in ΔA; scene b (straight, κ 1.6) 0.5;
+    # scene c (elbow, κ 1.4) 0.9; all other channels 0
+    Ut = np.zeros((4, 3, S))
+    Ut[:, 0, :] = np.array([0.1, 0.3, 0.5, 0.9])[:, None]
+    ctx_t = {"scene_id": np.array(["a", "a", "b", "c"]), "fixture_id": np.array(["s", "s", "s", "e"]),
+             "clearance": np.array([1.2, 1.2, 1.6, 1.4])}
+    # validation: a straight scene at κ 1.5 (nearest straight: b), ΔA = 0.4; a tray (no such fixture trained)
+    Uv = np.zeros((2, 3, S))
+    Uv[0, 0] = 0.4
+    Uv[1, 0] = 0.2
+    ctx_v = {"scene_id": np.array(["d", "t"]), "fixture_id": np.array(["s", "t"]), "clearance": np.array([1.5, 1.5])}
+    b = (0.5, 1.0, 1.0)
+    r = reference_predictors(Ut, Uv, b, ctx_train=ctx_t, ctx_val=ctx_v)
+    # fit = mean over samples of mean over (3 channels x S points) of ((u - u*)/b)^2; only ΔA differs:
+    # zero: ((0.4/0.5)^2 + (0.2/0.5)^2) / 3 / 2
+    assert r["zero"]["fit"] == pytest.approx((0.64 + 0.16) / 6)
+    # training mean ΔA = 0.45: errors 0.05 and 0.25
+    assert r["constant_mean"]["fit"] == pytest.approx(((0.05 / 0.5) ** 2 + (0.25 / 0.5) ** 2) / 6)
+    # nearest κ: sample 0 -> scene b (|1.6 - 1.5| < |1.2 - 1.5|), 0.5 vs 0.4; sample 1 -> the mean (fallback)
+    assert r["nearest_kappa"]["fit"] == pytest.approx(((0.1 / 0.5) ** 2 + (0.25 / 0.5) ** 2) / 6)
+    assert r["nearest_kappa"]["n_fallback"] == 1
+    assert r["zero"]["rmse_dA"] == pytest.approx(np.sqrt((0.16 + 0.04) / 2))
+    assert r["zero"]["rmse_dphi"] == 0.0
+    # weights: only sample 0 counts
+    rw = reference_predictors(Ut, Uv, b, ctx_train=ctx_t, ctx_val=ctx_v, w_val=np.array([1.0, 0.0]))
+    assert rw["nearest_kappa"]["fit"] == pytest.approx((0.1 / 0.5) ** 2 / 3)
+
+
+def test_held_out_groups_must_hold_several_scenes(tmp_path):
+    ctx = {"geometry_group": np.array(["g1", "g1", "g1", "g2", "g2", "g3"]),
+           "scene_id": np.array(["a", "a", "b", "c", "d", "e"])}
+    tc = TrainConfig(split_by="geometry_group", min_scenes_per_group=2, val_groups=("g3",))
+    with pytest.raises(ValueError, match="fewer than 2 scenes"):
+        split_by_fixture(ctx, tc, seed=0)
+    for seed in range(6):  # drawn groups: only g1 and g2 (two scenes each) are eligible
+        _, va, groups = split_by_fixture(ctx, TrainConfig(split_by="geometry_group", min_scenes_per_group=2,
+                                                          val_fraction=0.5), seed=seed)
+        assert set(groups) <= {"g1", "g2"} and len(set(ctx["scene_id"][va])) >= 2
+    with pytest.raises(ValueError, match="holds 3 or more scenes"):
+        split_by_fixture(ctx, TrainConfig(split_by="geometry_group", min_scenes_per_group=3), seed=0)
+    # the trained model's summary carries the predictors on the same validation windows
+    ds = make_dataset(n=64)
+    res = train_operator(ds, CFG, seed=0, out_dir=tmp_path, train=TrainConfig(epochs=1))
+    va = res_val(ds, res)
+    zero = float(np.mean((ds.U[va] / np.array(CFG.bounds)[None, :, None]) ** 2))
+    assert res.val_baselines["zero"]["fit"] == pytest.approx(zero, rel=1e-5)
+    assert load_checkpoint(res.checkpoint_dir).meta["extra"]["val_baselines"] == res.val_baselines

@@ -58,6 +58,7 @@ __all__ = [
     "linear_sensitivity",
     "default_surrogates",
     "split_by_fixture",
+    "reference_predictors",
     "apply_sensor_dropout",
     "roughness",
     "composite_loss",
@@ -269,6 +270,10 @@ class TrainConfig:
         split_by: context key(s) whose value combination defines a fixture group.
         val_groups: held-out group values (scalars for one key, tuples for several);
             empty: ``val_fraction`` of the groups, drawn with the seed.
+        min_scenes_per_group: a held-out group must hold at least this many distinct
+            ``scene_id`` values (1: no check): a validation group of one scene measures
+            that scene, not the geometry. Explicit ``val_groups`` below it are refused;
+            drawn groups are drawn among the eligible ones only.
         patience: epochs without a validation improvement > ``min_delta`` before stopping.
         grad_clip: gradient-norm clip (0 = off). num_threads: torch CPU threads.
     """
@@ -288,6 +293,7 @@ class TrainConfig:
     split_by: tuple[str, ...] = ("scene_id",)
     val_groups: tuple = ()
     val_fraction: float = 0.2
+    min_scenes_per_group: int = 1
     patience: int = 10
     min_delta: float = 0.0
     grad_clip: float = 1.0
@@ -295,7 +301,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name, lo, hi in (("epochs", 1, 100_000), ("batch_size", 1, 1 << 20), ("patience", 1, 100_000),
-                             ("num_threads", 1, 1024)):
+                             ("num_threads", 1, 1024), ("min_scenes_per_group", 1, 1 << 20)):
             check_int(name, getattr(self, name), lo, hi)
         check_range("lr", self.lr, 0.0, 10.0)
         check_range("lr_min_ratio", self.lr_min_ratio, 0.0, 1.0)
@@ -437,21 +443,82 @@ def split_by_fixture(context: Mapping[str, np.ndarray], tc: TrainConfig, *, seed
     groups = sorted(set(keys), key=repr)
     if len(groups) < 2:
         raise ValueError(f"need at least 2 distinct values of {tc.split_by} to hold out by fixture, got {groups}")
+    m = tc.min_scenes_per_group
+    if m > 1:
+        if "scene_id" not in context:
+            raise ValueError("min_scenes_per_group > 1 needs a 'scene_id' context key")
+        sid = np.asarray(context["scene_id"])
+        n_scenes = {g: len(set(sid[[i for i, k in enumerate(keys) if k == g]].tolist())) for g in groups}
     if tc.val_groups:
         val = [g if isinstance(g, tuple) else (g,) for g in tc.val_groups]
         unknown = [g for g in val if g not in set(groups)]
         if unknown:
             raise ValueError(f"val_groups {unknown} do not occur in context {tc.split_by}")
+        thin = [g for g in val if m > 1 and n_scenes[g] < m]
+        if thin:
+            raise ValueError(f"validation groups {thin} hold fewer than {m} scenes: a held-out group must hold "
+                             f"several scenes of its geometry (merge groups or add scenes)")
     else:
         rng = np.random.default_rng(seed)
-        n_val = min(len(groups) - 1, max(1, int(round(tc.val_fraction * len(groups)))))
-        pick = rng.choice(len(groups), size=n_val, replace=False)
-        val = [groups[i] for i in sorted(pick)]
+        eligible = [g for g in groups if m <= 1 or n_scenes[g] >= m]
+        if not eligible or (len(eligible) == len(groups) and len(groups) < 2):
+            raise ValueError(f"no group of {tc.split_by} holds {m} or more scenes: nothing to hold out "
+                             f"(merge groups or add scenes)")
+        n_val = min(len(groups) - 1, len(eligible), max(1, int(round(tc.val_fraction * len(groups)))))
+        pick = rng.choice(len(eligible), size=n_val, replace=False)
+        val = [eligible[i] for i in sorted(pick)]
     vset = set(val)
     is_val = np.array([k in vset for k in keys])
     if is_val.all():
         raise ValueError("the validation groups cover every sample: nothing left to train on")
     return np.flatnonzero(~is_val), np.flatnonzero(is_val), [g[0] if len(g) == 1 else g for g in val]
+
+
+def reference_predictors(U_train: np.ndarray, U_val: np.ndarray, bounds, *, ctx_train: Mapping[str, np.ndarray],
+                         ctx_val: Mapping[str, np.ndarray], w_val: np.ndarray | None = None) -> dict[str, dict]:
+    """Trivial predictors on the validation windows, scored like the model's ``fit`` term.
+
+    * ``zero``: u = 0 (the nominal gait);
+    * ``constant_mean``: the mean training target (per channel and body point);
+    * ``nearest_kappa``: the mean training target of the training scene (``scene_id``) of the
+      same fixture (``fixture_id``) whose clearance is nearest (ties: the lower clearance,
+      then the first scene id); a sample whose fixture has no training scene gets the
+      constant mean (counted in ``n_fallback``).
+
+    Each entry: ``fit`` = weighted mean over samples of mean((u − u*)/b)² (the model's
+    ``val_fit``), and the per-channel RMSE (physical units) ``rmse_dA``, ``rmse_dphi``, ``rmse_dk``.
+    """
+    Ut, Uv = np.asarray(U_train, np.float64), np.asarray(U_val, np.float64)
+    b = np.asarray(bounds, np.float64).reshape(1, 3, 1)
+    w = np.ones(len(Uv)) if w_val is None else np.asarray(w_val, np.float64)
+    mean = Ut.mean(axis=0)
+    preds = {"zero": np.zeros_like(Uv), "constant_mean": np.broadcast_to(mean, Uv.shape)}
+    n_fallback = None
+    if all(k in ctx_train and k in ctx_val for k in ("scene_id", "fixture_id", "clearance")):
+        st, ft, kt = (np.asarray(ctx_train[k]) for k in ("scene_id", "fixture_id", "clearance"))
+        scenes = {}
+        for sc in sorted(set(st.tolist()), key=repr):
+            sel = st == sc
+            scenes[sc] = (ft[sel][0], float(kt[sel][0]), Ut[sel].mean(axis=0))
+        nk = np.empty_like(Uv)
+        n_fallback = 0
+        for i, (f, k) in enumerate(zip(np.asarray(ctx_val["fixture_id"]), np.asarray(ctx_val["clearance"], float))):
+            cand = [(abs(kk - k), kk, repr(sc), u) for sc, (ff, kk, u) in scenes.items() if ff == f]
+            if cand:
+                nk[i] = min(cand, key=lambda c: c[:3])[3]
+            else:
+                nk[i] = mean
+                n_fallback += 1
+        preds["nearest_kappa"] = nk
+    out = {}
+    for name, u in preds.items():
+        per = (((u - Uv) / b) ** 2).mean(axis=(1, 2))
+        rm = ((u - Uv) ** 2).mean(axis=2)
+        out[name] = {"fit": float((per * w).sum() / max(w.sum(), 1e-12))} | {
+            nm: float(np.sqrt(rm[:, c].mean())) for c, nm in enumerate(("rmse_dA", "rmse_dphi", "rmse_dk"))}
+    if n_fallback is not None:
+        out["nearest_kappa"]["n_fallback"] = int(n_fallback)
+    return out
 
 
 def apply_sensor_dropout(x: torch.Tensor, p_pressure: float, p_inertial: float, generator: torch.Generator) -> torch.Tensor:
@@ -492,6 +559,8 @@ class TrainResult:
         best_epoch: 1-based epoch of the best model. best_val: its validation objective.
         checkpoint_dir: where the best model was saved. log_path: the CSV log.
         val_groups: the held-out fixture groups. stopped_early: patience ran out.
+        val_baselines: `reference_predictors` on the same validation windows (compare
+            with ``history[best_epoch - 1]["val_fit"]``).
     """
 
     model: nn.Module
@@ -502,6 +571,7 @@ class TrainResult:
     log_path: Path
     val_groups: list
     stopped_early: bool
+    val_baselines: dict = field(default_factory=dict)
 
 
 def _progress(progress: Any, epochs: int):
@@ -532,6 +602,11 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
         u_all = u_all @ jm.T
         aux_all = {k: (v @ jm.T if v.dim() == 3 and v.shape[-1] == jm.shape[1] else v) for k, v in aux_all.items()}
     bounds = model.bounds
+    val_baselines = reference_predictors(
+        u_all.numpy()[tr_idx], u_all.numpy()[va_idx], bounds.detach().numpy(),
+        ctx_train={k: v[tr_idx] for k, v in dataset.context.items()},
+        ctx_val={k: v[va_idx] for k, v in dataset.context.items()},
+        w_val=None if dataset.weights is None else dataset.weights[va_idx])
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=tc.epochs, eta_min=tc.lr * tc.lr_min_ratio)
 
@@ -622,8 +697,9 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
     ck = save_checkpoint(model, out_dir / kind, spec=spec, extra={
         "train_config": tc.to_dict(), "seed": seed, "best_epoch": best[1], "best_val_loss": best[0],
         "val_groups": _jsonable(val_groups), "n_train": int(len(tr_idx)), "n_val": int(len(va_idx)),
+        "val_baselines": val_baselines,
     })
-    return TrainResult(model, history, best[1], best[0], ck, log_path, val_groups, stopped)
+    return TrainResult(model, history, best[1], best[0], ck, log_path, val_groups, stopped, val_baselines)
 
 
 def _seed_all(seed: int) -> None:

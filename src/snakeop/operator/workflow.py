@@ -30,7 +30,8 @@ __all__ = ["train_from_datasets"]
 def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: SnakeSpec | None = None,
                         width: int | None = None, epochs: int | None = None, seed: int = 0, recurrent: bool = False,
                         progress=None, batch_size: int | None = None, lambda_r: float | None = None,
-                        weight_decay: float | None = None, bounds: CorrectionBounds | None = None) -> dict:
+                        weight_decay: float | None = None, bounds: CorrectionBounds | None = None,
+                        min_scenes_per_group: int = 2) -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -42,6 +43,10 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         recurrent: also train the recurrent baseline on the same data and budget.
         progress: None, ``"tqdm"`` or a callable (see `train_operator`).
         bounds: output scaling of both networks (default `CorrectionBounds()`).
+        min_scenes_per_group: a held-out geometry group must hold this many scenes.
+
+    The summary holds, beside each model's validation fit, the trivial predictors (zero,
+    constant training mean, nearest-κ training scene) on the same validation windows.
 
     Returns:
         The summary also written to ``out/train_summary.json`` (paths relative to ``out``).
@@ -63,20 +68,22 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                    max_delta_impedance=b.impedance)
     groups = np.unique(ds.context[GEOMETRY_GROUP])
     tc = TrainConfig(epochs=epochs, batch_size=batch_size, split_by=(GEOMETRY_GROUP,), val_fraction=0.25, patience=8,
-                     lambda_r=lambda_r, weight_decay=weight_decay)
+                     lambda_r=lambda_r, weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group)
     summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)),
                "datasets": [Path(d).name for d in data]}
     res = train_operator(ds, OperatorConfig(width=width, **scaling), seed=seed, out_dir=out, train=tc, spec=spec,
                          progress=progress)
     shutil.copy(out / "calibration.json", res.checkpoint_dir / "calibration.json")
     summary["operator"] = {"checkpoint": _rel(res.checkpoint_dir, out), "best_epoch": res.best_epoch,
-                           "best_val": res.best_val, "val_groups": [str(g) for g in res.val_groups]}
+                           "best_val": res.best_val, "val_groups": [str(g) for g in res.val_groups],
+                           "val_fit": res.history[res.best_epoch - 1]["val_fit"], "val_baselines": res.val_baselines}
     if recurrent:
         rr = train_recurrent(ds, RecurrentConfig(**scaling), seed=seed, out_dir=out, train=tc, spec=spec,
                              progress=progress)
         shutil.copy(out / "calibration.json", rr.checkpoint_dir / "calibration.json")
         summary["recurrent"] = {"checkpoint": _rel(rr.checkpoint_dir, out), "best_epoch": rr.best_epoch,
-                                "best_val": rr.best_val}
+                                "best_val": rr.best_val, "val_fit": rr.history[rr.best_epoch - 1]["val_fit"],
+                                "val_baselines": rr.val_baselines}
     (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
