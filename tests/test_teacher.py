@@ -60,12 +60,10 @@ def test_evaluator_reproduces_the_closed_loop():
 def test_shooting_teacher_label_beats_nominal_and_constant_amplitude_in_a_pipe():
     scene, rig, ctrl = _state_after("straight", 1.4)
     state = PlantState.capture(rig, ctrl.gait)
-    cfg = TeacherConfig(horizon_s=2.0, population=8, iterations=2, seed=1)
+    cfg = TeacherConfig(seed=1, **(LABEL_CFG | dict(horizon_s=2.0, skip_s=1.0)))
     res = ShootingTeacher(scene, config=cfg).solve(state)
-    # 2 CEM iterations from this state: the best objective still rose by 6.4 mm/s in the
-    # second (measured), well above the 1 mm/s convergence test, so it did not converge
-    assert res.status == "max_iter" and not res.converged
-    assert res.n_evals == cfg.population * cfg.iterations
+    # 30 grid pairs, 2 restarts x 2 iterations x 8, 4 shrunk copies
+    assert res.n_evals == 30 + cfg.n_restarts * cfg.population * cfg.iterations + 4
     assert np.all(np.isfinite(res.coefs)) and res.coefs.shape == (3, 3)
     assert 0.0 < res.objective <= res.speed_m_s  # the penalties only subtract
     chk = res.check
@@ -84,3 +82,33 @@ def test_shooting_teacher_label_beats_nominal_and_constant_amplitude_in_a_pipe()
     assert chk.progress_label == pytest.approx(p_label, abs=2e-3)
     assert chk.progress_nominal == pytest.approx(p_nominal, abs=2e-3)
     assert chk.progress_best_const == pytest.approx(max(p_const), abs=2e-3)
+
+
+LABEL_CFG = dict(horizon_s=2.0, skip_s=0.5, population=8, iterations=2, n_restarts=2, near_opt_tol_m_s=2e-3,
+                 shrink_fractions=(0.0, 0.25, 0.5, 0.75), grid_amp=(-1.2, -0.6, 0.0, 0.6, 1.2),
+                 grid_phase=(-1.5, -0.75, 0.0, 0.5, 1.0, 1.5), restart_sigma=0.25)
+
+
+def test_labels_are_bounded_and_depend_little_on_the_seed():
+    from snakeop.core.bounds import CorrectionBounds
+    from snakeop.mpc_baselines.teacher import bound_coefs
+
+    scene, rig, ctrl = _state_after("straight", 1.6)
+    state = PlantState.capture(rig, ctrl.gait)
+    b = CorrectionBounds()
+    labels = [ShootingTeacher(scene, config=TeacherConfig(seed=s, **LABEL_CFG), bounds=b).solve(state, check=False)
+              for s in (1, 2)]
+    s = np.linspace(0, 1, 2001)
+    for r in labels:
+        u = FieldBasis().field(r.coefs, s)  # independent dense grid
+        assert np.all(np.abs(u) <= np.array(b.magnitudes)[:, None] * (1 + 1e-3))
+        assert r.objective >= r.extra["best_objective"] - 2e-3
+    # measured: 0.36 apart (coefficient norm); the single-restart CEM without the grid stage
+    # gave 1.5-2.4 apart from this state for seeds 1-3
+    assert np.linalg.norm(labels[0].coefs - labels[1].coefs) < 0.6
+    # bound_coefs against a hand case: u_A = 0.3 (c0 + c1 (2s - 1)) peaks at s = 1 with 0.3 * 3 = 0.9 rad,
+    # twice the 0.45 rad bound: the channel is halved, the others (inside) are untouched
+    c = np.zeros((3, 3))
+    c[0, :2] = [1.0, 2.0]
+    c[1, 0] = 1.0  # 0.8 rad < 1.2 rad
+    np.testing.assert_allclose(bound_coefs(c, FieldBasis(), b), np.array([[0.5, 1.0, 0], [1.0, 0, 0], [0, 0, 0]]))

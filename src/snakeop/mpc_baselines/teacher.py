@@ -19,6 +19,21 @@ Teachers:
 Objective (Eq. 4's terms, as available to each teacher): progress speed, minus
 λ_r ∫(∂_s u)² ds (exact in the Legendre basis), minus an actuator-margin penalty on
 amplitudes near the saturation limit.
+
+Labels of the shooting teacher are a function of the scene and the state, not of the
+random seed: each solve runs ``n_restarts`` independent CEM restarts (seeds
+``(seed, restart)``, fresh per solve, no warm start carried between solves), pools
+every candidate it scored, and among the near-optimal ones (objective within
+``near_opt_tol_m_s`` of the best) returns the one closest to zero correction (smallest
+coefficient norm), after trying that one shrunk towards zero (``shrink_fractions``).
+The CEM's local optima thus collapse to one unimodal choice: the least correction that
+is as good as the best found.
+
+Labels respect the output bounds (`CorrectionBounds`): every candidate's coefficients
+are *bounded so that the field stays inside* — each channel's coefficients are scaled
+down by max_s |u_c(s)| / bound_c where the field exceeds it (`bound_coefs`, max over a
+dense s-grid that contains the dataset grid) — so the field the teacher scores is the
+one the pipeline executes and the one stored, with no clip-and-refit mismatch.
 """
 
 from __future__ import annotations
@@ -28,10 +43,16 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from snakeop.core.bounds import CorrectionBounds
 from snakeop.dynamics.scene import Scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 
-__all__ = ["TeacherConfig", "TeacherResult", "LabelCheck", "ShootingTeacher", "check_label", "roughness_matrix"]
+__all__ = ["TeacherConfig", "TeacherResult", "LabelCheck", "ShootingTeacher", "check_label", "roughness_matrix",
+           "bound_coefs", "BOUND_GRID"]
+
+#: body coordinates where `bound_coefs` enforces the bounds: 249 points, containing the
+#: 32-point dataset grid (k / 31) and the ends
+BOUND_GRID = np.linspace(0.0, 1.0, 31 * 8 + 1)
 
 
 @dataclass(frozen=True)
@@ -48,6 +69,15 @@ class TeacherConfig:
         lambda_margin: weight of the amplitude-margin penalty.
         check_factor: check horizon = check_factor × horizon_s.
         const_amp_grid: uniform ΔA coefficients tried as the constant-amplitude baseline.
+        seed: base seed; restart r of every solve draws from ``default_rng((seed, r))``.
+        n_restarts: independent CEM restarts per solve (shooting teacher).
+        near_opt_tol_m_s: candidates whose objective is within this of the best (m/s)
+            count as near-optimal; the smallest-norm one is the label (0: the best).
+        shrink_fractions: fractions of the chosen label tried as well (towards zero).
+        grid_amp, grid_phase: a deterministic first stage: every (ΔA, Δφ) pair of constant
+            coefficients (P_0) is scored, and the CEM restarts start from the best pair;
+            empty: no grid stage (restarts start from zero or the warm start).
+        restart_sigma: initial CEM std of the restarts.
     """
 
     horizon_s: float = 4.0
@@ -62,6 +92,12 @@ class TeacherConfig:
     check_factor: float = 2.0
     const_amp_grid: tuple[float, ...] = (-1.4, -1.0, -0.6, -0.3, 0.3)
     seed: int = 0
+    n_restarts: int = 1
+    near_opt_tol_m_s: float = 0.0
+    shrink_fractions: tuple[float, ...] = ()
+    grid_amp: tuple[float, ...] = ()
+    grid_phase: tuple[float, ...] = ()
+    restart_sigma: float = 0.6
 
     def __post_init__(self) -> None:
         if not 0 < self.horizon_s <= 20:
@@ -70,6 +106,12 @@ class TeacherConfig:
             raise ValueError(f"skip_s={self.skip_s} must be in [0, horizon_s)")
         if self.population < 4 or self.iterations < 1:
             raise ValueError("population must be >= 4 and iterations >= 1")
+        if not 1 <= self.n_restarts <= 64:
+            raise ValueError(f"n_restarts={self.n_restarts} is outside its valid range [1, 64]")
+        if not 0.0 <= self.near_opt_tol_m_s <= 1.0:
+            raise ValueError(f"near_opt_tol_m_s={self.near_opt_tol_m_s} is outside its valid range [0, 1] (m/s)")
+        if not all(0.0 <= f < 1.0 for f in self.shrink_fractions):
+            raise ValueError(f"shrink_fractions={self.shrink_fractions} must lie in [0, 1)")
 
 
 @dataclass
@@ -119,6 +161,19 @@ def roughness_matrix(basis: FieldBasis, n_quad: int = 64) -> np.ndarray:
     return (D * (0.5 * w)[:, None]).T @ D
 
 
+def bound_coefs(coefs: np.ndarray, basis: FieldBasis, bounds: CorrectionBounds) -> np.ndarray:
+    """Coefficients (..., 3, n_coef) scaled per channel so that |u_c(s)| <= bound_c on `BOUND_GRID`.
+
+    A channel already inside is unchanged; one outside is scaled by bound_c / max_s |u_c(s)|
+    (its shape kept, its peak on the bound).
+    """
+    c = np.asarray(coefs, dtype=float)
+    peak = np.max(np.abs(basis.field(c, BOUND_GRID)), axis=-1)  # (..., 3)
+    b = np.asarray(bounds.magnitudes, dtype=float)
+    factor = np.where(peak > b, b / np.maximum(peak, 1e-300), 1.0)
+    return c * factor[..., None]
+
+
 def _penalties(coefs: np.ndarray, basis: FieldBasis, R: np.ndarray, cfg: TeacherConfig, amp0: float,
                amp_limit: float, joint_B: np.ndarray) -> np.ndarray:
     """Roughness and margin penalties of candidates (B, 3, n_coef)."""
@@ -148,58 +203,105 @@ def check_label(ev: FieldEvaluator, state: PlantState, coefs: np.ndarray, cfg: T
 
 
 class ShootingTeacher:
-    """CEM over the field basis, scored in MuJoCo (privileged)."""
+    """CEM over the field basis, scored in MuJoCo (privileged); restarts, min-norm choice, bounded labels.
+
+    Args:
+        scene: the scene (simulated).
+        config: the teacher's settings.
+        basis: the field basis.
+        bounds: output bounds every candidate field is kept inside (`bound_coefs`); the
+            pipeline that executes the labels must use the same (default `CorrectionBounds()`).
+        nthread: rollout threads.
+    """
 
     name = "shooting"
 
     def __init__(self, scene: Scene, *, config: TeacherConfig = TeacherConfig(), basis: FieldBasis | None = None,
-                 nthread: int = 1) -> None:
+                 bounds: CorrectionBounds | None = None, nthread: int = 1) -> None:
         self.scene = scene
         self.config = config
         self.basis = basis or FieldBasis(n_coef=config.n_coef)
-        self.evaluator = FieldEvaluator(scene, basis=self.basis, max_batch=max(config.population,
-                                                                                 2 + len(config.const_amp_grid)),
+        self.bounds = bounds or CorrectionBounds()
+        n_shrink = len(config.shrink_fractions)
+        n_grid = len(config.grid_amp) * len(config.grid_phase)
+        self.evaluator = FieldEvaluator(scene, basis=self.basis,
+                                        max_batch=max(config.population, 2 + len(config.const_amp_grid), n_shrink,
+                                                      n_grid),
                                         nthread=nthread)
         self.R = roughness_matrix(self.basis)
-        self.rng = np.random.default_rng(config.seed)
-        self._warm: np.ndarray | None = None
 
-    def solve(self, state: PlantState, *, warm: np.ndarray | None = None, check: bool = True) -> TeacherResult:
+    def _objective(self, state: PlantState, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
+        r = self.evaluator.evaluate(state, C, horizon_s=cfg.horizon_s, skip_s=cfg.skip_s)
+        J = r["speed_m_s"] - _penalties(C, self.basis, self.R, cfg, self.scene.snake.gait.amplitude_rad,
+                                        state.gait.limits.limit_rad, self.evaluator.joint_B)
+        return J, r["speed_m_s"]
+
+    def _cem(self, state: PlantState, mu: np.ndarray, rng: np.random.Generator):
+        """One CEM restart from mean ``mu``: every scored candidate, objective, speed; the best-so-far history."""
         cfg, nb = self.config, self.basis.n_coef
-        t0 = time.perf_counter()
-        sp = self.scene.snake
-        lim = state.gait.limits.limit_rad
-        mu = np.zeros((3, nb)) if warm is None else np.asarray(warm, dtype=float).reshape(3, nb)
-        if warm is None and self._warm is not None:
-            mu = self._warm.copy()
-        sigma = np.full((3, nb), 0.6)
+        sigma = np.full((3, nb), cfg.restart_sigma)
         n_elite = max(2, int(round(cfg.elite_frac * cfg.population)))
-        best_c, best_j, best_v = np.zeros((3, nb)), -np.inf, 0.0
-        n_evals = 0
-        history = []
+        Cs, Js, Vs, history = [], [], [], []
+        best = -np.inf
         for it in range(cfg.iterations):
-            C = np.clip(mu + sigma * self.rng.standard_normal((cfg.population, 3, nb)), -cfg.coef_bound, cfg.coef_bound)
+            C = np.clip(mu + sigma * rng.standard_normal((cfg.population, 3, nb)), -cfg.coef_bound, cfg.coef_bound)
             if it == 0:
                 C[0] = 0.0  # the nominal gait is always a candidate
                 C[1] = mu
-            r = self.evaluator.evaluate(state, C, horizon_s=cfg.horizon_s, skip_s=cfg.skip_s)
-            n_evals += cfg.population
-            J = r["speed_m_s"] - _penalties(C, self.basis, self.R, cfg, sp.gait.amplitude_rad, lim,
-                                            self.evaluator.joint_B)
-            order = np.argsort(-J)
-            if J[order[0]] > best_j:
-                best_j, best_c, best_v = float(J[order[0]]), C[order[0]].copy(), float(r["speed_m_s"][order[0]])
-            history.append(best_j)
-            elite = C[order[:n_elite]]
+            C = bound_coefs(C, self.basis, self.bounds)
+            J, v = self._objective(state, C)
+            Cs.append(C), Js.append(J), Vs.append(v)
+            best = max(best, float(J.max()))
+            history.append(best)
+            elite = C[np.argsort(-J)[:n_elite]]
             mu = 0.2 * mu + 0.8 * elite.mean(axis=0)
             sigma = np.maximum(0.3 * sigma + 0.7 * elite.std(axis=0), 0.05)
-        # converged: the last iteration improved the best objective by < 1 mm/s
-        status = "solved" if len(history) < 2 or history[-1] - history[-2] < 1e-3 else "max_iter"
-        res = TeacherResult(coefs=best_c, objective=best_j, status=status, solve_time_s=0.0, n_evals=n_evals,
-                            iterations=cfg.iterations, speed_m_s=best_v, teacher=self.name,
-                            extra={"history": history})
-        self._warm = best_c
+        return np.concatenate(Cs), np.concatenate(Js), np.concatenate(Vs), history
+
+    def _pick(self, C: np.ndarray, J: np.ndarray) -> int:
+        """Index of the smallest-norm candidate within ``near_opt_tol_m_s`` of the best (ties: higher J)."""
+        near = np.flatnonzero(J >= J.max() - self.config.near_opt_tol_m_s)
+        norms = np.linalg.norm(C[near].reshape(len(near), -1), axis=1)
+        order = np.lexsort((-J[near], np.round(norms, 12)))
+        return int(near[order[0]])
+
+    def solve(self, state: PlantState, *, warm: np.ndarray | None = None, check: bool = True) -> TeacherResult:
+        """The label for ``state``: a function of the scene, the state and the config (seed included)."""
+        cfg, nb = self.config, self.basis.n_coef
+        t0 = time.perf_counter()
+        mu0 = np.zeros((3, nb)) if warm is None else np.asarray(warm, dtype=float).reshape(3, nb)
+        pools, histories = [], []
+        start = np.zeros((3, nb))
+        if cfg.grid_amp and cfg.grid_phase:  # deterministic stage: constant (ΔA, Δφ) pairs
+            G = np.zeros((len(cfg.grid_amp) * len(cfg.grid_phase), 3, nb))
+            G[:, 0, 0], G[:, 1, 0] = (a.ravel() for a in np.meshgrid(cfg.grid_amp, cfg.grid_phase, indexing="ij"))
+            G = bound_coefs(G, self.basis, self.bounds)
+            Jg, Vg = self._objective(state, G)
+            pools.append((G, Jg, Vg))
+            start = G[int(np.argmax(Jg))]
+        for r in range(cfg.n_restarts):
+            # restart 0 starts from the warm start (if any), the others from the grid's best (or zero)
+            C, J, V, hist = self._cem(state, mu0 if (r == 0 and warm is not None) else start,
+                                      np.random.default_rng((cfg.seed, r)))
+            pools.append((C, J, V))
+            histories.append(hist)
+        C, J, V = (np.concatenate(x) for x in zip(*pools))
+        n_evals = len(J)
+        if cfg.shrink_fractions:
+            i = self._pick(C, J)
+            Cs = bound_coefs(np.array([f * C[i] for f in cfg.shrink_fractions]), self.basis, self.bounds)
+            Js, Vs = self._objective(state, Cs)
+            C, J, V = np.concatenate([C, Cs]), np.concatenate([J, Js]), np.concatenate([V, Vs])
+            n_evals += len(Js)
+        i = self._pick(C, J)
+        # converged: in every restart the last iteration improved the best objective by < 1 mm/s
+        status = ("solved" if all(len(h) < 2 or h[-1] - h[-2] < 1e-3 for h in histories) else "max_iter")
+        res = TeacherResult(coefs=C[i].copy(), objective=float(J[i]), status=status, solve_time_s=0.0,
+                            n_evals=n_evals, iterations=cfg.iterations, speed_m_s=float(V[i]), teacher=self.name,
+                            extra={"history": histories[0], "histories": histories, "best_objective": float(J.max()),
+                                   "n_near_optimal": int(np.sum(J >= J.max() - cfg.near_opt_tol_m_s))})
         if check:
-            res.check = check_label(self.evaluator, state, best_c, cfg)
+            res.check = check_label(self.evaluator, state, res.coefs, cfg)
         res.solve_time_s = time.perf_counter() - t0
         return res
