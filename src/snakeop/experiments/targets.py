@@ -1,13 +1,22 @@
 """Target-field datasets: MuJoCo rollouts over randomised scenes, labelled by a teacher.
 
 One *episode* is one randomised scene (fixture, clearance, liner friction, bend radius,
-payload offset, initial body phase) and one rollout of a behaviour policy — the nominal
-gait with random smooth perturbations, or (DAgger) the trained operator. At sampled
-ticks the generator captures the plant state, asks the teacher for the correction
-field, checks it in MuJoCo, and then, with probability ``follow_prob``, executes the
-label for its horizon (the windows along that horizon share the label: one solve labels
-the windows of the horizon it was solved for), otherwise continues the behaviour.
-So every chunk mixes easy and hard, successful and partial-progress segments.
+payload offset, initial body phase) and one rollout of a behaviour policy inside the
+deployed pipeline (supervisor and projection on):
+
+* round 0 (no student): the nominal gait with held random smooth corrections; after a
+  solve, with probability ``follow_prob``, the (accepted) label is executed for its horizon;
+* DAgger rounds (``policy_checkpoint``): the student drives, built exactly as
+  ``make_controller("gano", checkpoint=...)`` builds it; after a solve, with probability
+  ``dagger_beta`` (default 0: pure DAgger) the teacher's label drives for its horizon.
+
+At solve ticks the generator captures the plant state the behaviour visited, asks the
+teacher for the field, checks it in MuJoCo and stores the training pair: the window
+*before* the label is applied → the label (``executing_label`` False). Windows recorded
+while a label executes (every ``window_stride_ticks``) carry ``executing_label`` True and
+the ``label_id`` of their solve; the training-set loader never uses them as fresh states.
+``on_policy`` marks windows whose every tick the student drove. A solve waits until the
+window holds no label-executing tick.
 
 Each sample keeps the raw proprioceptive window (so fields can be recomputed), the
 privileged context, the teacher's field on the s-grid, the solver status and the
@@ -26,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from snakeop.control.pipeline import GaitPipeline
+from snakeop.control.registry import make_controller
 from snakeop.core.contract import Corrections, SceneInfo
 from snakeop.core.provenance import sha256_text
 from snakeop.core.spec import SnakeSpec, SpecError
@@ -34,11 +44,16 @@ from snakeop.dynamics.scene import FRICTION_LEVELS, SceneParams, build_scene
 from snakeop.experiments.parallel import make_backend
 from snakeop.mpc_baselines.field_basis import FieldBasis, PlantState
 from snakeop.mpc_baselines.ocp import OCPTeacher
-from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig
-from snakeop.operator.dataset import DatasetWriter, observation_window, stack_samples, target_field_schema
-from snakeop.operator.policies import student_policy
+from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, bound_coefs
+from snakeop.operator.dataset import (
+    DatasetSchema, DatasetWriter, FieldSpec, observation_window, stack_samples, target_field_schema,
+)
 
-__all__ = ["TargetsConfig", "sample_episode_scene", "generate_episode", "generate_targets", "S_GRID"]
+__all__ = ["TargetsConfig", "sample_episode_scene", "generate_episode", "generate_targets", "targets_schema", "S_GRID",
+           "BEHAVIOUR_RANDOM", "BEHAVIOUR_LABEL", "BEHAVIOUR_STUDENT"]
+
+#: who drove a tick (dataset field ``behaviour``: the last tick of the window)
+BEHAVIOUR_RANDOM, BEHAVIOUR_LABEL, BEHAVIOUR_STUDENT = 0, 1, 2
 
 S_GRID = tuple(float(x) for x in np.linspace(0.0, 1.0, 32))
 
@@ -65,6 +80,7 @@ class TargetsConfig:
         behaviour_sigma: std of the behaviour policy's random basis coefficients.
         dagger_round: DAgger round index stored with the samples.
         policy_checkpoint: operator checkpoint driving the behaviour (DAgger), or None.
+        dagger_beta: with a student, probability that the teacher's label drives after a solve.
     """
 
     n_episodes: int = 8
@@ -80,11 +96,14 @@ class TargetsConfig:
     window_stride_ticks: int = 2
     window_ticks: int = 20
     teacher: str = "shooting"
-    teacher_config: TeacherConfig = field(default_factory=lambda: TeacherConfig(horizon_s=3.0, population=10,
-                                                                                  iterations=3))
+    teacher_config: TeacherConfig = field(default_factory=lambda: TeacherConfig(
+        horizon_s=3.0, population=10, iterations=3, n_restarts=2, near_opt_tol_m_s=2e-3,
+        shrink_fractions=(0.0, 0.25, 0.5, 0.75), grid_amp=(-1.2, -0.6, 0.0, 0.6, 1.2),
+        grid_phase=(-1.5, -0.75, 0.0, 0.5, 1.0, 1.5), restart_sigma=0.25))
     behaviour_sigma: float = 0.3
     dagger_round: int = 0
     policy_checkpoint: str | None = None
+    dagger_beta: float = 0.0
 
     def __post_init__(self) -> None:
         if self.n_episodes < 1 or self.solves_per_episode < 1:
@@ -96,6 +115,8 @@ class TargetsConfig:
             raise SpecError(f"teacher={self.teacher!r} must be 'shooting' or 'ocp'")
         if not 0.0 <= self.follow_prob <= 1.0:
             raise SpecError(f"follow_prob={self.follow_prob} is outside its valid range [0, 1]")
+        if not 0.0 <= self.dagger_beta <= 1.0:
+            raise SpecError(f"dagger_beta={self.dagger_beta} is outside its valid range [0, 1]")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -128,17 +149,19 @@ def sample_episode_scene(cfg: TargetsConfig, episode: int, spec: SnakeSpec) -> t
 
 
 class _Behaviour:
-    """Behaviour policy of data collection: held random corrections, a teacher label being
-    followed, or the student (DAgger), inside the shared `GaitPipeline`."""
+    """The policy slot of the collection pipeline: held random corrections, a teacher label
+    being executed, or the student (DAgger). The student sees every observation either
+    way, so its streaming field window stays current while a label executes."""
 
     name = "behaviour"
     privileged = False
 
-    def __init__(self, basis: FieldBasis) -> None:
+    def __init__(self, basis: FieldBasis, student=None) -> None:
         self.basis = basis
         self.corr = None
-        self.student = None
-        self.following = False  # executing a teacher label (else: random or the student)
+        self.student = student
+        self.mode = BEHAVIOUR_STUDENT if student is not None else BEHAVIOUR_RANDOM
+        self.bounds = getattr(student, "bounds", None)
 
     def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         self.spec = info.spec
@@ -152,10 +175,23 @@ class _Behaviour:
 
     def __call__(self, obs) -> Corrections:
         if self.student is not None:
-            u = self.student(obs)  # keeps the student's field window streaming either way
-            if not self.following:
+            u = self.student(obs)
+            if self.mode == BEHAVIOUR_STUDENT:
                 return u
         return Corrections(self.corr[0], self.corr[1], self.corr[2])
+
+
+def targets_schema(spec: SnakeSpec, cfg: "TargetsConfig") -> DatasetSchema:
+    """The target-field schema plus the DAgger bookkeeping fields."""
+    base = target_field_schema(spec, window_ticks=cfg.window_ticks, s_grid=S_GRID,
+                               baseline_names=("nominal", "best_const_amp"))
+    extra = (
+        FieldSpec("executing_label", "bool", (), "window recorded while its label was executing (not a fresh state)"),
+        FieldSpec("label_id", "int64", (), "episode * 1000 + solve index of the label"),
+        FieldSpec("on_policy", "bool", (), "the student drove every tick of the window"),
+        FieldSpec("behaviour", "int32", (), "who drove the window's last tick: 0 random, 1 label, 2 student"),
+    )
+    return DatasetSchema(tuple(base.fields) + extra, base.constants)
 
 
 def _scene_hash(xml: str) -> bytes:
@@ -173,10 +209,18 @@ def generate_episode(task: dict) -> dict:
     rng = np.random.default_rng([cfg.seed, ep, 1])
     basis = FieldBasis(n_coef=cfg.teacher_config.n_coef)
     rig = Rig(scene, seed=cfg.seed + ep)
-    beh = _Behaviour(basis)
     if cfg.policy_checkpoint:
-        beh.student = student_policy(cfg.policy_checkpoint, spec)
-    pipe = GaitPipeline(beh, supervisor=False)
+        # the deployed controller, exactly as the registry builds it; its policy slot is
+        # shared with the teacher's labels (the student keeps streaming underneath)
+        pipe = make_controller("gano", spec, checkpoint=cfg.policy_checkpoint)
+        beh = _Behaviour(basis, student=pipe.policy)
+        pipe.policy = beh
+        follow_p = cfg.dagger_beta
+    else:
+        beh = _Behaviour(basis)
+        pipe = GaitPipeline(beh)  # supervisor and projection on, as deployed
+        follow_p = cfg.follow_prob
+    base_mode = beh.mode
     obs = rig.reset(seed=cfg.seed + ep)
     pipe.reset(SceneInfo(spec=spec), seed=ep)
     pipe.gait.reset(phase0_rad=phase0, start_amplitude_rad=0.0)
@@ -184,35 +228,45 @@ def generate_episode(task: dict) -> dict:
         teacher = OCPTeacher(scene, config=cfg.teacher_config, basis=basis,
                              nominal_stiffness_nm_per_rad=pipe.impedance.k0)
     else:
-        teacher = ShootingTeacher(scene, config=cfg.teacher_config, basis=basis)
+        teacher = ShootingTeacher(scene, config=cfg.teacher_config, basis=basis, bounds=pipe.bounds)
     W = cfg.window_ticks
     hist: deque = deque(maxlen=W)
+    modes: deque = deque(maxlen=W)
     dt = spec.control_period_s
     s_grid = np.asarray(S_GRID)
     samples: list[dict] = []
+    ticks = {BEHAVIOUR_RANDOM: 0, BEHAVIOUR_LABEL: 0, BEHAVIOUR_STUDENT: 0}
 
     def tick():
         nonlocal obs
         hist.append(obs)
+        modes.append(beh.mode)
+        ticks[beh.mode] += 1
         rig.apply(pipe.step(obs))
         obs = rig.observe()
 
     def behaviour_coefs():
-        beh.set_coefs(np.clip(rng.normal(0.0, cfg.behaviour_sigma, (3, basis.n_coef)), -1.5, 1.5))
-        beh.following = False
+        if base_mode == BEHAVIOUR_RANDOM:
+            c = np.clip(rng.normal(0.0, cfg.behaviour_sigma, (3, basis.n_coef)), -1.5, 1.5)
+            beh.set_coefs(bound_coefs(c, basis, pipe.bounds))
+        beh.mode = base_mode
 
     behaviour_coefs()
     warm = float(rng.uniform(*cfg.warmup_s))
     while rig.t < warm:
         tick()
     sxml = _scene_hash(scene.xml)
-    for _ in range(cfg.solves_per_episode):
-        while len(hist) < W:
+    s_start = float(rig.truth()["head_s"])
+    t_start = rig.t
+    for j in range(cfg.solves_per_episode):
+        # the pre-label window: full, and no tick of it under an executing label
+        while len(hist) < W or BEHAVIOUR_LABEL in modes:
             tick()
         state = PlantState.capture(rig, pipe.gait, nominal_stiffness_nm_per_rad=pipe.impedance.k0)
         res = teacher.solve(state)
         u = basis.field(res.coefs, s_grid).astype(np.float32)
         chk = res.check
+        label_id = ep * 1000 + j
         base = {
             "ctx_fixture": params.fixture.encode(), "ctx_clearance": params.clearance,
             "ctx_width_m": scene.width_m, "ctx_friction": params.friction,
@@ -226,30 +280,35 @@ def generate_episode(task: dict) -> dict:
             "check_progress_label_m": chk.progress_label if chk else float("nan"),
             "check_progress_baseline_m": np.array([chk.progress_nominal, chk.progress_best_const]) if chk
             else np.full(2, np.nan),
-            "dagger_round": cfg.dagger_round,
+            "dagger_round": cfg.dagger_round, "label_id": label_id,
         }
 
-        def sample_now():
+        def sample_now(executing: bool):
             rec = dict(base)
             rec.update(observation_window(list(hist)))
             rec["ctx_time_s"] = rig.t
             rec["ctx_head_progress_m"] = float(rig.truth()["head_s"])
+            rec["executing_label"] = executing
+            rec["on_policy"] = all(m == BEHAVIOUR_STUDENT for m in modes)
+            rec["behaviour"] = modes[-1]
             samples.append(rec)
 
-        sample_now()
+        sample_now(False)  # the state the behaviour visited, before the label acts
         n_h = int(round(cfg.teacher_config.horizon_s / dt))
-        follow = rng.random() < cfg.follow_prob and (chk is None or chk.accepted)
+        follow = rng.random() < follow_p and (chk is None or chk.accepted)
         if follow:
             beh.set_coefs(res.coefs)
-            beh.following = True
+            beh.mode = BEHAVIOUR_LABEL
         else:
             behaviour_coefs()
         for k in range(1, n_h + 1):
             tick()
             if follow and k % cfg.window_stride_ticks == 0:
-                sample_now()
+                sample_now(True)
         behaviour_coefs()
-    return {"episode": ep, "samples": samples, "scene": params.to_dict()}
+    progress = {"head_progress_m": float(rig.truth()["head_s"]) - s_start, "duration_s": rig.t - t_start,
+                "ticks_by_behaviour": {str(k): v for k, v in ticks.items()}}
+    return {"episode": ep, "samples": samples, "scene": params.to_dict(), "progress": progress}
 
 
 def generate_targets(out: str, cfg: TargetsConfig, *, spec: SnakeSpec | None = None, backend: str = "local",
@@ -257,8 +316,7 @@ def generate_targets(out: str, cfg: TargetsConfig, *, spec: SnakeSpec | None = N
     """Run (or resume) a target-generation campaign into the dataset directory ``out``."""
 
     spec = spec or SnakeSpec()
-    schema = target_field_schema(spec, window_ticks=cfg.window_ticks, s_grid=S_GRID,
-                                 baseline_names=("nominal", "best_const_amp"))
+    schema = targets_schema(spec, cfg)
     writer = DatasetWriter(out, schema=schema, spec=spec.to_dict(), config=cfg.manifest_config())
     done = set(writer.done_chunk_ids())
     tasks = [{"config": cfg, "episode": k, "spec": spec.to_dict()} for k in range(cfg.n_episodes) if k not in done]
@@ -270,7 +328,7 @@ def generate_targets(out: str, cfg: TargetsConfig, *, spec: SnakeSpec | None = N
             if not res["samples"]:
                 continue
             arrays = stack_samples(res["samples"], schema)
-            writer.write_chunk(res["episode"], arrays, meta={"scene": res["scene"]})
+            writer.write_chunk(res["episode"], arrays, meta={"scene": res["scene"], "progress": res["progress"]})
             n_new += len(res["samples"])
     finally:
         be.close()

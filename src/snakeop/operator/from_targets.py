@@ -53,14 +53,22 @@ def calibration_routine(spec: SnakeSpec, *, seed: int = 0, duration_s: float = 4
 
 def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration: Calibration, *,
                       n_s: int = 32, accepted_only: bool = True) -> OperatorDataset:
-    """Concatenate teacher datasets (e.g. DAgger rounds) into an `OperatorDataset`."""
+    """Concatenate teacher datasets (e.g. DAgger rounds) into an `OperatorDataset`.
+
+    Only fresh states are training pairs: windows recorded while their label was
+    executing (``executing_label``) are dropped (a dataset without that field is used whole).
+    """
     keys = ["obs_t", "obs_q", "obs_qd", "obs_current", "obs_accel", "obs_pressure", "obs_module_ok", "target_u",
             "ctx_fixture", "ctx_clearance", "ctx_friction", "ctx_bend_radius_m", "ctx_payload_offset_m",
             "ctx_payload_kg", "ctx_scene_hash", "dagger_round"]
     parts = []
     for p in paths:
         rd = DatasetReader(str(p))
-        a = rd.arrays(keys, accepted_only=accepted_only)
+        a = rd.arrays(keys + (["executing_label"] if rd.schema.get("executing_label") else []),
+                      accepted_only=accepted_only)
+        if "executing_label" in a:
+            fresh = ~np.asarray(a.pop("executing_label"), dtype=bool)
+            a = {k: v[fresh] for k, v in a.items()}
         ds = training_set_from_arrays(a, spec, s_grid=np.asarray(rd.constant("s_grid"), dtype=float),
                                       calibration=calibration, n_s=n_s, window=int(a["obs_q"].shape[1]))
         ds.context["bend_radius_m"] = np.nan_to_num(ds.context["bend_radius_m"], nan=0.0)
