@@ -28,6 +28,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ticks between labelled windows on a followed horizon")
     p.add_argument("--dagger-round", type=int, default=d.dagger_round)
     p.add_argument("--policy", default=d.policy_checkpoint, help="operator checkpoint driving the behaviour (DAgger)")
+    p.add_argument("--dagger-beta", type=float, default=d.dagger_beta,
+                   help="with --policy: probability that the teacher's label drives after a solve")
+    p.add_argument("--restarts", type=int, default=tc.n_restarts, help="teacher CEM restarts per solve")
+    p.add_argument("--near-opt-tol", type=float, default=tc.near_opt_tol_m_s,
+                   help="teacher: objective tolerance (m/s) of the near-optimal set the smallest-norm label is "
+                        "picked from")
     p.add_argument("--seed", type=int, default=d.seed)
     backend_arguments(p, workers_default=2)
     p.add_argument("--quiet", action="store_true", help="no progress meter (same as --no-progress)")
@@ -36,10 +42,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     d = TargetsConfig()
     tc = replace(d.teacher_config, horizon_s=args.horizon, skip_s=min(d.teacher_config.skip_s, 0.3 * args.horizon),
-                 population=args.population, iterations=args.iterations, seed=args.seed)
+                 population=args.population, iterations=args.iterations, seed=args.seed, n_restarts=args.restarts,
+                 near_opt_tol_m_s=args.near_opt_tol)
     cfg = replace(d, n_episodes=args.episodes, seed=args.seed, solves_per_episode=args.solves, teacher=args.teacher,
                   teacher_config=tc, follow_prob=args.follow_prob, window_stride_ticks=args.stride,
-                  dagger_round=args.dagger_round, policy_checkpoint=args.policy)
+                  dagger_round=args.dagger_round, policy_checkpoint=args.policy, dagger_beta=args.dagger_beta)
     writable_dir(args.out, "--out")
     progress = None if (args.quiet or args.no_progress) else "tqdm"
     res = generate_targets(args.out, cfg, backend=args.backend, workers=args.workers, address=args.address,
