@@ -5,11 +5,12 @@ import pytest
 from _replay import replay_check
 
 from snakeop.core.contract import SceneInfo
-from snakeop.control.fixed import fixed_open_space
+from snakeop.control.fixed import fixed_open_space, fixed_serpenoid
+from snakeop.core.bounds import CorrectionBounds
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
-from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, roughness_matrix
+from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, bound_coefs, roughness_matrix
 
 
 def test_roughness_matrix_is_the_exact_integral():
@@ -60,7 +61,7 @@ def test_evaluator_reproduces_the_closed_loop():
 def test_shooting_teacher_label_beats_nominal_and_constant_amplitude_in_a_pipe():
     scene, rig, ctrl = _state_after("straight", 1.4)
     state = PlantState.capture(rig, ctrl.gait)
-    cfg = TeacherConfig(seed=1, **(LABEL_CFG | dict(horizon_s=2.0, skip_s=1.0)))
+    cfg = TeacherConfig(seed=1, **(LABEL_CFG | dict(horizon_s=2.0, skip_s=1.0, polish_passes=0)))
     res = ShootingTeacher(scene, config=cfg).solve(state)
     # 30 grid pairs, 2 restarts x 2 iterations x 8, 4 shrunk copies
     assert res.n_evals == 30 + cfg.n_restarts * cfg.population * cfg.iterations + 4
@@ -85,30 +86,51 @@ def test_shooting_teacher_label_beats_nominal_and_constant_amplitude_in_a_pipe()
 
 
 LABEL_CFG = dict(horizon_s=2.0, skip_s=0.5, population=8, iterations=2, n_restarts=2, near_opt_tol_m_s=2e-3,
-                 shrink_fractions=(0.0, 0.25, 0.5, 0.75), grid_amp=(-1.2, -0.6, 0.0, 0.6, 1.2),
-                 grid_phase=(-1.5, -0.75, 0.0, 0.5, 1.0, 1.5), restart_sigma=0.25)
+                 shrink_fractions=(0.0, 0.25, 0.5, 0.75), grid_amp=(-1.0, -0.5, 0.0, 0.5, 1.0),
+                 grid_phase=(-1.0, -0.5, 0.0, 1 / 3, 2 / 3, 1.0), restart_sigma=0.25, polish_passes=3)
 
 
-def test_labels_are_bounded_and_depend_little_on_the_seed():
-    from snakeop.core.bounds import CorrectionBounds
-    from snakeop.mpc_baselines.teacher import bound_coefs
+def _nominal_state(kappa, ticks=240):
+    """The shipped tuned gait for 3 s in a straight pipe (the collection's nominal), no noise."""
+    scene = build_scene(SceneParams(fixture="straight", clearance=kappa, length_m=2.0))
+    rig = Rig(scene, sensor_noise=False)
+    ctrl = fixed_serpenoid(supervisor=False, projection=False)
+    ctrl.reset(SceneInfo(spec=scene.snake))
+    obs = rig.observe()
+    for _ in range(ticks):
+        rig.apply(ctrl.step(obs))
+        obs = rig.observe()
+    return scene, PlantState.capture(rig, ctrl.gait, nominal_stiffness_nm_per_rad=ctrl.impedance.k0)
 
-    scene, rig, ctrl = _state_after("straight", 1.6)
-    state = PlantState.capture(rig, ctrl.gait)
+
+def test_labels_are_a_function_of_the_scene_not_the_seed_and_stay_in_bounds():
     b = CorrectionBounds()
-    labels = [ShootingTeacher(scene, config=TeacherConfig(seed=s, **LABEL_CFG), bounds=b).solve(state, check=False)
-              for s in (1, 2)]
-    s = np.linspace(0, 1, 2001)
-    for r in labels:
-        u = FieldBasis().field(r.coefs, s)  # independent dense grid
+    lab = {}
+    for kappa, seed in ((1.6, 1), (1.6, 2), (1.8, 1)):
+        scene, state = _nominal_state(kappa)
+        lab[kappa, seed] = ShootingTeacher(scene, config=TeacherConfig(seed=seed, **LABEL_CFG), bounds=b).solve(
+            state, check=False)
+    d = lambda x, y: float(np.linalg.norm(lab[x].coefs - lab[y].coefs))
+    seed_gap = d((1.6, 1), (1.6, 2))
+    scene_gap = min(d((1.6, 1), (1.8, 1)), d((1.6, 2), (1.8, 1)))
+    # measured: seed gap 0.10 (0.28 at κ 1.8), scene gaps 0.58-0.68 (coefficient norm, all
+    # four seed pairs); the single-restart CEM (no grid, no smallest-norm choice) gave labels
+    # 1.5-2.4 apart across seeds 1-3 from the open-space state of the test above
+    assert seed_gap < 0.5 * scene_gap
+    # the wider pipe wants more amplitude (measured ΔA_0 coefficient +0.7 at κ 1.8, +0.1 at 1.6)
+    assert lab[1.8, 1].coefs[0, 0] > lab[1.6, 1].coefs[0, 0] + 0.3
+    s = np.linspace(0, 1, 2001)  # an independent dense grid
+    for r in lab.values():
+        u = FieldBasis().field(r.coefs, s)
         assert np.all(np.abs(u) <= np.array(b.magnitudes)[:, None] * (1 + 1e-3))
-        assert r.objective >= r.extra["best_objective"] - 2e-3
-    # measured: 0.36 apart (coefficient norm); the single-restart CEM without the grid stage
-    # gave 1.5-2.4 apart from this state for seeds 1-3
-    assert np.linalg.norm(labels[0].coefs - labels[1].coefs) < 0.6
-    # bound_coefs against a hand case: u_A = 0.3 (c0 + c1 (2s - 1)) peaks at s = 1 with 0.3 * 3 = 0.9 rad,
-    # twice the 0.45 rad bound: the channel is halved, the others (inside) are untouched
+        assert r.objective >= r.extra["best_objective"] - LABEL_CFG["near_opt_tol_m_s"]
+
+
+def test_bound_coefs_scales_only_the_channels_outside():
+    # u_A = 0.3 (c0 + c1 (2s - 1)) peaks at s = 1 with 0.3 * 3 = 0.9 rad, twice the 0.45 rad
+    # bound: the channel is halved; Δφ = 0.8 rad < 1.2 rad is untouched
     c = np.zeros((3, 3))
     c[0, :2] = [1.0, 2.0]
-    c[1, 0] = 1.0  # 0.8 rad < 1.2 rad
-    np.testing.assert_allclose(bound_coefs(c, FieldBasis(), b), np.array([[0.5, 1.0, 0], [1.0, 0, 0], [0, 0, 0]]))
+    c[1, 0] = 1.0
+    np.testing.assert_allclose(bound_coefs(c, FieldBasis(), CorrectionBounds()),
+                               np.array([[0.5, 1.0, 0], [1.0, 0, 0], [0, 0, 0]]))

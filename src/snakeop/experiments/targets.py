@@ -98,8 +98,8 @@ class TargetsConfig:
     teacher: str = "shooting"
     teacher_config: TeacherConfig = field(default_factory=lambda: TeacherConfig(
         horizon_s=3.0, population=10, iterations=3, n_restarts=2, near_opt_tol_m_s=2e-3,
-        shrink_fractions=(0.0, 0.25, 0.5, 0.75), grid_amp=(-1.2, -0.6, 0.0, 0.6, 1.2),
-        grid_phase=(-1.5, -0.75, 0.0, 0.5, 1.0, 1.5), restart_sigma=0.25))
+        shrink_fractions=(0.0, 0.25, 0.5, 0.75), grid_amp=(-1.0, -0.5, 0.0, 0.5, 1.0),
+        grid_phase=(-1.0, -0.5, 0.0, 1 / 3, 2 / 3, 1.0), restart_sigma=0.25, polish_passes=3))
     behaviour_sigma: float = 0.3
     dagger_round: int = 0
     policy_checkpoint: str | None = None

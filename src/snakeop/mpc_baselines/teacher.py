@@ -74,9 +74,13 @@ class TeacherConfig:
         near_opt_tol_m_s: candidates whose objective is within this of the best (m/s)
             count as near-optimal; the smallest-norm one is the label (0: the best).
         shrink_fractions: fractions of the chosen label tried as well (towards zero).
-        grid_amp, grid_phase: a deterministic first stage: every (ΔA, Δφ) pair of constant
-            coefficients (P_0) is scored, and the CEM restarts start from the best pair;
-            empty: no grid stage (restarts start from zero or the warm start).
+        grid_amp, grid_phase: a deterministic first stage: every pair of constant (P_0)
+            corrections (ΔA, Δφ), given as fractions of the ΔA and Δφ bounds, is scored, and
+            the CEM restarts start from the best pair; empty: no grid stage (restarts start
+            from zero or the warm start).
+        polish_passes: deterministic simplification passes after the choice: each pass tries
+            the label with one coefficient set to zero or halved (every coefficient in one
+            batch) and keeps the smallest-norm try that stays near-optimal; stops when none does.
         restart_sigma: initial CEM std of the restarts.
     """
 
@@ -98,6 +102,7 @@ class TeacherConfig:
     grid_amp: tuple[float, ...] = ()
     grid_phase: tuple[float, ...] = ()
     restart_sigma: float = 0.6
+    polish_passes: int = 0
 
     def __post_init__(self) -> None:
         if not 0 < self.horizon_s <= 20:
@@ -110,6 +115,10 @@ class TeacherConfig:
             raise ValueError(f"n_restarts={self.n_restarts} is outside its valid range [1, 64]")
         if not 0.0 <= self.near_opt_tol_m_s <= 1.0:
             raise ValueError(f"near_opt_tol_m_s={self.near_opt_tol_m_s} is outside its valid range [0, 1] (m/s)")
+        if not 0 <= self.polish_passes <= 32:
+            raise ValueError(f"polish_passes={self.polish_passes} is outside its valid range [0, 32]")
+        if not all(-1.0 <= f <= 1.0 for f in (*self.grid_amp, *self.grid_phase)):
+            raise ValueError("grid_amp and grid_phase are fractions of the bounds, in [-1, 1]")
         if not all(0.0 <= f < 1.0 for f in self.shrink_fractions):
             raise ValueError(f"shrink_fractions={self.shrink_fractions} must lie in [0, 1)")
 
@@ -226,7 +235,7 @@ class ShootingTeacher:
         n_grid = len(config.grid_amp) * len(config.grid_phase)
         self.evaluator = FieldEvaluator(scene, basis=self.basis,
                                         max_batch=max(config.population, 2 + len(config.const_amp_grid), n_shrink,
-                                                      n_grid),
+                                                      n_grid, 2 * 3 * self.basis.n_coef),
                                         nthread=nthread)
         self.R = roughness_matrix(self.basis)
 
@@ -275,7 +284,9 @@ class ShootingTeacher:
         start = np.zeros((3, nb))
         if cfg.grid_amp and cfg.grid_phase:  # deterministic stage: constant (ΔA, Δφ) pairs
             G = np.zeros((len(cfg.grid_amp) * len(cfg.grid_phase), 3, nb))
-            G[:, 0, 0], G[:, 1, 0] = (a.ravel() for a in np.meshgrid(cfg.grid_amp, cfg.grid_phase, indexing="ij"))
+            ba, bp = self.bounds.amp_rad / self.basis.scale[0], self.bounds.phase_rad / self.basis.scale[1]
+            ga, gp = np.meshgrid(np.asarray(cfg.grid_amp) * ba, np.asarray(cfg.grid_phase) * bp, indexing="ij")
+            G[:, 0, 0], G[:, 1, 0] = ga.ravel(), gp.ravel()
             G = bound_coefs(G, self.basis, self.bounds)
             Jg, Vg = self._objective(state, G)
             pools.append((G, Jg, Vg))
@@ -295,6 +306,35 @@ class ShootingTeacher:
             C, J, V = np.concatenate([C, Cs]), np.concatenate([J, Js]), np.concatenate([V, Vs])
             n_evals += len(Js)
         i = self._pick(C, J)
+        j_best = float(J.max())
+        for _ in range(cfg.polish_passes):
+            c = C[i]
+            tries = []
+            for ch in range(3):
+                for k in range(nb):
+                    if c[ch, k] != 0.0:
+                        for f in (0.0, 0.5):
+                            t = c.copy()
+                            t[ch, k] *= f
+                            tries.append(t)
+            if not tries:
+                break
+            T = np.array(tries)
+            Jt, Vt = self._objective(state, T)
+            n_evals += len(Jt)
+            C, J, V = np.concatenate([C, T]), np.concatenate([J, Jt]), np.concatenate([V, Vt])
+            if J.max() > j_best:  # a simplification raised the best: choose again over the whole pool
+                j_best = float(J.max())
+                if J[i] < j_best - cfg.near_opt_tol_m_s:
+                    i = self._pick(C, J)
+                    continue
+            ok = np.flatnonzero(Jt >= j_best - cfg.near_opt_tol_m_s)
+            if ok.size == 0:
+                break
+            nrm = np.linalg.norm(T[ok].reshape(len(ok), -1), axis=1)
+            if nrm.min() >= np.linalg.norm(c) - 1e-12:
+                break
+            i = len(J) - len(Jt) + int(ok[np.argmin(nrm)])
         # converged: in every restart the last iteration improved the best objective by < 1 mm/s
         status = ("solved" if all(len(h) < 2 or h[-1] - h[-2] < 1e-3 for h in histories) else "max_iter")
         res = TeacherResult(coefs=C[i].copy(), objective=float(J[i]), status=status, solve_time_s=0.0,
