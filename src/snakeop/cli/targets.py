@@ -1,4 +1,9 @@
-"""``snakeop targets``: generate (or resume) a teacher-labelled target-field dataset."""
+"""``snakeop targets``: generate (or resume) a teacher-labelled target-field dataset.
+
+With ``--rounds N`` it runs (or resumes) N DAgger rounds instead (`snakeop.experiments.dagger`):
+``OUT/round<r>/data`` collected with round r-1's student driving, ``OUT/round<r>/train``
+trained on rounds 0..r, ``OUT/dagger.json`` the per-round on-policy fraction and progress.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,9 @@ from dataclasses import replace
 
 from snakeop.analysis.report import dataset_acceptance
 from snakeop.cli._common import backend_arguments, writable_dir
+from snakeop.experiments.dagger import default_trainer, run_dagger
 from snakeop.experiments.targets import TargetsConfig, generate_targets
+from snakeop.core.errors import SpecError
 from snakeop.operator.dataset import DatasetReader
 
 
@@ -35,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="teacher: objective tolerance (m/s) of the near-optimal set the smallest-norm label is "
                         "picked from")
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--rounds", type=int, default=0, help="DAgger rounds (0: one dataset, no training)")
+    p.add_argument("--train-epochs", type=int, default=None, help="with --rounds: training epochs per round")
     backend_arguments(p, workers_default=2)
     p.add_argument("--quiet", action="store_true", help="no progress meter (same as --no-progress)")
 
@@ -49,6 +58,14 @@ def run(args: argparse.Namespace) -> int:
                   dagger_round=args.dagger_round, policy_checkpoint=args.policy, dagger_beta=args.dagger_beta)
     writable_dir(args.out, "--out")
     progress = None if (args.quiet or args.no_progress) else "tqdm"
+    if args.rounds:
+        if args.policy:
+            raise SpecError("--rounds trains its own students: drop --policy")
+        res = run_dagger(args.out, cfg, rounds=args.rounds, trainer=default_trainer(epochs=args.train_epochs),
+                         seed=args.seed, backend=args.backend, workers=args.workers, address=args.address,
+                         progress=progress)
+        print(json.dumps(res, indent=2))
+        return 0
     res = generate_targets(args.out, cfg, backend=args.backend, workers=args.workers, address=args.address,
                            progress=progress)
     rd = DatasetReader(args.out)

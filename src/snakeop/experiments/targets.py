@@ -73,7 +73,8 @@ class TargetsConfig:
         solves_per_episode: teacher solves per episode.
         warmup_s: behaviour time before the first solve (range).
         follow_prob: probability of executing a label over its horizon.
-        window_stride_ticks: spacing of labelled windows along a followed horizon.
+        window_stride_ticks: spacing of the (marked, never trained-on) windows recorded along
+            an executing label's horizon.
         window_ticks: W, raw observation ticks kept per sample (0.25 s at 80 Hz).
         teacher: "shooting" or "ocp".
         teacher_config: the teacher's settings.
@@ -93,7 +94,7 @@ class TargetsConfig:
     solves_per_episode: int = 2
     warmup_s: tuple[float, float] = (1.5, 4.0)
     follow_prob: float = 0.75
-    window_stride_ticks: int = 2
+    window_stride_ticks: int = 40
     window_ticks: int = 20
     teacher: str = "shooting"
     teacher_config: TeacherConfig = field(default_factory=lambda: TeacherConfig(
