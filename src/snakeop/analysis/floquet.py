@@ -20,7 +20,8 @@ from snakeop.core.spec import SnakeSpec
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 
-__all__ = ["REDUCED_GROUPS", "parse_reduced", "finite_difference_jacobian", "floquet_from_jacobian", "RigPeriodMap", "FloquetResult", "floquet_multipliers"]
+__all__ = ["REDUCED_GROUPS", "parse_reduced", "finite_difference_jacobian", "floquet_from_jacobian",
+           "RigPeriodMap", "FloquetResult", "floquet_multipliers"]
 
 REDUCED_GROUPS = ("x", "y", "heading", "shape", "velocity", "body_velocity", "joint_velocity")
 _DEFAULT_EPS = (1e-5, 1e-4)  # (position-like: rad or m, velocity-like: rad/s or m/s)

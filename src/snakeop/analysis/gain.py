@@ -20,7 +20,8 @@ from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
 from snakeop.serpenoid.corrected import FieldSampler
 from snakeop.serpenoid.corrected import SaturationLimits
 
-__all__ = ["IncrementalGainBound", "incremental_gain_bound", "EmpiricalGain", "empirical_incremental_gain", "LipschitzEstimate", "operator_lipschitz_estimate"]
+__all__ = ["IncrementalGainBound", "incremental_gain_bound", "EmpiricalGain", "empirical_incremental_gain",
+           "LipschitzEstimate", "operator_lipschitz_estimate"]
 
 
 # ---------------------------------------------------------------------------------------
