@@ -72,4 +72,6 @@ from snakeop.analysis.gain import (
     operator_lipschitz_estimate,
 )
 
-__all__ = ["REDUCED_GROUPS", "parse_reduced", "finite_difference_jacobian", "floquet_from_jacobian", "RigPeriodMap", "FloquetResult", "floquet_multipliers", "IncrementalGainBound", "incremental_gain_bound", "EmpiricalGain", "empirical_incremental_gain", "LipschitzEstimate", "operator_lipschitz_estimate"]
+__all__ = ["REDUCED_GROUPS", "parse_reduced", "finite_difference_jacobian", "floquet_from_jacobian", "RigPeriodMap",
+           "FloquetResult", "floquet_multipliers", "IncrementalGainBound", "incremental_gain_bound", "EmpiricalGain",
+           "empirical_incremental_gain", "LipschitzEstimate", "operator_lipschitz_estimate"]
