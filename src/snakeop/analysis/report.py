@@ -627,7 +627,8 @@ def _ceiling_lines(rows: Sequence[Mapping[str, Any]], table: CeilingTable, n_boo
               "(exit distance ÷ the best gait's time to the exit); a controller's failure elsewhere is physics.", "",
               "| Controller | n | Success over passable cells (%) | Speed ÷ ceiling speed (n) |", "|---|---|---|---|"]
     for ctrl, d in summ["controllers"].items():
-        lab = CONTROLLER_LABELS.get(canonical_controller(ctrl), ctrl) + (" (reference)" if is_reference(ctrl) else "")
+        lab = CONTROLLER_LABELS.get(canonical_controller(ctrl), ctrl)
+        lab += " (reference)" if is_reference(ctrl) and "reference" not in lab.lower() else ""
         lines.append(f"| {lab} | {d['n']} | {_fmt(d['success_pct'], 1)} [{_fmt(d['success_pct_lo'], 1)}, "
                      f"{_fmt(d['success_pct_hi'], 1)}] | {_fmt(d['speed_frac'], 2)} [{_fmt(d['speed_frac_lo'], 2)}, "
                      f"{_fmt(d['speed_frac_hi'], 2)}] (n={d['n_speed']}) |")
