@@ -39,3 +39,19 @@ def test_success_over_passable_cells_and_speed_fraction_by_hand():
     d = s["controllers"]["a"]
     assert d["n"] == 2 and d["success_pct"] == pytest.approx(50.0)
     assert d["speed_frac"] == pytest.approx((0.04 / 0.05 + 0.01 / 0.05) / 2)  # 0.5
+
+
+def test_passable_flags_and_the_ceiling_share_drawn_on_the_figures(tmp_path):
+    from snakeop.analysis.figures import _passable_share, fig_success_vs_clearance
+    from snakeop.analysis.report import passable_flags
+
+    table = CeilingTable([_cell("straight", 1.4, 0.45, True, 20.0), _cell("straight", 1.4, 0.24, False, math.nan)])
+    rows = [_row("a", "straight", 1.4, 0.45, 1, 0.04, sid="p1"), _row("b", "straight", 1.4, 0.45, 0, 0.0, sid="p1"),
+            _row("a", "straight", 1.4, 0.24, 0, 0.0, sid="x1"), _row("a", "straight", 1.4, 0.24, 0, 0.0, sid="x2"),
+            _row("a", "straight", 1.4, 0.45, 1, 0.05, limit=25.0, sid="q")]
+    flags = passable_flags(rows, table)
+    assert flags == {("p1", 0): True, ("x1", 0): False, ("x2", 0): False}
+    # one passable scenario of three distinct ones (each counted once, whatever the controllers)
+    assert _passable_share(rows, flags, lambda r: True) == pytest.approx(100.0 / 3)
+    res = fig_success_vs_clearance(rows, tmp_path / "s.png", passable=flags)
+    assert res.path is not None and res.path.exists()

@@ -184,8 +184,21 @@ def _grouped_bars(ax, groups: list[Any], ctrls: list[str], value: Callable[[str,
 # ---------------------------------------------------------------------------------------
 # Fig. 3
 # ---------------------------------------------------------------------------------------
-def fig_success_vs_clearance(rows: Sequence[Mapping[str, Any]], path: str | Path) -> FigureResult:
-    """Fig. 3a: traversal success (%) against clearance ratio κ, one line per controller."""
+def _passable_share(rows: Sequence[Mapping[str, Any]], passable: Mapping[tuple, bool], keep) -> float:
+    """% of the distinct scenarios among ``rows`` (filtered by ``keep``) whose cell is passable."""
+    flags = {(r["scenario_id"], r["seed"]): passable[(r["scenario_id"], r["seed"])] for r in rows
+             if keep(r) and (r["scenario_id"], r["seed"]) in passable}
+    return 100.0 * float(np.mean(list(flags.values()))) if flags else math.nan
+
+
+def fig_success_vs_clearance(rows: Sequence[Mapping[str, Any]], path: str | Path, *,
+                             passable: Mapping[tuple, bool] | None = None) -> FigureResult:
+    """Fig. 3a: traversal success (%) against clearance ratio κ, one line per controller.
+
+    With ``passable`` ((scenario_id, seed) -> the cell is passable, from the ceiling table)
+    the reachable ceiling is drawn too: the share of scenarios at each κ that any gait the
+    privileged search found passes.
+    """
     name = "success_vs_clearance"
     rows = _has(rows, "clearance", "success")
     if not rows:
@@ -196,6 +209,10 @@ def fig_success_vs_clearance(rows: Sequence[Mapping[str, Any]], path: str | Path
         rc = [r for r in rows if r["controller"] == c]
         xs = _levels(rc, "clearance")
         ax.plot(xs, [100 * _mean(r["success"] for r in rc if r["clearance"] == k) for k in xs], "o-", label=_label(c))
+    if passable:
+        xs = _levels(rows, "clearance")
+        ax.plot(xs, [_passable_share(rows, passable, lambda r, k=k: r["clearance"] == k) for k in xs], "k--",
+                lw=2, label="reachable ceiling (passable share)")
     ax.set_xlabel("clearance ratio κ = width / diameter")
     ax.set_ylabel("traversal success (%)")
     ax.set_ylim(-2, 102)
@@ -366,8 +383,13 @@ def fig_ablation_success(rows: Sequence[Mapping[str, Any]], path: str | Path, *,
     return _save(fig, path, name, note)
 
 
-def fig_success_heatmap(rows: Sequence[Mapping[str, Any]], path: str | Path, *, controller: str | None = None) -> FigureResult:
-    """Fig. 8a: success (%) over clearance × friction for one controller (default: the operator)."""
+def fig_success_heatmap(rows: Sequence[Mapping[str, Any]], path: str | Path, *, controller: str | None = None,
+                        passable: Mapping[tuple, bool] | None = None) -> FigureResult:
+    """Fig. 8a: success (%) over clearance × friction for one controller (default: the operator).
+
+    With ``passable`` each cell also shows the reachable ceiling (the share of its
+    scenarios the privileged search passes) below the controller's success.
+    """
     name = "success_heatmap"
     rows = _has(rows, "clearance", "friction", "success")
     if not rows:
@@ -390,13 +412,17 @@ def fig_success_heatmap(rows: Sequence[Mapping[str, Any]], path: str | Path, *, 
     for i in range(len(mus)):
         for j in range(len(ks)):
             if math.isfinite(grid[i, j]):
-                ax.text(j, i, f"{grid[i, j]:.0f}", ha="center", va="center", fontsize=7,
-                        color="w" if grid[i, j] < 60 else "k")
+                txt = f"{grid[i, j]:.0f}"
+                if passable:
+                    ceil = _passable_share(rc, passable, lambda r, k=ks[j], m=mus[i]: r["clearance"] == k
+                                           and r["friction"] == m)
+                    txt += f"\n({ceil:.0f})" if math.isfinite(ceil) else ""
+                ax.text(j, i, txt, ha="center", va="center", fontsize=6, color="w" if grid[i, j] < 60 else "k")
     ax.set_xticks(range(len(ks)), [f"{k:g}" for k in ks])
     ax.set_yticks(range(len(mus)), [f"{m:g}" for m in mus])
     ax.set_xlabel("clearance ratio κ")
     ax.set_ylabel("friction μ")
-    ax.set_title(_label(controller), fontsize=9)
+    ax.set_title(_label(controller) + (" — (ceiling: passable share %)" if passable else ""), fontsize=9)
     fig.colorbar(im, ax=ax, label="success (%)")
     return _save(fig, path, name)
 
@@ -622,7 +648,8 @@ def plot_residuals(residuals: np.ndarray, phase: np.ndarray, contact_state: Sequ
 # ---------------------------------------------------------------------------------------
 def make_all_figures(rows: Sequence[Mapping[str, Any]], out_dir: str | Path, *,
                      physical_limits: Sequence[Mapping[str, Any]] | None = None,
-                     heatmap_controller: str | None = None) -> list[FigureResult]:
+                     heatmap_controller: str | None = None,
+                     passable: Mapping[tuple, bool] | None = None) -> list[FigureResult]:
     """Draw every row-based figure into ``out_dir`` (``<name>.png``).
 
     A figure that fails is reported in its note (``failed: ...``) so one bad column
@@ -630,14 +657,15 @@ def make_all_figures(rows: Sequence[Mapping[str, Any]], out_dir: str | Path, *,
     """
     out_dir = Path(out_dir)
     jobs: list[tuple[str, Callable[[Path], FigureResult]]] = [
-        ("success_vs_clearance", lambda p: fig_success_vs_clearance(rows, p)),
+        ("success_vs_clearance", lambda p: fig_success_vs_clearance(rows, p, passable=passable)),
         ("completion_time_by_fixture", lambda p: fig_completion_time_by_fixture(rows, p)),
         ("speed_vs_friction", lambda p: fig_speed_vs_friction(rows, p)),
         ("slip_vs_imbalance", lambda p: fig_slip_vs_imbalance(rows, p)),
         ("gait_quality_radar", lambda p: fig_gait_quality_radar(rows, p)),
         ("cost_by_fixture", lambda p: fig_cost_by_fixture(rows, p)),
         ("ablation_success", lambda p: fig_ablation_success(rows, p)),
-        ("success_heatmap", lambda p: fig_success_heatmap(rows, p, controller=heatmap_controller)),
+        ("success_heatmap", lambda p: fig_success_heatmap(rows, p, controller=heatmap_controller,
+                                                          passable=passable)),
         ("recovery_distance", lambda p: fig_recovery_distance(rows, p)),
         ("endpoint_error", lambda p: fig_endpoint_error(rows, p)),
         ("pressure_by_region", lambda p: fig_pressure_by_region(rows, p)),

@@ -585,6 +585,16 @@ def passable_cells(rows: Sequence[Mapping[str, Any]], table: CeilingTable) -> li
     return out
 
 
+def passable_flags(rows: Sequence[Mapping[str, Any]], table: CeilingTable) -> dict[tuple, bool]:
+    """(scenario_id, seed) -> whether the scenario's cell is passable, for rows the table judged
+    under the same time limit (others are left out)."""
+    out = {}
+    for r, c in zip(rows, passable_cells(rows, table)):
+        if c is not None and c.status == "ok" and math.isclose(_row_time_limit(r), c.time_limit_s, rel_tol=1e-9):
+            out[(r["scenario_id"], r["seed"])] = bool(c.passable)
+    return out
+
+
 def ceiling_summary(rows: Sequence[Mapping[str, Any]], table: CeilingTable, *, n_boot: int = 2000,
                     seed: int = 0) -> dict[str, Any]:
     """Success over passable cells and speed as a fraction of each cell's ceiling, per controller.
@@ -681,7 +691,10 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
         raise ValueError(f"focus={focus!r} is not a controller in the store (have {ctrls})")
     tab = table1(rows, n_boot=n_boot, seed=seed, paper_reference=paper_reference)
     table_md, table_csv = write_table1(tab, out_dir, paper_reference=paper_reference)
-    figs = make_all_figures(rows, out_dir / "figures", physical_limits=limits, heatmap_controller=focus)
+    table = ceiling if isinstance(ceiling, CeilingTable) else load_ceiling(ceiling)
+    flags = passable_flags(rows, table) if len(table) else {}
+    figs = make_all_figures(rows, out_dir / "figures", physical_limits=limits, heatmap_controller=focus,
+                            passable=flags or None)
 
     campaigns = sorted({str(r["campaign"]) for r in rows})
     versions = sorted({str(r.get("code_version")) for r in rows})
@@ -711,7 +724,6 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
     else:
         lines += ["## Paired comparisons", "",
                   "No operator controller (canonical name `gano`) in the store, or no baseline: comparisons skipped.", ""]
-    table = ceiling if isinstance(ceiling, CeilingTable) else load_ceiling(ceiling)
     if len(table):
         lines += _ceiling_lines(rows, table, n_boot, seed)
     if paper_reference:
