@@ -76,7 +76,8 @@ class SnakeConfinedEnv(gym.Env):
     Args:
         scene: `SceneParams` or a mapping of its fields (unknown keys are errors).
         spec: the robot (default `SnakeSpec()`).
-        nominal: the nominal gait the corrections are around (default: the spec's).
+        nominal: the nominal gait the corrections are around (default: the shipped tuned gait,
+            `snakeop.control.nominal.shipped_nominal`).
         bounds: correction bounds (the one bounds object; default `CorrectionBounds()`).
         action_mode: ``"gait"`` or ``"joint"``.
         time_limit_s, jam_window_s, jam_eps_m: the referee's settings.
