@@ -60,7 +60,8 @@ class SteeringGains(ConfigMixin):
         sign: +1 (more load on the left turns right) or -1.
     """
 
-    gain_rad: float = 0.6
+    # re-tuned around the shipped nominal (module docstring): 51 traversals on TRAINING_ELBOWS
+    gain_rad: float = 2.7
     filter_cycles: float = 1.0
     p_ref_n: float = 2.0
     n_head_links: int = 2
@@ -118,10 +119,13 @@ class SteeringPolicy:
 
 
 #: The slip factor the steering baseline's bend travels with (``GaitPipeline(slip_factor=)``):
-#: tuned with the gain (`tune_steering`). In these passages the body advances at 1–2 cm/s,
+#: tuned with the gain (`tune_steering` around the shipped tuned nominal: gains {0.3, 0.6, 0.9,
+#: 1.2, 1.8, 2.7} × slip factors {0.03, 0.05, 0.07, 0.1, 0.15, 0.2}, 17 of the 36 pairs, 3
+#: training elbows × 40 s each; best: gain 2.7, slip 0.1, 2 of 3 elbows passed, mean progress
+#: 0.98 m against 0.29 m for the fixed gait). In these passages the body advances at 1–2 cm/s,
 #: ~0.05–0.1 of the wave's no-slip speed, far below the open-ground 0.74: with 0.74 the bend
 #: runs down the body ahead of the body's own progress.
-STEERING_SLIP_FACTOR = 0.2
+STEERING_SLIP_FACTOR = 0.1
 
 
 def steering(spec=None, *, gains: SteeringGains | dict = SteeringGains(), **kw) -> GaitPipeline:
