@@ -6,12 +6,14 @@ range-checked in each class's ``__post_init__`` with `snakeop.core.errors` helpe
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import asdict, fields, is_dataclass
+from pathlib import Path
 from typing import Any, Mapping
 
 from snakeop.core.errors import SpecError
 
-__all__ = ["known_kwargs", "ConfigMixin"]
+__all__ = ["known_kwargs", "ConfigMixin", "read_toml"]
 
 
 def known_kwargs(cls: type, data: Mapping[str, Any]) -> dict[str, Any]:
@@ -39,3 +41,18 @@ class ConfigMixin:
     def to_dict(self) -> dict[str, Any]:
         assert is_dataclass(self)
         return asdict(self)
+
+
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """The table of a TOML file, or a `SpecError` naming ``what`` (e.g. ``"gait file"``) and the path."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SpecError(f"{what} {path} does not exist") from None
+    except IsADirectoryError:
+        raise SpecError(f"{what} {path} is a directory") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError(f"{what} {path} cannot be read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{what} {path} is not valid TOML: {exc}") from None

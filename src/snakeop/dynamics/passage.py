@@ -49,13 +49,13 @@ overlap itself).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
+from snakeop.core.config import read_toml
 from snakeop.core.errors import SpecError, check_choice, check_int, check_range
 
 __all__ = ["WALL_KINDS", "Straight", "Arc", "PassageParams", "PassagePath", "load_passage", "save_passage",
@@ -468,17 +468,7 @@ def _parse_piece(p: Any, i: int) -> Piece:
 def load_passage(path: str | Path) -> PassageParams:
     """Read a passage TOML file (see the module docstring) into a validated `PassageParams`."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise SpecError(f"passage file {path} does not exist") from None
-    except IsADirectoryError:
-        raise SpecError(f"passage file {path} is a directory") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(f"passage file {path} cannot be read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"passage file {path} is not valid TOML: {exc}") from None
-    return parse_passage(data, where=f"passage file {path}")
+    return parse_passage(read_toml(path, "passage file"), where=f"passage file {path}")
 
 
 def _toml_value(v: Any) -> str:

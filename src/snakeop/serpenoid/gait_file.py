@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
-from pathlib import Path
-
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+from snakeop.core.config import read_toml
 from snakeop.core.errors import check_range
 from snakeop.core.spec import SnakeSpec
 from snakeop.serpenoid.gait import SerpenoidParams
@@ -82,16 +81,7 @@ def gait_from_dict(data: dict[str, Any]) -> SerpenoidParams:
 def load_gait(path: str | Path) -> SerpenoidParams:
     """Read a gait TOML file (see the module docstring) into a validated `SerpenoidParams`."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"gait file {path} does not exist") from None
-    except IsADirectoryError:
-        raise ValueError(f"gait file {path} is a directory") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"gait file {path} cannot be read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"gait file {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "gait file")
     unknown = sorted(set(data) - set(_KEYS))
     if unknown:
         raise ValueError(f"gait file {path}: unknown key(s) {', '.join(unknown)} (valid: {', '.join(_KEYS)})")
