@@ -35,10 +35,8 @@ def replay_progress(scene, state, coefs, horizon_s: float, *, motor=None) -> flo
         r.motor = copy.deepcopy(motor)  # the same (barely warmed) drives
     mujoco.mj_forward(r.model, r.data)
     g = copy.deepcopy(state.gait)
-    imp = ImpedanceMap(sp)
-    if getattr(state, "nominal_stiffness_nm_per_rad", None) is not None:
-        imp.k0 = float(state.nominal_stiffness_nm_per_rad)  # Δk is around the nominal gait's stiffness
-    k, c = imp.gains(corr[2])
+    # Δk is around the nominal gait's stiffness the state was captured with
+    k, c = ImpedanceMap(sp, nominal_stiffness_nm_per_rad=state.nominal_stiffness_nm_per_rad).gains(corr[2])
     s0 = r.truth()["head_s"]
     for _ in range(int(round(horizon_s / sp.control_period_s))):
         r.apply(Command(g.step(sp.control_period_s, corr[0], corr[1]), k, c))

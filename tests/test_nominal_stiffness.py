@@ -34,3 +34,21 @@ def test_field_evaluator_uses_the_nominal_stiffness_of_the_state():
     np.testing.assert_allclose(ev.models[0].actuator_gainprm[:, 0], np.clip(nominal.stiffness_nm_per_rad, lo, hi))
     k_pipe, _ = ctrl.impedance.gains(np.zeros(scene.snake.n_joints))
     np.testing.assert_allclose(ev.models[0].actuator_gainprm[:, 0], k_pipe)
+
+
+def test_impedance_map_around_a_nominal_stiffness_keeps_the_spec_damping_ratio():
+    import math
+
+    from snakeop.core.spec import SnakeSpec
+    from snakeop.serpenoid import ImpedanceMap
+
+    sp = SnakeSpec()
+    base, stiff = ImpedanceMap(sp), ImpedanceMap(sp, nominal_stiffness_nm_per_rad=20.0)
+    assert stiff.k0 == 20.0 and stiff.damping_ratio == base.damping_ratio
+    k, c = stiff.gains(np.zeros(sp.n_joints))
+    np.testing.assert_allclose(k, 20.0)
+    # c = 2 ζ sqrt(k J), clipped to the damping range, with the spec's ζ
+    want = np.clip(2 * base.damping_ratio * math.sqrt(20.0 * base.inertia_kgm2), *base.c_range)
+    np.testing.assert_allclose(c, want)
+    with pytest.raises(ValueError, match="nominal_stiffness_nm_per_rad"):
+        ImpedanceMap(sp, nominal_stiffness_nm_per_rad=10 * sp.actuator.stiffness_range_nm_per_rad[1])

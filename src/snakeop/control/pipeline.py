@@ -165,7 +165,6 @@ class GaitPipeline(Controller):
         if info.privileged is not None and not self.privileged:
             raise SpecError(f"{self.name} is not privileged but was handed the scene")
         self.spec = sp
-        self.info = info
         b = self.bounds
         nominal = self.nominal
         k_lo, k_hi = sp.actuator.stiffness_range_nm_per_rad
@@ -174,12 +173,10 @@ class GaitPipeline(Controller):
             raise SpecError(f"nominal stiffness {k0:g} N m/rad is outside the spec's servo range [{k_lo:g}, {k_hi:g}]")
         self.gait = CorrectedGait(sp, nominal, bounds=b)
         self.gait.reset(start_amplitude_rad=0.0)
-        self.impedance = ImpedanceMap(sp, bounds=b)
+        self.impedance = ImpedanceMap(sp, bounds=b, nominal_stiffness_nm_per_rad=k0)
         self.travel = TravellingOffset.from_spec(sp, max_offset_rad=b.head_offset_rad,
                                                  max_rate_rad_s=b.head_offset_rate_rad_s)
         self.speed_m_s = 0.0
-        # k0 of the map is the gait's constant stiffness (damping keeps the spec's ratio zeta)
-        self.impedance.k0 = float(k0)
         pc = self._proj_cfg
         self.projector = (CommandProjector(sp, config=pc if isinstance(pc, ProjectionConfig) else ProjectionConfig())
                           if pc else None)
@@ -195,7 +192,6 @@ class GaitPipeline(Controller):
         self._ms_q = 0.0
         self._ms_cmd = 0.0
         self._ema = sp.control_period_s / (1.0 / nominal.frequency_hz)
-        self._k_nom = float(k0)
         self.info = dataclasses.replace(info, nominal=nominal)
         if hasattr(self.policy, "bind_gait"):  # planners read a copy of the gait they correct
             self.policy.bind_gait(lambda: copy.deepcopy(self.gait))
@@ -265,7 +261,7 @@ class GaitPipeline(Controller):
             phase_corr = np.clip(np.nan_to_num(dpa), -b_ph, b_ph)
         info.update(amp_corr=self.gait.amp - self.gait.params.amplitude_rad,
                     phase_corr=phase_corr,
-                    stiff_corr=np.log(k / self._k_nom),
+                    stiff_corr=np.log(k / self.impedance.k0),
                     head_offset=self.travel.head_rad,
                     sat_active=self.gait.saturating)
         return Command(q_target=q_cmd, stiffness=k, damping=c, info=info)

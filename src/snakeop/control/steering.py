@@ -29,22 +29,20 @@ docs/design.md ("Turning") with the command that reproduces it.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.control.nominal import shipped_nominal
 from snakeop.control.pipeline import GaitPipeline
 from snakeop.core.config import ConfigMixin
 from snakeop.core.contract import Corrections, Observation, SceneInfo
 from snakeop.core.errors import SpecError, check_nonnegative, check_positive
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.serpenoid import SerpenoidParams
-from snakeop.serpenoid.steering import OPEN_GROUND_SLIP_FACTOR
 
-__all__ = ["SteeringGains", "SteeringPolicy", "steering", "TRAINING_ELBOWS", "EVAL_ELBOWS", "TUNING_NOMINAL",
+__all__ = ["SteeringGains", "SteeringPolicy", "steering", "TRAINING_ELBOWS", "EVAL_ELBOWS",
            "tune_steering", "compare_with_fixed", "STEERING_SLIP_FACTOR"]
 
 
@@ -119,10 +117,10 @@ class SteeringPolicy:
 
 
 #: The slip factor the steering baseline's bend travels with (``GaitPipeline(slip_factor=)``):
-#: tuned with the gain (`tune_steering` around the shipped tuned nominal: gains {0.3, 0.6, 0.9,
-#: 1.2, 1.8, 2.7} × slip factors {0.03, 0.05, 0.07, 0.1, 0.15, 0.2}, 17 of the 36 pairs, 3
-#: training elbows × 40 s each; best: gain 2.7, slip 0.1, 2 of 3 elbows passed, mean progress
-#: 0.98 m against 0.29 m for the fixed gait). In these passages the body advances at 1–2 cm/s,
+#: tuned with the gain (`tune_steering` around the shipped tuned nominal, three refining grids:
+#: gains {0.3, 0.6, 0.9} × slip {0.2, 0.07, 0.03}, {1.2, 1.8} × {0.05, 0.1}, {1.8, 2.7} × {0.1, 0.15};
+#: 16 distinct pairs, 51 traversals of ≤ 40 s on the 3 training elbows; best: gain 2.7, slip 0.1,
+#: 2 of 3 elbows passed, mean progress 0.98 m against 0.29 m for the fixed gait). In these passages the body advances at 1–2 cm/s,
 #: ~0.05–0.1 of the wave's no-slip speed, far below the open-ground 0.74: with 0.74 the bend
 #: runs down the body ahead of the body's own progress.
 STEERING_SLIP_FACTOR = 0.1
@@ -145,12 +143,6 @@ TRAINING_ELBOWS = (
     SceneParams(fixture="elbow", clearance=1.7, friction=0.32, length_m=1.2, bend_radius_m=0.6, seed=20_003),
 )
 
-#: The nominal gait of the tuning study: the spec's 0.5 Hz, A 0.5 rad wave shortened to
-#: φ = -1.0 rad, the shortest of {-0.6, -1.0, -1.2} with which the fixed gait advances
-#: into both κ 1.6 and 1.8 elbows (the spec's -0.6 rad default jams at κ 1.6).
-TUNING_NOMINAL = SerpenoidParams(amplitude_rad=0.5, omega_rad_s=math.pi, phase_lag_rad=-1.0)
-
-
 def _trial(controller, params: SceneParams, time_limit_s: float) -> dict:
     tr = run_traversal(Rig(build_scene(params), seed=params.seed), controller,
                        config=LoopConfig(time_limit_s=time_limit_s, log_sensors=False), seed=params.seed)
@@ -168,8 +160,9 @@ EVAL_ELBOWS = (
 
 
 def compare_with_fixed(*, gains: SteeringGains = SteeringGains(), slip_factor: float | None = None,
-                       scenes=EVAL_ELBOWS, nominal=TUNING_NOMINAL, time_limit_s: float = 40.0) -> dict:
-    """Steering vs the fixed gait (same nominal, same pipeline) on ``scenes``."""
+                       scenes=EVAL_ELBOWS, nominal=None, time_limit_s: float = 40.0) -> dict:
+    """Steering vs the fixed gait (same nominal, same pipeline; None: the shipped gait) on ``scenes``."""
+    nominal = shipped_nominal() if nominal is None else nominal
     kw = {} if slip_factor is None else {"slip_factor": float(slip_factor)}
     fixed = [_trial(GaitPipeline(_Zero(), nominal=nominal, name="fixed"), p, time_limit_s) for p in scenes]
     steer = [_trial(steering(gains=gains, nominal=nominal, **kw), p, time_limit_s) for p in scenes]
@@ -182,13 +175,15 @@ def _summary(trials: list[dict]) -> dict:
             "mean_progress_m": float(np.mean([t["progress_m"] for t in trials]))}
 
 
-def tune_steering(*, gains_rad=(0.3, 0.45, 0.6), slip_factors=(OPEN_GROUND_SLIP_FACTOR, 0.2, 0.07),
-                  scenes=TRAINING_ELBOWS, nominal=TUNING_NOMINAL, time_limit_s: float = 40.0) -> dict:
+def tune_steering(*, gains_rad=(0.9, 1.8, 2.7), slip_factors=(0.07, 0.1, 0.15),
+                  scenes=TRAINING_ELBOWS, nominal=None, time_limit_s: float = 40.0) -> dict:
     """Grid over ``gains_rad`` × ``slip_factors`` plus the fixed gait on the same scenes.
 
     Budget: len(gains) × len(slip_factors) × len(scenes) traversals of ≤ ``time_limit_s``.
     Ranked by success rate, then mean final progress. Runs serially (single thread).
+    ``nominal`` None: the shipped tuned gait, the one the registered baseline corrects.
     """
+    nominal = shipped_nominal() if nominal is None else nominal
     fixed = [_trial(GaitPipeline(_Zero(), nominal=nominal, name="fixed"), p, time_limit_s) for p in scenes]
     rows = []
     for g in gains_rad:

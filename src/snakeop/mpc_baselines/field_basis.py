@@ -101,6 +101,7 @@ class FieldEvaluator:
         self.models = [scene.compile() for _ in range(max_batch)]
         self.datas = [mujoco.MjData(self.models[0]) for _ in range(max(1, nthread))]
         self.impedance = ImpedanceMap(self.spec)
+        self._k0_state: float | None = None
         self.joint_B = basis.matrix(np.asarray(self.spec.joint_s))
         base = self.models[0]
         self._p0 = base.body_pos[base.body("link0").id][:2].copy()
@@ -145,8 +146,9 @@ class FieldEvaluator:
         n_ticks = int(round(horizon_s / sp.control_period_s))
         ctrl = self.controls(state, corr, n_ticks)
         models = self.models[:B]
-        k0 = state.nominal_stiffness_nm_per_rad
-        self.impedance.k0 = float(sp.actuator.stiffness_nm_per_rad if k0 is None else k0)
+        if state.nominal_stiffness_nm_per_rad != self._k0_state:  # Δk is around the state's nominal
+            self._k0_state = state.nominal_stiffness_nm_per_rad
+            self.impedance = ImpedanceMap(sp, nominal_stiffness_nm_per_rad=self._k0_state)
         for b, m in enumerate(models):
             k, c = self.impedance.gains(corr[b, 2])
             m.actuator_gainprm[:, 0] = k

@@ -196,9 +196,7 @@ class SmoothModel:
         self.gait_limits = tuple(float(x) for x in gait_limits)
         self.gait_rates = tuple(float(x) for x in gait_rates)
         self.pen_tol_m = float(pen_tol_m)
-        imp = ImpedanceMap(spec)
-        if nominal_stiffness_nm_per_rad is not None:  # Δk corrections are around the nominal's stiffness
-            imp.k0 = float(nominal_stiffness_nm_per_rad)
+        imp = ImpedanceMap(spec, nominal_stiffness_nm_per_rad=nominal_stiffness_nm_per_rad)
         self.k0 = float(imp.k0)
         self._imp = (imp.k0, imp.k_range, imp.c_range, imp._two_zeta_sqrt_j, imp.config.alpha)
         # parameter layout

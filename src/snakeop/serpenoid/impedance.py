@@ -24,6 +24,7 @@ except ImportError:  # numpy < 2
     from numpy.core.umath import clip as _clip
 
 from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.errors import check_range
 from snakeop.core.spec import SnakeSpec
 
 __all__ = ["joint_inertia_kgm2", "ImpedanceConfig", "ImpedanceMap"]
@@ -62,10 +63,13 @@ class ImpedanceMap:
     Args:
         spec: the robot (nominal gains, their ranges, link and armature inertia).
         config: settings.
+        bounds: the correction bounds (|dk| limit).
+        nominal_stiffness_nm_per_rad: the k0 the corrections are around (a nominal gait's
+            constant stiffness; None: the spec's). Damping keeps the spec's damping ratio.
     """
 
     def __init__(self, spec: SnakeSpec, config: ImpedanceConfig = ImpedanceConfig(), *,
-                 bounds: CorrectionBounds | None = None) -> None:
+                 bounds: CorrectionBounds | None = None, nominal_stiffness_nm_per_rad: float | None = None) -> None:
         act = spec.actuator
         # |dk| bound: the one bounds object's impedance limit (1 by default)
         self.max_delta_k = float((CorrectionBounds() if bounds is None else bounds).impedance)
@@ -78,6 +82,8 @@ class ImpedanceMap:
         self.inertia_kgm2 = joint_inertia_kgm2(spec)
         nominal = self.c0 / (2.0 * math.sqrt(self.k0 * self.inertia_kgm2))
         self.damping_ratio = nominal if config.damping_ratio is None else float(config.damping_ratio)
+        if nominal_stiffness_nm_per_rad is not None:  # the ratio above stays the spec's
+            self.k0 = check_range("nominal_stiffness_nm_per_rad", nominal_stiffness_nm_per_rad, *self.k_range)
         self._two_zeta_sqrt_j = 2.0 * self.damping_ratio * math.sqrt(self.inertia_kgm2)
 
     def gains(self, delta_k: np.ndarray | float, stiffness_scale: np.ndarray | float | None = None
