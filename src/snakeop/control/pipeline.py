@@ -277,7 +277,7 @@ class GaitPipeline(Controller):
             raise SpecError(f"policy {self.name} has no state API (get_state/set_state)")
         return {
             "gait": self.gait.get_state(),
-            "supervisor": copy.deepcopy(self.supervisor.__dict__) if self.supervisor is not None else None,
+            "supervisor": self.supervisor.get_state() if self.supervisor is not None else None,
             "projector": self.projector.get_state() if self.projector is not None else None,
             "travel": self.travel.get_state(),
             "policy": pol,
@@ -289,7 +289,7 @@ class GaitPipeline(Controller):
         """Restore a `get_state` snapshot; the pipeline must have been `reset` on the same spec."""
         self.gait.set_state(state["gait"])
         if self.supervisor is not None:
-            self.supervisor.__dict__.update(copy.deepcopy(state["supervisor"]))
+            self.supervisor.set_state(state["supervisor"])
         if self.projector is not None:
             self.projector.set_state(state["projector"])
         self.travel.set_state(state["travel"])

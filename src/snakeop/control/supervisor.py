@@ -35,6 +35,7 @@ import numpy as np
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
+from snakeop.core.state import Snapshot
 
 __all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "peak_strip_load", "CAUSES"]
 
@@ -147,7 +148,7 @@ def peak_strip_load(pressure_norm: np.ndarray) -> tuple[float, float, int]:
     return float(p[k]), (float(p[k]) / tot if tot > 0.0 else 0.0), k
 
 
-class SafetySupervisor:
+class SafetySupervisor(Snapshot):
     """Watches current, pressure and progress; ramps amplitude down and compliance up.
 
     Args:
@@ -159,6 +160,8 @@ class SafetySupervisor:
             (action "intervene") and per release (action "resume").
         current_limit_triggers: number of current-limit interventions since reset.
     """
+
+    _SHARED = ("spec", "config")  # immutable settings, left out of state snapshots
 
     def __init__(self, spec: SnakeSpec, config: SupervisorConfig = SupervisorConfig()) -> None:
         self.spec = spec

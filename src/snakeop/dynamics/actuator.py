@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from snakeop.core.state import Snapshot
 from snakeop.core.spec import ActuatorSpec
 
 __all__ = ["MotorModel"]
@@ -18,7 +19,7 @@ __all__ = ["MotorModel"]
 _SIGN_SMOOTH_RAD_S = 0.05  # qd scale over which the no-load current changes sign
 
 
-class MotorModel:
+class MotorModel(Snapshot):
     """Current, copper loss and winding temperature of every joint motor.
 
     The temperature-dependent quantities (winding resistance, torque per ampere, the

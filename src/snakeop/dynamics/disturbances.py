@@ -23,6 +23,7 @@ import numpy as np
 
 from snakeop.core.config import known_kwargs
 from snakeop.core.spec import SpecError
+from snakeop.core.state import Snapshot
 
 if TYPE_CHECKING:  # pragma: no cover
     from snakeop.core.contract import Observation
@@ -57,7 +58,7 @@ def _chk(name: str, v: float, lo: float, hi: float) -> None:
 
 
 @dataclass(frozen=True)
-class Disturbance:
+class Disturbance(Snapshot):
     kind: ClassVar[str] = "base"
     start_s: float = 0.0
     end_s: float = math.inf

@@ -413,8 +413,8 @@ class Rig:
                  "enc_drift": self.enc_drift.copy(), "strip_offset": self.strip_offset.copy(),
                  "current": getattr(self, "_current", None), "elec_power": getattr(self, "_elec_power", 0.0),
                  "rng": self.rng.bit_generator.state, "fault_state": copy.deepcopy(self.fault_state)},
-            motor=copy.deepcopy(self.motor.__dict__),
-            disturbances=[copy.deepcopy(dist.__dict__) for dist in self.disturbances],
+            motor=self.motor.get_state(),
+            disturbances=[dist.get_state() for dist in self.disturbances],
         )
 
     def set_state(self, state: RigState) -> None:
@@ -435,9 +435,9 @@ class Rig:
         self.rng.bit_generator.state = r["rng"]
         self.fault_state.clear()
         self.fault_state.update(copy.deepcopy(r["fault_state"]))
-        self.motor.__dict__.update(copy.deepcopy(state.motor))
+        self.motor.set_state(state.motor)
         for dist, st in zip(self.disturbances, state.disturbances):
-            dist.__dict__.update(copy.deepcopy(st))
+            dist.set_state(st)
         mujoco.mj_setState(m, d, state.physics, self._STATE_SPEC)
         mujoco.mj_forward(m, d)  # derived quantities (sensors, contacts) for observe()/truth()
         # mj_forward leaves the warm start alone, but restore it again to be exact
