@@ -585,14 +585,15 @@ def passable_cells(rows: Sequence[Mapping[str, Any]], table: CeilingTable) -> li
     return out
 
 
+def judged_rows(rows: Sequence[Mapping[str, Any]], table: CeilingTable) -> list[tuple[Mapping[str, Any], Any]]:
+    """(row, ceiling row) of each traversal whose cell the table judged under the row's time limit."""
+    return [(r, c) for r, c in zip(rows, passable_cells(rows, table))
+            if c is not None and c.status == "ok" and math.isclose(_row_time_limit(r), c.time_limit_s, rel_tol=1e-9)]
+
+
 def passable_flags(rows: Sequence[Mapping[str, Any]], table: CeilingTable) -> dict[tuple, bool]:
-    """(scenario_id, seed) -> whether the scenario's cell is passable, for rows the table judged
-    under the same time limit (others are left out)."""
-    out = {}
-    for r, c in zip(rows, passable_cells(rows, table)):
-        if c is not None and c.status == "ok" and math.isclose(_row_time_limit(r), c.time_limit_s, rel_tol=1e-9):
-            out[(r["scenario_id"], r["seed"])] = bool(c.passable)
-    return out
+    """(scenario_id, seed) -> whether the scenario's cell is passable (`judged_rows` only)."""
+    return {(r["scenario_id"], r["seed"]): bool(c.passable) for r, c in judged_rows(rows, table)}
 
 
 def ceiling_summary(rows: Sequence[Mapping[str, Any]], table: CeilingTable, *, n_boot: int = 2000,
@@ -608,9 +609,7 @@ def ceiling_summary(rows: Sequence[Mapping[str, Any]], table: CeilingTable, *, n
         controller, ``n`` (traversals in passable cells), ``success_pct`` (+ ``_lo``/``_hi``),
         ``speed_frac`` (+ CI) and ``n_speed``.
     """
-    cells = passable_cells(rows, table)
-    match = [(r, c) for r, c in zip(rows, cells)
-             if c is not None and c.status == "ok" and math.isclose(_row_time_limit(r), c.time_limit_s, rel_tol=1e-9)]
+    match = judged_rows(rows, table)
     pas = [(r, c) for r, c in match if c.passable]
     out: dict[str, Any] = {"n_rows": len(rows), "n_matched": len(match), "n_passable": len(pas), "controllers": {}}
     for ctrl in order_controllers({str(r["controller"]) for r, _ in pas}):

@@ -62,7 +62,6 @@ class Referee:
     def reset(self) -> None:
         self.n = 0
         self.verdict: str | None = None
-        self.t_verdict = math.nan
         self._best = np.full(self.win + 1, -np.inf)  # ring of best-so-far, last win+1 ticks
         self._best_now = -np.inf
 
@@ -79,20 +78,15 @@ class Referee:
         s = float(head_s) if math.isfinite(head_s) else self._best_now
         self._best_now = max(self._best_now, s)
         self._best[n % (self.win + 1)] = self._best_now
-        t = (n + 1) * self.dt
         if abort:
-            self._decide("abort", t)
+            self.verdict = "abort"
         elif s >= self.exit_s:
-            self._decide("success", t)
+            self.verdict = "success"
         elif n >= self.win and self._best_now - self._best[(n - self.win) % (self.win + 1)] < self.config.jam_eps_m:
-            self._decide("jam", t)
+            self.verdict = "jam"
         elif n + 1 >= self.n_max:
-            self._decide("timeout", t)
+            self.verdict = "timeout"
         return self.verdict
-
-    def _decide(self, verdict: str, t: float) -> None:
-        self.verdict = verdict
-        self.t_verdict = t
 
 
 def judge(head_s: np.ndarray, *, exit_s: float, dt: float, config: RefereeConfig,
