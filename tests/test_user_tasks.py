@@ -48,7 +48,7 @@ def test_the_fixed_baseline_follows_the_nominal_eq1():
         q = ctrl.step(obs).q_target
     t = 40 * sp.control_period_s
     ref = GAIT.amplitude_rad * np.sin(GAIT.omega_rad_s * t + np.arange(sp.n_joints) * GAIT.phase_lag_rad)
-    np.testing.assert_allclose(q, ref, atol=2e-3)  # sat() is the identity below its knee (to ~1e-3)
+    np.testing.assert_allclose(q, ref, rtol=0, atol=1e-12)  # sat() is exactly the identity below its knee
 
 
 def test_the_gym_env_takes_the_nominal_and_runs_the_pipeline():
