@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from snakeop.operator.model import GaitOperator, OperatorConfig, SpectralConv, spectral_basis
+from snakeop.control.nominal import shipped_nominal
+from snakeop.operator.model import GaitOperator, OperatorConfig, SpectralConv, dilations_for_window, spectral_basis
 
 torch.set_num_threads(1)
 
@@ -178,3 +179,28 @@ def test_raw_is_the_pre_saturation_output():
     x = torch.randn(2, 12, 32, 20)
     b = torch.tensor(m.config.bounds)[None, :, None]
     torch.testing.assert_close(m(x), torch.tanh(m.raw(x)) * b)
+
+
+@pytest.mark.parametrize("window, kernel", [(96, 3), (40, 3), (96, 5), (21, 2)])
+def test_window_dilations_reach_as_far_as_the_window_allows(window, kernel):
+    dil = dilations_for_window(window, kernel)
+    cfg = OperatorConfig(width=8, window=window, temporal_dilations=dil, temporal_kernel=kernel)
+    rf = cfg.receptive_field
+    assert window - (kernel - 1) < rf <= window  # one more step of dilation would not fit
+    # the reach measured on the network: the oldest tick inside changes the output, older do not
+    m = _random_model(cfg)
+    x = torch.randn(1, 12, 32, window)
+    base = m(x)
+    x2 = x.clone()
+    x2[..., window - rf] += 5.0
+    assert (m(x2) - base).abs().max() > 1e-6
+    if rf < window:
+        x3 = x.clone()
+        x3[..., : window - rf] += 5.0
+        assert torch.equal(m(x3), base)
+
+
+def test_the_scale_window_spans_a_cycle_of_the_shipped_nominal():
+    period_ticks = 80.0 * 2 * np.pi / shipped_nominal().omega_rad_s  # ticks a cycle at 80 Hz
+    cfg = OperatorConfig(width=8, window=96, temporal_dilations=dilations_for_window(96))
+    assert cfg.receptive_field >= period_ticks  # 95 ticks >= 82.5

@@ -302,3 +302,54 @@ def test_probe_address_fails_fast_on_a_closed_port_and_names_it():
         srv.bind(("127.0.0.1", 0))
         srv.listen()
         probe_address(f"ray://127.0.0.1:{srv.getsockname()[1]}", timeout_s=5.0)
+
+
+_KILLED_CALLER = """
+import os, sys, time
+from snakeop.experiments.parallel import LocalBackend
+from test_parallel import pid_then_sleep_task
+if __name__ == "__main__":
+    be = LocalBackend(workers=2)
+    it = be.map_unordered(pid_then_sleep_task, [{"task_id": i, "dir": sys.argv[1]} for i in range(2)])
+    next(it)  # never returns: the tasks sleep; the test kills this process with SIGKILL
+"""
+
+
+def pid_then_sleep_task(task: dict) -> dict:
+    """Record the worker's pid, then sleep far longer than the test waits."""
+    with open(os.path.join(task["dir"], f"pid_{task['task_id']}"), "w") as fh:
+        fh.write(str(os.getpid()))
+    time.sleep(120)
+    return {"task_id": task["task_id"]}
+
+
+def test_pool_workers_end_when_the_caller_is_killed(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "caller.py"
+    script.write_text(_KILLED_CALLER)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], env=env)
+    deadline = time.monotonic() + 60
+    while len(list(tmp_path.glob("pid_*"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    pids = [int(p.read_text()) for p in tmp_path.glob("pid_*")]
+    assert len(pids) == 2
+    os.kill(proc.pid, signal.SIGKILL)  # no handler runs: the pool is never shut down
+    proc.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        # a zombie (exited, not yet reaped by init) counts as gone
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+
+    t0 = time.monotonic()
+    while any(alive(p) for p in pids) and time.monotonic() - t0 < 10:
+        time.sleep(0.1)
+    assert not any(alive(p) for p in pids), "workers still running 10 s after their caller was killed"

@@ -1,5 +1,7 @@
 """The field basis, the MuJoCo field evaluator, the shooting teacher and its label check."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from _replay import replay_check
@@ -10,7 +12,8 @@ from snakeop.core.bounds import CorrectionBounds
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
-from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, bound_coefs, roughness_matrix
+from snakeop.experiments.targets import GRID_TEACHER
+from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, bound_coefs, check_label, roughness_matrix
 
 
 def test_roughness_matrix_is_the_exact_integral():
@@ -134,3 +137,69 @@ def test_bound_coefs_scales_only_the_channels_outside():
     c[1, 0] = 1.0
     np.testing.assert_allclose(bound_coefs(c, FieldBasis(), CorrectionBounds()),
                                np.array([[0.5, 1.0, 0], [1.0, 0, 0], [0, 0, 0]]))
+
+
+def test_grid_teacher_labels_are_seed_free_and_the_least_near_optimal_correction():
+    scene, state = _nominal_state(1.6)
+    b = CorrectionBounds()
+    r1 = ShootingTeacher(scene, config=replace(GRID_TEACHER, seed=1), bounds=b).solve(state, check=False)
+    r9 = ShootingTeacher(scene, config=replace(GRID_TEACHER, seed=9), bounds=b).solve(state, check=False)
+    np.testing.assert_array_equal(r1.coefs, r9.coefs)  # no random draw at all
+    assert r1.n_evals == 4 * 5 + 2 and r1.converged and r1.iterations == 0
+    # the grid scored independently: constant (ΔA, Δφ) pairs in radians, built here from the
+    # documented values, in a fresh evaluator
+    basis = FieldBasis()
+    pairs = [(a, p) for a in (-0.225, -0.1125, 0.0, 0.1125) for p in (-0.6, -0.3, 0.0, 0.3, 0.6)]
+    C = np.zeros((len(pairs), 3, 3))
+    C[:, 0, 0] = [a / basis.scale[0] for a, _ in pairs]
+    C[:, 1, 0] = [p / basis.scale[1] for _, p in pairs]
+    v = FieldEvaluator(scene, basis=basis, max_batch=len(pairs)).evaluate(state, C, horizon_s=2.0,
+                                                                          skip_s=0.5)["speed_m_s"]
+    tol = GRID_TEACHER.near_opt_tol_m_s
+    # constant fields have no roughness and these amplitudes no margin penalty: objective = speed
+    assert r1.extra["best_objective"] >= v.max() - 1e-9
+    assert r1.speed_m_s >= v.max() - tol - 1e-9
+    norm = np.linalg.norm(r1.coefs)
+    smaller = np.linalg.norm(C.reshape(len(C), -1), axis=1) < norm - 1e-12
+    assert np.all(v[smaller] < v.max() - tol)  # no smaller grid correction is near-optimal
+
+
+class _FakeEvaluator:
+    """Progress (m) by candidate row: label, nominal, then the constant amplitudes."""
+
+    basis = FieldBasis()
+
+    def __init__(self, progress):
+        self.progress = np.asarray(progress, float)
+
+    def evaluate(self, state, C, horizon_s, skip_s=0.0):
+        assert len(C) == len(self.progress) and np.all(C[1] == 0)
+        return {"progress_m": self.progress}
+
+
+@pytest.mark.parametrize("label_nonzero, progress, accepted", [
+    (True, [0.061, 0.05, 0.04, 0.03], True),    # beats the nominal by 1.1 cm, the constants too
+    (True, [0.059, 0.05, 0.04, 0.03], False),   # beats the nominal by only 0.9 cm
+    (True, [0.070, 0.05, 0.0705, 0.03], True),  # is (ties) the best constant amplitude: fine
+    (True, [0.070, 0.05, 0.072, 0.03], False),  # a constant amplitude is 2 mm better
+    (False, [0.05, 0.05, 0.059, 0.03], True),   # keep the nominal: no constant ΔA beats it by 1 cm
+    (False, [0.05, 0.05, 0.061, 0.03], False),  # a constant ΔA is 1.1 cm better: "keep" is wrong
+])
+def test_check_accepts_by_the_stated_margin(label_nonzero, progress, accepted):
+    cfg = TeacherConfig(const_amp_grid=(-0.5, 0.5), accept_margin_m=0.01)
+    coefs = np.zeros((3, 3))
+    if label_nonzero:
+        coefs[1, 0] = 0.4
+    chk = check_label(_FakeEvaluator(progress), None, coefs, cfg)
+    assert chk.accepted is accepted
+    assert chk.progress_best_const == max(progress[2:])
+    # the first landing's strict rule (margin 0) never accepts a zero label
+    strict = check_label(_FakeEvaluator(progress), None, coefs, TeacherConfig(const_amp_grid=(-0.5, 0.5)))
+    assert strict.accepted is (label_nonzero and progress[0] > max(progress[1:]))
+
+
+def test_grid_only_teacher_needs_a_grid():
+    with pytest.raises(ValueError, match="needs a grid"):
+        TeacherConfig(n_restarts=0)
+    with pytest.raises(ValueError, match="accept_margin_m"):
+        TeacherConfig(accept_margin_m=-0.01)

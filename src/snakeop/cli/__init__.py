@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("snakeop.cli.run", "run one traversal and write its log and a GIF"),
     "bench": ("snakeop.cli.bench", "benchmarks (print JSON)"),
     "targets": ("snakeop.cli.targets", "generate (or resume) a teacher-labelled target-field dataset"),
+    "card": ("snakeop.cli.card", "write the dataset card (labels per fixture × κ band × friction, acceptance, cost)"),
     "train": ("snakeop.cli.train", "train the operator (and the recurrent baseline) on teacher datasets"),
     "tune": ("snakeop.cli.tune", "tune the nominal gait (A, φ, f, stiffness) on the training scenes"),
     "limit": ("snakeop.cli.limit", "search the physical-limit speed per fixture × clearance into a store"),

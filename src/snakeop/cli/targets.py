@@ -14,7 +14,7 @@ from dataclasses import replace
 from snakeop.analysis.report import dataset_acceptance
 from snakeop.cli._common import backend_arguments, writable_dir
 from snakeop.experiments.dagger import default_trainer, run_dagger
-from snakeop.experiments.targets import TargetsConfig, generate_targets
+from snakeop.experiments.targets import TargetsConfig, generate_targets, scale_config
 from snakeop.core.errors import SpecError
 from snakeop.operator.dataset import DatasetReader
 
@@ -22,23 +22,25 @@ from snakeop.operator.dataset import DatasetReader
 def add_arguments(p: argparse.ArgumentParser) -> None:
 
     d = TargetsConfig()
-    tc = d.teacher_config
     p.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
+    p.add_argument("--preset", choices=["search", "scale"], default="search",
+                   help="search: the CEM teacher (restarts, polish; ~15 s a label); scale: the grid teacher, "
+                        "5 solves a scene, 96-tick windows (~3 s a label; see GRID_TEACHER)")
     p.add_argument("--episodes", type=int, default=d.n_episodes)
-    p.add_argument("--solves", type=int, default=d.solves_per_episode, help="teacher solves per episode")
+    p.add_argument("--solves", type=int, default=None, help="teacher solves per episode (preset's default)")
     p.add_argument("--teacher", default=d.teacher, choices=["shooting", "ocp"])
-    p.add_argument("--horizon", type=float, default=tc.horizon_s, help="teacher horizon (s)")
-    p.add_argument("--population", type=int, default=tc.population)
-    p.add_argument("--iterations", type=int, default=tc.iterations)
-    p.add_argument("--follow-prob", type=float, default=d.follow_prob)
+    p.add_argument("--horizon", type=float, default=None, help="teacher horizon (s) (preset's default)")
+    p.add_argument("--population", type=int, default=None)
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--follow-prob", type=float, default=None)
     p.add_argument("--stride", type=int, default=d.window_stride_ticks,
                    help="ticks between labelled windows on a followed horizon")
     p.add_argument("--dagger-round", type=int, default=d.dagger_round)
     p.add_argument("--policy", default=d.policy_checkpoint, help="operator checkpoint driving the behaviour (DAgger)")
     p.add_argument("--dagger-beta", type=float, default=d.dagger_beta,
                    help="with --policy: probability that the teacher's label drives after a solve")
-    p.add_argument("--restarts", type=int, default=tc.n_restarts, help="teacher CEM restarts per solve")
-    p.add_argument("--near-opt-tol", type=float, default=tc.near_opt_tol_m_s,
+    p.add_argument("--restarts", type=int, default=None, help="teacher CEM restarts per solve")
+    p.add_argument("--near-opt-tol", type=float, default=None,
                    help="teacher: objective tolerance (m/s) of the near-optimal set the smallest-norm label is "
                         "picked from")
     p.add_argument("--seed", type=int, default=d.seed)
@@ -48,14 +50,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress meter (same as --no-progress)")
 
 
+def given(value, default):
+    """A flag's value, or the preset's when the flag was not given."""
+    return default if value is None else value
+
+
 def run(args: argparse.Namespace) -> int:
-    d = TargetsConfig()
-    tc = replace(d.teacher_config, horizon_s=args.horizon, skip_s=min(d.teacher_config.skip_s, 0.3 * args.horizon),
-                 population=args.population, iterations=args.iterations, seed=args.seed, n_restarts=args.restarts,
-                 near_opt_tol_m_s=args.near_opt_tol)
-    cfg = replace(d, n_episodes=args.episodes, seed=args.seed, solves_per_episode=args.solves, teacher=args.teacher,
-                  teacher_config=tc, follow_prob=args.follow_prob, window_stride_ticks=args.stride,
-                  dagger_round=args.dagger_round, policy_checkpoint=args.policy, dagger_beta=args.dagger_beta)
+    d = scale_config() if args.preset == "scale" else TargetsConfig()
+    t = d.teacher_config
+    horizon = given(args.horizon, t.horizon_s)
+    tc = replace(t, horizon_s=horizon, skip_s=min(t.skip_s, 0.3 * horizon) if args.horizon is not None else t.skip_s,
+                 population=given(args.population, t.population), iterations=given(args.iterations, t.iterations),
+                 seed=args.seed, n_restarts=given(args.restarts, t.n_restarts),
+                 near_opt_tol_m_s=given(args.near_opt_tol, t.near_opt_tol_m_s))
+    cfg = replace(d, n_episodes=args.episodes, seed=args.seed, solves_per_episode=given(args.solves, d.solves_per_episode),
+                  teacher=args.teacher, teacher_config=tc, follow_prob=given(args.follow_prob, d.follow_prob),
+                  window_stride_ticks=args.stride, dagger_round=args.dagger_round, policy_checkpoint=args.policy,
+                  dagger_beta=args.dagger_beta)
     writable_dir(args.out, "--out")
     progress = None if (args.quiet or args.no_progress) else "tqdm"
     if args.rounds:

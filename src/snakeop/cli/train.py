@@ -16,6 +16,7 @@ from pathlib import Path
 
 from snakeop.cli._common import writable_dir
 from snakeop.operator.model import OperatorConfig
+from snakeop.operator.policies import ABLATIONS
 from snakeop.operator.train import TrainConfig
 from snakeop.operator.workflow import train_from_datasets
 
@@ -32,6 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recurrent", action="store_true", help="also train the recurrent baseline (same budget)")
     p.add_argument("--lambda-r", type=float, default=d.lambda_r, help="Eq. 4 roughness weight λ_r")
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--ablation", default="none", choices=list(ABLATIONS),
+                   help="train without these input channels (the paper's ablation, retrained)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -42,6 +45,6 @@ def run(args: argparse.Namespace) -> int:
     writable_dir(args.out, "--out")
     res = train_from_datasets(args.data, args.out, width=args.width, epochs=args.epochs, seed=args.seed,
                               recurrent=args.recurrent, progress=None if args.quiet else "tqdm",
-                              lambda_r=args.lambda_r, weight_decay=args.weight_decay)
+                              lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation)
     print(json.dumps(res, indent=2))
     return 0

@@ -70,10 +70,15 @@ def round_stats(dataset: str | Path) -> dict:
 
 def run_dagger(out: str | Path, cfg: TargetsConfig, *, rounds: int, spec: SnakeSpec | None = None,
                trainer: Trainer | None = None, seed: int = 0, backend: str = "local", workers: int = 1,
-               address: str | None = None, progress=None) -> dict:
-    """Run (or resume) ``rounds`` DAgger rounds into ``out``; returns the per-round reports."""
+               address: str | None = None, progress=None, round_episodes: Sequence[int] | None = None) -> dict:
+    """Run (or resume) ``rounds`` DAgger rounds into ``out``; returns the per-round reports.
+
+    ``round_episodes`` gives each round's scene count (default: ``cfg.n_episodes`` each).
+    """
     if not (isinstance(rounds, int) and rounds >= 1):
         raise SpecError(f"rounds={rounds!r} must be an integer >= 1")
+    if round_episodes is not None and (len(round_episodes) != rounds or any(int(n) < 1 for n in round_episodes)):
+        raise SpecError(f"round_episodes={list(round_episodes)} must give {rounds} counts >= 1")
     if cfg.policy_checkpoint:
         raise SpecError("cfg.policy_checkpoint must be None: the loop sets each round's student")
     out = Path(out)
@@ -91,7 +96,8 @@ def run_dagger(out: str | Path, cfg: TargetsConfig, *, rounds: int, spec: SnakeS
             ckpt = rdir / rep["checkpoint"]
             reports.append(rep)
             continue
-        cfg_r = replace(cfg, dagger_round=r, seed=cfg.seed + 100_003 * r,
+        n_ep = cfg.n_episodes if round_episodes is None else int(round_episodes[r])
+        cfg_r = replace(cfg, dagger_round=r, seed=cfg.seed + 100_003 * r, n_episodes=n_ep,
                         policy_checkpoint=None if ckpt is None else str(ckpt))
         generate_targets(str(data), cfg_r, spec=spec, backend=backend, workers=workers, address=address,
                          progress=progress)

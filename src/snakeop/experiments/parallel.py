@@ -44,6 +44,7 @@ import pickle
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Protocol, TextIO, runtime_checkable
@@ -146,6 +147,27 @@ def limit_threads() -> None:
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != 1:
         torch.set_num_threads(1)
+
+
+#: how often a pool worker checks that the process that started it is alive (s)
+PARENT_POLL_S = 1.0
+
+
+def _exit_with_parent(parent_pid: int, poll_s: float) -> None:
+    while True:
+        time.sleep(poll_s)
+        if os.getppid() != parent_pid:  # re-parented: the caller died (kill -9, or no handler ran)
+            os._exit(1)
+
+
+def init_worker(parent_pid: int | None = None, poll_s: float = PARENT_POLL_S) -> None:
+    """Pool-worker initialiser: single-threaded numerics (`limit_threads`), and a daemon
+    thread that ends the worker when the process that started the pool dies, however it
+    dies, so a killed run leaves no worker computing into the void."""
+    limit_threads()
+    ppid = os.getppid() if parent_pid is None else parent_pid
+    threading.Thread(target=_exit_with_parent, args=(ppid, poll_s), daemon=True,
+                     name="snakeop-exit-with-parent").start()
 
 
 def _run_task(fn: Callable[[Any], Any], task: Any) -> Any:
@@ -314,7 +336,7 @@ class LocalBackend:
             self._pool = cf.ProcessPoolExecutor(
                 max_workers=self.workers,
                 mp_context=multiprocessing.get_context(self.start_method),
-                initializer=limit_threads,
+                initializer=init_worker, initargs=(os.getpid(),),
             )
         return self._pool
 

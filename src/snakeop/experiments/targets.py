@@ -49,7 +49,7 @@ from snakeop.operator.dataset import (
     DatasetSchema, DatasetWriter, FieldSpec, observation_window, stack_samples, target_field_schema,
 )
 
-__all__ = ["TargetsConfig", "sample_episode_scene", "generate_episode", "generate_targets", "targets_schema", "S_GRID",
+__all__ = ["TargetsConfig", "GRID_TEACHER", "scale_config", "sample_episode_scene", "generate_episode", "generate_targets", "targets_schema", "S_GRID",
            "BEHAVIOUR_RANDOM", "BEHAVIOUR_LABEL", "BEHAVIOUR_STUDENT"]
 
 #: who drove a tick (dataset field ``behaviour``: the last tick of the window)
@@ -127,6 +127,31 @@ class TargetsConfig:
         d = self.to_dict()
         d.pop("n_episodes")
         return d
+
+
+#: The teacher of the labels-at-scale preset (`scale_config`): every label is the
+#: smallest-norm near-optimal member of a fixed grid of constant (ΔA, Δφ) corrections
+#: (ΔA ∈ {−0.225, −0.11, 0, +0.11} rad × Δφ ∈ {−0.6, −0.3, 0, +0.3, +0.6} rad) scored over
+#: 2 s (the first 0.5 s not scored; near-optimal: within 4 mm/s of the best), then that
+#: label at 0 and 0.5 of its size; no random draw, so the label is a function of the scene
+#: and the state alone. The check runs the label, the nominal and the grid's constant
+#: amplitudes over a 4 s continuation (twice the scored horizon) and accepts a correction
+#: that beats the nominal by more than 1 cm with no constant amplitude doing better, or a
+#: zero label when no constant amplitude beats the nominal by 1 cm. 22 scored 2 s rollouts
+#: and 5 check rollouts of 4 s: 64 simulated seconds per label.
+GRID_TEACHER = TeacherConfig(
+    horizon_s=2.0, skip_s=0.5, n_restarts=0, grid_amp=(-0.5, -0.25, 0.0, 0.25),
+    grid_phase=(-0.5, -0.25, 0.0, 0.25, 0.5), near_opt_tol_m_s=4e-3, shrink_fractions=(0.0, 0.5),
+    const_amp_grid=(-0.75, -0.375, 0.375), accept_margin_m=0.01, check_factor=2.0)
+
+
+def scale_config(**overrides: Any) -> TargetsConfig:
+    """The labels-at-scale preset: `GRID_TEACHER`, 5 solves per scene, a 96-tick (1.2 s, more
+    than one 1.03 s cycle of the tuned nominal) raw window, κ over the campaign's range."""
+    base: dict[str, Any] = dict(teacher_config=GRID_TEACHER, window_ticks=96, solves_per_episode=5, follow_prob=0.5,
+                                warmup_s=(1.5, 3.0), clearance_range=(1.05, 1.8))
+    base.update(overrides)
+    return TargetsConfig(**base)
 
 
 def sample_episode_scene(cfg: TargetsConfig, episode: int, spec: SnakeSpec) -> tuple[SceneParams, float]:

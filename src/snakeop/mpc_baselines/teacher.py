@@ -48,7 +48,11 @@ from snakeop.dynamics.scene import Scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 
 __all__ = ["TeacherConfig", "TeacherResult", "LabelCheck", "ShootingTeacher", "check_label", "roughness_matrix",
-           "bound_coefs", "BOUND_GRID"]
+           "bound_coefs", "BOUND_GRID", "CONST_TIE_M"]
+
+#: progress (m) within which a label ties the best constant amplitude in the check (the
+#: rollouts of one field from one state agree to well below this)
+CONST_TIE_M = 1e-3
 
 #: body coordinates where `bound_coefs` enforces the bounds: 249 points, containing the
 #: 32-point dataset grid (k / 31) and the ends
@@ -70,7 +74,8 @@ class TeacherConfig:
         check_factor: check horizon = check_factor × horizon_s.
         const_amp_grid: uniform ΔA coefficients tried as the constant-amplitude baseline.
         seed: base seed; restart r of every solve draws from ``default_rng((seed, r))``.
-        n_restarts: independent CEM restarts per solve (shooting teacher).
+        n_restarts: independent CEM restarts per solve (shooting teacher); 0 with a grid
+            stage: the grid alone (then the label is deterministic: no random draw at all).
         near_opt_tol_m_s: candidates whose objective is within this of the best (m/s)
             count as near-optimal; the smallest-norm one is the label (0: the best).
         shrink_fractions: fractions of the chosen label tried as well (towards zero).
@@ -82,6 +87,12 @@ class TeacherConfig:
             the label with one coefficient set to zero or halved (every coefficient in one
             batch) and keeps the smallest-norm try that stays near-optimal; stops when none does.
         restart_sigma: initial CEM std of the restarts.
+        accept_margin_m: the check's margin (m). With a margin, a correcting label is accepted
+            when it beats the nominal by more than this on the check horizon and no constant
+            amplitude does better (within `CONST_TIE_M`: the label may itself be a constant
+            ΔA, which cannot beat itself); a zero label ("keep the nominal") is accepted when
+            no constant amplitude beats the nominal by the margin. 0: the first landing's
+            strict rule (beat both; a zero label is never accepted).
     """
 
     horizon_s: float = 4.0
@@ -103,6 +114,7 @@ class TeacherConfig:
     grid_phase: tuple[float, ...] = ()
     restart_sigma: float = 0.6
     polish_passes: int = 0
+    accept_margin_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 < self.horizon_s <= 20:
@@ -111,10 +123,14 @@ class TeacherConfig:
             raise ValueError(f"skip_s={self.skip_s} must be in [0, horizon_s)")
         if self.population < 4 or self.iterations < 1:
             raise ValueError("population must be >= 4 and iterations >= 1")
-        if not 1 <= self.n_restarts <= 64:
-            raise ValueError(f"n_restarts={self.n_restarts} is outside its valid range [1, 64]")
+        if not 0 <= self.n_restarts <= 64:
+            raise ValueError(f"n_restarts={self.n_restarts} is outside its valid range [0, 64]")
+        if self.n_restarts == 0 and not (self.grid_amp and self.grid_phase):
+            raise ValueError("n_restarts=0 (no CEM) needs a grid stage (grid_amp and grid_phase)")
         if not 0.0 <= self.near_opt_tol_m_s <= 1.0:
             raise ValueError(f"near_opt_tol_m_s={self.near_opt_tol_m_s} is outside its valid range [0, 1] (m/s)")
+        if not 0.0 <= self.accept_margin_m <= 1.0:
+            raise ValueError(f"accept_margin_m={self.accept_margin_m} is outside its valid range [0, 1] (m)")
         if not 0 <= self.polish_passes <= 32:
             raise ValueError(f"polish_passes={self.polish_passes} is outside its valid range [0, 32]")
         if not all(-1.0 <= f <= 1.0 for f in (*self.grid_amp, *self.grid_phase)):
@@ -205,8 +221,14 @@ def check_label(ev: FieldEvaluator, state: PlantState, coefs: np.ndarray, cfg: T
     r = ev.evaluate(state, C, horizon_s=H)
     p = r["progress_m"]
     j = int(np.argmax(p[2:]))
-    best_const = float(max(p[2 + j], p[1]))
-    return LabelCheck(accepted=bool(p[0] > p[1] and p[0] > p[2 + j]), progress_label=float(p[0]),
+    m = cfg.accept_margin_m
+    if m == 0:  # the first landing's strict rule
+        accepted = bool(p[0] > p[1] and p[0] > p[2 + j])
+    elif not np.any(np.asarray(coefs)):  # "keep the nominal": confirmed if no constant ΔA beats it by m
+        accepted = bool(p[1] >= p[2 + j] - m)
+    else:  # a correction: beats the nominal by m, and no constant ΔA does better (the label may be one)
+        accepted = bool(p[0] > p[1] + m and p[0] >= p[2 + j] - CONST_TIE_M)
+    return LabelCheck(accepted=accepted, progress_label=float(p[0]),
                       progress_nominal=float(p[1]), progress_best_const=float(p[2 + j]),
                       best_const_coef=float(grid[j]), horizon_s=H)
 
@@ -336,10 +358,11 @@ class ShootingTeacher:
                 break
             i = len(J) - len(Jt) + int(ok[np.argmin(nrm)])
         # converged: in every restart the last iteration improved the best objective by < 1 mm/s
+        # (a grid-only solve is exhaustive over its grid: solved)
         status = ("solved" if all(len(h) < 2 or h[-1] - h[-2] < 1e-3 for h in histories) else "max_iter")
         res = TeacherResult(coefs=C[i].copy(), objective=float(J[i]), status=status, solve_time_s=0.0,
-                            n_evals=n_evals, iterations=cfg.iterations, speed_m_s=float(V[i]), teacher=self.name,
-                            extra={"history": histories[0], "histories": histories, "best_objective": float(J.max()),
+                            n_evals=n_evals, iterations=cfg.iterations if cfg.n_restarts else 0, speed_m_s=float(V[i]), teacher=self.name,
+                            extra={"history": histories[0] if histories else [], "histories": histories, "best_objective": float(J.max()),
                                    "n_near_optimal": int(np.sum(J >= J.max() - cfg.near_opt_tol_m_s))})
         if check:
             res.check = check_label(self.evaluator, state, res.coefs, cfg)

@@ -48,6 +48,7 @@ __all__ = [
     "CausalTemporalEncoder",
     "GaitOperator",
     "activation",
+    "dilations_for_window",
 ]
 
 OUTPUT_CHANNELS: tuple[str, ...] = ("delta_amplitude_rad", "delta_phase_rad", "delta_impedance")
@@ -136,6 +137,25 @@ class OperatorConfig(OutputScaling):
         if "temporal_dilations" in d:
             d["temporal_dilations"] = tuple(d["temporal_dilations"])
         return cls(**d)
+
+
+def dilations_for_window(window: int, kernel: int = 3) -> tuple[int, ...]:
+    """Doubling dilations (1, 2, 4, ...) whose receptive field reaches as far into ``window``
+    as they can; the last one is cut so that 1 + (kernel − 1)·Σ d <= window.
+
+    ``dilations_for_window(96)`` is (1, 2, 4, 8, 16, 16): a 95-tick field, more than one
+    gait cycle at 80 Hz (82 ticks at the tuned nominal's 0.97 Hz).
+    """
+    check_int("window", window, 1, 10_000)
+    check_int("kernel", kernel, 2, 64)
+    dil: list[int] = []
+    reach = (window - 1) // (kernel - 1)  # Σ d may not exceed this
+    d = 1
+    while reach > 0:
+        dil.append(min(d, reach))
+        reach -= dil[-1]
+        d *= 2
+    return tuple(dil) or (1,)
 
 
 def activation(name: str):

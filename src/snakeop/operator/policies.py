@@ -33,11 +33,18 @@ from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import CHANNELS, VALUE_CHANNELS, Calibration, FieldBuilder
 from snakeop.operator.runtime import OperatorRuntime
 
-__all__ = ["ABLATIONS", "FieldPolicy", "asset_checkpoint", "gano", "recurrent", "student_policy"]
+__all__ = ["ABLATIONS", "ablation_channels", "FieldPolicy", "asset_checkpoint", "gano", "recurrent", "student_policy"]
 
 ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
 
 ABLATIONS = ("none", "no_pressure", "no_current", "no_inertial", "angles_only")
+
+
+def ablation_channels(ablation: str) -> tuple[int, ...]:
+    """Field channels (values and their validity masks) an ablation removes."""
+    if ablation not in ABLATIONS:
+        raise SpecError(f"unknown ablation {ablation!r}: valid ablations are {', '.join(ABLATIONS)}")
+    return _ablation_channels()[ablation]
 
 
 def _ablation_channels() -> dict[str, tuple[int, ...]]:

@@ -587,7 +587,8 @@ def _progress(progress: Any, epochs: int):
 
 
 def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig, *, seed: int, out_dir: Path,
-         spec: SnakeSpec, progress: Any, surrogates, target_map: np.ndarray | None, ds: float) -> TrainResult:
+         spec: SnakeSpec, progress: Any, surrogates, target_map: np.ndarray | None, ds: float,
+         data_info: Mapping[str, Any] | None = None) -> TrainResult:
     torch.set_num_threads(tc.num_threads)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -697,7 +698,7 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
     ck = save_checkpoint(model, out_dir / kind, spec=spec, extra={
         "train_config": tc.to_dict(), "seed": seed, "best_epoch": best[1], "best_val_loss": best[0],
         "val_groups": _jsonable(val_groups), "n_train": int(len(tr_idx)), "n_val": int(len(va_idx)),
-        "val_baselines": val_baselines,
+        "val_baselines": val_baselines, "data": _jsonable(dict(data_info or {})),
     })
     return TrainResult(model, history, best[1], best[0], ck, log_path, val_groups, stopped, val_baselines)
 
@@ -719,6 +720,7 @@ def train_operator(
     spec: SnakeSpec | None = None,
     progress: Any = None,
     surrogates: Mapping[str, tuple[float, Surrogate]] | None = None,
+    data_info: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Train a `GaitOperator` on teacher fields with the Eq. 4 objective.
 
@@ -732,6 +734,8 @@ def train_operator(
         spec: the robot, recorded in the checkpoint (`SnakeSpec()` if None).
         progress: None/False (quiet), True/"tqdm", or a callable(epoch, metrics).
         surrogates: name → (λ, term), replacing the built-in progress/slip/energy proxies.
+        data_info: what the training data is (e.g. ``n_labels``, ``n_scenes``, ``n_windows``),
+            stored in the checkpoint metadata under ``data``.
 
     Returns:
         `TrainResult` with the best-validation model.
@@ -741,7 +745,8 @@ def train_operator(
     _seed_all(seed)
     model = GaitOperator(config)
     return _fit(model, "operator", dataset, tc, seed=seed, out_dir=Path(out_dir), spec=spec or SnakeSpec(),
-                progress=progress, surrogates=surrogates, target_map=None, ds=1.0 / (config.n_s - 1))
+                progress=progress, surrogates=surrogates, target_map=None, ds=1.0 / (config.n_s - 1),
+                data_info=data_info)
 
 
 def train_recurrent(
@@ -754,6 +759,7 @@ def train_recurrent(
     spec: SnakeSpec | None = None,
     progress: Any = None,
     surrogates: Mapping[str, tuple[float, Surrogate]] | None = None,
+    data_info: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Train the recurrent baseline on the same data, split, objective and budget.
 
@@ -769,7 +775,7 @@ def train_recurrent(
     model = RecurrentPolicy(config)
     jm = grid_to_joints(config.n_s, config.n_joints)
     return _fit(model, "recurrent", dataset, tc, seed=seed, out_dir=Path(out_dir), spec=spec, progress=progress,
-                surrogates=surrogates, target_map=jm, ds=1.0 / (config.n_joints + 1))
+                surrogates=surrogates, target_map=jm, ds=1.0 / (config.n_joints + 1), data_info=data_info)
 
 
 def _check_data(ds: OperatorDataset, c: int, s: int, t: int) -> None:

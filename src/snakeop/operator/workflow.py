@@ -18,9 +18,12 @@ from typing import Sequence
 import numpy as np
 
 from snakeop.core.bounds import CorrectionBounds
+from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
+from snakeop.operator.dataset import DatasetReader
 from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, load_training_set
-from snakeop.operator.model import OperatorConfig
+from snakeop.operator.model import OperatorConfig, dilations_for_window
+from snakeop.operator.policies import ABLATIONS, ablation_channels
 from snakeop.operator.recurrent import RecurrentConfig
 from snakeop.operator.train import TrainConfig, train_operator, train_recurrent
 
@@ -31,7 +34,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         width: int | None = None, epochs: int | None = None, seed: int = 0, recurrent: bool = False,
                         progress=None, batch_size: int | None = None, lambda_r: float | None = None,
                         weight_decay: float | None = None, bounds: CorrectionBounds | None = None,
-                        min_scenes_per_group: int = 2) -> dict:
+                        min_scenes_per_group: int = 2, ablation: str = "none") -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -44,6 +47,9 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         progress: None, ``"tqdm"`` or a callable (see `train_operator`).
         bounds: output scaling of both networks (default `CorrectionBounds()`).
         min_scenes_per_group: a held-out geometry group must hold this many scenes.
+        ablation: train *without* these input channels (`ABLATIONS`: their values and validity
+            masks are zero in every training window, as the deployed policy with the same
+            ablation feeds them), the paper's ablation; the checkpoint records it.
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -63,22 +69,38 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     b = bounds or CorrectionBounds()
     cal = calibration_routine(spec, seed=seed)
     cal.save(out / "calibration.json")
+    if ablation not in ABLATIONS:
+        raise SpecError(f"unknown ablation {ablation!r}: valid ablations are {', '.join(ABLATIONS)}")
     ds = load_training_set([str(d) for d in data], spec, cal)
+    drop = ablation_channels(ablation)
+    if drop:
+        ds.X[:, list(drop)] = 0.0
+    data_info = {"datasets": [f"{Path(d).parent.name}/{Path(d).name}" for d in data], "n_labels": int(len(ds.U)),
+                 "n_scenes": int(len(np.unique(ds.context["scene_id"]))), "n_windows": _n_windows(data),
+                 "ablation": ablation}
     scaling = dict(max_delta_amplitude_rad=b.amp_rad, max_delta_phase_rad=b.phase_rad,
                    max_delta_impedance=b.impedance)
     groups = np.unique(ds.context[GEOMETRY_GROUP])
     tc = TrainConfig(epochs=epochs, batch_size=batch_size, split_by=(GEOMETRY_GROUP,), val_fraction=0.25, patience=8,
                      lambda_r=lambda_r, weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group)
     summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)),
-               "datasets": [Path(d).name for d in data]}
-    res = train_operator(ds, OperatorConfig(width=width, **scaling), seed=seed, out_dir=out, train=tc, spec=spec,
+               "datasets": [Path(d).name for d in data], "data": data_info}
+    # the networks see the datasets' whole raw window; beyond the default 20 ticks the
+    # temporal encoder's dilations grow so that its receptive field spans the window
+    window = int(ds.X.shape[-1])
+    dcfg = OperatorConfig()
+    dil = dcfg.temporal_dilations if window <= dcfg.window else dilations_for_window(window, dcfg.temporal_kernel)
+    summary["window_ticks"] = window
+    ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, **scaling)
+    res = train_operator(ds, ocfg, seed=seed, out_dir=out, train=tc, spec=spec, data_info=data_info,
                          progress=progress)
     shutil.copy(out / "calibration.json", res.checkpoint_dir / "calibration.json")
     summary["operator"] = {"checkpoint": _rel(res.checkpoint_dir, out), "best_epoch": res.best_epoch,
                            "best_val": res.best_val, "val_groups": [str(g) for g in res.val_groups],
                            "val_fit": res.history[res.best_epoch - 1]["val_fit"], "val_baselines": res.val_baselines}
     if recurrent:
-        rr = train_recurrent(ds, RecurrentConfig(**scaling), seed=seed, out_dir=out, train=tc, spec=spec,
+        rr = train_recurrent(ds, RecurrentConfig(window=window, **scaling), seed=seed, out_dir=out, train=tc,
+                             spec=spec, data_info=data_info,
                              progress=progress)
         shutil.copy(out / "calibration.json", rr.checkpoint_dir / "calibration.json")
         summary["recurrent"] = {"checkpoint": _rel(rr.checkpoint_dir, out), "best_epoch": rr.best_epoch,
@@ -86,6 +108,11 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                                 "val_baselines": rr.val_baselines}
     (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _n_windows(data: Sequence[str | Path]) -> int:
+    """Every stored window of the datasets (label-executing ones included): the unit labels are not."""
+    return int(sum(DatasetReader(str(d)).n_samples for d in data))
 
 
 def _rel(path: Path, root: Path) -> str:
