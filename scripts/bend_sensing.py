@@ -131,14 +131,28 @@ def run(verbose: bool = True) -> tuple[dict, dict]:
         for key, _ in SIGNALS:
             b = bin_by_distance(cues["distance_m"], cues[key])
             on = onset_distance(cues["distance_m"], cues[key], b)
-            turn_means = {}
-            for turn, c in per_turn.items():
-                sel = (c["distance_m"] >= 0.0) & (c["distance_m"] < 0.3) & np.isfinite(c[key])
-                turn_means["left" if turn == 1 else "right"] = float(np.mean(c[key][sel])) if sel.any() else None
-            entry[key] = {"bins": b.to_dict(), "onset": on.to_dict(), "mean_in_arc_0_to_0.3m_by_turn": turn_means}
+            entry[key] = {"bins": b.to_dict(), "onset": on.to_dict(),
+                          **{f"mean_{w}_by_turn": _turn_means(per_turn, key, lo, hi)
+                             for w, (lo, hi) in WINDOWS_M.items()}}
         entry["success_rate"] = float(np.mean([r["outcome"] == "success" for r in runs if r["controller"] == name]))
         out["controllers"][name] = entry
     return out, pooled
+
+
+#: distance windows of the per-direction means (m): the straight just before the arc, the arc's first 0.3 m
+WINDOWS_M = {"before_arc_-0.2_to_0m": (-0.2, 0.0), "in_arc_0_to_0.3m": (0.0, 0.3)}
+_RAW = {"pressure_cue_n": "pressure_imbalance_n", "current_cue_a": "current_dc_a"}
+
+
+def _turn_means(per_turn: dict, key: str, lo: float, hi: float) -> dict:
+    """Mean turn-signed cue and mean raw signal (the rig's signs) per turning direction in [lo, hi)."""
+    out = {}
+    for turn, c in per_turn.items():
+        side = "left" if turn == 1 else "right"
+        for name, k in (("turn_signed", key), ("raw", _RAW[key])):
+            sel = (c["distance_m"] >= lo) & (c["distance_m"] < hi) & np.isfinite(c[k])
+            out[f"{side}_{name}"] = round(float(np.mean(c[k][sel])), 5) if sel.any() else None
+    return out
 
 
 def plot(summary: dict, path: Path) -> None:
