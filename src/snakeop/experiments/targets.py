@@ -49,7 +49,7 @@ from snakeop.operator.dataset import (
     DatasetSchema, DatasetWriter, FieldSpec, observation_window, stack_samples, target_field_schema,
 )
 
-__all__ = ["TargetsConfig", "GRID_TEACHER", "scale_config", "sample_episode_scene", "generate_episode", "generate_targets", "targets_schema", "S_GRID",
+__all__ = ["TargetsConfig", "GRID_TEACHER", "scale_config", "sample_episode_scene", "episode_context", "generate_episode", "generate_targets", "targets_schema", "S_GRID",
            "BEHAVIOUR_RANDOM", "BEHAVIOUR_LABEL", "BEHAVIOUR_STUDENT"]
 
 #: who drove a tick (dataset field ``behaviour``: the last tick of the window)
@@ -224,6 +224,18 @@ def _scene_hash(xml: str) -> bytes:
     return sha256_text(xml).encode()
 
 
+def episode_context(params: SceneParams, scene, phase0: float, *, scene_hash: bytes | None = None) -> dict[str, Any]:
+    """The privileged context fields (``ctx_*``) of every sample of one episode."""
+    return {
+        "ctx_fixture": params.fixture.encode(), "ctx_clearance": params.clearance,
+        "ctx_width_m": scene.width_m, "ctx_friction": params.friction,
+        "ctx_bend_radius_m": params.bend_radius_m if params.fixture == "elbow" else float("nan"),
+        "ctx_payload_kg": params.payload_kg, "ctx_payload_link": params.payload_link if params.payload_kg else -1,
+        "ctx_payload_offset_m": params.payload_offset_m, "ctx_scene_seed": params.seed,
+        "ctx_initial_phase_rad": phase0, "ctx_scene_hash": scene_hash or _scene_hash(scene.xml),
+    }
+
+
 def generate_episode(task: dict) -> dict:
     """One episode (worker function: plain data in, arrays out)."""
 
@@ -293,13 +305,8 @@ def generate_episode(task: dict) -> dict:
         u = basis.field(res.coefs, s_grid).astype(np.float32)
         chk = res.check
         label_id = ep * 1000 + j
-        base = {
-            "ctx_fixture": params.fixture.encode(), "ctx_clearance": params.clearance,
-            "ctx_width_m": scene.width_m, "ctx_friction": params.friction,
-            "ctx_bend_radius_m": params.bend_radius_m if params.fixture == "elbow" else float("nan"),
-            "ctx_payload_kg": params.payload_kg, "ctx_payload_link": params.payload_link if params.payload_kg else -1,
-            "ctx_payload_offset_m": params.payload_offset_m, "ctx_scene_seed": params.seed,
-            "ctx_initial_phase_rad": phase0, "ctx_scene_hash": sxml,
+        base = episode_context(params, scene, phase0, scene_hash=sxml)
+        base.update({
             "target_u": u, "solver_status": res.status.encode()[:32], "solver_code": 0 if res.converged else 1,
             "solver_iterations": res.iterations, "solver_objective": res.objective,
             "solver_time_s": res.solve_time_s, "accepted": bool(chk.accepted) if chk else False,
@@ -307,7 +314,7 @@ def generate_episode(task: dict) -> dict:
             "check_progress_baseline_m": np.array([chk.progress_nominal, chk.progress_best_const]) if chk
             else np.full(2, np.nan),
             "dagger_round": cfg.dagger_round, "label_id": label_id,
-        }
+        })
 
         def sample_now(executing: bool):
             rec = dict(base)

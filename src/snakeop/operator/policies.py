@@ -68,7 +68,8 @@ def _ablation_channels() -> dict[str, tuple[int, ...]]:
 
 
 def asset_checkpoint(name: str) -> Path:
-    """Path of a shipped checkpoint (``gano_w48``, ``gano_w24``, ``recurrent``)."""
+    """Path of a shipped checkpoint (``gano_w48``, ``gano_w24``, ``gano_w64``, ``gano_w48_<ablation>``,
+    ``recurrent``)."""
     return ASSET_DIR / name
 
 
@@ -111,6 +112,7 @@ class FieldPolicy:
         cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
         self.fields = FieldBuilder(spec, cal, n_s=cfg.n_s, window=cfg.window)
         self._drop = np.array(_ablation_channels()[ablation], dtype=np.intp)
+        self.last_field: np.ndarray | None = None
 
     def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         if info.spec.to_json() != self.spec.to_json():
@@ -127,6 +129,7 @@ class FieldPolicy:
             col[self._drop] = 0.0
         t1 = time.perf_counter()
         u = self.runtime.step(col)
+        self.last_field = u  # the output field (3, n_s) of this call (the runtime's buffer: copy to keep)
         uj = self.runtime.at_joints(u)
         t2 = time.perf_counter()
         return Corrections(uj[0].copy(), uj[1].copy(), uj[2].copy(), timing={"field": t1 - t0, "inference": t2 - t1})
@@ -161,10 +164,17 @@ def _gano_factory(name: str, ckpt: str, ablation: str = "none"):
 
 gano = _gano_factory("gano", "gano_w48")
 gano_w24 = _gano_factory("gano_w24", "gano_w24")
-gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48", "no_pressure")
-gano_no_current = _gano_factory("gano_no_current", "gano_w48", "no_current")
-gano_no_inertial = _gano_factory("gano_no_inertial", "gano_w48", "no_inertial")
-gano_angles_only = _gano_factory("gano_angles_only", "gano_w48", "angles_only")
+gano_w64 = _gano_factory("gano_w64", "gano_w64")
+# the paper's ablations: networks retrained without the channel (and fed without it)
+gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48_no_pressure", "no_pressure")
+gano_no_current = _gano_factory("gano_no_current", "gano_w48_no_current", "no_current")
+gano_no_inertial = _gano_factory("gano_no_inertial", "gano_w48_no_inertial", "no_inertial")
+gano_angles_only = _gano_factory("gano_angles_only", "gano_w48_angles_only", "angles_only")
+# robustness rows: the full network with the channel masked at run time
+gano_masked_no_pressure = _gano_factory("gano_masked_no_pressure", "gano_w48", "no_pressure")
+gano_masked_no_current = _gano_factory("gano_masked_no_current", "gano_w48", "no_current")
+gano_masked_no_inertial = _gano_factory("gano_masked_no_inertial", "gano_w48", "no_inertial")
+gano_masked_angles_only = _gano_factory("gano_masked_angles_only", "gano_w48", "angles_only")
 
 
 def recurrent(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "torch",

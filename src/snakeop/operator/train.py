@@ -40,7 +40,7 @@ from snakeop.core.config import known_kwargs
 from snakeop.core.contract import Observation
 from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
-from snakeop.operator.checkpoint import save_checkpoint
+from snakeop.operator.checkpoint import load_checkpoint, save_checkpoint
 from snakeop.operator.fields import (
     INERTIAL_CHANNELS, PRESSURE_CHANNELS, Calibration, FieldBuilder, body_grid, interpolation_matrix,
 )
@@ -721,6 +721,7 @@ def train_operator(
     progress: Any = None,
     surrogates: Mapping[str, tuple[float, Surrogate]] | None = None,
     data_info: Mapping[str, Any] | None = None,
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train a `GaitOperator` on teacher fields with the Eq. 4 objective.
 
@@ -736,6 +737,8 @@ def train_operator(
         surrogates: name → (λ, term), replacing the built-in progress/slip/energy proxies.
         data_info: what the training data is (e.g. ``n_labels``, ``n_scenes``, ``n_windows``),
             stored in the checkpoint metadata under ``data``.
+        init_from: an operator checkpoint to start from (fine-tuning); its architecture must
+            equal ``config``.
 
     Returns:
         `TrainResult` with the best-validation model.
@@ -744,6 +747,9 @@ def train_operator(
     _check_data(dataset, config.n_channels, config.n_s, config.window)
     _seed_all(seed)
     model = GaitOperator(config)
+    if init_from is not None:
+        start = load_checkpoint(init_from, spec=spec, expect_config=config, expect_kind="operator")
+        model.load_state_dict(start.model.state_dict())
     return _fit(model, "operator", dataset, tc, seed=seed, out_dir=Path(out_dir), spec=spec or SnakeSpec(),
                 progress=progress, surrogates=surrogates, target_map=None, ds=1.0 / (config.n_s - 1),
                 data_info=data_info)

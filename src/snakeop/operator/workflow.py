@@ -22,6 +22,7 @@ from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
 from snakeop.operator.dataset import DatasetReader
 from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, load_training_set
+from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.model import OperatorConfig, dilations_for_window
 from snakeop.operator.policies import ABLATIONS, ablation_channels
 from snakeop.operator.recurrent import RecurrentConfig
@@ -34,7 +35,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         width: int | None = None, epochs: int | None = None, seed: int = 0, recurrent: bool = False,
                         progress=None, batch_size: int | None = None, lambda_r: float | None = None,
                         weight_decay: float | None = None, bounds: CorrectionBounds | None = None,
-                        min_scenes_per_group: int = 2, ablation: str = "none") -> dict:
+                        min_scenes_per_group: int = 2, ablation: str = "none",
+                        init_checkpoint: str | Path | None = None, lr: float | None = None) -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -50,6 +52,9 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         ablation: train *without* these input channels (`ABLATIONS`: their values and validity
             masks are zero in every training window, as the deployed policy with the same
             ablation feeds them), the paper's ablation; the checkpoint records it.
+        init_checkpoint: fine-tune: start the operator from this checkpoint (its width and
+            window are used; ``width`` is ignored).
+        lr: Adam learning rate (default `TrainConfig`'s).
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -81,8 +86,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     scaling = dict(max_delta_amplitude_rad=b.amp_rad, max_delta_phase_rad=b.phase_rad,
                    max_delta_impedance=b.impedance)
     groups = np.unique(ds.context[GEOMETRY_GROUP])
-    tc = TrainConfig(epochs=epochs, batch_size=batch_size, split_by=(GEOMETRY_GROUP,), val_fraction=0.25, patience=8,
-                     lambda_r=lambda_r, weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group)
+    tc = TrainConfig(epochs=epochs, batch_size=batch_size, lr=d.lr if lr is None else lr, split_by=(GEOMETRY_GROUP,),
+                     val_fraction=0.25, patience=8, lambda_r=lambda_r, weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group)
     summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)),
                "datasets": [Path(d).name for d in data], "data": data_info}
     # the networks see the datasets' whole raw window; beyond the default 20 ticks the
@@ -92,8 +97,11 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     dil = dcfg.temporal_dilations if window <= dcfg.window else dilations_for_window(window, dcfg.temporal_kernel)
     summary["window_ticks"] = window
     ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, **scaling)
+    if init_checkpoint is not None:
+        ocfg = load_checkpoint(init_checkpoint, spec=spec, expect_kind="operator").config
+        data_info["init_checkpoint"] = Path(init_checkpoint).name
     res = train_operator(ds, ocfg, seed=seed, out_dir=out, train=tc, spec=spec, data_info=data_info,
-                         progress=progress)
+                         init_from=init_checkpoint, progress=progress)
     shutil.copy(out / "calibration.json", res.checkpoint_dir / "calibration.json")
     summary["operator"] = {"checkpoint": _rel(res.checkpoint_dir, out), "best_epoch": res.best_epoch,
                            "best_val": res.best_val, "val_groups": [str(g) for g in res.val_groups],
