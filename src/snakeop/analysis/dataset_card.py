@@ -63,7 +63,9 @@ def _one(path: str | Path) -> dict[str, Any]:
     u = np.asarray(lab["target_u"], float)  # (n, 3, S)
     zero = ~np.any(u != 0.0, axis=(1, 2))
     base = np.asarray(lab["check_progress_baseline_m"], float)
-    margin = np.asarray(lab["check_progress_label_m"], float) - np.max(base, axis=1)
+    p_label = np.asarray(lab["check_progress_label_m"], float)
+    margin = p_label - np.max(base, axis=1)
+    margin_nom = p_label - base[:, 0]
     corr = acc & ~zero
     mid = u.shape[-1] // 2
     rows: Counter = Counter()
@@ -84,6 +86,8 @@ def _one(path: str | Path) -> dict[str, Any]:
         "n_windows": int(len(fresh)), "n_windows_on_policy": int(np.sum(a["on_policy"])),
         "label_acceptance": float(acc.mean()) if acc.size else float("nan"),
         "margin_m_accepted_corrections": _quantiles(margin[corr]),
+        "margin_over_nominal_m_accepted_corrections": _quantiles(margin_nom[corr]),
+        "n_corrections_beating_const_by_margin": int(np.sum(corr & (margin > _margin_of(rd.config)))),
         "solve_time_s": _quantiles(t),
         "solve_time_s_total": float(t.sum()),
         "by_cell": [{"fixture": f, "clearance_band": b, "friction": m, "labels": n, "accepted": rows_acc[(f, b, m)]}
@@ -91,6 +95,11 @@ def _one(path: str | Path) -> dict[str, Any]:
         "delta_amplitude_rad_mid": np.asarray(u[corr, 0, mid]).tolist(),
         "delta_phase_rad_mid": np.asarray(u[corr, 1, mid]).tolist(),
     }
+
+
+def _margin_of(config: Mapping[str, Any]) -> float:
+    tc = config.get("teacher_config") or {}
+    return float(tc.get("accept_margin_m", 0.0))
 
 
 def _quantiles(x: np.ndarray) -> dict[str, float]:
@@ -152,12 +161,16 @@ def card_markdown(card: Mapping[str, Any], *, title: str = "Teacher dataset card
                f"{100 * tot['label_acceptance']:.1f} | {tot['n_corrections_accepted']} | "
                f"{tot['n_keep_nominal_accepted']} | {tot['n_windows']} | {tot['n_windows_on_policy']} | | "
                f"{tot['solve_time_s_total'] / 3600:.2f} |")
-    out += ["", "Margins of the accepted corrections over the better baseline on the check continuation (m):", ""]
+    out += ["", "Margins of the accepted corrections on the check continuation (m): over the nominal, and over "
+                "the better of the nominal and the best constant amplitude (a correction that is itself the best "
+                "constant amplitude has margin 0 there):", ""]
     for p in card["datasets"]:
-        m = p["margin_m_accepted_corrections"]
+        m, mn = p["margin_m_accepted_corrections"], p["margin_over_nominal_m_accepted_corrections"]
         if m.get("n"):
-            out.append(f"- round {p['dagger_round']}: n {m['n']}, median {m['median']:.3f}, "
-                       f"p10 {m['p10']:.3f}, p90 {m['p90']:.3f}")
+            out.append(f"- round {p['dagger_round']}: n {m['n']}; over the nominal median {mn['median']:.3f} "
+                       f"(p10 {mn['p10']:.3f}, p90 {mn['p90']:.3f}); over the better baseline median "
+                       f"{m['median']:.3f} (p10 {m['p10']:.3f}, p90 {m['p90']:.3f}); "
+                       f"{p['n_corrections_beating_const_by_margin']} beat both by the acceptance margin")
     ea = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2)
     ep = (-0.8, -0.45, -0.15, 0.15, 0.45, 0.8)
     out += ["", "Constant part of the accepted corrections (field at mid-body), counts per bin:", "",

@@ -35,7 +35,9 @@ key                shape        meaning (SI units)
                                 ``time_fields``, ``time_inference``, ``time_projection``), s
 =================  ===========  ==========================================================
 
-and a ``meta`` dict of scalars: ``total_mass_kg``, ``g`` (m/s²), ``exit_s`` (m, the
+(optional: ``supervisor_active`` (T,) bool, the supervisor scaled amplitude or
+stiffness at that tick; its mean is the row's ``supervisor_fraction``), and a ``meta``
+dict of scalars: ``total_mass_kg``, ``g`` (m/s²), ``exit_s`` (m, the
 centreline distance the head must travel), ``time_limit_s``, ``jam_window_s``,
 ``jam_eps_m``, ``fixture``, ``clearance``, ``friction``, ``disturbances`` (list of
 dicts ``{"kind", "t" or "start_s", ...}``), ``abort`` (None or ``"current_limit"``),
@@ -645,7 +647,8 @@ def summarise(log: Mapping[str, np.ndarray], meta: Mapping[str, Any], *, spec: S
     else:
         row["endpoint_lat_m"] = row["endpoint_error_m"] = nan
 
-    for key, name in (("sat_active", "sat_fraction"), ("proj_active", "proj_fraction")):
+    for key, name in (("sat_active", "sat_fraction"), ("proj_active", "proj_fraction"),
+                      ("supervisor_active", "supervisor_fraction")):
         a = log.get(key)
         if a is None:
             row[name] = nan

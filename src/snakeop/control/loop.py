@@ -152,7 +152,7 @@ def _alloc(n: int, nj: int, nl: int, ns: int, sensors: bool) -> dict[str, np.nda
         "link_pose": f(nl, 3),
         "amp_corr": f(nj), "phase_corr": f(nj), "stiff_corr": f(nj),
         "sat_active": np.zeros((n, nj), dtype=bool), "proj_active": np.zeros(n, dtype=bool),
-        "current_limit": np.zeros(n, dtype=bool), "step_time": f(),
+        "current_limit": np.zeros(n, dtype=bool), "supervisor_active": np.zeros(n, dtype=bool), "step_time": f(),
         "time_field": f(), "time_inference": f(), "time_projection": f(),
     }
     if sensors:
@@ -176,6 +176,7 @@ def _recorder(log: dict[str, np.ndarray], sensors: bool) -> Callable[..., None]:
         "slip_speed", "long_slip", "wall_force", "floor_force", "pressure", "temp_c", "link_pose"))
     corr = tuple((k, log[k]) for k in ("amp_corr", "phase_corr", "stiff_corr", "sat_active"))
     proj_active, current_limit, step_time = log["proj_active"], log["current_limit"], log["step_time"]
+    supervisor_active = log["supervisor_active"]
     t_field, t_inference, t_projection = log["time_field"], log["time_inference"], log["time_projection"]
     if sensors:
         o_q, o_qd, o_cur, o_acc, o_pres = (log[k] for k in ("obs_q", "obs_qd", "obs_current", "obs_accel",
@@ -209,6 +210,7 @@ def _recorder(log: dict[str, np.ndarray], sensors: bool) -> Callable[..., None]:
                     arr[n] = info[key]
             proj_active[n] = bool(info.get("proj_active", False))
             current_limit[n] = bool(info.get("current_limit", False))
+            supervisor_active[n] = bool(info.get("supervisor_active", False))
         # else: the preallocated False/0 already stand
         step_time[n] = t_ctrl
         get = timing.get
