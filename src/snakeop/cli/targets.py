@@ -12,7 +12,7 @@ import json
 from dataclasses import replace
 
 from snakeop.analysis.report import dataset_acceptance
-from snakeop.cli._common import backend_arguments, writable_dir
+from snakeop.cli._common import backend_arguments, csv, writable_dir
 from snakeop.experiments.dagger import default_trainer, run_dagger
 from snakeop.experiments.targets import TargetsConfig, generate_targets, scale_config
 from snakeop.core.errors import SpecError
@@ -46,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--rounds", type=int, default=0, help="DAgger rounds (0: one dataset, no training)")
     p.add_argument("--train-epochs", type=int, default=None, help="with --rounds: training epochs per round")
+    p.add_argument("--train-seed", type=int, default=0, help="with --rounds: round r trains with seed TRAIN_SEED + r")
+    p.add_argument("--round-episodes", default=None,
+                   help="with --rounds: scenes per round, comma-separated (default: --episodes each)")
     backend_arguments(p, workers_default=2)
     p.add_argument("--quiet", action="store_true", help="no progress meter (same as --no-progress)")
 
@@ -61,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     horizon = given(args.horizon, t.horizon_s)
     tc = replace(t, horizon_s=horizon, skip_s=min(t.skip_s, 0.3 * horizon) if args.horizon is not None else t.skip_s,
                  population=given(args.population, t.population), iterations=given(args.iterations, t.iterations),
-                 seed=args.seed, n_restarts=given(args.restarts, t.n_restarts),
+                 # the grid teacher draws no random number: its seed stays the preset's
+                 seed=args.seed if args.preset == "search" else t.seed, n_restarts=given(args.restarts, t.n_restarts),
                  near_opt_tol_m_s=given(args.near_opt_tol, t.near_opt_tol_m_s))
     cfg = replace(d, n_episodes=args.episodes, seed=args.seed, solves_per_episode=given(args.solves, d.solves_per_episode),
                   teacher=args.teacher, teacher_config=tc, follow_prob=given(args.follow_prob, d.follow_prob),
@@ -72,9 +76,10 @@ def run(args: argparse.Namespace) -> int:
     if args.rounds:
         if args.policy:
             raise SpecError("--rounds trains its own students: drop --policy")
+        per_round = None if args.round_episodes is None else [int(x) for x in csv(args.round_episodes)]
         res = run_dagger(args.out, cfg, rounds=args.rounds, trainer=default_trainer(epochs=args.train_epochs),
-                         seed=args.seed, backend=args.backend, workers=args.workers, address=args.address,
-                         progress=progress)
+                         seed=args.train_seed, backend=args.backend, workers=args.workers, address=args.address,
+                         progress=progress, round_episodes=per_round)
         print(json.dumps(res, indent=2))
         return 0
     res = generate_targets(args.out, cfg, backend=args.backend, workers=args.workers, address=args.address,
