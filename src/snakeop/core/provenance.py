@@ -5,11 +5,15 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.metadata
+import json
+import os
 import platform
 import subprocess
 from pathlib import Path
+from typing import Any
 
-__all__ = ["PACKAGE_VERSION", "code_version", "package_versions", "sha256_text", "sha256_file", "short_hash"]
+__all__ = ["PACKAGE_VERSION", "code_version", "package_versions", "sha256_text", "sha256_file", "short_hash",
+           "write_json_atomic"]
 
 PACKAGE_VERSION = "0.1.0"
 
@@ -62,3 +66,13 @@ def sha256_file(path: str | Path, *, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """Write ``obj`` as JSON to ``path`` atomically (a temporary file in the same folder, then
+    a rename): a reader never sees half a file, a killed writer leaves the old one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    os.replace(tmp, path)

@@ -53,7 +53,8 @@ from snakeop.experiments.scenarios import (  # the design's public names are re-
     _chk_int, _chk_num, _from_dict, _replace, _tuple, elbow_length_m, passage_fixtures, sample_design,
     scenario_id, scene_params, stratified_subset,
 )
-from snakeop.experiments.trial import _controller_kw, _write_json_atomic, run_trial, trace_filename
+from snakeop.core.provenance import write_json_atomic
+from snakeop.experiments.trial import _controller_kw, run_trial, trace_filename
 from snakeop.serpenoid.gait import SerpenoidParams
 from snakeop.serpenoid.gait_file import gait_from_dict
 
@@ -457,7 +458,7 @@ def run_campaign(config: CampaignConfig, *, progress: ProgressArg = None, backen
         store.pin_campaign(config.name, config.identity())
         keys = [t["task_id"] for t in tasks]
         _check_compatible(store, config, set(keys))
-        _write_json_atomic(Path(config.out_dir) / f"{config.name}.campaign.json", {
+        write_json_atomic(Path(config.out_dir) / f"{config.name}.campaign.json", {
             "config": config.to_dict(), "n_rejected": design.n_rejected, "rejected": list(design.rejected),
             "scenarios": list(design.scenarios),
         })

@@ -18,7 +18,7 @@ from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, SceneParams, buil
 from snakeop.experiments.parallel import ProgressArg, make_backend
 from snakeop.experiments.physical_limit import search_physical_limit
 from snakeop.experiments.scenarios import _SEED_MAX, _chk_int, _chk_num, _tuple, elbow_length_m
-from snakeop.experiments.trial import _watch_parent, _write_json_atomic
+from snakeop.core.provenance import write_json_atomic
 
 __all__ = ["LimitConfig", "run_physical_limit"]
 
@@ -83,7 +83,6 @@ class LimitConfig:
 
 def _limit_task(task: Mapping[str, Any]) -> dict[str, Any]:
     """Worker: CEM physical-limit search of one cell; returns `LimitResult.to_dict()` plus ``ok``/``wall_s``."""
-    _watch_parent()
     t0 = time.perf_counter()
     base = {"task_id": task["task_id"], "fixture": task["fixture"], "clearance": task["clearance"],
             "friction": task["friction"]}
@@ -137,6 +136,6 @@ def run_physical_limit(config: LimitConfig, *, store_path: str | Path, out_dir: 
     order = {f: i for i, f in enumerate(FIXTURES)}
     out.sort(key=lambda r: (order[r["fixture"]], r["clearance"]))
     if out_dir is not None:
-        _write_json_atomic(Path(out_dir) / "physical_limit.json", {"config": asdict(config), "cells": out})
+        write_json_atomic(Path(out_dir) / "physical_limit.json", {"config": asdict(config), "cells": out})
     return out
 

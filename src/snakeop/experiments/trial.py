@@ -6,7 +6,6 @@ return the row; a watchdog ends an orphaned worker when the campaign's parent di
 
 from __future__ import annotations
 
-import json
 import os
 import time
 import traceback
@@ -57,35 +56,6 @@ def _save_trace(path: str, log: Mapping[str, np.ndarray], hz: float, joint_s: Se
     os.replace(tmp, p)  # atomic: a killed worker never leaves a half-written trace
 
 
-_WATCHDOG_PERIOD_S = 1.0
-_watchdog_started = False
-
-
-def _watch_parent() -> None:
-    """In a multiprocessing worker, exit when the parent dies (e.g. ``kill -9`` of the campaign).
-
-    Spawned pool workers otherwise block on their task queue forever once their parent
-    is gone. Inline (workers=1) and Ray workers are not multiprocessing children and
-    start no watchdog.
-    """
-    global _watchdog_started
-    import multiprocessing
-    import threading
-
-    if _watchdog_started or multiprocessing.parent_process() is None:
-        return
-    _watchdog_started = True
-    parent = os.getppid()
-
-    def watch() -> None:
-        while True:
-            time.sleep(_WATCHDOG_PERIOD_S)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="snakeop-parent-watchdog", daemon=True).start()
-
-
 def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
     """Worker: run one traversal from plain data and return its store row (plain data).
 
@@ -99,7 +69,6 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
         ``metrics`` adds ``sim_duration_s`` (simulated s) and ``trial_wall_s`` (wall s).
     """
 
-    _watch_parent()
     t_start = time.perf_counter()
     key = task["task_id"]
     try:
@@ -141,9 +110,3 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which keeps the campaign going
         return {"ok": False, "trial_key": key, "error": f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"}
 
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    os.replace(tmp, path)
