@@ -31,6 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--recurrent", action="store_true", help="also train the recurrent baseline (same budget)")
+    p.add_argument("--recurrent-only", action="store_true", help="train the recurrent baseline alone")
     p.add_argument("--lambda-r", type=float, default=d.lambda_r, help="Eq. 4 roughness weight λ_r")
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
     p.add_argument("--ablation", default="none", choices=list(ABLATIONS),
@@ -44,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--data {dd} is not a dataset directory")
     writable_dir(args.out, "--out")
     res = train_from_datasets(args.data, args.out, width=args.width, epochs=args.epochs, seed=args.seed,
-                              recurrent=args.recurrent, progress=None if args.quiet else "tqdm",
+                              recurrent=args.recurrent or args.recurrent_only, operator=not args.recurrent_only,
+                              progress=None if args.quiet else "tqdm",
                               lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation)
     print(json.dumps(res, indent=2))
     return 0

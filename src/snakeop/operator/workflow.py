@@ -36,7 +36,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         progress=None, batch_size: int | None = None, lambda_r: float | None = None,
                         weight_decay: float | None = None, bounds: CorrectionBounds | None = None,
                         min_scenes_per_group: int = 2, ablation: str = "none",
-                        init_checkpoint: str | Path | None = None, lr: float | None = None) -> dict:
+                        init_checkpoint: str | Path | None = None, lr: float | None = None,
+                        operator: bool = True) -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -55,6 +56,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         init_checkpoint: fine-tune: start the operator from this checkpoint (its width and
             window are used; ``width`` is ignored).
         lr: Adam learning rate (default `TrainConfig`'s).
+        operator: train the operator (False with ``recurrent``: the recurrent baseline alone).
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -100,12 +102,16 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     if init_checkpoint is not None:
         ocfg = load_checkpoint(init_checkpoint, spec=spec, expect_kind="operator").config
         data_info["init_checkpoint"] = Path(init_checkpoint).name
-    res = train_operator(ds, ocfg, seed=seed, out_dir=out, train=tc, spec=spec, data_info=data_info,
-                         init_from=init_checkpoint, progress=progress)
-    shutil.copy(out / "calibration.json", res.checkpoint_dir / "calibration.json")
-    summary["operator"] = {"checkpoint": _rel(res.checkpoint_dir, out), "best_epoch": res.best_epoch,
-                           "best_val": res.best_val, "val_groups": [str(g) for g in res.val_groups],
-                           "val_fit": res.history[res.best_epoch - 1]["val_fit"], "val_baselines": res.val_baselines}
+    if not (operator or recurrent):
+        raise SpecError("nothing to train: operator=False needs recurrent=True")
+    if operator:
+        res = train_operator(ds, ocfg, seed=seed, out_dir=out, train=tc, spec=spec, data_info=data_info,
+                             init_from=init_checkpoint, progress=progress)
+        shutil.copy(out / "calibration.json", res.checkpoint_dir / "calibration.json")
+        summary["operator"] = {"checkpoint": _rel(res.checkpoint_dir, out), "best_epoch": res.best_epoch,
+                               "best_val": res.best_val, "val_groups": [str(g) for g in res.val_groups],
+                               "val_fit": res.history[res.best_epoch - 1]["val_fit"],
+                               "val_baselines": res.val_baselines}
     if recurrent:
         rr = train_recurrent(ds, RecurrentConfig(window=window, **scaling), seed=seed, out_dir=out, train=tc,
                              spec=spec, data_info=data_info,
