@@ -51,6 +51,6 @@ def run(args: argparse.Namespace) -> int:
     col = collect_rwr(out / "rwr", cfg, checkpoint=args.checkpoint, backend=args.backend, workers=args.workers,
                       address=args.address, progress=progress)
     res = finetune(args.checkpoint, [*args.data, out / "rwr"], out / "train", epochs=args.epochs, lr=args.lr,
-                   seed=0, progress=progress)
+                   progress=progress)
     print(json.dumps({"collection": col, "train": res}, indent=2, default=str))
     return 0

@@ -53,6 +53,7 @@ from snakeop.experiments.parallel import make_backend
 from snakeop.experiments.targets import (
     S_GRID, TargetsConfig, episode_context, sample_episode_scene, scale_config, targets_schema,
 )
+from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.dataset import DatasetWriter, observation_window, stack_samples
 from snakeop.operator.workflow import train_from_datasets
 
@@ -269,7 +270,14 @@ def collect_rwr(out: str | Path, cfg: FinetuneConfig, *, checkpoint: str | Path,
 
 
 def finetune(checkpoint: str | Path, data: Sequence[str | Path], out: str | Path, *, epochs: int = 20,
-             lr: float = 5e-4, seed: int = 0, progress=None) -> dict:
-    """Continue training the operator at ``checkpoint`` on ``data`` (imitation rounds + RWR pairs)."""
+             lr: float = 5e-4, seed: int | None = None, progress=None) -> dict:
+    """Continue training the operator at ``checkpoint`` on ``data`` (imitation rounds + RWR pairs).
+
+    ``seed`` defaults to the checkpoint's training seed, so the held-out geometry groups
+    are the imitation run's (the two validation losses compare on the same groups).
+    """
+    if seed is None:
+        meta = load_checkpoint(checkpoint).meta
+        seed = int((meta.get("extra") or {}).get("seed", 0))
     return train_from_datasets([str(d) for d in data], out, epochs=epochs, seed=seed, progress=progress,
                                init_checkpoint=checkpoint, lr=lr)
