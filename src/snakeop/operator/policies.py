@@ -165,6 +165,8 @@ def _gano_factory(name: str, ckpt: str, ablation: str = "none"):
 gano = _gano_factory("gano", "gano_w48")
 gano_w24 = _gano_factory("gano_w24", "gano_w24")
 gano_w64 = _gano_factory("gano_w64", "gano_w64")
+# the operator after Eq. 4's closed-loop fine-tuning (RWR, `snakeop finetune`)
+gano_rwr = _gano_factory("gano_rwr", "gano_w48_rwr")
 # the paper's ablations: networks retrained without the channel (and fed without it)
 gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48_no_pressure", "no_pressure")
 gano_no_current = _gano_factory("gano_no_current", "gano_w48_no_current", "no_current")
