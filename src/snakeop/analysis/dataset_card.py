@@ -76,7 +76,7 @@ def _one(path: str | Path) -> dict[str, Any]:
         rows_acc[key] += int(ok)
     t = np.asarray(lab["solver_time_s"], float)
     return {
-        "path": Path(path).as_posix(),
+        "path": f"{Path(path).parent.name}/{Path(path).name}",  # no machine path in a shipped card
         "dagger_round": int(np.max(a["dagger_round"])) if len(a["dagger_round"]) else -1,
         "teacher": rd.config.get("teacher"), "teacher_config": rd.config.get("teacher_config"),
         "window_ticks": rd.config.get("window_ticks"), "code_version": rd.code_version,
@@ -152,7 +152,7 @@ def card_markdown(card: Mapping[str, Any], *, title: str = "Teacher dataset card
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in card["datasets"]:
         st = p["solve_time_s"]
-        out.append(f"| `{Path(p['path']).parent.name}/{Path(p['path']).name}` | {p['dagger_round']} | "
+        out.append(f"| `{p['path']}` | {p['dagger_round']} | "
                    f"{p['n_scenes']} | {p['n_labels']} | {p['n_labels_accepted']} | "
                    f"{100 * p['label_acceptance']:.1f} | {p['n_corrections_accepted']} | "
                    f"{p['n_keep_nominal_accepted']} | {p['n_windows']} | {p['n_windows_on_policy']} | "
