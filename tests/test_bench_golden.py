@@ -5,6 +5,10 @@ round-2 speed changes (see that directory's ``traversal_logs.py``): four short
 closed-loop traversals (fixed, impedance and GANO controllers; straight, rubble, elbow
 and tray; disturbances acting on commands, physics and sensors) and the projection
 benchmark's ticks through OSQP and the active-set method.
+
+Regenerated once since, on purpose: the GANO cases (``elbow_gano``, ``tray_gano_locked``)
+when the shipped checkpoint was retrained around the tuned nominal, and every case for
+the new ``supervisor_active`` log column; every other hash stayed the same.
 """
 
 from __future__ import annotations
