@@ -62,3 +62,29 @@ def test_bad_checkpoints_are_clear_errors(ckpts, tmp_path):
         gano(SPEC, checkpoint=tmp_path / "missing")  # checked when built, before any simulation
     with pytest.raises(SpecError, match="recurrent"):
         gano(SPEC, checkpoint=ckpts[1])
+
+
+SHIPPED_OPERATORS = ("gano_w48", "gano_w24", "gano_w64", "gano_w48_rwr", "gano_w48_no_pressure",
+                     "gano_w48_no_current", "gano_w48_no_inertial", "gano_w48_angles_only")
+
+
+@pytest.mark.parametrize("name", [*SHIPPED_OPERATORS, "recurrent"])
+def test_shipped_checkpoints_record_their_data_and_see_a_gait_cycle(name):
+    import json
+
+    from snakeop.control.nominal import shipped_nominal
+    from snakeop.operator.checkpoint import load_checkpoint
+    from snakeop.operator.policies import asset_checkpoint
+
+    ck = load_checkpoint(asset_checkpoint(name), spec=SPEC)
+    data = json.loads((asset_checkpoint(name) / "config.json").read_text())["extra"]["data"]
+    # counted as labels, scenes and windows, from the DAgger rounds of the dataset card
+    assert data["n_labels"] >= 1900 and data["n_scenes"] >= 440 and data["n_windows"] > data["n_labels"]
+    assert [d.split("/")[0] for d in data["datasets"]][:3] == ["round0", "round1", "round2"]
+    expected_ablation = name.split("gano_w48_")[-1] if name.startswith("gano_w48_") and name != "gano_w48_rwr" \
+        else "none"
+    assert data["ablation"] == expected_ablation
+    period_ticks = SPEC.control_hz * 2 * np.pi / shipped_nominal().omega_rad_s
+    assert ck.config.window >= period_ticks  # the input spans a gait cycle
+    if ck.kind == "operator":
+        assert ck.config.receptive_field >= period_ticks

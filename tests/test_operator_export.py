@@ -262,13 +262,13 @@ def real_windows():
     rig = Rig(build_scene(SceneParams(clearance=1.4, length_m=1.0), SPEC), seed=3)
     tr = run_traversal(rig, fixed_serpenoid(), config=LoopConfig(time_limit_s=1.5), seed=3)
     log = tr.log
-    fb = FieldBuilder(SPEC)
+    fb = FieldBuilder(SPEC, window=load_checkpoint(SHIPPED / "gano_w48", spec=SPEC).config.window)  # 96 ticks
     wins = []
     for k in range(len(log["t"])):
         o = Observation(log["t"][k], log["obs_q"][k], log["obs_qd"][k], log["obs_current"][k],
                         log["obs_accel"][k], log["obs_pressure"][k], np.ones(SPEC.n_links, bool))
         w = fb.update(o)
-        if k in (5, 40, 80, 119):  # a partly filled history and full windows
+        if k in (5, 40, 100, 119):  # partly filled histories and full windows
             wins.append(np.array(w, dtype=np.float32))
     return np.stack(wins)
 
