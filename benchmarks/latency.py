@@ -17,6 +17,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse
+import dataclasses
 import platform
 import resource
 import sys
@@ -31,9 +32,10 @@ import torch
 from snakeop.experiments.bench import emit, machine_info
 from snakeop.core.contract import Observation
 from snakeop.core.spec import SnakeSpec
-from snakeop.operator.checkpoint import Checkpoint
+from snakeop.operator.checkpoint import Checkpoint, load_checkpoint
+from snakeop.operator.policies import asset_checkpoint
 from snakeop.operator.fields import CHANNELS, FieldBuilder, normalisation_constants
-from snakeop.operator.model import GaitOperator, OperatorConfig
+from snakeop.operator.model import GaitOperator
 from snakeop.operator.runtime import OperatorRuntime
 
 GOAL_INFERENCE_P50_MS = 0.1
@@ -57,6 +59,10 @@ def _time(fn, args_list, warmup: int) -> dict[str, float]:
     return _stats(out)
 
 
+def _shipped_window(spec: SnakeSpec) -> int:
+    return load_checkpoint(asset_checkpoint("gano_w48"), spec=spec).config.window
+
+
 def _rss_kb() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
@@ -77,7 +83,7 @@ def _observations(spec: SnakeSpec, n: int, rng: np.random.Generator) -> list[Obs
 def bench_fields(spec: SnakeSpec, n: int, warmup: int) -> dict:
     rng = np.random.default_rng(0)
     obs = _observations(spec, n, rng)
-    fb = FieldBuilder(spec)
+    fb = FieldBuilder(spec, window=_shipped_window(spec))  # the deployed window
     stats = _time(fb.update, obs, warmup)
     tracemalloc.start()
     for o in obs[:200]:
@@ -89,7 +95,8 @@ def bench_fields(spec: SnakeSpec, n: int, warmup: int) -> dict:
 
 def bench_width(spec: SnakeSpec, width: int, n: int, warmup: int, tmp: Path) -> dict:
     torch.manual_seed(width)
-    cfg = OperatorConfig(width=width)
+    # the shipped architecture (its window and temporal dilations) at this width
+    cfg = dataclasses.replace(load_checkpoint(asset_checkpoint("gano_w48"), spec=spec).config, width=width)
     model = GaitOperator(cfg)
     with torch.no_grad():  # a generic (non-zero) network: same cost, realistic values
         model.proj1.weight.normal_(0, 0.3)
@@ -97,7 +104,7 @@ def bench_width(spec: SnakeSpec, width: int, n: int, warmup: int, tmp: Path) -> 
     model.eval()
     ck = Checkpoint(model, "operator", cfg, CHANNELS, normalisation_constants(spec), spec.joint_names, spec.hash())
     rng = np.random.default_rng(1)
-    fb = FieldBuilder(spec)
+    fb = FieldBuilder(spec, window=cfg.window)
     windows, columns = [], []
     for o in _observations(spec, min(n, 400), rng):
         w = fb.update(o)
