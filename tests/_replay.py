@@ -14,8 +14,11 @@ import copy
 import mujoco
 import numpy as np
 
-from snakeop.core.contract import Command
+from snakeop.control.fixed import fixed_serpenoid
+from snakeop.core.contract import Command, SceneInfo
 from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.mpc_baselines.field_basis import PlantState
 from snakeop.serpenoid import ImpedanceMap
 
 SCALE = (0.3, 0.8, 1.0)  # FieldBasis' default physical size of a unit coefficient per channel
@@ -54,3 +57,17 @@ def replay_check(scene, state, coefs, horizon_s: float, const_amp_grid, *, motor
         C[0, 0] = a  # a uniform ΔA (P_0 = 1), no phase or impedance change
         const.append(replay_progress(scene, state, C, horizon_s, motor=motor))
     return {"label": label, "nominal": nominal, "best_const": max(const), "const": const}
+
+
+def settled_state(fixture: str, kappa: float, ticks: int = 240):
+    """The shipped fixed gait for ``ticks`` control ticks (3 s) in a 2 m passage, no sensor
+    noise, then a `PlantState` capture: (scene, state)."""
+    scene = build_scene(SceneParams(fixture=fixture, clearance=kappa, length_m=2.0))
+    rig = Rig(scene, sensor_noise=False)
+    ctrl = fixed_serpenoid(supervisor=False, projection=False)
+    ctrl.reset(SceneInfo(spec=scene.snake))
+    obs = rig.observe()
+    for _ in range(ticks):
+        rig.apply(ctrl.step(obs))
+        obs = rig.observe()
+    return scene, PlantState.capture(rig, ctrl.gait, nominal_stiffness_nm_per_rad=ctrl.impedance.k0)

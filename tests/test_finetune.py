@@ -66,15 +66,22 @@ def test_collection_probes_from_the_students_states_and_resumes(tmp_path):
     spec = SnakeSpec()
     ck = _tiny_checkpoint(tmp_path, spec)
     cfg = FinetuneConfig(n_episodes=1, probes_per_episode=2, n_perturb=2, segment_s=0.5, warmup_s=(0.3, 0.4),
+                         energy_weight=0.0,
                          scenes=scale_config(window_ticks=20, fixtures=("straight",), clearance_range=(1.5, 1.6)))
     r = collect_rwr(tmp_path / "rwr", cfg, checkpoint=ck)
     assert r["new_probes"] == 2
-    a = DatasetReader(str(tmp_path / "rwr")).arrays(
-        ["target_u", "check_progress_label_m", "check_progress_baseline_m", "ctx_time_s", "obs_t", "on_policy",
-         "solver_status"], accepted_only=False)
-    # the best branch is at least the reference (it is one of them); returns are physical (< 10 cm in 0.5 s)
-    assert np.all(a["check_progress_label_m"] >= a["check_progress_baseline_m"][:, 0])
-    assert np.all(np.abs(a["check_progress_label_m"]) < 0.1)
+    rd = DatasetReader(str(tmp_path / "rwr"))
+    a = rd.arrays(["target_u", "check_progress_label_m", "check_progress_baseline_m", "ctx_time_s", "obs_t",
+                   "on_policy", "solver_status"], accepted_only=False)
+    # the episode goes on from each probe's reference branch: with no energy term the
+    # reference returns add up to the episode's head progress since the first probe (had it
+    # gone on from a perturbed branch, they would miss a whole 0.5 s segment, ~1 cm). Not
+    # to the bit: after a snapshot restore `Rig.truth` reads the head where `mj_forward`
+    # puts it, after a step where the step began (one 1/320 s physics step behind):
+    # measured 0.07 mm a probe
+    episode_progress = rd.chunks[0].meta["progress"]["head_progress_m"]
+    assert a["check_progress_baseline_m"][:, 0].sum() == pytest.approx(episode_progress, abs=5e-4)
+    assert np.all(np.abs(a["check_progress_label_m"]) < 0.1)  # physical: < 10 cm in 0.5 s
     assert np.all(np.abs(a["target_u"]) <= np.array([0.45, 1.2, 1.0])[None, :, None] + 1e-6)
     # the window precedes its probe; the second probe comes one segment after the first
     assert np.all(a["obs_t"].max(axis=1) < a["ctx_time_s"])

@@ -11,13 +11,10 @@ evaluator's root-joint formula) and projected with the scalar `project_point`.
 import mujoco
 import numpy as np
 import pytest
+from _replay import settled_state
 from mujoco import rollout
 
-from snakeop.control.fixed import fixed_serpenoid
-from snakeop.core.contract import SceneInfo
-from snakeop.dynamics.rig import Rig
-from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.mpc_baselines.field_basis import FieldEvaluator, PlantState
+from snakeop.mpc_baselines.field_basis import FieldEvaluator
 
 FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 HORIZON_S = 1.0
@@ -31,19 +28,6 @@ COEFS = np.array([
     [[0.2, 0.3, -0.1], [0.6, 0.0, 0.1], [-0.15, 0.05, -0.05]],
     [[-0.5, -0.1, 0.0], [-0.2, 0.3, 0.0], [-0.05, -0.03, 0.02]],
 ])
-
-
-def _captured(fixture, kappa, ticks=240):
-    """The shipped fixed gait for ``ticks`` control ticks (3 s), no sensor noise, then a capture."""
-    scene = build_scene(SceneParams(fixture=fixture, clearance=kappa, length_m=2.0))
-    rig = Rig(scene, sensor_noise=False)
-    ctrl = fixed_serpenoid(supervisor=False, projection=False)
-    ctrl.reset(SceneInfo(spec=scene.snake))
-    obs = rig.observe()
-    for _ in range(ticks):
-        rig.apply(ctrl.step(obs))
-        obs = rig.observe()
-    return scene, PlantState.capture(rig, ctrl.gait, nominal_stiffness_nm_per_rad=ctrl.impedance.k0)
 
 
 def _python_loop(models, state, ctrl, *, warmstart=True):
@@ -78,7 +62,7 @@ def _head_s_from_site(scene, model, states):
 @pytest.fixture(scope="module", params=[("straight", 1.6), ("rubble", 1.4)], ids=["straight", "rubble"])
 def case(request):
     fixture, kappa = request.param
-    scene, state = _captured(fixture, kappa)
+    scene, state = settled_state(fixture, kappa)
     ev = FieldEvaluator(scene, max_batch=len(COEFS))
     res = ev.evaluate(state, COEFS, horizon_s=HORIZON_S)  # also leaves each candidate's gains in ev.models
     n_ticks = int(round(HORIZON_S / scene.snake.control_period_s))

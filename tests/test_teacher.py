@@ -4,10 +4,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from _replay import replay_check
+from _replay import replay_check, settled_state
 
 from snakeop.core.contract import SceneInfo
-from snakeop.control.fixed import fixed_open_space, fixed_serpenoid
+from snakeop.control.fixed import fixed_open_space
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
@@ -93,24 +93,11 @@ LABEL_CFG = dict(horizon_s=2.0, skip_s=0.5, population=8, iterations=2, n_restar
                  grid_phase=(-1.0, -0.5, 0.0, 1 / 3, 2 / 3, 1.0), restart_sigma=0.25, polish_passes=3)
 
 
-def _nominal_state(kappa, ticks=240):
-    """The shipped tuned gait for 3 s in a straight pipe (the collection's nominal), no noise."""
-    scene = build_scene(SceneParams(fixture="straight", clearance=kappa, length_m=2.0))
-    rig = Rig(scene, sensor_noise=False)
-    ctrl = fixed_serpenoid(supervisor=False, projection=False)
-    ctrl.reset(SceneInfo(spec=scene.snake))
-    obs = rig.observe()
-    for _ in range(ticks):
-        rig.apply(ctrl.step(obs))
-        obs = rig.observe()
-    return scene, PlantState.capture(rig, ctrl.gait, nominal_stiffness_nm_per_rad=ctrl.impedance.k0)
-
-
 def test_labels_are_a_function_of_the_scene_not_the_seed_and_stay_in_bounds():
     b = CorrectionBounds()
     lab = {}
     for kappa, seed in ((1.6, 1), (1.6, 2), (1.8, 1)):
-        scene, state = _nominal_state(kappa)
+        scene, state = settled_state("straight", kappa)
         lab[kappa, seed] = ShootingTeacher(scene, config=TeacherConfig(seed=seed, **LABEL_CFG), bounds=b).solve(
             state, check=False)
     d = lambda x, y: float(np.linalg.norm(lab[x].coefs - lab[y].coefs))
@@ -140,7 +127,7 @@ def test_bound_coefs_scales_only_the_channels_outside():
 
 
 def test_grid_teacher_labels_are_seed_free_and_the_least_near_optimal_correction():
-    scene, state = _nominal_state(1.6)
+    scene, state = settled_state("straight", 1.6)
     b = CorrectionBounds()
     r1 = ShootingTeacher(scene, config=replace(GRID_TEACHER, seed=1), bounds=b).solve(state, check=False)
     r9 = ShootingTeacher(scene, config=replace(GRID_TEACHER, seed=9), bounds=b).solve(state, check=False)

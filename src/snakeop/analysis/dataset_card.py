@@ -31,11 +31,12 @@ import numpy as np
 from snakeop.core.errors import SpecError
 from snakeop.operator.dataset import DatasetReader
 from snakeop.operator.dataset.schema import DatasetError
+from snakeop.operator.from_targets import CLEARANCE_BANDS
 
 __all__ = ["dataset_card", "card_markdown", "GEOMETRY_BANDS"]
 
-#: κ band edges of the card's table (the training split's geometry groups)
-GEOMETRY_BANDS = (1.2, 1.4, 1.6)
+#: κ band edges of the card's table: the training split's geometry groups
+GEOMETRY_BANDS = CLEARANCE_BANDS
 
 _KEYS = ["accepted", "executing_label", "on_policy", "label_id", "target_u", "solver_time_s", "ctx_fixture",
          "ctx_clearance", "ctx_friction", "check_progress_label_m", "check_progress_baseline_m", "dagger_round"]

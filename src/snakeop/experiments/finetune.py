@@ -216,7 +216,6 @@ def rwr_episode(task: dict) -> dict:
             for _ in range(n_seg - 1):
                 tick()
             returns[k] = float(rig.truth()["head_s"]) - s0 - cfg.energy_weight * (rig.energy_j - e0)
-        pol.eps = np.zeros(3)
         target, w = rwr_target(u0, eps, returns, cfg.beta_m, bounds)
         rec = dict(ctx)
         rec.update(window)

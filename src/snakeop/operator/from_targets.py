@@ -22,11 +22,12 @@ from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.operator.dataset import DatasetReader
 
-__all__ = ["calibration_routine", "load_training_set", "GEOMETRY_GROUP"]
+__all__ = ["calibration_routine", "load_training_set", "GEOMETRY_GROUP", "CLEARANCE_BANDS"]
 
 #: the context key that groups samples by passage geometry for the held-out split
 GEOMETRY_GROUP = "geometry_group"
-_CLEARANCE_BANDS = (1.2, 1.4, 1.6)
+#: κ band edges of the held-out geometry groups (fixture × band)
+CLEARANCE_BANDS = (1.2, 1.4, 1.6)
 
 
 def calibration_routine(spec: SnakeSpec, *, seed: int = 0, duration_s: float = 4.0,
@@ -73,7 +74,7 @@ def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration:
                                       calibration=calibration, n_s=n_s, window=int(a["obs_q"].shape[1]))
         ds.context["bend_radius_m"] = np.nan_to_num(ds.context["bend_radius_m"], nan=0.0)
         # held out by passage geometry, not at random: clearance bands x fixture
-        ds.context["geometry_group"] = np.array([f"{f}:{int(np.digitize(k, _CLEARANCE_BANDS))}" for f, k in
+        ds.context["geometry_group"] = np.array([f"{f}:{int(np.digitize(k, CLEARANCE_BANDS))}" for f, k in
                                                  zip(ds.context["fixture_id"], ds.context["clearance"])])
         parts.append(ds)
     return parts[0] if len(parts) == 1 else merge_training_sets(*parts)

@@ -98,8 +98,9 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     dcfg = OperatorConfig()
     dil = dcfg.temporal_dilations if window <= dcfg.window else dilations_for_window(window, dcfg.temporal_kernel)
     summary["window_ticks"] = window
-    ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, **scaling)
-    if init_checkpoint is not None:
+    if init_checkpoint is None:
+        ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, **scaling)
+    else:  # fine-tuning keeps the checkpoint's architecture
         ocfg = load_checkpoint(init_checkpoint, spec=spec, expect_kind="operator").config
         data_info["init_checkpoint"] = Path(init_checkpoint).name
     if not (operator or recurrent):
