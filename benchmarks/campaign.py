@@ -14,6 +14,9 @@ durations, is representative; learned controllers cost more per step than these 
 An upper bound assumes every trial runs to its 60 s limit at the 1-worker rate of wall
 seconds per simulated second, divided by the 2-worker speed-up.
 
+Ray's overhead per task is its 2-worker wall time minus the local pool's, divided by the
+trials (``ray.init`` excluded, reported as ``init_s``).
+
 The load average is read first and reported beside the speed-up: on a shared machine
 other jobs take cores from the 2-worker run, so the script flags a start under load
 (1-minute load average >= half the cores) as not measuring scaling.
@@ -99,6 +102,9 @@ def main() -> None:
                 out["ray_2_workers"] = {"wall_s": wall, "init_s": init_s, "n_trials": res.n_new,
                                         "errors": len(res.errors)}
                 out["speedup_ray_2_vs_local_1"] = one["wall_s"] / wall
+                # Ray's cost per task beyond the local pool's, both with 2 workers, after
+                # ray.init (reported as init_s): the extra wall time over the trials run
+                out["ray_overhead_per_task_s"] = (wall - two["wall_s"]) / max(res.n_new, 1)
             except ImportError as exc:
                 out["ray_2_workers"] = f"skipped: {exc}"
     n_ctrl = len(CONTROLLERS())

@@ -67,6 +67,16 @@ def main():
                 for key in ("field", "inference", "projection"):
                     rows[key].append(ctrl.timing()[key])
         res = {k: _st(v) for k, v in rows.items()}
+        # Where the tail comes from: each part's mean on the slowest 5 % of steps ÷ its
+        # mean on the rest. Parts slowing alike (ratios ~equal) is the core running
+        # slower for a while (pre-emption, frequency, cache); one part alone standing out
+        # would be work that varies from tick to tick (e.g. a solver tick).
+        st = np.asarray(rows["step"])
+        slow = st > np.percentile(st, 95)
+        parts = {k: np.asarray(rows[k]) for k in ("field", "inference", "projection")}
+        parts["rest"] = st - sum(parts.values())
+        res["tail_ratio_slowest_5pct"] = {k: float(v[slow].mean() / max(v[~slow].mean(), 1e-12))
+                                          for k, v in parts.items()}
         res["deadline_misses_80hz"] = int(np.sum(np.asarray(rows["step"]) > period))
         out["backends"][backend] = res
     out["goal"] = {"inference_p50_ms": 0.1, "step_p99_ms": 0.5}

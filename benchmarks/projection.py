@@ -8,11 +8,12 @@ servo; the gains random-walk inside the spec's ranges; 5 % of ticks have no widt
 estimate. The inputs are generated first and replayed, so only ``project`` is timed
 (``time.perf_counter_ns``, single thread, garbage collector paused while timing).
 
-Reported (microseconds): p50, p99, max and mean over all ticks, the same over the
-ticks OSQP actually ran, OSQP iteration percentiles, how ticks were solved, and the
-fallback count, and the largest deviation from the same QPs solved to 1e-9; then the
-same loop with the closed-form shortcut off (every tick through OSQP), and with the
-exact active-set method instead of OSQP (``solver="active_set"``). Goal: p99 <= 100 us.
+Reported (microseconds), for the deployed default (the exact active-set method, OSQP
+as its fallback): p50, p99, max and mean over all ticks, the same over the ticks a
+solver actually ran, its iteration (piece) percentiles, how ticks were solved, the
+fallback count, and the largest deviation from the same QPs solved by OSQP to 1e-9;
+then the same loop with the closed-form shortcut off (every tick through the solver),
+and with OSQP alone (``solver="osqp"``). Goal: p99 <= 100 us.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/projection.py [--ticks 5000] [--warmup 500] [--seed 0] [--save]
 """
@@ -107,7 +108,7 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
     us = dts / 1e3
     src = np.asarray(sources)
     it = np.asarray(iters)
-    ran = src != "closed_form"  # a solver ran (OSQP, or the active-set method with solver="active_set")
+    ran = src != "closed_form"  # a solver ran (the active-set method, OSQP, or OSQP's fallback)
 
     def stats(a: np.ndarray) -> dict:
         if a.size == 0:
@@ -124,9 +125,9 @@ def run(spec: SnakeSpec, cfg: ProjectionConfig, ticks: list[dict], warmup: int,
         **err,
         "n_fallbacks": int(pr.n_fallbacks),
         "sources": {s: int((src == s).sum()) for s in ("closed_form", "osqp", "active_set", "fallback")},
-        "osqp_ticks_us": stats(us[ran]),
+        "solver_ticks_us": stats(us[ran]),
         "closed_form_ticks_us": stats(us[~ran]),
-        "osqp_iterations": {"p50": float(np.percentile(it[ran], 50)), "p99": float(np.percentile(it[ran], 99)),
+        "solver_iterations": {"p50": float(np.percentile(it[ran], 50)), "p99": float(np.percentile(it[ran], 99)),
                             "max": int(it[ran].max())} if ran.any() else {},  # fmt: skip
     }
 
@@ -141,21 +142,23 @@ def main() -> None:
     machine = machine_info()
     spec = SnakeSpec()
     ticks = make_ticks(spec, args.ticks + args.warmup, args.seed)
-    cfg = ProjectionConfig()
-    # Accuracy reference: the same projector solved to 1e-9 (untimed).
-    tight = CommandProjector(spec, config=dataclasses.replace(cfg, eps_abs=1e-9, eps_rel=1e-9, max_iter=100_000))
+    cfg = ProjectionConfig()  # the deployed default: the exact active-set method, OSQP as its fallback
+    osqp_cfg = dataclasses.replace(cfg, solver="osqp")
+    # Accuracy reference: OSQP solved to 1e-9 (untimed).
+    tight = CommandProjector(spec, config=dataclasses.replace(osqp_cfg, eps_abs=1e-9, eps_rel=1e-9,
+                                                              max_iter=100_000))
     for tk in ticks[: args.warmup]:
         tight.project(**tk)
     tight.reset()
     reference = [tight.project(**tk).q_cmd for tk in ticks[args.warmup :]]
     main_run = run(spec, cfg, ticks, args.warmup, reference)
     off = run(spec, dataclasses.replace(cfg, closed_form_shortcut=False), ticks, args.warmup, reference)
-    exact = run(spec, dataclasses.replace(cfg, solver="active_set"), ticks, args.warmup, reference)
+    admm = run(spec, osqp_cfg, ticks, args.warmup, reference)
     # The same two on this thread's CPU time: other jobs on a shared machine pre-empt the
     # loop, which wall-clock percentiles include (the clock call itself adds ~1 us).
     cpu = {k: run(spec, c, ticks, args.warmup, None, clock=time.thread_time_ns)
-           for k, c in (("osqp", cfg), ("active_set", dataclasses.replace(cfg, solver="active_set")))}
-    cpu = {k: {s: v[s] for s in ("p50", "p99", "max", "mean")} | {"solver_ticks_us": v["osqp_ticks_us"]}
+           for k, c in (("active_set", cfg), ("osqp", osqp_cfg))}
+    cpu = {k: {s: v[s] for s in ("p50", "p99", "max", "mean")} | {"solver_ticks_us": v["solver_ticks_us"]}
            for k, v in cpu.items()}
     out = {
         "benchmark": "projection",
@@ -163,14 +166,15 @@ def main() -> None:
         "ticks": args.ticks,
         "warmup": args.warmup,
         "seed": args.seed,
+        "solver": cfg.solver,
         **main_run,
         "goal_p99_us": GOAL_P99_US,
         "meets_goal": bool(main_run["p99"] <= GOAL_P99_US),
         "shortcut_off": off,
-        "active_set": {**exact, "meets_goal": bool(exact["p99"] <= GOAL_P99_US)},
+        "osqp": {**admm, "meets_goal": bool(admm["p99"] <= GOAL_P99_US)},
         "thread_cpu_time": cpu,
         "config": cfg.to_dict(),
-        "osqp": osqp.__version__,
+        "osqp_version": osqp.__version__,
         "python": platform.python_version(),
         "machine": platform.machine(),
         "cpu_count": os.cpu_count(),

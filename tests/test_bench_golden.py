@@ -8,7 +8,11 @@ benchmark's ticks through OSQP and the active-set method.
 
 Regenerated once since, on purpose: the GANO cases (``elbow_gano``, ``tray_gano_locked``)
 when the shipped checkpoint was retrained around the tuned nominal, and every case for
-the new ``supervisor_active`` log column; every other hash stayed the same.
+the new ``supervisor_active`` log column; and the active-set projection's hashes when
+that method became a piecewise solve with MuJoCo's box QP (round 4: its commands moved
+by at most 6e-15 rad from the projected-Newton version's, and agree with OSQP solved to
+1e-9 within 2.4e-9 rad); every other hash stayed the same. The components case pins
+``solver="osqp"``, the solver it was recorded with.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """Training (Eq. 4): objective terms, fixture split, dropout, determinism, logs, baselines."""
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -316,3 +317,39 @@ def test_held_out_groups_must_hold_several_scenes(tmp_path):
     zero = float(np.mean((ds.U[va] / np.array(CFG.bounds)[None, :, None]) ** 2))
     assert res.val_baselines["zero"]["fit"] == pytest.approx(zero, rel=1e-5)
     assert load_checkpoint(res.checkpoint_dir).meta["extra"]["val_baselines"] == res.val_baselines
+
+
+def test_l1_fit_term_against_its_closed_form_and_mse_is_always_reported():
+    bounds = torch.tensor([0.35, 0.4, 1.0])
+    u, t = torch.randn(4, 3, 9), torch.randn(4, 3, 9)
+    e = (u - t) / bounds[None, :, None]
+    l1, terms = composite_loss(u, t, bounds, ds=0.1, tc=TrainConfig(fit_loss="l1", lambda_r=0.0))
+    assert terms["fit"] == pytest.approx(float(e.abs().mean()), rel=1e-6)
+    assert terms["mse"] == pytest.approx(float((e ** 2).mean()), rel=1e-6)
+    assert float(l1) == pytest.approx(terms["fit"], rel=1e-6)
+    _, t2 = composite_loss(u, t, bounds, ds=0.1, tc=TrainConfig(lambda_r=0.0))
+    assert t2["fit"] == pytest.approx(t2["mse"], rel=1e-7)
+    with pytest.raises(ValueError, match="fit_loss"):
+        TrainConfig(fit_loss="huber")
+
+
+def test_l1_learns_the_median_of_two_label_regimes_and_mse_their_mean(tmp_path):
+    """Indistinguishable inputs whose labels are 0 (70 %) or +0.2 rad (30 %): the MSE
+    student learns the mean, 0.06 rad, a correction no label asked for; the L1 student
+    learns the median, 0 (the regime most labels are in)."""
+    n = 200
+    ds = make_dataset(n=n, seed=3)
+    ds.X[:] = 0.0
+    ds.X[:, 6:] = 1.0  # every window alike: the best the net can do is one constant field
+    ds.U[:] = 0.0
+    ds.U[np.arange(n) % 10 < 3, 1] = 0.2
+    tc = TrainConfig(epochs=40, batch_size=50, lr=1e-2, patience=40, lambda_r=0.0, dropout_pressure_p=0.0,
+                     dropout_inertial_p=0.0, val_fraction=0.25)
+    out = {}
+    for loss in ("mse", "l1"):
+        res = train_operator(ds, CFG, seed=0, out_dir=tmp_path / loss, train=dataclasses.replace(tc, fit_loss=loss),
+                             progress=None)
+        with torch.no_grad():
+            out[loss] = float(res.model(torch.from_numpy(ds.X[:8]))[:, 1].mean())
+    assert out["mse"] == pytest.approx(0.06, abs=0.015)
+    assert abs(out["l1"]) < 0.01

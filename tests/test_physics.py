@@ -150,6 +150,14 @@ def test_energy_balance_closes_with_independently_measured_dissipation():
     assert eb["relative_error"] < 5e-4
 
 
+def test_energy_balance_rejects_an_unconverged_contact_solve():
+    """The balance has teeth for the speed levers: capping MuJoCo's Newton solver at 3
+    iterations (2x faster, docs/performance.md) leaves a residual of 7e-2 of the work,
+    two orders above the 5e-4 the as-built physics must meet (7.4e-5)."""
+    eb = energy_balance(duration_s=3.0, options={"iterations": 3})
+    assert eb["relative_error"] > 1e-2
+
+
 def test_halving_the_timestep_keeps_the_speed():
     v = open_ground_speed(0.3, 0.5, cycles=3)
     v_fine = open_ground_speed(0.3, 0.5, cycles=3, spec=SnakeSpec(physics_dt_s=0.0015625))

@@ -28,10 +28,10 @@ LIM = SPEC.joint_limit_rad
 RATE = SPEC.actuator.speed_limit_rad_s * SPEC.control_period_s
 TAU = SPEC.actuator.peak_torque_nm
 ELL = SPEC.link_length_m
-OSQP_ONLY = ProjectionConfig(closed_form_shortcut=False)
+OSQP_ONLY = ProjectionConfig(solver="osqp", closed_form_shortcut=False)
 # ADMM alone is accurate to about eps; where no constraint is active there is nothing
 # to polish, so tests that compare such solutions to 1e-6 tighten eps.
-OSQP_TIGHT = ProjectionConfig(closed_form_shortcut=False, eps_abs=1e-8, eps_rel=1e-8, max_iter=20000)
+OSQP_TIGHT = ProjectionConfig(solver="osqp", closed_form_shortcut=False, eps_abs=1e-8, eps_rel=1e-8, max_iter=20000)
 ACTIVE = (0.7, 0.95)  # passage narrower than the body: the clearance binds
 
 
@@ -273,7 +273,7 @@ def test_matches_independent_reference(seed):
     box: a smooth box-constrained problem with an exact gradient.
     """
     rng = np.random.default_rng(200 + seed)
-    cfg = ProjectionConfig(joint_weights=tuple(rng.uniform(0.5, 2.0, N)))
+    cfg = ProjectionConfig(solver="osqp", joint_weights=tuple(rng.uniform(0.5, 2.0, N)))
     pr = CommandProjector(SPEC, config=cfg)
     prob = random_problem(rng, squeeze=ACTIVE)
     res = pr.project(**prob)
@@ -300,7 +300,8 @@ def test_matches_independent_reference(seed):
 
 
 def test_shortcut_is_exact():
-    """Where the clip is taken as the answer, OSQP on the full QP agrees with it."""
+    """Where the clip is taken as the answer, OSQP on the full QP agrees with it (and the
+    default solver, the exact active-set method, runs on the other ticks)."""
     rng = np.random.default_rng(7)
     fast, full = CommandProjector(SPEC), CommandProjector(SPEC, config=OSQP_ONLY)
     seen = set()
@@ -309,7 +310,7 @@ def test_shortcut_is_exact():
         a, b = fast.project(**prob), full.project(**prob)
         seen.add(a.source)
         np.testing.assert_allclose(a.q_cmd, b.q_cmd, atol=2e-5)
-    assert seen == {"closed_form", "osqp"}
+    assert seen == {"closed_form", "active_set"}
 
 
 def test_clearance_violation_shrinks_with_the_penalty():
@@ -323,7 +324,7 @@ def test_clearance_violation_shrinks_with_the_penalty():
     y0, jac = ref_lateral(q), ref_jacobian(q)
     excess = []
     for rho in (1e3, 1e5):
-        pr = CommandProjector(SPEC, config=ProjectionConfig(slack_penalty=rho, max_iter=50000))
+        pr = CommandProjector(SPEC, config=ProjectionConfig(solver="osqp", slack_penalty=rho, max_iter=50000))
         res = pr.project(**prob)
         assert res.source == "osqp"
         excess.append(np.abs(y0 + jac @ (res.q_cmd - q)).max() - res.half_width_m)
@@ -334,7 +335,8 @@ def test_clearance_violation_shrinks_with_the_penalty():
 
 # ---- failures and repairs --------------------------------------------------------------
 def test_fallback_on_iteration_limit_is_counted_and_logged(caplog):
-    cfg = ProjectionConfig(max_iter=1, check_termination=1, polish=False, closed_form_shortcut=False)
+    cfg = ProjectionConfig(solver="osqp", max_iter=1, check_termination=1, polish=False,
+                           closed_form_shortcut=False)
     pr = CommandProjector(SPEC, config=cfg)
     prob = random_problem(np.random.default_rng(11))
     with caplog.at_level(logging.DEBUG, logger="snakeop.control.projection"):

@@ -38,6 +38,29 @@ def test_active_set_meets_the_kkt_conditions_exactly(seed):
     np.testing.assert_allclose(res.slack, np.abs(z[N:]), atol=1e-15)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_active_set_holds_a_pinned_joint_and_meets_the_kkt_conditions(seed):
+    """A joint whose torque interval misses its hard interval has a one-point box; the
+    box-QP solve (which needs lower < upper) holds it there and solves the others."""
+    rng = np.random.default_rng(400 + seed)
+    pr = CommandProjector(SPEC, config=EXACT)
+    prob = random_problem(rng, squeeze=ACTIVE)
+    pinned = rng.choice(N, size=1 + seed % 3, replace=False)
+    prob["qd"] = prob["qd"].copy()
+    prob["qd"][pinned] = 1e4 * np.sign(rng.normal(size=pinned.size))  # torque centre far outside H
+    res = pr.project(**prob)
+    assert res.source == "active_set" and res.status == "solved"
+    assert np.array_equal(np.flatnonzero(res.box_lo == res.box_hi), np.sort(pinned))
+    P, qv, A, l, u = dense_qp(prob, EXACT)
+    z, y = res.primal, res.duals
+    az = A @ z
+    tol = 1e-8
+    assert np.all(az >= l - tol) and np.all(az <= u + tol)
+    assert np.all(np.maximum(y, 0.0) * (u - az) <= tol) and np.all(np.minimum(y, 0.0) * (l - az) <= tol)
+    assert np.max(np.abs(P @ z + qv + A.T @ y)) <= 1e-7
+    np.testing.assert_array_equal(res.q_cmd[pinned], res.box_lo[pinned])
+
+
 def test_active_set_agrees_with_tight_osqp_over_a_closed_loop():
     rng = np.random.default_rng(17)
     exact, ref = CommandProjector(SPEC, config=EXACT), CommandProjector(SPEC, config=OSQP_TIGHT)

@@ -131,7 +131,7 @@ def component_hashes(n_ticks: int = 1500) -> dict[str, str]:
     imp = ImpedanceMap(spec)
     sup = SafetySupervisor(spec)
     motor = MotorModel(spec.actuator, n)
-    proj = CommandProjector(spec)
+    proj = CommandProjector(spec, config=ProjectionConfig(solver="osqp"))  # the solver these were recorded with
     rows: dict[str, list] = {k: [] for k in ("gait", "impedance", "supervisor", "projection", "motor")}
     for t in range(n_ticks):
         bias = 0.4 if (t // 200) % 2 else 0.0  # alternate spells beyond and inside the knee

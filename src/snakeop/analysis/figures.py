@@ -65,6 +65,7 @@ CONTROLLER_LABELS = {
     "gano_w24": "Proposed, width 24",
     "gano_w64": "Proposed, width 64",
     "gano_rwr": "Proposed after Eq. 4 fine-tuning (RWR)",
+    "gano_median": "Proposed, median (L1) imitation",
     "gano_masked_no_pressure": "Proposed, pressure masked at run time",
     "mpc": "Privileged MPC (reference)",
     "mpc_privileged": "Privileged MPC (reference)",

@@ -17,7 +17,7 @@ from pathlib import Path
 from snakeop.cli._common import writable_dir
 from snakeop.operator.model import OperatorConfig
 from snakeop.operator.policies import ABLATIONS
-from snakeop.operator.train import TrainConfig
+from snakeop.operator.train import FIT_LOSSES, TrainConfig
 from snakeop.operator.workflow import train_from_datasets
 
 __all__ = ["add_arguments", "run"]
@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
     p.add_argument("--ablation", default="none", choices=list(ABLATIONS),
                    help="train without these input channels (the paper's ablation, retrained)")
+    p.add_argument("--fit-loss", default=d.fit_loss, choices=list(FIT_LOSSES),
+                   help="imitation penalty: mse (conditional mean of the labels) or l1 (conditional median)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -47,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     res = train_from_datasets(args.data, args.out, width=args.width, epochs=args.epochs, seed=args.seed,
                               recurrent=args.recurrent or args.recurrent_only, operator=not args.recurrent_only,
                               progress=None if args.quiet else "tqdm",
-                              lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation)
+                              lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation,
+                              fit_loss=args.fit_loss)
     print(json.dumps(res, indent=2))
     return 0

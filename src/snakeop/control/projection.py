@@ -49,8 +49,12 @@ exact optimum (it solves a relaxation and is feasible), so the solve is skipped
 (``closed_form_shortcut``). Any OSQP outcome other than solved (or solved-inaccurate
 within ``inaccurate_tol``) falls back to ``clip(q_des, B)``: counted in
 ``n_fallbacks``, recorded in ``events`` and logged at DEBUG. With
-``solver="active_set"`` a tick that needs a solve goes first to an exact active-set
-method (`CommandProjector._solve_active_set`), and to OSQP only if that does not settle.
+``solver="active_set"`` (the default) a tick that needs a solve goes first to an exact
+active-set method (`CommandProjector._solve_active_set`: each quadratic piece of the
+slack-eliminated problem minimised over the box by MuJoCo's compiled box-QP solver), and
+to OSQP only if that does not settle; ``solver="osqp"`` sends it to OSQP directly. The
+exact method is ~1.7x faster on the ticks that need a solve and 10^4 times more
+accurate (docs/performance.md).
 
 OSQP layout: ``z = [x (n), s (p)]``, ``p = n_links + 1`` link ends, ``m = n + p``
 rows; rows ``[0, n)`` are the box ``B`` on ``x``, rows ``[n, n + p)`` are
@@ -72,10 +76,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import mujoco
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from scipy.linalg.lapack import dposv
 
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
@@ -137,11 +141,11 @@ class ProjectionConfig:
         inaccurate_tol: accept "solved inaccurate" when both OSQP residuals are below it.
         max_events: how many fallback events `CommandProjector.events` keeps (the count
             `n_fallbacks` is always exact).
-        solver: "osqp" (ADMM, the default) or "active_set": an exact active-set
-            (projected Newton) method on the slack-eliminated problem, with OSQP as its
-            fallback when it does not settle within ``active_set_max_iter`` steps
-            (docs/performance.md has the timings).
-        active_set_max_iter: active-set steps before handing the tick to OSQP.
+        solver: "active_set" (the default): the exact piecewise method on the
+            slack-eliminated problem, with OSQP as its fallback when it does not settle
+            within ``active_set_max_iter`` pieces; or "osqp" (ADMM to ``eps_abs``)
+            alone (docs/performance.md has the timings).
+        active_set_max_iter: pieces the active-set method visits before handing the tick to OSQP.
     """
 
     joint_weights: tuple[float, ...] | None = None
@@ -161,7 +165,7 @@ class ProjectionConfig:
     direct_bindings: bool = True
     inaccurate_tol: float = 1.0e-4
     max_events: int = 1000
-    solver: str = "osqp"
+    solver: str = "active_set"
     active_set_max_iter: int = 25
 
     def __post_init__(self) -> None:
@@ -448,6 +452,10 @@ class CommandProjector:
         caps_hi = (self.angle_limit_rad, _MAX_ANGLE_RAD, _MAX_ANGLE_RAD, _MAX_RATE_RAD_S, _MAX_GAIN, _MAX_GAIN)
         self._in_lo = np.repeat(np.asarray(caps_lo)[:, None], n, axis=1)
         self._in_hi = np.repeat(np.asarray(caps_hi)[:, None], n, axis=1)
+        # scratch of mju_boxQP (its subspace Cholesky factor and free set)
+        self._bq_r = np.zeros(n * (n + 7))
+        self._bq_index = np.zeros(n, dtype=np.int32)
+        self._z_buf = np.zeros(n + n + 2)
         self._setup_solver()
         self.reset()
 
@@ -646,22 +654,23 @@ class CommandProjector:
 
     def _solve_active_set(self, qdes, qm, x_clip, lat_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
                           repaired):
-        """The QP solved exactly by an active-set (projected Newton) method, or None (then OSQP runs).
+        """The QP solved exactly, piece by piece, or None (then OSQP runs).
 
         Eliminating the slack (for fixed x the best s_j is the distance of row j from its
         interval) leaves ``F(x) = 1/2 |x - q_des|_W^2 + rho/2 sum_j dist(g_j(x), [-h, h])^2``
         over the box B, with ``g = J x - (J q - y0)``: strongly convex, C1 and piecewise
-        quadratic. At the current point, each row is below / inside / above its interval
-        (the quadratic piece) and the joints on a bound whose gradient pushes outward are
-        held. The piece's minimiser over the other joints is one SPD solve (Cholesky,
-        n x n). If it stays inside the box and on the same piece and the held joints'
-        gradients still push outward, it satisfies the QP's KKT conditions: the exact
-        optimum. Otherwise a projected step towards it with Armijo backtracking decreases
-        F (so no state repeats) and the next piece is read off the new point. At most
-        ``active_set_max_iter`` steps; None on a failed factorisation or no settlement.
-        Duals are returned in OSQP's convention so `ProjectionResult` reads the same.
+        quadratic. At the current point each row is below / inside / above its interval;
+        on that piece F is the quadratic ``Q(x) = 1/2 |x - q_des|_W^2 + rho/2 sum_{j
+        outside} (g_j(x) -+ h)^2``, and its exact minimiser over the box is one call of
+        MuJoCo's box-constrained QP solver (``mju_boxQP``: projected Newton with a
+        Cholesky factor of the free subspace, in C). If the minimiser lies on the same
+        piece, F and Q agree there to first order (F is C1), so it satisfies the QP's
+        KKT conditions: the exact optimum. Otherwise it is taken if it lowers F (a strict
+        decrease, so no piece repeats) or else an Armijo step towards it, and the next
+        piece is read off the new point. At most ``active_set_max_iter`` pieces; None on
+        a failed solve or no settlement. Duals are returned in OSQP's convention so
+        `ProjectionResult` reads the same.
         """
-        n = self.n
         w = self._w
         rho = self.config.slack_penalty
         if h is None:
@@ -671,73 +680,93 @@ class CommandProjector:
             s_rows = np.zeros(self.p)
             fixed = x != qdes
         else:
+            n = self.n
             base = jac @ qm - y0
             jt = jac.T
             diag = slice(None, None, n + 1)
             wq = w * qdes
-
-            def cost(g_: np.ndarray, x_: np.ndarray) -> float:
-                r_ = g_ - np.minimum(np.maximum(g_, -h), h)
-                e_ = x_ - qdes
-                return 0.5 * float((w * e_) @ e_ + rho * (r_ @ r_))
-
+            rh = rho * h
             x, g = x_clip, lat_clip  # g = J x - base
-            f = cost(g, x)
+            f = None
+            # mju_boxQP needs lower < upper: a joint whose box is one point (a torque/hard
+            # conflict pins it) is held there (x_clip already is) and the rest solved
+            pinned = None
+            if not (b_lo < b_hi).all():
+                pinned = b_hi <= b_lo
+                free = ~pinned
+            settled = False
             for iters in range(1, self.config.active_set_max_iter + 1):
                 rs = (g > h) * 1.0 - (g < -h)  # rows below (-1), inside (0), above (+1) the interval
-                s_rows = g - np.minimum(np.maximum(g, -h), h)
-                grad = w * (x - qdes) + rho * (jt @ s_rows)
-                # joints held on a bound: the gradient pushes them outward
-                fixed = ((x <= b_lo) & (grad > 0.0)) | ((x >= b_hi) & (grad < 0.0))
-                # Newton step on the quadratic piece of the current row states, joints in
-                # `fixed` held where they are (an SPD solve)
-                hess = jt @ (jac * (rho * rs * rs)[:, None])
+                a2 = rs * rs
+                a2 *= rho
+                hess = jt @ (jac * a2[:, None])
                 hess.flat[diag] += w
-                rhs = wq + jt @ (rho * (base * (rs * rs) + h * rs))
-                if fixed.any():
-                    fx = fixed * 1.0
-                    free = 1.0 - fx
-                    xfix = x * fx
-                    red = hess * np.outer(free, free)
-                    red.flat[diag] += fx
-                    _, xn, info = dposv(red, (rhs - hess @ xfix) * free + xfix)
-                else:
-                    _, xn, info = dposv(hess, rhs)
-                if info != 0 or not np.isfinite(xn).all():
-                    return None
+                lin = jt @ (a2 * base + rh * rs)
+                lin += wq
+                np.negative(lin, out=lin)
+                xn = x.copy()  # the warm start, overwritten by the solution
+                if pinned is None:
+                    if mujoco.mju_boxQP(xn, self._bq_r, self._bq_index, hess, lin, b_lo, b_hi) < 0:
+                        return None
+                elif free.any():  # joints with an empty interval stay where the box puts them
+                    xf = xn[free]
+                    lin_f = lin[free] + hess[np.ix_(free, pinned)] @ xn[pinned]
+                    nf = xf.shape[0]
+                    if mujoco.mju_boxQP(xf, np.zeros(nf * (nf + 7)), np.zeros(nf, dtype=np.int32),
+                                        np.ascontiguousarray(hess[np.ix_(free, free)]), lin_f, b_lo[free],
+                                        b_hi[free]) < 0:
+                        return None
+                    xn[free] = xf
                 gn = jac @ xn - base
-                in_box = bool(((xn >= b_lo) & (xn <= b_hi)).all())
-                if in_box and np.array_equal((gn > h) * 1.0 - (gn < -h), rs):
-                    # the step stays on its piece: xn minimises it over the free joints;
-                    # it is the optimum if the held joints' gradients still push outward
-                    gr = hess @ xn - rhs
-                    if bool((~fixed | ((xn <= b_lo) & (gr >= 0.0)) | ((xn >= b_hi) & (gr <= 0.0))).all()):
-                        x, g = xn, gn
-                        break
-                # otherwise a projected, backtracked step (monotone in the cost, so no cycling)
+                if np.array_equal((gn > h) * 1.0 - (gn < -h), rs):
+                    x, g = xn, gn
+                    settled = True
+                    break
+                # a new piece: keep the minimiser if it lowers F, else backtrack towards it
+                if f is None:
+                    f = self._cost(g, x, qdes, h)
+                fn = self._cost(gn, xn, qdes, h)
+                if fn < f:
+                    x, g, f = xn, gn, fn
+                    continue
+                s_rows = g - np.minimum(np.maximum(g, -h), h)
+                slope = float((w * (x - qdes) + rho * (jt @ s_rows)) @ (xn - x))
                 d = xn - x
-                t = 1.0
+                t = 0.5
                 for _ in range(40):
-                    xt = np.minimum(np.maximum(x + t * d, b_lo), b_hi)
+                    xt = x + t * d  # inside the box: a convex combination of two box points
                     gt = jac @ xt - base
-                    ft = cost(gt, xt)
-                    if ft <= f + 1e-4 * float(grad @ (xt - x)):
+                    ft = self._cost(gt, xt, qdes, h)
+                    if ft <= f + 1e-4 * t * slope:
                         break
                     t *= 0.5
                 else:
                     return None
                 x, g, f = xt, gt, ft
-            else:
+            if not settled or not np.isfinite(x).all():
                 return None
             s_rows = g - np.minimum(np.maximum(g, -h), h)
-            grad = w * (x - qdes) + rho * (jt @ s_rows)
+            grad = w * (x - qdes)
+            grad += rho * (jt @ s_rows)
             fixed = (x <= b_lo) | (x >= b_hi)
-        duals = np.concatenate([-grad * fixed, rho * s_rows])
-        primal = np.concatenate([x, s_rows])
-        lat = None if h is None else y0 + jac @ (x - qm)
+        z = self._z_buf.copy()  # [x, s] and OSQP-convention duals [-grad on held joints, rho s]
+        z[: self.n] = x
+        z[self.n :] = s_rows
+        duals = z.copy()
+        np.multiply(grad, fixed, out=duals[: self.n])
+        np.negative(duals[: self.n], out=duals[: self.n])
+        duals[self.n :] *= rho
+        # the linearised offsets at x: y0 + J (x - q) = J x - base = g
+        lat = None if h is None else g
         self.n_active_set += 1
         return self._finish(x, "active_set", "solved", iters, np.abs(s_rows), h, lat, b_lo, b_hi,
-                            h_lo, h_hi, t_lo, t_hi, duals, repaired, primal=primal)  # fmt: skip
+                            h_lo, h_hi, t_lo, t_hi, duals, repaired, primal=z)  # fmt: skip
+
+    def _cost(self, g: np.ndarray, x: np.ndarray, qdes: np.ndarray, h: float) -> float:
+        """F(x) of `_solve_active_set` (the slack-eliminated objective), given g = J x - base."""
+        r = g - np.minimum(np.maximum(g, -h), h)
+        e = x - qdes
+        return 0.5 * float((self._w * e) @ e + self.config.slack_penalty * (r @ r))
 
     def _repair(self, buf: np.ndarray) -> tuple[np.ndarray, ...]:
         """Replace non-finite inputs as documented (rows of buf: q_prev, q, q_des, qd, k, c)."""

@@ -53,6 +53,8 @@ _ROWS = (
     ControllerEntry("gano_w64", "snakeop.operator.policies:gano_w64", False, "the neural operator (width 64)"),
     ControllerEntry("gano_rwr", "snakeop.operator.policies:gano_rwr", False,
                     "the operator (w48) fine-tuned on Eq. 4's return in closed loop (RWR)"),
+    ControllerEntry("gano_median", "snakeop.operator.policies:gano_median", False,
+                    "the operator (w48) trained on the labels' conditional median (L1 imitation)"),
     ControllerEntry("gano_no_pressure", "snakeop.operator.policies:gano_no_pressure", False,
                     "GANO retrained without the pressure channels (the paper's ablation)"),
     ControllerEntry("gano_no_current", "snakeop.operator.policies:gano_no_current", False,

@@ -268,7 +268,7 @@ def bench_sim(*, duration_s: float = 20.0, fixtures: tuple[str, ...] = ("straigh
     return out
 
 
-def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("straight", "rubble"),
+def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("straight", "elbow", "rubble"),
                      clearance: float = 1.4, repeats: int = 2) -> dict:
     """Solver and collision options measured on bare physics: speed and trajectory change.
 
@@ -292,6 +292,10 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
         "solver_cg": {"solver": S.mjSOL_CG},
         "solver_pgs": {"solver": S.mjSOL_PGS},
         "newton_iterations_3": {"iterations": 3},
+        "newton_iterations_4": {"iterations": 4},
+        "newton_iterations_6": {"iterations": 6},
+        # a coarser step: 3 substeps per 12.5 ms tick (4.17 ms) instead of 4 (3.125 ms)
+        "timestep_3_substeps": {"timestep": None, "_substeps": 3},
         "pyramidal_cone": {"cone": C.mjCONE_PYRAMIDAL},
         "sensors_off": {"disableflags": D.mjDSBL_SENSOR},
         "islands_off": {"disableflags": D.mjDSBL_ISLAND},
@@ -311,6 +315,10 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
         m, n, xy = rig.model, rig.spec.substeps, rig.root_qadr[:2]
         rows, ref = {}, None
         for name, change in levers.items():
+            change = dict(change)
+            nsub = change.pop("_substeps", n)
+            if "timestep" in change and change["timestep"] is None:
+                change["timestep"] = rig.spec.control_period_s / nsub
             saved = {k: getattr(m.opt, k) for k in change}
             for k, v in change.items():
                 setattr(m.opt, k, (saved[k] | v) if k.endswith("flags") else v)
@@ -322,7 +330,7 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
                     c0 = time.process_time()
                     for k in range(ctrl.shape[0]):
                         d.ctrl[:] = ctrl[k]
-                        mujoco.mj_step(m, d, nstep=n)
+                        mujoco.mj_step(m, d, nstep=nsub)
                         path[k] = d.qpos[xy]
                     cpu = min(cpu, time.process_time() - c0)
             finally:
@@ -336,4 +344,16 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
             r["speed_vs_dense"] = round(rows["dense_jacobian"]["cpu_s"] / r["cpu_s"], 3)
             r["speed_vs_as_built"] = round(rows["as_built"]["cpu_s"] / r["cpu_s"], 3)
         out["fixtures"][fx] = {"nv": int(m.nv), "levers": rows}
+    # The physics validation's energy balance (tests/test_physics.py asks for a relative
+    # residual < 5e-4; 7.4e-5 as built) under each lever that changes the integration.
+    from snakeop.core.spec import SnakeSpec
+    from snakeop.experiments.validation import energy_balance
+
+    checks = {"as_built": ({}, None), "newton_iterations_3": ({"iterations": 3}, None),
+              "newton_iterations_4": ({"iterations": 4}, None), "newton_iterations_6": ({"iterations": 6}, None),
+              "tolerance_1e-6": ({"tolerance": 1e-6}, None),
+              "timestep_3_substeps": ({}, SnakeSpec(physics_dt_s=SnakeSpec().control_period_s / 3))}
+    out["energy_balance_relative_error"] = {
+        k: energy_balance(duration_s=3.0, spec=sp, options=o)["relative_error"] for k, (o, sp) in checks.items()}
+    out["energy_balance_goal"] = 5e-4
     return out

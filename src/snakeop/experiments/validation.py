@@ -95,17 +95,21 @@ def passage_table(clearances: Sequence[float] = (1.1, 1.4, 1.8), amplitudes: Seq
 
 
 def energy_balance(*, duration_s: float = 4.0, clearance: float = 1.4, amplitude_rad: float = 0.3,
-                   spec: SnakeSpec | None = None) -> dict:
+                   spec: SnakeSpec | None = None, options: dict | None = None) -> dict:
     """Work-energy check at the physics rate in the straight pipe.
 
     W_act = sum(qfrc_actuator . qvel) dt; the constraint (contact, friction, limit)
     forces dissipate D = -sum(qfrc_constraint . qvel) dt; the mechanical energy E is
     MuJoCo's kinetic + potential energy. Velocities are taken at the start of each
-    step (the semi-implicit update uses forces from that state).
+    step (the semi-implicit update uses forces from that state). ``options`` overrides
+    fields of the model's ``mjOption`` (e.g. ``{"iterations": 4}``), to check a solver
+    setting against the same balance.
     """
     spec = spec or SnakeSpec()
     rig = Rig(build_scene(SceneParams(fixture="straight", clearance=clearance), spec), sensor_noise=False)
     m, d = rig.model, rig.data
+    for k, v in (options or {}).items():
+        setattr(m.opt, k, v)
     m.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_ENERGY
     mujoco.mj_forward(m, d)
     e0 = float(d.energy.sum())

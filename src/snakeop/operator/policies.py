@@ -167,6 +167,8 @@ gano_w24 = _gano_factory("gano_w24", "gano_w24")
 gano_w64 = _gano_factory("gano_w64", "gano_w64")
 # the operator after Eq. 4's closed-loop fine-tuning (RWR, `snakeop finetune`)
 gano_rwr = _gano_factory("gano_rwr", "gano_w48_rwr")
+# the operator trained for the labels' conditional median (L1 imitation) instead of their mean
+gano_median = _gano_factory("gano_median", "gano_w48_median")
 # the paper's ablations: networks retrained without the channel (and fed without it)
 gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48_no_pressure", "no_pressure")
 gano_no_current = _gano_factory("gano_no_current", "gano_w48_no_current", "no_current")

@@ -255,6 +255,10 @@ def training_set_from_arrays(
 # ---------------------------------------------------------------------------------
 # Configuration
 # ---------------------------------------------------------------------------------
+#: The imitation term's penalties (`TrainConfig.fit_loss`).
+FIT_LOSSES = ("mse", "l1")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Training hyper-parameters (shared by the operator and the recurrent baseline).
@@ -267,6 +271,11 @@ class TrainConfig:
             roughness, progress, slip, energy); surrogate terms need their aux data.
         dropout_pressure_p, dropout_inertial_p: per-sample probability of dropping the
             pressure / inertial channels (values and masks) in a training batch.
+        fit_loss: the imitation term's per-value penalty on the normalised error:
+            "mse" (squares: the student learns the conditional mean of the labels) or
+            "l1" (absolute values: the conditional median, which does not blend two
+            label regimes into a correction neither of them asked for). The validation
+            log reports the squared error ("mse") whichever is trained.
         split_by: context key(s) whose value combination defines a fixture group.
         val_groups: held-out group values (scalars for one key, tuples for several);
             empty: ``val_fraction`` of the groups, drawn with the seed.
@@ -288,6 +297,7 @@ class TrainConfig:
     lambda_p: float = 0.1
     lambda_s: float = 0.0
     lambda_e: float = 0.0
+    fit_loss: str = "mse"
     dropout_pressure_p: float = 0.15
     dropout_inertial_p: float = 0.15
     split_by: tuple[str, ...] = ("scene_id",)
@@ -308,6 +318,8 @@ class TrainConfig:
         check_range("weight_decay", self.weight_decay, 0.0, 10.0)
         for name in ("lambda_fit", "lambda_r", "lambda_p", "lambda_s", "lambda_e"):
             check_range(name, getattr(self, name), 0.0, 1e6)
+        if self.fit_loss not in FIT_LOSSES:
+            raise ValueError(f"fit_loss must be one of {FIT_LOSSES}, got {self.fit_loss!r}")
         check_range("dropout_pressure_p", self.dropout_pressure_p, 0.0, 1.0)
         check_range("dropout_inertial_p", self.dropout_inertial_p, 0.0, 1.0)
         check_range("val_fraction", self.val_fraction, 0.0, 1.0, lo_open=True)
@@ -404,7 +416,10 @@ def composite_loss(
     aux = aux or {}
     b = bounds[None, :, None]
     un, tn = u / b, target / b
-    per = {"fit": ((un - tn) ** 2).mean(dim=(1, 2)), "rough": roughness(un, ds)}
+    err = un - tn
+    sq = (err * err).mean(dim=(1, 2))
+    fit = sq if tc.fit_loss == "mse" else err.abs().mean(dim=(1, 2))
+    per = {"fit": fit, "mse": sq, "rough": roughness(un, ds)}
     total = tc.lambda_fit * per["fit"] + tc.lambda_r * per["rough"]
     for name, (lam, fn) in (default_surrogates(tc) if surrogates is None else surrogates).items():
         key = getattr(fn, "aux_key", None)

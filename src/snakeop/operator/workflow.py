@@ -37,7 +37,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         weight_decay: float | None = None, bounds: CorrectionBounds | None = None,
                         min_scenes_per_group: int = 2, ablation: str = "none",
                         init_checkpoint: str | Path | None = None, lr: float | None = None,
-                        operator: bool = True) -> dict:
+                        operator: bool = True, fit_loss: str = "mse") -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -57,6 +57,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
             window are used; ``width`` is ignored).
         lr: Adam learning rate (default `TrainConfig`'s).
         operator: train the operator (False with ``recurrent``: the recurrent baseline alone).
+        fit_loss: the imitation penalty, "mse" (conditional mean) or "l1" (conditional
+            median; see `TrainConfig.fit_loss`); the summary's ``val_mse`` compares either.
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -89,7 +91,9 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                    max_delta_impedance=b.impedance)
     groups = np.unique(ds.context[GEOMETRY_GROUP])
     tc = TrainConfig(epochs=epochs, batch_size=batch_size, lr=d.lr if lr is None else lr, split_by=(GEOMETRY_GROUP,),
-                     val_fraction=0.25, patience=8, lambda_r=lambda_r, weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group)
+                     val_fraction=0.25, patience=8, lambda_r=lambda_r, weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group,
+                     fit_loss=fit_loss)
+    data_info["fit_loss"] = fit_loss
     summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)),
                "datasets": [Path(d).name for d in data], "data": data_info}
     # the networks see the datasets' whole raw window; beyond the default 20 ticks the
@@ -112,6 +116,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         summary["operator"] = {"checkpoint": _rel(res.checkpoint_dir, out), "best_epoch": res.best_epoch,
                                "best_val": res.best_val, "val_groups": [str(g) for g in res.val_groups],
                                "val_fit": res.history[res.best_epoch - 1]["val_fit"],
+                               "val_mse": res.history[res.best_epoch - 1]["val_mse"],
                                "val_baselines": res.val_baselines}
     if recurrent:
         rr = train_recurrent(ds, RecurrentConfig(window=window, **scaling), seed=seed, out_dir=out, train=tc,
@@ -120,6 +125,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         shutil.copy(out / "calibration.json", rr.checkpoint_dir / "calibration.json")
         summary["recurrent"] = {"checkpoint": _rel(rr.checkpoint_dir, out), "best_epoch": rr.best_epoch,
                                 "best_val": rr.best_val, "val_fit": rr.history[rr.best_epoch - 1]["val_fit"],
+                                "val_mse": rr.history[rr.best_epoch - 1]["val_mse"],
                                 "val_baselines": rr.val_baselines}
     (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
     return summary
