@@ -280,3 +280,12 @@ def test_kill_9_of_a_ray_run_leaves_no_ray_processes(tmp_path):
     proc.kill()
     proc.wait(timeout=30)
     assert _all_gone(psutil, family)
+
+
+@pytest.mark.parametrize("value,word", [("1.3", "LO,HI"), ("1.5,1.3", "clearance_range"), ("1.3,x", "x")])
+def test_targets_refuses_a_bad_clearance_range_before_writing(tmp_path, capsys, value, word):
+    out = tmp_path / "d"
+    assert main(["targets", "--preset", "scale", "--out", str(out), "--episodes", "1",
+                 "--clearance-range", value]) == 2
+    assert word in _err_line(capsys, "targets")
+    assert not out.exists()

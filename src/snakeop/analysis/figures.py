@@ -66,6 +66,8 @@ CONTROLLER_LABELS = {
     "gano_w64": "Proposed, width 64",
     "gano_rwr": "Proposed after Eq. 4 fine-tuning (RWR)",
     "gano_median": "Proposed, median (L1) imitation",
+    "gano_boundary": "Proposed after a DAgger round at κ 1.3-1.5",
+    "recurrent_boundary": "Recurrent policy, same data as the line above",
     "gano_masked_no_pressure": "Proposed, pressure masked at run time",
     "mpc": "Privileged MPC (reference)",
     "mpc_privileged": "Privileged MPC (reference)",

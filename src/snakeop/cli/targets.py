@@ -47,6 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rounds", type=int, default=0, help="DAgger rounds (0: one dataset, no training)")
     p.add_argument("--train-epochs", type=int, default=None, help="with --rounds: training epochs per round")
     p.add_argument("--train-seed", type=int, default=0, help="with --rounds: round r trains with seed TRAIN_SEED + r")
+    p.add_argument("--clearance-range", default=None, metavar="LO,HI",
+                   help="sample each scene's clearance ratio κ uniformly in [LO, HI] (default: the preset's)")
     p.add_argument("--round-episodes", default=None,
                    help="with --rounds: scenes per round, comma-separated (default: --episodes each)")
     backend_arguments(p, workers_default=2)
@@ -71,6 +73,11 @@ def run(args: argparse.Namespace) -> int:
                   teacher=args.teacher, teacher_config=tc, follow_prob=given(args.follow_prob, d.follow_prob),
                   window_stride_ticks=args.stride, dagger_round=args.dagger_round, policy_checkpoint=args.policy,
                   dagger_beta=args.dagger_beta)
+    if args.clearance_range is not None:
+        lo_hi = [float(x) for x in csv(args.clearance_range)]
+        if len(lo_hi) != 2:
+            raise SpecError(f"--clearance-range needs LO,HI, got {args.clearance_range!r}")
+        cfg = replace(cfg, clearance_range=(lo_hi[0], lo_hi[1]))
     writable_dir(args.out, "--out")
     progress = None if (args.quiet or args.no_progress) else "tqdm"
     if args.rounds:

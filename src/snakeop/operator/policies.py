@@ -169,6 +169,8 @@ gano_w64 = _gano_factory("gano_w64", "gano_w64")
 gano_rwr = _gano_factory("gano_rwr", "gano_w48_rwr")
 # the operator trained for the labels' conditional median (L1 imitation) instead of their mean
 gano_median = _gano_factory("gano_median", "gano_w48_median")
+# after a fourth DAgger round concentrated on the regime boundary (κ 1.3-1.5)
+gano_boundary = _gano_factory("gano_boundary", "gano_w48_boundary")
 # the paper's ablations: networks retrained without the channel (and fed without it)
 gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48_no_pressure", "no_pressure")
 gano_no_current = _gano_factory("gano_no_current", "gano_w48_no_current", "no_current")
@@ -187,3 +189,11 @@ def recurrent(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend:
     pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent"), kind="recurrent", spec=spec, backend=backend,
                       name="recurrent")
     return GaitPipeline(pol, name="recurrent", **kw)
+
+
+def recurrent_boundary(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "torch",
+                       **kw) -> GaitPipeline:
+    """The recurrent baseline trained on the same data as `gano_boundary` (the fourth DAgger round's)."""
+    pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent_boundary"), kind="recurrent", spec=spec,
+                      backend=backend, name="recurrent_boundary")
+    return GaitPipeline(pol, name="recurrent_boundary", **kw)
