@@ -171,6 +171,8 @@ gano_rwr = _gano_factory("gano_rwr", "gano_w48_rwr")
 gano_median = _gano_factory("gano_median", "gano_w48_median")
 # after a fourth DAgger round concentrated on the regime boundary (κ 1.3-1.5)
 gano_boundary = _gano_factory("gano_boundary", "gano_w48_boundary")
+# ... and after a fifth, driven by gano_boundary
+gano_boundary2 = _gano_factory("gano_boundary2", "gano_w48_boundary2")
 # the paper's ablations: networks retrained without the channel (and fed without it)
 gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48_no_pressure", "no_pressure")
 gano_no_current = _gano_factory("gano_no_current", "gano_w48_no_current", "no_current")
@@ -197,3 +199,11 @@ def recurrent_boundary(spec: SnakeSpec, *, checkpoint: str | Path | None = None,
     pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent_boundary"), kind="recurrent", spec=spec,
                       backend=backend, name="recurrent_boundary")
     return GaitPipeline(pol, name="recurrent_boundary", **kw)
+
+
+def recurrent_boundary2(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "torch",
+                        **kw) -> GaitPipeline:
+    """The recurrent baseline trained on the same data as `gano_boundary2` (the fifth DAgger round's)."""
+    pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent_boundary2"), kind="recurrent", spec=spec,
+                      backend=backend, name="recurrent_boundary2")
+    return GaitPipeline(pol, name="recurrent_boundary2", **kw)
