@@ -22,9 +22,11 @@ from pathlib import Path
 
 import numpy as np
 from snakeop.control.fixed import OpenLoopSerpenoid
+from snakeop.core.spec import SnakeSpec
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.experiments.validation import energy_balance
 
 __all__ = ["bench_sim", "bench_sim_levers", "machine_info", "emit", "bench_dir", "MACHINE_KEYS"]
 
@@ -346,9 +348,6 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
         out["fixtures"][fx] = {"nv": int(m.nv), "levers": rows}
     # The physics validation's energy balance (tests/test_physics.py asks for a relative
     # residual < 5e-4; 7.4e-5 as built) under each lever that changes the integration.
-    from snakeop.core.spec import SnakeSpec
-    from snakeop.experiments.validation import energy_balance
-
     checks = {"as_built": ({}, None), "newton_iterations_3": ({"iterations": 3}, None),
               "newton_iterations_4": ({"iterations": 4}, None), "newton_iterations_6": ({"iterations": 6}, None),
               "tolerance_1e-6": ({"tolerance": 1e-6}, None),
