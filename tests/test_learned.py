@@ -65,10 +65,12 @@ def test_bad_checkpoints_are_clear_errors(ckpts, tmp_path):
 
 
 SHIPPED_OPERATORS = ("gano_w48", "gano_w24", "gano_w64", "gano_w48_rwr", "gano_w48_no_pressure",
-                     "gano_w48_no_current", "gano_w48_no_inertial", "gano_w48_angles_only")
+                     "gano_w48_no_current", "gano_w48_no_inertial", "gano_w48_angles_only", "gano_w48_median",
+                     "gano_w48_boundary", "gano_w48_boundary2")
+_NOT_ABLATIONS = ("gano_w48_rwr", "gano_w48_median", "gano_w48_boundary", "gano_w48_boundary2")
 
 
-@pytest.mark.parametrize("name", [*SHIPPED_OPERATORS, "recurrent"])
+@pytest.mark.parametrize("name", [*SHIPPED_OPERATORS, "recurrent", "recurrent_boundary", "recurrent_boundary2"])
 def test_shipped_checkpoints_record_their_data_and_see_a_gait_cycle(name):
     import json
 
@@ -81,9 +83,13 @@ def test_shipped_checkpoints_record_their_data_and_see_a_gait_cycle(name):
     # counted as labels, scenes and windows, from the DAgger rounds of the dataset card
     assert data["n_labels"] >= 1900 and data["n_scenes"] >= 440 and data["n_windows"] > data["n_labels"]
     assert [d.split("/")[0] for d in data["datasets"]][:3] == ["round0", "round1", "round2"]
-    expected_ablation = name.split("gano_w48_")[-1] if name.startswith("gano_w48_") and name != "gano_w48_rwr" \
+    expected_ablation = name.split("gano_w48_")[-1] if name.startswith("gano_w48_") and name not in _NOT_ABLATIONS \
         else "none"
     assert data["ablation"] == expected_ablation
+    # the median student says how it was trained; the others are the default squared error
+    assert data.get("fit_loss", "mse") == ("l1" if name == "gano_w48_median" else "mse")
+    if "boundary" in name:  # one or two further DAgger rounds at the regime boundary
+        assert len(data["datasets"]) == (5 if name.endswith("2") else 4) and data["n_labels"] > 2300
     period_ticks = SPEC.control_hz * 2 * np.pi / shipped_nominal().omega_rad_s
     assert ck.config.window >= period_ticks  # the input spans a gait cycle
     if ck.kind == "operator":

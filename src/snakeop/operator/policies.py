@@ -193,17 +193,16 @@ def recurrent(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend:
     return GaitPipeline(pol, name="recurrent", **kw)
 
 
-def recurrent_boundary(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "torch",
-                       **kw) -> GaitPipeline:
-    """The recurrent baseline trained on the same data as `gano_boundary` (the fourth DAgger round's)."""
-    pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent_boundary"), kind="recurrent", spec=spec,
-                      backend=backend, name="recurrent_boundary")
-    return GaitPipeline(pol, name="recurrent_boundary", **kw)
+def _recurrent_factory(name: str, ckpt: str, data: str):
+    def make(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "torch",
+             **kw) -> GaitPipeline:
+        pol = FieldPolicy(checkpoint or asset_checkpoint(ckpt), kind="recurrent", spec=spec, backend=backend,
+                          name=name)
+        return GaitPipeline(pol, name=name, **kw)
+
+    make.__doc__ = f"{name}: the recurrent baseline from {ckpt}, trained on the same data as {data}."
+    return make
 
 
-def recurrent_boundary2(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "torch",
-                        **kw) -> GaitPipeline:
-    """The recurrent baseline trained on the same data as `gano_boundary2` (the fifth DAgger round's)."""
-    pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent_boundary2"), kind="recurrent", spec=spec,
-                      backend=backend, name="recurrent_boundary2")
-    return GaitPipeline(pol, name="recurrent_boundary2", **kw)
+recurrent_boundary = _recurrent_factory("recurrent_boundary", "recurrent_boundary", "gano_boundary")
+recurrent_boundary2 = _recurrent_factory("recurrent_boundary2", "recurrent_boundary2", "gano_boundary2")
