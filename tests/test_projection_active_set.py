@@ -18,6 +18,17 @@ EXACT = ProjectionConfig(solver="active_set", closed_form_shortcut=False)
 OSQP_TIGHT = ProjectionConfig(closed_form_shortcut=False, eps_abs=1e-10, eps_rel=1e-10, max_iter=100_000)
 
 
+def assert_kkt(res, prob, cfg, tol=1e-8):
+    """The dense reference QP's KKT conditions at the returned primal and duals (OSQP's sign
+    convention). The reference Jacobian is a central difference (error ~1e-10), hence 1e-8."""
+    P, qv, A, l, u = dense_qp(prob, cfg)
+    z, y = res.primal, res.duals
+    az = A @ z
+    assert np.all(az >= l - tol) and np.all(az <= u + tol)
+    assert np.all(np.maximum(y, 0.0) * (u - az) <= tol) and np.all(np.minimum(y, 0.0) * (l - az) <= tol)
+    assert np.max(np.abs(P @ z + qv + A.T @ y)) <= 1e-7
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_active_set_meets_the_kkt_conditions_exactly(seed):
     rng = np.random.default_rng(300 + seed)
@@ -26,16 +37,9 @@ def test_active_set_meets_the_kkt_conditions_exactly(seed):
     prob = random_problem(rng, squeeze=ACTIVE)
     res = pr.project(**prob)
     assert res.source == "active_set" and res.status == "solved" and pr.n_solves == 0
-    P, qv, A, l, u = dense_qp(prob, cfg)
-    z, y = res.primal, res.duals
-    az = A @ z
-    # The reference Jacobian is a central difference (error ~1e-10), hence 1e-8 here.
-    tol = 1e-8
-    assert np.all(az >= l - tol) and np.all(az <= u + tol)
-    assert np.all(np.maximum(y, 0.0) * (u - az) <= tol) and np.all(np.minimum(y, 0.0) * (l - az) <= tol)
-    assert np.max(np.abs(P @ z + qv + A.T @ y)) <= 1e-7
-    assert np.abs(y[N:]).max() > 1e-3  # the clearance is active
-    np.testing.assert_allclose(res.slack, np.abs(z[N:]), atol=1e-15)
+    assert_kkt(res, prob, cfg)
+    assert np.abs(res.duals[N:]).max() > 1e-3  # the clearance is active
+    np.testing.assert_allclose(res.slack, np.abs(res.primal[N:]), atol=1e-15)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -51,13 +55,7 @@ def test_active_set_holds_a_pinned_joint_and_meets_the_kkt_conditions(seed):
     res = pr.project(**prob)
     assert res.source == "active_set" and res.status == "solved"
     assert np.array_equal(np.flatnonzero(res.box_lo == res.box_hi), np.sort(pinned))
-    P, qv, A, l, u = dense_qp(prob, EXACT)
-    z, y = res.primal, res.duals
-    az = A @ z
-    tol = 1e-8
-    assert np.all(az >= l - tol) and np.all(az <= u + tol)
-    assert np.all(np.maximum(y, 0.0) * (u - az) <= tol) and np.all(np.minimum(y, 0.0) * (l - az) <= tol)
-    assert np.max(np.abs(P @ z + qv + A.T @ y)) <= 1e-7
+    assert_kkt(res, prob, EXACT)
     np.testing.assert_array_equal(res.q_cmd[pinned], res.box_lo[pinned])
 
 
