@@ -13,7 +13,8 @@ so a student must tell from its fields which side of the boundary it is on. Line
 * inside κ ∈ [1.3, 1.7], the accuracy of telling κ ≥ 1.5 from κ < 1.5 against always
   answering the majority side.
 
-A linear probe bounds what is readable from below (a nonlinear one could read more).
+Each side-of-the-boundary probe is also run as a small nonlinear one (a 64-64 MLP with a
+logistic loss, the same folds): probes bound what is readable from below.
 Also the labels' joint-mean ΔA and Δφ per κ band. Prints one JSON object (and writes it
 with ``--out``).
 """
@@ -51,6 +52,31 @@ def ridge_cv(F: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: list[np.nd
     return pred
 
 
+def mlp_cv(F: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: list[np.ndarray], *, seed: int = 0,
+           steps: int = 400) -> np.ndarray:
+    """Out-of-fold logits of a small nonlinear probe (64-64 SiLU MLP, logistic loss, Adam)."""
+    pred = np.empty_like(y, dtype=float)
+    for k, fo in enumerate(folds):
+        te = np.isin(groups, fo)
+        tr = ~te
+        if not te.any() or tr.sum() < 2:
+            continue
+        mu, sd = F[tr].mean(0), F[tr].std(0) + 1e-9
+        xt = torch.tensor((F[tr] - mu) / sd, dtype=torch.float32)
+        yt = torch.tensor(y[tr], dtype=torch.float32)
+        torch.manual_seed(seed + k)
+        net = torch.nn.Sequential(torch.nn.Linear(F.shape[1], 64), torch.nn.SiLU(), torch.nn.Linear(64, 64),
+                                  torch.nn.SiLU(), torch.nn.Linear(64, 1))
+        opt = torch.optim.Adam(net.parameters(), lr=3e-3, weight_decay=1e-3)
+        for _ in range(steps):
+            opt.zero_grad()
+            torch.nn.functional.binary_cross_entropy_with_logits(net(xt)[:, 0], yt).backward()
+            opt.step()
+        with torch.no_grad():
+            pred[te] = net(torch.tensor((F[te] - mu) / sd, dtype=torch.float32))[:, 0].numpy()
+    return pred
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", nargs="+", required=True, help="dataset directories from `snakeop targets`")
@@ -84,8 +110,10 @@ def main() -> None:
     def side(F, m):
         y = (kappa[m] >= 1.5).astype(float)
         p = ridge_cv(F[m], y, scene[m], folds)
-        return {"accuracy": float(((p > 0.5) == (y > 0.5)).mean()), "majority": float(max(y.mean(), 1 - y.mean())),
-                "n": int(m.sum())}
+        q = mlp_cv(F[m], y, scene[m], folds, seed=a.seed)
+        return {"accuracy": float(((p > 0.5) == (y > 0.5)).mean()),
+                "accuracy_mlp": float(((q > 0.0) == (y > 0.5)).mean()),
+                "majority": float(max(y.mean(), 1 - y.mean())), "n": int(m.sum())}
 
     out: dict = {"data": [f"{Path(d).parent.name}/{Path(d).name}" for d in a.data],
                  "checkpoint": Path(a.checkpoint).name, "n_windows": int(len(X)), "probes": {}}
