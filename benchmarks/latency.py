@@ -18,6 +18,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse
 import dataclasses
+import functools
 import platform
 import resource
 import sys
@@ -59,8 +60,10 @@ def _time(fn, args_list, warmup: int) -> dict[str, float]:
     return _stats(out)
 
 
-def _shipped_window(spec: SnakeSpec) -> int:
-    return load_checkpoint(asset_checkpoint("gano_w48"), spec=spec).config.window
+@functools.lru_cache(maxsize=1)
+def _shipped_config(spec: SnakeSpec):
+    """The shipped operator's architecture (its window and temporal dilations), read once."""
+    return load_checkpoint(asset_checkpoint("gano_w48"), spec=spec).config
 
 
 def _rss_kb() -> int:
@@ -83,7 +86,7 @@ def _observations(spec: SnakeSpec, n: int, rng: np.random.Generator) -> list[Obs
 def bench_fields(spec: SnakeSpec, n: int, warmup: int) -> dict:
     rng = np.random.default_rng(0)
     obs = _observations(spec, n, rng)
-    fb = FieldBuilder(spec, window=_shipped_window(spec))  # the deployed window
+    fb = FieldBuilder(spec, window=_shipped_config(spec).window)  # the deployed window
     stats = _time(fb.update, obs, warmup)
     tracemalloc.start()
     for o in obs[:200]:
@@ -96,7 +99,7 @@ def bench_fields(spec: SnakeSpec, n: int, warmup: int) -> dict:
 def bench_width(spec: SnakeSpec, width: int, n: int, warmup: int, tmp: Path) -> dict:
     torch.manual_seed(width)
     # the shipped architecture (its window and temporal dilations) at this width
-    cfg = dataclasses.replace(load_checkpoint(asset_checkpoint("gano_w48"), spec=spec).config, width=width)
+    cfg = dataclasses.replace(_shipped_config(spec), width=width)
     model = GaitOperator(cfg)
     with torch.no_grad():  # a generic (non-zero) network: same cost, realistic values
         model.proj1.weight.normal_(0, 0.3)

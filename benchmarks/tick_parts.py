@@ -4,7 +4,8 @@ Where the per-tick Python goes, without the physics: the rig's `observe` and `tr
 the loop's logging of one tick, the drive's motor model (torque limit, electrics,
 heating, the observed current), and the gait pipeline's parts inside a GANO step
 (`sanitise`, the progress proxy, `SafetySupervisor.step`, `CorrectedGait.step`,
-`ImpedanceMap.gains`, `CommandProjector.project` on closed-form and on solver ticks).
+`ImpedanceMap.gains`, `CommandProjector.project` on closed-form and on solver ticks, and
+`lateral_offsets`, the clearance rows' offsets and Jacobian inside every such tick).
 The rig parts are timed at a state 200 ticks into a nominal-gait run in the κ = 1.4
 straight pipe; the pipeline parts replay the exact arguments each part received in a
 GANO traversal of the κ = 1.2 elbow (shipped width-48 checkpoint, fast backend), and
@@ -34,7 +35,7 @@ import snakeop.control.loop as loop  # noqa: E402
 from snakeop.control.fixed import OpenLoopSerpenoid  # noqa: E402
 from snakeop.core.contract import SceneInfo  # noqa: E402
 from snakeop.core.spec import SnakeSpec  # noqa: E402
-from snakeop.control.projection import CommandProjector  # noqa: E402
+from snakeop.control.projection import CommandProjector, _kinematics_tables, lateral_offsets  # noqa: E402
 from snakeop.dynamics.rig import Rig  # noqa: E402
 from snakeop.dynamics.scene import SceneParams, build_scene  # noqa: E402
 from snakeop.experiments.bench import emit, machine_info  # noqa: E402
@@ -134,6 +135,10 @@ def pipeline_parts(repeats: int, n_ticks: int = 1200) -> dict:
                       ("solver", [t for t, s in zip(ticks, src) if s != "closed_form"])):
         pr2 = CommandProjector(spec)
         out[f"projection_{kind}_tick"] = _best_us([lambda t=t: pr2.project(**t) for t in sel], repeats)
+    # inside every tick with a width estimate: the lateral offsets and their Jacobian
+    tables = _kinematics_tables(spec.n_joints)
+    out["projection_lateral_offsets"] = _best_us(
+        [lambda q=t["q"]: lateral_offsets(q, spec.link_length_m, _mask=tables) for t in ticks], repeats)
     return out
 
 

@@ -455,7 +455,6 @@ class CommandProjector:
         # scratch of mju_boxQP (its subspace Cholesky factor and free set)
         self._bq_r = np.zeros(n * (n + 7))
         self._bq_index = np.zeros(n, dtype=np.int32)
-        self._z_buf = np.zeros(n + n + 2)
         self._setup_solver()
         self.reset()
 
@@ -711,8 +710,8 @@ class CommandProjector:
                 elif free.any():  # joints with an empty interval stay where the box puts them
                     xf = xn[free]
                     lin_f = lin[free] + hess[np.ix_(free, pinned)] @ xn[pinned]
-                    nf = xf.shape[0]
-                    if mujoco.mju_boxQP(xf, np.zeros(nf * (nf + 7)), np.zeros(nf, dtype=np.int32),
+                    nf = xf.shape[0]  # the scratch's leading part, sized for nf joints
+                    if mujoco.mju_boxQP(xf, self._bq_r[: nf * (nf + 7)], self._bq_index[:nf],
                                         np.ascontiguousarray(hess[np.ix_(free, free)]), lin_f, b_lo[free],
                                         b_hi[free]) < 0:
                         return None
@@ -749,7 +748,7 @@ class CommandProjector:
             grad = w * (x - qdes)
             grad += rho * (jt @ s_rows)
             fixed = (x <= b_lo) | (x >= b_hi)
-        z = self._z_buf.copy()  # [x, s] and OSQP-convention duals [-grad on held joints, rho s]
+        z = np.empty(self.n + self.p)  # [x, s] and OSQP-convention duals [-grad on held joints, rho s]
         z[: self.n] = x
         z[self.n :] = s_rows
         duals = z.copy()

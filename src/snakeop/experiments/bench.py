@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 from snakeop.control.fixed import OpenLoopSerpenoid
-from snakeop.core.spec import SnakeSpec
 from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.core.spec import SnakeSpec
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.experiments.validation import energy_balance
@@ -297,7 +297,7 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
         "newton_iterations_4": {"iterations": 4},
         "newton_iterations_6": {"iterations": 6},
         # a coarser step: 3 substeps per 12.5 ms tick (4.17 ms) instead of 4 (3.125 ms)
-        "timestep_3_substeps": {"timestep": None, "_substeps": 3},
+        "timestep_3_substeps": {"_substeps": 3},
         "pyramidal_cone": {"cone": C.mjCONE_PYRAMIDAL},
         "sensors_off": {"disableflags": D.mjDSBL_SENSOR},
         "islands_off": {"disableflags": D.mjDSBL_ISLAND},
@@ -317,10 +317,7 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
         m, n, xy = rig.model, rig.spec.substeps, rig.root_qadr[:2]
         rows, ref = {}, None
         for name, change in levers.items():
-            change = dict(change)
-            nsub = change.pop("_substeps", n)
-            if "timestep" in change and change["timestep"] is None:
-                change["timestep"] = rig.spec.control_period_s / nsub
+            change, nsub = _lever_options(change, rig.spec)
             saved = {k: getattr(m.opt, k) for k in change}
             for k, v in change.items():
                 setattr(m.opt, k, (saved[k] | v) if k.endswith("flags") else v)
@@ -347,12 +344,28 @@ def bench_sim_levers(*, duration_s: float = 6.0, fixtures: tuple[str, ...] = ("s
             r["speed_vs_as_built"] = round(rows["as_built"]["cpu_s"] / r["cpu_s"], 3)
         out["fixtures"][fx] = {"nv": int(m.nv), "levers": rows}
     # The physics validation's energy balance (tests/test_physics.py asks for a relative
-    # residual < 5e-4; 7.4e-5 as built) under each lever that changes the integration.
-    checks = {"as_built": ({}, None), "newton_iterations_3": ({"iterations": 3}, None),
-              "newton_iterations_4": ({"iterations": 4}, None), "newton_iterations_6": ({"iterations": 6}, None),
-              "tolerance_1e-6": ({"tolerance": 1e-6}, None),
-              "timestep_3_substeps": ({}, SnakeSpec(physics_dt_s=SnakeSpec().control_period_s / 3))}
-    out["energy_balance_relative_error"] = {
-        k: energy_balance(duration_s=3.0, spec=sp, options=o)["relative_error"] for k, (o, sp) in checks.items()}
+    # residual < 5e-4) under each lever that changes the integration, as built first.
+    spec = SnakeSpec()
+    out["energy_balance_relative_error"] = {}
+    for name in ("as_built", "newton_iterations_3", "newton_iterations_4", "newton_iterations_6", "tolerance_1e-6",
+                 "timestep_3_substeps"):
+        opts, nsub = _lever_options(levers[name], spec)
+        sp = spec if nsub == spec.substeps else SnakeSpec(physics_dt_s=spec.control_period_s / nsub)
+        opts.pop("timestep", None)  # the spec carries the step (and the rig its substeps)
+        out["energy_balance_relative_error"][name] = energy_balance(duration_s=3.0, spec=sp,
+                                                                    options=opts)["relative_error"]
     out["energy_balance_goal"] = 5e-4
     return out
+
+
+def _lever_options(change: dict, spec: SnakeSpec) -> tuple[dict, int]:
+    """A lever's ``mjOption`` fields and physics substeps per control tick.
+
+    ``_substeps`` (default: the spec's) changes the step too: ``timestep`` becomes the
+    control period over the substeps.
+    """
+    opts = dict(change)
+    nsub = opts.pop("_substeps", spec.substeps)
+    if nsub != spec.substeps:
+        opts["timestep"] = spec.control_period_s / nsub
+    return opts, nsub
