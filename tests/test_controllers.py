@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from snakeop.core.contract import Observation, SceneInfo
 from snakeop.control.loop import LoopConfig, run_traversal
-from snakeop.control.registry import CONTROLLERS, make_controller
+from snakeop.control.registry import CONTROLLERS, is_privileged, make_controller
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.core.spec import SnakeSpec, SpecError
@@ -61,12 +61,26 @@ def _arr(n):
     return st.one_of(vals, st.just(np.full(n, np.nan)), st.just(np.zeros(0)), st.just(None))
 
 
+_RIG: list = []
+
+
+def _privileged_rig() -> Rig:
+    if not _RIG:
+        _RIG.append(Rig(build_scene(SceneParams(fixture="elbow", clearance=1.6, seed=1)), seed=0))
+    return _RIG[0]
+
+
 @pytest.mark.parametrize("name", FAST)
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.large_base_example])
 @given(data=st.data())
 def test_any_observation_gives_a_bounded_continuous_command(name, data):
     ctrl = make_controller(name)
-    ctrl.reset(SceneInfo(spec=SPEC), seed=0)
+    if is_privileged(name):  # a reference reads the scene and the plant (as the loop hands them)
+        rig = _privileged_rig()
+        ctrl.attach(rig)
+        ctrl.reset(SceneInfo(spec=SPEC, privileged=rig.scene), seed=0)
+    else:
+        ctrl.reset(SceneInfo(spec=SPEC), seed=0)
     q_prev = np.zeros(SPEC.n_joints)
     for k in range(4):
         obs = Observation(

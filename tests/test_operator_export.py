@@ -273,7 +273,7 @@ def real_windows():
     return np.stack(wins)
 
 
-@pytest.mark.parametrize("name", ["gano_w24", "gano_w48", "recurrent"])
+@pytest.mark.parametrize("name", ["gano_w24", "gano_w48", "recurrent", "gano_w48_steer", "recurrent_steer"])
 def test_onnx_parity_of_the_shipped_checkpoints(name, real_windows, tmp_path):
     pytest.importorskip("onnxruntime")
     import onnxruntime as ort
@@ -281,7 +281,7 @@ def test_onnx_parity_of_the_shipped_checkpoints(name, real_windows, tmp_path):
     from snakeop.operator.export import export_onnx
 
     ck = load_checkpoint(SHIPPED / name, spec=SPEC)
-    assert ck.kind == ("recurrent" if name == "recurrent" else "operator")
+    assert ck.kind == ("recurrent" if name.startswith("recurrent") else "operator")
     path = export_onnx(ck, tmp_path / f"{name}.onnx")
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     (inp,) = sess.get_inputs()
@@ -290,12 +290,12 @@ def test_onnx_parity_of_the_shipped_checkpoints(name, real_windows, tmp_path):
         ref = ck.model.eval()(torch.from_numpy(real_windows)).numpy()
     # the operator outputs fields on its grid, the recurrent baseline per joint
     n_out = SPEC.n_joints if ck.kind == "recurrent" else ck.config.n_s
-    assert got.shape == ref.shape == (len(real_windows), 3, n_out)
+    assert got.shape == ref.shape == (len(real_windows), 4 if "steer" in name else 3, n_out)
     assert np.abs(ref).max() > 1e-3  # a trained net's corrections, not a dead output
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["gano_w24", "gano_w48"])
+@pytest.mark.parametrize("name", ["gano_w24", "gano_w48", "gano_w48_steer"])
 def test_onnx_streaming_parity_of_the_shipped_operators(name, real_windows, tmp_path):
     pytest.importorskip("onnxruntime")
     import onnxruntime as ort

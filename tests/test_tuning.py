@@ -116,6 +116,8 @@ def test_every_registry_factory_defaults_to_the_shipped_nominal(name):
     a = _asset()
     ctrl = make_controller(name, **CHEAP.get(name, {}))
     scene = build_scene(SceneParams(fixture="straight", clearance=1.6, length_m=1.5)) if REGISTRY[name].privileged else None
+    if scene is not None:  # the loop's order for a privileged controller: the plant, then the reset
+        ctrl.attach(Rig(scene))
     ctrl.reset(SceneInfo(spec=SPEC, privileged=scene))
     p = ctrl.gait.params
     assert (p.amplitude_rad, p.omega_rad_s, p.phase_lag_rad) == (a["amplitude_rad"], a["omega_rad_s"],

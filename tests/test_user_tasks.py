@@ -23,9 +23,9 @@ def test_every_controller_corrects_the_nominal_it_is_given(name):
     scene = build_scene(SceneParams(fixture="straight", clearance=1.6, length_m=1.5))
     rig = Rig(scene, seed=0)
     obs = rig.reset(seed=0)
-    ctrl.reset(SceneInfo(spec=scene.snake, privileged=scene if REGISTRY[name].privileged else None))
-    if REGISTRY[name].privileged:
+    if REGISTRY[name].privileged:  # the loop's order: the plant first, then the reset
         ctrl.attach(rig)
+    ctrl.reset(SceneInfo(spec=scene.snake, privileged=scene if REGISTRY[name].privileged else None))
     assert ctrl.gait.params is GAIT and ctrl.info.nominal is GAIT
     for _ in range(3):
         cmd = ctrl.step(obs)

@@ -65,15 +65,34 @@ class CorrectionBounds:
 
 class OutputScaling:
     """For a model config with ``max_delta_amplitude_rad``, ``max_delta_phase_rad`` and
-    ``max_delta_impedance`` fields: its output scaling as a triple and as the bounds object."""
+    ``max_delta_impedance`` fields (and optionally ``steer`` with ``max_head_offset_rad``):
+    its output scaling per output channel and as the bounds object.
+
+    A steering model (``steer`` True) has a fourth output channel, the curvature offset
+    field b(s) (rad per joint) whose head value is the travelling offset b_0
+    (`snakeop.serpenoid.steering`); its scale is ``max_head_offset_rad``.
+    """
 
     @property
-    def bounds(self) -> tuple[float, float, float]:
-        """(ΔA max rad, Δφ max rad, Δk max)."""
-        return (float(self.max_delta_amplitude_rad), float(self.max_delta_phase_rad),  # type: ignore[attr-defined]
-                float(self.max_delta_impedance))  # type: ignore[attr-defined]
+    def steers(self) -> bool:
+        """True when the model has the curvature-offset channel (a fourth output)."""
+        return bool(getattr(self, "steer", False))
+
+    @property
+    def bounds(self) -> tuple[float, ...]:
+        """(ΔA max rad, Δφ max rad, Δk max) and, for a steering model, b max (rad)."""
+        b = (float(self.max_delta_amplitude_rad), float(self.max_delta_phase_rad),  # type: ignore[attr-defined]
+             float(self.max_delta_impedance))  # type: ignore[attr-defined]
+        return b + (float(self.max_head_offset_rad),) if self.steers else b  # type: ignore[attr-defined]
+
+    @property
+    def n_outputs(self) -> int:
+        """Output channels: 3, or 4 with the curvature-offset channel."""
+        return 4 if self.steers else 3
 
     def correction_bounds(self) -> CorrectionBounds:
         """The output scaling as the pipeline's bounds object (rate limits: the defaults)."""
-        a, p, k = self.bounds
+        a, p, k = self.bounds[:3]
+        if self.steers:
+            return CorrectionBounds(amp_rad=a, phase_rad=p, impedance=k, head_offset_rad=self.bounds[3])
         return CorrectionBounds(amp_rad=a, phase_rad=p, impedance=k)

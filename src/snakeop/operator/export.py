@@ -1,8 +1,8 @@
 """ONNX export of the operator (and the recurrent baseline), verified against torch.
 
 The default exported graph is the full-window forward: input ``field`` (B, C, S, T)
-float32, output ``correction`` (B, 3, S) for the operator or (B, 3, n_joints) for the
-recurrent baseline. ``streaming=True`` (operator only) exports one tick instead:
+float32, output ``correction`` (B, K, S) for the operator or (B, K, n_joints) for the
+recurrent baseline (K = 3, or 4 with the steering channel). ``streaming=True`` (operator only) exports one tick instead:
 inputs ``column`` (1, C, S) and the temporal state ``state0..`` (see
 `GaitOperator.init_state`), outputs ``correction`` and ``state0_out..``.
 

@@ -13,7 +13,9 @@ Data flow for a field window x of shape (B, C, S, T):
 3. ``n_layers`` operator layers h ← σ(W h + K h): W a pointwise residual path, K the
    spectral integral kernel along s (`SpectralConv`).
 4. Q: pointwise projection (linear, σ, linear) to three channels, smoothly bounded as
-   ``bound · tanh(·)``: ΔA (rad), Δφ (rad), Δk (dimensionless impedance correction).
+   ``bound · tanh(·)``: ΔA (rad), Δφ (rad), Δk (dimensionless impedance correction);
+   a steering operator (``steer=True``) has a fourth, the curvature offset field b(s)
+   (rad per joint) whose value at the head joint is the travelling offset b_0.
    Q starts with a zero hidden layer, so an untrained operator outputs exactly zero:
    the pure serpenoid.
 
@@ -42,6 +44,8 @@ from snakeop.core.errors import check_int
 
 __all__ = [
     "OUTPUT_CHANNELS",
+    "STEER_CHANNEL",
+    "output_channels",
     "OperatorConfig",
     "spectral_basis",
     "SpectralConv",
@@ -52,6 +56,14 @@ __all__ = [
 ]
 
 OUTPUT_CHANNELS: tuple[str, ...] = ("delta_amplitude_rad", "delta_phase_rad", "delta_impedance")
+#: The fourth output channel of a steering model (``steer=True``): the curvature offset field
+#: b(s) (rad per joint); its value at joint 0 is the travelling head offset b_0.
+STEER_CHANNEL = "head_offset_rad"
+
+
+def output_channels(config) -> tuple[str, ...]:
+    """The output channel names of a model config (`OperatorConfig` or `RecurrentConfig`)."""
+    return OUTPUT_CHANNELS + ((STEER_CHANNEL,) if config.steers else ())
 
 
 @dataclass(frozen=True)
@@ -74,6 +86,8 @@ class OperatorConfig(OutputScaling):
         max_delta_amplitude_rad: bound on ΔA (rad).
         max_delta_phase_rad: bound on Δφ (rad).
         max_delta_impedance: bound on Δk (dimensionless).
+        steer: add the curvature-offset channel b(s) (a fourth output, `STEER_CHANNEL`).
+        max_head_offset_rad: bound on b (rad per joint; used when ``steer``).
     """
 
     n_channels: int = N_CHANNELS
@@ -91,6 +105,8 @@ class OperatorConfig(OutputScaling):
     max_delta_amplitude_rad: float = CorrectionBounds().amp_rad
     max_delta_phase_rad: float = CorrectionBounds().phase_rad
     max_delta_impedance: float = CorrectionBounds().impedance
+    steer: bool = False
+    max_head_offset_rad: float = CorrectionBounds().head_offset_rad
 
     def __post_init__(self) -> None:
         check_int("n_channels", self.n_channels, 1, 1024)
@@ -115,7 +131,9 @@ class OperatorConfig(OutputScaling):
             )
         if self.activation not in ("silu", "gelu"):
             raise ValueError(f"activation={self.activation!r} must be 'silu' or 'gelu'")
-        for name in ("max_delta_amplitude_rad", "max_delta_phase_rad", "max_delta_impedance"):
+        if not isinstance(self.steer, bool):
+            raise ValueError(f"steer={self.steer!r} must be true or false")
+        for name in ("max_delta_amplitude_rad", "max_delta_phase_rad", "max_delta_impedance", "max_head_offset_rad"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not (0 < v <= 10) or not math.isfinite(v):
                 raise ValueError(f"{name}={v!r} must be a number in (0, 10]")
@@ -290,7 +308,7 @@ class CausalTemporalEncoder(nn.Module):
 
 
 class GaitOperator(nn.Module):
-    """The operator G_θ: field window (B, C, S, T) → bounded correction field (B, 3, S)."""
+    """The operator G_θ: field window (B, C, S, T) → bounded correction field (B, K, S), K = 3 or 4 (steering)."""
 
     def __init__(self, config: OperatorConfig) -> None:
         super().__init__()
@@ -305,7 +323,7 @@ class GaitOperator(nn.Module):
         self.spectral = nn.ModuleList(SpectralConv(c.width, c.n_modes, c.n_s) for _ in range(c.n_layers))
         self.pointwise = nn.ModuleList(nn.Linear(c.width, c.width) for _ in range(c.n_layers))
         self.proj1 = nn.Linear(c.width, c.projection_width)
-        self.proj2 = nn.Linear(c.projection_width, len(OUTPUT_CHANNELS))
+        self.proj2 = nn.Linear(c.projection_width, c.n_outputs)
         # Exact zero output at initialisation (pure serpenoid): Q's hidden layer starts at
         # zero, σ(0) = 0 for SiLU and GELU, and the last bias is zero. The last weight
         # stays random, so each output channel receives its own gradient from the first
@@ -327,15 +345,15 @@ class GaitOperator(nn.Module):
         return self.proj2(self.act(self.proj1(h)))
 
     def head(self, feat: torch.Tensor) -> torch.Tensor:
-        """Spatial part: per-point temporal features (B, S, F) → corrections (B, 3, S)."""
+        """Spatial part: per-point temporal features (B, S, F) → corrections (B, K, S)."""
         return (torch.tanh(self._pre_bound(feat)) * self.bounds).transpose(1, 2)
 
     def raw(self, x: torch.Tensor) -> torch.Tensor:
-        """Pre-saturation outputs (B, 3, S): u = bounds · tanh(raw), for saturation diagnostics."""
+        """Pre-saturation outputs (B, K, S): u = bounds · tanh(raw), for saturation diagnostics."""
         return self._pre_bound(self._features(x)).transpose(1, 2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Args: x (B, C, S, T) field window, newest tick last. Returns (B, 3, S)."""
+        """Args: x (B, C, S, T) field window, newest tick last. Returns (B, K, S)."""
         if x.dim() != 4 or x.shape[1] != self.config.n_channels:
             raise ValueError(f"x must be (B, {self.config.n_channels}, S, T), got {tuple(x.shape)}")
         return self.head(self._features(x))
@@ -347,7 +365,7 @@ class GaitOperator(nn.Module):
         return self.temporal.init_state(batch * n_s, dtype=p.dtype, device=p.device)
 
     def step(self, x_t: torch.Tensor, state: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """Streaming tick: newest column x_t (B, C, S) → (u (B, 3, S), new state).
+        """Streaming tick: newest column x_t (B, C, S) → (u (B, K, S), new state).
 
         After ``window`` or more ticks from `init_state`, u equals `forward` of the
         last ``window`` columns exactly (the receptive field fits in the window).

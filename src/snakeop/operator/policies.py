@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from snakeop.control.pipeline import GaitPipeline
+from snakeop.control.steering import STEERING_SLIP_FACTOR, SteeringPolicy
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.contract import Corrections, Observation, SceneInfo
 from snakeop.core.errors import SpecError
@@ -108,6 +109,7 @@ class FieldPolicy:
         self.runtime = OperatorRuntime(ckpt, backend=backend)
         cfg = self.runtime.config
         self.bounds: CorrectionBounds = cfg.correction_bounds()
+        self.steers = cfg.steers
         cal_path = self.checkpoint / "calibration.json"
         cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
         self.fields = FieldBuilder(spec, cal, n_s=cfg.n_s, window=cfg.window)
@@ -129,10 +131,13 @@ class FieldPolicy:
             col[self._drop] = 0.0
         t1 = time.perf_counter()
         u = self.runtime.step(col)
-        self.last_field = u  # the output field (3, n_s) of this call (the runtime's buffer: copy to keep)
+        self.last_field = u  # the output field (K, n_s) of this call (the runtime's buffer: copy to keep)
         uj = self.runtime.at_joints(u)
         t2 = time.perf_counter()
-        return Corrections(uj[0].copy(), uj[1].copy(), uj[2].copy(), timing={"field": t1 - t0, "inference": t2 - t1})
+        # a steering checkpoint's fourth channel: b(s) sampled at joint 0 is the head offset b_0
+        b0 = float(uj[3, 0]) if self.steers else None
+        return Corrections(uj[0].copy(), uj[1].copy(), uj[2].copy(), head_offset_rad=b0,
+                           timing={"field": t1 - t0, "inference": t2 - t1})
 
     def get_state(self) -> dict:
         # the network weights are shared (immutable); the streaming buffers are copied
@@ -152,11 +157,19 @@ def student_policy(checkpoint: str | Path, spec: SnakeSpec) -> FieldPolicy:
     return FieldPolicy(checkpoint, kind="operator", spec=spec, name="student")
 
 
+def _pipeline_kw(pol: FieldPolicy, kw: dict) -> dict:
+    """A steering checkpoint's bend travels with the steering baseline's slip factor (the
+    speed estimate it was trained with), unless the caller sets one."""
+    if pol.steers:
+        kw = {"slip_factor": STEERING_SLIP_FACTOR} | kw
+    return kw
+
+
 def _gano_factory(name: str, ckpt: str, ablation: str = "none"):
     def make(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "fast", **kw) -> GaitPipeline:
         pol = FieldPolicy(checkpoint or asset_checkpoint(ckpt), kind="operator", spec=spec, backend=backend,
                           ablation=ablation, name=name)
-        return GaitPipeline(pol, name=name, **kw)
+        return GaitPipeline(pol, name=name, **_pipeline_kw(pol, kw))
 
     make.__doc__ = f"{name}: the operator from {ckpt} behind the shared pipeline (ablation {ablation!r})."
     return make
@@ -173,6 +186,8 @@ gano_median = _gano_factory("gano_median", "gano_w48_median")
 gano_boundary = _gano_factory("gano_boundary", "gano_w48_boundary")
 # ... and after a fifth, driven by gano_boundary
 gano_boundary2 = _gano_factory("gano_boundary2", "gano_w48_boundary2")
+# with the curvature channel b(s) (a fourth output), steering DAgger from gano_boundary
+gano_steer = _gano_factory("gano_steer", "gano_w48_steer")
 # the paper's ablations: networks retrained without the channel (and fed without it)
 gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48_no_pressure", "no_pressure")
 gano_no_current = _gano_factory("gano_no_current", "gano_w48_no_current", "no_current")
@@ -183,6 +198,42 @@ gano_masked_no_pressure = _gano_factory("gano_masked_no_pressure", "gano_w48", "
 gano_masked_no_current = _gano_factory("gano_masked_no_current", "gano_w48", "no_current")
 gano_masked_no_inertial = _gano_factory("gano_masked_no_inertial", "gano_w48", "no_inertial")
 gano_masked_angles_only = _gano_factory("gano_masked_angles_only", "gano_w48", "angles_only")
+
+
+class WithSteeringRule:
+    """A learned policy's ΔA/Δφ/Δk with the steering baseline's rule setting b_0 (an ablation:
+    the same corrections, the curvature channel by the stated rule instead of learned)."""
+
+    privileged = False
+
+    def __init__(self, learned: FieldPolicy, rule, name: str) -> None:
+        self.learned, self.rule, self.name = learned, rule, name
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
+        self.learned.reset(info, seed=seed)
+        self.rule.reset(info, seed=seed)
+
+    def __call__(self, obs: Observation) -> Corrections:
+        c = self.learned(obs)
+        c.head_offset_rad = self.rule(obs).head_offset_rad
+        return c
+
+    def get_state(self) -> dict:
+        return {"learned": self.learned.get_state(), "rule": self.rule.get_state()}
+
+    def set_state(self, state: dict) -> None:
+        self.learned.set_state(state["learned"])
+        self.rule.set_state(state["rule"])
+
+
+def gano_rule_steering(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "fast",
+                       **kw) -> GaitPipeline:
+    """gano_boundary's corrections with the steering baseline's b_0 rule (its tuned gains and slip factor)."""
+    name = "gano_rule_steering"
+    pol = FieldPolicy(checkpoint or asset_checkpoint("gano_w48_boundary"), kind="operator", spec=spec,
+                      backend=backend, name=name)
+    kw = {"slip_factor": STEERING_SLIP_FACTOR} | kw
+    return GaitPipeline(WithSteeringRule(pol, SteeringPolicy(), name), name=name, **kw)
 
 
 def recurrent(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "torch",
@@ -198,7 +249,7 @@ def _recurrent_factory(name: str, ckpt: str, data: str):
              **kw) -> GaitPipeline:
         pol = FieldPolicy(checkpoint or asset_checkpoint(ckpt), kind="recurrent", spec=spec, backend=backend,
                           name=name)
-        return GaitPipeline(pol, name=name, **kw)
+        return GaitPipeline(pol, name=name, **_pipeline_kw(pol, kw))
 
     make.__doc__ = f"{name}: the recurrent baseline from {ckpt}, trained on the same data as {data}."
     return make
@@ -206,3 +257,4 @@ def _recurrent_factory(name: str, ckpt: str, data: str):
 
 recurrent_boundary = _recurrent_factory("recurrent_boundary", "recurrent_boundary", "gano_boundary")
 recurrent_boundary2 = _recurrent_factory("recurrent_boundary2", "recurrent_boundary2", "gano_boundary2")
+recurrent_steer = _recurrent_factory("recurrent_steer", "recurrent_steer", "gano_steer")

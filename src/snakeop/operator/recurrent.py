@@ -37,8 +37,9 @@ class RecurrentConfig(OutputScaling):
 
     Attributes:
         n_channels: field channels C. n_s: grid points S. window: ticks T per sample.
-        n_joints: joints (outputs are 3 × n_joints). hidden: GRU width. n_layers: GRU layers.
+        n_joints: joints (outputs are K × n_joints). hidden: GRU width. n_layers: GRU layers.
         max_delta_*: output bounds, as in `OperatorConfig`.
+        steer, max_head_offset_rad: the curvature-offset output channel, as in `OperatorConfig`.
     """
 
     n_channels: int = N_CHANNELS
@@ -50,12 +51,16 @@ class RecurrentConfig(OutputScaling):
     max_delta_amplitude_rad: float = CorrectionBounds().amp_rad
     max_delta_phase_rad: float = CorrectionBounds().phase_rad
     max_delta_impedance: float = CorrectionBounds().impedance
+    steer: bool = False
+    max_head_offset_rad: float = CorrectionBounds().head_offset_rad
 
     def __post_init__(self) -> None:
         for name, lo, hi in (("n_channels", 1, 1024), ("n_s", 4, 4096), ("window", 1, 10_000),
                              ("n_joints", 1, 1024), ("hidden", 1, 4096), ("n_layers", 1, 16)):
             check_int(name, getattr(self, name), lo, hi)
-        for name in ("max_delta_amplitude_rad", "max_delta_phase_rad", "max_delta_impedance"):
+        if not isinstance(self.steer, bool):
+            raise ValueError(f"steer={self.steer!r} must be true or false")
+        for name in ("max_delta_amplitude_rad", "max_delta_phase_rad", "max_delta_impedance", "max_head_offset_rad"):
             check_range(name, getattr(self, name), 0.0, 10.0, lo_open=True)
 
 
@@ -68,7 +73,7 @@ class RecurrentConfig(OutputScaling):
 
 
 class RecurrentPolicy(nn.Module):
-    """GRU policy: window (B, C, S, T) → corrections at the joints (B, 3, n_joints)."""
+    """GRU policy: window (B, C, S, T) → corrections at the joints (B, K, n_joints), K = 3 or 4."""
 
     def __init__(self, config: RecurrentConfig) -> None:
         super().__init__()
@@ -77,17 +82,17 @@ class RecurrentPolicy(nn.Module):
         self.config = config
         c = config
         self.gru = nn.GRU(c.n_channels * c.n_s, c.hidden, num_layers=c.n_layers, batch_first=True)
-        self.head = nn.Linear(c.hidden, 3 * c.n_joints)
+        self.head = nn.Linear(c.hidden, c.n_outputs * c.n_joints)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
         self.register_buffer("bounds", torch.tensor(c.bounds, dtype=torch.float32), persistent=False)
 
     def _out(self, h_last: torch.Tensor) -> torch.Tensor:
-        z = self.head(h_last).reshape(-1, 3, self.config.n_joints)
+        z = self.head(h_last).reshape(-1, self.config.n_outputs, self.config.n_joints)
         return torch.tanh(z) * self.bounds[None, :, None]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Args: x (B, C, S, T), run from a zero hidden state. Returns (B, 3, n_joints)."""
+        """Args: x (B, C, S, T), run from a zero hidden state. Returns (B, K, n_joints)."""
         c = self.config
         if x.dim() != 4 or x.shape[1] != c.n_channels or x.shape[2] != c.n_s:
             raise ValueError(f"x must be (B, {c.n_channels}, {c.n_s}, T), got {tuple(x.shape)}")
@@ -101,6 +106,6 @@ class RecurrentPolicy(nn.Module):
         return torch.zeros(self.config.n_layers, batch, self.config.hidden, dtype=p.dtype, device=p.device)
 
     def step(self, x_t: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Streaming tick with carried hidden state: x_t (B, C, S) → (u (B, 3, n_joints), h)."""
+        """Streaming tick with carried hidden state: x_t (B, C, S) → (u (B, K, n_joints), h)."""
         y, h = self.gru(x_t.reshape(x_t.shape[0], 1, -1), h)
         return self._out(y[:, -1]), h

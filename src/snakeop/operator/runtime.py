@@ -137,7 +137,7 @@ class FastOperator:
         self.ptr = 0
 
     def step(self, column: np.ndarray) -> np.ndarray:
-        """Streaming tick: newest field column (C, S) → correction field (3, S) float32."""
+        """Streaming tick: newest field column (C, S) → correction field (K, S) float32."""
         h = np.asarray(column, np.float32).T  # (S, C)
         t = self.ptr
         act = self.act
@@ -166,12 +166,12 @@ class FastOperator:
         return x[:, -1, :]
 
     def infer(self, window: np.ndarray) -> np.ndarray:
-        """Full window (C, S, T) → correction field (3, S) float32 (stateless)."""
+        """Full window (C, S, T) → correction field (K, S) float32 (stateless)."""
         return self.head(self.temporal_window(window))
 
     # ---- spatial part ---------------------------------------------------------------------
     def head(self, feat: np.ndarray) -> np.ndarray:
-        """Per-point features (S, F) → bounded corrections (3, S)."""
+        """Per-point features (S, F) → bounded corrections (K, S)."""
         with np.errstate(over="ignore"):
             return self._head(feat)
 
@@ -231,10 +231,11 @@ class OperatorRuntime:
         torch.set_num_threads(n_threads)
         self.model = ckpt.model.eval().float()
         self.n_out = cfg.n_s if self.kind == "operator" else cfg.n_joints
-        self._out = np.zeros((3, self.n_out), np.float32)
+        self.n_outputs = cfg.n_outputs
+        self._out = np.zeros((cfg.n_outputs, self.n_out), np.float32)
         self._joints = grid_to_joints(cfg.n_s, len(ckpt.joint_names)).astype(np.float32)
         if self.kind == "operator":
-            self._joint_out = np.zeros((3, len(ckpt.joint_names)), np.float32)
+            self._joint_out = np.zeros((cfg.n_outputs, len(ckpt.joint_names)), np.float32)
         if backend == "fast":
             if self.kind != "operator":
                 raise ValueError("backend='fast' supports the operator only (kind='operator')")
@@ -275,7 +276,7 @@ class OperatorRuntime:
             self._ort_state = [s.numpy().copy() for s in self.model.init_state(1)]
 
     def infer(self, window: np.ndarray) -> np.ndarray:
-        """One full field window (C, S, T) → corrections (3, S) (operator) or (3, n_joints).
+        """One full field window (C, S, T) → corrections (K, S) (operator) or (K, n_joints), K = 3 or 4.
 
         Returns a preallocated array overwritten by the next call.
         """
@@ -314,7 +315,7 @@ class OperatorRuntime:
         return self.infer(self._ring[:, :, self._rpos:self._rpos + t])
 
     def at_joints(self, u: np.ndarray) -> np.ndarray:
-        """Sample a correction field (3, S) at the joints → (3, n_joints) (identity for the recurrent kind)."""
+        """Sample a correction field (K, S) at the joints → (K, n_joints) (identity for the recurrent kind)."""
         if self.kind != "operator":
             return u
         np.matmul(u, self._joints.T, out=self._joint_out)

@@ -79,12 +79,16 @@ class OperatorDataset:
 
     Attributes:
         X: (N, C, S, T) float32 field windows (newest tick last).
-        U: (N, 3, S) float32 teacher target fields (ΔA rad, Δφ rad, Δk).
+        U: (N, K, S) float32 teacher target fields (ΔA rad, Δφ rad, Δk and, K = 4, the
+            curvature offset b rad of a steering model).
         context: per-sample arrays (N,), e.g. `CONTEXT_KEYS` (fixture id, clearance,
             friction, bend radius, payload offset, scene id).
         weights: optional (N,) non-negative sample weights.
         aux: optional per-sample arrays for surrogates, e.g. ``progress_sensitivity``
             (N, 3, S) = ∂progress/∂u at u*.
+        channel_mask: optional (N, K) 0/1: which channels of each sample carry a label
+            (a steering label without ΔA/Δφ/Δk, or a correction label without b); the
+            loss and the validation metrics skip the unlabelled ones. None: all labelled.
     """
 
     X: np.ndarray
@@ -92,6 +96,7 @@ class OperatorDataset:
     context: dict[str, np.ndarray] = field(default_factory=dict)
     weights: np.ndarray | None = None
     aux: dict[str, np.ndarray] = field(default_factory=dict)
+    channel_mask: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.X = np.ascontiguousarray(self.X, dtype=np.float32)
@@ -99,8 +104,8 @@ class OperatorDataset:
         if self.X.ndim != 4:
             raise ValueError(f"X must be (N, C, S, T), got shape {self.X.shape}")
         n, _, s, _ = self.X.shape
-        if self.U.shape != (n, 3, s):
-            raise ValueError(f"U must be (N, 3, S) = {(n, 3, s)}, got {self.U.shape}")
+        if self.U.ndim != 3 or self.U.shape[0] != n or self.U.shape[1] not in (3, 4) or self.U.shape[2] != s:
+            raise ValueError(f"U must be (N, K, S) with K 3 or 4, N = {n}, S = {s}, got {self.U.shape}")
         if not np.all(np.isfinite(self.X)) or not np.all(np.isfinite(self.U)):
             raise ValueError("X and U must be finite (fields mark missing samples by masks, not NaN)")
         ctx = {}
@@ -122,6 +127,33 @@ class OperatorDataset:
                 raise ValueError(f"aux[{k!r}] must be finite with leading dimension {n}")
             aux[k] = v
         self.aux = aux
+        if self.channel_mask is not None:
+            m = np.asarray(self.channel_mask, dtype=np.float32)
+            if m.shape != self.U.shape[:2] or not np.all((m == 0) | (m == 1)):
+                raise ValueError(f"channel_mask must be 0/1 of shape {self.U.shape[:2]}, got {m.shape}")
+            self.channel_mask = m
+
+    @property
+    def n_outputs(self) -> int:
+        """Target channels K (3, or 4 with the curvature offset)."""
+        return int(self.U.shape[1])
+
+    def mask(self) -> np.ndarray:
+        """The (N, K) channel mask (ones where none was given)."""
+        return np.ones(self.U.shape[:2], np.float32) if self.channel_mask is None else self.channel_mask
+
+    def with_outputs(self, k: int) -> "OperatorDataset":
+        """The same samples with K = ``k`` target channels: a missing curvature channel is
+        added unlabelled (mask 0), an extra one dropped."""
+        if k == self.n_outputs:
+            return self
+        if k not in (3, 4):
+            raise ValueError(f"k={k!r} must be 3 or 4")
+        if k == 3:
+            return OperatorDataset(self.X, self.U[:, :3], self.context, self.weights, self.aux, self.mask()[:, :3])
+        u = np.concatenate([self.U, np.zeros_like(self.U[:, :1])], axis=1)
+        m = np.concatenate([self.mask(), np.zeros((len(self), 1), np.float32)], axis=1)
+        return OperatorDataset(self.X, u, self.context, self.weights, self.aux, m)
 
     def __len__(self) -> int:
         return self.X.shape[0]
@@ -130,13 +162,16 @@ class OperatorDataset:
         """The samples ``idx`` (a new dataset)."""
         return OperatorDataset(self.X[idx], self.U[idx], {k: v[idx] for k, v in self.context.items()},
                                None if self.weights is None else self.weights[idx],
-                               {k: v[idx] for k, v in self.aux.items()})
+                               {k: v[idx] for k, v in self.aux.items()},
+                               None if self.channel_mask is None else self.channel_mask[idx])
 
     def save(self, path: str | Path) -> Path:
         """Write as a compressed .npz (no pickled objects)."""
         arrays = {"X": self.X, "U": self.U}
         if self.weights is not None:
             arrays["weights"] = self.weights
+        if self.channel_mask is not None:
+            arrays["channel_mask"] = self.channel_mask
         for k, v in self.context.items():
             if v.dtype == object:
                 raise ValueError(f"context[{k!r}] has dtype object: use numbers or fixed-width strings")
@@ -157,13 +192,15 @@ class OperatorDataset:
         if "X" not in d or "U" not in d:
             raise ValueError(f"dataset {path} lacks X or U")
         return cls(d["X"], d["U"], {k[9:]: v for k, v in d.items() if k.startswith("context__")},
-                   d.get("weights"), {k[5:]: v for k, v in d.items() if k.startswith("aux__")})
+                   d.get("weights"), {k[5:]: v for k, v in d.items() if k.startswith("aux__")},
+                   d.get("channel_mask"))
 
 
 def merge_training_sets(*datasets: OperatorDataset) -> OperatorDataset:
     """Concatenate in-memory training sets (e.g. DAgger rounds); context and aux keys must agree.
 
-    Missing weights count as 1.
+    Missing weights count as 1. Sets with and without the curvature channel merge to K = 4,
+    the channel unlabelled (mask 0) where a set has none.
     """
     if not datasets:
         raise ValueError("merge_training_sets needs at least one dataset")
@@ -176,6 +213,9 @@ def merge_training_sets(*datasets: OperatorDataset) -> OperatorDataset:
         if set(d.aux) != set(first.aux):
             raise ValueError(f"dataset {i} aux keys {sorted(d.aux)} differ from {sorted(first.aux)}")
     any_w = any(d.weights is not None for d in datasets)
+    k = max(d.n_outputs for d in datasets)
+    any_m = (k == 4 and any(d.n_outputs == 3 for d in datasets)) or any(d.channel_mask is not None for d in datasets)
+    datasets = tuple(d.with_outputs(k) for d in datasets)
     return OperatorDataset(
         np.concatenate([d.X for d in datasets]),
         np.concatenate([d.U for d in datasets]),
@@ -183,6 +223,7 @@ def merge_training_sets(*datasets: OperatorDataset) -> OperatorDataset:
         np.concatenate([d.weights if d.weights is not None else np.ones(len(d), np.float32) for d in datasets])
         if any_w else None,
         {k: np.concatenate([d.aux[k] for d in datasets]) for k in first.aux},
+        np.concatenate([d.mask() for d in datasets]) if any_m else None,
     )
 
 
@@ -367,7 +408,8 @@ def linear_sensitivity(key: str, sign: float) -> Surrogate:
 
     def term(u: torch.Tensor, target: torch.Tensor, aux: Mapping[str, torch.Tensor]) -> torch.Tensor:
         g = aux[key]
-        return sign * (g * (u - target)).mean(dim=(1, 2))
+        k = g.shape[1]  # the sensitivities cover (ΔA, Δφ, Δk): a curvature channel is not in them
+        return sign * (g * (u[:, :k] - target[:, :k])).mean(dim=(1, 2))
 
     term.aux_key = key  # type: ignore[attr-defined]
     return term
@@ -383,7 +425,7 @@ def default_surrogates(tc: TrainConfig) -> dict[str, tuple[float, Surrogate]]:
 
 
 def roughness(u_n: torch.Tensor, ds: float) -> torch.Tensor:
-    """Per-sample ∫ (∂_s u)² ds averaged over channels: u_n (B, 3, S') on spacing ds → (B,)."""
+    """Per-sample ∫ (∂_s u)² ds averaged over channels: u_n (B, K, S') on spacing ds → (B,)."""
     d = u_n[:, :, 1:] - u_n[:, :, :-1]
     return (d * d).sum(dim=2).mean(dim=1) / ds
 
@@ -398,17 +440,20 @@ def composite_loss(
     aux: Mapping[str, torch.Tensor] | None = None,
     weights: torch.Tensor | None = None,
     surrogates: Mapping[str, tuple[float, Surrogate]] | None = None,
+    mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The Eq. 4 objective for one batch.
 
     Args:
-        u, target: (B, 3, S') prediction and teacher field, physical units.
-        bounds: (3,) output bounds (the terms use u / bounds).
+        u, target: (B, K, S') prediction and teacher field, physical units.
+        bounds: (K,) output bounds (the terms use u / bounds).
         ds: body-coordinate spacing of the S' points.
         tc: the loss weights.
         aux: per-sample surrogate inputs; a surrogate whose ``aux_key`` is absent is off.
         weights: (B,) sample weights.
         surrogates: name → (λ, term); `default_surrogates(tc)` if None.
+        mask: (B, K) 0/1 labelled channels; the fit terms average over the labelled
+            channels of each sample (a sample with none contributes 0). None: all.
 
     Returns:
         (scalar loss, {term: batch value}).
@@ -417,8 +462,14 @@ def composite_loss(
     b = bounds[None, :, None]
     un, tn = u / b, target / b
     err = un - tn
-    sq = (err * err).mean(dim=(1, 2))
-    fit = sq if tc.fit_loss == "mse" else err.abs().mean(dim=(1, 2))
+    if mask is None:
+        sq = (err * err).mean(dim=(1, 2))
+        fit = sq if tc.fit_loss == "mse" else err.abs().mean(dim=(1, 2))
+    else:
+        m = mask[:, :, None]
+        n_lab = (mask.sum(dim=1) * err.shape[2]).clamp_min(1.0)
+        sq = (err * err * m).sum(dim=(1, 2)) / n_lab
+        fit = sq if tc.fit_loss == "mse" else (err.abs() * m).sum(dim=(1, 2)) / n_lab
     per = {"fit": fit, "mse": sq, "rough": roughness(un, ds)}
     total = tc.lambda_fit * per["fit"] + tc.lambda_r * per["rough"]
     for name, (lam, fn) in (default_surrogates(tc) if surrogates is None else surrogates).items():
@@ -489,8 +540,13 @@ def split_by_fixture(context: Mapping[str, np.ndarray], tc: TrainConfig, *, seed
     return np.flatnonzero(~is_val), np.flatnonzero(is_val), [g[0] if len(g) == 1 else g for g in val]
 
 
+#: Per-channel RMSE names of the validation metrics (physical units), in output-channel order.
+RMSE_NAMES = ("rmse_dA", "rmse_dphi", "rmse_dk", "rmse_b")
+
+
 def reference_predictors(U_train: np.ndarray, U_val: np.ndarray, bounds, *, ctx_train: Mapping[str, np.ndarray],
-                         ctx_val: Mapping[str, np.ndarray], w_val: np.ndarray | None = None) -> dict[str, dict]:
+                         ctx_val: Mapping[str, np.ndarray], w_val: np.ndarray | None = None,
+                         mask_train: np.ndarray | None = None, mask_val: np.ndarray | None = None) -> dict[str, dict]:
     """Trivial predictors on the validation windows, scored like the model's ``fit`` term.
 
     * ``zero``: u = 0 (the nominal gait);
@@ -501,12 +557,17 @@ def reference_predictors(U_train: np.ndarray, U_val: np.ndarray, bounds, *, ctx_
       constant mean (counted in ``n_fallback``).
 
     Each entry: ``fit`` = weighted mean over samples of mean((u − u*)/b)² (the model's
-    ``val_fit``), and the per-channel RMSE (physical units) ``rmse_dA``, ``rmse_dphi``, ``rmse_dk``.
+    ``val_fit``), and the per-channel RMSE (physical units) ``rmse_dA``, ``rmse_dphi``, ``rmse_dk``
+    (and ``rmse_b`` with the curvature channel). With channel masks (N, K) the means run
+    over the labelled channels only (a training mean per channel over its labelled samples).
     """
     Ut, Uv = np.asarray(U_train, np.float64), np.asarray(U_val, np.float64)
-    b = np.asarray(bounds, np.float64).reshape(1, 3, 1)
+    k_out = Uv.shape[1]
+    b = np.asarray(bounds, np.float64).reshape(1, k_out, 1)
     w = np.ones(len(Uv)) if w_val is None else np.asarray(w_val, np.float64)
-    mean = Ut.mean(axis=0)
+    mt = np.ones(Ut.shape[:2]) if mask_train is None else np.asarray(mask_train, np.float64)
+    mv = np.ones(Uv.shape[:2]) if mask_val is None else np.asarray(mask_val, np.float64)
+    mean = (Ut * mt[:, :, None]).sum(axis=0) / np.maximum(mt.sum(axis=0), 1.0)[:, None]
     preds = {"zero": np.zeros_like(Uv), "constant_mean": np.broadcast_to(mean, Uv.shape)}
     n_fallback = None
     if all(k in ctx_train and k in ctx_val for k in ("scene_id", "fixture_id", "clearance")):
@@ -514,7 +575,9 @@ def reference_predictors(U_train: np.ndarray, U_val: np.ndarray, bounds, *, ctx_
         scenes = {}
         for sc in sorted(set(st.tolist()), key=repr):
             sel = st == sc
-            scenes[sc] = (ft[sel][0], float(kt[sel][0]), Ut[sel].mean(axis=0))
+            ms = mt[sel]
+            um = (Ut[sel] * ms[:, :, None]).sum(axis=0) / np.maximum(ms.sum(axis=0), 1.0)[:, None]
+            scenes[sc] = (ft[sel][0], float(kt[sel][0]), np.where(ms.sum(axis=0)[:, None] > 0, um, mean))
         nk = np.empty_like(Uv)
         n_fallback = 0
         for i, (f, k) in enumerate(zip(np.asarray(ctx_val["fixture_id"]), np.asarray(ctx_val["clearance"], float))):
@@ -526,11 +589,13 @@ def reference_predictors(U_train: np.ndarray, U_val: np.ndarray, bounds, *, ctx_
                 n_fallback += 1
         preds["nearest_kappa"] = nk
     out = {}
+    n_lab = np.maximum(mv.sum(axis=1) * Uv.shape[2], 1.0)
     for name, u in preds.items():
-        per = (((u - Uv) / b) ** 2).mean(axis=(1, 2))
+        per = ((((u - Uv) / b) ** 2) * mv[:, :, None]).sum(axis=(1, 2)) / n_lab
         rm = ((u - Uv) ** 2).mean(axis=2)
         out[name] = {"fit": float((per * w).sum() / max(w.sum(), 1e-12))} | {
-            nm: float(np.sqrt(rm[:, c].mean())) for c, nm in enumerate(("rmse_dA", "rmse_dphi", "rmse_dk"))}
+            nm: float(np.sqrt((rm[:, c] * mv[:, c]).sum() / max(mv[:, c].sum(), 1.0)))
+            for c, nm in enumerate(RMSE_NAMES[:k_out])}
     if n_fallback is not None:
         out["nearest_kappa"]["n_fallback"] = int(n_fallback)
     return out
@@ -609,8 +674,12 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
     out_dir.mkdir(parents=True, exist_ok=True)
     tr_idx, va_idx, val_groups = split_by_fixture(dataset.context, tc, seed=seed)
     gen = torch.Generator().manual_seed(seed)
+    k_out = int(model.bounds.numel())
+    dataset = dataset.with_outputs(k_out)
     x_all = torch.from_numpy(dataset.X)
     u_all = torch.from_numpy(dataset.U)
+    m_np = dataset.mask()
+    m_all = None if dataset.channel_mask is None else torch.from_numpy(m_np)
     aux_all = {k: torch.from_numpy(v) for k, v in dataset.aux.items()}
     w_all = None if dataset.weights is None else torch.from_numpy(dataset.weights)
     if target_map is not None:  # the recurrent baseline predicts at the joints
@@ -622,13 +691,15 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
         u_all.numpy()[tr_idx], u_all.numpy()[va_idx], bounds.detach().numpy(),
         ctx_train={k: v[tr_idx] for k, v in dataset.context.items()},
         ctx_val={k: v[va_idx] for k, v in dataset.context.items()},
-        w_val=None if dataset.weights is None else dataset.weights[va_idx])
+        w_val=None if dataset.weights is None else dataset.weights[va_idx],
+        mask_train=m_np[tr_idx], mask_val=m_np[va_idx])
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=tc.epochs, eta_min=tc.lr * tc.lr_min_ratio)
 
     def batch(idx: torch.Tensor):
         aux = {k: v[idx] for k, v in aux_all.items()}
-        return x_all[idx], u_all[idx], aux, None if w_all is None else w_all[idx]
+        return (x_all[idx], u_all[idx], aux, None if w_all is None else w_all[idx],
+                None if m_all is None else m_all[idx])
 
     def evaluate(idx: np.ndarray) -> dict[str, float]:
         model.eval()
@@ -637,19 +708,22 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
         with torch.no_grad():
             for start in range(0, len(idx), 1024):
                 ii = torch.from_numpy(idx[start:start + 1024])
-                x, u_t, aux, w = batch(ii)
+                x, u_t, aux, w, m = batch(ii)
                 u = model(x)
-                _, terms = composite_loss(u, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w, surrogates=surrogates)
+                _, terms = composite_loss(u, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w, surrogates=surrogates,
+                                          mask=m)
                 bw = float(len(ii) if w is None else w.sum())
                 for k, v in terms.items():
                     sums[k] = sums.get(k, 0.0) + v * bw
-                rm = ((u - u_t) ** 2).mean(dim=2)  # (B, 3) unweighted
-                for c, nm in enumerate(("rmse_dA", "rmse_dphi", "rmse_dk")):
-                    sums["_" + nm] = sums.get("_" + nm, 0.0) + float(rm[:, c].sum())
+                rm = ((u - u_t) ** 2).mean(dim=2)  # (B, K) unweighted
+                mm = torch.ones_like(rm) if m is None else m
+                for c, nm in enumerate(RMSE_NAMES[:k_out]):
+                    sums["_" + nm] = sums.get("_" + nm, 0.0) + float((rm[:, c] * mm[:, c]).sum())
+                    sums["_n" + nm] = sums.get("_n" + nm, 0.0) + float(mm[:, c].sum())
                 wtot += bw
         out = {k: v / max(wtot, 1e-12) for k, v in sums.items() if not k.startswith("_")}
-        for nm in ("rmse_dA", "rmse_dphi", "rmse_dk"):
-            out[nm] = math.sqrt(sums["_" + nm] / len(idx))
+        for nm in RMSE_NAMES[:k_out]:
+            out[nm] = math.sqrt(sums["_" + nm] / max(sums["_n" + nm], 1.0))
         return out
 
     log_path = out_dir / f"train_log_{kind}.csv"
@@ -668,10 +742,10 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
             sums: dict[str, float] = {}
             nb = 0
             for start in range(0, len(perm), tc.batch_size):
-                x, u_t, aux, w = batch(perm[start:start + tc.batch_size])
+                x, u_t, aux, w, m = batch(perm[start:start + tc.batch_size])
                 x = apply_sensor_dropout(x, tc.dropout_pressure_p, tc.dropout_inertial_p, gen)
                 loss, terms = composite_loss(model(x), u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
-                                             surrogates=surrogates)
+                                             surrogates=surrogates, mask=m)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if tc.grad_clip > 0:
@@ -741,7 +815,8 @@ def train_operator(
     """Train a `GaitOperator` on teacher fields with the Eq. 4 objective.
 
     Args:
-        dataset: fields X (N, C, S, T), targets U (N, 3, S), context with the
+        dataset: fields X (N, C, S, T), targets U (N, K, S) (a 3-channel set trains a
+            steering model with the curvature channel unlabelled), context with the
             ``train.split_by`` keys; C, S, T must match ``config``.
         config: the operator architecture.
         seed: seeds the initialisation, the split, batching and dropout.
@@ -763,11 +838,32 @@ def train_operator(
     _seed_all(seed)
     model = GaitOperator(config)
     if init_from is not None:
-        start = load_checkpoint(init_from, spec=spec, expect_config=config, expect_kind="operator")
-        model.load_state_dict(start.model.state_dict())
+        model.load_state_dict(_initial_state(model, init_from, spec=spec))
     return _fit(model, "operator", dataset, tc, seed=seed, out_dir=Path(out_dir), spec=spec or SnakeSpec(),
                 progress=progress, surrogates=surrogates, target_map=None, ds=1.0 / (config.n_s - 1),
                 data_info=data_info)
+
+
+def _initial_state(model: nn.Module, init_from: str | Path, *, spec: SnakeSpec | None) -> dict:
+    """The weights to fine-tune ``model`` from: the checkpoint's, whose architecture must equal
+    the model's; a steering model may start from the same architecture without the curvature
+    channel (its ΔA/Δφ/Δk rows of the last layer are copied, the new row keeps its initialisation)."""
+    cfg = model.config
+    plain = type(cfg).from_dict(cfg.to_dict() | {"steer": False})
+    start = load_checkpoint(init_from, spec=spec)
+    if start.config != cfg and not (cfg.steers and start.config == plain):
+        raise ValueError(f"checkpoint {init_from} has another architecture than the config "
+                         f"(a steering model may start from the same one without the curvature channel)")
+    state = start.model.state_dict()
+    if start.config == cfg:
+        return state
+    own = model.state_dict()
+    for key, value in own.items():
+        if key in state and state[key].shape != value.shape:  # the last layer: one more output row
+            merged = value.clone()
+            merged[: state[key].shape[0]] = state[key]
+            state[key] = merged
+    return state
 
 
 def train_recurrent(
@@ -781,11 +877,13 @@ def train_recurrent(
     progress: Any = None,
     surrogates: Mapping[str, tuple[float, Surrogate]] | None = None,
     data_info: Mapping[str, Any] | None = None,
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train the recurrent baseline on the same data, split, objective and budget.
 
     Targets (and grid-shaped surrogate sensitivities) are sampled at the joints by
-    linear interpolation; roughness uses the joint spacing.
+    linear interpolation; roughness uses the joint spacing. ``init_from``: a recurrent
+    checkpoint to start from, as in `train_operator`.
     """
     tc = train or TrainConfig()
     spec = spec or SnakeSpec()
@@ -794,6 +892,8 @@ def train_recurrent(
     _check_data(dataset, config.n_channels, config.n_s, config.window)
     _seed_all(seed)
     model = RecurrentPolicy(config)
+    if init_from is not None:
+        model.load_state_dict(_initial_state(model, init_from, spec=spec))
     jm = grid_to_joints(config.n_s, config.n_joints)
     return _fit(model, "recurrent", dataset, tc, seed=seed, out_dir=Path(out_dir), spec=spec, progress=progress,
                 surrogates=surrogates, target_map=jm, ds=1.0 / (config.n_joints + 1), data_info=data_info)

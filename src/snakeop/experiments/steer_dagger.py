@@ -1,0 +1,549 @@
+"""DAgger for the curvature channel: a privileged centreline expert labels b(s), the student drives.
+
+The learned controllers' fourth output channel (``steer=True`` checkpoints) is the
+curvature offset field b(s) of Eq. 3's offsets; its value at joint 0 is the head offset
+b_0 that the gait pipeline carries down the body as it advances
+(`snakeop.serpenoid.steering.TravellingOffset`). Its labels come from an expert that
+knows the passage (declared privileged, never deployed as a learned controller):
+
+    b_i = -g l c(sigma_i + d)
+
+with c the signed centreline curvature (counter-clockwise positive,
+`snakeop.experiments.ceiling.centreline_curvature`) at joint i's true arclength sigma_i
+along the centreline (projected from the rig's link poses), g the expert's gain, l the
+link length and d a look-ahead. That is the steering term of the ceiling search
+(`CeilingGait.offsets`), which makes the elbows of the ceiling table passable. As a policy
+(`CentrelineSteering`) the expert sets only b_0 = b_0(sigma_0) and lets the pipeline carry
+it, exactly as a learned controller must.
+
+Rounds (`run_steer_dagger`):
+
+* round 0: the expert's b_0 drives, the base student (the ΔA/Δφ/Δk checkpoint the
+  steering student starts from) sets the other three channels;
+* round r >= 1: the steering student of round r-1 drives all four channels (on-policy);
+
+in every round each recorded window gets the expert's b(s) on the body grid as its label
+(one label per window: the expert is a function of the true state, so labels are
+counted as windows). The ΔA/Δφ/Δk channels of each window are labelled by the base
+student's own output on that window (distillation): the steering student keeps the
+corrections the base student learned from the teacher and learns b(s) beside them.
+
+Scenes (`steering_scenes`) are drawn from seeds no campaign uses: elbows of the paper's
+fixture, centreline passages with one arc (45-120°, either direction, radius 0.4-0.8 m;
+the held-out passages' 60° and 135° bends and the S-bend stay out), and straight
+passages (label b = 0), κ 1.35-1.9, friction 0.2-0.7.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.control.pipeline import GaitPipeline
+from snakeop.control.steering import STEERING_SLIP_FACTOR
+from snakeop.core.config import ConfigMixin
+from snakeop.core.contract import Corrections, Observation, Policy, SceneInfo
+from snakeop.core.errors import SpecError, check_nonnegative, check_positive
+from snakeop.core.provenance import code_version, write_json_atomic
+from snakeop.core.spec import SnakeSpec
+from snakeop.dynamics.passage import Arc, PassageParams, Straight
+from snakeop.dynamics.rig import Rig
+from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.experiments.ceiling import centreline_curvature
+from snakeop.experiments.parallel import make_backend
+from snakeop.experiments.scenarios import elbow_length_m
+from snakeop.operator.checkpoint import load_checkpoint
+from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix
+from snakeop.operator.policies import FieldPolicy, asset_checkpoint
+from snakeop.operator.model import OperatorConfig
+from snakeop.operator.recurrent import RecurrentConfig, grid_to_joints
+from snakeop.operator.train import OperatorDataset, TrainConfig, train_operator, train_recurrent
+
+__all__ = ["SteerExpertConfig", "CentrelineSteering", "steering_privileged", "gano_steering_privileged", "steering_scenes",
+           "collect_episode", "collect_round", "load_round", "distilled_training_set", "run_steer_dagger",
+           "steer_card"]
+
+
+@dataclass(frozen=True)
+class SteerExpertConfig(ConfigMixin):
+    """The privileged expert's rule b_i = -gain · l · c(sigma_i + lookahead_m).
+
+    Attributes:
+        gain: g (dimensionless, >= 0): the offset per joint is g l times the curvature.
+        lookahead_m: d, how far ahead of each joint the curvature is read (m, >= 0).
+        slip_factor: the pipeline's speed-estimate slip factor the bend travels with
+            (the steering baseline's, `STEERING_SLIP_FACTOR`).
+    """
+
+    # chosen on the steering baseline's training elbows (docs/design.md, "Turning"):
+    # g 1.0 passes 3 of 3 within 37 s with the shipped nominal; 0.8 and 1.2 pass 2
+    gain: float = 1.0
+    lookahead_m: float = 0.0
+    slip_factor: float = STEERING_SLIP_FACTOR
+
+    def __post_init__(self) -> None:
+        check_nonnegative("gain", self.gain)
+        check_nonnegative("lookahead_m", self.lookahead_m)
+        if not (0.0 <= self.slip_factor <= 2.0):
+            raise SpecError(f"slip_factor={self.slip_factor!r} is outside its valid range [0, 2]")
+
+
+class CentrelineSteering:
+    """The expert as a policy (privileged): b_0 from the centreline at the head joint.
+
+    Args:
+        config: the rule.
+        inner: the policy setting ΔA/Δφ/Δk (None: zeros, the nominal wave); its own
+            head offset, if any, is replaced by the expert's.
+    """
+
+    name = "steering_privileged"
+    privileged = True
+
+    def __init__(self, config: SteerExpertConfig = SteerExpertConfig(), inner: Policy | None = None) -> None:
+        self.config = config
+        self.inner = inner
+        self._rig: Rig | None = None
+
+    def attach(self, rig: Rig) -> None:
+        self._rig = rig
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
+        if info.privileged is None or self._rig is None:
+            raise SpecError("steering_privileged needs the scene and the rig (it is privileged)")
+        sp = info.spec
+        self._centre = info.privileged.centreline
+        self._s_tab, self._c_tab = centreline_curvature(self._centre)
+        self._scale = -self.config.gain * sp.link_length_m
+        self._zeros = np.zeros(sp.n_joints)
+        if self.inner is not None:
+            self.inner.reset(SceneInfo(spec=sp, forward_speed_m_s=info.forward_speed_m_s, nominal=info.nominal),
+                             seed=seed)
+
+    def joint_offsets(self) -> np.ndarray:
+        """b_i (rad) of every joint from its true position (joint i is link i+1's front joint)."""
+        xy = self._rig.link_poses()[1:, :2]
+        s, _, _ = self._centre.project(xy)
+        return self._scale * np.interp(s + self.config.lookahead_m, self._s_tab, self._c_tab)
+
+    def __call__(self, obs: Observation) -> Corrections:
+        b0 = float(self.joint_offsets()[0])
+        if self.inner is None:
+            return Corrections(self._zeros, self._zeros, self._zeros, head_offset_rad=b0)
+        c = self.inner(obs)
+        return Corrections(c.amp, c.phase, c.impedance, width_estimate_m=c.width_estimate_m,
+                           head_offset_rad=b0, timing=c.timing)
+
+    def get_state(self) -> dict:
+        return {"inner": None if self.inner is None else self.inner.get_state()}
+
+    def set_state(self, state: dict) -> None:
+        if self.inner is not None:
+            self.inner.set_state(state["inner"])
+
+
+def steering_privileged(spec: SnakeSpec | None = None, *, gain: float = SteerExpertConfig.gain,
+                        lookahead_m: float = 0.0, base: str | Path | None = None, **kw) -> GaitPipeline:
+    """The expert behind the shared pipeline: a privileged reference row.
+
+    ``base``: an operator checkpoint (directory or shipped name) setting ΔA/Δφ/Δk under the
+    expert's b_0 (the DAgger rounds' round-0 driver); None: the nominal wave.
+    """
+    cfg = SteerExpertConfig(gain=float(gain), lookahead_m=float(lookahead_m))
+    kw.setdefault("name", "steering_privileged")
+    kw.setdefault("slip_factor", cfg.slip_factor)
+    inner = None
+    if base is not None:
+        path = Path(base) if (Path(base) / "config.json").exists() else asset_checkpoint(str(base))
+        inner = FieldPolicy(path, kind="operator", spec=spec or SnakeSpec(), name="base")
+    return GaitPipeline(CentrelineSteering(cfg, inner), **kw)
+
+
+def gano_steering_privileged(spec: SnakeSpec | None = None, **kw) -> GaitPipeline:
+    """The round-0 driver as a reference row: the expert's b_0 over gano_boundary's corrections."""
+    kw.setdefault("name", "gano_steering_privileged")
+    return steering_privileged(spec, base="gano_w48_boundary", **kw)
+
+
+# ---- scenes ------------------------------------------------------------------------
+#: Scene seeds of the steering rounds (disjoint from campaigns, tuning and the teacher rounds).
+SCENE_SEED_BASE = 31_000_000
+
+
+def steering_scenes(n: int, seed: int) -> list[SceneParams | PassageParams]:
+    """``n`` scenes for the curvature channel (module docstring): 45 % elbows, 35 % one-arc
+    passages, 20 % straight passages (continuous, blocks or tray walls)."""
+    check_positive("n", n)
+    rng = np.random.default_rng(seed)
+    out: list[SceneParams | PassageParams] = []
+    for i in range(int(n)):
+        sid = SCENE_SEED_BASE + (seed % 1000) * 10_000 + i
+        kappa = float(rng.uniform(1.35, 1.9))
+        mu = float(rng.uniform(0.2, 0.7))
+        u = rng.uniform()
+        if u < 0.45:
+            r = float(rng.choice([0.4, 0.5, 0.6, 0.7, 0.8]))
+            out.append(SceneParams(fixture="elbow", clearance=kappa, friction=mu, bend_radius_m=r,
+                                   length_m=elbow_length_m(1.0, r, 0.15), seed=sid))
+        elif u < 0.8:
+            deg = float(rng.uniform(45.0, 110.0))
+            deg += 10.0 if deg > 55.0 else 0.0  # 45-55° or 65-120°: no bend within 5° of the held-out 60°
+            ang = math.radians(deg) * float(rng.choice([-1.0, 1.0]))
+            r = float(rng.uniform(0.4, 0.8))
+            lead = float(rng.uniform(0.15, 0.4))
+            out.append(PassageParams(pieces=(Straight(lead), Arc(ang, r), Straight(0.3)), clearance=kappa,
+                                     friction=mu, wall="continuous", name=f"steer_arc_{i}", seed=sid))
+        else:
+            fx = str(rng.choice(["straight", "rubble", "tray"]))
+            out.append(SceneParams(fixture=fx, clearance=kappa, friction=mu, length_m=1.0, seed=sid))
+    return out
+
+
+def _fixture_name(p: SceneParams | PassageParams) -> str:
+    return p.fixture if isinstance(p, SceneParams) else "arc"
+
+
+# ---- collection -------------------------------------------------------------------
+class _Recorder:
+    """Wraps a driver pipeline (privileged only to read the labels): records field windows
+    and the expert's b(s) on the body grid every ``every`` ticks once a window is full."""
+
+    privileged = True
+
+    def __init__(self, driver: GaitPipeline, calibration: Calibration, *, n_s: int, window: int, every: int,
+                 expert: SteerExpertConfig) -> None:
+        self.driver = driver
+        self.name = driver.name
+        self.fields: FieldBuilder | None = None
+        self._cal, self._n_s, self._window, self._every = calibration, n_s, window, every
+        self.labeller = CentrelineSteering(expert)
+        self.X: list[np.ndarray] = []
+        self.B: list[np.ndarray] = []
+        self.T: list[float] = []
+
+    def attach(self, rig: Rig) -> None:
+        self.labeller.attach(rig)
+        if self.driver.privileged:
+            self.driver.attach(rig)
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
+        sp = info.spec
+        self.labeller.reset(info, seed=seed)
+        self.driver.reset(info if self.driver.privileged else SceneInfo(spec=sp, forward_speed_m_s=info.forward_speed_m_s),
+                          seed=seed)
+        self.fields = FieldBuilder(sp, self._cal, n_s=self._n_s, window=self._window)
+        self._to_grid = interpolation_matrix((np.arange(sp.n_joints) + 1.0) / (sp.n_joints + 1.0), body_grid(self._n_s))
+        self._n = 0
+
+    def step(self, obs: Observation):
+        self.fields.update(obs)
+        if self._n >= self._window and self._n % self._every == 0:
+            self.X.append(self.fields.window_view().copy())
+            self.B.append((self._to_grid @ self.labeller.joint_offsets()).astype(np.float32))
+            self.T.append(float(obs.t))
+        self._n += 1
+        return self.driver.step(obs)
+
+    def timing(self) -> dict[str, float]:
+        return self.driver.timing()
+
+    @property
+    def supervisor(self):
+        return getattr(self.driver, "supervisor", None)
+
+
+def _driver(kind: str, checkpoint: str, spec: SnakeSpec, expert: SteerExpertConfig) -> GaitPipeline:
+    """round 0 (``kind`` "expert"): the expert's b_0 over the base student's ΔA/Δφ/Δk
+    ("expert_nominal": over the nominal wave); else the steering student's checkpoint of
+    ``kind`` ("operator" or "recurrent") drives."""
+    if kind in ("expert", "expert_nominal"):
+        inner = FieldPolicy(checkpoint, kind="operator", spec=spec, name="base") if kind == "expert" else None
+        return GaitPipeline(CentrelineSteering(expert, inner), name="expert", slip_factor=expert.slip_factor)
+    pol = FieldPolicy(checkpoint, kind=kind, spec=spec, backend="fast" if kind == "operator" else "torch",
+                      name="student")
+    if not pol.steers:
+        raise SpecError(f"checkpoint {checkpoint} has no curvature channel (steer=False): it cannot drive a steering round")
+    return GaitPipeline(pol, name="student", slip_factor=expert.slip_factor)
+
+
+def collect_episode(task: dict[str, Any]) -> dict[str, Any]:
+    """One scene: the driver runs until exit, jam or the time limit; the windows and labels
+    are written to ``task["out"]`` (an .npz, atomically) and a summary returned."""
+    out = Path(task["out"])
+    params = task["scene"]
+    spec = SnakeSpec()
+    expert = SteerExpertConfig.from_dict(task["expert"])
+    ckpt = load_checkpoint(task["field_checkpoint"], spec=spec)
+    cal_path = Path(task["field_checkpoint"]) / "calibration.json"
+    cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
+    rec = _Recorder(_driver(task["driver_kind"], task["driver_checkpoint"], spec, expert), cal,
+                    n_s=ckpt.config.n_s, window=ckpt.config.window, every=int(task["every"]), expert=expert)
+    t0 = time.perf_counter()
+    tr = run_traversal(Rig(build_scene(params), seed=params.seed), rec,
+                       config=LoopConfig(time_limit_s=float(task["time_limit_s"]), log_sensors=False), seed=params.seed)
+    head = tr.log["head_s"]
+    summary = {"scene": params.to_dict(), "fixture": _fixture_name(params), "outcome": tr.meta["outcome"],
+               "progress_m": float(head[-1]), "t_s": float(tr.log["t"][-1]), "n_windows": len(rec.X),
+               "wall_s": time.perf_counter() - t0}
+    n = len(rec.X)
+    arrays = {"X": np.stack(rec.X) if n else np.zeros((0, *rec.fields.shape), np.float32),
+              "B": np.stack(rec.B) if n else np.zeros((0, ckpt.config.n_s), np.float32),
+              "t": np.asarray(rec.T), "summary": np.array(json.dumps(summary))}
+    tmp = out.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(out)
+    return summary
+
+
+def collect_round(out_dir: str | Path, scenes: Sequence[SceneParams | PassageParams], *, driver_kind: str,
+                  driver_checkpoint: str | Path, field_checkpoint: str | Path, expert: SteerExpertConfig,
+                  every: int = 16, time_limit_s: float = 45.0, workers: int = 2, progress: Any = None) -> list[dict]:
+    """Run every scene not yet on disk (resumable: one .npz per scene); returns all summaries."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = []
+    for i, p in enumerate(scenes):
+        f = out / f"scene_{i:05d}.npz"
+        if not f.exists():
+            tasks.append({"out": str(f), "scene": p, "driver_kind": driver_kind, "driver_checkpoint": str(driver_checkpoint),
+                          "field_checkpoint": str(field_checkpoint), "expert": expert.to_dict(), "every": int(every),
+                          "time_limit_s": float(time_limit_s)})
+    if tasks:
+        with make_backend("local", workers=workers) as backend:
+            for _ in backend.map_unordered(collect_episode, tasks, progress=progress):
+                pass
+    return [load_round_summary(f) for f in sorted(out.glob("scene_*.npz")) if not f.name.endswith(".tmp.npz")]
+
+
+def load_round_summary(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(str(z["summary"]))
+
+
+def load_round(directory: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], list[dict]]:
+    """(X (N, C, S, T), B (N, S), context, summaries) of one round's scene files."""
+    xs, bs, ctx, sums = [], [], {"fixture_id": [], "clearance": [], "friction": [], "scene_id": []}, []
+    for f in sorted(Path(directory).glob("scene_*.npz")):
+        if f.name.endswith(".tmp.npz"):
+            continue
+        with np.load(f, allow_pickle=False) as z:
+            s = json.loads(str(z["summary"]))
+            x, b = z["X"], z["B"]
+        sums.append(s)
+        if not len(x):
+            continue
+        xs.append(x)
+        bs.append(b)
+        for k, v in (("fixture_id", s["fixture"]), ("clearance", s["scene"]["clearance"]),
+                     ("friction", s["scene"]["friction"]), ("scene_id", f"{Path(directory).name}/{f.stem}")):
+            ctx[k].extend([v] * len(x))
+    if not xs:
+        raise SpecError(f"no windows in {directory}")
+    return (np.concatenate(xs), np.concatenate(bs),
+            {k: np.asarray(v) for k, v in ctx.items()}, sums)
+
+
+#: How the steering windows' ΔA/Δφ/Δk channels are labelled (`distilled_training_set`).
+CORRECTION_LABELS = ("distil", "zero")
+
+
+def distilled_training_set(round_dirs: Sequence[str | Path], base_checkpoint: str | Path, *,
+                           batch: int = 512, corrections: str = "distil") -> tuple[OperatorDataset, dict]:
+    """All rounds' windows with U = (base student's ΔA, Δφ, Δk on the window, expert b(s)).
+
+    ``corrections`` "zero": ΔA = Δφ = Δk = 0 instead (a student of the curvature channel
+    alone, on the nominal wave).
+
+    ``base_checkpoint`` is an operator or recurrent checkpoint without the curvature
+    channel; the recurrent one's joint outputs are mapped to the grid by least squares
+    through the joint-sampling matrix (its outputs are only ever used at the joints).
+    """
+    base = load_checkpoint(base_checkpoint)
+    if base.config.steers:
+        raise SpecError(f"{base_checkpoint} already has the curvature channel: distil from a plain checkpoint")
+    X, B, ctx, sums = [], [], {}, []
+    for d in round_dirs:
+        x, b, c, s = load_round(d)
+        X.append(x)
+        B.append(b)
+        sums.extend(s)
+        for k, v in c.items():
+            ctx.setdefault(k, []).append(v)
+    X = np.concatenate(X)
+    B = np.concatenate(B)
+    ctx = {k: np.concatenate(v) for k, v in ctx.items()}
+    if corrections not in CORRECTION_LABELS:
+        raise SpecError(f"corrections={corrections!r} must be one of {', '.join(CORRECTION_LABELS)}")
+    model = base.model.eval().float()
+    outs = []
+    with torch.inference_mode():
+        for i in range(0, len(X) if corrections == "distil" else 0, batch):
+            outs.append(model(torch.from_numpy(X[i:i + batch])).numpy())
+    u3 = np.concatenate(outs).astype(np.float64) if outs else np.zeros((len(X), 3, X.shape[2]))
+    if base.kind == "recurrent" and corrections == "distil":
+        jm = grid_to_joints(X.shape[2], u3.shape[2])
+        u3 = u3 @ np.linalg.pinv(jm).T
+    U = np.concatenate([u3.astype(np.float32), B[:, None, :]], axis=1)
+    info = {"n_windows": int(len(X)), "n_labels": int(len(X)), "n_scenes": len(sums),
+            "label_source": "privileged centreline expert (b), "
+                            + ("base student distillation (ΔA, Δφ, Δk)" if corrections == "distil" else "zero (ΔA, Δφ, Δk)"),
+            "base_checkpoint": Path(base_checkpoint).name, "rounds": [Path(d).name for d in round_dirs]}
+    return OperatorDataset(X, U, ctx), info
+
+
+def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurrent: str | Path | None = None,
+                     rounds: int = 2, scenes_per_round: Sequence[int] = (80, 60), seed: int = 20261216,
+                     expert: SteerExpertConfig = SteerExpertConfig(), every: int = 16, time_limit_s: float = 45.0,
+                     epochs: int = 20, refine_epochs: int | None = None, workers: int = 2,
+                     corrections: str = "distil", progress: Any = None) -> dict:
+    """The whole loop (module docstring), resumable: finished scene files and trained rounds are kept.
+
+    Writes ``out/round<r>/`` (scene files), ``out/train<r>/operator`` (and ``recurrent``),
+    ``out/steer_dagger.json`` (config, per-round outcome counts) and the data card
+    (`steer_card`: ``DATA_CARD.md`` and ``.json``).
+
+    ``corrections`` "zero": the curvature channel alone (round 0's expert drives the nominal
+    wave, ΔA/Δφ/Δk labelled 0; `distilled_training_set`). Round 0 trains ``epochs`` from the base checkpoints; each later round refines the
+    previous round's students on all rounds' data for ``refine_epochs`` (None: epochs // 2).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if len(scenes_per_round) < rounds:
+        raise SpecError(f"scenes_per_round needs {rounds} entries, got {len(scenes_per_round)}")
+    spec = SnakeSpec()
+    base_cfg = load_checkpoint(base_operator, spec=spec).config
+    op_cfg = OperatorConfig.from_dict(base_cfg.to_dict() | {"steer": True})
+    refine = max(1, epochs // 2) if refine_epochs is None else int(refine_epochs)
+    check_positive("epochs", epochs)
+    check_positive("refine_epochs", refine)
+    report: dict[str, Any] = {"config": {"rounds": rounds, "scenes_per_round": list(scenes_per_round), "seed": seed,
+                                         "expert": expert.to_dict(), "every": every, "time_limit_s": time_limit_s,
+                                         "epochs": epochs, "refine_epochs": refine, "corrections": corrections,
+                                         "base_operator": Path(base_operator).name,
+                                         "base_recurrent": None if base_recurrent is None else Path(base_recurrent).name},
+                              "code_version": code_version(), "rounds": []}
+    if corrections not in CORRECTION_LABELS:
+        raise SpecError(f"corrections={corrections!r} must be one of {', '.join(CORRECTION_LABELS)}")
+    driver_kind, driver_ckpt = ("expert" if corrections == "distil" else "expert_nominal"), str(base_operator)
+    dirs = []
+    for r in range(rounds):
+        scenes = steering_scenes(int(scenes_per_round[r]), seed + r)
+        d = out / f"round{r}"
+        sums = collect_round(d, scenes, driver_kind=driver_kind, driver_checkpoint=driver_ckpt,
+                             field_checkpoint=base_operator, expert=expert, every=every,
+                             time_limit_s=time_limit_s, workers=workers, progress=progress)
+        dirs.append(d)
+        by_fx: dict[str, dict[str, int]] = {}
+        for s in sums:
+            by_fx.setdefault(s["fixture"], {}).setdefault(s["outcome"], 0)
+            by_fx[s["fixture"]][s["outcome"]] += 1
+        t_dir = out / f"train{r}"
+        prev = out / f"train{r - 1}"
+        # validation: a seeded fifth of the scenes, held out whole
+        tc = TrainConfig(epochs=epochs if r == 0 else refine)
+        if not (t_dir / "operator" / "config.json").exists():
+            ds, info = distilled_training_set(dirs, base_operator, corrections=corrections)
+            train_operator(ds, op_cfg, seed=seed + r, out_dir=t_dir, train=tc, spec=spec, data_info=info,
+                           init_from=base_operator if r == 0 else prev / "operator")
+            del ds
+        else:  # trained before (a resumed run): what it was trained on is in its metadata
+            info = load_checkpoint(t_dir / "operator", spec=spec).meta["extra"]["data"]
+        _copy_calibration(base_operator, t_dir / "operator")
+        row = {"round": r, "driver": driver_kind, "outcomes": by_fx, "n_windows": info["n_windows"],
+               "n_scenes_round": len(sums), "operator": str((t_dir / "operator").relative_to(out))}
+        if base_recurrent is not None:
+            if not (t_dir / "recurrent" / "config.json").exists():
+                ds_r, info_r = distilled_training_set(dirs, base_recurrent, corrections=corrections)
+                rc = RecurrentConfig.from_dict(load_checkpoint(base_recurrent, spec=spec).config.to_dict() | {"steer": True})
+                train_recurrent(ds_r, rc, seed=seed + r, out_dir=t_dir, train=tc, spec=spec, data_info=info_r,
+                                init_from=base_recurrent if r == 0 else prev / "recurrent")
+            _copy_calibration(base_operator, t_dir / "recurrent")
+            row["recurrent"] = str((t_dir / "recurrent").relative_to(out))
+        report["rounds"].append(row)
+        write_json_atomic(out / "steer_dagger.json", report)
+        card, md = steer_card(out)
+        write_json_atomic(out / "DATA_CARD.json", card)
+        (out / "DATA_CARD.md").write_text(md)
+        driver_kind, driver_ckpt = "operator", str(t_dir / "operator")
+    return report
+
+
+def _copy_calibration(base: str | Path, checkpoint: Path) -> None:
+    """The student reads its fields with the calibration its windows were recorded with
+    (the base checkpoint's; without one a checkpoint falls back to the spec's default)."""
+    src = Path(base) / "calibration.json"
+    if src.exists():
+        shutil.copyfile(src, checkpoint / "calibration.json")
+    else:
+        (checkpoint / "calibration.json").unlink(missing_ok=True)
+
+
+def steer_card(out: str | Path) -> tuple[dict, str]:
+    """The data card of a `run_steer_dagger` directory: (numbers, Markdown).
+
+    Per round: the driver, scenes and outcomes per fixture, windows (= labels: one expert
+    label per window), windows per fixture × κ band × friction band, the share of windows
+    whose label bends (|b at joint 0| > 0.01 rad), and simulated and wall time.
+    """
+    out = Path(out)
+    rep = json.loads((out / "steer_dagger.json").read_text())
+    kb = (1.35, 1.5, 1.7, 1.91)
+    mb = (0.2, 0.4, 0.55, 0.71)
+    j0 = interpolation_matrix(body_grid(32), [1.0 / (SnakeSpec().n_joints + 1.0)])[0]
+    rounds = []
+    for row in rep["rounds"]:
+        d = out / f"round{row['round']}"
+        cells: dict[str, int] = {}
+        outcomes: dict[str, dict[str, int]] = {}
+        n_win = n_bend = 0
+        sim_s = wall_s = 0.0
+        for f in sorted(d.glob("scene_*.npz")):
+            if f.name.endswith(".tmp.npz"):
+                continue
+            with np.load(f, allow_pickle=False) as z:
+                s = json.loads(str(z["summary"]))
+                b = z["B"]
+            fx, k, mu = s["fixture"], s["scene"]["clearance"], s["scene"]["friction"]
+            outcomes.setdefault(fx, {}).setdefault(s["outcome"], 0)
+            outcomes[fx][s["outcome"]] += 1
+            ki = int(np.searchsorted(kb, k, side="right")) - 1
+            mi = int(np.searchsorted(mb, mu, side="right")) - 1
+            key = f"{fx} · κ {kb[ki]:.2f}-{kb[ki + 1]:.2f} · μ {mb[mi]:.2f}-{mb[mi + 1]:.2f}"
+            cells[key] = cells.get(key, 0) + len(b)
+            n_win += len(b)
+            n_bend += int(np.sum(np.abs(b @ j0) > 0.01)) if len(b) else 0
+            sim_s += s["t_s"]
+            wall_s += s["wall_s"]
+        rounds.append({"round": row["round"], "driver": row["driver"], "n_scenes": sum(sum(v.values()) for v in outcomes.values()),
+                       "outcomes": outcomes, "n_windows": n_win, "n_labels": n_win, "bending_share": n_bend / max(n_win, 1),
+                       "sim_s": sim_s, "wall_s": wall_s, "cells": dict(sorted(cells.items()))})
+    card = {"config": rep["config"], "code_version": rep["code_version"], "rounds": rounds,
+            "total": {"n_scenes": sum(r["n_scenes"] for r in rounds), "n_labels": sum(r["n_labels"] for r in rounds)}}
+    lines = ["# Steering DAgger data card", "",
+             "One label per recorded window: the privileged centreline expert's offset field b(s) "
+             "(`snakeop.experiments.steer_dagger`); the ΔA/Δφ/Δk channels of each window are the base "
+             f"student's own output ({rep['config']['base_operator']}).", "",
+             f"Total: {card['total']['n_scenes']} scenes, {card['total']['n_labels']} labels.", "",
+             "| round | driver | scenes | labels | bending labels | outcomes (success / jam / timeout) | sim h | wall h |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rounds:
+        oc = "; ".join(f"{fx} {v.get('success', 0)}/{v.get('jam', 0)}/{v.get('timeout', 0) + v.get('abort', 0)}"
+                       for fx, v in sorted(r["outcomes"].items()))
+        lines.append(f"| {r['round']} | {r['driver']} | {r['n_scenes']} | {r['n_labels']} | "
+                     f"{100 * r['bending_share']:.0f} % | {oc} | {r['sim_s'] / 3600:.2f} | {r['wall_s'] / 3600:.2f} |")
+    lines += ["", "Labels per fixture × κ band × friction band (all rounds):", "", "| cell | labels |", "|---|---|"]
+    tot: dict[str, int] = {}
+    for r in rounds:
+        for k, v in r["cells"].items():
+            tot[k] = tot.get(k, 0) + v
+    lines += [f"| {k} | {v} |" for k, v in sorted(tot.items())]
+    return card, "\n".join(lines) + "\n"
