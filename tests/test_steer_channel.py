@@ -157,10 +157,10 @@ def test_training_learns_the_curvature_channel_from_masked_labels(tmp_path):
     assert load_checkpoint(res.checkpoint_dir).config.steers
 
 
-def _steer_checkpoint(tmp_path, b_frac: float):
+def _steer_checkpoint(tmp_path, b_frac: float, max_b: float = CorrectionBounds().head_offset_rad):
     """A steering operator whose b channel is the constant b_frac · bound (all else zero)."""
     cfg = OperatorConfig(**(SMALL | {"window": 96, "n_s": 32, "n_modes": 12, "temporal_dilations": (1, 2, 4, 8, 16, 16)}),
-                         steer=True)
+                         steer=True, max_head_offset_rad=max_b)
     m = GaitOperator(cfg)
     with torch.no_grad():
         m.proj2.weight.zero_()
@@ -182,6 +182,24 @@ def test_the_policy_hands_b_at_joint_0_to_the_pipeline_as_the_head_offset(tmp_pa
     pipe = _gano_factory("gano_steer_test", "unused")(SPEC, checkpoint=ck)
     assert pipe.slip_factor == STEERING_SLIP_FACTOR  # the bend travels as the expert's did
     assert pipe.bounds.head_offset_rad == CorrectionBounds().head_offset_rad
+
+
+def test_the_pipeline_takes_b_0s_bound_from_a_steering_model_and_refuses_another(tmp_path):
+    from snakeop.control.pipeline import GaitPipeline
+    from snakeop.operator.policies import asset_checkpoint
+
+    ck = _steer_checkpoint(tmp_path, 0.5, max_b=0.3)
+    pol = FieldPolicy(ck, kind="operator", spec=SPEC)
+    assert GaitPipeline(pol).bounds.head_offset_rad == 0.3
+    with pytest.raises(ValueError, match="disagree"):
+        GaitPipeline(pol, bounds=CorrectionBounds())  # ΔA/Δφ/Δk agree, b_0's bound (0.4) does not
+    plain = FieldPolicy(asset_checkpoint("gano_w48_boundary"), kind="operator", spec=SPEC)
+    assert GaitPipeline(plain, bounds=CorrectionBounds(head_offset_rad=0.3)).bounds.head_offset_rad == 0.3
+    pol.reset(SceneInfo(spec=SPEC))
+    nj, nl = SPEC.n_joints, SPEC.n_links
+    obs = Observation(0.0, np.zeros(nj), np.zeros(nj), np.zeros(nj), np.zeros((nl, 3)),
+                      np.zeros(len(SPEC.strip_names)), np.ones(nl, bool))
+    assert pol(obs).head_offset_rad == pytest.approx(0.15, rel=1e-6)  # half the model's own 0.3
 
 
 def test_expert_offset_is_minus_gain_l_over_radius_inside_an_arc():
@@ -206,6 +224,7 @@ def test_expert_offset_is_minus_gain_l_over_radius_inside_an_arc():
     pts = np.array([c.point_at(s)[0] for s in s_arc[::-1]])  # the head link first
     rig.link_poses = lambda: np.column_stack([pts, np.zeros(len(pts))])
     np.testing.assert_allclose(exp.joint_offsets(), -g * SPEC.link_length_m / R, rtol=2e-3)
+    assert exp.head_offset() == exp.joint_offsets()[0]  # the per-tick path projects joint 0 alone
     params_r = PassageParams(pieces=(Straight(0.3), Arc(-math.pi / 2, R), Straight(0.3)), clearance=1.6)
     scene_r = build_scene(params_r)
     exp.reset(SceneInfo(spec=SPEC, privileged=scene_r))

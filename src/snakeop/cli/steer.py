@@ -43,11 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _checkpoint(text: str, flag: str) -> Path:
-    from snakeop.operator.policies import asset_checkpoint  # lazy: torch
+    from snakeop.operator.policies import resolve_checkpoint  # lazy: torch
 
-    p = Path(text)
-    if not (p / "config.json").exists():
-        p = asset_checkpoint(text)
+    p = resolve_checkpoint(text)
     if not (p / "config.json").exists():
         raise UserError(f"{flag} {text!r} is neither a checkpoint directory nor a shipped checkpoint")
     return p

@@ -112,7 +112,7 @@ class GaitPipeline(Controller):
             range); a plain `SerpenoidParams` runs at the spec's nominal stiffness.
         bounds: correction bounds (None: the policy's own ``bounds`` if it has them,
             e.g. a trained operator's output scaling, else the defaults). If both are
-            given they must agree.
+            given they must agree (on b_0's bound too for a policy that ``steers``).
         supervisor: True for the standard `SafetySupervisor`, a `SupervisorConfig` to
             configure it, False to disable it (experiments only).
         projection: True for the standard OSQP projection, a `ProjectionConfig`, or
@@ -137,9 +137,14 @@ class GaitPipeline(Controller):
         pb = getattr(policy, "bounds", None)
         if bounds is None:
             bounds = pb if isinstance(pb, CorrectionBounds) else CorrectionBounds()
-        elif isinstance(pb, CorrectionBounds) and pb.magnitudes != bounds.magnitudes:
-            raise SpecError(f"bounds {bounds.magnitudes} disagree with the policy's own output bounds "
-                            f"{pb.magnitudes} (a trained model's scaling): pass matching bounds or none")
+        elif isinstance(pb, CorrectionBounds):
+            # a model's output scaling: ΔA/Δφ/Δk, and b_0 for a model with the curvature channel
+            def scaled(b: CorrectionBounds) -> tuple[float, ...]:
+                return b.magnitudes + ((float(b.head_offset_rad),) if getattr(policy, "steers", False) else ())
+
+            if scaled(pb) != scaled(bounds):
+                raise SpecError(f"bounds {scaled(bounds)} disagree with the policy's own output bounds "
+                                f"{scaled(pb)} (a trained model's scaling): pass matching bounds or none")
         if nominal is not None and not isinstance(nominal, SerpenoidParams):
             raise SpecError(f"nominal must be a SerpenoidParams (see snakeop.serpenoid), got {type(nominal).__name__}")
         self.policy = policy

@@ -52,7 +52,7 @@ from snakeop.control.pipeline import GaitPipeline
 from snakeop.control.steering import STEERING_SLIP_FACTOR
 from snakeop.core.config import ConfigMixin
 from snakeop.core.contract import Corrections, Observation, Policy, SceneInfo
-from snakeop.core.errors import SpecError, check_nonnegative, check_positive
+from snakeop.core.errors import SpecError, check_nonnegative, check_positive, check_range
 from snakeop.core.provenance import code_version, write_json_atomic
 from snakeop.core.spec import SnakeSpec
 from snakeop.dynamics.passage import Arc, PassageParams, Straight
@@ -63,13 +63,13 @@ from snakeop.experiments.parallel import make_backend
 from snakeop.experiments.scenarios import elbow_length_m
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix
-from snakeop.operator.policies import FieldPolicy, asset_checkpoint
+from snakeop.operator.policies import FieldPolicy, resolve_checkpoint
 from snakeop.operator.model import OperatorConfig
-from snakeop.operator.recurrent import RecurrentConfig, grid_to_joints
+from snakeop.operator.recurrent import RecurrentConfig, grid_to_joints, joint_body_s
 from snakeop.operator.train import OperatorDataset, TrainConfig, train_operator, train_recurrent
 
 __all__ = ["SteerExpertConfig", "CentrelineSteering", "steering_privileged", "gano_steering_privileged", "steering_scenes",
-           "collect_episode", "collect_round", "load_round", "distilled_training_set", "run_steer_dagger",
+           "collect_episode", "collect_round", "load_round", "load_rounds", "distilled_training_set", "run_steer_dagger",
            "steer_card"]
 
 
@@ -93,8 +93,7 @@ class SteerExpertConfig(ConfigMixin):
     def __post_init__(self) -> None:
         check_nonnegative("gain", self.gain)
         check_nonnegative("lookahead_m", self.lookahead_m)
-        if not (0.0 <= self.slip_factor <= 2.0):
-            raise SpecError(f"slip_factor={self.slip_factor!r} is outside its valid range [0, 2]")
+        check_range("slip_factor", self.slip_factor, 0.0, 2.0)
 
 
 class CentrelineSteering:
@@ -135,8 +134,14 @@ class CentrelineSteering:
         s, _, _ = self._centre.project(xy)
         return self._scale * np.interp(s + self.config.lookahead_m, self._s_tab, self._c_tab)
 
+    def head_offset(self) -> float:
+        """b_0 (rad): `joint_offsets` of joint 0 alone (one point projected, every control tick)."""
+        x, y = self._rig.link_poses()[1, :2]
+        s = self._centre.project_point(x, y)[0]
+        return float(self._scale * np.interp(s + self.config.lookahead_m, self._s_tab, self._c_tab))
+
     def __call__(self, obs: Observation) -> Corrections:
-        b0 = float(self.joint_offsets()[0])
+        b0 = self.head_offset()
         if self.inner is None:
             return Corrections(self._zeros, self._zeros, self._zeros, head_offset_rad=b0)
         c = self.inner(obs)
@@ -163,8 +168,7 @@ def steering_privileged(spec: SnakeSpec | None = None, *, gain: float = SteerExp
     kw.setdefault("slip_factor", cfg.slip_factor)
     inner = None
     if base is not None:
-        path = Path(base) if (Path(base) / "config.json").exists() else asset_checkpoint(str(base))
-        inner = FieldPolicy(path, kind="operator", spec=spec or SnakeSpec(), name="base")
+        inner = FieldPolicy(resolve_checkpoint(base), kind="operator", spec=spec or SnakeSpec(), name="base")
     return GaitPipeline(CentrelineSteering(cfg, inner), **kw)
 
 
@@ -241,7 +245,7 @@ class _Recorder:
         self.driver.reset(info if self.driver.privileged else SceneInfo(spec=sp, forward_speed_m_s=info.forward_speed_m_s),
                           seed=seed)
         self.fields = FieldBuilder(sp, self._cal, n_s=self._n_s, window=self._window)
-        self._to_grid = interpolation_matrix((np.arange(sp.n_joints) + 1.0) / (sp.n_joints + 1.0), body_grid(self._n_s))
+        self._to_grid = interpolation_matrix(joint_body_s(sp.n_joints), body_grid(self._n_s))
         self._n = 0
 
     def step(self, obs: Observation):
@@ -356,10 +360,41 @@ def load_round(directory: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str,
 CORRECTION_LABELS = ("distil", "zero")
 
 
-def distilled_training_set(round_dirs: Sequence[str | Path], base_checkpoint: str | Path, *,
+def _check_corrections(corrections: str) -> None:
+    if corrections not in CORRECTION_LABELS:
+        raise SpecError(f"corrections={corrections!r} must be one of {', '.join(CORRECTION_LABELS)}")
+
+
+@dataclass
+class _Windows:
+    """Every round's windows, concatenated (`load_rounds`)."""
+
+    X: np.ndarray
+    B: np.ndarray
+    context: dict[str, np.ndarray]
+    n_scenes: int
+    rounds: list[str]
+
+
+def load_rounds(round_dirs: Sequence[str | Path]) -> _Windows:
+    """`load_round` of every directory, concatenated."""
+    X, B, ctx, n_scenes = [], [], {}, 0
+    for d in round_dirs:
+        x, b, c, s = load_round(d)
+        X.append(x)
+        B.append(b)
+        n_scenes += len(s)
+        for k, v in c.items():
+            ctx.setdefault(k, []).append(v)
+    return _Windows(np.concatenate(X), np.concatenate(B), {k: np.concatenate(v) for k, v in ctx.items()}, n_scenes,
+                    [Path(d).name for d in round_dirs])
+
+
+def distilled_training_set(round_dirs: Sequence[str | Path] | _Windows, base_checkpoint: str | Path, *,
                            batch: int = 512, corrections: str = "distil") -> tuple[OperatorDataset, dict]:
     """All rounds' windows with U = (base student's ΔA, Δφ, Δk on the window, expert b(s)).
 
+    ``round_dirs``: the rounds' directories, or their windows already loaded (`load_rounds`).
     ``corrections`` "zero": ΔA = Δφ = Δk = 0 instead (a student of the curvature channel
     alone, on the nominal wave).
 
@@ -367,22 +402,12 @@ def distilled_training_set(round_dirs: Sequence[str | Path], base_checkpoint: st
     channel; the recurrent one's joint outputs are mapped to the grid by least squares
     through the joint-sampling matrix (its outputs are only ever used at the joints).
     """
+    _check_corrections(corrections)
     base = load_checkpoint(base_checkpoint)
     if base.config.steers:
         raise SpecError(f"{base_checkpoint} already has the curvature channel: distil from a plain checkpoint")
-    X, B, ctx, sums = [], [], {}, []
-    for d in round_dirs:
-        x, b, c, s = load_round(d)
-        X.append(x)
-        B.append(b)
-        sums.extend(s)
-        for k, v in c.items():
-            ctx.setdefault(k, []).append(v)
-    X = np.concatenate(X)
-    B = np.concatenate(B)
-    ctx = {k: np.concatenate(v) for k, v in ctx.items()}
-    if corrections not in CORRECTION_LABELS:
-        raise SpecError(f"corrections={corrections!r} must be one of {', '.join(CORRECTION_LABELS)}")
+    w = round_dirs if isinstance(round_dirs, _Windows) else load_rounds(round_dirs)
+    X, B = w.X, w.B
     model = base.model.eval().float()
     outs = []
     with torch.inference_mode():
@@ -393,11 +418,11 @@ def distilled_training_set(round_dirs: Sequence[str | Path], base_checkpoint: st
         jm = grid_to_joints(X.shape[2], u3.shape[2])
         u3 = u3 @ np.linalg.pinv(jm).T
     U = np.concatenate([u3.astype(np.float32), B[:, None, :]], axis=1)
-    info = {"n_windows": int(len(X)), "n_labels": int(len(X)), "n_scenes": len(sums),
+    info = {"n_windows": int(len(X)), "n_labels": int(len(X)), "n_scenes": w.n_scenes,
             "label_source": "privileged centreline expert (b), "
                             + ("base student distillation (ΔA, Δφ, Δk)" if corrections == "distil" else "zero (ΔA, Δφ, Δk)"),
-            "base_checkpoint": Path(base_checkpoint).name, "rounds": [Path(d).name for d in round_dirs]}
-    return OperatorDataset(X, U, ctx), info
+            "base_checkpoint": Path(base_checkpoint).name, "rounds": list(w.rounds)}
+    return OperatorDataset(X, U, w.context), info
 
 
 def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurrent: str | Path | None = None,
@@ -415,6 +440,7 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
     wave, ΔA/Δφ/Δk labelled 0; `distilled_training_set`). Round 0 trains ``epochs`` from the base checkpoints; each later round refines the
     previous round's students on all rounds' data for ``refine_epochs`` (None: epochs // 2).
     """
+    _check_corrections(corrections)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if len(scenes_per_round) < rounds:
@@ -431,8 +457,6 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                                          "base_operator": Path(base_operator).name,
                                          "base_recurrent": None if base_recurrent is None else Path(base_recurrent).name},
                               "code_version": code_version(), "rounds": []}
-    if corrections not in CORRECTION_LABELS:
-        raise SpecError(f"corrections={corrections!r} must be one of {', '.join(CORRECTION_LABELS)}")
     driver_kind, driver_ckpt = ("expert" if corrections == "distil" else "expert_nominal"), str(base_operator)
     dirs = []
     for r in range(rounds):
@@ -442,32 +466,31 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                              field_checkpoint=base_operator, expert=expert, every=every,
                              time_limit_s=time_limit_s, workers=workers, progress=progress)
         dirs.append(d)
-        by_fx: dict[str, dict[str, int]] = {}
-        for s in sums:
-            by_fx.setdefault(s["fixture"], {}).setdefault(s["outcome"], 0)
-            by_fx[s["fixture"]][s["outcome"]] += 1
         t_dir = out / f"train{r}"
         prev = out / f"train{r - 1}"
         # validation: a seeded fifth of the scenes, held out whole
         tc = TrainConfig(epochs=epochs if r == 0 else refine)
-        if not (t_dir / "operator" / "config.json").exists():
-            ds, info = distilled_training_set(dirs, base_operator, corrections=corrections)
+        todo = [k for k in ("operator",) + (("recurrent",) if base_recurrent is not None else ())
+                if not (t_dir / k / "config.json").exists()]
+        windows = load_rounds(dirs) if todo else None  # read once for both students
+        if "operator" in todo:
+            ds, info = distilled_training_set(windows, base_operator, corrections=corrections)
             train_operator(ds, op_cfg, seed=seed + r, out_dir=t_dir, train=tc, spec=spec, data_info=info,
                            init_from=base_operator if r == 0 else prev / "operator")
-            del ds
         else:  # trained before (a resumed run): what it was trained on is in its metadata
             info = load_checkpoint(t_dir / "operator", spec=spec).meta["extra"]["data"]
         _copy_calibration(base_operator, t_dir / "operator")
-        row = {"round": r, "driver": driver_kind, "outcomes": by_fx, "n_windows": info["n_windows"],
+        row = {"round": r, "driver": driver_kind, "outcomes": _outcome_counts(sums), "n_windows": info["n_windows"],
                "n_scenes_round": len(sums), "operator": str((t_dir / "operator").relative_to(out))}
         if base_recurrent is not None:
-            if not (t_dir / "recurrent" / "config.json").exists():
-                ds_r, info_r = distilled_training_set(dirs, base_recurrent, corrections=corrections)
+            if "recurrent" in todo:
+                ds_r, info_r = distilled_training_set(windows, base_recurrent, corrections=corrections)
                 rc = RecurrentConfig.from_dict(load_checkpoint(base_recurrent, spec=spec).config.to_dict() | {"steer": True})
                 train_recurrent(ds_r, rc, seed=seed + r, out_dir=t_dir, train=tc, spec=spec, data_info=info_r,
                                 init_from=base_recurrent if r == 0 else prev / "recurrent")
             _copy_calibration(base_operator, t_dir / "recurrent")
             row["recurrent"] = str((t_dir / "recurrent").relative_to(out))
+        del windows  # free the rounds' windows before the next round collects and loads them
         report["rounds"].append(row)
         write_json_atomic(out / "steer_dagger.json", report)
         card, md = steer_card(out)
@@ -475,6 +498,15 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
         (out / "DATA_CARD.md").write_text(md)
         driver_kind, driver_ckpt = "operator", str(t_dir / "operator")
     return report
+
+
+def _outcome_counts(summaries: Sequence[dict]) -> dict[str, dict[str, int]]:
+    """{fixture: {outcome: scenes}} of episode summaries."""
+    out: dict[str, dict[str, int]] = {}
+    for s in summaries:
+        fx = out.setdefault(s["fixture"], {})
+        fx[s["outcome"]] = fx.get(s["outcome"], 0) + 1
+    return out
 
 
 def _copy_calibration(base: str | Path, checkpoint: Path) -> None:
@@ -498,12 +530,12 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
     rep = json.loads((out / "steer_dagger.json").read_text())
     kb = (1.35, 1.5, 1.7, 1.91)
     mb = (0.2, 0.4, 0.55, 0.71)
-    j0 = interpolation_matrix(body_grid(32), [1.0 / (SnakeSpec().n_joints + 1.0)])[0]
+    n_joints = SnakeSpec().n_joints
     rounds = []
     for row in rep["rounds"]:
         d = out / f"round{row['round']}"
         cells: dict[str, int] = {}
-        outcomes: dict[str, dict[str, int]] = {}
+        sums = []
         n_win = n_bend = 0
         sim_s = wall_s = 0.0
         for f in sorted(d.glob("scene_*.npz")):
@@ -512,19 +544,18 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
             with np.load(f, allow_pickle=False) as z:
                 s = json.loads(str(z["summary"]))
                 b = z["B"]
+            sums.append(s)
             fx, k, mu = s["fixture"], s["scene"]["clearance"], s["scene"]["friction"]
-            outcomes.setdefault(fx, {}).setdefault(s["outcome"], 0)
-            outcomes[fx][s["outcome"]] += 1
             ki = int(np.searchsorted(kb, k, side="right")) - 1
             mi = int(np.searchsorted(mb, mu, side="right")) - 1
             key = f"{fx} · κ {kb[ki]:.2f}-{kb[ki + 1]:.2f} · μ {mb[mi]:.2f}-{mb[mi + 1]:.2f}"
             cells[key] = cells.get(key, 0) + len(b)
             n_win += len(b)
-            n_bend += int(np.sum(np.abs(b @ j0) > 0.01)) if len(b) else 0
+            n_bend += int(np.sum(np.abs(b @ grid_to_joints(b.shape[1], n_joints)[0]) > 0.01)) if len(b) else 0
             sim_s += s["t_s"]
             wall_s += s["wall_s"]
-        rounds.append({"round": row["round"], "driver": row["driver"], "n_scenes": sum(sum(v.values()) for v in outcomes.values()),
-                       "outcomes": outcomes, "n_windows": n_win, "n_labels": n_win, "bending_share": n_bend / max(n_win, 1),
+        rounds.append({"round": row["round"], "driver": row["driver"], "n_scenes": len(sums),
+                       "outcomes": _outcome_counts(sums), "n_windows": n_win, "n_labels": n_win, "bending_share": n_bend / max(n_win, 1),
                        "sim_s": sim_s, "wall_s": wall_s, "cells": dict(sorted(cells.items()))})
     card = {"config": rep["config"], "code_version": rep["code_version"], "rounds": rounds,
             "total": {"n_scenes": sum(r["n_scenes"] for r in rounds), "n_labels": sum(r["n_labels"] for r in rounds)}}

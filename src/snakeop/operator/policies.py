@@ -34,7 +34,8 @@ from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import CHANNELS, VALUE_CHANNELS, Calibration, FieldBuilder
 from snakeop.operator.runtime import OperatorRuntime
 
-__all__ = ["ABLATIONS", "ablation_channels", "FieldPolicy", "asset_checkpoint", "gano", "recurrent", "student_policy"]
+__all__ = ["ABLATIONS", "ablation_channels", "FieldPolicy", "asset_checkpoint", "resolve_checkpoint", "gano", "recurrent",
+           "student_policy"]
 
 ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
 
@@ -72,6 +73,13 @@ def asset_checkpoint(name: str) -> Path:
     """Path of a shipped checkpoint (``gano_w48``, ``gano_w24``, ``gano_w64``, ``gano_w48_<ablation>``,
     ``recurrent``)."""
     return ASSET_DIR / name
+
+
+def resolve_checkpoint(ref: str | Path) -> Path:
+    """``ref`` as a checkpoint directory if it is one, else the shipped checkpoint of that name
+    (which may not exist: loading it reports that)."""
+    p = Path(ref)
+    return p if (p / "config.json").exists() else asset_checkpoint(str(ref))
 
 
 class FieldPolicy:

@@ -22,13 +22,17 @@ from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
 from snakeop.operator.fields import N_CHANNELS, body_grid, interpolation_matrix
 
-__all__ = ["RecurrentConfig", "RecurrentPolicy", "grid_to_joints"]
+__all__ = ["RecurrentConfig", "RecurrentPolicy", "grid_to_joints", "joint_body_s"]
+
+
+def joint_body_s(n_joints: int) -> np.ndarray:
+    """The body coordinate the learned models place joint i at: s = (i+1)/(n_joints+1)."""
+    return (np.arange(n_joints) + 1.0) / (n_joints + 1.0)
 
 
 def grid_to_joints(n_s: int, n_joints: int) -> np.ndarray:
-    """Linear interpolation (n_joints, n_s) from the body grid to joint i at s = (i+1)/(n_joints+1)."""
-    joint_s = (np.arange(n_joints) + 1.0) / (n_joints + 1.0)
-    return interpolation_matrix(body_grid(n_s), joint_s)
+    """Linear interpolation (n_joints, n_s) from the body grid to the joints (`joint_body_s`)."""
+    return interpolation_matrix(body_grid(n_s), joint_body_s(n_joints))
 
 
 @dataclass(frozen=True)
