@@ -1,12 +1,21 @@
-"""Closed-loop check of steering students on 12 paper-like elbows (no disturbance): which round to ship.
+"""Closed-loop check of steering students on scenes no campaign uses (no disturbance): which round to ship.
 
     PYTHONPATH=src python scripts/steer_round_check.py --checkpoints data/steer/train0/operator \
         data/steer/train1/operator data/steer/train2/operator --out docs/analysis/steer_rounds.json
 
-The elbows are the paper design's passable elbow cells (κ 1.6, 1.8 × μ 0.32, 0.68 × radius
-0.4, 0.5, 0.7 m, length as in the campaign), one scene each with seeds 900-911, which no
-campaign, tuning or training run uses; 60 s each. The privileged expert over gano_boundary
-(`gano_steering_privileged`) runs the same scenes as the reference.
+Two sets, 60 s each:
+
+* elbows: the paper design's passable elbow cells (κ 1.6, 1.8 × μ 0.32, 0.68 × radius
+  0.4, 0.5, 0.7 m, length as in the campaign), one scene each with seeds 900-911;
+* low-κ straights (``--low-kappa``): straight, rubble and tray at κ 1.4 × μ 0.32, 0.68,
+  two scenes each with seeds 920-931 (where a bend that fires without a bend costs most).
+
+Each checkpoint's `self_read_gain` (how much of its own executed bend it reads back as a
+bend) is recorded beside its counts.
+
+No campaign, tuning or training run uses these seeds. The privileged expert over
+gano_boundary (`gano_steering_privileged`) runs the same scenes as the reference, and
+``--references`` adds registry rows (e.g. fixed, steering_privileged).
 """
 
 from __future__ import annotations
@@ -21,35 +30,64 @@ from snakeop.core.provenance import code_version, write_json_atomic
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.experiments.scenarios import elbow_length_m
+from snakeop.experiments.steer_dagger import self_read_gain
 
 CELLS = [(k, mu, r) for k in (1.6, 1.8) for mu in (0.32, 0.68) for r in (0.4, 0.5, 0.7)]
+LOW_KAPPA = [(fx, 1.4, mu) for fx in ("straight", "rubble", "tray") for mu in (0.32, 0.68) for _ in range(2)]
 
 
-def check(controller_factory) -> dict:
+def scenes(low_kappa: bool) -> list[SceneParams]:
+    out = [SceneParams(fixture="elbow", clearance=k, friction=mu, bend_radius_m=r,
+                       length_m=elbow_length_m(1.0, r, 0.15), seed=900 + i) for i, (k, mu, r) in enumerate(CELLS)]
+    if low_kappa:
+        out += [SceneParams(fixture=fx, clearance=k, friction=mu, length_m=1.0, seed=920 + i)
+                for i, (fx, k, mu) in enumerate(LOW_KAPPA)]
+    return out
+
+
+def check(controller_factory, low_kappa: bool = False) -> dict:
     rows = []
-    for i, (k, mu, r) in enumerate(CELLS):
-        p = SceneParams(fixture="elbow", clearance=k, friction=mu, bend_radius_m=r,
-                        length_m=elbow_length_m(1.0, r, 0.15), seed=900 + i)
+    for p in scenes(low_kappa):
         tr = run_traversal(Rig(build_scene(p), seed=p.seed), controller_factory(),
                            config=LoopConfig(time_limit_s=60.0, log_sensors=False), seed=p.seed)
-        rows.append({"clearance": k, "friction": mu, "bend_radius_m": r, "seed": p.seed, "outcome": tr.meta["outcome"],
-                     "max_progress_m": float(tr.log["head_s"].max()), "t_s": float(tr.log["t"][-1])})
-    return {"successes": sum(r["outcome"] == "success" for r in rows), "n": len(rows), "trials": rows}
+        rows.append({"fixture": p.fixture, "clearance": p.clearance, "friction": p.friction,
+                     "bend_radius_m": p.bend_radius_m if p.fixture == "elbow" else None, "seed": p.seed,
+                     "outcome": tr.meta["outcome"], "max_progress_m": float(tr.log["head_s"].max()),
+                     "t_s": float(tr.log["t"][-1])})
+    elbows = [r for r in rows if r["fixture"] == "elbow"]
+    res = {"successes": sum(r["outcome"] == "success" for r in elbows), "n": len(elbows), "trials": rows}
+    if low_kappa:
+        low = [r for r in rows if r["fixture"] != "elbow"]
+        res["low_kappa_successes"] = sum(r["outcome"] == "success" for r in low)
+        res["low_kappa_n"] = len(low)
+    return res
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoints", nargs="+", required=True, help="steering operator checkpoints")
+    ap.add_argument("--low-kappa", action="store_true", help="also the 12 low-κ straight scenes")
+    ap.add_argument("--references", default="", help="comma-separated registry rows run beside the expert")
+    ap.add_argument("--deadband", type=float, default=0.0, help="the students' b_0 soft threshold (rad)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
-    res = {"code_version": code_version(), "cells": CELLS, "time_limit_s": 60.0,
-           "expert": check(lambda: make_controller("gano_steering_privileged"))}
+    lk = args.low_kappa
+    res = {"code_version": code_version(), "cells": CELLS, "time_limit_s": 60.0, "deadband_rad": args.deadband,
+           "low_kappa_cells": LOW_KAPPA if lk else [],
+           "expert": check(lambda: make_controller("gano_steering_privileged"), lk)}
+    for name in filter(None, args.references.split(",")):
+        res[name] = check(lambda name=name: make_controller(name), lk)
+        print(name, res[name]["successes"], res[name].get("low_kappa_successes"), flush=True)
     for ck in args.checkpoints:
         key = "/".join(Path(ck).parts[-3:-1])  # e.g. steer/train1 for data/steer/train1/operator
-        res[key] = check(lambda ck=ck: make_controller("gano_steer", checkpoint=ck))
-        print(key, res[key]["successes"], flush=True)
+        if args.deadband:
+            key += f"@deadband{args.deadband:g}"
+        res[key] = check(lambda ck=ck: make_controller("gano_steer", checkpoint=ck, deadband_rad=args.deadband), lk)
+        res[key]["self_read_gain"] = self_read_gain(ck)["gain"]
+        print(key, res[key]["successes"], res[key].get("low_kappa_successes"), flush=True)
     write_json_atomic(Path(args.out), res)
-    print(json.dumps({k: v["successes"] for k, v in res.items() if isinstance(v, dict)}))
+    print(json.dumps({k: [v["successes"], v.get("low_kappa_successes")] for k, v in res.items()
+                      if isinstance(v, dict)}))
     return 0
 
 

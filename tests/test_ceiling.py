@@ -16,6 +16,7 @@ import pytest
 
 from snakeop.analysis.ceiling import COLUMNS, CeilingRow, CeilingTable, DEFAULT_PATH, cell_id, load_ceiling
 from snakeop.cli import main
+from snakeop.control.nominal import shipped_nominal
 from snakeop.control.referee import RefereeConfig, judge
 from snakeop.core.contract import Command
 from snakeop.core.errors import SpecError
@@ -106,7 +107,8 @@ def test_nothing_moves_at_kappa_1_05_and_the_row_says_why(tiny):
     assert row.outcome == "jam"
     assert row.jam_head_s < 0.02 and row.progress_m == row.jam_head_s
     assert math.isnan(row.time_to_exit_s)
-    assert 10.0 <= row.verify_sim_s < 11.0  # the referee's 10 s no-progress window, nothing more
+    # each verification run (the top screened, then the seeds) ends at the referee's 10 s no-progress window
+    assert row.n_verify >= 2 and 10.0 * row.n_verify <= row.verify_sim_s < 11.0 * row.n_verify
     assert row.screen_speed_m_s < 0.002  # no candidate of the screen moved (m/s)
     verdict, _, best = _direct_traversal(_params_of(row), row.params, row.time_limit_s)
     assert verdict == "jam" and best == pytest.approx(row.jam_head_s, abs=1e-5)
@@ -177,7 +179,7 @@ def test_shipped_table_rows_are_consistent_and_one_verifies():
         assert r.passable == (r.outcome == "success")
         assert (r.time_to_exit_s <= r.time_limit_s) if r.passable else math.isnan(r.time_to_exit_s)
     # the quickest passable open-loop (non-elbow) cell and one jammed one, re-run by this file's own loop
-    open_loop = [r for r in tab.rows.values() if r.status == "ok" and r.fixture != "elbow"]
+    open_loop = [r for r in tab.rows.values() if r.status == "ok" and r.fixture in ("straight", "rubble", "tray")]
     picks = [min((r for r in open_loop if r.passable), key=lambda r: r.time_to_exit_s, default=None),
              next((r for r in open_loop if r.outcome == "jam"), None)]
     for row in (p for p in picks if p is not None):
@@ -219,3 +221,52 @@ def test_default_cells_cover_the_paper_campaign_design():
         if sc["fixture"] == "elbow":
             assert c["length_m"] == elbow_length_m(cfg.space.length_m, sc["bend_radius_m"],
                                                    cfg.space.elbow_exit_margin_m)
+
+
+def test_shipped_passages_are_cells_with_their_own_exit_and_bends_are_steered():
+    from snakeop.experiments.scenarios import fixture_passage
+
+    cfg = ce.CeilingConfig(fixtures=("passage:bend_60", "passage:straight_085"), clearances=(1.7,), frictions=(0.38,),
+                           population=2, iterations=1, horizon_s=3.0, verify_top=1, time_limit_s=4.0)
+    cells = {c["cell_id"]: c for c in cfg.cells()}
+    assert set(cells) == {"passage:bend_60/k1.7/mu0.38/R-", "passage:straight_085/k1.7/mu0.38/R-"}
+    for c in cells.values():
+        assert c["length_m"] == pytest.approx(fixture_passage(c["fixture"]).exit_distance_m, abs=1e-3)
+        assert c["bend_radius_m"] is None
+    rows = {r["cell_id"]: r for r in map(ce.search_cell, cells.values())}
+    bend, straight = rows["passage:bend_60/k1.7/mu0.38/R-"], rows["passage:straight_085/k1.7/mu0.38/R-"]
+    assert bend["status"] == straight["status"] == "ok"
+    assert straight["steer_gain"] == 0.0  # nothing to steer along a straight centreline
+    assert bend["steer_gain"] > 0.0  # the search's seeds steer with g = 1 in a bend
+    with pytest.raises(SpecError, match="unknown fixture 'passage:nope'"):
+        ce.CeilingConfig(fixtures=("passage:nope",))
+
+
+def test_when_no_screened_gait_passes_the_seed_gaits_are_verified_too(monkeypatch):
+    """The ceiling never falls below a gait the search was handed: seeds run in full last."""
+    seen = []
+
+    def failing(scene, params, *, time_limit_s):
+        seen.append(dict(params))
+        return {"outcome": "jam", "success": False, "time_to_exit_s": math.nan, "progress_m": 0.01 * len(seen),
+                "jam_head_s": 0.01 * len(seen), "sim_s": 1.0}
+
+    monkeypatch.setattr(ce, "verify_gait", failing)
+    base = dict(fixtures=("elbow",), clearances=(1.6,), frictions=(0.45,), bend_radii_m=(0.5,), population=4,
+                iterations=1, horizon_s=3.0, verify_top=1)
+    (task,) = ce.CeilingConfig(**base, verify_seeds=False).cells()
+    row = ce.search_cell(task)
+    assert row["n_verify"] == 1 and len(seen) == 1
+    seen.clear()
+    (task,) = ce.CeilingConfig(**base).cells()
+    row = ce.search_cell(task)
+    nominal = build_scene(SceneParams(fixture="elbow", clearance=1.6, friction=0.45, bend_radius_m=0.5,
+                                      length_m=task["length_m"])).snake.gait
+    assert row["n_verify"] == len(seen) >= 2
+    assert any(p["amplitude_rad"] == pytest.approx(nominal.amplitude_rad) and p["steer_gain"] == 1.0 for p in seen)
+    assert any(p["amplitude_rad"] == pytest.approx(0.25) and p["phase_lag_rad"] == pytest.approx(-1.5) for p in seen)
+    tuned = shipped_nominal()  # every campaign controller's nominal is among the gaits a ceiling verifies
+    assert any(p["amplitude_rad"] == pytest.approx(tuned.amplitude_rad)
+               and p["frequency_hz"] == pytest.approx(tuned.omega_rad_s / (2 * math.pi))
+               and math.exp(p["log_stiffness"]) == pytest.approx(tuned.stiffness_nm_per_rad) for p in seen)
+    assert row["progress_m"] == pytest.approx(0.01 * len(seen))  # the best evidence is kept, whichever ran it

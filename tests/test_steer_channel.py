@@ -351,8 +351,11 @@ def test_two_tiny_rounds_train_students_that_read_fields_as_they_were_recorded(t
     assert "| 1 | operator | 2 |" in (tmp_path / "DATA_CARD.md").read_text()
 
 
-@pytest.mark.parametrize("name,kind", [("gano_w48_steer", "operator"), ("recurrent_steer", "recurrent")])
-def test_shipped_steering_checkpoints_record_their_data_and_read_fields_as_recorded(name, kind):
+@pytest.mark.parametrize("name,kind,source", [("gano_w48_steer", "operator", "distillation"),
+                                              ("recurrent_steer", "recurrent", "distillation"),
+                                              ("gano_w48_steer_dart", "operator", "zero (ΔA, Δφ, Δk)"),
+                                              ("recurrent_steer_dart", "recurrent", "zero (ΔA, Δφ, Δk)")])
+def test_shipped_steering_checkpoints_record_their_data_and_read_fields_as_recorded(name, kind, source):
     from snakeop.operator.policies import asset_checkpoint
 
     path = asset_checkpoint(name)
@@ -362,7 +365,7 @@ def test_shipped_steering_checkpoints_record_their_data_and_read_fields_as_recor
     # one privileged label per window, from DAgger rounds on the steering scenes
     assert data["n_labels"] == data["n_windows"] >= 8000 and data["rounds"][:2] == ["round0", "round1"]
     assert data["label_source"].startswith("privileged centreline expert")
-    assert "distillation" in data["label_source"]
+    assert source in data["label_source"]
     base = asset_checkpoint("gano_w48_boundary")
     assert (path / "calibration.json").read_bytes() == (base / "calibration.json").read_bytes()
     pol = FieldPolicy(path, kind=kind, spec=SPEC, backend="fast" if kind == "operator" else "torch")

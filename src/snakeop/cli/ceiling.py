@@ -14,7 +14,8 @@ from snakeop.experiments.ceiling import CeilingConfig, run_ceiling
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = CeilingConfig()
     g = lambda xs: ",".join(f"{x:g}" for x in xs)  # noqa: E731
-    p.add_argument("--fixtures", default=None, help=f"comma-separated fixtures (default: {','.join(d.fixtures)})")
+    p.add_argument("--fixtures", default=None,
+                   help=f"comma-separated fixtures, shipped passages as passage:<name> (default: {','.join(d.fixtures)})")
     p.add_argument("--clearances", default=None, help=f"comma-separated κ levels (default: {g(d.clearances)})")
     p.add_argument("--frictions", default=None, help=f"comma-separated μ levels (default: {g(d.frictions)})")
     p.add_argument("--bend-radii", default=None, help=f"elbow radii, m (default: {g(d.bend_radii_m)})")
@@ -50,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
             continue
         verdict = f"passes in {r.time_to_exit_s:.1f} s" if r.passable else (
             f"{r.outcome} at head_s {r.progress_m:.3f} m")
-        steer = "" if math.isnan(r.bend_radius_m) else f" g={r.steer_gain:.2f}"
+        bends = not math.isnan(r.bend_radius_m) or r.fixture.startswith("passage:")
+        steer = f" g={r.steer_gain:.2f}" if bends else ""
         print(f"{r.cell_id}: {verdict} (screen {100 * r.screen_speed_m_s:+.2f} cm/s; A={r.amplitude_rad:.2f} "
               f"φ={r.phase_lag_rad:.2f} f={r.frequency_hz:.2f} m={r.modulation:+.2f} "
               f"k={math.exp(r.log_stiffness):.1f}{steer})")

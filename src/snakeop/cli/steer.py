@@ -37,6 +37,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=20, help="round 0's epochs (from the base checkpoints)")
     p.add_argument("--refine-epochs", type=int, default=None,
                    help="epochs of each later round, refining the previous round's students (default: epochs // 2)")
+    p.add_argument("--driver-noise", type=float, default=0.0,
+                   help="std (rad) of an Ornstein-Uhlenbeck offset on the driver's b_0 (0: none)")
+    p.add_argument("--noise-rounds", type=int, default=1,
+                   help="the first this many rounds get the driver noise (default 1: the expert's round only)")
+    p.add_argument("--noise-tau", type=float, default=2.0, help="the driver noise's correlation time (s)")
+    p.add_argument("--clearance-range", default=None, help="κ range of the scenes, 'low,high' (default: 1.35,1.9)")
+    p.add_argument("--mix", default=None,
+                   help="scene shares, e.g. 'elbow=0.35,arc=0.25,s_bend=0.1' (the rest straight; "
+                        "default: elbow=0.45,arc=0.35,s_bend=0)")
     p.add_argument("--seed", type=int, default=20261216)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
@@ -51,8 +60,29 @@ def _checkpoint(text: str, flag: str) -> Path:
     return p
 
 
+def _mix(args: argparse.Namespace):
+    from snakeop.experiments.steer_dagger import SceneMix  # lazy: mujoco, torch
+
+    kw: dict = {}
+    if args.clearance_range:
+        try:
+            lo, hi = (float(x) for x in csv(args.clearance_range) or [])
+        except ValueError:
+            raise UserError(f"--clearance-range {args.clearance_range!r} must be 'low,high'") from None
+        kw["clearance"] = (lo, hi)
+    for item in csv(args.mix) or []:
+        key, _, val = item.partition("=")
+        if key.strip() not in ("elbow", "arc", "s_bend"):
+            raise UserError(f"--mix: unknown scene kind {key.strip()!r} (valid: elbow, arc, s_bend)")
+        try:
+            kw[key.strip()] = float(val)
+        except ValueError:
+            raise UserError(f"--mix: {item!r} must be kind=share") from None
+    return SceneMix(**kw)
+
+
 def run(args: argparse.Namespace) -> int:
-    from snakeop.experiments.steer_dagger import SteerExpertConfig, run_steer_dagger  # lazy: mujoco, torch
+    from snakeop.experiments.steer_dagger import DriverNoise, SteerExpertConfig, run_steer_dagger  # lazy
 
     out = writable_dir(args.out, "--out")
     try:
@@ -63,18 +93,23 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--scenes needs {args.rounds} positive counts (one per round), got {args.scenes!r}")
     if args.refine_epochs is not None and args.refine_epochs < 1:
         raise UserError(f"--refine-epochs must be >= 1, got {args.refine_epochs}")
+    if args.noise_rounds < 0:
+        raise UserError(f"--noise-rounds must be >= 0, got {args.noise_rounds}")
     for name in ("every", "epochs", "workers"):
         if getattr(args, name) < 1:
             raise UserError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if not args.time_limit > 0:
         raise UserError(f"--time-limit must be > 0, got {args.time_limit}")
+    mix = _mix(args)  # SpecError (a user error) on a bad range or shares
+    noise = DriverNoise(std_rad=args.driver_noise, tau_s=args.noise_tau)
     base_op = _checkpoint(args.base_operator, "--base-operator")
     base_rec = None if args.base_recurrent == "none" else _checkpoint(args.base_recurrent, "--base-recurrent")
     expert = SteerExpertConfig() if args.gain is None else SteerExpertConfig(gain=args.gain)
     rep = run_steer_dagger(out, base_operator=base_op, base_recurrent=base_rec, rounds=args.rounds,
                            scenes_per_round=scenes, seed=args.seed, expert=expert, every=args.every,
                            time_limit_s=args.time_limit, epochs=args.epochs, refine_epochs=args.refine_epochs,
-                           workers=args.workers, corrections=args.corrections,
+                           workers=args.workers, corrections=args.corrections, noise=noise,
+                           noise_rounds=args.noise_rounds, mix=mix,
                            progress=progress(args, "steer"))
     print(json.dumps(rep["rounds"], indent=1))
     return 0

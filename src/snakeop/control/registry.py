@@ -83,8 +83,13 @@ _ROWS = (
                     "the recurrent-policy baseline (GRU over the flattened fields)"),
     ControllerEntry("gano_steer", "snakeop.operator.policies:gano_steer", False,
                     "the operator (w48) with the learned curvature channel b(s): steering DAgger from gano_boundary"),
+    ControllerEntry("gano_steer_dart", "snakeop.operator.policies:gano_steer_dart", False,
+                    "the operator (w48) with the curvature channel alone on the nominal wave: steering DAgger "
+                    "with driver noise on the expert's round (DART)"),
     ControllerEntry("recurrent_steer", "snakeop.operator.policies:recurrent_steer", False,
                     "the recurrent baseline with the curvature channel, trained on gano_steer's data, same budget"),
+    ControllerEntry("recurrent_steer_dart", "snakeop.operator.policies:recurrent_steer_dart", False,
+                    "the recurrent baseline with the curvature channel, trained on gano_steer_dart's data, same budget"),
     ControllerEntry("gano_rule_steering", "snakeop.operator.policies:gano_rule_steering", False,
                     "gano_boundary's corrections with the steering baseline's b_0 rule (ablation of the learned channel)"),
     ControllerEntry("steering_privileged", "snakeop.experiments.steer_dagger:steering_privileged", True,

@@ -1,10 +1,11 @@
 """The reachable ceiling per scene cell: the best progress any gait of a rich family reaches.
 
 For every cell of a campaign design (fixture × clearance κ × friction μ; elbows also
-× bend radius) a privileged search looks for the best gait of the family
+× bend radius; shipped centreline passages, ``passage:<name>``, as fixtures too) a
+privileged search looks for the best gait of the family
 
     q_i(t) = A (1 + m (s_i - 1/2)) sin(2 pi f t + i phi) + b_i(t),   stiffness k,
-    b_i(t) = -g l c(sigma_i(t))     (elbows only; g = 0 elsewhere),
+    b_i(t) = -g l c(sigma_i(t))     (bends only: elbows and curved passages; g = 0 elsewhere),
 
 i.e. the serpenoid with a travelling amplitude modulation m and the impedance k
 (`snakeop.experiments.physical_limit.GaitFamily`), plus a privileged steering term
@@ -45,6 +46,7 @@ import numpy as np
 
 from snakeop.analysis.ceiling import COLUMNS, PARAM_KEYS, CeilingRow, cell_id, read_rows
 from snakeop.control.loop import LoopConfig, run_traversal
+from snakeop.control.nominal import shipped_nominal
 from snakeop.core.contract import Command, Controller, Observation, SceneInfo
 from snakeop.core.errors import SpecError
 from snakeop.core.provenance import code_version, package_versions
@@ -53,6 +55,7 @@ from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, FRICTION_LEVELS, 
 from snakeop.dynamics.scene import build_scene
 from snakeop.experiments.parallel import ProgressArg, make_backend
 from snakeop.experiments.physical_limit import GaitFamily, rollout_progress
+from snakeop.experiments.scenarios import PASSAGE_PREFIX, fixture_passage, passage_fixtures
 
 __all__ = ["CeilingConfig", "CeilingGait", "CeilingRun", "centreline_curvature", "run_ceiling", "search_cell",
            "append_rows", "verify_gait"]
@@ -188,7 +191,9 @@ class CeilingConfig:
     """Cells and budget of a ceiling search.
 
     Attributes:
-        fixtures, clearances, frictions: the cells (every combination).
+        fixtures, clearances, frictions: the cells (every combination); a fixture is one
+            of `FIXTURES` or a shipped passage ``passage:<name>`` (its own exit distance;
+            searched with the steering term when its centreline bends).
         bend_radii_m: elbow radii (every elbow cell is searched at each; one that does
             not fit its κ is recorded ``unbuildable``).
         length_m: exit distance (m); elbows get at least the bend plus ``elbow_exit_margin_m``
@@ -197,6 +202,10 @@ class CeilingConfig:
         population, iterations, horizon_s: the screen's CEM budget per cell.
         verify_top: full-length runs of the best screened gaits per cell (best first;
             later ones only while none passed).
+        verify_seeds: when none of those passed, also run the search's seed gaits in
+            full (the nominal wave and a low, long wave, steered in bends): a short
+            screen can rank a fast starter above a gait that passes, and the ceiling
+            must not fall below a gait the search was handed.
         steer_gain: search range of the steering gain g (elbows).
         seed: CEM seed.
     """
@@ -212,6 +221,7 @@ class CeilingConfig:
     iterations: int = 2
     horizon_s: float = 6.0
     verify_top: int = 2
+    verify_seeds: bool = True
     steer_gain: tuple[float, float] = (0.0, 2.0)
     seed: int = 0
 
@@ -219,8 +229,9 @@ class CeilingConfig:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass normalisation
         put("fixtures", tuple(self.fixtures))
         for f in self.fixtures:
-            if f not in FIXTURES:
-                raise SpecError(f"fixtures: unknown fixture {f!r} (valid: {', '.join(FIXTURES)})")
+            if f not in FIXTURES and f not in passage_fixtures():
+                raise SpecError(f"fixtures: unknown fixture {f!r} "
+                                f"(valid: {', '.join(FIXTURES + passage_fixtures())})")
         for name in ("clearances", "frictions", "bend_radii_m", "steer_gain"):
             put(name, tuple(float(v) for v in getattr(self, name)))
         if not (self.fixtures and self.clearances and self.frictions and self.bend_radii_m):
@@ -240,14 +251,19 @@ class CeilingConfig:
         """One task per cell (plain data), in fixture, κ, μ, radius order."""
         out = []
         budget = dict(population=self.population, iterations=self.iterations, horizon_s=self.horizon_s,
-                      verify_top=self.verify_top, steer_gain=list(self.steer_gain), seed=self.seed,
+                      verify_top=self.verify_top, verify_seeds=self.verify_seeds, steer_gain=list(self.steer_gain),
+                      seed=self.seed,
                       time_limit_s=self.time_limit_s)
         for f in self.fixtures:
             for k in self.clearances:
                 for mu in self.frictions:
                     for r in (self.bend_radii_m if f == "elbow" else (None,)):
-                        length = self.length_m if r is None else round(
-                            max(self.length_m, 0.5 * math.pi * r + self.elbow_exit_margin_m), 3)
+                        if f.startswith(PASSAGE_PREFIX):
+                            length = round(fixture_passage(f).exit_distance_m, 3)
+                        elif r is None:
+                            length = self.length_m
+                        else:
+                            length = round(max(self.length_m, 0.5 * math.pi * r + self.elbow_exit_margin_m), 3)
                         out.append({"cell_id": cell_id(f, k, mu, r), "fixture": f, "clearance": k, "friction": mu,
                                     "bend_radius_m": r, "length_m": length, **budget})
         return out
@@ -277,11 +293,17 @@ def _cem(score: Callable[[np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarr
 
 
 def _seeds(scene: Scene, steer: bool, warm: Sequence[Mapping[str, float]]) -> np.ndarray:
+    """The CEM's first candidates: the spec's open-space wave, a low long wave that takes
+    elbows, the shipped tuned nominal (every controller's nominal in the campaigns), then
+    the warm starts; steered with g = 1 in bends."""
     sp = scene.snake
     g = 1.0 if steer else 0.0
     logk = math.log(sp.actuator.stiffness_nm_per_rad)
+    tuned = shipped_nominal()
     rows = [[sp.gait.amplitude_rad, sp.gait.phase_lag_rad, sp.gait.frequency_hz, 0.0, logk, g],
-            [0.25, -1.5, sp.gait.frequency_hz, 0.0, logk, g]]  # a low, long-wave gait that takes elbows
+            [0.25, -1.5, sp.gait.frequency_hz, 0.0, logk, g],  # a low, long-wave gait that takes elbows
+            [tuned.amplitude_rad, tuned.phase_lag_rad, tuned.omega_rad_s / (2 * math.pi), 0.0,
+             math.log(tuned.stiffness_nm_per_rad), g]]
     rows += [[float(w[k]) for k in PARAM_KEYS] for w in warm]
     out = np.array(rows, dtype=float)
     if not steer:
@@ -306,11 +328,16 @@ def search_cell(task: Mapping[str, Any], *, family: GaitFamily = GaitFamily()) -
     if r is not None:
         kw["bend_radius_m"] = float(r)
     try:
-        scene = build_scene(SceneParams(**kw))
+        if fixture.startswith(PASSAGE_PREFIX):
+            params = fixture_passage(fixture, kw["clearance"]).with_(friction=kw["friction"])
+            scene = build_scene(params)
+            steer = bool(np.max(np.abs(centreline_curvature(scene.centreline)[1])) > 1e-6)
+        else:
+            scene = build_scene(SceneParams(**kw))
+            steer = r is not None
     except SpecError as exc:
         row.update(status="unbuildable", note=str(exc).split("\n")[0], wall_s=time.perf_counter() - t0)
         return row
-    steer = r is not None
     b = family.bounds()
     g_lo, g_hi = task["steer_gain"] if steer else (0.0, 0.0)
     lo = np.concatenate([b[:, 0], [g_lo]])
@@ -321,12 +348,15 @@ def search_cell(task: Mapping[str, Any], *, family: GaitFamily = GaitFamily()) -
     else:
         score = lambda xs: rollout_progress(scene, xs[:, :5], horizon_s=H, skip_s=_SKIP_S)  # noqa: E731
     rng = np.random.default_rng(int(task["seed"]))
-    X, V = _cem(score, lo, hi, _seeds(scene, steer, task.get("warm", ())), population=int(task["population"]),
-                iterations=int(task["iterations"]), rng=rng)
+    seeds = _seeds(scene, steer, task.get("warm", ()))
+    X, V = _cem(score, lo, hi, seeds, population=int(task["population"]), iterations=int(task["iterations"]), rng=rng)
     row.update(n_screen=len(V), screen_sim_s=len(V) * H)
-    order = np.argsort(-V)
+    order = list(np.argsort(-V)[: int(task["verify_top"])])
+    if task.get("verify_seeds", False):  # then the seed gaits (the CEM's first rows), best screened first
+        n_seed = min(len(seeds), int(task["population"]))
+        order += sorted((j for j in range(n_seed) if j not in order), key=lambda j: -V[j])
     best: tuple[dict, dict, float] | None = None
-    for j in order[: int(task["verify_top"])]:
+    for j in order:
         p = _x_to_params(X[j])
         ev = verify_gait(scene, p, time_limit_s=float(task["time_limit_s"]))
         row["n_verify"] += 1

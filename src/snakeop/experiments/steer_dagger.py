@@ -28,10 +28,20 @@ counted as windows). The ΔA/Δφ/Δk channels of each window are labelled by th
 student's own output on that window (distillation): the steering student keeps the
 corrections the base student learned from the teacher and learns b(s) beside them.
 
-Scenes (`steering_scenes`) are drawn from seeds no campaign uses: elbows of the paper's
-fixture, centreline passages with one arc (45-120°, either direction, radius 0.4-0.8 m;
-the held-out passages' 60° and 135° bends and the S-bend stay out), and straight
-passages (label b = 0), κ 1.35-1.9, friction 0.2-0.7.
+Driver noise (`DriverNoise`, off by default): the driver's b_0 gets an
+Ornstein-Uhlenbeck offset added before the pipeline carries it, in every round, while
+the labels stay the expert's b(s) at the state reached. The measured closed-loop bend
+enters the curvature field the student reads, so without noise a student can learn to
+copy its own executed bend (`self_read_gain` measures the slope of predicted against
+imposed b_0 on a straight, where the label is 0); noise decorrelates the two (DART:
+Laskey et al., 2017, "DART: noise injection for robust imitation learning").
+
+Scenes (`steering_scenes`, their mix in `SceneMix`) are drawn from seeds no campaign
+uses: elbows of the paper's fixture, centreline passages with one arc (45-120°, either
+direction, radius 0.4-0.8 m; the held-out passages' 60° and 135° bends stay out),
+optionally S-bends of two such arcs in opposite directions (never the held-out S-bend's
+60° / 135° pair), and straight passages (label b = 0), κ 1.35-1.9 by default, friction
+0.2-0.7.
 """
 
 from __future__ import annotations
@@ -64,11 +74,11 @@ from snakeop.experiments.scenarios import elbow_length_m
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix
 from snakeop.operator.policies import FieldPolicy, resolve_checkpoint
-from snakeop.operator.model import OperatorConfig
+from snakeop.operator.model import STEER_CHANNEL, OperatorConfig, output_channels
 from snakeop.operator.recurrent import RecurrentConfig, grid_to_joints, joint_body_s
 from snakeop.operator.train import OperatorDataset, TrainConfig, train_operator, train_recurrent
 
-__all__ = ["SteerExpertConfig", "CentrelineSteering", "steering_privileged", "gano_steering_privileged", "steering_scenes",
+__all__ = ["SteerExpertConfig", "DriverNoise", "HeadOffsetNoise", "SceneMix", "self_read_gain", "CentrelineSteering", "steering_privileged", "gano_steering_privileged", "steering_scenes",
            "collect_episode", "collect_round", "load_round", "load_rounds", "distilled_training_set", "run_steer_dagger",
            "steer_card"]
 
@@ -94,6 +104,100 @@ class SteerExpertConfig(ConfigMixin):
         check_nonnegative("gain", self.gain)
         check_nonnegative("lookahead_m", self.lookahead_m)
         check_range("slip_factor", self.slip_factor, 0.0, 2.0)
+
+
+@dataclass(frozen=True)
+class DriverNoise(ConfigMixin):
+    """An Ornstein-Uhlenbeck offset added to the driver's b_0 while data is collected.
+
+    Attributes:
+        std_rad: stationary standard deviation (rad, >= 0; 0: no noise).
+        tau_s: correlation time (s, > 0): the offset's autocorrelation is exp(-|dt| / tau).
+    """
+
+    std_rad: float = 0.0
+    tau_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        check_range("std_rad", self.std_rad, 0.0, 0.4)
+        check_positive("tau_s", self.tau_s)
+
+
+class HeadOffsetNoise:
+    """Wraps a policy and adds `DriverNoise` to its head offset b_0 (other channels untouched).
+
+    The process is exact AR(1) sampling of the OU process at the control period
+    (n_{k+1} = a n_k + sqrt(1 - a^2) std eps, a = exp(-dt / tau)), started from its
+    stationary law and seeded by the episode seed.
+    """
+
+    def __init__(self, inner: Policy, noise: DriverNoise) -> None:
+        self.inner = inner
+        self.noise = noise
+        self.name = getattr(inner, "name", type(inner).__name__)
+        self.privileged = bool(getattr(inner, "privileged", False))
+        self.value = 0.0
+
+    def __getattr__(self, item: str):  # bounds, steers, ...: the wrapped policy's
+        if item == "inner":
+            raise AttributeError(item)
+        return getattr(self.inner, item)
+
+    def attach(self, rig: Rig) -> None:
+        if hasattr(self.inner, "attach"):
+            self.inner.attach(rig)
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
+        self.inner.reset(info, seed=seed)
+        self._rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x5EED])
+        self._a = math.exp(-info.spec.control_period_s / self.noise.tau_s)
+        self._w = math.sqrt(1.0 - self._a ** 2) * self.noise.std_rad
+        self.value = float(self.noise.std_rad * self._rng.standard_normal())
+
+    def __call__(self, obs: Observation) -> Corrections:
+        c = self.inner(obs)
+        self.value = self._a * self.value + self._w * float(self._rng.standard_normal())
+        return Corrections(c.amp, c.phase, c.impedance, width_estimate_m=c.width_estimate_m,
+                           head_offset_rad=float(c.head_offset_rad) + self.value, timing=c.timing)
+
+    def get_state(self) -> dict:
+        return {"inner": self.inner.get_state() if hasattr(self.inner, "get_state") else None, "value": self.value,
+                "rng": self._rng.bit_generator.state}
+
+    def set_state(self, state: dict) -> None:
+        if hasattr(self.inner, "set_state"):
+            self.inner.set_state(state["inner"])
+        self.value = float(state["value"])
+        self._rng.bit_generator.state = state["rng"]
+
+
+@dataclass(frozen=True)
+class SceneMix(ConfigMixin):
+    """What `steering_scenes` draws: the κ range and the share of each scene kind.
+
+    Attributes:
+        clearance: (low, high) of the uniform κ draw.
+        elbow, arc, s_bend: shares of paper-fixture elbows, one-arc passages and S-bends;
+            the rest are straight passages (continuous, blocks or tray walls, label b = 0).
+    """
+
+    clearance: tuple[float, float] = (1.35, 1.9)
+    elbow: float = 0.45
+    arc: float = 0.35
+    s_bend: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "clearance", tuple(float(v) for v in self.clearance))
+        if len(self.clearance) != 2 or not 1.0 < self.clearance[0] <= self.clearance[1] <= 3.0:
+            raise SpecError(f"clearance must be a (low, high) range inside (1, 3], got {self.clearance}")
+        for name in ("elbow", "arc", "s_bend"):
+            check_range(name, getattr(self, name), 0.0, 1.0)
+        if self.elbow + self.arc + self.s_bend > 1.0 + 1e-9:
+            raise SpecError(f"elbow + arc + s_bend shares must not exceed 1, got {self.elbow + self.arc + self.s_bend:g}")
+
+    @property
+    def straight(self) -> float:
+        return max(0.0, 1.0 - self.elbow - self.arc - self.s_bend)
 
 
 class CentrelineSteering:
@@ -183,29 +287,44 @@ def gano_steering_privileged(spec: SnakeSpec | None = None, **kw) -> GaitPipelin
 SCENE_SEED_BASE = 31_000_000
 
 
-def steering_scenes(n: int, seed: int) -> list[SceneParams | PassageParams]:
-    """``n`` scenes for the curvature channel (module docstring): 45 % elbows, 35 % one-arc
-    passages, 20 % straight passages (continuous, blocks or tray walls)."""
+def _bend_angle(rng: np.random.Generator) -> float:
+    """45-55° or 65-120° (no bend within 5° of the held-out 60°, none near 135°), either direction (rad)."""
+    deg = float(rng.uniform(45.0, 110.0))
+    deg += 10.0 if deg > 55.0 else 0.0
+    return math.radians(deg) * float(rng.choice([-1.0, 1.0]))
+
+
+def steering_scenes(n: int, seed: int, mix: SceneMix = SceneMix()) -> list[SceneParams | PassageParams]:
+    """``n`` scenes for the curvature channel (module docstring), drawn as ``mix`` says
+    (default: 45 % elbows, 35 % one-arc passages, 20 % straight passages, κ 1.35-1.9)."""
     check_positive("n", n)
     rng = np.random.default_rng(seed)
+    k_lo, k_hi = mix.clearance
+    e, a, sb = mix.elbow, mix.elbow + mix.arc, mix.elbow + mix.arc + mix.s_bend
     out: list[SceneParams | PassageParams] = []
     for i in range(int(n)):
         sid = SCENE_SEED_BASE + (seed % 1000) * 10_000 + i
-        kappa = float(rng.uniform(1.35, 1.9))
+        kappa = float(rng.uniform(k_lo, k_hi))
         mu = float(rng.uniform(0.2, 0.7))
         u = rng.uniform()
-        if u < 0.45:
+        if u < e:
             r = float(rng.choice([0.4, 0.5, 0.6, 0.7, 0.8]))
             out.append(SceneParams(fixture="elbow", clearance=kappa, friction=mu, bend_radius_m=r,
                                    length_m=elbow_length_m(1.0, r, 0.15), seed=sid))
-        elif u < 0.8:
-            deg = float(rng.uniform(45.0, 110.0))
-            deg += 10.0 if deg > 55.0 else 0.0  # 45-55° or 65-120°: no bend within 5° of the held-out 60°
-            ang = math.radians(deg) * float(rng.choice([-1.0, 1.0]))
+        elif u < a:
+            ang = _bend_angle(rng)
             r = float(rng.uniform(0.4, 0.8))
             lead = float(rng.uniform(0.15, 0.4))
             out.append(PassageParams(pieces=(Straight(lead), Arc(ang, r), Straight(0.3)), clearance=kappa,
                                      friction=mu, wall="continuous", name=f"steer_arc_{i}", seed=sid))
+        elif u < sb:
+            a1 = _bend_angle(rng)
+            a2 = -math.copysign(abs(_bend_angle(rng)), a1)
+            r1, r2 = (float(v) for v in rng.uniform(0.45, 0.8, size=2))
+            lead = float(rng.uniform(0.15, 0.3))
+            out.append(PassageParams(pieces=(Straight(lead), Arc(a1, r1), Arc(a2, r2), Straight(0.3)),
+                                     clearance=kappa, friction=mu, wall="continuous", name=f"steer_sbend_{i}",
+                                     seed=sid))
         else:
             fx = str(rng.choice(["straight", "rubble", "tray"]))
             out.append(SceneParams(fixture=fx, clearance=kappa, friction=mu, length_m=1.0, seed=sid))
@@ -213,7 +332,9 @@ def steering_scenes(n: int, seed: int) -> list[SceneParams | PassageParams]:
 
 
 def _fixture_name(p: SceneParams | PassageParams) -> str:
-    return p.fixture if isinstance(p, SceneParams) else "arc"
+    if isinstance(p, SceneParams):
+        return p.fixture
+    return "s_bend" if sum(isinstance(x, Arc) for x in p.pieces) > 1 else "arc"
 
 
 # ---- collection -------------------------------------------------------------------
@@ -265,18 +386,24 @@ class _Recorder:
         return getattr(self.driver, "supervisor", None)
 
 
-def _driver(kind: str, checkpoint: str, spec: SnakeSpec, expert: SteerExpertConfig) -> GaitPipeline:
+def _driver(kind: str, checkpoint: str, spec: SnakeSpec, expert: SteerExpertConfig,
+            noise: DriverNoise = DriverNoise()) -> GaitPipeline:
     """round 0 (``kind`` "expert"): the expert's b_0 over the base student's ΔA/Δφ/Δk
     ("expert_nominal": over the nominal wave); else the steering student's checkpoint of
-    ``kind`` ("operator" or "recurrent") drives."""
+    ``kind`` ("operator" or "recurrent") drives. ``noise`` is added to the driver's b_0."""
     if kind in ("expert", "expert_nominal"):
         inner = FieldPolicy(checkpoint, kind="operator", spec=spec, name="base") if kind == "expert" else None
-        return GaitPipeline(CentrelineSteering(expert, inner), name="expert", slip_factor=expert.slip_factor)
-    pol = FieldPolicy(checkpoint, kind=kind, spec=spec, backend="fast" if kind == "operator" else "torch",
-                      name="student")
-    if not pol.steers:
-        raise SpecError(f"checkpoint {checkpoint} has no curvature channel (steer=False): it cannot drive a steering round")
-    return GaitPipeline(pol, name="student", slip_factor=expert.slip_factor)
+        pol: Policy = CentrelineSteering(expert, inner)
+        name = "expert"
+    else:
+        pol = FieldPolicy(checkpoint, kind=kind, spec=spec, backend="fast" if kind == "operator" else "torch",
+                          name="student")
+        if not pol.steers:
+            raise SpecError(f"checkpoint {checkpoint} has no curvature channel (steer=False): it cannot drive a steering round")
+        name = "student"
+    if noise.std_rad > 0:
+        pol = HeadOffsetNoise(pol, noise)
+    return GaitPipeline(pol, name=name, slip_factor=expert.slip_factor)
 
 
 def collect_episode(task: dict[str, Any]) -> dict[str, Any]:
@@ -289,7 +416,8 @@ def collect_episode(task: dict[str, Any]) -> dict[str, Any]:
     ckpt = load_checkpoint(task["field_checkpoint"], spec=spec)
     cal_path = Path(task["field_checkpoint"]) / "calibration.json"
     cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
-    rec = _Recorder(_driver(task["driver_kind"], task["driver_checkpoint"], spec, expert), cal,
+    noise = DriverNoise.from_dict(task.get("noise", {}))
+    rec = _Recorder(_driver(task["driver_kind"], task["driver_checkpoint"], spec, expert, noise), cal,
                     n_s=ckpt.config.n_s, window=ckpt.config.window, every=int(task["every"]), expert=expert)
     t0 = time.perf_counter()
     tr = run_traversal(Rig(build_scene(params), seed=params.seed), rec,
@@ -310,8 +438,10 @@ def collect_episode(task: dict[str, Any]) -> dict[str, Any]:
 
 def collect_round(out_dir: str | Path, scenes: Sequence[SceneParams | PassageParams], *, driver_kind: str,
                   driver_checkpoint: str | Path, field_checkpoint: str | Path, expert: SteerExpertConfig,
-                  every: int = 16, time_limit_s: float = 45.0, workers: int = 2, progress: Any = None) -> list[dict]:
-    """Run every scene not yet on disk (resumable: one .npz per scene); returns all summaries."""
+                  every: int = 16, time_limit_s: float = 45.0, workers: int = 2, progress: Any = None,
+                  noise: DriverNoise = DriverNoise()) -> list[dict]:
+    """Run every scene not yet on disk (resumable: one .npz per scene); returns all summaries.
+    ``noise``: `DriverNoise` on the driver's b_0 (the labels stay the expert's)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tasks = []
@@ -320,7 +450,7 @@ def collect_round(out_dir: str | Path, scenes: Sequence[SceneParams | PassagePar
         if not f.exists():
             tasks.append({"out": str(f), "scene": p, "driver_kind": driver_kind, "driver_checkpoint": str(driver_checkpoint),
                           "field_checkpoint": str(field_checkpoint), "expert": expert.to_dict(), "every": int(every),
-                          "time_limit_s": float(time_limit_s)})
+                          "time_limit_s": float(time_limit_s), "noise": noise.to_dict()})
     if tasks:
         with make_backend("local", workers=workers) as backend:
             for _ in backend.map_unordered(collect_episode, tasks, progress=progress):
@@ -429,7 +559,8 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                      rounds: int = 2, scenes_per_round: Sequence[int] = (80, 60), seed: int = 20261216,
                      expert: SteerExpertConfig = SteerExpertConfig(), every: int = 16, time_limit_s: float = 45.0,
                      epochs: int = 20, refine_epochs: int | None = None, workers: int = 2,
-                     corrections: str = "distil", progress: Any = None) -> dict:
+                     corrections: str = "distil", noise: DriverNoise = DriverNoise(), noise_rounds: int = 1,
+                     mix: SceneMix = SceneMix(), self_read: bool = True, progress: Any = None) -> dict:
     """The whole loop (module docstring), resumable: finished scene files and trained rounds are kept.
 
     Writes ``out/round<r>/`` (scene files), ``out/train<r>/operator`` (and ``recurrent``),
@@ -439,6 +570,10 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
     ``corrections`` "zero": the curvature channel alone (round 0's expert drives the nominal
     wave, ΔA/Δφ/Δk labelled 0; `distilled_training_set`). Round 0 trains ``epochs`` from the base checkpoints; each later round refines the
     previous round's students on all rounds' data for ``refine_epochs`` (None: epochs // 2).
+    ``noise``: `DriverNoise` on the driver of the first ``noise_rounds`` rounds (default: the
+    expert's round 0 only, so that every later round's outcomes measure the previous
+    student as it is deployed); ``mix``: the rounds' `SceneMix`;
+    ``self_read``: record each trained operator's `self_read_gain` in the report.
     """
     _check_corrections(corrections)
     out = Path(out)
@@ -454,17 +589,20 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
     report: dict[str, Any] = {"config": {"rounds": rounds, "scenes_per_round": list(scenes_per_round), "seed": seed,
                                          "expert": expert.to_dict(), "every": every, "time_limit_s": time_limit_s,
                                          "epochs": epochs, "refine_epochs": refine, "corrections": corrections,
+                                         "noise": noise.to_dict(), "noise_rounds": int(noise_rounds),
+                                         "mix": mix.to_dict(),
                                          "base_operator": Path(base_operator).name,
                                          "base_recurrent": None if base_recurrent is None else Path(base_recurrent).name},
                               "code_version": code_version(), "rounds": []}
     driver_kind, driver_ckpt = ("expert" if corrections == "distil" else "expert_nominal"), str(base_operator)
     dirs = []
     for r in range(rounds):
-        scenes = steering_scenes(int(scenes_per_round[r]), seed + r)
+        scenes = steering_scenes(int(scenes_per_round[r]), seed + r, mix)
         d = out / f"round{r}"
         sums = collect_round(d, scenes, driver_kind=driver_kind, driver_checkpoint=driver_ckpt,
                              field_checkpoint=base_operator, expert=expert, every=every,
-                             time_limit_s=time_limit_s, workers=workers, progress=progress)
+                             time_limit_s=time_limit_s, workers=workers, progress=progress,
+                             noise=noise if r < noise_rounds else DriverNoise())
         dirs.append(d)
         t_dir = out / f"train{r}"
         prev = out / f"train{r - 1}"
@@ -480,8 +618,12 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
         else:  # trained before (a resumed run): what it was trained on is in its metadata
             info = load_checkpoint(t_dir / "operator", spec=spec).meta["extra"]["data"]
         _copy_calibration(base_operator, t_dir / "operator")
-        row = {"round": r, "driver": driver_kind, "outcomes": _outcome_counts(sums), "n_windows": info["n_windows"],
+        row = {"round": r, "driver": driver_kind + (" + noise" if r < noise_rounds and noise.std_rad > 0 else ""),
+               "outcomes": _outcome_counts(sums), "n_windows": info["n_windows"],
                "n_scenes_round": len(sums), "operator": str((t_dir / "operator").relative_to(out))}
+        if self_read:
+            prev_row = next((x for x in _previous_report(out) if x.get("round") == r and "self_read" in x), None)
+            row["self_read"] = prev_row["self_read"] if prev_row else self_read_gain(t_dir / "operator")
         if base_recurrent is not None:
             if "recurrent" in todo:
                 ds_r, info_r = distilled_training_set(windows, base_recurrent, corrections=corrections)
@@ -493,11 +635,80 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
         del windows  # free the rounds' windows before the next round collects and loads them
         report["rounds"].append(row)
         write_json_atomic(out / "steer_dagger.json", report)
+
         card, md = steer_card(out)
         write_json_atomic(out / "DATA_CARD.json", card)
         (out / "DATA_CARD.md").write_text(md)
         driver_kind, driver_ckpt = "operator", str(t_dir / "operator")
     return report
+
+
+def _previous_report(out: Path) -> list[dict]:
+    """The rounds of an earlier (resumed) run's report, if any."""
+    f = out / "steer_dagger.json"
+    try:
+        return list(json.loads(f.read_text()).get("rounds", [])) if f.exists() else []
+    except (OSError, ValueError):
+        return []
+
+
+#: The imposed head offsets (rad) and the straight passage of `self_read_gain`.
+SELF_READ_OFFSETS = (-0.1, 0.0, 0.1, 0.2)
+SELF_READ_SCENE = SceneParams(fixture="straight", clearance=1.7, friction=0.4, length_m=1.0, seed=960)
+
+
+class _ConstantHeadOffset:
+    """A policy of the nominal wave with a constant head offset b_0 (a diagnostic)."""
+
+    name = "constant_head_offset"
+    privileged = False
+
+    def __init__(self, b0: float) -> None:
+        self.b0 = float(b0)
+
+    def reset(self, info: SceneInfo, *, seed: int = 0) -> None:  # noqa: ARG002 - deterministic
+        self._z = np.zeros(info.spec.n_joints)
+
+    def __call__(self, obs: Observation) -> Corrections:  # noqa: ARG002 - open loop
+        return Corrections(self._z, self._z, self._z, head_offset_rad=self.b0)
+
+
+def self_read_gain(checkpoint: str | Path, *, offsets: Sequence[float] = SELF_READ_OFFSETS,
+                   scene: SceneParams = SELF_READ_SCENE, duration_s: float = 15.0,
+                   slip_factor: float = STEERING_SLIP_FACTOR) -> dict[str, Any]:
+    """How much a steering checkpoint reads its own executed bend as a bend.
+
+    The nominal wave runs in a straight passage (where the expert's label is b = 0) with
+    a constant head offset b_0 imposed and carried down the body by the pipeline, for
+    each of ``offsets``; the checkpoint predicts b at joint 0 on the windows recorded
+    (every 0.5 s once a window is full, its own calibration). ``gain`` is the
+    least-squares slope of the mean prediction against the imposed offset: 0 for a
+    student that reads the walls, 1 for one that copies the measured curvature (in
+    closed loop, an integrator: any bias drifts).
+    """
+    ck = Path(resolve_checkpoint(checkpoint))
+    spec = SnakeSpec()
+    loaded = load_checkpoint(ck, spec=spec)
+    if not loaded.config.steers:
+        raise SpecError(f"{checkpoint} has no curvature channel (steer=False)")
+    cal_path = ck / "calibration.json"
+    cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
+    model = loaded.model.eval().float()
+    jm0 = grid_to_joints(loaded.config.n_s, spec.n_joints)[0]
+    k_b = output_channels(loaded.config).index(STEER_CHANNEL)
+    pred = []
+    for b0 in offsets:
+        rec = _Recorder(GaitPipeline(_ConstantHeadOffset(b0), name="diagnostic", slip_factor=slip_factor), cal,
+                        n_s=loaded.config.n_s, window=loaded.config.window, every=40, expert=SteerExpertConfig())
+        run_traversal(Rig(build_scene(scene), seed=scene.seed), rec,
+                      config=LoopConfig(time_limit_s=float(duration_s), log_sensors=False), seed=scene.seed)
+        with torch.inference_mode():
+            u = model(torch.from_numpy(np.stack(rec.X))).numpy()
+        pred.append(float(np.mean(u[:, k_b] @ jm0)))
+    x, y = np.asarray(offsets, float), np.asarray(pred)
+    gain = float(np.polyfit(x, y, 1)[0])
+    return {"gain": gain, "offsets_rad": x.tolist(), "predicted_rad": y.tolist(), "scene": scene.to_dict(),
+            "duration_s": float(duration_s)}
 
 
 def _outcome_counts(summaries: Sequence[dict]) -> dict[str, dict[str, int]]:
@@ -528,7 +739,8 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
     """
     out = Path(out)
     rep = json.loads((out / "steer_dagger.json").read_text())
-    kb = (1.35, 1.5, 1.7, 1.91)
+    k_lo, k_hi = rep["config"].get("mix", {}).get("clearance", SceneMix().clearance)
+    kb = (min(float(k_lo), 1.35), 1.5, 1.7, max(float(k_hi), 1.9) + 0.01)
     mb = (0.2, 0.4, 0.55, 0.71)
     n_joints = SnakeSpec().n_joints
     rounds = []
@@ -555,22 +767,32 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
             sim_s += s["t_s"]
             wall_s += s["wall_s"]
         rounds.append({"round": row["round"], "driver": row["driver"], "n_scenes": len(sums),
+                       "self_read_gain": row.get("self_read", {}).get("gain"),
                        "outcomes": _outcome_counts(sums), "n_windows": n_win, "n_labels": n_win, "bending_share": n_bend / max(n_win, 1),
                        "sim_s": sim_s, "wall_s": wall_s, "cells": dict(sorted(cells.items()))})
     card = {"config": rep["config"], "code_version": rep["code_version"], "rounds": rounds,
             "total": {"n_scenes": sum(r["n_scenes"] for r in rounds), "n_labels": sum(r["n_labels"] for r in rounds)}}
+    corr = ("are labelled 0 (the curvature channel alone, over the nominal wave; the student starts from "
+            f"{rep['config']['base_operator']})" if rep["config"].get("corrections") == "zero"
+            else f"are the base student's own output ({rep['config']['base_operator']})")
+    noise = rep["config"].get("noise", {})
+    noise_txt = (f" The driver's b_0 carried an Ornstein-Uhlenbeck offset (std {noise['std_rad']:g} rad, "
+                 f"τ {noise['tau_s']:g} s) in the first {rep['config'].get('noise_rounds', 1)} round(s); "
+                 "the labels are the expert's." if noise.get("std_rad", 0) > 0 else "")
     lines = ["# Steering DAgger data card", "",
              "One label per recorded window: the privileged centreline expert's offset field b(s) "
-             "(`snakeop.experiments.steer_dagger`); the ΔA/Δφ/Δk channels of each window are the base "
-             f"student's own output ({rep['config']['base_operator']}).", "",
+             f"(`snakeop.experiments.steer_dagger`); the ΔA/Δφ/Δk channels of each window {corr}.{noise_txt}", "",
              f"Total: {card['total']['n_scenes']} scenes, {card['total']['n_labels']} labels.", "",
-             "| round | driver | scenes | labels | bending labels | outcomes (success / jam / timeout) | sim h | wall h |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| round | driver | scenes | labels | bending labels | outcomes (success / jam / timeout) | sim h | wall h |"
+             + (" self-read gain of its student |" if any(r["self_read_gain"] is not None for r in rounds) else ""),
+             "|---|---|---|---|---|---|---|---|" + ("---|" if any(r["self_read_gain"] is not None for r in rounds) else "")]
     for r in rounds:
         oc = "; ".join(f"{fx} {v.get('success', 0)}/{v.get('jam', 0)}/{v.get('timeout', 0) + v.get('abort', 0)}"
                        for fx, v in sorted(r["outcomes"].items()))
         lines.append(f"| {r['round']} | {r['driver']} | {r['n_scenes']} | {r['n_labels']} | "
-                     f"{100 * r['bending_share']:.0f} % | {oc} | {r['sim_s'] / 3600:.2f} | {r['wall_s'] / 3600:.2f} |")
+                     f"{100 * r['bending_share']:.0f} % | {oc} | {r['sim_s'] / 3600:.2f} | {r['wall_s'] / 3600:.2f} |"
+                     + (f" {r['self_read_gain']:.2f} |" if r["self_read_gain"] is not None else
+                        (" – |" if any(x["self_read_gain"] is not None for x in rounds) else "")))
     lines += ["", "Labels per fixture × κ band × friction band (all rounds):", "", "| cell | labels |", "|---|---|"]
     tot: dict[str, int] = {}
     for r in rounds:

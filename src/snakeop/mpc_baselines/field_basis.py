@@ -114,15 +114,21 @@ class FieldEvaluator:
         """(..., 3, n_joints) corrections at the joints."""
         return np.einsum("...ck,jk->...cj", np.asarray(coefs, float), self.joint_B) * np.asarray(self.basis.scale)[:, None]
 
-    def controls(self, state: PlantState, corr: np.ndarray, n_ticks: int) -> np.ndarray:
-        """(B, n_ticks * substeps, nu) servo targets from the gait pipeline, open loop."""
+    def controls(self, state: PlantState, corr: np.ndarray, n_ticks: int,
+                 travel_offsets: np.ndarray | None = None) -> np.ndarray:
+        """(B, n_ticks * substeps, nu) servo targets from the gait pipeline, open loop.
+
+        ``travel_offsets``: (B, n_joints) travelling curvature offsets (rad) held over the
+        horizon, through the gait's own clip and rate limit (`CorrectedGait.step`); None: the
+        state's gait keeps no travelling offset target (as a plain teacher's candidates)."""
         sp = self.spec
         B = corr.shape[0]
         out = np.empty((B, n_ticks, sp.n_joints))
         for b in range(B):
             g = copy.deepcopy(state.gait)
+            tb = None if travel_offsets is None else travel_offsets[b]
             for k in range(n_ticks):
-                out[b, k] = g.step(sp.control_period_s, corr[b, 0], corr[b, 1])
+                out[b, k] = g.step(sp.control_period_s, corr[b, 0], corr[b, 1], travel_offsets=tb)
         return np.repeat(out, sp.substeps, axis=1)
 
     def head_progress(self, state_traj: np.ndarray) -> np.ndarray:
@@ -135,8 +141,10 @@ class FieldEvaluator:
         s, _, _ = self.scene.centreline.project(np.stack([hx, hy], axis=-1))
         return s
 
-    def evaluate(self, state: PlantState, coefs: np.ndarray, *, horizon_s: float, skip_s: float = 0.0) -> dict:
-        """Progress (m) and mean speed (m/s) of each candidate (B, 3, n_coef) over the horizon."""
+    def evaluate(self, state: PlantState, coefs: np.ndarray, *, horizon_s: float, skip_s: float = 0.0,
+                 travel_offsets: np.ndarray | None = None) -> dict:
+        """Progress (m) and mean speed (m/s) of each candidate (B, 3, n_coef) over the horizon
+        (``travel_offsets``: (B, n_joints) per candidate, see `controls`)."""
         coefs = np.asarray(coefs, dtype=float)
         B = coefs.shape[0]
         if B > len(self.models):
@@ -144,7 +152,9 @@ class FieldEvaluator:
         sp = self.spec
         corr = self.joint_corrections(coefs)
         n_ticks = int(round(horizon_s / sp.control_period_s))
-        ctrl = self.controls(state, corr, n_ticks)
+        if travel_offsets is not None:
+            travel_offsets = np.asarray(travel_offsets, dtype=float).reshape(B, sp.n_joints)
+        ctrl = self.controls(state, corr, n_ticks, travel_offsets)
         models = self.models[:B]
         if state.nominal_stiffness_nm_per_rad != self._k0_state:  # Δk is around the state's nominal
             self._k0_state = state.nominal_stiffness_nm_per_rad

@@ -19,6 +19,7 @@ JSON config + the calibration used in training); `snakeop train` regenerates the
 from __future__ import annotations
 
 import copy
+import math
 import time
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from snakeop.control.pipeline import GaitPipeline
 from snakeop.control.steering import STEERING_SLIP_FACTOR, SteeringPolicy
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.contract import Corrections, Observation, SceneInfo
-from snakeop.core.errors import SpecError
+from snakeop.core.errors import SpecError, check_range
 from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import CHANNELS, VALUE_CHANNELS, Calibration, FieldBuilder
@@ -101,7 +102,7 @@ class FieldPolicy:
     privileged = False
 
     def __init__(self, checkpoint: str | Path, *, kind: str, spec: SnakeSpec, backend: str = "fast",
-                 ablation: str = "none", name: str = "gano") -> None:
+                 ablation: str = "none", name: str = "gano", deadband_rad: float = 0.0) -> None:
         if ablation not in ABLATIONS:
             raise SpecError(f"unknown ablation {ablation!r}: valid ablations are {', '.join(ABLATIONS)}")
         self.checkpoint = Path(checkpoint)
@@ -118,6 +119,10 @@ class FieldPolicy:
         cfg = self.runtime.config
         self.bounds: CorrectionBounds = cfg.correction_bounds()
         self.steers = cfg.steers
+        check_range("deadband_rad", deadband_rad, 0.0, self.bounds.head_offset_rad)
+        if deadband_rad and not self.steers:
+            raise SpecError(f"{name}: deadband_rad needs a steering checkpoint (steer=True); {self.checkpoint} has none")
+        self.deadband_rad = float(deadband_rad)
         cal_path = self.checkpoint / "calibration.json"
         cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
         self.fields = FieldBuilder(spec, cal, n_s=cfg.n_s, window=cfg.window)
@@ -144,6 +149,8 @@ class FieldPolicy:
         t2 = time.perf_counter()
         # a steering checkpoint's fourth channel: b(s) sampled at joint 0 is the head offset b_0
         b0 = float(uj[3, 0]) if self.steers else None
+        if self.deadband_rad and b0 is not None:  # soft threshold: small bends are no bend
+            b0 = math.copysign(max(abs(b0) - self.deadband_rad, 0.0), b0)
         return Corrections(uj[0].copy(), uj[1].copy(), uj[2].copy(), head_offset_rad=b0,
                            timing={"field": t1 - t0, "inference": t2 - t1})
 
@@ -174,9 +181,10 @@ def _pipeline_kw(pol: FieldPolicy, kw: dict) -> dict:
 
 
 def _gano_factory(name: str, ckpt: str, ablation: str = "none"):
-    def make(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "fast", **kw) -> GaitPipeline:
+    def make(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "fast",
+             deadband_rad: float = 0.0, **kw) -> GaitPipeline:
         pol = FieldPolicy(checkpoint or asset_checkpoint(ckpt), kind="operator", spec=spec, backend=backend,
-                          ablation=ablation, name=name)
+                          ablation=ablation, name=name, deadband_rad=deadband_rad)
         return GaitPipeline(pol, name=name, **_pipeline_kw(pol, kw))
 
     make.__doc__ = f"{name}: the operator from {ckpt} behind the shared pipeline (ablation {ablation!r})."
@@ -196,6 +204,9 @@ gano_boundary = _gano_factory("gano_boundary", "gano_w48_boundary")
 gano_boundary2 = _gano_factory("gano_boundary2", "gano_w48_boundary2")
 # with the curvature channel b(s) (a fourth output), steering DAgger from gano_boundary
 gano_steer = _gano_factory("gano_steer", "gano_w48_steer")
+# the curvature channel alone over the nominal wave (ΔA/Δφ/Δk labelled 0), DAgger with
+# driver noise on the expert's round (DART), κ 1.3-1.9 and S-bends in the scenes
+gano_steer_dart = _gano_factory("gano_steer_dart", "gano_w48_steer_dart")
 # the paper's ablations: networks retrained without the channel (and fed without it)
 gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48_no_pressure", "no_pressure")
 gano_no_current = _gano_factory("gano_no_current", "gano_w48_no_current", "no_current")
@@ -266,3 +277,4 @@ def _recurrent_factory(name: str, ckpt: str, data: str):
 recurrent_boundary = _recurrent_factory("recurrent_boundary", "recurrent_boundary", "gano_boundary")
 recurrent_boundary2 = _recurrent_factory("recurrent_boundary2", "recurrent_boundary2", "gano_boundary2")
 recurrent_steer = _recurrent_factory("recurrent_steer", "recurrent_steer", "gano_steer")
+recurrent_steer_dart = _recurrent_factory("recurrent_steer_dart", "recurrent_steer_dart", "gano_steer_dart")
