@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _steer import steer_checkpoint as _steer_checkpoint
 
 from snakeop.control.steering import STEERING_SLIP_FACTOR
 from snakeop.core.bounds import CorrectionBounds
@@ -155,18 +156,6 @@ def test_training_learns_the_curvature_channel_from_masked_labels(tmp_path):
     corr = np.corrcoef(pred[:, 3].mean(axis=1), u[:, 3].mean(axis=1))[0, 1]
     assert corr > 0.9
     assert load_checkpoint(res.checkpoint_dir).config.steers
-
-
-def _steer_checkpoint(tmp_path, b_frac: float, max_b: float = CorrectionBounds().head_offset_rad):
-    """A steering operator whose b channel is the constant b_frac · bound (all else zero)."""
-    cfg = OperatorConfig(**(SMALL | {"window": 96, "n_s": 32, "n_modes": 12, "temporal_dilations": (1, 2, 4, 8, 16, 16)}),
-                         steer=True, max_head_offset_rad=max_b)
-    m = GaitOperator(cfg)
-    with torch.no_grad():
-        m.proj2.weight.zero_()
-        m.proj2.bias.zero_()
-        m.proj2.bias[3] = math.atanh(b_frac)
-    return save_checkpoint(m, tmp_path / "steer", spec=SPEC)
 
 
 def test_the_policy_hands_b_at_joint_0_to_the_pipeline_as_the_head_offset(tmp_path):

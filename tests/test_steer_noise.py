@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from _steer import steer_checkpoint
 
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.core.contract import Corrections, SceneInfo
@@ -173,9 +174,8 @@ def test_the_deadband_soft_thresholds_b0_and_leaves_the_other_channels(tmp_path,
     from snakeop.core.bounds import CorrectionBounds
     from snakeop.core.contract import Observation
     from snakeop.operator.policies import FieldPolicy
-    from test_steer_channel import _steer_checkpoint
 
-    ck = _steer_checkpoint(tmp_path, frac)
+    ck = steer_checkpoint(tmp_path, frac)
     nj, nl = SPEC.n_joints, SPEC.n_links
     obs = Observation(0.0, np.zeros(nj), np.zeros(nj), np.zeros(nj), np.zeros((nl, 3)),
                       np.zeros(len(SPEC.strip_names)), np.ones(nl, bool))
@@ -193,11 +193,10 @@ def test_the_deadband_soft_thresholds_b0_and_leaves_the_other_channels(tmp_path,
 
 def test_a_deadband_needs_a_steering_checkpoint_and_a_sane_width(tmp_path):
     from snakeop.operator.policies import FieldPolicy
-    from test_steer_channel import _steer_checkpoint
 
     with pytest.raises(SpecError, match="steering checkpoint"):
         FieldPolicy(asset_checkpoint("gano_w48_boundary"), kind="operator", spec=SPEC, deadband_rad=0.05)
-    ck = _steer_checkpoint(tmp_path, 0.5)
+    ck = steer_checkpoint(tmp_path, 0.5)
     for bad in (-0.01, 0.5, float("nan")):
         with pytest.raises(SpecError):
             FieldPolicy(ck, kind="operator", spec=SPEC, deadband_rad=bad)
