@@ -146,6 +146,8 @@ def test_self_read_gain_of_a_silent_student_is_zero_and_a_plain_checkpoint_is_re
     save_checkpoint(GaitOperator(cfg), tmp_path / "silent", spec=SPEC)
     r = self_read_gain(tmp_path / "silent", duration_s=3.0)
     assert r["gain"] == 0.0 and r["predicted_rad"] == [0.0] * 4
+    with pytest.raises(SpecError, match="duration_s"):
+        self_read_gain(tmp_path / "silent", duration_s=1.0)  # shorter than one window: nothing to read
     with pytest.raises(SpecError, match="no curvature channel"):
         self_read_gain(asset_checkpoint("gano_w48_boundary"), duration_s=3.0)
 

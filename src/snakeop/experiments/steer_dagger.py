@@ -595,6 +595,7 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                                          "base_recurrent": None if base_recurrent is None else Path(base_recurrent).name},
                               "code_version": code_version(), "rounds": []}
     driver_kind, driver_ckpt = ("expert" if corrections == "distil" else "expert_nominal"), str(base_operator)
+    earlier = _previous_report(out)  # a resumed run keeps the self-read gains it measured
     dirs = []
     for r in range(rounds):
         scenes = steering_scenes(int(scenes_per_round[r]), seed + r, mix)
@@ -622,7 +623,7 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                "outcomes": _outcome_counts(sums), "n_windows": info["n_windows"],
                "n_scenes_round": len(sums), "operator": str((t_dir / "operator").relative_to(out))}
         if self_read:
-            prev_row = next((x for x in _previous_report(out) if x.get("round") == r and "self_read" in x), None)
+            prev_row = next((x for x in earlier if x.get("round") == r and "self_read" in x), None)
             row["self_read"] = prev_row["self_read"] if prev_row else self_read_gain(t_dir / "operator")
         if base_recurrent is not None:
             if "recurrent" in todo:
@@ -635,7 +636,6 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
         del windows  # free the rounds' windows before the next round collects and loads them
         report["rounds"].append(row)
         write_json_atomic(out / "steer_dagger.json", report)
-
         card, md = steer_card(out)
         write_json_atomic(out / "DATA_CARD.json", card)
         (out / "DATA_CARD.md").write_text(md)
@@ -693,6 +693,9 @@ def self_read_gain(checkpoint: str | Path, *, offsets: Sequence[float] = SELF_RE
         raise SpecError(f"{checkpoint} has no curvature channel (steer=False)")
     cal_path = ck / "calibration.json"
     cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(spec)
+    window_s = (loaded.config.window + 40) * spec.control_period_s
+    if not duration_s >= window_s:
+        raise SpecError(f"duration_s={duration_s} must be at least {window_s:g} s (one field window and one record)")
     model = loaded.model.eval().float()
     jm0 = grid_to_joints(loaded.config.n_s, spec.n_joints)[0]
     k_b = output_channels(loaded.config).index(STEER_CHANNEL)
