@@ -276,6 +276,13 @@ def test_a_straight_episode_is_labelled_no_bend_and_distils_the_base(tmp_path):
     (["--scenes", "a,b"], "comma-separated integers"),
     (["--base-operator", "no_such_checkpoint"], "--base-operator"),
     (["--every", "0"], "--every"),
+    (["--mix", "bogus=1"], "unknown scene kind 'bogus'"),
+    (["--mix", "elbow=0.9,arc=0.3"], "must not exceed 1"),
+    (["--mix", "elbow=x"], "kind=share"),
+    (["--clearance-range", "1.5"], "'low,high'"),
+    (["--clearance-range", "1.6,1.4"], "clearance must be"),
+    (["--driver-noise", "-1"], "std_rad"),
+    (["--noise-rounds", "-1"], "--noise-rounds"),
 ])
 def test_the_cli_refuses_bad_arguments_in_one_line_before_any_work(tmp_path, capsys, extra, needle):
     from snakeop.cli import main

@@ -19,7 +19,7 @@ from snakeop.dynamics.passage import Arc, PassageParams
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.experiments.steer_dagger import (DriverNoise, HeadOffsetNoise, SceneMix, SteerExpertConfig, _driver,
-                                              _fixture_name, self_read_gain, steering_scenes)
+                                              scene_kind, self_read_gain, steering_scenes)
 from snakeop.operator.checkpoint import save_checkpoint
 from snakeop.operator.model import GaitOperator, OperatorConfig
 from snakeop.operator.policies import asset_checkpoint
@@ -117,18 +117,18 @@ def test_the_default_mix_draws_the_shipped_rounds_scenes():
 def test_s_bends_turn_both_ways_and_the_kappa_range_holds():
     mix = SceneMix(clearance=(1.3, 1.5), elbow=0.2, arc=0.2, s_bend=0.4)
     a = steering_scenes(200, 11, mix)
-    kinds = [_fixture_name(p) for p in a]
+    kinds = [scene_kind(p) for p in a]
     assert set(kinds) == {"elbow", "arc", "s_bend", "straight", "rubble", "tray"}
     assert 0.3 < kinds.count("s_bend") / len(a) < 0.5
     for p in a:
         assert 1.3 <= p.clearance <= 1.5
-        if _fixture_name(p) == "s_bend":
+        if scene_kind(p) == "s_bend":
             arcs = [x for x in p.pieces if isinstance(x, Arc)]
             assert len(arcs) == 2 and arcs[0].angle_rad * arcs[1].angle_rad < 0
             for x in arcs:
                 deg = abs(math.degrees(x.angle_rad))
                 assert 45 <= deg <= 120 and abs(deg - 60) >= 5  # never the held-out 60° / 135° pair
-    sb = next(p for p in a if _fixture_name(p) == "s_bend")
+    sb = next(p for p in a if scene_kind(p) == "s_bend")
     assert isinstance(sb, PassageParams)
     build_scene(sb)  # buildable at κ 1.3
 
@@ -150,25 +150,6 @@ def test_self_read_gain_of_a_silent_student_is_zero_and_a_plain_checkpoint_is_re
         self_read_gain(tmp_path / "silent", duration_s=1.0)  # shorter than one window: nothing to read
     with pytest.raises(SpecError, match="no curvature channel"):
         self_read_gain(asset_checkpoint("gano_w48_boundary"), duration_s=3.0)
-
-
-@pytest.mark.parametrize("extra,needle", [
-    (["--mix", "bogus=1"], "unknown scene kind 'bogus'"),
-    (["--mix", "elbow=0.9,arc=0.3"], "must not exceed 1"),
-    (["--mix", "elbow=x"], "kind=share"),
-    (["--clearance-range", "1.5"], "'low,high'"),
-    (["--clearance-range", "1.6,1.4"], "clearance must be"),
-    (["--driver-noise", "-1"], "std_rad"),
-    (["--noise-rounds", "-1"], "--noise-rounds"),
-])
-def test_the_cli_refuses_bad_noise_and_mix_in_one_line_before_any_work(tmp_path, capsys, extra, needle):
-    from snakeop.cli import main
-
-    out = tmp_path / "steer"
-    assert main(["steer", "--out", str(out), "--rounds", "1", "--scenes", "1", *extra]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("snakeop steer: error:") and needle in err and "\n" not in err
-    assert not any(out.glob("round*"))
 
 
 @pytest.mark.parametrize("frac,deadband", [(0.5, 0.05), (0.5, 0.25), (-0.2, 0.05), (0.1, 0.1)])
@@ -204,9 +185,9 @@ def test_a_deadband_needs_a_steering_checkpoint_and_a_sane_width(tmp_path):
             FieldPolicy(ck, kind="operator", spec=SPEC, deadband_rad=bad)
 
 
-def test_the_shipped_dart_student_reads_its_own_bend_less_than_its_round0_would():
-    """`gano_w48_steer_dart`'s recorded self-read gain (docs/analysis/steer_rounds_r6.json) is
-    reproduced here, and stays well below the integrator's 1."""
+def test_the_shipped_dart_student_reproduces_its_recorded_self_read_gain():
+    """`gano_w48_steer_dart`'s self-read gain as recorded in docs/analysis/steer_rounds_r6.json
+    (0.40, against 0.83 for round 5's channel-alone round-0 student)."""
     r = self_read_gain(asset_checkpoint("gano_w48_steer_dart"))
     assert r["gain"] == pytest.approx(0.3997, abs=2e-3)
     assert abs(r["predicted_rad"][1]) < 0.01  # no imposed bend: no predicted bend

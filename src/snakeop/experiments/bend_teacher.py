@@ -45,7 +45,7 @@ from snakeop.dynamics.passage import PassageParams
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import Scene, SceneParams, build_scene
 from snakeop.experiments.parallel import make_backend
-from snakeop.experiments.steer_dagger import CentrelineSteering, SteerExpertConfig, _fixture_name
+from snakeop.experiments.steer_dagger import CentrelineSteering, SteerExpertConfig, scene_kind
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 
 __all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "label_traversal", "run_bend_teacher"]
@@ -168,8 +168,8 @@ class BendTeacher:
         order = np.lexsort((-v[near], np.abs(gains[near] - 1.0), np.round(norm, 12)))
         k = int(near[order[0]])
         g, pair = float(gains[k]), self._grid[idx[k]]
-        zero = int(np.flatnonzero(np.all(self._grid == 0.0, axis=1))[0]) if np.any(np.all(self._grid == 0.0, axis=1)) else None
-        rule_v = float(v[(gains == 1.0) & (idx == zero)][0]) if zero is not None and 1.0 in cfg.gains else math.nan
+        rule = (gains == 1.0) & np.all(self._grid[idx] == 0.0, axis=1)  # the nominal wave with the rule's bend
+        rule_v = float(v[rule][0]) if rule.any() else math.nan
         # the check: a continuation the search did not score (longer, from the state, no skip)
         H = cfg.check_factor * cfg.horizon_s
         Cc = self._coefs(np.array([pair, [0.0, 0.0], [0.0, 0.0]]))
@@ -191,15 +191,11 @@ def label_traversal(params: SceneParams | PassageParams, *, config: BendTeacherC
     check_positive("every_s", every_s)
     scene = build_scene(params)
     rig = Rig(scene, seed=params.seed)
-    expert = CentrelineSteering(SteerExpertConfig())
-    pipe = GaitPipeline(expert, name="expert", slip_factor=SteerExpertConfig().slip_factor)
+    expert = CentrelineSteering(SteerExpertConfig(gain=1.0))  # the rule's g = 1: its offsets are the unit bend
+    pipe = GaitPipeline(expert, name="expert", slip_factor=expert.config.slip_factor)
     pipe.attach(rig)
-    unit = CentrelineSteering(SteerExpertConfig(gain=1.0))
-    unit.attach(rig)
     obs = rig.reset(seed=params.seed)
-    info = SceneInfo(spec=scene.snake, privileged=scene)
-    pipe.reset(info, seed=params.seed)
-    unit.reset(info, seed=params.seed)
+    pipe.reset(SceneInfo(spec=scene.snake, privileged=scene), seed=params.seed)
     teacher = BendTeacher(scene, config=config, bounds=pipe.bounds)
     labels = []
     next_t = warmup_s
@@ -207,12 +203,12 @@ def label_traversal(params: SceneParams | PassageParams, *, config: BendTeacherC
     while rig.t < time_limit_s and rig.truth()["head_s"] < exit_s:
         if rig.t >= next_t:
             state = PlantState.capture(rig, pipe.gait, nominal_stiffness_nm_per_rad=pipe.impedance.k0)
-            lab = teacher.solve(state, unit.joint_offsets())
+            lab = teacher.solve(state, expert.joint_offsets())
             labels.append({"t_s": rig.t, "head_s": float(rig.truth()["head_s"]), **lab.to_dict()})
             next_t += every_s
         rig.apply(pipe.step(obs))
         obs = rig.observe()
-    return {"scene": params.to_dict(), "fixture": _fixture_name(params), "labels": labels,
+    return {"scene": params.to_dict(), "fixture": scene_kind(params), "labels": labels,
             "final_head_s": float(rig.truth()["head_s"]), "t_s": rig.t}
 
 

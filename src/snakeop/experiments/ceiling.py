@@ -255,11 +255,13 @@ class CeilingConfig:
                       seed=self.seed,
                       time_limit_s=self.time_limit_s)
         for f in self.fixtures:
+            # a shipped passage exits at its own distance (its file read once per fixture)
+            passage_exit = round(fixture_passage(f).exit_distance_m, 3) if f.startswith(PASSAGE_PREFIX) else None
             for k in self.clearances:
                 for mu in self.frictions:
                     for r in (self.bend_radii_m if f == "elbow" else (None,)):
-                        if f.startswith(PASSAGE_PREFIX):
-                            length = round(fixture_passage(f).exit_distance_m, 3)
+                        if passage_exit is not None:
+                            length = passage_exit
                         elif r is None:
                             length = self.length_m
                         else:

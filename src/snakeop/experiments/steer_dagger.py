@@ -46,6 +46,7 @@ optionally S-bends of two such arcs in opposite directions (never the held-out S
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -78,7 +79,7 @@ from snakeop.operator.model import STEER_CHANNEL, OperatorConfig, output_channel
 from snakeop.operator.recurrent import RecurrentConfig, grid_to_joints, joint_body_s
 from snakeop.operator.train import OperatorDataset, TrainConfig, train_operator, train_recurrent
 
-__all__ = ["SteerExpertConfig", "DriverNoise", "HeadOffsetNoise", "SceneMix", "self_read_gain", "CentrelineSteering", "steering_privileged", "gano_steering_privileged", "steering_scenes",
+__all__ = ["SteerExpertConfig", "DriverNoise", "HeadOffsetNoise", "SceneMix", "scene_kind", "self_read_gain", "CentrelineSteering", "steering_privileged", "gano_steering_privileged", "steering_scenes",
            "collect_episode", "collect_round", "load_round", "load_rounds", "distilled_training_set", "run_steer_dagger",
            "steer_card"]
 
@@ -157,8 +158,7 @@ class HeadOffsetNoise:
     def __call__(self, obs: Observation) -> Corrections:
         c = self.inner(obs)
         self.value = self._a * self.value + self._w * float(self._rng.standard_normal())
-        return Corrections(c.amp, c.phase, c.impedance, width_estimate_m=c.width_estimate_m,
-                           head_offset_rad=float(c.head_offset_rad) + self.value, timing=c.timing)
+        return dataclasses.replace(c, head_offset_rad=float(c.head_offset_rad) + self.value)
 
     def get_state(self) -> dict:
         return {"inner": self.inner.get_state() if hasattr(self.inner, "get_state") else None, "value": self.value,
@@ -248,9 +248,7 @@ class CentrelineSteering:
         b0 = self.head_offset()
         if self.inner is None:
             return Corrections(self._zeros, self._zeros, self._zeros, head_offset_rad=b0)
-        c = self.inner(obs)
-        return Corrections(c.amp, c.phase, c.impedance, width_estimate_m=c.width_estimate_m,
-                           head_offset_rad=b0, timing=c.timing)
+        return dataclasses.replace(self.inner(obs), head_offset_rad=b0)
 
     def get_state(self) -> dict:
         return {"inner": None if self.inner is None else self.inner.get_state()}
@@ -331,7 +329,8 @@ def steering_scenes(n: int, seed: int, mix: SceneMix = SceneMix()) -> list[Scene
     return out
 
 
-def _fixture_name(p: SceneParams | PassageParams) -> str:
+def scene_kind(p: SceneParams | PassageParams) -> str:
+    """A steering scene's kind: its fixture, "arc" (one-arc passage) or "s_bend" (two arcs)."""
     if isinstance(p, SceneParams):
         return p.fixture
     return "s_bend" if sum(isinstance(x, Arc) for x in p.pieces) > 1 else "arc"
@@ -423,7 +422,7 @@ def collect_episode(task: dict[str, Any]) -> dict[str, Any]:
     tr = run_traversal(Rig(build_scene(params), seed=params.seed), rec,
                        config=LoopConfig(time_limit_s=float(task["time_limit_s"]), log_sensors=False), seed=params.seed)
     head = tr.log["head_s"]
-    summary = {"scene": params.to_dict(), "fixture": _fixture_name(params), "outcome": tr.meta["outcome"],
+    summary = {"scene": params.to_dict(), "fixture": scene_kind(params), "outcome": tr.meta["outcome"],
                "progress_m": float(head[-1]), "t_s": float(tr.log["t"][-1]), "n_windows": len(rec.X),
                "wall_s": time.perf_counter() - t0}
     n = len(rec.X)
@@ -775,6 +774,7 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
                        "sim_s": sim_s, "wall_s": wall_s, "cells": dict(sorted(cells.items()))})
     card = {"config": rep["config"], "code_version": rep["code_version"], "rounds": rounds,
             "total": {"n_scenes": sum(r["n_scenes"] for r in rounds), "n_labels": sum(r["n_labels"] for r in rounds)}}
+    has_sr = any(r["self_read_gain"] is not None for r in rounds)  # a run that measured it (round 6 on)
     corr = ("are labelled 0 (the curvature channel alone, over the nominal wave; the student starts from "
             f"{rep['config']['base_operator']})" if rep["config"].get("corrections") == "zero"
             else f"are the base student's own output ({rep['config']['base_operator']})")
@@ -787,15 +787,14 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
              f"(`snakeop.experiments.steer_dagger`); the ΔA/Δφ/Δk channels of each window {corr}.{noise_txt}", "",
              f"Total: {card['total']['n_scenes']} scenes, {card['total']['n_labels']} labels.", "",
              "| round | driver | scenes | labels | bending labels | outcomes (success / jam / timeout) | sim h | wall h |"
-             + (" self-read gain of its student |" if any(r["self_read_gain"] is not None for r in rounds) else ""),
-             "|---|---|---|---|---|---|---|---|" + ("---|" if any(r["self_read_gain"] is not None for r in rounds) else "")]
+             + (" self-read gain of its student |" if has_sr else ""),
+             "|---|---|---|---|---|---|---|---|" + ("---|" if has_sr else "")]
     for r in rounds:
         oc = "; ".join(f"{fx} {v.get('success', 0)}/{v.get('jam', 0)}/{v.get('timeout', 0) + v.get('abort', 0)}"
                        for fx, v in sorted(r["outcomes"].items()))
         lines.append(f"| {r['round']} | {r['driver']} | {r['n_scenes']} | {r['n_labels']} | "
                      f"{100 * r['bending_share']:.0f} % | {oc} | {r['sim_s'] / 3600:.2f} | {r['wall_s'] / 3600:.2f} |"
-                     + (f" {r['self_read_gain']:.2f} |" if r["self_read_gain"] is not None else
-                        (" – |" if any(x["self_read_gain"] is not None for x in rounds) else "")))
+                     + ((" – |" if r["self_read_gain"] is None else f" {r['self_read_gain']:.2f} |") if has_sr else ""))
     lines += ["", "Labels per fixture × κ band × friction band (all rounds):", "", "| cell | labels |", "|---|---|"]
     tot: dict[str, int] = {}
     for r in rounds:
