@@ -11,8 +11,17 @@ when the shipped checkpoint was retrained around the tuned nominal, and every ca
 the new ``supervisor_active`` log column; and the active-set projection's hashes when
 that method became a piecewise solve with MuJoCo's box QP (round 4: its commands moved
 by at most 6e-15 rad from the projected-Newton version's, and agree with OSQP solved to
-1e-9 within 2.4e-9 rad); every other hash stayed the same. The components case pins
-``solver="osqp"``, the solver it was recorded with.
+1e-9 within 2.4e-9 rad); every other hash stayed the same. Regenerated again in round 7,
+when the per-tick arithmetic of the projection, the field column, Eq. 3's update, the
+speed estimate and the temporal encoder became compiled kernels (sums in loop order,
+libm's sin/exp instead of numpy's SIMD ones): on the projection benchmark's ticks the
+commands moved by at most 6.4e-15 rad with identical sources and iteration counts; the
+gait's component outputs by at most 1.1e-15 rad (the components' projection, fed that
+gait's output, then takes other OSQP paths on its random, often max-iteration ticks:
+OSQP's warm start carries the difference forward); over the 2-3 s GANO traversals the
+logs by at most 7.5e-5 N (contact forces) and 3.9e-6 rad/s (joint rates). The fixed and
+impedance traversals and the impedance, supervisor and motor components are unchanged
+bit for bit. The components case pins ``solver="osqp"``, the solver it was recorded with.
 """
 
 from __future__ import annotations

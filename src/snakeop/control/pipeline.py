@@ -25,12 +25,14 @@ command ``SceneInfo.forward_speed_m_s`` instead). It adds to the nominal offsets
 from __future__ import annotations
 
 import copy
+import math
 import dataclasses
 import time
 from typing import Any
 
 import numpy as np
 
+from snakeop.control.kernels import progress_mean_squares
 from snakeop.control.nominal import shipped_nominal
 from snakeop.control.projection import CommandProjector, ProjectionConfig
 from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig
@@ -204,16 +206,15 @@ class GaitPipeline(Controller):
 
     def _progress_proxy(self, q: np.ndarray) -> float | None:
         """Measured ÷ commanded wave amplitude (1 = the wave runs freely, ~0 = pinned)."""
-        ok = np.isfinite(q)
-        if not ok.any():
+        n_ok, mq, mc = progress_mean_squares(np.asarray(q, dtype=float), self._q_prev)
+        if n_ok == 0:
             return None
-        q = np.clip(q, -np.pi, np.pi)  # an encoder cannot read more than a turn
         a = self._ema
-        self._ms_q += a * (float(np.mean(q[ok] ** 2)) - self._ms_q)
-        self._ms_cmd += a * (float(np.mean(self._q_prev[ok] ** 2)) - self._ms_cmd)
+        self._ms_q += a * (mq - self._ms_q)
+        self._ms_cmd += a * (mc - self._ms_cmd)
         if self._ms_cmd < 1e-4:
             return None  # wave not yet ramped in
-        return float(np.sqrt(self._ms_q / self._ms_cmd))
+        return math.sqrt(self._ms_q / self._ms_cmd)
 
     def sanitise(self, obs: Observation) -> Observation:
         """The observation as every policy sees it (see `sanitise_observation`)."""

@@ -50,11 +50,15 @@ exact optimum (it solves a relaxation and is feasible), so the solve is skipped
 within ``inaccurate_tol``) falls back to ``clip(q_des, B)``: counted in
 ``n_fallbacks``, recorded in ``events`` and logged at DEBUG. With
 ``solver="active_set"`` (the default) a tick that needs a solve goes first to an exact
-active-set method (`CommandProjector._solve_active_set`: each quadratic piece of the
-slack-eliminated problem minimised over the box by MuJoCo's compiled box-QP solver), and
-to OSQP only if that does not settle; ``solver="osqp"`` sends it to OSQP directly. The
-exact method is ~1.7x faster on the ticks that need a solve and 10^4 times more
-accurate (docs/performance.md).
+piecewise method (each quadratic piece of the slack-eliminated problem minimised over
+the box by a projected-Newton box QP; see `snakeop.control.kernels.project_tick`), and
+to OSQP only if that does not settle; ``solver="osqp"`` sends it to OSQP directly.
+
+**Compiled tick.** Everything a tick does on finite inputs (the caps, the boxes, the
+clip, the lateral offsets and their Jacobian, the closed-form test and the piecewise
+solve) is one compiled call, `snakeop.control.kernels.project_tick`; the numpy
+functions `box_bounds` and `lateral_offsets` here are its documented reference (the
+tests compare them), and OSQP is called from Python. Timings: docs/performance.md.
 
 OSQP layout: ``z = [x (n), s (p)]``, ``p = n_links + 1`` link ends, ``m = n + p``
 rows; rows ``[0, n)`` are the box ``B`` on ``x``, rows ``[n, n + p)`` are
@@ -76,11 +80,11 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-import mujoco
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from snakeop.control.kernels import TICK_CLOSED_FORM, TICK_NOT_FINITE, TICK_SOLVED, project_tick
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
@@ -142,9 +146,9 @@ class ProjectionConfig:
         max_events: how many fallback events `CommandProjector.events` keeps (the count
             `n_fallbacks` is always exact).
         solver: "active_set" (the default): the exact piecewise method on the
-            slack-eliminated problem, with OSQP as its fallback when it does not settle
-            within ``active_set_max_iter`` pieces; or "osqp" (ADMM to ``eps_abs``)
-            alone (docs/performance.md has the timings).
+            slack-eliminated problem (compiled), with OSQP as its fallback when it
+            does not settle within ``active_set_max_iter`` pieces; or "osqp" (ADMM to
+            ``eps_abs``) alone (docs/performance.md has the timings).
         active_set_max_iter: pieces the active-set method visits before handing the tick to OSQP.
     """
 
@@ -452,9 +456,6 @@ class CommandProjector:
         caps_hi = (self.angle_limit_rad, _MAX_ANGLE_RAD, _MAX_ANGLE_RAD, _MAX_RATE_RAD_S, _MAX_GAIN, _MAX_GAIN)
         self._in_lo = np.repeat(np.asarray(caps_lo)[:, None], n, axis=1)
         self._in_hi = np.repeat(np.asarray(caps_hi)[:, None], n, axis=1)
-        # scratch of mju_boxQP (its subspace Cholesky factor and free set)
-        self._bq_r = np.zeros(n * (n + 7))
-        self._bq_index = np.zeros(n, dtype=np.int32)
         self._setup_solver()
         self.reset()
 
@@ -582,23 +583,17 @@ class CommandProjector:
             ValueError: an array does not have shape (n_joints,).
         """
         self.n_ticks += 1
-        lim = self.angle_limit_rad
+        n = self.n
         buf = self._in
         for row, (name, val) in enumerate(
             (("q_prev", q_prev), ("q", q), ("q_des", q_des), ("qd", qd), ("stiffness", stiffness), ("damping", damping))
         ):
             shape = val.shape if isinstance(val, np.ndarray) else np.shape(val)
-            if shape != (self.n,):
-                raise ValueError(f"{name} must have shape ({self.n},), got {shape}")
+            if shape != (n,):
+                raise ValueError(f"{name} must have shape ({n},), got {shape}")
             buf[row] = val
-        if np.logical_and.reduce(np.isfinite(buf), axis=None):  # = np.isfinite(buf).all(), without its wrapper
-            repaired = False
-            clean = np.minimum(np.maximum(buf, self._in_lo), self._in_hi)
-            qp, qm, qdes, qdm, k, c = clean
-        else:
-            repaired = True
-            qp, qm, qdes, qdm, k, c = self._repair(buf)
-        h = None
+        repaired = False
+        h = math.nan
         if w_est is not None:
             try:
                 wf = float(w_est)
@@ -609,163 +604,45 @@ class CommandProjector:
                 h = max(0.5 * (wf - self.spec.diameter_m) - self.config.clearance_margin_m, 0.0)
             else:
                 repaired = True
+        cfg = self.config
+        x = np.empty(n)
+        boxes = np.empty((6, n))
+        y0, jac, lat, s_rows = np.zeros(self.p), np.zeros((self.p, n)), np.zeros(self.p), np.empty(self.p)
+        duals = np.empty(n + self.p)
+        args = (self._in_lo, self._in_hi, self._w, h, self.angle_limit_rad, self.rate_step_rad, self.torque_max_nm,
+                self._link, cfg.slack_penalty, cfg.closed_form_shortcut, cfg.solver == "active_set",
+                cfg.active_set_max_iter, x, boxes, y0, jac, lat, s_rows, duals)
+        code, iters, excess = project_tick(buf, *args)
+        if code == TICK_NOT_FINITE:
+            repaired = True
+            buf[:] = self._repair(buf)
+            code, iters, excess = project_tick(buf, *args)
         if repaired:
             self.n_repaired += 1
             self._event({"kind": "input_repaired", "tick": self.n_ticks})
             logger.debug("projection tick %d: non-finite inputs repaired", self.n_ticks)
-
-        b_lo, b_hi, h_lo, h_hi, t_lo, t_hi = box_bounds(
-            q=qm, qd=qdm, q_prev=qp, stiffness=k, damping=c,
-            angle_limit_rad=lim, rate_step_rad=self.rate_step_rad, torque_max_nm=self.torque_max_nm,
-        )  # fmt: skip
-        x_clip = np.minimum(np.maximum(qdes, b_lo), b_hi)
-        y0 = jac = lat = None
-        clip_ok = True
-        excess = 0.0
-        if h is not None:
-            y0, jac = lateral_offsets(qm, self._link, _mask=self._mask)
-            lat = jac @ (x_clip - qm)
-            lat += y0  # = y0 + J dx
-            abs_lat = np.abs(lat)
-            excess = float(np.maximum.reduce(abs_lat)) - h  # = np.max, without its wrapper
-            clip_ok = excess <= 0.0
-        if clip_ok and self.config.closed_form_shortcut:
-            # The clip solves the box-only relaxation and meets the clearance rows, so it
-            # is the QP's exact optimum (without clearance rows the QP is separable).
-            if lat is None:
-                slack = np.zeros(self.p)
-            else:  # = _finish's max(|lat| - h, 0), reusing |lat|
-                slack = abs_lat
-                slack -= h
-                np.maximum(slack, 0.0, out=slack)
-            return self._finish(x_clip, "closed_form", "closed_form", 0, slack, h, lat, b_lo, b_hi,
+        b_lo, b_hi, h_lo, h_hi, t_lo, t_hi = boxes
+        hh = None if h != h else h  # NaN: no clearance rows
+        lat_out = None if hh is None else lat
+        if code == TICK_CLOSED_FORM:
+            return self._finish(x, "closed_form", "closed_form", 0, s_rows, hh, lat_out, b_lo, b_hi,
                                 h_lo, h_hi, t_lo, t_hi, None, repaired)  # fmt: skip
-        if self.config.solver == "active_set":
-            res = self._solve_active_set(qdes, qm, x_clip, lat, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
-                                         repaired)
-            if res is not None:
-                return res
-        # Polishing needs an active constraint (OSQP prints to stdout when it finds none):
-        # only polish when the clip clearly violates a clearance row, so that the optimum
+        if code == TICK_SOLVED:
+            self.n_active_set += 1
+            z = np.concatenate((x, s_rows))
+            np.abs(s_rows, out=s_rows)
+            return self._finish(x, "active_set", "solved", iters, s_rows, hh, lat_out, b_lo, b_hi,
+                                h_lo, h_hi, t_lo, t_hi, duals, repaired, primal=z)  # fmt: skip
+        # OSQP (the configured solver, or the piecewise solve did not settle). Polishing
+        # needs an active constraint (OSQP prints to stdout when it finds none): only
+        # polish when the clip clearly violates a clearance row, so that the optimum
         # has a clearance multiplier OSQP can detect. Otherwise ADMM's eps accuracy stands.
-        self._set_polish(self.config.polish and excess > _POLISH_MIN_EXCESS_M)
-        return self._solve(qdes, qm, x_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, repaired)
-
-    def _solve_active_set(self, qdes, qm, x_clip, lat_clip, h, y0, jac, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
-                          repaired):
-        """The QP solved exactly, piece by piece, or None (then OSQP runs).
-
-        Eliminating the slack (for fixed x the best s_j is the distance of row j from its
-        interval) leaves ``F(x) = 1/2 |x - q_des|_W^2 + rho/2 sum_j dist(g_j(x), [-h, h])^2``
-        over the box B, with ``g = J x - (J q - y0)``: strongly convex, C1 and piecewise
-        quadratic. At the current point each row is below / inside / above its interval;
-        on that piece F is the quadratic ``Q(x) = 1/2 |x - q_des|_W^2 + rho/2 sum_{j
-        outside} (g_j(x) -+ h)^2``, and its exact minimiser over the box is one call of
-        MuJoCo's box-constrained QP solver (``mju_boxQP``: projected Newton with a
-        Cholesky factor of the free subspace, in C). If the minimiser lies on the same
-        piece, F and Q agree there to first order (F is C1), so it satisfies the QP's
-        KKT conditions: the exact optimum. Otherwise it is taken if it lowers F (a strict
-        decrease, so no piece repeats) or else an Armijo step towards it, and the next
-        piece is read off the new point. At most ``active_set_max_iter`` pieces; None on
-        a failed solve or no settlement. Duals are returned in OSQP's convention so
-        `ProjectionResult` reads the same.
-        """
-        w = self._w
-        rho = self.config.slack_penalty
-        if h is None:
-            x = x_clip
-            grad = w * (x - qdes)
-            iters = 1
-            s_rows = np.zeros(self.p)
-            fixed = x != qdes
-        else:
-            n = self.n
-            base = jac @ qm - y0
-            jt = jac.T
-            diag = slice(None, None, n + 1)
-            wq = w * qdes
-            rh = rho * h
-            x, g = x_clip, lat_clip  # g = J x - base
-            f = None
-            # mju_boxQP needs lower < upper: a joint whose box is one point (a torque/hard
-            # conflict pins it) is held there (x_clip already is) and the rest solved
-            pinned = None
-            if not (b_lo < b_hi).all():
-                pinned = b_hi <= b_lo
-                free = ~pinned
-            settled = False
-            for iters in range(1, self.config.active_set_max_iter + 1):
-                rs = (g > h) * 1.0 - (g < -h)  # rows below (-1), inside (0), above (+1) the interval
-                a2 = rs * rs
-                a2 *= rho
-                hess = jt @ (jac * a2[:, None])
-                hess.flat[diag] += w
-                lin = jt @ (a2 * base + rh * rs)
-                lin += wq
-                np.negative(lin, out=lin)
-                xn = x.copy()  # the warm start, overwritten by the solution
-                if pinned is None:
-                    if mujoco.mju_boxQP(xn, self._bq_r, self._bq_index, hess, lin, b_lo, b_hi) < 0:
-                        return None
-                elif free.any():  # joints with an empty interval stay where the box puts them
-                    xf = xn[free]
-                    lin_f = lin[free] + hess[np.ix_(free, pinned)] @ xn[pinned]
-                    nf = xf.shape[0]  # the scratch's leading part, sized for nf joints
-                    if mujoco.mju_boxQP(xf, self._bq_r[: nf * (nf + 7)], self._bq_index[:nf],
-                                        np.ascontiguousarray(hess[np.ix_(free, free)]), lin_f, b_lo[free],
-                                        b_hi[free]) < 0:
-                        return None
-                    xn[free] = xf
-                gn = jac @ xn - base
-                if np.array_equal((gn > h) * 1.0 - (gn < -h), rs):
-                    x, g = xn, gn
-                    settled = True
-                    break
-                # a new piece: keep the minimiser if it lowers F, else backtrack towards it
-                if f is None:
-                    f = self._cost(g, x, qdes, h)
-                fn = self._cost(gn, xn, qdes, h)
-                if fn < f:
-                    x, g, f = xn, gn, fn
-                    continue
-                s_rows = g - np.minimum(np.maximum(g, -h), h)
-                slope = float((w * (x - qdes) + rho * (jt @ s_rows)) @ (xn - x))
-                d = xn - x
-                t = 0.5
-                for _ in range(40):
-                    xt = x + t * d  # inside the box: a convex combination of two box points
-                    gt = jac @ xt - base
-                    ft = self._cost(gt, xt, qdes, h)
-                    if ft <= f + 1e-4 * t * slope:
-                        break
-                    t *= 0.5
-                else:
-                    return None
-                x, g, f = xt, gt, ft
-            if not settled or not np.isfinite(x).all():
-                return None
-            s_rows = g - np.minimum(np.maximum(g, -h), h)
-            grad = w * (x - qdes)
-            grad += rho * (jt @ s_rows)
-            fixed = (x <= b_lo) | (x >= b_hi)
-        z = np.empty(self.n + self.p)  # [x, s] and OSQP-convention duals [-grad on held joints, rho s]
-        z[: self.n] = x
-        z[self.n :] = s_rows
-        duals = z.copy()
-        np.multiply(grad, fixed, out=duals[: self.n])
-        np.negative(duals[: self.n], out=duals[: self.n])
-        duals[self.n :] *= rho
-        # the linearised offsets at x: y0 + J (x - q) = J x - base = g
-        lat = None if h is None else g
-        self.n_active_set += 1
-        return self._finish(x, "active_set", "solved", iters, np.abs(s_rows), h, lat, b_lo, b_hi,
-                            h_lo, h_hi, t_lo, t_hi, duals, repaired, primal=z)  # fmt: skip
-
-    def _cost(self, g: np.ndarray, x: np.ndarray, qdes: np.ndarray, h: float) -> float:
-        """F(x) of `_solve_active_set` (the slack-eliminated objective), given g = J x - base."""
-        r = g - np.minimum(np.maximum(g, -h), h)
-        e = x - qdes
-        return 0.5 * float((self._w * e) @ e + self.config.slack_penalty * (r @ r))
+        qp_, qm, qdes = buf[0], buf[1], buf[2]
+        x_clip = np.minimum(np.maximum(qdes, b_lo), b_hi)
+        y0_, jac_ = (None, None) if hh is None else (y0, jac)
+        self._set_polish(cfg.polish and excess > _POLISH_MIN_EXCESS_M)
+        return self._solve(qdes.copy(), qm.copy(), x_clip, hh, y0_, jac_, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
+                           repaired)
 
     def _repair(self, buf: np.ndarray) -> tuple[np.ndarray, ...]:
         """Replace non-finite inputs as documented (rows of buf: q_prev, q, q_des, qd, k, c)."""

@@ -37,6 +37,7 @@ from snakeop.core.config import known_kwargs
 from snakeop.core.contract import Observation
 from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
+from snakeop.operator.kernels import field_column
 
 __all__ = [
     "GRAVITY_M_S2",
@@ -406,20 +407,19 @@ class FieldBuilder:
         self.window = window
         self.norm = normalisation_constants(spec)
         cal = self.calibration
-        self._i0 = np.asarray(cal.no_load_current_a)
-        self._q0 = np.asarray(cal.encoder_offset_rad)
-        self._p0 = np.asarray(cal.pressure_offset_n)
-        self._a0 = np.asarray(cal.accel_static_m_s2)
+        self._i0 = np.asarray(cal.no_load_current_a, float)
+        self._q0 = np.asarray(cal.encoder_offset_rad, float)
+        self._p0 = np.asarray(cal.pressure_offset_n, float)
+        self._a0 = np.ascontiguousarray(cal.accel_static_m_s2, float)
         self._b, self._a = butterworth_lowpass(accel_cutoff_hz, spec.control_hz)
         self._lp = Biquad(self._b, self._a, (spec.n_links, 3))
 
         sides = spec.sensors.pressure_strip_sides
         inst = np.asarray(spec.instrumented_links)
         self._n_sides = len(sides)
-        self._has_lr = "left" in sides and "right" in sides
         self._left = sides.index("left") if "left" in sides else -1
         self._right = sides.index("right") if "right" in sides else -1
-        self._strip_link = inst
+        self._strip_link = inst.astype(np.int64)
         self._w_joint = interpolation_matrix(spec.joint_s, self.grid_s)
         self._w_link = interpolation_matrix(spec.link_s, self.grid_s)
         self._w_strip = interpolation_matrix(np.asarray(spec.link_s)[inst], self.grid_s)
@@ -436,6 +436,8 @@ class FieldBuilder:
         self._inv_icont = 1.0 / self.norm["current_scale_a"]
         self._inv_g = 1.0 / self.norm["accel_scale_m_s2"]
         self._inv_pmax = 1.0 / self.norm["pressure_scale_n"]
+        self._scales = np.array([self._inv_qlim, self._inv_qdlim, self._inv_icont, self._inv_g, self._inv_pmax,
+                                 self.norm["pressure_scale_n"], GRAVITY_M_S2])
         self._jv = np.zeros((spec.n_joints, 3))
         self._jm = np.zeros((spec.n_joints, 3), bool)
         self._lv = np.zeros((spec.n_links, 1))
@@ -493,68 +495,14 @@ class FieldBuilder:
             raise ValueError(f"observation.accel has shape {acc.shape}, expected {self._shape_accel}")
         if prs.shape != self._shape_strips:
             raise ValueError(f"observation.pressure has shape {prs.shape}, expected {self._shape_strips}")
-        jv, jm = self._jv, self._jm
-        with np.errstate(invalid="ignore", over="ignore"):
-            # joints: curvature, curvature rate, dead-banded current
-            np.subtract(q, self._q0, out=jv[:, 0])
-            jv[:, 0] *= self._inv_qlim
-            np.multiply(qd, self._inv_qdlim, out=jv[:, 1])
-            a = np.abs(cur)
-            a -= self._i0
-            np.maximum(a, 0.0, out=a)
-            a *= np.sign(cur)
-            np.multiply(a, self._inv_icont, out=jv[:, 2])
-            np.less_equal(np.abs(jv), GARBAGE_LIMIT, out=jm)  # False for NaN/inf/garbage
-            jm &= ok[1:, None]
-            self._interp(0, jv, jm, self._w_joint)
-
-            # links: dynamic acceleration magnitude of the low-passed accelerometer
-            valid3 = np.abs(acc) <= GARBAGE_LIMIT * GRAVITY_M_S2
-            valid3 &= ok[:, None]
-            y = self._lp.step(acc, valid3)
-            dyn = y - self._a0
-            lv = self._lv
-            lv[:, 0] = np.sqrt(np.einsum("ij,ij->i", dyn, dyn)) * self._inv_g
-            lm = self._lm
-            np.logical_and(valid3.all(axis=1), self._lp.started.all(axis=1), out=lm[:, 0])
-            lm &= np.abs(lv) <= GARBAGE_LIMIT
-            self._interp(3, lv, lm, self._w_link)
-
-            # strips: total and left-right imbalance per instrumented link
-            p = (prs - self._p0).reshape(-1, self._n_sides)
-            pf = np.abs(p) <= GARBAGE_LIMIT * self.norm["pressure_scale_n"]
-            pf &= ok[self._strip_link][:, None]
-            m = pf.all(axis=1)
-            np.copyto(p, 0.0, where=~pf)
-            sv, sm = self._sv, self._sm
-            np.multiply(p.sum(axis=1), self._inv_pmax, out=sv[:, 0])
-            sm[:, 0] = m
-            if self._has_lr:
-                np.multiply(p[:, self._left] - p[:, self._right], self._inv_pmax, out=sv[:, 1])
-                sm[:, 1] = m
-            else:
-                sv[:, 1] = 0.0
-                sm[:, 1] = False
-            sm &= np.abs(sv) <= GARBAGE_LIMIT
-            self._interp(4, sv, sm, self._w_strip)
-
+        lp = self._lp
+        field_column(q, qd, cur, acc, prs, ok, self._q0, self._i0, self._p0, self._a0, self._scales, lp.b, lp.a,
+                     lp.z1, lp.z2, lp.y, lp.started, self._strip_link, self._n_sides, self._left, self._right,
+                     self._w_joint, self._w_link, self._w_strip, GARBAGE_LIMIT, _NV, self._jv, self._jm, self._lv,
+                     self._lm, self._sv, self._sm, self._col)
         pos = self._pos
         self._buf[:, :, pos] = self._col
         self._buf[:, :, pos + self.window] = self._col
         self._pos = (pos + 1) % self.window
         self.n_updates += 1
         return self._buf[:, :, self._pos:self._pos + self.window]
-
-    def _interp(self, ch0: int, values: np.ndarray, mask: np.ndarray, w: np.ndarray) -> None:
-        """Mask-weighted interpolation of node values (n, k) to the grid, channels ch0..ch0+k−1.
-
-        Invalid nodes carry no weight; a grid point with no valid neighbour is 0 with mask 0.
-        """
-        k = values.shape[1]
-        mf = mask.astype(float)
-        den = w @ mf                                  # (S, k) interpolated validity
-        num = w @ np.where(mask, values, 0.0)
-        col = self._col
-        np.divide(num.T, np.maximum(den.T, 1e-12), out=col[ch0:ch0 + k])
-        col[ch0:ch0 + k][den.T <= 1e-12] = 0.0
-        col[ch0 + _NV:ch0 + _NV + k] = den.T

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from snakeop.operator.checkpoint import Checkpoint, load_checkpoint
+from snakeop.operator.kernels import temporal_step
 from snakeop.operator.model import GaitOperator, spectral_basis
 from snakeop.operator.recurrent import grid_to_joints
 
@@ -115,7 +116,25 @@ class FastOperator:
         s = self.n_s
         self.ring_len = [(self.kernel - 1) * d + 1 for d in self.dilations]
         chans = [self.config.n_channels] + [self.config.temporal_width] * len(self.dilations)
-        self.rings = [np.zeros((s, n, c), np.float32) for n, c in zip(self.ring_len, chans)]
+        # every layer's ring is a view into one flat buffer, which the compiled step walks
+        sizes = [s * n * c for n, c in zip(self.ring_len, chans)]
+        self._ring_flat = np.zeros(sum(sizes), np.float32)
+        offs = np.cumsum([0] + sizes)
+        self.rings = [self._ring_flat[o:o + z].reshape(s, n, c) for o, z, n, c in zip(offs, sizes, self.ring_len, chans)]
+        self._ring_off = offs[:-1].astype(np.int64)
+        self._ring_len = np.asarray(self.ring_len, np.int64)
+        self._c_in = np.asarray(chans[:-1], np.int64)
+        self._w_flat = np.concatenate([w.ravel() for w in self.conv_w]).astype(np.float32)
+        self._w_off = np.cumsum([0] + [w.size for w in self.conv_w])[:-1].astype(np.int64)
+        self._b_flat = np.concatenate(self.conv_b).astype(np.float32)
+        self._b_off = np.cumsum([0] + [b.size for b in self.conv_b])[:-1].astype(np.int64)
+        self._dil = np.asarray(self.dilations, np.int64)
+        c_max = max(chans)
+        self._h_a = np.zeros((s, c_max), np.float32)
+        self._h_b = np.zeros((s, self.kernel * c_max), np.float32)  # the gathered taps
+        self._feat = np.zeros((s, chans[-1]), np.float32)
+        # the compiled stack needs one output width for every layer, and SiLU
+        self._compiled = self.config.activation == "silu" and len(set(chans[1:])) == 1
         self.ptr = 0
         # fixed point of an all-zero input history (the same as GaitOperator.init_state)
         self.rest = []
@@ -138,6 +157,16 @@ class FastOperator:
 
     def step(self, column: np.ndarray) -> np.ndarray:
         """Streaming tick: newest field column (C, S) → correction field (K, S) float32."""
+        if self._compiled:
+            col = np.asarray(column, np.float32)
+            if col.shape != (self.config.n_channels, self.n_s):
+                raise ValueError(f"column must have shape ({self.config.n_channels}, {self.n_s}), got {col.shape}")
+            temporal_step(col, self._ring_flat, self._ring_off, self._ring_len, self._c_in, self._w_flat,
+                          self._w_off, self._b_flat, self._b_off, self._dil, self.kernel, self.ptr,
+                          self._feat.shape[1], self._h_a, self._h_b, self._feat)
+            self.ptr += 1
+            with np.errstate(over="ignore"):
+                return self._head(self._feat)
         h = np.asarray(column, np.float32).T  # (S, C)
         t = self.ptr
         act = self.act

@@ -36,15 +36,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-try:  # np.clip's own ufunc, without the Python dispatch around it (the same result, bit for bit)
-    from numpy._core.umath import clip as _uclip
-except ImportError:  # numpy < 2
-    from numpy.core.umath import clip as _uclip
-
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
 from snakeop.serpenoid.gait import SerpenoidParams
+from snakeop.serpenoid.kernels import gait_step_kernel
 
 __all__ = [
     "SaturationLimits",
@@ -59,6 +55,7 @@ __all__ = [
 ]
 
 _TWO_PI = 2.0 * math.pi
+_NO_SCALE = np.zeros(0)  # gait_step_kernel's "no amplitude scale"
 
 
 # ---- smooth saturation -------------------------------------------------------------------
@@ -272,6 +269,7 @@ class CorrectedGait:
         self.max_amplitude_rad = float(a_max)
         self._i = np.arange(self.n, dtype=float)
         self._x = np.empty(self.n)
+        self._zeros = np.zeros(self.n)
         self.set_params(params)
         self.reset()
 
@@ -300,6 +298,15 @@ class CorrectedGait:
         self.travel = np.zeros(self.n)
         self.q_star = self._output()
         self.qd_ff = np.zeros(self.n)
+
+    def _checked(self, x: np.ndarray | None, name: str) -> np.ndarray:
+        """A per-joint input as float64 (n,) for the kernel (zeros for None); wrong shapes raise."""
+        if x is None:
+            return self._zeros
+        a = np.asarray(x, dtype=float)
+        if a.shape != (self.n,):
+            raise ValueError(f"{name} must have shape ({self.n},), got {a.shape}")
+        return a
 
     @property
     def unsaturated(self) -> np.ndarray:
@@ -391,62 +398,30 @@ class CorrectedGait:
         w = p.omega_rad_s if omega_rad_s is None or not math.isfinite(omega_rad_s) else max(0.0, omega_rad_s)
         # np.clip's ufunc called directly, in place on fresh arrays: the same arithmetic,
         # without the Python dispatch (docs/performance.md)
-        clip = _uclip
-        da = clip(_clean(delta_amp, self.n, "delta_amp"), -self.max_delta_amp, self.max_delta_amp)
-        dp = _clean(delta_phase, self.n, "delta_phase")
-        clip(dp, -self.max_delta_phase, self.max_delta_phase, out=dp)
-        a_target = da
-        a_target += p.amplitude_rad
-        if amp_scale is not None:
-            sc = np.asarray(amp_scale, dtype=float)
-            sc = np.where(np.isfinite(sc), sc, 1.0)
-            a_target = a_target * clip(sc, 0.0, 1.0, out=sc if sc.ndim else None)
-        clip(a_target, 0.0, self.max_amplitude_rad, out=a_target)
-        step_a = self.max_amp_rate * dt
-        a_target -= self.amp
-        self.amp += clip(a_target, -step_a, step_a, out=a_target)
-        dp += p.phase_lag_rad
-        psi_target = np.multiply(self._i, dp, out=dp)
-        step_p = self.max_phase_rate * dt
-        # only psi mod 2 pi matters: move each joint's phase along the shorter way round,
-        # so a lag change reaches the tail (i * dphi, many radians) in at most pi / rate
-        err = psi_target
-        err -= self.psi
-        err += math.pi
-        np.remainder(err, _TWO_PI, out=err)
-        err -= math.pi
-        self.psi += clip(err, -step_p, step_p, out=err)
+        n = self.n
+        da = self._checked(delta_amp, "delta_amp")
+        dp = self._checked(delta_phase, "delta_phase")
+        trav = self._checked(travel_offsets, "travel_offsets")
+        if amp_scale is None:
+            sc = _NO_SCALE
+        else:
+            sc = np.asarray(amp_scale, dtype=float).reshape(-1)
+            if sc.size not in (1, n):
+                raise ValueError(f"amp_scale must be a number or have shape ({n},), got {np.shape(amp_scale)}")
         if offsets is None:
             b_target = self._b_nominal
         else:
-            b_target = np.clip(_clean(offsets, self.n, "offsets"), -self.limits.limit_rad, self.limits.limit_rad)
-        step_b = self.max_offset_rate * dt
-        db = np.subtract(b_target, self.offsets)
-        self.offsets += clip(db, -step_b, step_b, out=db)
-        room = np.maximum(self.limits.knee * self.limits.limit_rad - self.amp - np.abs(self.offsets), 0.0)
-        t_target = np.clip(_clean(travel_offsets, self.n, "travel_offsets"), -room, room)
-        step_t = self.max_travel_rate * dt
-        self.travel += np.clip(t_target - self.travel, -step_t, step_t)
+            b_target = np.clip(_clean(offsets, n, "offsets"), -self.limits.limit_rad, self.limits.limit_rad)
         self.base_phase = (self.base_phase + w * dt) % _TWO_PI
         self.t += dt
-        # self._output(), with a shortcut for the usual tick where no joint reaches sat's
-        # knee: there sat(x) is x and sat'(x) is 1.0, bit for bit (NaN takes the full path)
-        x = self._x
-        np.sin(np.add(self.base_phase, self.psi), out=x)
-        x *= self.amp
-        x += self.offsets
-        x += self.travel
         lim = self.limits
-        if np.maximum.reduce(np.abs(x)) <= lim.knee * lim.limit_rad:
-            self.q_star = x.copy()
-            qd = self.amp * w  # = sat'(x) * amp * w with sat'(x) = 1.0
-        else:
-            self.q_star = sat(x, lim)
-            qd = sat_derivative(x, lim)
-            qd *= self.amp
-            qd *= w
-        th = np.add(self.base_phase, self.psi)
-        qd *= np.cos(th, out=th)
+        q, qd = np.empty(n), np.empty(n)
+        gait_step_kernel(da, dp, sc, b_target, trav, self.amp, self.psi, self.offsets, self.travel, self._i,
+                         p.amplitude_rad, p.phase_lag_rad, self.max_delta_amp, self.max_delta_phase,
+                         self.max_amplitude_rad, self.max_amp_rate * dt, self.max_phase_rate * dt,
+                         self.max_offset_rate * dt, self.max_travel_rate * dt, lim.knee, lim.limit_rad,
+                         self.base_phase, w, self._x, q, qd)
+        self.q_star = q
         self.qd_ff = qd
         return self.q_star.copy()
 

@@ -43,6 +43,7 @@ import numpy as np
 from snakeop.core.errors import SpecError, check_nonnegative, check_positive
 from snakeop.core.spec import SnakeSpec
 from snakeop.serpenoid.gait import axial_projection_factor
+from snakeop.serpenoid.kernels import gait_speed_kernel
 
 __all__ = ["OPEN_GROUND_SLIP_FACTOR", "TravellingOffset", "bend_radius_m", "gait_speed_m_s", "offset_for_radius"]
 
@@ -93,15 +94,11 @@ def gait_speed_m_s(amp_rad: np.ndarray, psi_rad: np.ndarray, omega_rad_s: float,
         link_length_m: l (m).
         slip_factor: measured ÷ no-slip speed, >= 0.
     """
-    psi = np.asarray(psi_rad, dtype=float)
-    if psi.size < 2 or not math.isfinite(omega_rad_s) or omega_rad_s <= 0.0:
+    psi = np.asarray(psi_rad, dtype=float).reshape(-1)
+    amp = np.asarray(amp_rad, dtype=float).reshape(-1)
+    if amp.size == 0 or psi.size < 2 or not math.isfinite(omega_rad_s) or omega_rad_s <= 0.0:
         return 0.0
-    lag = float(np.mean((np.diff(psi) + math.pi) % _TWO_PI - math.pi))
-    if not lag < -1e-6:
-        return 0.0
-    alpha = float(np.mean(amp_rad)) / (2.0 * abs(math.sin(0.5 * lag)))
-    v = slip_factor * link_length_m * omega_rad_s / abs(lag) * float(axial_projection_factor(alpha))
-    return max(0.0, v) if math.isfinite(v) else 0.0
+    return float(gait_speed_kernel(amp, psi, float(omega_rad_s), float(link_length_m), float(slip_factor)))
 
 
 class TravellingOffset:
