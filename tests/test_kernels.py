@@ -309,3 +309,39 @@ def test_projected_boxes_equal_the_numpy_box_bounds():
         for got, ref in zip((r.box_lo, r.box_hi, r.hard_lo, r.hard_hi, r.torque_lo, r.torque_hi), want):
             np.testing.assert_array_equal(got, ref)
         assert np.all((r.q_cmd >= r.box_lo) & (r.q_cmd <= r.box_hi))
+
+
+def test_the_supervisors_signals_match_peak_strip_load_and_the_joint_rule():
+    from snakeop.control.kernels import _pairwise_sum, current_signal, pressure_signal
+    from snakeop.control.supervisor import SupervisorConfig, peak_strip_load
+
+    sp = SnakeSpec()
+    c = SupervisorConfig()
+    w = sp.strip_to_joint_matrix() != 0
+    rng = np.random.default_rng(8)
+    off = np.zeros(sp.n_joints, bool)
+    for t in range(600):
+        p = rng.exponential(0.3, w.shape[1]) * (rng.random(w.shape[1]) < 0.7)
+        cur = rng.normal(0.0, 0.6, sp.n_joints)
+        if t % 4 == 0:
+            p[rng.integers(len(p))] = [np.nan, np.inf, -0.5][t % 3]
+            cur[rng.integers(len(cur))] = np.nan
+        if t % 50 == 0:
+            p[:] = np.nan
+        has, enter, exit_ok = pressure_signal(p, c.pressure_enter, c.pressure_exit, c.share_min_load, c.share_enter,
+                                              c.share_exit, w, off)
+        pmax, share, k = peak_strip_load(p)
+        assert has == (k >= 0)
+        if has:
+            assert enter == (pmax > c.pressure_enter or (pmax >= c.share_min_load and share > c.share_enter))
+            assert exit_ok == (pmax < c.pressure_exit and (share < c.share_exit or pmax < c.share_min_load))
+            hot = np.flatnonzero(np.where(np.isfinite(p), p, 0.0) > c.pressure_enter)
+            assert np.array_equal(off, w[:, hot if hot.size else [k]].any(axis=1))
+        has, enter, exit_ok = current_signal(cur, c.current_enter, c.current_exit, off)
+        a = np.abs(cur)
+        fin = np.isfinite(a)
+        assert has and enter == (a[fin].max() > c.current_enter) and exit_ok == (a[fin].max() < c.current_exit)
+        assert np.array_equal(off, fin & (np.where(fin, a, 0.0) > c.current_enter))
+    for n in (3, 8, 16, 29, 128):  # numpy's pairwise float sum, bit for bit
+        x = rng.exponential(1.0, n)
+        assert _pairwise_sum(x) == np.add.reduce(x)

@@ -1,5 +1,6 @@
-"""The control layer's per-tick arithmetic, compiled (numba): the command projection and
-the pipeline's progress proxy, one call each per tick.
+"""The control layer's per-tick arithmetic, compiled (numba): the command projection, the
+pipeline's progress proxy and the supervisor's current and pressure signals, one call
+each per tick.
 
 `CommandProjector.project` spends its time in numpy's per-call overhead: about 40 calls
 on 17-element arrays for the common (closed-form) tick, 25 more per quadratic piece on a
@@ -28,7 +29,8 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["project_tick", "box_qp", "lateral_offsets_kernel", "progress_mean_squares", "TICK_CLOSED_FORM", "TICK_SOLVED",
+__all__ = ["project_tick", "box_qp", "lateral_offsets_kernel", "progress_mean_squares", "current_signal",
+           "pressure_signal", "TICK_CLOSED_FORM", "TICK_SOLVED",
            "TICK_NEEDS_OSQP", "TICK_NOT_FINITE"]
 
 TICK_CLOSED_FORM = 0  # the clip meets every clearance row: the exact optimum
@@ -485,3 +487,104 @@ def progress_mean_squares(q, q_prev):
     if n_ok == 0:
         return 0, 0.0, 0.0
     return n_ok, sq / n_ok, sc / n_ok
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _pairwise_sum(a):
+    """numpy's float64 sum (``np.add.reduce`` of a contiguous array of <= 128 entries), bit for bit:
+    eight interleaved partial sums, combined as a tree, then the remainder."""
+    n = a.shape[0]
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+    i = 8
+    m = n - (n % 8)
+    while i < m:
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def current_signal(cur, enter_at, exit_below, offenders):
+    """The supervisor's current cause on one tick: (signal present, enter, exit ok).
+
+    ``cur``: |i| / peak current per joint (its sign is ignored); non-finite joints are
+    ignored; ``offenders`` (bool, n_joints) is set to the finite joints above ``enter_at``.
+    """
+    m = -np.inf
+    seen = False
+    for i in range(cur.shape[0]):
+        v = abs(cur[i])
+        fin = math.isfinite(v)
+        offenders[i] = fin and v > enter_at
+        if fin:
+            seen = True
+            if v > m:
+                m = v
+    if not seen:
+        return False, False, False
+    return True, m > enter_at, m < exit_below
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def pressure_signal(p, enter_at, exit_below, share_min, share_enter, share_exit, strip_joints, offenders):
+    """The supervisor's pressure cause on one tick: (signal present, enter, exit ok).
+
+    ``p``: strip load ÷ max safe skin load; non-finite strips count as 0 load, negative
+    loads as 0; the most loaded strip's load and share of the total decide (as
+    `supervisor.peak_strip_load`). ``offenders`` (bool, n_joints): the joints at the ends
+    of every strip above ``enter_at``, or of the most loaded strip if none is.
+    ``strip_joints`` (n_joints, n_strips) bool: which joints each strip touches.
+    """
+    n = p.shape[0]
+    p0 = np.empty(n)
+    seen = False
+    k = -1
+    best = -1.0
+    for s in range(n):
+        v = p[s]
+        if math.isfinite(v):
+            seen = True
+            v = max(v, 0.0)
+        else:
+            v = 0.0
+        p0[s] = v
+        if v > best:
+            best = v
+            k = s
+    for j in range(offenders.shape[0]):
+        offenders[j] = False
+    if not seen:
+        return False, False, False
+    tot = _pairwise_sum(p0)
+    pmax = p0[k]
+    share = pmax / tot if tot > 0.0 else 0.0
+    enter = pmax > enter_at or (pmax >= share_min and share > share_enter)
+    exit_ok = pmax < exit_below and (share < share_exit or pmax < share_min)
+    hot = False
+    for s in range(n):
+        if math.isfinite(p[s]) and p[s] > enter_at:
+            hot = True
+            for j in range(offenders.shape[0]):
+                if strip_joints[j, s]:
+                    offenders[j] = True
+    if not hot:
+        for j in range(offenders.shape[0]):
+            if strip_joints[j, k]:
+                offenders[j] = True
+    return True, enter, exit_ok

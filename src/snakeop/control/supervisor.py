@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from snakeop.control.kernels import current_signal, pressure_signal
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
@@ -171,6 +172,9 @@ class SafetySupervisor(Snapshot):
         # strip -> link -> the joints at its two ends (link k sits between joints k-1 and k).
         w = spec.strip_to_joint_matrix()
         self._strip_joints = [np.flatnonzero(w[:, s]).tolist() for s in range(w.shape[1])]
+        self._strip_joint_mask = np.ascontiguousarray(w != 0)  # (joint, strip)
+        self._off_current = np.zeros(nj, dtype=bool)  # the kernels' offender outputs (read, never kept)
+        self._off_pressure = np.zeros(nj, dtype=bool)
         r = config.neighbourhood_joints
         d = np.abs(np.arange(nj)[:, None] - np.arange(nj)[None, :]).astype(float)
         self._kernel = 0.5 * (1.0 + np.cos(np.pi * d / (r + 1))) * (d <= r)  # (joint, offender)
@@ -273,23 +277,16 @@ class SafetySupervisor(Snapshot):
         dt = self.spec.control_period_s if self.t is None else max(0.0, t - self.t)
         self.t = t
 
-        # current
+        # current (the signal arithmetic is compiled: `snakeop.control.kernels`)
         enter = exit_ok = None
         offenders = None
         if current_norm is not None:
-            cur = np.abs(np.asarray(current_norm, dtype=float).reshape(-1))
+            cur = np.asarray(current_norm, dtype=float).reshape(-1)
             if cur.shape != (self.n,):
                 raise ValueError(f"current_norm must have shape ({self.n},), got {cur.shape}")
-            if np.logical_and.reduce(np.isfinite(cur)):  # every joint finite (= .all(), no wrapper)
-                m = float(np.maximum.reduce(cur))
-                enter, exit_ok = m > c.current_enter, m < c.current_exit
-                offenders = cur > c.current_enter
-            else:
-                ok = np.isfinite(cur)
-                if ok.any():
-                    m = float(np.max(cur[ok]))
-                    enter, exit_ok = m > c.current_enter, m < c.current_exit
-                    offenders = ok & (np.where(ok, cur, 0.0) > c.current_enter)
+            has, e, x = current_signal(cur, c.current_enter, c.current_exit, self._off_current)
+            if has:
+                enter, exit_ok, offenders = e, x, self._off_current
         self._update("current", dt, enter, exit_ok, offenders, t)
 
         # pressure
@@ -299,23 +296,10 @@ class SafetySupervisor(Snapshot):
             p = np.asarray(pressure_norm, dtype=float).reshape(-1)
             if p.shape != (len(self._strip_joints),):
                 raise ValueError(f"pressure_norm must have shape ({len(self._strip_joints)},), got {p.shape}")
-            finite = p.size > 0 and bool(np.logical_and.reduce(np.isfinite(p)))
-            if finite:  # peak_strip_load's arithmetic without its NaN handling
-                p0 = np.maximum(p, 0.0)
-                k = int(p0.argmax())
-                tot = float(np.add.reduce(p0))
-                pmax = float(p0[k])
-                share = pmax / tot if tot > 0.0 else 0.0
-            else:
-                pmax, share, k = peak_strip_load(p)
-            if k >= 0:
-                enter = pmax > c.pressure_enter or (pmax >= c.share_min_load and share > c.share_enter)
-                exit_ok = pmax < c.pressure_exit and (share < c.share_exit or pmax < c.share_min_load)
-                offenders = np.zeros(self.n, dtype=bool)
-                pp = p if finite else np.where(np.isfinite(p), p, 0.0)
-                hot = np.flatnonzero(pp > c.pressure_enter)
-                for s_idx in (hot if hot.size else [k]):
-                    offenders[self._strip_joints[s_idx]] = True
+            has, e, x = pressure_signal(p, c.pressure_enter, c.pressure_exit, c.share_min_load, c.share_enter,
+                                        c.share_exit, self._strip_joint_mask, self._off_pressure)
+            if has:
+                enter, exit_ok, offenders = e, x, self._off_pressure
         self._update("pressure", dt, enter, exit_ok, offenders, t)
 
         # progress

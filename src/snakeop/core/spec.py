@@ -16,6 +16,7 @@ import json
 import math
 import tomllib
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -250,25 +251,25 @@ class SnakeSpec:
         iyy = m * (3 * r * r + ell * ell) / 12.0
         return (ixx, iyy, iyy)
 
-    @property
+    @cached_property  # a derived tuple, read on the 80 Hz path: computed once per spec
     def joint_names(self) -> tuple[str, ...]:
         return tuple(f"joint{i}" for i in range(self.n_joints))
 
-    @property
+    @cached_property  # a derived tuple, read on the 80 Hz path: computed once per spec
     def instrumented_links(self) -> tuple[int, ...]:
         """Links that carry pressure strips (every other link, starting at the head)."""
         return tuple(range(0, self.n_links, self.sensors.pressure_strip_every))
 
-    @property
+    @cached_property  # a derived tuple, read on the 80 Hz path: computed once per spec
     def strip_names(self) -> tuple[str, ...]:
         return tuple(f"strip{k}_{side}" for k in self.instrumented_links for side in self.sensors.pressure_strip_sides)
 
-    @property
+    @cached_property  # a derived tuple, read on the 80 Hz path: computed once per spec
     def strip_links(self) -> tuple[int, ...]:
         """The link index of each pressure strip, in `strip_names` order (the one layout rule)."""
         return tuple(k for k in self.instrumented_links for _ in self.sensors.pressure_strip_sides)
 
-    @property
+    @cached_property  # a derived tuple, read on the 80 Hz path: computed once per spec
     def strip_sides(self) -> tuple[str, ...]:
         """The side of each pressure strip, in `strip_names` order."""
         return tuple(side for _ in self.instrumented_links for side in self.sensors.pressure_strip_sides)
