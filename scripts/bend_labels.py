@@ -1,23 +1,35 @@
-"""Bend-teacher labels along privileged steering traversals, and where they depart from the rule.
+"""Bend-teacher labels along steering traversals, and where they depart from the rule.
 
-    PYTHONPATH=src python scripts/bend_labels.py --out runs/bend_labels --scenes 24 --workers 2
+    # the rule's traversals (privileged driver), as in docs/analysis/bend_labels.json:
+    PYTHONPATH=src python scripts/bend_labels.py --out runs/bend_labels --scenes 24 --workers 2 \
+        --grid-impedance 0
+    # on-policy (DAgger): a steering student drives, its windows are recorded for training:
+    PYTHONPATH=src python scripts/bend_labels.py --out runs/bend_dagger --scenes 40 --seed 20261217 \
+        --every 3 --driver src/snakeop/assets/checkpoints/gano_w48_steer_dart --record --workers 2
 
-Scenes: `steering_scenes` (seed 20261215, disjoint from every campaign) with elbows, one-arc
-passages, S-bends and straight passages at κ 1.4-1.8. Along each traversal of the
-nominal wave with the rule's bend (`steering_privileged`), the `BendTeacher` solves every
-6 s: gain g of the bend x constant (ΔA, Δφ), scored in MuJoCo, checked on a longer
-continuation against the rule (g = 1) and no bend. Writes one JSON per scene and
-``summary.json`` (per fixture kind: the share of bend states whose optimal gain is the
-rule's, the mean gain, and the check's mean progress of label, rule and no bend).
+Scenes: `steering_scenes` (the seed is disjoint from every campaign and check set) with
+elbows, one-arc passages, S-bends and straight passages at κ 1.4-1.8. Along each
+traversal the `BendTeacher` solves every ``--every`` seconds: gain g of the bend ×
+constant (ΔA, Δφ, Δk), scored in MuJoCo, checked on a longer continuation against the
+rule (g = 1) and no bend. Writes one JSON per scene (and with ``--record`` one .npz of
+field windows and label fields) and ``summary.json`` (per fixture kind: the share of bend
+states whose optimal gain is the rule's, the mean gain, the accepted share, and the
+check's mean progress of label, rule and no bend).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
+from snakeop.core.errors import SpecError
 from snakeop.experiments.bend_teacher import BendTeacherConfig, run_bend_teacher
 from snakeop.experiments.steer_dagger import SceneMix, steering_scenes
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(x) for x in text.split(","))
 
 
 def main() -> int:
@@ -26,13 +38,28 @@ def main() -> int:
     ap.add_argument("--scenes", type=int, default=24)
     ap.add_argument("--seed", type=int, default=20261215)
     ap.add_argument("--every", type=float, default=6.0, help="seconds between solves")
+    ap.add_argument("--warmup", type=float, default=3.0, help="seconds before the first solve")
     ap.add_argument("--time-limit", type=float, default=45.0)
+    ap.add_argument("--gains", type=_floats, default=BendTeacherConfig.gains, help="comma-separated bend gains")
+    ap.add_argument("--grid-impedance", type=_floats, default=BendTeacherConfig.grid_impedance,
+                    help="comma-separated Δk fractions of the bound")
+    ap.add_argument("--elbow", type=float, default=0.35, help="share of elbows in the scene mix")
+    ap.add_argument("--driver", default=None, help="a steering checkpoint that drives (default: the rule)")
+    ap.add_argument("--record", action="store_true", help="record the driver's field windows and the label fields")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    mix = SceneMix(clearance=(1.4, 1.8), elbow=0.35, arc=0.25, s_bend=0.15)
-    scenes = steering_scenes(args.scenes, args.seed, mix)
-    summary = run_bend_teacher(args.out, scenes, config=BendTeacherConfig(), every_s=args.every,
-                               time_limit_s=args.time_limit, workers=args.workers)
+    try:
+        if args.record and args.driver is None:
+            raise SpecError("--record needs --driver (the checkpoint whose field windows are recorded)")
+        cfg = BendTeacherConfig(gains=args.gains, grid_impedance=args.grid_impedance)
+        mix = SceneMix(clearance=(1.4, 1.8), elbow=args.elbow, arc=0.25, s_bend=0.15)
+        scenes = steering_scenes(args.scenes, args.seed, mix)
+        summary = run_bend_teacher(args.out, scenes, config=cfg, every_s=args.every, warmup_s=args.warmup,
+                                   time_limit_s=args.time_limit, workers=args.workers, driver=args.driver,
+                                   record=args.driver if args.record else None)
+    except (SpecError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(summary["groups"], indent=1))
     return 0
 

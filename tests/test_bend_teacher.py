@@ -1,5 +1,5 @@
-"""The teacher that optimises the curvature channel with ΔA and Δφ (privileged), and the
-evaluator's travelling offsets it scores them through."""
+"""The teacher that optimises the curvature channel with ΔA, Δφ and Δk (privileged), the
+evaluator's travelling offsets it scores them through, and its labels as training data."""
 
 from __future__ import annotations
 
@@ -51,23 +51,24 @@ def test_a_held_travelling_offset_adds_exactly_to_the_servo_targets_once_ramped(
     np.testing.assert_array_equal(u0[0], u[0])
 
 
-def test_in_a_straight_every_gain_ties_and_the_label_does_not_bend():
+def test_in_a_straight_only_the_rules_gain_is_scored_and_the_label_does_not_bend():
     scene, rig, pipe, state = _state(STRAIGHT)
     unit = CentrelineSteering(SteerExpertConfig(gain=1.0))
     unit.attach(rig)
     unit.reset(SceneInfo(spec=scene.snake, privileged=scene))
-    cfg = BendTeacherConfig(gains=(0.0, 1.0, 2.0), grid_amp=(0.0,), grid_phase=(0.0, 0.5), horizon_s=1.5, skip_s=0.5)
+    cfg = BendTeacherConfig(gains=(0.0, 1.0, 2.0), grid_amp=(0.0,), grid_phase=(0.0, 0.5), grid_impedance=(0.0,),
+                            horizon_s=1.5, skip_s=0.5)
     lab = BendTeacher(scene, config=cfg, bounds=pipe.bounds).solve(state, unit.joint_offsets())
     assert not lab.bends and np.all(lab.offsets_rad == 0.0)
-    assert lab.gain == 1.0  # a tie over gains goes to the rule's
-    assert lab.n_near_optimal >= 3  # the three gains of the chosen pair are one candidate
+    assert lab.gain == 1.0  # no bend: only the rule's gain is scored
+    assert lab.n_near_optimal <= 2  # the grid's two candidates, once each
     assert lab.check["rule_m"] == lab.check["no_bend_m"]  # no bend to steer: the same rollout
 
 
 def test_the_choice_is_min_correction_then_the_rules_gain_among_near_optimal(monkeypatch):
     scene, rig, pipe, state = _state(STRAIGHT, t_s=0.5)
-    cfg = BendTeacherConfig(gains=(0.0, 1.0, 2.0), grid_amp=(-0.5, 0.0), grid_phase=(0.0,), near_opt_tol_m_s=0.001,
-                            horizon_s=1.0, skip_s=0.0)
+    cfg = BendTeacherConfig(gains=(0.0, 1.0, 2.0), grid_amp=(-0.5, 0.0), grid_phase=(0.0,), grid_impedance=(0.0,),
+                            near_opt_tol_m_s=0.001, horizon_s=1.0, skip_s=0.0)
     t = BendTeacher(scene, config=cfg, bounds=pipe.bounds)
     # designed speeds per gain for the grid pairs (ΔA -0.5, 0) and (0, 0): the best is g 2 with
     # ΔA < 0; near it (within 1 mm/s): g 0 and g 2 with ΔA = 0 -> the smaller correction first,
@@ -92,16 +93,86 @@ def test_the_choice_is_min_correction_then_the_rules_gain_among_near_optimal(mon
 
 
 @pytest.mark.parametrize("kw", [dict(gains=()), dict(gains=(-1.0,)), dict(grid_amp=(2.0,)), dict(skip_s=5.0),
-                                dict(horizon_s=0.1)])
+                                dict(horizon_s=0.1), dict(grid_impedance=()), dict(grid_impedance=(1.5,))])
 def test_bad_configs_are_refused(kw):
     with pytest.raises(SpecError):
         BendTeacherConfig(**kw)
 
 
 def test_a_short_traversal_is_labelled_on_schedule_and_summarised():
-    cfg = BendTeacherConfig(gains=(0.0, 1.0), grid_amp=(0.0,), grid_phase=(0.0,), horizon_s=1.0, skip_s=0.0)
+    cfg = BendTeacherConfig(gains=(0.0, 1.0), grid_amp=(0.0,), grid_phase=(0.0,), grid_impedance=(0.0,), horizon_s=1.0,
+                            skip_s=0.0)
     res = label_traversal(STRAIGHT, config=cfg, every_s=1.5, warmup_s=1.0, time_limit_s=4.2)
     assert [round(x["t_s"], 2) for x in res["labels"]] == [1.0, 2.5, 4.0]
     assert not any(x["bends"] for x in res["labels"])
     s = summarise([res])["groups"]
     assert s["straight_like"]["n_labels"] == 3 and s["straight_like"]["straight_zero_bend_share"] == 1.0
+
+
+def test_impedance_is_searched_with_the_bend_and_the_smallest_correction_wins(monkeypatch):
+    scene, rig, pipe, state = _state(STRAIGHT, t_s=0.5)
+    cfg = BendTeacherConfig(gains=(1.0,), grid_amp=(0.0,), grid_phase=(0.0,), grid_impedance=(-0.5, 0.0, 0.5),
+                            near_opt_tol_m_s=0.001, horizon_s=1.0, skip_s=0.0)
+    t = BendTeacher(scene, config=cfg, bounds=pipe.bounds)
+    assert cfg.n_candidates == 3 and t._grid.shape == (3, 3)
+    speeds = {-0.5: 0.010, 0.0: 0.012, 0.5: 0.020}  # the stiffer wave is clearly faster
+    seen = []
+    real = t.evaluator.evaluate
+
+    def fake(state, C, *, horizon_s, skip_s=0.0, travel_offsets=None):
+        if horizon_s != cfg.horizon_s:
+            return real(state, C, horizon_s=horizon_s, skip_s=skip_s, travel_offsets=travel_offsets)
+        dk = C[:, 2, 0] * t.basis.scale[2] / pipe.bounds.impedance
+        seen.append(np.round(dk, 9).tolist())
+        return {"speed_m_s": np.array([speeds[round(float(x), 1)] for x in dk])}
+
+    monkeypatch.setattr(t.evaluator, "evaluate", fake)
+    lab = t.solve(state, np.zeros(scene.snake.n_joints))
+    assert sorted(seen[0]) == [-0.5, 0.0, 0.5]
+    assert lab.delta_impedance == pytest.approx(0.5 * pipe.bounds.impedance) and lab.speed_m_s == 0.020
+    speeds[0.0] = 0.0195  # now Δk = 0 is near-optimal: the least correction is the label
+    lab = t.solve(state, np.zeros(scene.snake.n_joints))
+    assert lab.delta_impedance == 0.0 and lab.n_near_optimal == 2
+
+
+def test_label_fields_are_the_label_and_a_rejected_label_is_the_rule():
+    from snakeop.experiments.bend_teacher import BendLabel, label_fields
+
+    unit = np.linspace(0.0, 0.1, 15)
+    w = np.zeros((8, 15))
+    w[np.arange(8), np.arange(0, 15, 2)] = 1.0  # grid point j reads joint 2j
+    lab = BendLabel(gain=1.5, delta_amp_rad=-0.1, delta_phase_rad=0.2, delta_impedance=0.3, offsets_rad=1.5 * unit,
+                    unit_offsets_rad=unit, speed_m_s=0.02, rule_speed_m_s=0.01, n_near_optimal=1,
+                    check={"label_m": 0.05, "rule_m": 0.04, "no_bend_m": 0.01, "horizon_s": 6.0}, solve_time_s=1.0)
+    assert lab.accepted
+    u = label_fields(lab, w)
+    np.testing.assert_allclose(u[:3, 0], [-0.1, 0.2, 0.3], rtol=1e-6)
+    np.testing.assert_allclose(u[3], 1.5 * unit[::2], rtol=1e-6)
+    lab.check["label_m"] = 0.03  # worse than the rule on the continuation: rejected
+    assert not lab.accepted
+    u = label_fields(lab, w)
+    assert np.all(u[:3] == 0.0)
+    np.testing.assert_allclose(u[3], unit[::2], rtol=1e-6)
+
+
+def test_a_student_driven_traversal_records_windows_before_each_label(tmp_path):
+    from snakeop.experiments.bend_teacher import bend_training_set, run_bend_teacher
+    from snakeop.operator.policies import asset_checkpoint
+
+    ckpt = asset_checkpoint("gano_w48_steer_dart")
+    cfg = BendTeacherConfig(gains=(1.0,), grid_amp=(0.0,), grid_phase=(0.0,), grid_impedance=(0.0, 0.5), horizon_s=1.0,
+                            skip_s=0.0)
+    scene = SceneParams(fixture="elbow", clearance=1.6, friction=0.4, length_m=1.5, seed=4)
+    summary = run_bend_teacher(tmp_path, [scene], config=cfg, every_s=1.0, warmup_s=1.5, time_limit_s=3.6, workers=1,
+                               driver=ckpt, record=ckpt)
+    assert summary["driver"] == "gano_w48_steer_dart"
+    meta = __import__("json").loads((tmp_path / "scene_00000.json").read_text())
+    assert [round(x["t_s"], 2) for x in meta["labels"]] == [1.5, 2.5, 3.5]  # the 96-tick window is full after 1.2 s
+    ds, info = bend_training_set([tmp_path])
+    assert info["n_labels"] == 3 and info["n_scenes"] == 1 and 0 <= info["n_accepted"] <= 3
+    assert ds.X.shape[1:] == (12, 32, 96) and ds.U.shape == (3, 4, 32)
+    for lab, u in zip(meta["labels"], ds.U):
+        want = (lab["delta_impedance"] if lab["accepted"] else 0.0)
+        assert u[2, 0] == pytest.approx(want)
+    with pytest.raises(SpecError, match="no recorded"):
+        bend_training_set([tmp_path / "nothing"])

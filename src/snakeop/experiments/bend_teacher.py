@@ -1,4 +1,4 @@
-"""A teacher that optimises the curvature channel together with ΔA and Δφ (privileged).
+"""A teacher that optimises the curvature channel together with ΔA, Δφ and Δk (privileged).
 
 The steering DAgger's labels for b(s) come from a rule, b_i = -g l c(sigma_i) with
 g = 1 (`snakeop.experiments.steer_dagger`). This teacher asks MuJoCo instead: from a
@@ -9,19 +9,25 @@ travelling offsets' clip to the room beside the wave), every combination of
 * a bend gain g from ``gains``: joint i's travelling offset is g times the centreline
   bend at its current arclength, -l c(sigma_i) (held over the horizon: the body moves
   a fraction of a link in it), and
-* a constant (ΔA, Δφ) pair from the grid (fractions of the output bounds),
+* a constant (ΔA, Δφ, Δk) triple from the grid (fractions of the output bounds),
 
 by the head's mean centreline speed over ``horizon_s`` after ``skip_s``. Among the
 near-optimal candidates (within ``near_opt_tol_m_s`` of the best) the label is the one
-with the smallest (ΔA, Δφ), then the gain nearest the rule's (1.0): a label departs
-from the rule only where MuJoCo says it pays. Each label is then checked on a
-continuation the search did not optimise (``check_factor`` × the horizon, no skip)
-against the rule's bend on the nominal wave and against no bend, and the margins are
-stored.
+with the smallest (ΔA, Δφ, Δk) (in bound fractions), then the gain nearest the rule's
+(1.0): a label departs from the rule only where MuJoCo says it pays. Each label is then
+checked on a continuation the search did not optimise (``check_factor`` × the horizon,
+no skip) against the rule's bend on the nominal wave and against no bend; it is
+*accepted* when it makes at least the progress of both there.
 
-`label_traversal` drives a privileged steering pipeline through a scene and solves at
-fixed intervals; `run_bend_teacher` does that for a set of scenes (a local pool,
-resumable, one JSON per scene) and summarises where the optimiser and the rule agree.
+`label_traversal` drives a pipeline through a scene and solves at fixed intervals: the
+privileged steering pipeline (the nominal wave with the rule's b_0), or a steering
+student's checkpoint (on-policy: DAgger, the teacher labels the states the student
+visits). With ``record`` it also keeps the student's field window at each solve (the
+window *before* the label acts) and the label as output fields, U = (ΔA, Δφ, Δk
+constant, b(s) = the label's bend on the body grid). `run_bend_teacher` does that for a
+set of scenes (a local pool, resumable, one JSON and one .npz per scene) and summarises
+where the optimiser and the rule agree; `bend_training_set` turns recorded scenes into
+an `OperatorDataset`.
 """
 
 from __future__ import annotations
@@ -47,8 +53,14 @@ from snakeop.dynamics.scene import Scene, SceneParams, build_scene
 from snakeop.experiments.parallel import make_backend
 from snakeop.experiments.steer_dagger import CentrelineSteering, SteerExpertConfig, scene_kind
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
+from snakeop.operator.checkpoint import load_checkpoint
+from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix
+from snakeop.operator.policies import FieldPolicy
+from snakeop.operator.recurrent import joint_body_s
+from snakeop.operator.train import OperatorDataset
 
-__all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "label_traversal", "run_bend_teacher"]
+__all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "label_traversal", "label_fields", "run_bend_teacher",
+           "bend_training_set"]
 
 
 @dataclass(frozen=True)
@@ -57,7 +69,8 @@ class BendTeacherConfig(ConfigMixin):
 
     Attributes:
         gains: candidate bend gains g (>= 0); the rule's g = 1 should be among them.
-        grid_amp, grid_phase: constant ΔA and Δφ as fractions of their output bounds.
+        grid_amp, grid_phase, grid_impedance: constant ΔA, Δφ and Δk as fractions of their
+            output bounds (every combination with every gain is scored).
         horizon_s, skip_s: the scored horizon and its unscored start (s).
         check_factor: the check continuation is this many horizons long.
         near_opt_tol_m_s: candidates within this of the best speed are near-optimal (m/s).
@@ -66,20 +79,21 @@ class BendTeacherConfig(ConfigMixin):
     gains: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0)
     grid_amp: tuple[float, ...] = (-0.5, 0.0, 0.5)
     grid_phase: tuple[float, ...] = (-0.5, 0.0, 0.5)
+    grid_impedance: tuple[float, ...] = (-0.5, 0.0, 0.5)
     horizon_s: float = 3.0
     skip_s: float = 0.5
     check_factor: float = 2.0
     near_opt_tol_m_s: float = 0.001
 
     def __post_init__(self) -> None:
-        for name in ("gains", "grid_amp", "grid_phase"):
+        for name in ("gains", "grid_amp", "grid_phase", "grid_impedance"):
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
             if not getattr(self, name):
                 raise SpecError(f"{name} must name at least one value")
         if not all(0.0 <= g <= 3.0 for g in self.gains):
             raise SpecError(f"gains must lie in [0, 3], got {self.gains}")
-        if not all(-1.0 <= f <= 1.0 for f in (*self.grid_amp, *self.grid_phase)):
-            raise SpecError("grid_amp and grid_phase are fractions of the bounds, in [-1, 1]")
+        if not all(-1.0 <= f <= 1.0 for f in (*self.grid_amp, *self.grid_phase, *self.grid_impedance)):
+            raise SpecError("grid_amp, grid_phase and grid_impedance are fractions of the bounds, in [-1, 1]")
         check_range("horizon_s", self.horizon_s, 0.5, 20.0)
         if not 0.0 <= self.skip_s < self.horizon_s:
             raise SpecError(f"skip_s={self.skip_s} must be in [0, horizon_s)")
@@ -88,16 +102,17 @@ class BendTeacherConfig(ConfigMixin):
 
     @property
     def n_candidates(self) -> int:
-        return len(self.gains) * len(self.grid_amp) * len(self.grid_phase)
+        return len(self.gains) * len(self.grid_amp) * len(self.grid_phase) * len(self.grid_impedance)
 
 
 @dataclass
 class BendLabel:
-    """One solve: the chosen (g, ΔA, Δφ), the rule's bend, and the check's evidence."""
+    """One solve: the chosen (g, ΔA, Δφ, Δk), the rule's bend, and the check's evidence."""
 
     gain: float
     delta_amp_rad: float
     delta_phase_rad: float
+    delta_impedance: float
     offsets_rad: np.ndarray  # (n_joints,) the label's travelling offsets, g · unit
     unit_offsets_rad: np.ndarray  # (n_joints,) -l c(sigma_i): the rule's bend (g = 1)
     speed_m_s: float  # the label's scored speed
@@ -107,12 +122,19 @@ class BendLabel:
     solve_time_s: float
 
     @property
+    def accepted(self) -> bool:
+        """The check continuation: the label makes at least the progress of the rule's bend
+        and of no bend (both on the nominal wave)."""
+        return bool(self.check["label_m"] >= max(self.check["rule_m"], self.check["no_bend_m"]))
+
+    @property
     def bends(self) -> bool:
         """Whether the state has a bend to steer (any joint's rule offset above 1 mrad)."""
         return bool(np.max(np.abs(self.unit_offsets_rad)) > 1e-3)
 
     def to_dict(self) -> dict[str, Any]:
         return {"gain": self.gain, "delta_amp_rad": self.delta_amp_rad, "delta_phase_rad": self.delta_phase_rad,
+                "delta_impedance": self.delta_impedance, "accepted": self.accepted,
                 "offsets_rad": self.offsets_rad.tolist(), "unit_offsets_rad": self.unit_offsets_rad.tolist(),
                 "speed_m_s": self.speed_m_s, "rule_speed_m_s": self.rule_speed_m_s,
                 "n_near_optimal": self.n_near_optimal, "check": dict(self.check), "solve_time_s": self.solve_time_s,
@@ -120,7 +142,7 @@ class BendLabel:
 
 
 class BendTeacher:
-    """Scores (g, ΔA, Δφ) candidates from a plant state (privileged: it simulates the scene).
+    """Scores (g, ΔA, Δφ, Δk) candidates from a plant state (privileged: it simulates the scene).
 
     Args:
         scene: the scene.
@@ -137,16 +159,16 @@ class BendTeacher:
         self.config = config
         self.bounds = bounds or CorrectionBounds()
         self.basis = FieldBasis(n_coef=1)
-        n_grid = len(config.grid_amp) * len(config.grid_phase)
-        self.evaluator = FieldEvaluator(scene, basis=self.basis, max_batch=max(n_grid, 3), nthread=nthread)
-        ga, gp = np.meshgrid(np.asarray(config.grid_amp) * self.bounds.amp_rad,
-                             np.asarray(config.grid_phase) * self.bounds.phase_rad, indexing="ij")
-        self._grid = np.column_stack([ga.ravel(), gp.ravel()])  # (n_grid, 2) rad
+        b = self.bounds
+        self._unit = np.array([b.amp_rad, b.phase_rad, b.impedance])  # a grid fraction of 1, per channel
+        grid = np.meshgrid(np.asarray(config.grid_amp), np.asarray(config.grid_phase),
+                           np.asarray(config.grid_impedance), indexing="ij")
+        self._grid = np.column_stack([g.ravel() for g in grid]) * self._unit  # (n_grid, 3): ΔA, Δφ (rad), Δk
+        self.evaluator = FieldEvaluator(scene, basis=self.basis, max_batch=max(len(self._grid), 3), nthread=nthread)
 
-    def _coefs(self, pairs: np.ndarray) -> np.ndarray:
-        C = np.zeros((len(pairs), 3, 1))
-        C[:, 0, 0] = pairs[:, 0] / self.basis.scale[0]
-        C[:, 1, 0] = pairs[:, 1] / self.basis.scale[1]
+    def _coefs(self, triples: np.ndarray) -> np.ndarray:
+        C = np.zeros((len(triples), 3, 1))
+        C[:, :, 0] = triples / np.asarray(self.basis.scale)
         return C
 
     def solve(self, state: PlantState, unit_offsets_rad: np.ndarray) -> BendLabel:
@@ -156,7 +178,11 @@ class BendTeacher:
         unit = np.asarray(unit_offsets_rad, dtype=float)
         C = self._coefs(self._grid)
         rows = []  # (gain, grid index, speed)
-        for g in cfg.gains:
+        # no bend at the state (`BendLabel.bends` False: every rule offset <= 1 mrad): the
+        # gains' rollouts differ by at most a milliradian of held offset, so only the
+        # rule's gain is scored (the tie-break's choice among equal speeds anyway)
+        straight = not np.max(np.abs(unit)) > 1e-3
+        for g in ((1.0,) if straight else cfg.gains):
             r = self.evaluator.evaluate(state, C, horizon_s=cfg.horizon_s, skip_s=cfg.skip_s,
                                         travel_offsets=np.tile(g * unit, (len(C), 1)))
             rows += [(g, j, float(v)) for j, v in enumerate(r["speed_m_s"])]
@@ -164,18 +190,19 @@ class BendTeacher:
         idx = np.array([x[1] for x in rows])
         v = np.array([x[2] for x in rows])
         near = np.flatnonzero(v >= v.max() - cfg.near_opt_tol_m_s)
-        norm = np.hypot(self._grid[idx[near], 0] / self.bounds.amp_rad, self._grid[idx[near], 1] / self.bounds.phase_rad)
+        norm = np.linalg.norm(self._grid[idx[near]] / self._unit, axis=1)  # the correction in bound fractions
         order = np.lexsort((-v[near], np.abs(gains[near] - 1.0), np.round(norm, 12)))
         k = int(near[order[0]])
-        g, pair = float(gains[k]), self._grid[idx[k]]
+        g, triple = float(gains[k]), self._grid[idx[k]]
         rule = (gains == 1.0) & np.all(self._grid[idx] == 0.0, axis=1)  # the nominal wave with the rule's bend
         rule_v = float(v[rule][0]) if rule.any() else math.nan
         # the check: a continuation the search did not score (longer, from the state, no skip)
         H = cfg.check_factor * cfg.horizon_s
-        Cc = self._coefs(np.array([pair, [0.0, 0.0], [0.0, 0.0]]))
+        Cc = self._coefs(np.array([triple, np.zeros(3), np.zeros(3)]))
         offs = np.stack([g * unit, unit, np.zeros_like(unit)])
         chk = self.evaluator.evaluate(state, Cc, horizon_s=H, travel_offsets=offs)["progress_m"]
-        return BendLabel(gain=g, delta_amp_rad=float(pair[0]), delta_phase_rad=float(pair[1]), offsets_rad=g * unit,
+        return BendLabel(gain=g, delta_amp_rad=float(triple[0]), delta_phase_rad=float(triple[1]),
+                         delta_impedance=float(triple[2]), offsets_rad=g * unit,
                          unit_offsets_rad=unit, speed_m_s=float(v[k]), rule_speed_m_s=rule_v,
                          n_near_optimal=int(len(near)),
                          check={"label_m": float(chk[0]), "rule_m": float(chk[1]), "no_bend_m": float(chk[2]),
@@ -184,52 +211,117 @@ class BendTeacher:
 
 
 def label_traversal(params: SceneParams | PassageParams, *, config: BendTeacherConfig = BendTeacherConfig(),
-                    every_s: float = 4.0, warmup_s: float = 3.0, time_limit_s: float = 45.0) -> dict[str, Any]:
-    """Drive the privileged steering pipeline (`steering_privileged`: the nominal wave with
-    the rule's b_0) through one scene; every ``every_s`` after ``warmup_s`` capture the
-    state and solve. Returns the scene, its labels and the head's progress."""
+                    every_s: float = 4.0, warmup_s: float = 3.0, time_limit_s: float = 45.0,
+                    driver: str | Path | None = None, record: str | Path | None = None) -> dict[str, Any]:
+    """Drive a pipeline through one scene; every ``every_s`` after ``warmup_s`` capture the
+    state and solve. Returns the scene, its labels and the head's progress.
+
+    Args:
+        driver: None: the privileged steering pipeline (`steering_privileged`: the nominal
+            wave with the rule's b_0); else a steering checkpoint (operator) that drives.
+        record: a checkpoint whose field layout and calibration the windows are recorded
+            in (the driver's when it is one); None records nothing. The windows and the
+            label fields come back under ``"arrays"`` (X (n, C, S, T), U (n, 4, S)).
+    """
     check_positive("every_s", every_s)
     scene = build_scene(params)
     rig = Rig(scene, seed=params.seed)
-    expert = CentrelineSteering(SteerExpertConfig(gain=1.0))  # the rule's g = 1: its offsets are the unit bend
-    pipe = GaitPipeline(expert, name="expert", slip_factor=expert.config.slip_factor)
-    pipe.attach(rig)
+    rule = CentrelineSteering(SteerExpertConfig(gain=1.0))  # the rule's g = 1: its offsets are the unit bend
+    if driver is None:
+        pipe = GaitPipeline(rule, name="expert", slip_factor=rule.config.slip_factor)
+        pipe.attach(rig)
+    else:
+        pol = FieldPolicy(driver, kind="operator", spec=scene.snake, backend="fast", name="student")
+        if not pol.steers:
+            raise SpecError(f"driver {driver} has no curvature channel (steer=False)")
+        pipe = GaitPipeline(pol, name="student", slip_factor=rule.config.slip_factor)
+        rule.attach(rig)  # the student drives blind; the rule only reads the geometry for the labels
     obs = rig.reset(seed=params.seed)
-    pipe.reset(SceneInfo(spec=scene.snake, privileged=scene), seed=params.seed)
+    info = SceneInfo(spec=scene.snake, privileged=scene)
+    pipe.reset(info if driver is None else SceneInfo(spec=scene.snake), seed=params.seed)
+    if driver is not None:
+        rule.reset(info, seed=params.seed)
+    fields = to_grid = None
+    X: list[np.ndarray] = []
+    U: list[np.ndarray] = []
+    if record is not None:
+        ck = load_checkpoint(record, spec=scene.snake)
+        cal_path = Path(record) / "calibration.json"
+        cal = Calibration.load(cal_path) if cal_path.exists() else Calibration.default(scene.snake)
+        fields = FieldBuilder(scene.snake, cal, n_s=ck.config.n_s, window=ck.config.window)
+        to_grid = interpolation_matrix(joint_body_s(scene.snake.n_joints), body_grid(ck.config.n_s))
     teacher = BendTeacher(scene, config=config, bounds=pipe.bounds)
     labels = []
     next_t = warmup_s
     exit_s = rig.exit_distance_m
     while rig.t < time_limit_s and rig.truth()["head_s"] < exit_s:
+        if fields is not None:
+            fields.update(obs)
         if rig.t >= next_t:
             state = PlantState.capture(rig, pipe.gait, nominal_stiffness_nm_per_rad=pipe.impedance.k0)
-            lab = teacher.solve(state, expert.joint_offsets())
+            lab = teacher.solve(state, rule.joint_offsets())
             labels.append({"t_s": rig.t, "head_s": float(rig.truth()["head_s"]), **lab.to_dict()})
+            if fields is not None and fields.n_updates >= fields.window:
+                X.append(fields.window_view().copy())
+                U.append(label_fields(lab, to_grid))
             next_t += every_s
         rig.apply(pipe.step(obs))
         obs = rig.observe()
-    return {"scene": params.to_dict(), "fixture": scene_kind(params), "labels": labels,
-            "final_head_s": float(rig.truth()["head_s"]), "t_s": rig.t}
+    out = {"scene": params.to_dict(), "fixture": scene_kind(params), "labels": labels,
+           "final_head_s": float(rig.truth()["head_s"]), "t_s": rig.t,
+           "driver": "steering_privileged" if driver is None else Path(driver).name}
+    if record is not None:
+        n_s = to_grid.shape[0]
+        out["arrays"] = {"X": np.stack(X) if X else np.zeros((0, *fields.shape), np.float32),
+                         "U": np.stack(U) if U else np.zeros((0, 4, n_s), np.float32)}
+    return out
+
+
+def label_fields(label: BendLabel, to_grid: np.ndarray) -> np.ndarray:
+    """A label as the operator's four output fields on the body grid (4, S) float32.
+
+    A rejected label (`BendLabel.accepted` False) becomes the rule's: its bend (g = 1) on
+    the nominal wave (ΔA = Δφ = Δk = 0), the reference it did not beat on the check.
+    """
+    u = np.zeros((4, to_grid.shape[0]), np.float32)
+    if label.accepted:
+        u[0], u[1], u[2] = label.delta_amp_rad, label.delta_phase_rad, label.delta_impedance
+        u[3] = to_grid @ label.offsets_rad
+    else:
+        u[3] = to_grid @ label.unit_offsets_rad
+    return u
 
 
 def _scene_task(task: dict[str, Any]) -> dict[str, Any]:
     out = Path(task["out"])
     res = label_traversal(task["scene"], config=BendTeacherConfig.from_dict(task["config"]),
-                          every_s=task["every_s"], time_limit_s=task["time_limit_s"])
+                          every_s=task["every_s"], warmup_s=task.get("warmup_s", 3.0),
+                          time_limit_s=task["time_limit_s"], driver=task.get("driver"),
+                          record=task.get("record"))
+    arrays = res.pop("arrays", None)
+    if arrays is not None:  # the windows first: a scene counts as done once its JSON exists
+        tmp = out.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, **arrays)
+        tmp.replace(out.with_suffix(".npz"))
     write_json_atomic(out, res)
     return res
 
 
 def run_bend_teacher(out: str | Path, scenes: Sequence[SceneParams | PassageParams], *,
-                     config: BendTeacherConfig = BendTeacherConfig(), every_s: float = 4.0,
-                     time_limit_s: float = 45.0, workers: int = 2, progress: Any = None) -> dict[str, Any]:
-    """`label_traversal` over ``scenes`` (one JSON per scene in ``out``, resumable) and a summary:
-    per fixture, how often the optimiser's gain equals the rule's, its mean gain in bends, and
+                     config: BendTeacherConfig = BendTeacherConfig(), every_s: float = 4.0, warmup_s: float = 3.0,
+                     time_limit_s: float = 45.0, workers: int = 2, progress: Any = None,
+                     driver: str | Path | None = None, record: str | Path | None = None) -> dict[str, Any]:
+    """`label_traversal` over ``scenes`` (one JSON per scene in ``out``, and with ``record``
+    one .npz of windows and label fields; resumable) and a summary: per fixture, how often
+    the optimiser's gain equals the rule's, its mean gain in bends, the accepted share, and
     the check continuation's mean progress of the label, the rule and no bend (``summary.json``)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    drv = None if driver is None else str(driver)
+    rec = None if record is None else str(record)
     tasks = [{"out": str(out / f"scene_{i:05d}.json"), "scene": p, "config": config.to_dict(),
-              "every_s": float(every_s), "time_limit_s": float(time_limit_s)}
+              "every_s": float(every_s), "warmup_s": float(warmup_s), "time_limit_s": float(time_limit_s),
+              "driver": drv, "record": rec}
              for i, p in enumerate(scenes) if not (out / f"scene_{i:05d}.json").exists()]
     if tasks:
         with make_backend("local", workers=workers) as backend:
@@ -237,10 +329,45 @@ def run_bend_teacher(out: str | Path, scenes: Sequence[SceneParams | PassagePara
                 pass
     results = [json.loads((out / f"scene_{i:05d}.json").read_text()) for i in range(len(scenes))]
     summary = summarise(results)
-    summary.update(config=config.to_dict(), every_s=every_s, time_limit_s=time_limit_s, n_scenes=len(scenes),
+    summary.update(config=config.to_dict(), every_s=every_s, warmup_s=warmup_s, time_limit_s=time_limit_s,
+                   n_scenes=len(scenes),
+                   driver="steering_privileged" if driver is None else Path(driver).name,
                    code_version=code_version(), package_versions=package_versions())
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def bend_training_set(directories: Sequence[str | Path]) -> tuple[OperatorDataset, dict[str, Any]]:
+    """The recorded scenes of `run_bend_teacher` (``record``) as an `OperatorDataset`.
+
+    Returns the dataset (context: fixture, clearance, friction, scene id) and its counts:
+    labels (one window each), accepted labels, scenes.
+    """
+    xs, us, ctx = [], [], {"fixture_id": [], "clearance": [], "friction": [], "scene_id": []}
+    n_acc = n_lab = n_scenes = 0
+    for d in directories:
+        for f in sorted(Path(d).glob("scene_*.npz")):
+            if f.name.endswith(".tmp.npz") or not f.with_suffix(".json").exists():
+                continue
+            meta = json.loads(f.with_suffix(".json").read_text())
+            with np.load(f, allow_pickle=False) as z:
+                x, u = z["X"], z["U"]
+            n_scenes += 1
+            if not len(x):
+                continue
+            labs = meta["labels"][len(meta["labels"]) - len(x):]  # the recorded ones (a full window)
+            n_lab += len(x)
+            n_acc += sum(bool(lb["accepted"]) for lb in labs)
+            xs.append(x)
+            us.append(u)
+            for k, v in (("fixture_id", meta["fixture"]), ("clearance", meta["scene"]["clearance"]),
+                         ("friction", meta["scene"]["friction"]), ("scene_id", f"{Path(d).name}/{f.stem}")):
+                ctx[k].extend([v] * len(x))
+    if not xs:
+        raise SpecError(f"no recorded bend labels in {', '.join(str(d) for d in directories)}")
+    info = {"n_labels": n_lab, "n_windows": n_lab, "n_accepted": n_acc, "n_scenes": n_scenes,
+            "label_source": "bend teacher (g, ΔA, Δφ, Δk scored in MuJoCo; rejected labels -> the rule's)"}
+    return OperatorDataset(np.concatenate(xs), np.concatenate(us), {k: np.asarray(v) for k, v in ctx.items()}), info
 
 
 def summarise(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -256,6 +383,9 @@ def summarise(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
         bend = [x for x in labs if x["bends"]]
         row: dict[str, Any] = {"n_labels": len(labs), "n_bend_states": len(bend),
                                "mean_solve_s": float(np.mean([x["solve_time_s"] for x in labs]))}
+        if all("accepted" in x for x in labs):  # labels of a run before Δk and acceptance have neither
+            row["accepted_share"] = float(np.mean([x["accepted"] for x in labs]))
+            row["mean_delta_impedance"] = float(np.mean([x["delta_impedance"] for x in labs]))
         if bend:
             g = np.array([x["gain"] for x in bend])
             row.update(rule_gain_share=float(np.mean(g == 1.0)), mean_gain=float(g.mean()),
