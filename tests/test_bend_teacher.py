@@ -176,3 +176,51 @@ def test_a_student_driven_traversal_records_windows_before_each_label(tmp_path):
         assert u[2, 0] == pytest.approx(want)
     with pytest.raises(SpecError, match="no recorded"):
         bend_training_set([tmp_path / "nothing"])
+
+
+def _fake_round(d, n_scenes, n, rng, fixture="elbow"):
+    import json as _json
+
+    d.mkdir(parents=True)
+    for i in range(n_scenes):
+        summary = {"scene": {"clearance": 1.4 + 0.1 * i, "friction": 0.4}, "fixture": fixture}
+        np.savez(d / f"scene_{i:05d}.npz", X=rng.normal(size=(n, 12, 32, 96)).astype(np.float32),
+                 B=rng.normal(0, 0.05, (n, 32)).astype(np.float32), t=np.arange(n, dtype=float),
+                 summary=np.array(_json.dumps(summary)))
+
+
+def _fake_bend(d, n_scenes, n, rng):
+    import json as _json
+
+    d.mkdir(parents=True)
+    for i in range(n_scenes):
+        labels = [{"accepted": bool(k % 2)} for k in range(n)]
+        (d / f"scene_{i:05d}.json").write_text(_json.dumps({"labels": labels, "fixture": "arc",
+                                                          "scene": {"clearance": 1.6, "friction": 0.3}}))
+        np.savez(d / f"scene_{i:05d}.npz", X=rng.normal(size=(n, 12, 32, 96)).astype(np.float32),
+                 U=rng.normal(0, 0.05, (n, 4, 32)).astype(np.float32))
+
+
+def test_refining_on_bend_labels_weights_them_to_their_share(tmp_path):
+    import json as _json
+
+    from snakeop.experiments.bend_teacher import train_on_bend_labels
+    from snakeop.operator.checkpoint import load_checkpoint
+    from snakeop.operator.policies import asset_checkpoint
+
+    rng = np.random.default_rng(0)
+    _fake_round(tmp_path / "round0", 4, 6, rng)
+    _fake_bend(tmp_path / "bend", 2, 3, rng)
+    info = train_on_bend_labels(tmp_path / "out", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
+                                init_from=asset_checkpoint("gano_w48_steer_dart"),
+                                base_operator=asset_checkpoint("gano_w48_boundary"), epochs=1, bend_share=0.25)
+    assert (info["n_bend_labels"], info["n_bend_accepted"], info["n_windows"]) == (6, 2, 30)
+    assert info["bend_weight"] * 6 == pytest.approx(0.25 / 0.75 * 24)  # bend : rounds = 1 : 3 in total weight
+    ck = load_checkpoint(tmp_path / "out" / "operator")
+    assert ck.config.steers and ck.meta["extra"]["data"]["n_bend_labels"] == 6
+    assert (tmp_path / "out" / "operator" / "calibration.json").exists()
+    assert _json.loads((tmp_path / "out" / "bend_train.json").read_text())["epochs"] == 1
+    with pytest.raises(SpecError):
+        train_on_bend_labels(tmp_path / "o2", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
+                             init_from=asset_checkpoint("gano_w48_steer_dart"),
+                             base_operator=asset_checkpoint("gano_w48_boundary"), bend_share=1.0)

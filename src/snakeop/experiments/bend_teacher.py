@@ -47,20 +47,22 @@ from snakeop.core.config import ConfigMixin
 from snakeop.core.contract import SceneInfo
 from snakeop.core.errors import SpecError, check_positive, check_range
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
+from snakeop.core.spec import SnakeSpec
 from snakeop.dynamics.passage import PassageParams
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import Scene, SceneParams, build_scene
 from snakeop.experiments.parallel import make_backend
-from snakeop.experiments.steer_dagger import CentrelineSteering, SteerExpertConfig, scene_kind
+from snakeop.experiments.steer_dagger import CentrelineSteering, SteerExpertConfig, distilled_training_set, scene_kind
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix
 from snakeop.operator.policies import FieldPolicy
 from snakeop.operator.recurrent import joint_body_s
-from snakeop.operator.train import OperatorDataset
+from snakeop.operator.model import OperatorConfig
+from snakeop.operator.train import OperatorDataset, TrainConfig, merge_training_sets, train_operator
 
 __all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "label_traversal", "label_fields", "run_bend_teacher",
-           "bend_training_set"]
+           "bend_training_set", "train_on_bend_labels"]
 
 
 @dataclass(frozen=True)
@@ -402,3 +404,46 @@ def summarise(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
             row["mean_delta_phase_rad"] = float(np.mean([x["delta_phase_rad"] for x in straight]))
         out["groups"][k] = row
     return out
+
+
+def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path], bend_dirs: Sequence[str | Path],
+                         init_from: str | Path, base_operator: str | Path, epochs: int = 8, bend_share: float = 0.25,
+                         seed: int = 20261218) -> dict[str, Any]:
+    """Refine a steering operator on a steering DAgger's rounds plus bend-teacher labels.
+
+    The rounds' windows keep their labels (the rule's b(s) and ΔA = Δφ = Δk = 0, the
+    ``corrections="zero"`` set of `steer_dagger.distilled_training_set`); the bend labels
+    (`bend_training_set`) are weighted so that they carry ``bend_share`` of the total
+    sample weight. Writes ``out/operator`` (fine-tuned from ``init_from``) and returns
+    the data counts stored in its metadata.
+    """
+    check_range("bend_share", bend_share, 0.0, 0.95, lo_open=True)
+    check_positive("epochs", epochs)
+    spec = SnakeSpec()
+    dart, dart_info = distilled_training_set(list(steer_rounds), base_operator, corrections="zero")
+    bend, bend_info = bend_training_set(bend_dirs)
+    n_d, n_b = len(dart.X), len(bend.X)
+    w_b = bend_share / (1.0 - bend_share) * n_d / n_b  # total bend weight : total round weight
+    dart.weights = np.ones(n_d, np.float32)
+    bend.weights = np.full(n_b, w_b, np.float32)
+    common = sorted(set(dart.context) & set(bend.context))
+    dart.context = {k: dart.context[k] for k in common}
+    bend.context = {k: bend.context[k] for k in common}
+    ds = merge_training_sets(dart, bend)
+    del dart
+    cfg = OperatorConfig.from_dict(load_checkpoint(init_from, spec=spec).config.to_dict())
+    info = {"n_windows": n_d + n_b, "n_labels": n_d + n_b, "n_scenes": dart_info["n_scenes"] + bend_info["n_scenes"],
+            "n_bend_labels": n_b, "n_bend_accepted": bend_info["n_accepted"], "bend_weight": float(w_b),
+            "bend_share": float(bend_share),
+            "label_source": dart_info["label_source"] + " + " + bend_info["label_source"],
+            "rounds": dart_info["rounds"] + [Path(d).name for d in bend_dirs],
+            "init_from": Path(init_from).name}
+    out = Path(out)
+    train_operator(ds, cfg, seed=seed, out_dir=out, train=TrainConfig(epochs=int(epochs)), spec=spec,
+                   data_info=info, init_from=init_from)
+    cal = Path(init_from) / "calibration.json"
+    if cal.exists():
+        (out / "operator" / "calibration.json").write_text(cal.read_text())
+    write_json_atomic(out / "bend_train.json", info | {"epochs": int(epochs), "seed": seed,
+                                                        "code_version": code_version()})
+    return info

@@ -120,7 +120,8 @@ class FastOperator:
         sizes = [s * n * c for n, c in zip(self.ring_len, chans)]
         self._ring_flat = np.zeros(sum(sizes), np.float32)
         offs = np.cumsum([0] + sizes)
-        self.rings = [self._ring_flat[o:o + z].reshape(s, n, c) for o, z, n, c in zip(offs, sizes, self.ring_len, chans)]
+        self.rings = [self._ring_flat[o:o + z].reshape(s, n, c)
+                      for o, z, n, c in zip(offs, sizes, self.ring_len, chans)]
         self._ring_off = offs[:-1].astype(np.int64)
         self._ring_len = np.asarray(self.ring_len, np.int64)
         self._c_in = np.asarray(chans[:-1], np.int64)
