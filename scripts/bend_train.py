@@ -7,7 +7,7 @@
 
 ``--steer-run``: a `snakeop steer --corrections zero` run (its ``round*`` directories);
 ``--bend``: `scripts/bend_labels.py --driver ... --record` outputs. The bend labels carry
-``--bend-share`` of the total sample weight. Writes ``OUT/operator`` and ``OUT/bend_train.json``.
+``--bend-share`` of the total sample weight. Writes ``OUT/<kind>`` (the kind of ``--init``: operator or recurrent) and ``OUT/bend_train_<kind>.json``.
 """
 
 from __future__ import annotations

@@ -201,7 +201,9 @@ def _fake_bend(d, n_scenes, n, rng):
                  U=rng.normal(0, 0.05, (n, 4, 32)).astype(np.float32))
 
 
-def test_refining_on_bend_labels_weights_them_to_their_share(tmp_path):
+@pytest.mark.parametrize("init, base", [("gano_w48_steer_dart", "gano_w48_boundary"),
+                                        ("recurrent_steer_dart", "recurrent_boundary")])
+def test_refining_on_bend_labels_weights_them_to_their_share(tmp_path, init, base):
     import json as _json
 
     from snakeop.experiments.bend_teacher import train_on_bend_labels
@@ -212,15 +214,18 @@ def test_refining_on_bend_labels_weights_them_to_their_share(tmp_path):
     _fake_round(tmp_path / "round0", 4, 6, rng)
     _fake_bend(tmp_path / "bend", 2, 3, rng)
     info = train_on_bend_labels(tmp_path / "out", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
-                                init_from=asset_checkpoint("gano_w48_steer_dart"),
-                                base_operator=asset_checkpoint("gano_w48_boundary"), epochs=1, bend_share=0.25)
+                                init_from=asset_checkpoint(init), base_operator=asset_checkpoint(base), epochs=1,
+                                bend_share=0.25)
     assert (info["n_bend_labels"], info["n_bend_accepted"], info["n_windows"]) == (6, 2, 30)
     assert info["bend_weight"] * 6 == pytest.approx(0.25 / 0.75 * 24)  # bend : rounds = 1 : 3 in total weight
-    ck = load_checkpoint(tmp_path / "out" / "operator")
-    assert ck.config.steers and ck.meta["extra"]["data"]["n_bend_labels"] == 6
-    assert (tmp_path / "out" / "operator" / "calibration.json").exists()
-    assert _json.loads((tmp_path / "out" / "bend_train.json").read_text())["epochs"] == 1
+    kind = "operator" if init.startswith("gano") else "recurrent"
+    ck = load_checkpoint(tmp_path / "out" / kind)
+    assert ck.kind == kind and ck.config.steers and ck.meta["extra"]["data"]["n_bend_labels"] == 6
+    assert (tmp_path / "out" / kind / "calibration.json").exists()
+    assert _json.loads((tmp_path / "out" / f"bend_train_{kind}.json").read_text())["epochs"] == 1
     with pytest.raises(SpecError):
         train_on_bend_labels(tmp_path / "o2", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
-                             init_from=asset_checkpoint("gano_w48_steer_dart"),
-                             base_operator=asset_checkpoint("gano_w48_boundary"), bend_share=1.0)
+                             init_from=asset_checkpoint(init), base_operator=asset_checkpoint(base), bend_share=1.0)
+    with pytest.raises(SpecError, match="no curvature channel"):
+        train_on_bend_labels(tmp_path / "o3", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
+                             init_from=asset_checkpoint(base), base_operator=asset_checkpoint(base))

@@ -57,9 +57,9 @@ from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantS
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix
 from snakeop.operator.policies import FieldPolicy
-from snakeop.operator.recurrent import joint_body_s
 from snakeop.operator.model import OperatorConfig
-from snakeop.operator.train import OperatorDataset, TrainConfig, merge_training_sets, train_operator
+from snakeop.operator.recurrent import RecurrentConfig, joint_body_s
+from snakeop.operator.train import OperatorDataset, TrainConfig, merge_training_sets, train_operator, train_recurrent
 
 __all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "label_traversal", "label_fields", "run_bend_teacher",
            "bend_training_set", "train_on_bend_labels"]
@@ -409,13 +409,14 @@ def summarise(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path], bend_dirs: Sequence[str | Path],
                          init_from: str | Path, base_operator: str | Path, epochs: int = 8, bend_share: float = 0.25,
                          seed: int = 20261218) -> dict[str, Any]:
-    """Refine a steering operator on a steering DAgger's rounds plus bend-teacher labels.
+    """Refine a steering student (operator or GRU) on a steering DAgger's rounds plus bend-teacher labels.
 
     The rounds' windows keep their labels (the rule's b(s) and ΔA = Δφ = Δk = 0, the
     ``corrections="zero"`` set of `steer_dagger.distilled_training_set`); the bend labels
     (`bend_training_set`) are weighted so that they carry ``bend_share`` of the total
-    sample weight. Writes ``out/operator`` (fine-tuned from ``init_from``) and returns
-    the data counts stored in its metadata.
+    sample weight. ``init_from`` is the steering checkpoint refined (its kind decides
+    which model trains), ``base_operator`` the plain checkpoint the rounds were distilled
+    from. Writes ``out/<kind>`` and returns the data counts stored in its metadata.
     """
     check_range("bend_share", bend_share, 0.0, 0.95, lo_open=True)
     check_positive("epochs", epochs)
@@ -431,7 +432,9 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
     bend.context = {k: bend.context[k] for k in common}
     ds = merge_training_sets(dart, bend)
     del dart
-    cfg = OperatorConfig.from_dict(load_checkpoint(init_from, spec=spec).config.to_dict())
+    init = load_checkpoint(init_from, spec=spec)
+    if not init.config.steers:
+        raise SpecError(f"{init_from} has no curvature channel (steer=False): refine a steering checkpoint")
     info = {"n_windows": n_d + n_b, "n_labels": n_d + n_b, "n_scenes": dart_info["n_scenes"] + bend_info["n_scenes"],
             "n_bend_labels": n_b, "n_bend_accepted": bend_info["n_accepted"], "bend_weight": float(w_b),
             "bend_share": float(bend_share),
@@ -439,11 +442,16 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
             "rounds": dart_info["rounds"] + [Path(d).name for d in bend_dirs],
             "init_from": Path(init_from).name}
     out = Path(out)
-    train_operator(ds, cfg, seed=seed, out_dir=out, train=TrainConfig(epochs=int(epochs)), spec=spec,
-                   data_info=info, init_from=init_from)
+    tc = TrainConfig(epochs=int(epochs))
+    if init.kind == "operator":
+        train_operator(ds, OperatorConfig.from_dict(init.config.to_dict()), seed=seed, out_dir=out, train=tc,
+                       spec=spec, data_info=info, init_from=init_from)
+    else:
+        train_recurrent(ds, RecurrentConfig.from_dict(init.config.to_dict()), seed=seed, out_dir=out, train=tc,
+                        spec=spec, data_info=info, init_from=init_from)
     cal = Path(init_from) / "calibration.json"
     if cal.exists():
-        (out / "operator" / "calibration.json").write_text(cal.read_text())
-    write_json_atomic(out / "bend_train.json", info | {"epochs": int(epochs), "seed": seed,
+        (out / init.kind / "calibration.json").write_text(cal.read_text())
+    write_json_atomic(out / f"bend_train_{init.kind}.json", info | {"epochs": int(epochs), "seed": seed,
                                                         "code_version": code_version()})
     return info
