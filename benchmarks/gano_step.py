@@ -7,7 +7,11 @@ warm-up, per backend; reported: p50/p99/max (ms) of the whole step and of its pa
 the whole step on this thread's CPU time (``step_thread_cpu``: on a shared machine the
 wall-clock tail includes the time other jobs took the core).
 
-    OMP_NUM_THREADS=1 python benchmarks/gano_step.py [--checkpoint DIR] [--n 3000] [--save]
+    OMP_NUM_THREADS=1 python benchmarks/gano_step.py [--checkpoint DIR] [--n 3000] [--repeats 1] [--save]
+
+``--repeats R`` steps the fast backend R − 1 more times through the same observations
+(a fresh controller each) and keeps every pass's p50/p99 under ``backends/fast/passes``:
+the spread the machine gives one code (the headline figures are the first pass's).
 """
 
 import os
@@ -38,6 +42,7 @@ def main():
     ap.add_argument("--checkpoint", default=str(asset_checkpoint("gano_w48")))
     ap.add_argument("--n", type=int, default=3000)
     ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=1, help="passes of the fast backend (the spread is kept)")
     ap.add_argument("--save", action="store_true", help="also write docs/bench/gano_step.json")
     a = ap.parse_args()
     machine = machine_info()
@@ -78,6 +83,19 @@ def main():
         res["tail_ratio_slowest_5pct"] = {k: float(v[slow].mean() / max(v[~slow].mean(), 1e-12))
                                           for k, v in parts.items()}
         res["deadline_misses_80hz"] = int(np.sum(np.asarray(rows["step"]) > period))
+        if backend == "fast" and a.repeats > 1:
+            passes = [_st(rows["step"])]
+            for _ in range(a.repeats - 1):
+                c2 = gano(scene.snake, checkpoint=a.checkpoint, backend=backend)
+                c2.reset(SceneInfo(spec=scene.snake))
+                st2 = []
+                for k, o in enumerate(obs[: a.n + a.warmup]):
+                    t0 = time.perf_counter()
+                    c2.step(o)
+                    if k >= a.warmup:
+                        st2.append(time.perf_counter() - t0)
+                passes.append(_st(st2))
+            res["passes"] = passes
         out["backends"][backend] = res
     out["goal"] = {"inference_p50_ms": 0.1, "step_p99_ms": 0.5}
     emit("gano_step", out, machine=machine, save=a.save)
