@@ -7,7 +7,8 @@
 
 ``--steer-run``: a `snakeop steer --corrections zero` run (its ``round*`` directories);
 ``--bend``: `scripts/bend_labels.py --driver ... --record` outputs. The bend labels carry
-``--bend-share`` of the total sample weight. Writes ``OUT/<kind>`` (the kind of ``--init``: operator or recurrent) and ``OUT/bend_train_<kind>.json``.
+``--bend-share`` of the total sample weight; the rounds' ΔA/Δφ/Δk channels are unlabelled
+(masked) unless ``--round-corrections zero``. Writes ``OUT/<kind>`` (the kind of ``--init``: operator or recurrent) and ``OUT/bend_train_<kind>.json``.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ def main() -> int:
     ap.add_argument("--base", required=True, help="the plain operator the steering run distilled from")
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--bend-share", type=float, default=0.25)
+    ap.add_argument("--round-corrections", choices=("unlabelled", "zero"), default="unlabelled",
+                    help="the rounds' ΔA/Δφ/Δk: masked out of the loss (default) or labelled 0")
     ap.add_argument("--seed", type=int, default=20261218)
     args = ap.parse_args()
     rounds = sorted(p for p in Path(args.steer_run).glob("round*") if p.is_dir())
@@ -38,7 +41,7 @@ def main() -> int:
             raise SpecError(f"no round* directories in {args.steer_run}")
         info = train_on_bend_labels(args.out, steer_rounds=rounds, bend_dirs=args.bend, init_from=args.init,
                                     base_operator=args.base, epochs=args.epochs, bend_share=args.bend_share,
-                                    seed=args.seed)
+                                    round_corrections=args.round_corrections, seed=args.seed)
     except (SpecError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -218,6 +218,7 @@ def test_refining_on_bend_labels_weights_them_to_their_share(tmp_path, init, bas
                                 bend_share=0.25)
     assert (info["n_bend_labels"], info["n_bend_accepted"], info["n_windows"]) == (6, 2, 30)
     assert info["bend_weight"] * 6 == pytest.approx(0.25 / 0.75 * 24)  # bend : rounds = 1 : 3 in total weight
+    assert info["round_corrections"] == "unlabelled"
     kind = "operator" if init.startswith("gano") else "recurrent"
     ck = load_checkpoint(tmp_path / "out" / kind)
     assert ck.kind == kind and ck.config.steers and ck.meta["extra"]["data"]["n_bend_labels"] == 6
@@ -226,6 +227,10 @@ def test_refining_on_bend_labels_weights_them_to_their_share(tmp_path, init, bas
     with pytest.raises(SpecError):
         train_on_bend_labels(tmp_path / "o2", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
                              init_from=asset_checkpoint(init), base_operator=asset_checkpoint(base), bend_share=1.0)
+    with pytest.raises(SpecError, match="round_corrections"):
+        train_on_bend_labels(tmp_path / "o4", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
+                             init_from=asset_checkpoint(init), base_operator=asset_checkpoint(base),
+                             round_corrections="guess")
     with pytest.raises(SpecError, match="no curvature channel"):
         train_on_bend_labels(tmp_path / "o3", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
                              init_from=asset_checkpoint(base), base_operator=asset_checkpoint(base))

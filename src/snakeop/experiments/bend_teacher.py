@@ -408,18 +408,22 @@ def summarise(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path], bend_dirs: Sequence[str | Path],
                          init_from: str | Path, base_operator: str | Path, epochs: int = 8, bend_share: float = 0.25,
-                         seed: int = 20261218) -> dict[str, Any]:
+                         round_corrections: str = "unlabelled", seed: int = 20261218) -> dict[str, Any]:
     """Refine a steering student (operator or GRU) on a steering DAgger's rounds plus bend-teacher labels.
 
-    The rounds' windows keep their labels (the rule's b(s) and ΔA = Δφ = Δk = 0, the
-    ``corrections="zero"`` set of `steer_dagger.distilled_training_set`); the bend labels
-    (`bend_training_set`) are weighted so that they carry ``bend_share`` of the total
-    sample weight. ``init_from`` is the steering checkpoint refined (its kind decides
+    The rounds' windows keep their b(s) labels (the rule's); their ΔA/Δφ/Δk channels are
+    ``round_corrections`` "unlabelled" (masked out of the loss: those rounds never asked
+    what the corrections should be, so only the bend teacher, which scored them, labels
+    them) or "zero" (labelled 0, as the channel-alone student was trained). The bend
+    labels (`bend_training_set`) are weighted so that they carry ``bend_share`` of the
+    total sample weight. ``init_from`` is the steering checkpoint refined (its kind decides
     which model trains), ``base_operator`` the plain checkpoint the rounds were distilled
     from. Writes ``out/<kind>`` and returns the data counts stored in its metadata.
     """
     check_range("bend_share", bend_share, 0.0, 0.95, lo_open=True)
     check_positive("epochs", epochs)
+    if round_corrections not in ("unlabelled", "zero"):
+        raise SpecError(f"round_corrections={round_corrections!r} must be 'unlabelled' or 'zero'")
     spec = SnakeSpec()
     dart, dart_info = distilled_training_set(list(steer_rounds), base_operator, corrections="zero")
     bend, bend_info = bend_training_set(bend_dirs)
@@ -427,6 +431,8 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
     w_b = bend_share / (1.0 - bend_share) * n_d / n_b  # total bend weight : total round weight
     dart.weights = np.ones(n_d, np.float32)
     bend.weights = np.full(n_b, w_b, np.float32)
+    if round_corrections == "unlabelled":
+        dart.channel_mask = np.tile(np.array([0.0, 0.0, 0.0, 1.0], np.float32), (n_d, 1))
     common = sorted(set(dart.context) & set(bend.context))
     dart.context = {k: dart.context[k] for k in common}
     bend.context = {k: bend.context[k] for k in common}
@@ -437,7 +443,7 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
         raise SpecError(f"{init_from} has no curvature channel (steer=False): refine a steering checkpoint")
     info = {"n_windows": n_d + n_b, "n_labels": n_d + n_b, "n_scenes": dart_info["n_scenes"] + bend_info["n_scenes"],
             "n_bend_labels": n_b, "n_bend_accepted": bend_info["n_accepted"], "bend_weight": float(w_b),
-            "bend_share": float(bend_share),
+            "bend_share": float(bend_share), "round_corrections": round_corrections,
             "label_source": dart_info["label_source"] + " + " + bend_info["label_source"],
             "rounds": dart_info["rounds"] + [Path(d).name for d in bend_dirs],
             "init_from": Path(init_from).name}
