@@ -8,7 +8,8 @@
 ``--steer-run``: a `snakeop steer --corrections zero` run (its ``round*`` directories);
 ``--bend``: `scripts/bend_labels.py --driver ... --record` outputs. The bend labels carry
 ``--bend-share`` of the total sample weight; the rounds' ΔA/Δφ/Δk channels are unlabelled
-(masked) unless ``--round-corrections zero``. Writes ``OUT/<kind>`` (the kind of ``--init``: operator or recurrent) and ``OUT/bend_train_<kind>.json``.
+(masked) unless ``--round-corrections zero`` (labelled 0) or ``straight_zero`` (0 where
+the window's rule bend is nowhere above 1 mrad). Writes ``OUT/<kind>`` (the kind of ``--init``: operator or recurrent) and ``OUT/bend_train_<kind>.json``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import sys
 from pathlib import Path
 
 from snakeop.core.errors import SpecError
-from snakeop.experiments.bend_teacher import train_on_bend_labels
+from snakeop.experiments.bend_teacher import ROUND_CORRECTIONS, train_on_bend_labels
 
 
 def main() -> int:
@@ -31,8 +32,8 @@ def main() -> int:
     ap.add_argument("--base", required=True, help="the plain operator the steering run distilled from")
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--bend-share", type=float, default=0.25)
-    ap.add_argument("--round-corrections", choices=("unlabelled", "zero"), default="unlabelled",
-                    help="the rounds' ΔA/Δφ/Δk: masked out of the loss (default) or labelled 0")
+    ap.add_argument("--round-corrections", choices=ROUND_CORRECTIONS, default="unlabelled",
+                    help="the rounds' ΔA/Δφ/Δk: masked out of the loss (default), labelled 0, or 0 where no bend")
     ap.add_argument("--seed", type=int, default=20261218)
     args = ap.parse_args()
     rounds = sorted(p for p in Path(args.steer_run).glob("round*") if p.is_dir())

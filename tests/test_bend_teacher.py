@@ -4,6 +4,7 @@ evaluator's travelling offsets it scores them through, and its labels as trainin
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -234,3 +235,46 @@ def test_refining_on_bend_labels_weights_them_to_their_share(tmp_path, init, bas
     with pytest.raises(SpecError, match="no curvature channel"):
         train_on_bend_labels(tmp_path / "o3", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
                              init_from=asset_checkpoint(base), base_operator=asset_checkpoint(base))
+
+
+@pytest.mark.parametrize("mode, want", [("unlabelled", [0, 0]), ("zero", [1, 1]), ("straight_zero", [0, 1])])
+def test_the_rounds_corrections_are_masked_as_asked(tmp_path, monkeypatch, mode, want):
+    """Round windows with a bend (|b| > 1 mrad) and without: which carry ΔA/Δφ/Δk labels."""
+    import snakeop.experiments.bend_teacher as bt
+    from snakeop.operator.policies import asset_checkpoint
+
+    rng = np.random.default_rng(1)
+    _fake_round(tmp_path / "round0", 2, 4, rng)
+    for f in sorted((tmp_path / "round0").glob("*.npz")):  # scene 0 bends everywhere, scene 1 nowhere
+        z = dict(np.load(f))
+        z["B"] = np.full_like(z["B"], 0.05 if f.stem.endswith("0") else 0.0)
+        np.savez(f, **z)
+    _fake_bend(tmp_path / "bend", 1, 2, rng)
+    seen = {}
+
+    def fake_train(ds, cfg, *, out_dir, **kw):
+        seen["ds"] = ds
+        (Path(out_dir) / "operator").mkdir(parents=True)
+
+    monkeypatch.setattr(bt, "train_operator", fake_train)
+    bt.train_on_bend_labels(tmp_path / "out", steer_rounds=[tmp_path / "round0"], bend_dirs=[tmp_path / "bend"],
+                            init_from=asset_checkpoint("gano_w48_steer_dart"),
+                            base_operator=asset_checkpoint("gano_w48_boundary"), round_corrections=mode)
+    m = seen["ds"].mask()
+    assert m.shape == (10, 4) and np.all(m[:, 3] == 1)  # b(s) is always labelled
+    assert np.all(m[:4, :3] == want[0]) and np.all(m[4:8, :3] == want[1])  # bend windows, then straight ones
+    assert np.all(m[8:] == 1)  # the bend teacher labels every channel
+
+
+@pytest.mark.parametrize("name", ["gano_w48_steer_bend", "recurrent_steer_bend"])
+def test_the_shipped_bend_refinements_record_their_bend_labels(name):
+    import json as _json
+
+    from snakeop.operator.policies import asset_checkpoint
+
+    data = _json.loads((asset_checkpoint(name) / "config.json").read_text())["extra"]["data"]
+    # docs/analysis/bend_dagger.json: 292 labels on 24 scenes, 284 accepted
+    assert (data["n_bend_labels"], data["n_bend_accepted"], data["round_corrections"]) == (292, 284, "straight_zero")
+    assert data["rounds"] == ["round0", "round1", "round2", "bd"] and data["bend_share"] == 0.25
+    summary = _json.loads((Path(__file__).resolve().parents[1] / "docs" / "analysis" / "bend_dagger.json").read_text())
+    assert (summary["n_labels"], summary["n_accepted"]) == (data["n_bend_labels"], data["n_bend_accepted"])

@@ -274,7 +274,7 @@ def real_windows():
 
 
 @pytest.mark.parametrize("name", ["gano_w24", "gano_w48", "recurrent", "gano_w48_steer", "recurrent_steer",
-                                  "gano_w48_steer_dart"])
+                                  "gano_w48_steer_dart", "gano_w48_steer_bend"])
 def test_onnx_parity_of_the_shipped_checkpoints(name, real_windows, tmp_path):
     pytest.importorskip("onnxruntime")
     import onnxruntime as ort

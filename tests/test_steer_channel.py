@@ -350,7 +350,9 @@ def test_two_tiny_rounds_train_students_that_read_fields_as_they_were_recorded(t
 @pytest.mark.parametrize("name,kind,source", [("gano_w48_steer", "operator", "distillation"),
                                               ("recurrent_steer", "recurrent", "distillation"),
                                               ("gano_w48_steer_dart", "operator", "zero (ΔA, Δφ, Δk)"),
-                                              ("recurrent_steer_dart", "recurrent", "zero (ΔA, Δφ, Δk)")])
+                                              ("recurrent_steer_dart", "recurrent", "zero (ΔA, Δφ, Δk)"),
+                                              ("gano_w48_steer_bend", "operator", "zero without a bend"),
+                                              ("recurrent_steer_bend", "recurrent", "zero without a bend")])
 def test_shipped_steering_checkpoints_record_their_data_and_read_fields_as_recorded(name, kind, source):
     from snakeop.operator.policies import asset_checkpoint
 

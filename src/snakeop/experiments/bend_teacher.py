@@ -406,6 +406,13 @@ def summarise(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+#: How the steering rounds' ΔA/Δφ/Δk channels enter `train_on_bend_labels`.
+ROUND_CORRECTIONS = ("unlabelled", "zero", "straight_zero")
+_ROUND_SOURCES = {"unlabelled": "privileged centreline expert (b; ΔA, Δφ, Δk unlabelled)",
+                  "zero": "privileged centreline expert (b), zero (ΔA, Δφ, Δk)",
+                  "straight_zero": "privileged centreline expert (b; ΔA, Δφ, Δk zero without a bend, else unlabelled)"}
+
+
 def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path], bend_dirs: Sequence[str | Path],
                          init_from: str | Path, base_operator: str | Path, epochs: int = 8, bend_share: float = 0.25,
                          round_corrections: str = "unlabelled", seed: int = 20261218) -> dict[str, Any]:
@@ -414,7 +421,9 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
     The rounds' windows keep their b(s) labels (the rule's); their ΔA/Δφ/Δk channels are
     ``round_corrections`` "unlabelled" (masked out of the loss: those rounds never asked
     what the corrections should be, so only the bend teacher, which scored them, labels
-    them) or "zero" (labelled 0, as the channel-alone student was trained). The bend
+    them), "zero" (labelled 0, as the channel-alone student was trained) or
+    "straight_zero" (labelled 0 in windows whose rule bend is nowhere above 1 mrad, where
+    the bend teacher's own labels are the nominal wave, and unlabelled in bends). The bend
     labels (`bend_training_set`) are weighted so that they carry ``bend_share`` of the
     total sample weight. ``init_from`` is the steering checkpoint refined (its kind decides
     which model trains), ``base_operator`` the plain checkpoint the rounds were distilled
@@ -422,8 +431,8 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
     """
     check_range("bend_share", bend_share, 0.0, 0.95, lo_open=True)
     check_positive("epochs", epochs)
-    if round_corrections not in ("unlabelled", "zero"):
-        raise SpecError(f"round_corrections={round_corrections!r} must be 'unlabelled' or 'zero'")
+    if round_corrections not in ROUND_CORRECTIONS:
+        raise SpecError(f"round_corrections={round_corrections!r} must be one of {', '.join(ROUND_CORRECTIONS)}")
     spec = SnakeSpec()
     dart, dart_info = distilled_training_set(list(steer_rounds), base_operator, corrections="zero")
     bend, bend_info = bend_training_set(bend_dirs)
@@ -431,8 +440,11 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
     w_b = bend_share / (1.0 - bend_share) * n_d / n_b  # total bend weight : total round weight
     dart.weights = np.ones(n_d, np.float32)
     bend.weights = np.full(n_b, w_b, np.float32)
-    if round_corrections == "unlabelled":
-        dart.channel_mask = np.tile(np.array([0.0, 0.0, 0.0, 1.0], np.float32), (n_d, 1))
+    if round_corrections != "zero":
+        mask = np.ones((n_d, 4), np.float32)
+        bends = np.max(np.abs(dart.U[:, 3]), axis=1) > 1e-3  # the window's rule bend (BendLabel.bends)
+        mask[bends if round_corrections == "straight_zero" else slice(None), :3] = 0.0
+        dart.channel_mask = mask
     common = sorted(set(dart.context) & set(bend.context))
     dart.context = {k: dart.context[k] for k in common}
     bend.context = {k: bend.context[k] for k in common}
@@ -444,7 +456,7 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
     info = {"n_windows": n_d + n_b, "n_labels": n_d + n_b, "n_scenes": dart_info["n_scenes"] + bend_info["n_scenes"],
             "n_bend_labels": n_b, "n_bend_accepted": bend_info["n_accepted"], "bend_weight": float(w_b),
             "bend_share": float(bend_share), "round_corrections": round_corrections,
-            "label_source": dart_info["label_source"] + " + " + bend_info["label_source"],
+            "label_source": _ROUND_SOURCES[round_corrections] + " + " + bend_info["label_source"],
             "rounds": dart_info["rounds"] + [Path(d).name for d in bend_dirs],
             "init_from": Path(init_from).name}
     out = Path(out)

@@ -207,6 +207,8 @@ gano_steer = _gano_factory("gano_steer", "gano_w48_steer")
 # the curvature channel alone over the nominal wave (ΔA/Δφ/Δk labelled 0), DAgger with
 # driver noise on the expert's round (DART), κ 1.3-1.9 and S-bends in the scenes
 gano_steer_dart = _gano_factory("gano_steer_dart", "gano_w48_steer_dart")
+# gano_steer_dart refined on on-policy bend-teacher labels (g, ΔA, Δφ, Δk scored in MuJoCo)
+gano_steer_bend = _gano_factory("gano_steer_bend", "gano_w48_steer_bend")
 # the paper's ablations: networks retrained without the channel (and fed without it)
 gano_no_pressure = _gano_factory("gano_no_pressure", "gano_w48_no_pressure", "no_pressure")
 gano_no_current = _gano_factory("gano_no_current", "gano_w48_no_current", "no_current")
@@ -278,3 +280,4 @@ recurrent_boundary = _recurrent_factory("recurrent_boundary", "recurrent_boundar
 recurrent_boundary2 = _recurrent_factory("recurrent_boundary2", "recurrent_boundary2", "gano_boundary2")
 recurrent_steer = _recurrent_factory("recurrent_steer", "recurrent_steer", "gano_steer")
 recurrent_steer_dart = _recurrent_factory("recurrent_steer_dart", "recurrent_steer_dart", "gano_steer_dart")
+recurrent_steer_bend = _recurrent_factory("recurrent_steer_bend", "recurrent_steer_bend", "gano_steer_bend")
