@@ -359,14 +359,11 @@ def project_tick(buf, in_lo, in_hi, w, h, lim, rate, tau, link, rho, shortcut, s
         return TICK_CLOSED_FORM, 0, excess
     if not solve:
         return TICK_NEEDS_OSQP, 0, excess
-    grad = np.empty(n)
-    if not has_h:
-        for i in range(n):
-            grad[i] = w[i] * (x[i] - qdes[i])
+    if not has_h:  # the QP is separable: the clip is its optimum; held joints carry the gradient
         for j in range(p):
             s_rows[j] = 0.0
         for i in range(n):
-            duals[i] = -grad[i] if x[i] != qdes[i] else 0.0
+            duals[i] = -w[i] * (x[i] - qdes[i]) if x[i] != qdes[i] else 0.0
         for j in range(p):
             duals[n + j] = 0.0
         return TICK_SOLVED, 1, excess

@@ -637,7 +637,7 @@ class CommandProjector:
         # needs an active constraint (OSQP prints to stdout when it finds none): only
         # polish when the clip clearly violates a clearance row, so that the optimum
         # has a clearance multiplier OSQP can detect. Otherwise ADMM's eps accuracy stands.
-        qp_, qm, qdes = buf[0], buf[1], buf[2]
+        qm, qdes = buf[1], buf[2]
         x_clip = np.minimum(np.maximum(qdes, b_lo), b_hi)
         y0_, jac_ = (None, None) if hh is None else (y0, jac)
         self._set_polish(cfg.polish and excess > _POLISH_MIN_EXCESS_M)
