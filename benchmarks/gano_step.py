@@ -37,6 +37,23 @@ def _st(x):
     return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
 
 
+def _pass(scene, checkpoint, backend, obs, warmup):
+    """One pass of a fresh controller through the observations: per-step times (s) after warm-up."""
+    ctrl = gano(scene.snake, checkpoint=checkpoint, backend=backend)
+    ctrl.reset(SceneInfo(spec=scene.snake))
+    rows = {"step": [], "step_thread_cpu": [], "field": [], "inference": [], "projection": []}
+    for k, o in enumerate(obs):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        ctrl.step(o)
+        dt, dc = time.perf_counter() - t0, time.thread_time() - c0
+        if k >= warmup:
+            rows["step"].append(dt)
+            rows["step_thread_cpu"].append(dc)
+            for key in ("field", "inference", "projection"):
+                rows[key].append(ctrl.timing()[key])
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint", default=str(asset_checkpoint("gano_w48")))
@@ -59,18 +76,7 @@ def main():
     out = {"benchmark": "gano_step", "checkpoint": label, "n": a.n, "backends": {}}
     period = scene.snake.control_period_s
     for backend in ("fast", "torch", "onnx"):
-        ctrl = gano(scene.snake, checkpoint=a.checkpoint, backend=backend)
-        ctrl.reset(SceneInfo(spec=scene.snake))
-        rows = {"step": [], "step_thread_cpu": [], "field": [], "inference": [], "projection": []}
-        for k, o in enumerate(obs[: a.n + a.warmup]):
-            t0, c0 = time.perf_counter(), time.thread_time()
-            ctrl.step(o)
-            dt, dc = time.perf_counter() - t0, time.thread_time() - c0
-            if k >= a.warmup:
-                rows["step"].append(dt)
-                rows["step_thread_cpu"].append(dc)
-                for key in ("field", "inference", "projection"):
-                    rows[key].append(ctrl.timing()[key])
+        rows = _pass(scene, a.checkpoint, backend, obs[: a.n + a.warmup], a.warmup)
         res = {k: _st(v) for k, v in rows.items()}
         # Where the tail comes from: each part's mean on the slowest 5 % of steps ÷ its
         # mean on the rest. Parts slowing alike (ratios ~equal) is the core running
@@ -84,18 +90,9 @@ def main():
                                           for k, v in parts.items()}
         res["deadline_misses_80hz"] = int(np.sum(np.asarray(rows["step"]) > period))
         if backend == "fast" and a.repeats > 1:
-            passes = [_st(rows["step"])]
-            for _ in range(a.repeats - 1):
-                c2 = gano(scene.snake, checkpoint=a.checkpoint, backend=backend)
-                c2.reset(SceneInfo(spec=scene.snake))
-                st2 = []
-                for k, o in enumerate(obs[: a.n + a.warmup]):
-                    t0 = time.perf_counter()
-                    c2.step(o)
-                    if k >= a.warmup:
-                        st2.append(time.perf_counter() - t0)
-                passes.append(_st(st2))
-            res["passes"] = passes
+            res["passes"] = [_st(rows["step"])] + [
+                _st(_pass(scene, a.checkpoint, backend, obs[: a.n + a.warmup], a.warmup)["step"])
+                for _ in range(a.repeats - 1)]
         out["backends"][backend] = res
     out["goal"] = {"inference_p50_ms": 0.1, "step_p99_ms": 0.5}
     emit("gano_step", out, machine=machine, save=a.save)

@@ -170,7 +170,8 @@ def test_a_student_driven_traversal_records_windows_before_each_label(tmp_path):
     meta = __import__("json").loads((tmp_path / "scene_00000.json").read_text())
     assert [round(x["t_s"], 2) for x in meta["labels"]] == [1.5, 2.5, 3.5]  # the 96-tick window is full after 1.2 s
     ds, info = bend_training_set([tmp_path])
-    assert info["n_labels"] == 3 and info["n_scenes"] == 1 and 0 <= info["n_accepted"] <= 3
+    assert info["n_labels"] == 3 and info["n_scenes"] == 1
+    assert info["n_accepted"] == sum(lab["accepted"] for lab in meta["labels"])
     assert ds.X.shape[1:] == (12, 32, 96) and ds.U.shape == (3, 4, 32)
     for lab, u in zip(meta["labels"], ds.U):
         want = (lab["delta_impedance"] if lab["accepted"] else 0.0)

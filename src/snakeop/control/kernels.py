@@ -38,7 +38,10 @@ TICK_SOLVED = 1  # the piecewise solve settled
 TICK_NEEDS_OSQP = 2  # not settled (or the solver is OSQP): the caller runs OSQP
 TICK_NOT_FINITE = 3  # an input is NaN/inf: the caller repairs it and calls again
 
-_MIN_STIFFNESS = 1.0e-9  # = projection._MIN_STIFFNESS_NM_PER_RAD
+# Below this stiffness (N m/rad) the servo torque no longer depends on the command, so
+# a torque bound cannot be enforced through the position command and is not imposed.
+MIN_STIFFNESS_NM_PER_RAD = 1.0e-9
+GAP_FLOOR = 1.0e-3  # `projection.lateral_offsets`' floor on the axis' eigenvalue gap
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -319,7 +322,7 @@ def project_tick(buf, in_lo, in_hi, w, h, lim, rate, tau, link, rho, shortcut, s
         hl = max(qp[i] - rate, -lim)
         hh = min(qp[i] + rate, lim)
         k = buf[4, i]
-        if k > _MIN_STIFFNESS:
+        if k > MIN_STIFFNESS_NM_PER_RAD:
             inv_k = 1.0 / k
             centre = buf[5, i] * buf[3, i] * inv_k + qm[i]
             half = tau * inv_k
@@ -341,7 +344,7 @@ def project_tick(buf, in_lo, in_hi, w, h, lim, rate, tau, link, rho, shortcut, s
     excess = 0.0
     base = np.empty(p)
     if has_h:
-        lateral_offsets_kernel(qm, link, 1e-3, y0, jac)
+        lateral_offsets_kernel(qm, link, GAP_FLOOR, y0, jac)
         mx = 0.0
         for j in range(p):
             s = y0[j]

@@ -25,8 +25,8 @@ command ``SceneInfo.forward_speed_m_s`` instead). It adds to the nominal offsets
 from __future__ import annotations
 
 import copy
-import math
 import dataclasses
+import math
 import time
 from typing import Any
 

@@ -84,6 +84,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from snakeop.control.kernels import GAP_FLOOR, MIN_STIFFNESS_NM_PER_RAD as _MIN_STIFFNESS_NM_PER_RAD
 from snakeop.control.kernels import TICK_CLOSED_FORM, TICK_NOT_FINITE, TICK_SOLVED, project_tick
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
@@ -105,9 +106,6 @@ _MAX_ANGLE_RAD = 1.0e3
 _MAX_RATE_RAD_S = 1.0e6
 _MAX_GAIN = 1.0e6  # N m/rad for stiffness, N m s/rad for damping
 _MAX_WIDTH_M = 1.0e3
-# Below this stiffness (N m/rad) the servo torque no longer depends on the command, so
-# a torque bound cannot be enforced through the position command and is not imposed.
-_MIN_STIFFNESS_NM_PER_RAD = 1.0e-9
 _OSQP_INF = 1.0e30  # OSQP treats |bound| >= 1e30 as infinite
 _POLISH_MIN_EXCESS_M = 1.0e-4  # clearance excess of the clip above which OSQP polishes
 
@@ -331,7 +329,7 @@ def lateral_offsets(
     q: np.ndarray,
     link_length_m: float,
     *,
-    gap_floor: float = 1e-3,
+    gap_floor: float = GAP_FLOOR,
     _mask: tuple[np.ndarray, ...] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lateral offsets of the link ends from the body's mean axis, and their Jacobian.
@@ -456,6 +454,8 @@ class CommandProjector:
         caps_hi = (self.angle_limit_rad, _MAX_ANGLE_RAD, _MAX_ANGLE_RAD, _MAX_RATE_RAD_S, _MAX_GAIN, _MAX_GAIN)
         self._in_lo = np.repeat(np.asarray(caps_lo)[:, None], n, axis=1)
         self._in_hi = np.repeat(np.asarray(caps_hi)[:, None], n, axis=1)
+        self._y0 = np.zeros(self.p)  # the compiled tick's lateral offsets and Jacobian (scratch)
+        self._jac = np.zeros((self.p, n))
         self._setup_solver()
         self.reset()
 
@@ -607,8 +607,8 @@ class CommandProjector:
         cfg = self.config
         x = np.empty(n)
         boxes = np.empty((6, n))
-        y0, jac, lat, s_rows = np.zeros(self.p), np.zeros((self.p, n)), np.zeros(self.p), np.empty(self.p)
-        duals = np.empty(n + self.p)
+        y0, jac = self._y0, self._jac  # this tick's scratch (read by OSQP below, never returned)
+        lat, s_rows, duals = np.zeros(self.p), np.empty(self.p), np.empty(n + self.p)
         args = (self._in_lo, self._in_hi, self._w, h, self.angle_limit_rad, self.rate_step_rad, self.torque_max_nm,
                 self._link, cfg.slack_penalty, cfg.closed_form_shortcut, cfg.solver == "active_set",
                 cfg.active_set_max_iter, x, boxes, y0, jac, lat, s_rows, duals)
@@ -641,8 +641,7 @@ class CommandProjector:
         x_clip = np.minimum(np.maximum(qdes, b_lo), b_hi)
         y0_, jac_ = (None, None) if hh is None else (y0, jac)
         self._set_polish(cfg.polish and excess > _POLISH_MIN_EXCESS_M)
-        return self._solve(qdes.copy(), qm.copy(), x_clip, hh, y0_, jac_, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi,
-                           repaired)
+        return self._solve(qdes, qm, x_clip, hh, y0_, jac_, b_lo, b_hi, h_lo, h_hi, t_lo, t_hi, repaired)
 
     def _repair(self, buf: np.ndarray) -> tuple[np.ndarray, ...]:
         """Replace non-finite inputs as documented (rows of buf: q_prev, q, q_des, qd, k, c)."""

@@ -171,7 +171,6 @@ class SafetySupervisor(Snapshot):
         nj = self.n
         # strip -> link -> the joints at its two ends (link k sits between joints k-1 and k).
         w = spec.strip_to_joint_matrix()
-        self._strip_joints = [np.flatnonzero(w[:, s]).tolist() for s in range(w.shape[1])]
         self._strip_joint_mask = np.ascontiguousarray(w != 0)  # (joint, strip)
         self._off_current = np.zeros(nj, dtype=bool)  # the kernels' offender outputs (read, never kept)
         self._off_pressure = np.zeros(nj, dtype=bool)
@@ -294,8 +293,9 @@ class SafetySupervisor(Snapshot):
         offenders = None
         if pressure_norm is not None:
             p = np.asarray(pressure_norm, dtype=float).reshape(-1)
-            if p.shape != (len(self._strip_joints),):
-                raise ValueError(f"pressure_norm must have shape ({len(self._strip_joints)},), got {p.shape}")
+            ns = self._strip_joint_mask.shape[1]
+            if p.shape != (ns,):
+                raise ValueError(f"pressure_norm must have shape ({ns},), got {p.shape}")
             has, e, x = pressure_signal(p, c.pressure_enter, c.pressure_exit, c.share_min_load, c.share_enter,
                                         c.share_exit, self._strip_joint_mask, self._off_pressure)
             if has:

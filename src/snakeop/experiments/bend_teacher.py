@@ -52,7 +52,8 @@ from snakeop.dynamics.passage import PassageParams
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import Scene, SceneParams, build_scene
 from snakeop.experiments.parallel import make_backend
-from snakeop.experiments.steer_dagger import CentrelineSteering, SteerExpertConfig, distilled_training_set, scene_kind
+from snakeop.experiments.steer_dagger import (CentrelineSteering, SteerExpertConfig, distilled_training_set,
+                                              extend_scene_context, scene_kind)
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix
@@ -161,8 +162,7 @@ class BendTeacher:
         self.config = config
         self.bounds = bounds or CorrectionBounds()
         self.basis = FieldBasis(n_coef=1)
-        b = self.bounds
-        self._unit = np.array([b.amp_rad, b.phase_rad, b.impedance])  # a grid fraction of 1, per channel
+        self._unit = np.asarray(self.bounds.magnitudes)  # a grid fraction of 1, per channel (ΔA, Δφ, Δk)
         grid = np.meshgrid(np.asarray(config.grid_amp), np.asarray(config.grid_phase),
                            np.asarray(config.grid_impedance), indexing="ij")
         self._grid = np.column_stack([g.ravel() for g in grid]) * self._unit  # (n_grid, 3): ΔA, Δφ (rad), Δk
@@ -345,7 +345,7 @@ def bend_training_set(directories: Sequence[str | Path]) -> tuple[OperatorDatase
     Returns the dataset (context: fixture, clearance, friction, scene id) and its counts:
     labels (one window each), accepted labels, scenes.
     """
-    xs, us, ctx = [], [], {"fixture_id": [], "clearance": [], "friction": [], "scene_id": []}
+    xs, us, ctx = [], [], {}
     n_acc = n_lab = n_scenes = 0
     for d in directories:
         for f in sorted(Path(d).glob("scene_*.npz")):
@@ -362,9 +362,7 @@ def bend_training_set(directories: Sequence[str | Path]) -> tuple[OperatorDatase
             n_acc += sum(bool(lb["accepted"]) for lb in labs)
             xs.append(x)
             us.append(u)
-            for k, v in (("fixture_id", meta["fixture"]), ("clearance", meta["scene"]["clearance"]),
-                         ("friction", meta["scene"]["friction"]), ("scene_id", f"{Path(d).name}/{f.stem}")):
-                ctx[k].extend([v] * len(x))
+            extend_scene_context(ctx, meta, f"{Path(d).name}/{f.stem}", len(x))
     if not xs:
         raise SpecError(f"no recorded bend labels in {', '.join(str(d) for d in directories)}")
     info = {"n_labels": n_lab, "n_windows": n_lab, "n_accepted": n_acc, "n_scenes": n_scenes,
@@ -445,9 +443,6 @@ def train_on_bend_labels(out: str | Path, *, steer_rounds: Sequence[str | Path],
         bends = np.max(np.abs(dart.U[:, 3]), axis=1) > 1e-3  # the window's rule bend (BendLabel.bends)
         mask[bends if round_corrections == "straight_zero" else slice(None), :3] = 0.0
         dart.channel_mask = mask
-    common = sorted(set(dart.context) & set(bend.context))
-    dart.context = {k: dart.context[k] for k in common}
-    bend.context = {k: bend.context[k] for k in common}
     ds = merge_training_sets(dart, bend)
     del dart
     init = load_checkpoint(init_from, spec=spec)

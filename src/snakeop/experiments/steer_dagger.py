@@ -80,7 +80,8 @@ from snakeop.operator.recurrent import RecurrentConfig, grid_to_joints, joint_bo
 from snakeop.operator.train import OperatorDataset, TrainConfig, train_operator, train_recurrent
 
 __all__ = ["SteerExpertConfig", "DriverNoise", "HeadOffsetNoise", "SceneMix", "scene_kind", "self_read_gain", "CentrelineSteering", "steering_privileged", "gano_steering_privileged", "steering_scenes",
-           "collect_episode", "collect_round", "load_round", "load_rounds", "distilled_training_set", "run_steer_dagger",
+           "collect_episode", "collect_round", "extend_scene_context", "load_round", "load_rounds", "distilled_training_set",
+           "run_steer_dagger",
            "steer_card"]
 
 
@@ -462,9 +463,19 @@ def load_round_summary(path: Path) -> dict:
         return json.loads(str(z["summary"]))
 
 
+def extend_scene_context(ctx: dict[str, list], summary: dict[str, Any], scene_id: str, n: int) -> None:
+    """Append one scene's training context (fixture, clearance, friction, scene id) for its n windows.
+
+    ``summary`` is a scene file's summary: its ``fixture`` and ``scene`` parameters.
+    """
+    for k, v in (("fixture_id", summary["fixture"]), ("clearance", summary["scene"]["clearance"]),
+                 ("friction", summary["scene"]["friction"]), ("scene_id", scene_id)):
+        ctx.setdefault(k, []).extend([v] * n)
+
+
 def load_round(directory: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], list[dict]]:
     """(X (N, C, S, T), B (N, S), context, summaries) of one round's scene files."""
-    xs, bs, ctx, sums = [], [], {"fixture_id": [], "clearance": [], "friction": [], "scene_id": []}, []
+    xs, bs, ctx, sums = [], [], {}, []
     for f in sorted(Path(directory).glob("scene_*.npz")):
         if f.name.endswith(".tmp.npz"):
             continue
@@ -476,9 +487,7 @@ def load_round(directory: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str,
             continue
         xs.append(x)
         bs.append(b)
-        for k, v in (("fixture_id", s["fixture"]), ("clearance", s["scene"]["clearance"]),
-                     ("friction", s["scene"]["friction"]), ("scene_id", f"{Path(directory).name}/{f.stem}")):
-            ctx[k].extend([v] * len(x))
+        extend_scene_context(ctx, s, f"{Path(directory).name}/{f.stem}", len(x))
     if not xs:
         raise SpecError(f"no windows in {directory}")
     return (np.concatenate(xs), np.concatenate(bs),

@@ -431,12 +431,10 @@ class FieldBuilder:
         self._shape_joints = (spec.n_joints,)
         self._shape_accel = (spec.n_links, 3)
         self._shape_strips = (len(spec.strip_names),)
-        self._inv_qlim = 1.0 / spec.joint_limit_rad
-        self._inv_qdlim = 1.0 / spec.actuator.speed_limit_rad_s
-        self._inv_icont = 1.0 / self.norm["current_scale_a"]
-        self._inv_g = 1.0 / self.norm["accel_scale_m_s2"]
-        self._inv_pmax = 1.0 / self.norm["pressure_scale_n"]
-        self._scales = np.array([self._inv_qlim, self._inv_qdlim, self._inv_icont, self._inv_g, self._inv_pmax,
+        # field_column's scales: 1/q_lim, 1/qd_lim, 1/I_cont, 1/g, 1/P_max, then P_max and g
+        self._scales = np.array([1.0 / spec.joint_limit_rad, 1.0 / spec.actuator.speed_limit_rad_s,
+                                 1.0 / self.norm["current_scale_a"], 1.0 / self.norm["accel_scale_m_s2"],
+                                 1.0 / self.norm["pressure_scale_n"],
                                  self.norm["pressure_scale_n"], GRAVITY_M_S2])
         self._jv = np.zeros((spec.n_joints, 3))
         self._jm = np.zeros((spec.n_joints, 3), bool)

@@ -21,9 +21,10 @@ import math
 import numpy as np
 from numba import njit
 
+from snakeop.serpenoid.gait import _N_QUAD  # the periodic trapezoid rule's nodes
+
 __all__ = ["gait_speed_kernel", "gait_step_kernel", "j0_trapezoid"]
 
-_N_QUAD = 64  # = gait._N_QUAD
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
