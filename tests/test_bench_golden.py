@@ -14,7 +14,8 @@ by at most 6e-15 rad from the projected-Newton version's, and agree with OSQP so
 1e-9 within 2.4e-9 rad); every other hash stayed the same. Regenerated again in round 7,
 when the per-tick arithmetic of the projection, the field column, Eq. 3's update, the
 speed estimate and the temporal encoder became compiled kernels (sums in loop order,
-libm's sin/exp instead of numpy's SIMD ones): on the projection benchmark's ticks the
+libm's sin/exp instead of numpy's SIMD ones), measured once against a checkout of cbd953a
+(the logs of both codes compared array by array): on the projection benchmark's ticks the
 commands moved by at most 6.4e-15 rad with identical sources and iteration counts; the
 gait's component outputs by at most 1.1e-15 rad (the components' projection, fed that
 gait's output, then takes other OSQP paths on its random, often max-iteration ticks:
