@@ -51,6 +51,12 @@ def state_set(n: int) -> list[tuple[str, object, object]]:
     return out
 
 
+def around(state) -> dict:
+    """The OCP's gait template and nominal stiffness from the gait a state was captured with
+    (`sample_plant_state`'s default: the tuned nominal)."""
+    return {"gait_template": state.gait, "nominal_stiffness_nm_per_rad": state.nominal_stiffness_nm_per_rad}
+
+
 def _stats(times: list[float], conv: list[bool]) -> dict:
     t = np.asarray(times)
     med = float(np.median(t)) if t.size else float("nan")
@@ -88,7 +94,7 @@ def run_timing(n: int, variants: list[str]) -> dict:
             status = {}
             for _, sc, st in states:
                 if id(sc) not in teachers:
-                    teachers[id(sc)] = OCPTeacher(sc, config=cfg, ocp=OCPConfig(**kw))
+                    teachers[id(sc)] = OCPTeacher(sc, config=cfg, ocp=OCPConfig(**kw), **around(st))
                     build.append(teachers[id(sc)].build_time_s)
                 r = teachers[id(sc)].solve(st, check=False)
                 times.append(r.solve_time_s)
@@ -108,7 +114,7 @@ def run_labels(n: int, ocp_kw: dict, *, shooting: bool = True) -> dict:
     rows = []
     ocps, shoots = {}, {}
     for name, sc, st in states:
-        o = ocps.setdefault(id(sc), OCPTeacher(sc, config=cfg, ocp=OCPConfig(**ocp_kw)))
+        o = ocps.setdefault(id(sc), OCPTeacher(sc, config=cfg, ocp=OCPConfig(**ocp_kw), **around(st)))
         ro = o.solve(st)
         rs = shoots.setdefault(id(sc), ShootingTeacher(sc, config=cfg)).solve(st) if shooting else None
         row = {"state": name,

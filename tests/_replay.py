@@ -24,8 +24,9 @@ from snakeop.serpenoid import ImpedanceMap
 SCALE = (0.3, 0.8, 1.0)  # FieldBasis' default physical size of a unit coefficient per channel
 
 
-def replay_progress(scene, state, coefs, horizon_s: float, *, motor=None) -> float:
-    """Head progress (m) of coefficients (3, n_coef) applied open loop from a `PlantState`."""
+def replay_progress(scene, state, coefs, horizon_s: float, *, motor=None, travel_offsets=None) -> float:
+    """Head progress (m) of coefficients (3, n_coef) applied open loop from a `PlantState`
+    (``travel_offsets``: a travelling-offset target (rad, per joint) held every tick)."""
     sp = scene.snake
     coefs = np.asarray(coefs, dtype=float)
     x = 2.0 * np.asarray(sp.joint_s) - 1.0
@@ -42,7 +43,7 @@ def replay_progress(scene, state, coefs, horizon_s: float, *, motor=None) -> flo
     k, c = ImpedanceMap(sp, nominal_stiffness_nm_per_rad=state.nominal_stiffness_nm_per_rad).gains(corr[2])
     s0 = r.truth()["head_s"]
     for _ in range(int(round(horizon_s / sp.control_period_s))):
-        r.apply(Command(g.step(sp.control_period_s, corr[0], corr[1]), k, c))
+        r.apply(Command(g.step(sp.control_period_s, corr[0], corr[1], travel_offsets=travel_offsets), k, c))
     return float(r.truth()["head_s"] - s0)
 
 

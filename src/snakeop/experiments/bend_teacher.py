@@ -62,7 +62,7 @@ from snakeop.operator.model import OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, joint_body_s
 from snakeop.operator.train import OperatorDataset, TrainConfig, merge_training_sets, train_operator, train_recurrent
 
-__all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "label_traversal", "label_fields", "run_bend_teacher",
+__all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "Traversal", "label_traversal", "label_fields", "run_bend_teacher",
            "bend_training_set", "train_on_bend_labels"]
 
 
@@ -212,6 +212,60 @@ class BendTeacher:
                          solve_time_s=time.perf_counter() - t0)
 
 
+class Traversal:
+    """A steering pipeline driving one scene, captured at fixed intervals for a teacher.
+
+    Args:
+        params: the scene.
+        driver: None: the privileged steering pipeline (`steering_privileged`: the nominal
+            wave with the rule's b_0); else a steering checkpoint (operator) that drives
+            blind while the rule (g = 1) only reads the geometry for the labels.
+
+    Attributes: ``scene``, ``rig``, ``pipe`` (the driving pipeline), ``rule`` (the
+    `CentrelineSteering` whose `joint_offsets` are the unit bend -l c(sigma_i)).
+    """
+
+    def __init__(self, params: SceneParams | PassageParams, *, driver: str | Path | None = None) -> None:
+        self.params = params
+        self.scene = scene = build_scene(params)
+        self.rig = rig = Rig(scene, seed=params.seed)
+        self.rule = rule = CentrelineSteering(SteerExpertConfig(gain=1.0))  # g = 1: its offsets are the unit bend
+        if driver is None:
+            self.pipe = GaitPipeline(rule, name="expert", slip_factor=rule.config.slip_factor)
+            self.pipe.attach(rig)
+        else:
+            pol = FieldPolicy(driver, kind="operator", spec=scene.snake, backend="fast", name="student")
+            if not pol.steers:
+                raise SpecError(f"driver {driver} has no curvature channel (steer=False)")
+            self.pipe = GaitPipeline(pol, name="student", slip_factor=rule.config.slip_factor)
+            rule.attach(rig)
+        self.driver_name = "steering_privileged" if driver is None else Path(driver).name
+        self._obs = rig.reset(seed=params.seed)
+        info = SceneInfo(spec=scene.snake, privileged=scene)
+        self.pipe.reset(info if driver is None else SceneInfo(spec=scene.snake), seed=params.seed)
+        if driver is not None:
+            rule.reset(info, seed=params.seed)
+
+    def captures(self, *, every_s: float, warmup_s: float, time_limit_s: float, on_tick=None):
+        """Drive until the exit or ``time_limit_s``; every ``every_s`` after ``warmup_s`` yield
+        (the `PlantState`, the rule's unit bend at it). ``on_tick(obs)`` sees every observation
+        before the tick's command (a field window, say)."""
+        rig, pipe = self.rig, self.pipe
+        next_t = warmup_s
+        exit_s = rig.exit_distance_m
+        obs = self._obs
+        while rig.t < time_limit_s and rig.truth()["head_s"] < exit_s:
+            if on_tick is not None:
+                on_tick(obs)
+            if rig.t >= next_t:
+                yield (PlantState.capture(rig, pipe.gait, nominal_stiffness_nm_per_rad=pipe.impedance.k0),
+                       self.rule.joint_offsets())
+                next_t += every_s
+            rig.apply(pipe.step(obs))
+            obs = rig.observe()
+        self._obs = obs
+
+
 def label_traversal(params: SceneParams | PassageParams, *, config: BendTeacherConfig = BendTeacherConfig(),
                     every_s: float = 4.0, warmup_s: float = 3.0, time_limit_s: float = 45.0,
                     driver: str | Path | None = None, record: str | Path | None = None) -> dict[str, Any]:
@@ -226,23 +280,8 @@ def label_traversal(params: SceneParams | PassageParams, *, config: BendTeacherC
             label fields come back under ``"arrays"`` (X (n, C, S, T), U (n, 4, S)).
     """
     check_positive("every_s", every_s)
-    scene = build_scene(params)
-    rig = Rig(scene, seed=params.seed)
-    rule = CentrelineSteering(SteerExpertConfig(gain=1.0))  # the rule's g = 1: its offsets are the unit bend
-    if driver is None:
-        pipe = GaitPipeline(rule, name="expert", slip_factor=rule.config.slip_factor)
-        pipe.attach(rig)
-    else:
-        pol = FieldPolicy(driver, kind="operator", spec=scene.snake, backend="fast", name="student")
-        if not pol.steers:
-            raise SpecError(f"driver {driver} has no curvature channel (steer=False)")
-        pipe = GaitPipeline(pol, name="student", slip_factor=rule.config.slip_factor)
-        rule.attach(rig)  # the student drives blind; the rule only reads the geometry for the labels
-    obs = rig.reset(seed=params.seed)
-    info = SceneInfo(spec=scene.snake, privileged=scene)
-    pipe.reset(info if driver is None else SceneInfo(spec=scene.snake), seed=params.seed)
-    if driver is not None:
-        rule.reset(info, seed=params.seed)
+    trav = Traversal(params, driver=driver)
+    scene, rig, pipe, rule = trav.scene, trav.rig, trav.pipe, trav.rule
     fields = to_grid = None
     X: list[np.ndarray] = []
     U: list[np.ndarray] = []
@@ -254,24 +293,15 @@ def label_traversal(params: SceneParams | PassageParams, *, config: BendTeacherC
         to_grid = interpolation_matrix(joint_body_s(scene.snake.n_joints), body_grid(ck.config.n_s))
     teacher = BendTeacher(scene, config=config, bounds=pipe.bounds)
     labels = []
-    next_t = warmup_s
-    exit_s = rig.exit_distance_m
-    while rig.t < time_limit_s and rig.truth()["head_s"] < exit_s:
-        if fields is not None:
-            fields.update(obs)
-        if rig.t >= next_t:
-            state = PlantState.capture(rig, pipe.gait, nominal_stiffness_nm_per_rad=pipe.impedance.k0)
-            lab = teacher.solve(state, rule.joint_offsets())
-            labels.append({"t_s": rig.t, "head_s": float(rig.truth()["head_s"]), **lab.to_dict()})
-            if fields is not None and fields.n_updates >= fields.window:
-                X.append(fields.window_view().copy())
-                U.append(label_fields(lab, to_grid))
-            next_t += every_s
-        rig.apply(pipe.step(obs))
-        obs = rig.observe()
+    for state, unit in trav.captures(every_s=every_s, warmup_s=warmup_s, time_limit_s=time_limit_s,
+                                     on_tick=None if fields is None else fields.update):
+        lab = teacher.solve(state, unit)
+        labels.append({"t_s": rig.t, "head_s": float(rig.truth()["head_s"]), **lab.to_dict()})
+        if fields is not None and fields.n_updates >= fields.window:
+            X.append(fields.window_view().copy())
+            U.append(label_fields(lab, to_grid))
     out = {"scene": params.to_dict(), "fixture": scene_kind(params), "labels": labels,
-           "final_head_s": float(rig.truth()["head_s"]), "t_s": rig.t,
-           "driver": "steering_privileged" if driver is None else Path(driver).name}
+           "final_head_s": float(rig.truth()["head_s"]), "t_s": rig.t, "driver": trav.driver_name}
     if record is not None:
         n_s = to_grid.shape[0]
         out["arrays"] = {"X": np.stack(X) if X else np.zeros((0, *fields.shape), np.float32),

@@ -66,6 +66,7 @@ import time
 import casadi as ca
 import mujoco
 import numpy as np
+from scipy.optimize import minimize
 
 from snakeop.control.fixed import fixed_serpenoid
 from snakeop.core.bounds import CorrectionBounds
@@ -80,7 +81,8 @@ from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantS
 from snakeop.mpc_baselines.smooth_model import (
     OCPConfig, SmoothModel, _FAR_WALL, _TWO_PI, _V_REF_M_S, _compile_with_derivatives,
 )
-from snakeop.mpc_baselines.teacher import TeacherConfig, TeacherResult, check_label, roughness_matrix
+from snakeop.mpc_baselines.teacher import (TeacherConfig, TeacherResult, check_bend_label, check_label,
+                                           roughness_matrix)
 from snakeop.serpenoid import CorrectedGait, SerpenoidParams
 
 
@@ -155,25 +157,30 @@ class OCPTeacher:
         self.basis = basis or FieldBasis(n_coef=config.n_coef)
         if gait_template is None:
             gait_template = CorrectedGait(self.spec, SerpenoidParams.from_spec(self.spec), bounds=CorrectionBounds())
-        self._gait_sig = self._gait_signature(gait_template)
+        self._gait_sig = self._gait_signature(gait_template, ocp.bend)
         t_build = time.perf_counter()
         g = gait_template
         self.model = SmoothModel(self.spec, self.basis, n_walls_per_point=ocp.n_walls_per_point,
                                  gait_limits=(g.limits.limit_rad, g.limits.knee),
                                  gait_rates=(g.max_amp_rate, g.max_phase_rate, g.max_delta_amp, g.max_delta_phase,
                                              g.max_amplitude_rad), pen_tol_m=ocp.pen_tol_m, scheme=ocp.scheme,
-                                 nominal_stiffness_nm_per_rad=nominal_stiffness_nm_per_rad)
+                                 nominal_stiffness_nm_per_rad=nominal_stiffness_nm_per_rad,
+                                 bend=ocp.bend, travel_rate_rad_s=g.max_travel_rate if ocp.bend else None)
         self.mj_model = scene.compile()
-        self.evaluator = FieldEvaluator(scene, basis=self.basis, max_batch=2 + len(config.const_amp_grid))
+        # the check's candidates: the label, the nominal (with the rule's bend, and without
+        # it when the OCP bends), the constant amplitudes
+        self.evaluator = FieldEvaluator(scene, basis=self.basis,
+                                        max_batch=2 + len(config.const_amp_grid) + (1 if ocp.bend else 0))
         self.R = roughness_matrix(self.basis)
         self._warm: dict | None = None
         self._build()
         self.build_time_s = time.perf_counter() - t_build  # model, code generation (or cache), nlpsol
 
     @staticmethod
-    def _gait_signature(g) -> tuple:
-        return (round(g.limits.limit_rad, 9), g.limits.knee, g.max_amp_rate, g.max_phase_rate, g.max_delta_amp,
-                g.max_delta_phase, round(g.max_amplitude_rad, 9))
+    def _gait_signature(g, bend: bool) -> tuple:
+        sig = (round(g.limits.limit_rad, 9), g.limits.knee, g.max_amp_rate, g.max_phase_rate, g.max_delta_amp,
+               g.max_delta_phase, round(g.max_amplitude_rad, 9))
+        return sig + (g.max_travel_rate,) if bend else sig
 
     # ---- construction (once per teacher) ------------------------------------------
     def _build(self) -> None:
@@ -189,6 +196,34 @@ class OCPTeacher:
         T_sc = float(np.sum(scored) * h)
         w = np.where(scored, 1.0 / T_sc, 0.0)
         self.h, self.t_end, self.w = h, t_end, w
+        nx, nq = m.nx, m.nq
+        # bounds of c: the field's coefficients boxed, and the bend gain in [0, gain_max]
+        cb = self.config.coef_bound
+        nf = m.n_field
+        self.lbc, self.ubc = np.full(m.nc, -cb), np.full(m.nc, cb)
+        if m.bend:  # the bend gain: the rule's direction, at most gain_max times its bend
+            self.lbc[nf], self.ubc[nf] = 0.0, o.gain_max
+        # forward simulation of the smooth model: Newton on the dynamics residual (its own
+        # compiled function with ∂r/∂(u, x), not the whole stage's Jacobian)
+        res = m.residual
+        if o.codegen:
+            res = _compile_with_derivatives(res, key=m.key() + ":residual", n_diff=2, hessian=False)
+        self._res_fn = res
+        self._step_solve = ca.rootfinder("fwd", "newton", res, {"abstol": 1e-10, "max_iter": 30,
+                                                                "error_on_fail": False})
+        self._step_solve_ls = ca.rootfinder("fwd_ls", "kinsol", res, {"strategy": "linesearch", "abstol": 1e-10,
+                                                                      "max_iter": 200, "error_on_fail": False,
+                                                                      "print_level": 0})
+        if o.method == "single_shooting":
+            self._build_shooting()
+        else:
+            self._build_transcription()
+
+    def _build_transcription(self) -> None:
+        """The direct transcription's NLP and its solvers (module docstring)."""
+        m, o, N = self.model, self.ocp, self.ocp.n_knots
+        stage = self.stage_fn
+        h, t_end, w = self.h, self.t_end, self.w
         nx, nq, nc = m.nx, m.nq, m.nc
         # decision vector in stage order [x_0; u_0; x_1; u_1; ...; x_N] (what fatrop expects)
         z = ca.MX.sym("z", N * (nx + nq) + nx)
@@ -205,14 +240,10 @@ class OCPTeacher:
         g = ca.vertcat(X[:2 * nq, 0] - x0, ca.vec(ca.vertcat(gaps, Rd)))
         weights = ca.DM([-1.0, o.w_slip, o.w_energy, o.w_torque, o.w_amp, o.w_clear])
         c = X[2 * nq:, 0]
-        nb = self.basis.n_coef
-        Cm = ca.reshape(c, nb, 3)
-        sc2 = np.asarray(self.basis.scale) ** 2
-        rough = sum(sc2[ch] * ca.mtimes([Cm[:, ch].T, ca.DM(self.R), Cm[:, ch]]) for ch in range(3))
+        rough, reg = self._coef_terms(c)
         # λ_r weighs ∫(∂_s u)² against speed in m/s (as in the shooting teacher); speeds here are
         # in units of v_ref, hence the factor 1/v_ref
-        f = ca.sum2(ca.mtimes(weights.T, Tm)) + self.config.lambda_rough * rough / _V_REF_M_S \
-            + o.w_ridge * ca.sumsqr(c)
+        f = ca.sum2(ca.mtimes(weights.T, Tm)) + self.config.lambda_rough * rough / _V_REF_M_S + reg
         self.nz, self.ng = z.shape[0], g.shape[0]
         self._terms_fn = ca.Function("terms", [z, P], [ca.sum2(Tm), rough])
         self.nlp = {"x": z, "p": P, "f": f, "g": g}
@@ -236,26 +267,91 @@ class OCPTeacher:
                          "fatrop.print_level": int(os.environ.get("SNAKEOP_FATROP_PRINT", "0"))})
             self.solver = ca.nlpsol("ocp", "fatrop", self.nlp, opts)
             self._solver_smooth = ca.nlpsol("ocp_smooth", "fatrop", self.nlp, {**opts, "fatrop.tol": o.tol_smooth})
-        # bounds: coefficients boxed (stage 0 only: the gap constraints carry them)
+        # bounds: c boxed at stage 0 only (the gap constraints carry it)
         lbz = -np.inf * np.ones(self.nz)
         ubz = np.inf * np.ones(self.nz)
-        cb = self.config.coef_bound
-        lbz[2 * nq:nx] = -cb
-        ubz[2 * nq:nx] = cb
+        lbz[2 * nq:nx], ubz[2 * nq:nx] = self.lbc, self.ubc
         self.lbz, self.ubz = lbz, ubz
-        # forward simulation of the smooth model: Newton on the stage's dynamics residual
-        xs, ts_, ps = ca.MX.sym("x", nx), ca.MX.sym("t"), ca.MX.sym("p", m.np)
-        us = ca.MX.sym("u", nq)
-        _, r, _ = stage(xs, us, ts_, h, 0.0, ps)  # the compiled stage (with its Jacobian) when codegen
-        hs_ = ca.MX.sym("h")
-        _, r_h, _ = stage(xs, us, ts_, hs_, 0.0, ps)
-        res = ca.Function("res", [us, xs, ts_, hs_, ps], [r_h])
-        self._res_fn = res
-        self._step_solve = ca.rootfinder("fwd", "newton", res, {"abstol": 1e-10, "max_iter": 30,
-                                                                "error_on_fail": False})
-        self._step_solve_ls = ca.rootfinder("fwd_ls", "kinsol", res, {"strategy": "linesearch", "abstol": 1e-10,
-                                                                      "max_iter": 200, "error_on_fail": False,
-                                                                      "print_level": 0})
+
+    def _build_shooting(self) -> None:
+        """Single shooting in c: the smooth model rolled out by Newton steps, the objective and
+        its gradient by automatic differentiation through the roots (implicit function theorem).
+
+        The N implicit steps are unrolled into one CasADi graph, u_k = root of the dynamics
+        residual (Newton from u_{k-1}, and from zero where that stalls), x_{k+1} =
+        the stage's update; the objective is the
+        transcription's (same stage terms, roughness, regularisation), so a shooting optimum
+        is a transcription optimum with its dynamics satisfied by construction. Also returned:
+        the largest residual left by any step (a step whose Newton did not converge makes the
+        value unreliable: ``max_residual``), the summed stage terms and the roughness."""
+        m, o, N = self.model, self.ocp, self.ocp.n_knots
+        c = ca.MX.sym("c", m.nc)
+        P = ca.MX.sym("P", m.np + 2 * m.nq)
+        p = P[:m.np]
+        x = ca.vertcat(P[m.np:], c)
+        u = ca.MX.zeros(m.nq)
+        tot = ca.MX.zeros(6)
+        rmax = ca.MX(0.0)
+        for k in range(N):
+            tk = float(self.t_end[k])
+            un = self._step_solve(u, x, tk, self.h, p)
+            # Newton from the previous step's root occasionally stalls (measured on random
+            # fields: 1 step in 18) where Newton from zero converges. Both run: CasADi's
+            # short-circuit if_else did not return with the generated residual (measured:
+            # > 9 min for one evaluation), and the plain one is 25 % dearer than none
+            stalled = ca.norm_inf(self._res_fn(un, x, tk, self.h, p)) > 1e-8
+            u = ca.if_else(stalled, self._step_solve(ca.MX.zeros(m.nq), x, tk, self.h, p), un)
+            x, r, terms = self.stage_fn(x, u, tk, self.h, float(self.w[k]), p)
+            tot = tot + terms
+            rmax = ca.fmax(rmax, ca.norm_inf(r))
+        weights = ca.DM([-1.0, o.w_slip, o.w_energy, o.w_torque, o.w_amp, o.w_clear])
+        rough, reg = self._coef_terms(c)
+        J = ca.dot(weights, tot) + self.config.lambda_rough * rough / _V_REF_M_S + reg
+        self._shoot_fn = ca.Function("shoot", [c, P], [J, rmax, tot, rough], ["c", "p"],
+                                     ["f", "max_residual", "terms", "rough"])
+        self._shoot_grad = ca.Function("shoot_grad", [c, P], [J, ca.gradient(J, c), rmax], ["c", "p"],
+                                       ["f", "grad_f", "max_residual"])
+
+    def _solve_shooting(self, state: PlantState, c0: np.ndarray, g0: float | None, unit: np.ndarray | None,
+                        stats_all: list) -> tuple[np.ndarray, str, int, int, float]:
+        """L-BFGS-B on `_build_shooting`'s objective over the box of c, per annealing stage.
+
+        Returns the decision c (field coefficients, then the gain), the status ("solved" when
+        the last stage converged, by the projected-gradient test ``tol`` or a relative
+        decrease below ``shoot_ftol``, with every step's residual below 1e-6), iterations,
+        objective evaluations and the objective."""
+        o = self.ocp
+        x = self._cvec(c0, g0)
+        bounds = list(zip(self.lbc, self.ubc))
+        status, iters, n_evals, obj = "failed: not run", 0, 0, float("nan")
+        for si, (eps, smooth) in enumerate(o.anneal):
+            Pv, _, _ = self.parameters(state, c0, eps=eps, smooth=smooth, unit_offsets_rad=unit)
+            worst = [0.0]
+
+            def fg(cc, Pv=Pv, worst=worst):
+                f, g, r = self._shoot_grad(cc, Pv)
+                worst[0] = max(worst[0], float(r))
+                f = float(f)
+                return (f, np.asarray(g).ravel()) if math.isfinite(f) else (1e6, np.zeros_like(cc))
+
+            last = si == len(o.anneal) - 1
+            sol = minimize(fg, np.clip(x, self.lbc, self.ubc), jac=True, method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": o.max_iter, "gtol": o.tol if last else o.tol_smooth,
+                                    "ftol": o.shoot_ftol})
+            x = sol.x
+            f_end, r_end = self._shoot_fn(x, Pv)[:2]
+            ok = bool(sol.success) and float(r_end) < 1e-6
+            stats_all.append({"stage": si, "status": str(sol.message), "iter": int(sol.nit), "success": ok,
+                              "n_evals": int(sol.nfev), "max_residual": worst[0]})
+            iters += int(sol.nit)
+            n_evals += int(sol.nfev)
+            obj = float(f_end)
+            if not ok:
+                status = (f"failed: {sol.message}" if not sol.success else
+                          f"failed: a forward step left a residual of {float(r_end):.1e}")
+            else:
+                status = "solved"
+        return x, status, iters, n_evals, obj
 
     def _hess_lag(self, z, P, X, U, p_model, weights) -> ca.Function:
         """Exact Hessian of the Lagrangian, assembled from per-stage 63×63 blocks.
@@ -285,17 +381,27 @@ class OCPTeacher:
         H = ca.diagcat(*blocks, ca.MX(nx, nx))
         # constant part: roughness + ridge on c (the coefficients of stage 0)
         cs = ca.SX.sym("c", m.nc)
-        nb = self.basis.n_coef
-        Cm = ca.reshape(cs, nb, 3)
-        sc2 = np.asarray(self.basis.scale) ** 2
-        rough = sum(sc2[ch] * ca.mtimes([Cm[:, ch].T, ca.DM(self.R), Cm[:, ch]]) for ch in range(3))
-        Hc = np.asarray(ca.evalf(ca.hessian(self.config.lambda_rough * rough / _V_REF_M_S + o.w_ridge * ca.sumsqr(cs),
-                                            cs)[0]))
+        rough, reg = self._coef_terms(cs)
+        Hc = np.asarray(ca.evalf(ca.hessian(self.config.lambda_rough * rough / _V_REF_M_S + reg, cs)[0]))
         E = np.zeros((self.nz, m.nc))
         E[2 * nq:nx, :] = np.eye(m.nc)
         H = H + lam_f * ca.DM(ca.sparsify(ca.DM(E @ Hc @ E.T)))
         return ca.Function("hess_lag", [z, P, lam_f, lam_g], [ca.triu(H)], ["x", "p", "lam:f", "lam:g"],
                            ["triu:hess:gamma:x:x"])
+
+    def _coef_terms(self, c):
+        """The objective's terms in c alone: the roughness ∫(∂_s u)² of the field (weighed by
+        λ_r / v_ref in the objective), and the regularisation (ridge on the field, (g - 1)²
+        on the bend gain)."""
+        m, o = self.model, self.ocp
+        nb = self.basis.n_coef
+        Cm = ca.reshape(c[:m.n_field], nb, 3)
+        sc2 = np.asarray(self.basis.scale) ** 2
+        rough = sum(sc2[ch] * ca.mtimes([Cm[:, ch].T, ca.DM(self.R), Cm[:, ch]]) for ch in range(3))
+        reg = o.w_ridge * ca.sumsqr(c[:m.n_field])
+        if m.bend:
+            reg = reg + o.w_gain * (c[m.n_field] - 1.0) ** 2
+        return rough, reg
 
     # ---- parameters of one solve ------------------------------------------------------
     def walls_near(self, q: np.ndarray) -> np.ndarray:
@@ -310,11 +416,13 @@ class OCPTeacher:
         idx = np.stack([order[:, min(k, W.shape[0] - 1)] for k in range(m.K)], axis=1)
         return W[idx], D
 
-    def parameters(self, state: PlantState, coefs_guess: np.ndarray, *, eps: float, smooth: float
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Parameter vector P of a solve, and the initial (q0, v0)."""
+    def parameters(self, state: PlantState, coefs_guess: np.ndarray, *, eps: float, smooth: float,
+                   unit_offsets_rad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Parameter vector P of a solve, and the initial (q0, v0) (``unit_offsets_rad``: the
+        rule's bend, needed, and only allowed, with the curvature channel)."""
         g = state.gait
-        if self._gait_signature(g) != self._gait_sig:
+        unit = self._unit(unit_offsets_rad)
+        if self._gait_signature(g, self.ocp.bend) != self._gait_sig:
             raise ValueError("the state's gait has rate limits/saturation different from the OCP's gait template "
                              f"({self._gait_signature(g)} vs {self._gait_sig})")
         q0, v0 = state_from_plant(self.mj_model, state)
@@ -335,27 +443,60 @@ class OCPTeacher:
                            theta0=g.base_phase, psi0=g.psi, amp0=g.amp, wrap=wrap, b=g.offsets,
                            walls=np.transpose(Wn, (0, 1, 2)).reshape(-1, 5).ravel(),
                            mu=self.ocp.mu_scale * self.scene.params.friction, mu_wall=self.scene.params.friction,
-                           eps=eps, smooth=smooth, tangent=[math.cos(head), math.sin(head)])
+                           eps=eps, smooth=smooth, tangent=[math.cos(head), math.sin(head)],
+                           **({"unit_bend": unit, "travel0": g.travel, "tangents": self.link_tangents(q0)}
+                              if m.bend else {}))
         return np.concatenate([p, q0, v0]), q0, v0
+
+    def link_tangents(self, q: np.ndarray) -> np.ndarray:
+        """(n_links, 2) unit tangents of the centreline where each link centre at q projects."""
+        Pc, _ = cd.point_states(q, np.zeros_like(q), self.model.centre_pts, self.spec)
+        _, _, head = self.scene.centreline.project(np.asarray(Pc, dtype=float))
+        return np.column_stack([np.cos(head), np.sin(head)])
+
+    def _unit(self, unit_offsets_rad) -> np.ndarray | None:
+        """The rule's bend, checked against the channel's presence."""
+        if not self.ocp.bend:
+            if unit_offsets_rad is not None:
+                raise ValueError("unit_offsets_rad given, but this OCP has no curvature channel (OCPConfig.bend)")
+            return None
+        if unit_offsets_rad is None:
+            raise ValueError("an OCP with the curvature channel (OCPConfig.bend) needs unit_offsets_rad, "
+                             "the rule's bend at the state")
+        u = np.asarray(unit_offsets_rad, dtype=float).ravel()
+        if u.size != self.spec.n_joints or not np.all(np.isfinite(u)):
+            raise ValueError(f"unit_offsets_rad must be {self.spec.n_joints} finite values (rad)")
+        return u
+
+    def _cvec(self, coefs: np.ndarray, gain: float | None) -> np.ndarray:
+        """The decision vector's constant part: the field's coefficients, then (bend) the gain."""
+        c = np.asarray(coefs, dtype=float).reshape(-1)
+        if not self.model.bend:
+            return c
+        return np.concatenate([c, [1.0 if gain is None else float(gain)]])
 
     def _head_xy(self, q: np.ndarray) -> tuple[float, float]:
         r = self.spec.radius_m
         return float(q[0] + r * math.cos(q[2])), float(q[1] + r * math.sin(q[2]))
 
     def simulate(self, state: PlantState, coefs: np.ndarray, *, eps: float | None = None,
-                 smooth: float | None = None, n_steps: int | None = None) -> dict:
+                 smooth: float | None = None, n_steps: int | None = None, gain: float | None = None,
+                 unit_offsets_rad: np.ndarray | None = None) -> dict:
         """Forward-simulate the smooth model (implicit Euler, Newton per step) from a state.
+
+        With the curvature channel, ``gain`` (default 1, the rule's) scales the rule's bend
+        ``unit_offsets_rad`` into the travelling offsets' target.
 
         Returns: dict with ``X`` (nx, n+1), ``U`` (nq, n), ``t`` (n+1,), ``com_speed`` (m/s
         along the centreline tangent over the scored window) and ``residual`` (max |r|).
         """
         e0, s0 = self.ocp.anneal[-1]
         Pv, q0, v0 = self.parameters(state, coefs, eps=e0 if eps is None else eps, smooth=s0 if smooth is None
-                                     else smooth)
+                                     else smooth, unit_offsets_rad=unit_offsets_rad)
         m = self.model
         n = self.ocp.n_knots if n_steps is None else int(n_steps)
         p = Pv[:m.np]
-        x = np.concatenate([q0, v0, np.asarray(coefs, float).reshape(3, -1).ravel()])
+        x = np.concatenate([q0, v0, self._cvec(coefs, gain)])
         X = [x]
         U = []
         u = np.zeros(m.nq)
@@ -379,10 +520,16 @@ class OCPTeacher:
         U = np.stack(U, 1) if U else np.zeros((m.nq, 0))
         Pc, _ = cd.point_states(X[:m.nq].T, np.zeros((X.shape[1], m.nq)), m.centre_pts, self.spec)
         com = Pc.mean(axis=1)  # (n+1, 2)
-        tan = p[m.layout["tangent"][0]:m.layout["tangent"][0] + 2]
         t = self.h * np.arange(n + 1)
         i0 = int(np.searchsorted(t, self.ocp.skip_s - 1e-9))
-        speed = float(tan @ (com[-1] - com[i0]) / max(t[-1] - t[i0], 1e-9))
+        if m.bend:  # the stage's progress: each link along its own tangent (`SmoothModel`)
+            o, k = m.layout["tangents"]
+            T = p[o:o + k].reshape(-1, 2)
+            prog = float(np.mean(np.sum(T * (Pc[-1] - Pc[i0]), axis=1)))
+        else:
+            o, _ = m.layout["tangent"]
+            prog = float(p[o:o + 2] @ (com[-1] - com[i0]))
+        speed = prog / max(t[-1] - t[i0], 1e-9)
         ok = bool(np.isfinite(speed) and res_max < 1e-6 and np.all(np.isfinite(X)))
         return {"X": X, "U": U, "t": t, "residual": res_max, "p": Pv, "com": com, "com_speed": speed, "ok": ok,
                 "n_fallback": n_fallback}
@@ -406,23 +553,31 @@ class OCPTeacher:
         return np.asarray(xn).ravel(), uu, r
 
     # ---- solve --------------------------------------------------------------------------
-    def solve(self, state: PlantState, *, warm: np.ndarray | None = None, check: bool = True) -> TeacherResult:
+    def solve(self, state: PlantState, *, warm: np.ndarray | None = None, check: bool = True,
+              unit_offsets_rad: np.ndarray | None = None, warm_gain: float | None = None) -> TeacherResult:
         """Optimise the correction coefficients from a plant state (see the module docstring).
 
         Args:
             state: MuJoCo full-physics state and the gait state.
             warm: (3, n_coef) coefficients to start from (default: the previous solution).
-            check: run `check_label` in MuJoCo.
+            check: run `check_label` in MuJoCo (`check_bend_label` with the curvature channel).
+            unit_offsets_rad: with the curvature channel (``OCPConfig.bend``), the rule's bend
+                at the state, u_i = -l c(sigma_i) (privileged: `CentrelineSteering.joint_offsets`);
+                the label's travelling offsets are g u with the optimised gain g in [0, gain_max].
+            warm_gain: the gain to start from (default: the previous solution's, else 1).
 
         Returns:
-            `TeacherResult` (status "solved" only on solver success).
+            `TeacherResult` (status "solved" only on solver success; ``gain`` and
+            ``offsets_rad`` with the curvature channel).
 
         Raises:
-            ValueError: the state is not finite, the body is far inside a wall, or its gait
-                settings differ from the OCP's.
+            ValueError: the state is not finite, the body is far inside a wall, its gait
+                settings differ from the OCP's, or ``unit_offsets_rad`` does not match the
+                channel (missing with it, given without it, not one finite value per joint).
         """
         t0 = time.perf_counter()
         o, m, nb = self.ocp, self.model, self.basis.n_coef
+        unit = self._unit(unit_offsets_rad)
         k0 = state.nominal_stiffness_nm_per_rad
         if k0 is not None and abs(float(k0) - m.k0) > 1e-9:
             raise SpecError(f"state captured around a nominal stiffness of {k0:g} N m/rad, but this OCP was built "
@@ -433,34 +588,56 @@ class OCPTeacher:
             c0 = self._warm["coefs"].copy()
         else:
             c0 = np.zeros((3, nb))
+        if warm_gain is not None:
+            g0 = float(np.clip(warm_gain, 0.0, o.gain_max))
+        else:
+            g0 = self._warm.get("gain", 1.0) if self._warm is not None else 1.0
+        g0 = g0 if m.bend else None
         # initial guess: the best (smooth-model speed) of the warm start, the nominal gait and
-        # the short-wave guess that pipes need (ΔA < 0, Δφ < 0): the problem is non-convex
+        # the short-wave guess that pipes need (ΔA < 0, Δφ < 0), with the curvature channel
+        # at the rule's bend (and the nominal without a bend): the problem is non-convex
         sims: dict = {}
         z0 = None
         if o.multi_start and warm is None:
             e0, s0 = o.anneal[0]
-            cands = [c0, np.zeros((3, nb)), self._short_wave_guess()]
+            g1 = 1.0 if m.bend else None
+            cands = [(c0, g0), (np.zeros((3, nb)), g1), (self._short_wave_guess(), g1)]
+            if m.bend:
+                cands.append((np.zeros((3, nb)), 0.0))
             best = None
-            for i, cc in enumerate(cands):
-                if i and any(np.array_equal(cc, d) for d in cands[:i]):
+            for i, (cc, gg) in enumerate(cands):
+                if i and any(np.array_equal(cc, d) and gg == h for d, h in cands[:i]):
                     continue
-                sim = self.simulate(state, cc, eps=e0, smooth=s0)
+                if o.method == "single_shooting":  # the objective itself, one rollout of the compiled graph
+                    Pv, _, _ = self.parameters(state, cc, eps=e0, smooth=s0, unit_offsets_rad=unit)
+                    f, r = (float(v) for v in self._shoot_fn(self._cvec(cc, gg), Pv)[:2])
+                    sims[i] = -f
+                    if math.isfinite(f) and r < 1e-6 and (best is None or -f > best[0]):
+                        best = (-f, (cc, gg), None)
+                    continue
+                sim = self.simulate(state, cc, eps=e0, smooth=s0, gain=gg, unit_offsets_rad=unit)
                 sims[i] = sim["com_speed"]
                 if sim["ok"] and (best is None or sim["com_speed"] > best[0]):
-                    best = (sim["com_speed"], cc, sim)
+                    best = (sim["com_speed"], (cc, gg), sim)
             if best is not None:
-                c0 = best[1]
-                z0 = self._pack(best[2]["X"], best[2]["U"])
-        stats_all: list = [{"start_speeds_m_s": sims}] if sims else []
+                c0, g0 = best[1]
+                if best[2] is not None:
+                    z0 = self._pack(best[2]["X"], best[2]["U"])
+        # the starts' scores: smooth-model speed (transcription), minus the objective (shooting)
+        key = "start_scores" if o.method == "single_shooting" else "start_speeds_m_s"
+        stats_all: list = [{key: sims}] if sims else []
+        if o.method == "single_shooting":
+            return self._finish(state, *self._shoot_with_wrap(state, c0, g0, unit, stats_all), stats_all, unit,
+                                check, t0)
         lam_x = lam_g = None
         status, iters, n_evals, obj = "failed: not run", 0, 0, float("nan")
         z = z0
         for attempt in range(2 if o.wrap_resolve else 1):
             wrap_used = self._wrap_of(state, c0)
             for si, (eps, smooth) in enumerate(o.anneal):
-                Pv, _, _ = self.parameters(state, c0, eps=eps, smooth=smooth)
+                Pv, _, _ = self.parameters(state, c0, eps=eps, smooth=smooth, unit_offsets_rad=unit)
                 if z is None:
-                    sim = self.simulate(state, c0, eps=eps, smooth=smooth)
+                    sim = self.simulate(state, c0, eps=eps, smooth=smooth, gain=g0, unit_offsets_rad=unit)
                     z = self._pack(sim["X"], sim["U"])
                 args = dict(x0=z, p=Pv, lbx=self.lbz, ubx=self.ubz, lbg=0.0, ubg=0.0)
                 if lam_x is not None:
@@ -487,21 +664,100 @@ class OCPTeacher:
                 stats_all.append({"wrap_resolve": True})
                 continue
             break
-        coefs = self._coefs(z)
-        if not np.all(np.isfinite(coefs)):
+        return self._finish(state, z[2 * m.nq:m.nx], status, iters, n_evals, obj, stats_all, unit, check, t0, z=z)
+
+    def _shoot_with_wrap(self, state, c0, g0, unit, stats_all):
+        """`_solve_shooting`, re-solved once when the solution moved the phase wrap (as the transcription)."""
+        o = self.ocp
+        for attempt in range(2 if o.wrap_resolve else 1):
+            wrap_used = self._wrap_of(state, c0)
+            x, status, iters, n_evals, obj = self._solve_shooting(state, c0, g0, unit, stats_all)
+            coefs = x[:self.model.n_field].reshape(3, -1)
+            if attempt == 0 and o.wrap_resolve and not np.array_equal(self._wrap_of(state, coefs), wrap_used):
+                c0, g0 = coefs, (float(x[-1]) if self.model.bend else None)
+                stats_all.append({"wrap_resolve": True})
+                continue
+            break
+        return x, status, iters, n_evals, obj
+
+    def _finish(self, state, cvec, status, iters, n_evals, obj, stats_all, unit, check, t0, *, z=None
+                ) -> TeacherResult:
+        """The `TeacherResult` of a solve from its decision c (and, transcription, its z)."""
+        o, m = self.ocp, self.model
+        cvec = np.asarray(cvec, dtype=float)
+        coefs = cvec[:m.n_field].reshape(3, self.basis.n_coef).copy()
+        gain = float(cvec[m.n_field]) if m.bend else None
+        if not (np.all(np.isfinite(coefs)) and (gain is None or math.isfinite(gain))):
             status = "failed: non-finite coefficients"
-        Pv, _, _ = self.parameters(state, coefs, eps=o.anneal[-1][0], smooth=o.anneal[-1][1])
-        terms, rough = self._terms_fn(z, Pv)
+        Pv, _, _ = self.parameters(state, coefs, eps=o.anneal[-1][0], smooth=o.anneal[-1][1], unit_offsets_rad=unit)
+        if z is not None:
+            terms, rough = self._terms_fn(z, Pv)
+        else:
+            _, _, terms, rough = self._shoot_fn(cvec, Pv)
         terms = np.asarray(terms).ravel()
         res = TeacherResult(coefs=coefs, objective=obj, status=status, solve_time_s=0.0, n_evals=n_evals,
                             iterations=iters, speed_m_s=float(terms[0] * _V_REF_M_S), teacher=self.name,
                             extra={"stages": stats_all, "terms": terms.tolist(), "rough": float(rough),
-                                   "model_speed_m_s": float(terms[0] * _V_REF_M_S)})
+                                   "model_speed_m_s": float(terms[0] * _V_REF_M_S), "method": o.method},
+                            gain=gain, offsets_rad=None if gain is None else gain * unit)
         res.extra["solve_only_s"] = time.perf_counter() - t0
-        self._warm = {"coefs": coefs}
+        self._warm = {"coefs": coefs} if gain is None else {"coefs": coefs, "gain": gain}
         if check:
-            res.check = check_label(self.evaluator, state, coefs, self.config)
+            res.check = (check_label(self.evaluator, state, coefs, self.config) if gain is None else
+                         check_bend_label(self.evaluator, state, coefs, res.offsets_rad, unit, self.config))
         res.solve_time_s = time.perf_counter() - t0
+        return res
+
+    def polish(self, state: PlantState, result: TeacherResult, *, unit_offsets_rad: np.ndarray | None = None,
+               steps: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0), near_opt_tol_m_s: float = 0.001,
+               check: bool = True) -> TeacherResult:
+        """The MuJoCo stage after the OCP: a line search from the nominal to the OCP's proposal.
+
+        Candidate λ scales the proposal's field, λ c, and (curvature channel) moves the bend
+        gain from the rule's to the proposal's, 1 + λ (g - 1). Each is scored in MuJoCo
+        (batched `mujoco.rollout` through the controllers' gait, `FieldEvaluator`) by the
+        head's mean speed over the teacher's horizon after its skip, as the shooting
+        teacher scores; among the near-optimal steps (within ``near_opt_tol_m_s`` of the
+        best) the smallest λ is the label (the least correction MuJoCo supports), which is
+        then checked on the continuation the search did not score (`check_label` /
+        `check_bend_label`). λ = 0 is the nominal (with the rule's bend): a proposal the
+        smooth model got wrong polishes back to it rather than into a worse gait.
+
+        Returns:
+            A new `TeacherResult` (``teacher`` "ocp+polish"; the OCP's status, iterations
+            and model speed kept; ``extra["polish"]`` the steps, their speeds (m/s) and the
+            chosen λ; ``solve_time_s`` the OCP's plus the polish's).
+        """
+        t0 = time.perf_counter()
+        unit = self._unit(unit_offsets_rad)
+        lam = np.asarray(steps, dtype=float)
+        if lam.size == 0 or lam.size > len(self.evaluator.models) or not np.all((lam >= 0) & (lam <= 1)):
+            raise ValueError(f"steps must be 1 to {len(self.evaluator.models)} values in [0, 1], got {steps!r}")
+        if not 0.0 <= near_opt_tol_m_s <= 0.1:
+            raise ValueError(f"near_opt_tol_m_s={near_opt_tol_m_s} is outside its valid range [0, 0.1] (m/s)")
+        C = lam[:, None, None] * np.asarray(result.coefs, dtype=float)[None]
+        gains = None
+        T = None
+        if unit is not None:
+            g = 1.0 if result.gain is None else float(result.gain)
+            gains = 1.0 + lam * (g - 1.0)
+            T = gains[:, None] * unit[None, :]
+        cfg = self.config
+        v = self.evaluator.evaluate(state, C, horizon_s=cfg.horizon_s, skip_s=cfg.skip_s, travel_offsets=T)["speed_m_s"]
+        near = np.flatnonzero(v >= v.max() - near_opt_tol_m_s)
+        k = int(near[np.argmin(lam[near])])
+        coefs = C[k]
+        gain = None if gains is None else float(gains[k])
+        res = TeacherResult(coefs=coefs, objective=result.objective, status=result.status, solve_time_s=0.0,
+                            n_evals=result.n_evals + len(lam), iterations=result.iterations,
+                            speed_m_s=float(v[k]), teacher=f"{result.teacher}+polish",
+                            extra={**result.extra, "polish": {"steps": lam.tolist(), "speeds_m_s": v.tolist(),
+                                                              "lambda": float(lam[k])}},
+                            gain=gain, offsets_rad=None if gain is None else gain * unit)
+        if check:
+            res.check = (check_label(self.evaluator, state, coefs, cfg) if gain is None else
+                         check_bend_label(self.evaluator, state, coefs, res.offsets_rad, unit, cfg))
+        res.solve_time_s = result.solve_time_s + time.perf_counter() - t0
         return res
 
     def _short_wave_guess(self) -> np.ndarray:
@@ -525,5 +781,10 @@ class OCPTeacher:
 
     def _coefs(self, z: np.ndarray) -> np.ndarray:
         m = self.model
-        c = np.asarray(z[2 * m.nq:m.nx], dtype=float)
+        c = np.asarray(z[2 * m.nq:2 * m.nq + m.n_field], dtype=float)
         return c.reshape(3, self.basis.n_coef)
+
+    def _gain(self, z: np.ndarray) -> float | None:
+        """The bend gain of a decision vector (None without the curvature channel)."""
+        m = self.model
+        return float(z[2 * m.nq + m.n_field]) if m.bend else None

@@ -25,10 +25,11 @@ from snakeop.dynamics.contact import GRAVITY_M_S2, WallContactParams, softplus, 
 from snakeop.mpc_baselines.field_basis import FieldBasis
 from snakeop.serpenoid import ImpedanceMap
 
-__all__ = ["OCPConfig", "SCHEMES", "SmoothModel"]
+__all__ = ["METHODS", "OCPConfig", "SCHEMES", "SmoothModel"]
 
 _TWO_PI = 2.0 * math.pi
 SCHEMES = ("trapezoidal", "implicit_euler")
+METHODS = ("transcription", "single_shooting")
 _FAR_WALL = (100.0, 100.0, 0.0, 0.01, 0.01)  # a dummy box far away (open ground)
 _V_REF_M_S = 0.05  # progress speed scale
 _SLIP_REF_M_S = 0.05
@@ -63,6 +64,17 @@ class OCPConfig:
             or "implicit_euler" (q_{k+1} = q_k + h v_{k+1}). Measured on open ground at
             h = 0.1 s: the default gait's speed is 20 cm/s (trapezoidal) vs 10 cm/s (implicit
             Euler; 15.6 at h = 0.05) against MuJoCo's 25.9 cm/s.
+        method: "transcription" (direct transcription, IPOPT or fatrop on (x, u, c); default) or
+            "single_shooting" (in c alone: the smooth model rolled out by Newton steps, the
+            gradient by automatic differentiation through the roots, L-BFGS-B on the box of c;
+            ``hessian`` and ``solver`` do not apply).
+        shoot_ftol: "single_shooting": relative objective decrease below which L-BFGS-B stops.
+        bend: carry the curvature channel: one more decision, the bend gain g, scaling the
+            privileged rule's bend u_i = -l c(sigma_i) into the gait's travelling offsets
+            (`SmoothModel`; the solve then needs ``unit_offsets_rad``).
+        gain_max: upper bound of g (the lower is 0: the rule's direction, never against it).
+        w_gain: weight of (g - 1)^2: where bending does not change the objective (a straight),
+            the label keeps the rule's gain, the bend teacher's tie-break.
     """
 
     horizon_s: float = 2.5
@@ -87,6 +99,11 @@ class OCPConfig:
     wrap_resolve: bool = True
     multi_start: bool = True
     scheme: str = "trapezoidal"
+    method: str = "transcription"
+    shoot_ftol: float = 1e-6
+    bend: bool = False
+    gain_max: float = 2.0
+    w_gain: float = 1e-3
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -118,6 +135,16 @@ class OCPConfig:
                 raise ValueError(f"{nm}={v!r} is outside its valid range [0, 1e4]")
         if not 0 <= self.pen_tol_m <= 0.02:
             raise ValueError(f"pen_tol_m={self.pen_tol_m} is outside its valid range [0, 0.02]")
+        if self.method not in METHODS:
+            raise ValueError(f"method={self.method!r} must be one of {METHODS}")
+        if not 0 < self.shoot_ftol < 1:
+            raise ValueError(f"shoot_ftol={self.shoot_ftol} is outside its valid range (0, 1)")
+        if not isinstance(self.bend, bool):
+            raise ValueError(f"bend={self.bend!r} must be True or False")
+        if not (math.isfinite(self.gain_max) and 0 < self.gain_max <= 3):
+            raise ValueError(f"gain_max={self.gain_max!r} is outside its valid range (0, 3]")
+        if not (math.isfinite(self.w_gain) and 0 <= self.w_gain <= 1e4):
+            raise ValueError(f"w_gain={self.w_gain!r} is outside its valid range [0, 1e4]")
 
     @classmethod
     def from_dict(cls, d: dict) -> "OCPConfig":
@@ -167,25 +194,51 @@ class SmoothModel:
         gait_limits: (limit_rad, knee) of the command saturation.
         gait_rates: (max_amp_rate rad/s, max_phase_rate rad/s, max_delta_amp rad,
             max_delta_phase rad, max_amplitude_rad).
+        travel_rate_rad_s: with ``bend``, the rate limit of the travelling offsets (the
+            gait's ``max_travel_rate``).
+        bend: carry the curvature channel (below).
 
-    The stage function ``stage(x[45], u[18], t, h, w, p) -> (x_next[45], r_dyn[18], terms[6])``:
+    The stage function ``stage(x[45], u[18], t, h, w, p) -> (x_next[45], r_dyn[18], terms[6])``
+    (and ``residual(u, x, t, h, p) -> r_dyn``, the same residual on its own):
     x = (q, v, c), u = a, t = time of the stage's end knot (s), h the step (s), w the
     scoring weight (1/T_scored inside the scored window, else 0), p the parameters
     (`param_vector`). ``terms`` = (progress m/s contribution, slip, energy, torque margin,
     amplitude margin, clearance), each already O(1)-scaled per unit time.
+
+    The curvature channel (``bend``): c gains one entry, the bend gain g (x is then 46
+    long), and p the rule's bend u (``unit_bend``, u_i = -l c(sigma_i) at the state,
+    privileged) and the gait's travelling offsets at the state (``travel0``). Joint i's
+    travelling offset goes from travel0_i towards g u_i, clipped to the room beside the
+    wave, max(0, knee L - a_i(t) - |b_i|) (smooth), at the travelling rate limit (the
+    `_ramp` of the other channels): `CorrectedGait.step` with the target held over the
+    horizon, as the bend teacher's candidates. Holding it is the follow-the-leader delay
+    line over a horizon in which the body advances a fraction of a link (2.5 s at
+    2-3 cm/s is 5-8 cm of a 9 cm link): every joint keeps the bend of the place it is at.
+    Progress is then each link centre's displacement along the centreline's tangent at
+    the link (``tangents``, fixed per solve), averaged over the links: in a bend the body
+    behind the head still lies along the entry, where the head's tangent would score its
+    sideways motion as progress; in a straight it is the CoM's progress. Without ``bend``
+    the travelling offsets are not modelled (states of pipelines that do not steer have
+    none) and progress is the CoM's along the head's tangent.
     """
 
     def __init__(self, spec, basis: FieldBasis, *, n_walls_per_point: int, gait_limits: tuple[float, float],
                  gait_rates: tuple[float, float, float, float, float], pen_tol_m: float = 3e-3,
-                 scheme: str = "trapezoidal", nominal_stiffness_nm_per_rad: float | None = None) -> None:
+                 scheme: str = "trapezoidal", nominal_stiffness_nm_per_rad: float | None = None,
+                 bend: bool = False, travel_rate_rad_s: float | None = None) -> None:
         if scheme not in SCHEMES:
             raise ValueError(f"scheme={scheme!r} must be one of {SCHEMES}")
+        if bend and not (travel_rate_rad_s is not None and travel_rate_rad_s > 0):
+            raise ValueError("a model with the curvature channel needs travel_rate_rad_s > 0")
         self.scheme = scheme
         self.spec = spec
         self.basis = basis
+        self.bend = bool(bend)
+        self.travel_rate = float(travel_rate_rad_s) if bend else 0.0
         self.nq = 3 + spec.n_joints
         self.nj = spec.n_joints
-        self.nc = 3 * basis.n_coef
+        self.n_field = 3 * basis.n_coef
+        self.nc = self.n_field + (1 if self.bend else 0)
         self.nx = 2 * self.nq + self.nc
         self.K = n_walls_per_point
         self.floor_pts = cd.capsule_points(spec, per_link=2)
@@ -203,9 +256,12 @@ class SmoothModel:
         nj = self.nj
         self.layout = {}
         off = 0
-        for name, size in (("A", 1), ("omega", 1), ("phi", 1), ("theta0", 1), ("psi0", nj), ("amp0", nj),
-                           ("wrap", nj), ("b", nj), ("walls", self.P * self.K * 5), ("mu", 1), ("mu_wall", 1),
-                           ("eps", 1), ("smooth", 1), ("tangent", 2)):
+        names = [("A", 1), ("omega", 1), ("phi", 1), ("theta0", 1), ("psi0", nj), ("amp0", nj),
+                 ("wrap", nj), ("b", nj), ("walls", self.P * self.K * 5), ("mu", 1), ("mu_wall", 1),
+                 ("eps", 1), ("smooth", 1), ("tangent", 2)]
+        if self.bend:
+            names += [("unit_bend", nj), ("travel0", nj), ("tangents", 2 * len(self.centre_pts))]
+        for name, size in names:
             self.layout[name] = (off, size)
             off += size
         self.np = off
@@ -217,7 +273,7 @@ class SmoothModel:
         (`_compile_with_derivatives` also hashes the function's serialisation, so any change
         of the model's maths gives a new build.)"""
         txt = repr((cd.spec_hash(self.spec), self.basis, self.K, self.gait_limits, self.gait_rates, self.pen_tol_m,
-                    self.scheme))
+                    self.scheme) + ((self.bend, self.travel_rate) if self.bend else ()))
         return short_hash(txt, 16)
 
     def param_vector(self, **kw) -> np.ndarray:
@@ -248,7 +304,7 @@ class SmoothModel:
         nb = self.basis.n_coef
         Bj = ca.DM(self.basis.matrix(np.asarray(sp.joint_s)))  # (nj, nb)
         sc = self.basis.scale
-        C = ca.reshape(c, nb, 3)  # column ch = channel coefficients
+        C = ca.reshape(c[:self.n_field], nb, 3)  # column ch = channel coefficients
         da = sc[0] * ca.mtimes(Bj, C[:, 0])
         dp = sc[1] * ca.mtimes(Bj, C[:, 1])
         dk = sc[2] * ca.mtimes(Bj, C[:, 2])
@@ -261,7 +317,13 @@ class SmoothModel:
         idx = ca.DM(np.arange(nj, dtype=float))
         psi_tgt = idx * (phi + dp) + self._p(p, "wrap")
         psi = self._p(p, "psi0") + _ramp(psi_tgt - self._p(p, "psi0"), r_phase * t + 1e-6)
-        x = amp * ca.sin(self._p(p, "theta0") + w * t + psi) + self._p(p, "b")
+        b = self._p(p, "b")
+        x = amp * ca.sin(self._p(p, "theta0") + w * t + psi) + b
+        if self.bend:  # the travelling offsets (class docstring)
+            room = softplus(knee * L - amp - _sabs(b), 0.005)
+            tgt = _clip_s(c[self.n_field] * self._p(p, "unit_bend"), -room, room, 0.005)
+            tr0 = self._p(p, "travel0")
+            x = x + tr0 + _ramp(tgt - tr0, self.travel_rate * t + 1e-6)
         q_star = _sat(x, L, knee)
         k0, (klo, khi), (clo, chi), tz, alpha = self._imp
         k = _clip_s(k0 * ca.exp(alpha * dk), klo, khi, 0.2)
@@ -344,8 +406,13 @@ class SmoothModel:
         q1 = q + h * v1 if self.scheme == "implicit_euler" else q + h * v + 0.5 * h * h * u
         r, tau_j, raw, ds = self.dyn_residual(q1, v1, u, t, c, p)
         # cost terms
-        tan = self._p(p, "tangent")
-        prog = ca.dot(tan, self.com(q1) - self.com(q))  # m over this step
+        if self.bend:  # each link along the centreline's tangent where it lies (class docstring)
+            T = ca.reshape(self._p(p, "tangents"), 2, len(self.centre_pts)).T
+            P0, _ = cd.point_states(q, ca.SX.zeros(nq), self.centre_pts, sp)
+            P1, _ = cd.point_states(q1, ca.SX.zeros(nq), self.centre_pts, sp)
+            prog = ca.sum1(ca.sum2(T * (P1 - P0))) / len(self.centre_pts)
+        else:
+            prog = ca.dot(self._p(p, "tangent"), self.com(q1) - self.com(q))  # m over this step
         _, V = cd.point_states(q1, v1, self.centre_pts, sp)
         _, _, ths = cd.link_frames(q1, None, sp)
         slip = 0
@@ -366,6 +433,9 @@ class SmoothModel:
         clear = ca.sum1(softplus(-ds - self.pen_tol_m, 5e-4) ** 2) / (self.P * 1e-3 ** 2)
         terms = ca.vertcat(w * prog / _V_REF_M_S, w * h * slip, w * h * power, h * torque_m, h * amp_m, h * clear)
         x1 = ca.vertcat(q1, v1, c)
+        # the dynamics residual alone, in the root-finder's argument order (u first): the
+        # forward steps' Newton needs only ∂r/∂u, not the whole stage's Jacobian
+        self.residual = ca.Function("snake_residual", [u, x, t, h, p], [r], ["u", "x", "t", "h", "p"], ["r_dyn"])
         return ca.Function("snake_stage", [x, u, t, h, w, p], [x1, r, terms],
                            ["x", "u", "t", "h", "w", "p"], ["x_next", "r_dyn", "terms"])
 

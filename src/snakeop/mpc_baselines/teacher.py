@@ -47,8 +47,8 @@ from snakeop.core.bounds import CorrectionBounds
 from snakeop.dynamics.scene import Scene
 from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantState
 
-__all__ = ["TeacherConfig", "TeacherResult", "LabelCheck", "ShootingTeacher", "check_label", "roughness_matrix",
-           "bound_coefs", "BOUND_GRID", "CONST_TIE_M"]
+__all__ = ["TeacherConfig", "TeacherResult", "LabelCheck", "ShootingTeacher", "check_label", "check_bend_label",
+           "roughness_matrix", "bound_coefs", "BOUND_GRID", "CONST_TIE_M"]
 
 #: progress (m) within which a label ties the best constant amplitude in the check (the
 #: rollouts of one field from one state agree to well below this)
@@ -149,6 +149,10 @@ class LabelCheck:
     progress_best_const: float
     best_const_coef: float
     horizon_s: float
+    # a bend label's check (`check_bend_label`): the nominal wave with the rule's bend and
+    # with none; ``progress_nominal`` is the better of the two
+    progress_rule: float | None = None
+    progress_no_bend: float | None = None
 
     @property
     def margin_m(self) -> float:
@@ -167,6 +171,10 @@ class TeacherResult:
     teacher: str
     check: LabelCheck | None = None
     extra: dict = field(default_factory=dict)
+    # the curvature channel (a teacher that bends): the bend gain g on the rule's bend, and
+    # the label's travelling offsets g u_i (rad, (n_joints,)); None: the label does not bend
+    gain: float | None = None
+    offsets_rad: np.ndarray | None = None
 
     @property
     def converged(self) -> bool:
@@ -175,6 +183,8 @@ class TeacherResult:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["coefs"] = self.coefs.tolist()
+        if self.offsets_rad is not None:
+            d["offsets_rad"] = np.asarray(self.offsets_rad).tolist()
         return d
 
 
@@ -221,16 +231,49 @@ def check_label(ev: FieldEvaluator, state: PlantState, coefs: np.ndarray, cfg: T
     r = ev.evaluate(state, C, horizon_s=H)
     p = r["progress_m"]
     j = int(np.argmax(p[2:]))
-    m = cfg.accept_margin_m
-    if m == 0:  # the first landing's strict rule
-        accepted = bool(p[0] > p[1] and p[0] > p[2 + j])
-    elif not np.any(np.asarray(coefs)):  # "keep the nominal": confirmed if no constant ΔA beats it by m
-        accepted = bool(p[1] >= p[2 + j] - m)
-    else:  # a correction: beats the nominal by m, and no constant ΔA does better (the label may be one)
-        accepted = bool(p[0] > p[1] + m and p[0] >= p[2 + j] - CONST_TIE_M)
-    return LabelCheck(accepted=accepted, progress_label=float(p[0]),
-                      progress_nominal=float(p[1]), progress_best_const=float(p[2 + j]),
+    return LabelCheck(accepted=_accepted(p[0], p[1], p[2 + j], not np.any(np.asarray(coefs)), cfg.accept_margin_m),
+                      progress_label=float(p[0]), progress_nominal=float(p[1]), progress_best_const=float(p[2 + j]),
                       best_const_coef=float(grid[j]), horizon_s=H)
+
+
+def _accepted(label: float, nominal: float, best_const: float, keeps_nominal: bool, m: float) -> bool:
+    """The acceptance rule of a label's check (progress in m over the check horizon)."""
+    if m == 0:  # the first landing's strict rule
+        return bool(label > nominal and label > best_const)
+    if keeps_nominal:  # "keep the nominal": confirmed if no constant ΔA beats it by m
+        return bool(nominal >= best_const - m)
+    # a correction: beats the nominal by m, and no constant ΔA does better (the label may be one)
+    return bool(label > nominal + m and label >= best_const - CONST_TIE_M)
+
+
+def check_bend_label(ev: FieldEvaluator, state: PlantState, coefs: np.ndarray, offsets_rad: np.ndarray,
+                     unit_offsets_rad: np.ndarray, cfg: TeacherConfig) -> LabelCheck:
+    """`check_label` for a label that bends: the field with its travelling offsets ``offsets_rad``.
+
+    The nominal it must beat is the better of the nominal wave with the rule's bend
+    (``unit_offsets_rad``, what the steering controllers do) and with no bend; the
+    constant amplitudes carry the rule's bend. A label that is the rule itself (no field,
+    offsets equal to the rule's) "keeps the nominal". Held offsets go through the gait's
+    own clip and rate limit (`FieldEvaluator.controls`)."""
+    nb = ev.basis.n_coef
+    unit = np.asarray(unit_offsets_rad, dtype=float)
+    offs = np.asarray(offsets_rad, dtype=float)
+    grid = list(cfg.const_amp_grid)
+    C = np.zeros((3 + len(grid), 3, nb))
+    C[0] = coefs
+    for j, a in enumerate(grid):
+        C[3 + j, 0, 0] = a
+    T = np.tile(unit, (len(C), 1))
+    T[0], T[2] = offs, 0.0
+    H = cfg.check_factor * cfg.horizon_s
+    p = ev.evaluate(state, C, horizon_s=H, travel_offsets=T)["progress_m"]
+    j = int(np.argmax(p[3:]))
+    nominal = max(p[1], p[2])
+    keeps = not np.any(np.asarray(coefs)) and np.array_equal(offs, unit)
+    return LabelCheck(accepted=_accepted(p[0], nominal, p[3 + j], keeps, cfg.accept_margin_m),
+                      progress_label=float(p[0]), progress_nominal=float(nominal), progress_best_const=float(p[3 + j]),
+                      best_const_coef=float(grid[j]), horizon_s=H, progress_rule=float(p[1]),
+                      progress_no_bend=float(p[2]))
 
 
 class ShootingTeacher:
