@@ -99,3 +99,20 @@ def test_the_shooting_method_carries_the_curvature_channel(setup):
     assert res.check.progress_rule is not None
     with pytest.raises(ValueError, match="method"):
         OCPConfig(method="multiple_shooting")
+
+
+def test_where_the_fast_rollout_stalls_the_robust_one_takes_over(setup):
+    """A seeded field on which Newton from the previous root stalls at one step (found with
+    rng 1, third draw, as in the transcription test above): the fast graph leaves a residual,
+    the robust graph does not, and `_shoot_eval` returns the robust value with its gradient."""
+    _, state, shoot, _ = setup
+    rng = np.random.default_rng(1)
+    coefs = [rng.uniform(-0.5, 0.5, (3, shoot.basis.n_coef)) for _ in range(3)][2].ravel()
+    eps, smooth = shoot.ocp.anneal[-1]
+    P, _, _ = shoot.parameters(state, coefs.reshape(3, -1), eps=eps, smooth=smooth)
+    _, r_fast, _, _ = shoot._shoot_fast[0](coefs, P)
+    f_rob, r_rob, _, _ = shoot._shoot_fn(coefs, P)
+    assert float(r_fast) > 1e-3 and float(r_rob) < 1e-8
+    f, g, r = shoot._shoot_eval(coefs, P, grad=True)
+    assert float(f) == float(f_rob) and float(r) < 1e-8
+    np.testing.assert_array_equal(np.asarray(g), np.asarray(shoot._shoot_grad(coefs, P)[1]))

@@ -48,6 +48,19 @@ constants) + λ_r ∫(∂_s u)² (`roughness_matrix`) + actuator margin (torque 
 peak, amplitude beyond 80 % of the command limit) + a softened clearance penalty
 (points deeper than ``pen_tol_m`` into a wall) + a small ridge on c.
 
+The curvature channel (``OCPConfig(bend=True)``): c gains the bend gain g ∈ [0, gain_max]
+on the rule's bend u_i = −l c(σ_i) (``unit_offsets_rad``, privileged), the smooth model
+carries the gait's travelling offsets towards g u, and progress is every link's along the
+centreline's tangent where it lies (`SmoothModel`); the label's offsets are g u, checked
+by `check_bend_label`. `OCPTeacher.polish` is the MuJoCo stage after any solve: a line
+search from the nominal (with the rule's bend) to the proposal, checked again.
+
+Single shooting (``OCPConfig(method="single_shooting")``): the decision is c alone; the
+smooth model is rolled out by the same implicit steps (Newton on the dynamics residual)
+inside one CasADi graph, whose objective (the same terms) and gradient (automatic
+differentiation through the roots) L-BFGS-B minimises over the box of c per annealing
+stage (`_build_shooting`). Measured against the transcription in `benchmarks/ocp.py`.
+
 Every solve keeps the solver's status: "solved" only when the last annealing stage
 reports success; otherwise "failed: <IPOPT status>" (the coefficients are still returned
 with it, never silently replaced by zeros). Labels are then checked in MuJoCo by
@@ -278,39 +291,55 @@ class OCPTeacher:
         its gradient by automatic differentiation through the roots (implicit function theorem).
 
         The N implicit steps are unrolled into one CasADi graph, u_k = root of the dynamics
-        residual (Newton from u_{k-1}, and from zero where that stalls), x_{k+1} =
-        the stage's update; the objective is the
+        residual (Newton from u_{k-1}), x_{k+1} = the stage's update; the objective is the
         transcription's (same stage terms, roughness, regularisation), so a shooting optimum
         is a transcription optimum with its dynamics satisfied by construction. Also returned:
-        the largest residual left by any step (a step whose Newton did not converge makes the
-        value unreliable: ``max_residual``), the summed stage terms and the roughness."""
+        the largest residual left by any step (``max_residual``), the summed stage terms and
+        the roughness. Newton from the previous step's root occasionally stalls (measured on
+        random fields: 1 step in 18) where Newton from zero converges: a second, robust graph
+        runs both at every step and keeps the converged one, and `_shoot_eval` uses it only
+        where the fast graph left a residual (CasADi's short-circuit ``if_else``, which would
+        run the second Newton only where needed, did not return with the generated residual:
+        measured > 9 min for one evaluation)."""
         m, o, N = self.model, self.ocp, self.ocp.n_knots
         c = ca.MX.sym("c", m.nc)
         P = ca.MX.sym("P", m.np + 2 * m.nq)
-        p = P[:m.np]
-        x = ca.vertcat(P[m.np:], c)
-        u = ca.MX.zeros(m.nq)
-        tot = ca.MX.zeros(6)
-        rmax = ca.MX(0.0)
-        for k in range(N):
-            tk = float(self.t_end[k])
-            un = self._step_solve(u, x, tk, self.h, p)
-            # Newton from the previous step's root occasionally stalls (measured on random
-            # fields: 1 step in 18) where Newton from zero converges. Both run: CasADi's
-            # short-circuit if_else did not return with the generated residual (measured:
-            # > 9 min for one evaluation), and the plain one is 25 % dearer than none
-            stalled = ca.norm_inf(self._res_fn(un, x, tk, self.h, p)) > 1e-8
-            u = ca.if_else(stalled, self._step_solve(ca.MX.zeros(m.nq), x, tk, self.h, p), un)
-            x, r, terms = self.stage_fn(x, u, tk, self.h, float(self.w[k]), p)
-            tot = tot + terms
-            rmax = ca.fmax(rmax, ca.norm_inf(r))
         weights = ca.DM([-1.0, o.w_slip, o.w_energy, o.w_torque, o.w_amp, o.w_clear])
         rough, reg = self._coef_terms(c)
-        J = ca.dot(weights, tot) + self.config.lambda_rough * rough / _V_REF_M_S + reg
-        self._shoot_fn = ca.Function("shoot", [c, P], [J, rmax, tot, rough], ["c", "p"],
-                                     ["f", "max_residual", "terms", "rough"])
-        self._shoot_grad = ca.Function("shoot_grad", [c, P], [J, ca.gradient(J, c), rmax], ["c", "p"],
-                                       ["f", "grad_f", "max_residual"])
+        fns = {}
+        for robust in (False, True):
+            p = P[:m.np]
+            x = ca.vertcat(P[m.np:], c)
+            u = ca.MX.zeros(m.nq)
+            tot = ca.MX.zeros(6)
+            rmax = ca.MX(0.0)
+            for k in range(N):
+                tk = float(self.t_end[k])
+                un = self._step_solve(u, x, tk, self.h, p)
+                if robust:
+                    stalled = ca.norm_inf(self._res_fn(un, x, tk, self.h, p)) > 1e-8
+                    un = ca.if_else(stalled, self._step_solve(ca.MX.zeros(m.nq), x, tk, self.h, p), un)
+                u = un
+                x, r, terms = self.stage_fn(x, u, tk, self.h, float(self.w[k]), p)
+                tot = tot + terms
+                rmax = ca.fmax(rmax, ca.norm_inf(r))
+            J = ca.dot(weights, tot) + self.config.lambda_rough * rough / _V_REF_M_S + reg
+            tag = "_robust" if robust else ""
+            fns[robust] = (ca.Function("shoot" + tag, [c, P], [J, rmax, tot, rough], ["c", "p"],
+                                       ["f", "max_residual", "terms", "rough"]),
+                           ca.Function("shoot_grad" + tag, [c, P], [J, ca.gradient(J, c), rmax], ["c", "p"],
+                                       ["f", "grad_f", "max_residual"]))
+        self._shoot_fast = fns[False]
+        self._shoot_fn, self._shoot_grad = fns[True]
+
+    def _shoot_eval(self, c: np.ndarray, P: np.ndarray, *, grad: bool):
+        """The shooting objective (and gradient) at c: the fast graph, or the robust one where a
+        step of the fast graph did not converge (residual above 1e-8)."""
+        fast = self._shoot_fast[1 if grad else 0](c, P)
+        r = fast[2] if grad else fast[1]
+        if float(r) <= 1e-8:
+            return fast
+        return (self._shoot_grad if grad else self._shoot_fn)(c, P)
 
     def _solve_shooting(self, state: PlantState, c0: np.ndarray, g0: float | None, unit: np.ndarray | None,
                         stats_all: list) -> tuple[np.ndarray, str, int, int, float]:
@@ -329,7 +358,7 @@ class OCPTeacher:
             worst = [0.0]
 
             def fg(cc, Pv=Pv, worst=worst):
-                f, g, r = self._shoot_grad(cc, Pv)
+                f, g, r = self._shoot_eval(cc, Pv, grad=True)
                 worst[0] = max(worst[0], float(r))
                 f = float(f)
                 return (f, np.asarray(g).ravel()) if math.isfinite(f) else (1e6, np.zeros_like(cc))
@@ -339,7 +368,7 @@ class OCPTeacher:
                            options={"maxiter": o.max_iter, "gtol": o.tol if last else o.tol_smooth,
                                     "ftol": o.shoot_ftol})
             x = sol.x
-            f_end, r_end = self._shoot_fn(x, Pv)[:2]
+            f_end, r_end = self._shoot_eval(x, Pv, grad=False)[:2]
             ok = bool(sol.success) and float(r_end) < 1e-6
             stats_all.append({"stage": si, "status": str(sol.message), "iter": int(sol.nit), "success": ok,
                               "n_evals": int(sol.nfev), "max_residual": worst[0]})
@@ -610,7 +639,7 @@ class OCPTeacher:
                     continue
                 if o.method == "single_shooting":  # the objective itself, one rollout of the compiled graph
                     Pv, _, _ = self.parameters(state, cc, eps=e0, smooth=s0, unit_offsets_rad=unit)
-                    f, r = (float(v) for v in self._shoot_fn(self._cvec(cc, gg), Pv)[:2])
+                    f, r = (float(v) for v in self._shoot_eval(self._cvec(cc, gg), Pv, grad=False)[:2])
                     sims[i] = -f
                     if math.isfinite(f) and r < 1e-6 and (best is None or -f > best[0]):
                         best = (-f, (cc, gg), None)
@@ -693,7 +722,7 @@ class OCPTeacher:
         if z is not None:
             terms, rough = self._terms_fn(z, Pv)
         else:
-            _, _, terms, rough = self._shoot_fn(cvec, Pv)
+            _, _, terms, rough = self._shoot_eval(cvec, Pv, grad=False)
         terms = np.asarray(terms).ravel()
         res = TeacherResult(coefs=coefs, objective=obj, status=status, solve_time_s=0.0, n_evals=n_evals,
                             iterations=iters, speed_m_s=float(terms[0] * _V_REF_M_S), teacher=self.name,
