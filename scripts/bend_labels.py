@@ -23,9 +23,9 @@ import argparse
 import json
 import sys
 
+from snakeop.cli._common import traversal_arguments, traversal_scenes
 from snakeop.core.errors import SpecError
 from snakeop.experiments.bend_teacher import BendTeacherConfig, run_bend_teacher
-from snakeop.experiments.steer_dagger import SceneMix, steering_scenes
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -34,27 +34,17 @@ def _floats(text: str) -> tuple[float, ...]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--scenes", type=int, default=24)
-    ap.add_argument("--seed", type=int, default=20261215)
-    ap.add_argument("--every", type=float, default=6.0, help="seconds between solves")
-    ap.add_argument("--warmup", type=float, default=3.0, help="seconds before the first solve")
-    ap.add_argument("--time-limit", type=float, default=45.0)
+    traversal_arguments(ap, scenes=24)
     ap.add_argument("--gains", type=_floats, default=BendTeacherConfig.gains, help="comma-separated bend gains")
     ap.add_argument("--grid-impedance", type=_floats, default=BendTeacherConfig.grid_impedance,
                     help="comma-separated Δk fractions of the bound")
-    ap.add_argument("--elbow", type=float, default=0.35, help="share of elbows in the scene mix")
-    ap.add_argument("--driver", default=None, help="a steering checkpoint that drives (default: the rule)")
     ap.add_argument("--record", action="store_true", help="record the driver's field windows and the label fields")
-    ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     try:
         if args.record and args.driver is None:
             raise SpecError("--record needs --driver (the checkpoint whose field windows are recorded)")
         cfg = BendTeacherConfig(gains=args.gains, grid_impedance=args.grid_impedance)
-        mix = SceneMix(clearance=(1.4, 1.8), elbow=args.elbow, arc=0.25, s_bend=0.15)
-        scenes = steering_scenes(args.scenes, args.seed, mix)
-        summary = run_bend_teacher(args.out, scenes, config=cfg, every_s=args.every, warmup_s=args.warmup,
+        summary = run_bend_teacher(args.out, traversal_scenes(args), config=cfg, every_s=args.every, warmup_s=args.warmup,
                                    time_limit_s=args.time_limit, workers=args.workers, driver=args.driver,
                                    record=args.driver if args.record else None)
     except (SpecError, ValueError) as exc:

@@ -23,39 +23,28 @@ import argparse
 import json
 import sys
 
+from snakeop.cli._common import traversal_arguments, traversal_scenes
 from snakeop.core.errors import SpecError
 from snakeop.experiments.bend_teacher import BendTeacherConfig
 from snakeop.experiments.ocp_bend import run_ocp_bend
-from snakeop.experiments.steer_dagger import SceneMix, steering_scenes
 from snakeop.mpc_baselines.ocp import OCPConfig
 from snakeop.mpc_baselines.smooth_model import METHODS
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--scenes", type=int, default=16)
-    ap.add_argument("--seed", type=int, default=20261215)
-    ap.add_argument("--every", type=float, default=6.0, help="seconds between captures")
-    ap.add_argument("--warmup", type=float, default=3.0, help="seconds before the first capture")
-    ap.add_argument("--time-limit", type=float, default=45.0)
+    traversal_arguments(ap, scenes=16)
     ap.add_argument("--gain-max", type=float, default=OCPConfig.gain_max, help="upper bound of the OCP's bend gain")
     ap.add_argument("--method", default=OCPConfig.method, choices=METHODS, help="the OCP's method")
     ap.add_argument("--one-stage", action="store_true",
                     help="only the sharp annealing stage (contact smoothing) of the OCP")
-    ap.add_argument("--elbow", type=float, default=0.35, help="share of elbows in the scene mix")
-    ap.add_argument("--driver", default=None, help="a steering checkpoint that drives (default: the rule)")
-    ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     try:
-        if args.scenes < 1 or args.workers < 1:
-            raise SpecError("--scenes and --workers must be at least 1")
-        mix = SceneMix(clearance=(1.4, 1.8), elbow=args.elbow, arc=0.25, s_bend=0.15)
-        scenes = steering_scenes(args.scenes, args.seed, mix)
-        summary = run_ocp_bend(args.out, scenes, ocp=OCPConfig(bend=True, gain_max=args.gain_max, method=args.method,
-                                             anneal=OCPConfig.anneal[-1:] if args.one_stage else OCPConfig.anneal),
-                               bend=BendTeacherConfig(), every_s=args.every, warmup_s=args.warmup,
-                               time_limit_s=args.time_limit, workers=args.workers, driver=args.driver)
+        ocp = OCPConfig(bend=True, gain_max=args.gain_max, method=args.method,
+                        anneal=OCPConfig.anneal[-1:] if args.one_stage else OCPConfig.anneal)
+        summary = run_ocp_bend(args.out, traversal_scenes(args), ocp=ocp, bend=BendTeacherConfig(),
+                               every_s=args.every, warmup_s=args.warmup, time_limit_s=args.time_limit,
+                               workers=args.workers, driver=args.driver)
     except (SpecError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -203,6 +203,11 @@ def test_the_channel_and_its_bend_must_match(elbow):
     for bad in (dict(gain_max=0.0), dict(gain_max=4.0), dict(w_gain=-1.0), dict(bend=1)):
         with pytest.raises(ValueError):
             OCPConfig(**bad)
+    # the channel's OCP freezes the travelling rate limit too: a gait with another is refused
+    other = copy.deepcopy(state)
+    other.gait.max_travel_rate *= 2.0
+    with pytest.raises(ValueError, match="rate limits/saturation different"):
+        teacher.solve(other, unit_offsets_rad=unit, check=False)
 
 
 def test_the_stage_summary_counts_acceptance_by_the_same_check():

@@ -83,6 +83,7 @@ def test_a_shooting_solve_improves_the_objective_and_reports_its_status(setup):
     assert [s["stage"] for s in stages][-len(shoot.ocp.anneal):] == list(range(len(shoot.ocp.anneal)))
     assert res.converged == stages[-1]["success"]
     assert res.iterations == sum(s["iter"] for s in stages)
+    assert 1 <= res.iterations <= SHOOT["max_iter"] * len(SHOOT["anneal"])  # L-BFGS-B honours max_iter
     # one iteration per stage cannot converge, and says so
     starved = OCPTeacher(scene, config=TC, ocp=OCPConfig(**{**SHOOT, "max_iter": 1}))
     r1 = starved.solve(state, warm=zero, check=False)

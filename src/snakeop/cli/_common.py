@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["UserError", "scene_arguments", "scene_from", "backend_arguments", "csv", "floats",
-           "progress_kind", "meter", "progress", "writable_dir", "writable_file", "load_gait_arg"]
+           "progress_kind", "meter", "progress", "writable_dir", "writable_file", "load_gait_arg",
+           "traversal_arguments", "traversal_scenes"]
 
 
 class UserError(ValueError):
@@ -140,3 +141,28 @@ def writable_file(path: str | Path, flag: str) -> Path:
     if path.exists() and not os.access(path, os.W_OK):
         raise UserError(f"{flag} {path} is not writable")
     return path
+
+
+def traversal_arguments(p: argparse.ArgumentParser, *, scenes: int) -> None:
+    """The flags of a script that labels steering traversals: where, which scenes, how often, who drives."""
+    p.add_argument("--out", required=True)
+    p.add_argument("--scenes", type=int, default=scenes)
+    p.add_argument("--seed", type=int, default=20261215)
+    p.add_argument("--every", type=float, default=6.0, help="seconds between solves")
+    p.add_argument("--warmup", type=float, default=3.0, help="seconds before the first solve")
+    p.add_argument("--time-limit", type=float, default=45.0)
+    p.add_argument("--elbow", type=float, default=0.35, help="share of elbows in the scene mix")
+    p.add_argument("--driver", default=None, help="a steering checkpoint that drives (default: the rule)")
+    p.add_argument("--workers", type=int, default=2)
+
+
+def traversal_scenes(args: argparse.Namespace) -> list:
+    """The scenes `traversal_arguments` name: `steering_scenes` with ``--elbow`` elbows, 25 % arcs,
+    15 % S-bends, κ 1.4-1.8 (`UserError` for fewer than one scene or worker)."""
+    # imported here: the steering module pulls in torch, which the other commands need not load
+    from snakeop.experiments.steer_dagger import SceneMix, steering_scenes  # noqa: PLC0415
+
+    if args.scenes < 1 or args.workers < 1:
+        raise UserError("--scenes and --workers must be at least 1")
+    return steering_scenes(args.scenes, args.seed, SceneMix(clearance=(1.4, 1.8), elbow=args.elbow, arc=0.25,
+                                                            s_bend=0.15))

@@ -62,7 +62,7 @@ from snakeop.operator.model import OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, joint_body_s
 from snakeop.operator.train import OperatorDataset, TrainConfig, merge_training_sets, train_operator, train_recurrent
 
-__all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "Traversal", "label_traversal", "label_fields", "run_bend_teacher",
+__all__ = ["BendTeacherConfig", "BendLabel", "BendTeacher", "Traversal", "label_traversal", "run_per_scene", "label_fields", "run_bend_teacher",
            "bend_training_set", "train_on_bend_labels"]
 
 
@@ -226,7 +226,6 @@ class Traversal:
     """
 
     def __init__(self, params: SceneParams | PassageParams, *, driver: str | Path | None = None) -> None:
-        self.params = params
         self.scene = scene = build_scene(params)
         self.rig = rig = Rig(scene, seed=params.seed)
         self.rule = rule = CentrelineSteering(SteerExpertConfig(gain=1.0))  # g = 1: its offsets are the unit bend
@@ -339,6 +338,21 @@ def _scene_task(task: dict[str, Any]) -> dict[str, Any]:
     return res
 
 
+def run_per_scene(out: Path, scenes: Sequence[Any], fn: Any, common: dict[str, Any], *, workers: int,
+                  progress: Any = None) -> list[dict[str, Any]]:
+    """Run ``fn`` on ``{"out": <scene file>, "scene": params, **common}`` for every scene whose
+    JSON (``scene_{i:05d}.json`` in ``out``) does not exist yet, on a local pool (``fn``
+    writes it), then read every scene's JSON back in order: a killed run resumes."""
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / f"scene_{i:05d}.json" for i in range(len(scenes))]
+    tasks = [{"out": str(f), "scene": p, **common} for f, p in zip(files, scenes) if not f.exists()]
+    if tasks:
+        with make_backend("local", workers=workers) as backend:
+            for _ in backend.map_unordered(fn, tasks, progress=progress):
+                pass
+    return [json.loads(f.read_text()) for f in files]
+
+
 def run_bend_teacher(out: str | Path, scenes: Sequence[SceneParams | PassageParams], *,
                      config: BendTeacherConfig = BendTeacherConfig(), every_s: float = 4.0, warmup_s: float = 3.0,
                      time_limit_s: float = 45.0, workers: int = 2, progress: Any = None,
@@ -348,18 +362,11 @@ def run_bend_teacher(out: str | Path, scenes: Sequence[SceneParams | PassagePara
     the optimiser's gain equals the rule's, its mean gain in bends, the accepted share, and
     the check continuation's mean progress of the label, the rule and no bend (``summary.json``)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    drv = None if driver is None else str(driver)
     rec = None if record is None else str(record)
-    tasks = [{"out": str(out / f"scene_{i:05d}.json"), "scene": p, "config": config.to_dict(),
-              "every_s": float(every_s), "warmup_s": float(warmup_s), "time_limit_s": float(time_limit_s),
-              "driver": drv, "record": rec}
-             for i, p in enumerate(scenes) if not (out / f"scene_{i:05d}.json").exists()]
-    if tasks:
-        with make_backend("local", workers=workers) as backend:
-            for _ in backend.map_unordered(_scene_task, tasks, progress=progress):
-                pass
-    results = [json.loads((out / f"scene_{i:05d}.json").read_text()) for i in range(len(scenes))]
+    results = run_per_scene(out, scenes, _scene_task,
+                            {"config": config.to_dict(), "every_s": float(every_s), "warmup_s": float(warmup_s),
+                             "time_limit_s": float(time_limit_s), "driver": None if driver is None else str(driver),
+                             "record": rec}, workers=workers, progress=progress)
     summary = summarise(results)
     summary.update(config=config.to_dict(), every_s=every_s, warmup_s=warmup_s, time_limit_s=time_limit_s,
                    n_scenes=len(scenes),

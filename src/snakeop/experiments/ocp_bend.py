@@ -24,7 +24,6 @@ the OCP's gain agrees with the grid's (both above the rule's, both at or below).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
@@ -36,8 +35,7 @@ from snakeop.core.errors import check_positive
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
 from snakeop.dynamics.passage import PassageParams
 from snakeop.dynamics.scene import SceneParams
-from snakeop.experiments.bend_teacher import BendTeacher, BendTeacherConfig, Traversal
-from snakeop.experiments.parallel import make_backend
+from snakeop.experiments.bend_teacher import BendTeacher, BendTeacherConfig, Traversal, run_per_scene
 from snakeop.experiments.steer_dagger import scene_kind
 from snakeop.mpc_baselines.ocp import OCPConfig, OCPTeacher
 from snakeop.mpc_baselines.teacher import TeacherConfig, TeacherResult
@@ -110,27 +108,20 @@ def run_ocp_bend(out: str | Path, scenes: Sequence[SceneParams | PassageParams],
     """`compare_traversal` over ``scenes`` (one JSON per scene in ``out``, resumable: a scene
     whose JSON exists is not re-run) and `summarise_stages` of all of them (``summary.json``,
     with the settings, the code and package versions)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     if not ocp.bend:
         raise ValueError("run_ocp_bend needs an OCP with the curvature channel (OCPConfig(bend=True))")
     drv = None if driver is None else str(driver)
-    tasks = [{"out": str(out / f"scene_{i:05d}.json"), "scene": p, "ocp": dataclasses.asdict(ocp),
-              "bend": bend.to_dict(), "every_s": float(every_s), "warmup_s": float(warmup_s),
-              "time_limit_s": float(time_limit_s), "driver": drv}
-             for i, p in enumerate(scenes) if not (out / f"scene_{i:05d}.json").exists()]
-    if tasks:
-        with make_backend("local", workers=workers) as backend:
-            for _ in backend.map_unordered(_task, tasks, progress=progress):
-                pass
-    results = [json.loads((out / f"scene_{i:05d}.json").read_text()) for i in range(len(scenes))]
+    results = run_per_scene(Path(out), scenes, _task,
+                            {"ocp": dataclasses.asdict(ocp), "bend": bend.to_dict(), "every_s": float(every_s),
+                             "warmup_s": float(warmup_s), "time_limit_s": float(time_limit_s), "driver": drv},
+                            workers=workers, progress=progress)
     summary = summarise_stages(results)
     summary["fixtures"] = {k: summarise_stages([r for r in results if r["fixture"] == k])["stages"]
                            for k in sorted({r["fixture"] for r in results})}
     summary.update(n_scenes=len(results), ocp=dataclasses.asdict(ocp),
                    bend=bend.to_dict(), every_s=every_s, warmup_s=warmup_s, time_limit_s=time_limit_s,
                    driver=drv and Path(drv).name, code_version=code_version(), packages=package_versions())
-    write_json_atomic(out / "summary.json", summary)
+    write_json_atomic(Path(out) / "summary.json", summary)
     return summary
 
 

@@ -101,6 +101,11 @@ from snakeop.serpenoid import CorrectedGait, SerpenoidParams
 
 __all__ = ["OCPConfig", "OCPTeacher", "SmoothModel", "sample_plant_state", "state_from_plant"]
 
+#: A forward step's root counts as found below this dynamics residual (max |r|) ...
+_STEP_CONVERGED = 1e-8
+#: ... and a rolled-out trajectory (or a shooting solution) as usable below this one.
+_TRAJECTORY_OK = 1e-6
+
 
 # ---------------------------------------------------------------------------------
 # plant state helpers
@@ -295,8 +300,9 @@ class OCPTeacher:
         transcription's (same stage terms, roughness, regularisation), so a shooting optimum
         is a transcription optimum with its dynamics satisfied by construction. Also returned:
         the largest residual left by any step (``max_residual``), the summed stage terms and
-        the roughness. Newton from the previous step's root occasionally stalls (measured on
-        random fields: 1 step in 18) where Newton from zero converges: a second, robust graph
+        the roughness. Newton from the previous step's root occasionally stalls where Newton
+        from zero converges (seen on 1 of 18 steps of three seeded random fields; the
+        seeded case is in ``tests/test_ocp_single_shooting.py``): a second, robust graph
         runs both at every step and keeps the converged one, and `_shoot_eval` uses it only
         where the fast graph left a residual (CasADi's short-circuit ``if_else``, which would
         run the second Newton only where needed, did not return with the generated residual:
@@ -317,7 +323,7 @@ class OCPTeacher:
                 tk = float(self.t_end[k])
                 un = self._step_solve(u, x, tk, self.h, p)
                 if robust:
-                    stalled = ca.norm_inf(self._res_fn(un, x, tk, self.h, p)) > 1e-8
+                    stalled = ca.norm_inf(self._res_fn(un, x, tk, self.h, p)) > _STEP_CONVERGED
                     un = ca.if_else(stalled, self._step_solve(ca.MX.zeros(m.nq), x, tk, self.h, p), un)
                 u = un
                 x, r, terms = self.stage_fn(x, u, tk, self.h, float(self.w[k]), p)
@@ -334,10 +340,10 @@ class OCPTeacher:
 
     def _shoot_eval(self, c: np.ndarray, P: np.ndarray, *, grad: bool):
         """The shooting objective (and gradient) at c: the fast graph, or the robust one where a
-        step of the fast graph did not converge (residual above 1e-8)."""
+        step of the fast graph did not converge (residual above `_STEP_CONVERGED`)."""
         fast = self._shoot_fast[1 if grad else 0](c, P)
         r = fast[2] if grad else fast[1]
-        if float(r) <= 1e-8:
+        if float(r) <= _STEP_CONVERGED:
             return fast
         return (self._shoot_grad if grad else self._shoot_fn)(c, P)
 
@@ -347,7 +353,7 @@ class OCPTeacher:
 
         Returns the decision c (field coefficients, then the gain), the status ("solved" when
         the last stage converged, by the projected-gradient test ``tol`` or a relative
-        decrease below ``shoot_ftol``, with every step's residual below 1e-6), iterations,
+        decrease below ``shoot_ftol``, with every step's residual below `_TRAJECTORY_OK`), iterations,
         objective evaluations and the objective."""
         o = self.ocp
         x = self._cvec(c0, g0)
@@ -369,7 +375,7 @@ class OCPTeacher:
                                     "ftol": o.shoot_ftol})
             x = sol.x
             f_end, r_end = self._shoot_eval(x, Pv, grad=False)[:2]
-            ok = bool(sol.success) and float(r_end) < 1e-6
+            ok = bool(sol.success) and float(r_end) < _TRAJECTORY_OK
             stats_all.append({"stage": si, "status": str(sol.message), "iter": int(sol.nit), "success": ok,
                               "n_evals": int(sol.nfev), "max_residual": worst[0]})
             iters += int(sol.nit)
@@ -451,9 +457,10 @@ class OCPTeacher:
         rule's bend, needed, and only allowed, with the curvature channel)."""
         g = state.gait
         unit = self._unit(unit_offsets_rad)
-        if self._gait_signature(g, self.ocp.bend) != self._gait_sig:
+        sig = self._gait_signature(g, self.ocp.bend)
+        if sig != self._gait_sig:
             raise ValueError("the state's gait has rate limits/saturation different from the OCP's gait template "
-                             f"({self._gait_signature(g)} vs {self._gait_sig})")
+                             f"({sig} vs {self._gait_sig})")
         q0, v0 = state_from_plant(self.mj_model, state)
         if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(v0))):
             raise ValueError("the plant state is not finite")
@@ -534,7 +541,7 @@ class OCPTeacher:
         for k in range(n):
             tk = (k + 1) * self.h
             xn, u, r = self._robust_step(x, u, tk, self.h, p)
-            if r > 1e-6:  # no root at this step from here: integrate it in 4 sub-steps (guess only)
+            if r > _TRAJECTORY_OK:  # no root at this step from here: integrate it in 4 sub-steps (guess only)
                 n_fallback += 1
                 xs_, us_ = x, u
                 for j in range(4):
@@ -559,7 +566,7 @@ class OCPTeacher:
             o, _ = m.layout["tangent"]
             prog = float(p[o:o + 2] @ (com[-1] - com[i0]))
         speed = prog / max(t[-1] - t[i0], 1e-9)
-        ok = bool(np.isfinite(speed) and res_max < 1e-6 and np.all(np.isfinite(X)))
+        ok = bool(np.isfinite(speed) and res_max < _TRAJECTORY_OK and np.all(np.isfinite(X)))
         return {"X": X, "U": U, "t": t, "residual": res_max, "p": Pv, "com": com, "com_speed": speed, "ok": ok,
                 "n_fallback": n_fallback}
 
@@ -575,7 +582,7 @@ class OCPTeacher:
                 else np.inf
             if best is None or r < best[1]:
                 best = (uu, r)
-            if r < 1e-8:
+            if r < _STEP_CONVERGED:
                 break
         uu, r = best if best is not None else (u, np.inf)
         xn, _, _ = self.stage_fn(x, uu, t, h, 0.0, p)
@@ -641,7 +648,7 @@ class OCPTeacher:
                     Pv, _, _ = self.parameters(state, cc, eps=e0, smooth=s0, unit_offsets_rad=unit)
                     f, r = (float(v) for v in self._shoot_eval(self._cvec(cc, gg), Pv, grad=False)[:2])
                     sims[i] = -f
-                    if math.isfinite(f) and r < 1e-6 and (best is None or -f > best[0]):
+                    if math.isfinite(f) and r < _TRAJECTORY_OK and (best is None or -f > best[0]):
                         best = (-f, (cc, gg), None)
                     continue
                 sim = self.simulate(state, cc, eps=e0, smooth=s0, gain=gg, unit_offsets_rad=unit)

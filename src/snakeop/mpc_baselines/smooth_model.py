@@ -212,8 +212,9 @@ class SmoothModel:
     wave, max(0, knee L - a_i(t) - |b_i|) (smooth), at the travelling rate limit (the
     `_ramp` of the other channels): `CorrectedGait.step` with the target held over the
     horizon, as the bend teacher's candidates. Holding it is the follow-the-leader delay
-    line over a horizon in which the body advances a fraction of a link (2.5 s at
-    2-3 cm/s is 5-8 cm of a 9 cm link): every joint keeps the bend of the place it is at.
+    line over a horizon in which the body advances less than a link in a bend (there the
+    rule's bend makes 12.4 cm per 6 s on average, `docs/analysis/ocp_bend.json`: 5 cm
+    over the 2.5 s horizon, of an 8 cm link): every joint keeps the bend of the place it is at.
     Progress is then each link centre's displacement along the centreline's tangent at
     the link (``tangents``, fixed per solve), averaged over the links: in a bend the body
     behind the head still lies along the entry, where the head's tangent would score its
