@@ -66,11 +66,12 @@ def test_bad_checkpoints_are_clear_errors(ckpts, tmp_path):
 
 SHIPPED_OPERATORS = ("gano_w48", "gano_w24", "gano_w64", "gano_w48_rwr", "gano_w48_no_pressure",
                      "gano_w48_no_current", "gano_w48_no_inertial", "gano_w48_angles_only", "gano_w48_median",
-                     "gano_w48_boundary", "gano_w48_boundary2")
-_NOT_ABLATIONS = ("gano_w48_rwr", "gano_w48_median", "gano_w48_boundary", "gano_w48_boundary2")
+                     "gano_w48_boundary", "gano_w48_boundary2", "gano_w48_regimes")
+_NOT_ABLATIONS = ("gano_w48_rwr", "gano_w48_median", "gano_w48_boundary", "gano_w48_boundary2", "gano_w48_regimes")
 
 
-@pytest.mark.parametrize("name", [*SHIPPED_OPERATORS, "recurrent", "recurrent_boundary", "recurrent_boundary2"])
+@pytest.mark.parametrize("name", [*SHIPPED_OPERATORS, "recurrent", "recurrent_boundary", "recurrent_boundary2",
+                                  "recurrent_regimes"])
 def test_shipped_checkpoints_record_their_data_and_see_a_gait_cycle(name):
     import json
 
@@ -90,6 +91,11 @@ def test_shipped_checkpoints_record_their_data_and_see_a_gait_cycle(name):
     assert data.get("fit_loss", "mse") == ("l1" if name == "gano_w48_median" else "mse")
     if "boundary" in name:  # one or two further DAgger rounds at the regime boundary
         assert len(data["datasets"]) == (5 if name.endswith("2") else 4) and data["n_labels"] > 2300
+    # the regime head: gano_boundary2's five rounds, two candidates, for both networks
+    regime_head = name in ("gano_w48_regimes", "recurrent_regimes")
+    assert data.get("regimes", 1) == ck.config.regimes == (2 if regime_head else 1)
+    if regime_head:
+        assert len(data["datasets"]) == 5 and data["n_labels"] == 2705
     period_ticks = SPEC.control_hz * 2 * np.pi / shipped_nominal().omega_rad_s
     assert ck.config.window >= period_ticks  # the input spans a gait cycle
     if ck.kind == "operator":

@@ -7,7 +7,16 @@ from _replay import replay_check
 import snakeop.experiments.targets as targets_mod
 from snakeop.dynamics.scene import build_scene
 from snakeop.core.spec import SnakeSpec, SpecError
-from snakeop.experiments.targets import TargetsConfig, generate_targets, sample_episode_scene
+import math
+
+from snakeop.dynamics.passage import Arc
+from snakeop.dynamics.rig import Rig
+from snakeop.experiments.campaign import HELDOUT_FIXTURES
+from snakeop.experiments.scenarios import fixture_passage
+from snakeop.experiments.targets import (
+    CENTRELINE, TargetsConfig, centreline_passage, episode_context, generate_targets, sample_episode_scene,
+    scale_config, sensor_condition, sensor_disturbances,
+)
 from snakeop.mpc_baselines.field_basis import FieldBasis
 from snakeop.mpc_baselines.teacher import TeacherConfig
 from snakeop.operator.dataset import DatasetReader
@@ -80,3 +89,94 @@ def test_bad_config():
         TargetsConfig(clearance_range=(0.9, 1.2))
     with pytest.raises(SpecError, match="teacher"):
         TargetsConfig(teacher="oracle")
+
+
+def _heldout_arcs_deg():
+    """Every arc turn of the held-out passages, read from their shipped files."""
+    out = []
+    for name in HELDOUT_FIXTURES:
+        out += [abs(math.degrees(p.angle_rad)) for p in fixture_passage(name, 1.5).pieces if isinstance(p, Arc)]
+    return out
+
+
+def test_centreline_passages_vary_the_width_and_stay_off_the_heldout_set():
+    rng = np.random.default_rng(7)
+    lo, hi = 1.05, 1.8
+    held = _heldout_arcs_deg()
+    assert min(held) == pytest.approx(60.0)  # the held-out passages turn 60°, 135° and an S-bend
+    walls, n_arcs, spreads = set(), 0, []
+    for i in range(400):
+        p = centreline_passage(rng, (lo, hi), friction=0.45, seed=i)
+        kap = [k for _, k in p.profile]
+        assert len(kap) == 3 and all(lo <= k <= hi for k in kap)
+        spreads.append(max(kap) - min(kap))
+        # never the held-out narrowing's family: continuous walls narrowing by >= 0.3
+        assert not (p.wall == "continuous" and kap[0] >= kap[1] >= kap[2] and kap[0] - kap[2] >= 0.3)
+        arcs = [abs(math.degrees(x.angle_rad)) for x in p.pieces if isinstance(x, Arc)]
+        assert all(10.0 <= a <= 30.0 for a in arcs) and max(arcs, default=0.0) < min(held) - 25.0
+        n_arcs += bool(arcs)
+        walls.add(p.wall)
+        assert p.length_m >= 1.4 - 1e-3 and p.fixture == CENTRELINE  # pieces rounded to 0.1 mm
+    assert walls == {"continuous", "blocks", "tray"}
+    assert 150 < n_arcs < 250  # half of them carry one gentle arc
+    assert np.median(spreads) > 0.2  # the width changes under the body
+    # the held-out narrowing is of the family that is drawn again
+    narrowing = fixture_passage("passage:narrowing")
+    k = [v for _, v in narrowing.profile]
+    assert k[0] - k[-1] >= 0.3 and narrowing.wall == "continuous"
+
+
+def test_scale_preset_draws_every_fixture_kind_and_builds_them():
+    spec = SnakeSpec()
+    cfg = scale_config(n_episodes=1000, seed=3)
+    kinds = {}
+    for ep in range(60):
+        params, phase0 = sample_episode_scene(cfg, ep, spec)
+        kinds.setdefault(params.fixture, params)
+    assert set(kinds) == {"straight", "elbow", "rubble", "tray", CENTRELINE}
+    p = kinds[CENTRELINE]
+    scene = build_scene(p, spec)
+    ctx = episode_context(p, scene, 0.0)
+    # a passage's context: its narrowest κ and tightest arc, as the scene itself reports them
+    assert ctx["ctx_fixture"] == CENTRELINE.encode()
+    assert ctx["ctx_clearance"] == pytest.approx(scene.width_m / spec.diameter_m)
+    assert ctx["ctx_clearance"] == min(k for _, k in p.profile)
+    assert (math.isnan(ctx["ctx_bend_radius_m"]) if not any(isinstance(x, Arc) for x in p.pieces)
+            else ctx["ctx_bend_radius_m"] == min(x.radius_m for x in p.pieces if isinstance(x, Arc)))
+
+
+def test_scene_draws_of_older_configs_are_unchanged():
+    # a config without the new kinds draws what it drew before they existed (the round-3
+    # datasets resume against it): episode 0 of seed 20261215, the first labels-at-scale
+    # run, pinned from the code before this change (its first 30 episodes were compared)
+    spec = SnakeSpec()
+    cfg = scale_config(n_episodes=300, seed=20261215, fixtures=("straight", "elbow", "rubble", "tray"), noisy_prob=0.0)
+    assert "noisy_prob" not in cfg.manifest_config()
+    p, phase0 = sample_episode_scene(cfg, 0, spec)
+    assert (p.fixture, p.clearance, p.friction, p.bend_radius_m, p.payload_link, p.seed) == \
+        ("elbow", 1.1282, 0.32, 0.7, 10, 1986201760)
+    assert p.payload_kg == pytest.approx(0.21561495176327106, abs=1e-15)
+    assert phase0 == pytest.approx(4.963760848168459, abs=1e-15)
+    assert sensor_condition(cfg, 0) == "nominal"
+
+
+def test_sensor_condition_share_and_its_disturbances():
+    cfg = scale_config(n_episodes=4000, seed=11)
+    noisy = np.array([sensor_condition(cfg, ep) == "noisy" for ep in range(4000)])
+    assert abs(noisy.mean() - 0.25) < 4 * math.sqrt(0.25 * 0.75 / 4000)
+    assert sensor_condition(cfg, 17) == sensor_condition(cfg, 17)
+    assert "noisy_prob" in cfg.manifest_config()
+    # the noisy rig drops 10 % of the pressure samples (NaN) and the nominal one none
+    scene = build_scene(sample_episode_scene(TargetsConfig(fixtures=("straight",)), 0, SnakeSpec())[0])
+    lost = {}
+    for cond in ("nominal", "noisy"):
+        rig = Rig(scene, seed=5, disturbances=sensor_disturbances(cond))
+        rig.reset(seed=5)
+        p = np.array([rig.observe().pressure for _ in range(400)])
+        lost[cond] = float(np.mean(np.isnan(p)))
+    assert lost["nominal"] == 0.0
+    assert abs(lost["noisy"] - 0.1) < 0.02
+    with pytest.raises(SpecError, match="noisy_prob"):
+        TargetsConfig(noisy_prob=1.5)
+    with pytest.raises(SpecError, match="fixtures"):
+        TargetsConfig(fixtures=("straight", "maze"))

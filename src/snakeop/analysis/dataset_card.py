@@ -15,6 +15,9 @@ gives, per dataset (a DAgger round) and in total:
 * the check margin (label progress − the better baseline) of the accepted corrections;
 * the teacher's cost per label (solve wall time, which includes its MuJoCo check);
 * counts of labels and accepted labels per fixture × clearance band × friction;
+* per fixture kind and per sensor condition (the chunk's ``sensor_condition``; "not
+  recorded" for datasets written before it was): scenes, labels, accepted labels, and the
+  accepted corrections that beat both baselines by the acceptance margin;
 * the constant part of the accepted corrections (ΔA and Δφ at mid-body), as histograms.
 
 Clearance bands are those the training split holds out by (`GEOMETRY_BANDS`).
@@ -57,9 +60,13 @@ def _one(path: str | Path) -> dict[str, Any]:
     missing = [k for k in _KEYS if rd.schema.get(k) is None]
     if missing:
         raise SpecError(f"{path}: not a target-field dataset with DAgger fields (missing {missing})")
-    a = rd.arrays(_KEYS, accepted_only=False)
+    parts = [(info, arr) for info, arr in rd.iter_chunks(_KEYS, accepted_only=False)]
+    a = {k: np.concatenate([arr[k] for _, arr in parts]) if parts else np.zeros(0) for k in _KEYS}
+    sensor = np.concatenate([np.full(len(arr["accepted"]), str(info.meta.get("sensor_condition", "not recorded")))
+                             for info, arr in parts]) if parts else np.zeros(0, str)
     fresh = ~np.asarray(a["executing_label"], bool)
     lab = {k: np.asarray(v)[fresh] for k, v in a.items()}
+    lab["sensor_condition"] = sensor[fresh]
     acc = np.asarray(lab["accepted"], bool)
     u = np.asarray(lab["target_u"], float)  # (n, 3, S)
     zero = ~np.any(u != 0.0, axis=(1, 2))
@@ -76,6 +83,17 @@ def _one(path: str | Path) -> dict[str, Any]:
         rows[key] += 1
         rows_acc[key] += int(ok)
     t = np.asarray(lab["solver_time_s"], float)
+    strict = corr & (margin > _margin_of(rd.config))
+    fixtures = np.array([f.decode() if isinstance(f, bytes) else str(f) for f in lab["ctx_fixture"]])
+    scene_fixture = [str(np.asarray(arr["ctx_fixture"])[0].decode()) if len(arr["ctx_fixture"]) else "?"
+                     for _, arr in parts]
+    scene_sensor = [str(info.meta.get("sensor_condition", "not recorded")) for info, _ in parts]
+
+    def groups(keys: np.ndarray, scene_keys: list[str]) -> list[dict[str, Any]]:
+        return [{"name": g, "scenes": scene_keys.count(g), "labels": int(np.sum(keys == g)),
+                 "accepted": int(np.sum(acc & (keys == g))), "beat_both_by_margin": int(np.sum(strict & (keys == g)))}
+                for g in sorted(set(keys.tolist()) | set(scene_keys))]
+
     return {
         "path": f"{Path(path).parent.name}/{Path(path).name}",  # no machine path in a shipped card
         "dagger_round": int(np.max(a["dagger_round"])) if len(a["dagger_round"]) else -1,
@@ -88,7 +106,9 @@ def _one(path: str | Path) -> dict[str, Any]:
         "label_acceptance": float(acc.mean()) if acc.size else float("nan"),
         "margin_m_accepted_corrections": _quantiles(margin[corr]),
         "margin_over_nominal_m_accepted_corrections": _quantiles(margin_nom[corr]),
-        "n_corrections_beating_const_by_margin": int(np.sum(corr & (margin > _margin_of(rd.config)))),
+        "n_corrections_beating_const_by_margin": int(strict.sum()),
+        "by_fixture": groups(fixtures, scene_fixture),
+        "by_sensor_condition": groups(np.asarray(lab["sensor_condition"], str), scene_sensor),
         "solve_time_s": _quantiles(t),
         "solve_time_s_total": float(t.sum()),
         "by_cell": [{"fixture": f, "clearance_band": b, "friction": m, "labels": n, "accepted": rows_acc[(f, b, m)]}
@@ -120,7 +140,8 @@ def dataset_card(paths: Sequence[str | Path]) -> dict[str, Any]:
     parts = [_one(p) for p in paths]
     total = {k: sum(p[k] for p in parts) for k in ("n_scenes", "n_labels", "n_labels_accepted",
                                                   "n_corrections_accepted", "n_keep_nominal_accepted",
-                                                  "n_windows", "n_windows_on_policy", "solve_time_s_total")}
+                                                  "n_windows", "n_windows_on_policy", "solve_time_s_total",
+                                                  "n_corrections_beating_const_by_margin")}
     total["label_acceptance"] = total["n_labels_accepted"] / total["n_labels"] if total["n_labels"] else float("nan")
     cells: dict[tuple, list[int]] = {}
     for p in parts:
@@ -130,6 +151,14 @@ def dataset_card(paths: Sequence[str | Path]) -> dict[str, Any]:
             c[1] += r["accepted"]
     total["by_cell"] = [{"fixture": f, "clearance_band": b, "friction": m, "labels": n, "accepted": k}
                         for (f, b, m), (n, k) in sorted(cells.items())]
+    for key in ("by_fixture", "by_sensor_condition"):
+        merged: dict[str, dict[str, int]] = {}
+        for p in parts:
+            for r in p[key]:
+                m = merged.setdefault(r["name"], {"scenes": 0, "labels": 0, "accepted": 0, "beat_both_by_margin": 0})
+                for k in m:
+                    m[k] += r[k]
+        total[key] = [{"name": g, **v} for g, v in sorted(merged.items())]
     return {"datasets": parts, "total": total}
 
 
@@ -181,6 +210,14 @@ def card_markdown(card: Mapping[str, Any], *, title: str = "Teacher dataset card
     for p in card["datasets"]:
         out.append(f"| {p['dagger_round']} | {_hist(p['delta_amplitude_rad_mid'], ea)} | "
                    f"{_hist(p['delta_phase_rad_mid'], ep)} |")
+    for key, what in (("by_fixture", "fixture kind"), ("by_sensor_condition", "sensor condition")):
+        out += ["", f"Per {what} (all rounds; *beat both*: accepted corrections ahead of the nominal and of the "
+                    "best constant amplitude by the acceptance margin):", "",
+                f"| {what} | scenes | labels | accepted | acceptance % | beat both |", "|---|---|---|---|---|---|"]
+        for r in tot[key]:
+            pct = 100 * r["accepted"] / r["labels"] if r["labels"] else float("nan")
+            out.append(f"| {r['name']} | {r['scenes']} | {r['labels']} | {r['accepted']} | {pct:.1f} | "
+                       f"{r['beat_both_by_margin']} |")
     out += ["", "Labels per fixture × clearance band × liner friction (all rounds):", "",
             "| fixture | κ band | μ | labels | accepted |", "|---|---|---|---|---|"]
     for r in tot["by_cell"]:

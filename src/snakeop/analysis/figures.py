@@ -70,6 +70,8 @@ CONTROLLER_LABELS = {
     "recurrent_boundary": "Recurrent policy after a DAgger round at κ 1.3-1.5",
     "gano_boundary2": "Proposed after two DAgger rounds at κ 1.3-1.5",
     "recurrent_boundary2": "Recurrent policy after two DAgger rounds at κ 1.3-1.5",
+    "gano_regimes": "Proposed with a two-regime head",
+    "recurrent_regimes": "Recurrent policy with a two-regime head",
     "gano_masked_no_pressure": "Proposed, pressure masked at run time",
     "mpc": "Privileged MPC (reference)",
     "mpc_privileged": "Privileged MPC (reference)",

@@ -1,6 +1,6 @@
 """``snakeop train``: the operator (and the recurrent baseline) from teacher datasets.
 
-    snakeop train --data DATA [DATA ...] --out OUT [--width 48] [--epochs 60] [--recurrent]
+    snakeop train --data DATA [DATA ...] --out OUT [--width 48] [--epochs 60] [--recurrent] [--regimes R]
 
 Writes ``OUT/operator/`` (safetensors + config.json + calibration.json), optionally
 ``OUT/recurrent/``, the CSV training logs and ``OUT/train_summary.json``. Validation
@@ -17,6 +17,7 @@ from pathlib import Path
 from snakeop.cli._common import writable_dir
 from snakeop.operator.model import OperatorConfig
 from snakeop.operator.policies import ABLATIONS
+from snakeop.operator.regimes import check_regimes
 from snakeop.operator.train import FIT_LOSSES, TrainConfig
 from snakeop.operator.workflow import train_from_datasets
 
@@ -38,10 +39,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="train without these input channels (the paper's ablation, retrained)")
     p.add_argument("--fit-loss", default=d.fit_loss, choices=list(FIT_LOSSES),
                    help="imitation penalty: mse (conditional mean of the labels) or l1 (conditional median)")
+    p.add_argument("--regimes", type=int, default=1,
+                   help="candidate fields of a regime head that commits to one (1: none; both networks)")
     p.add_argument("--quiet", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
+    check_regimes(args.regimes)  # before any calibration or loading
     for dd in args.data:
         if not Path(dd).is_dir():
             raise ValueError(f"--data {dd} is not a dataset directory")
@@ -50,6 +54,6 @@ def run(args: argparse.Namespace) -> int:
                               recurrent=args.recurrent or args.recurrent_only, operator=not args.recurrent_only,
                               progress=None if args.quiet else "tqdm",
                               lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation,
-                              fit_loss=args.fit_loss)
+                              fit_loss=args.fit_loss, regimes=args.regimes)
     print(json.dumps(res, indent=2))
     return 0

@@ -1,7 +1,7 @@
 """Target-field datasets: MuJoCo rollouts over randomised scenes, labelled by a teacher.
 
 One *episode* is one randomised scene (fixture, clearance, liner friction, bend radius,
-payload offset, initial body phase) and one rollout of a behaviour policy inside the
+payload offset, initial body phase, sensor condition) and one rollout of a behaviour policy inside the
 deployed pipeline (supervisor and projection on):
 
 * round 0 (no student): the nominal gait with held random smooth corrections; after a
@@ -39,9 +39,12 @@ from snakeop.control.registry import make_controller
 from snakeop.core.contract import Corrections, SceneInfo
 from snakeop.core.provenance import sha256_text
 from snakeop.core.spec import SnakeSpec, SpecError
+from snakeop.dynamics.disturbances import disturbance_from_dict
+from snakeop.dynamics.passage import Arc, PassageParams, Straight
 from snakeop.dynamics.rig import Rig
-from snakeop.dynamics.scene import FRICTION_LEVELS, SceneParams, build_scene
+from snakeop.dynamics.scene import FIXTURES, FRICTION_LEVELS, SceneParams, build_scene
 from snakeop.experiments.parallel import make_backend
+from snakeop.experiments.scenarios import ScenarioSpace
 from snakeop.mpc_baselines.field_basis import FieldBasis, PlantState
 from snakeop.mpc_baselines.ocp import OCPTeacher
 from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, bound_coefs
@@ -49,13 +52,17 @@ from snakeop.operator.dataset import (
     DatasetSchema, DatasetWriter, FieldSpec, observation_window, stack_samples, target_field_schema,
 )
 
-__all__ = ["TargetsConfig", "GRID_TEACHER", "scale_config", "sample_episode_scene", "episode_context", "generate_episode", "generate_targets", "targets_schema", "S_GRID",
+__all__ = ["TargetsConfig", "GRID_TEACHER", "CENTRELINE", "scale_config", "sample_episode_scene", "centreline_passage",
+           "sensor_condition", "sensor_disturbances", "episode_context", "generate_episode", "generate_targets", "targets_schema", "S_GRID",
            "BEHAVIOUR_RANDOM", "BEHAVIOUR_LABEL", "BEHAVIOUR_STUDENT"]
 
 #: who drove a tick (dataset field ``behaviour``: the last tick of the window)
 BEHAVIOUR_RANDOM, BEHAVIOUR_LABEL, BEHAVIOUR_STUDENT = 0, 1, 2
 
 S_GRID = tuple(float(x) for x in np.linspace(0.0, 1.0, 32))
+
+#: The fixture kind of a randomised centreline passage (`centreline_passage`), beside `FIXTURES`.
+CENTRELINE = "centreline"
 
 
 @dataclass(frozen=True)
@@ -82,6 +89,11 @@ class TargetsConfig:
         dagger_round: DAgger round index stored with the samples.
         policy_checkpoint: operator checkpoint driving the behaviour (DAgger), or None.
         dagger_beta: with a student, probability that the teacher's label drives after a solve.
+        noisy_prob: share of episodes run under the campaigns' noisy sensor condition (sensor
+            noise ×3, 10 % pressure dropout; `sensor_condition`), drawn per episode.
+
+    ``fixtures`` may name `CENTRELINE` beside the paper fixtures: a randomised passage
+    (`centreline_passage`) whose width changes under the body.
     """
 
     n_episodes: int = 8
@@ -105,10 +117,16 @@ class TargetsConfig:
     dagger_round: int = 0
     policy_checkpoint: str | None = None
     dagger_beta: float = 0.0
+    noisy_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if self.n_episodes < 1 or self.solves_per_episode < 1:
             raise SpecError("n_episodes and solves_per_episode must be >= 1")
+        bad = [f for f in self.fixtures if f not in FIXTURES and f != CENTRELINE]
+        if bad or not self.fixtures:
+            raise SpecError(f"fixtures={tuple(self.fixtures)!r}: valid kinds are {', '.join(FIXTURES + (CENTRELINE,))}")
+        if not 0.0 <= self.noisy_prob <= 1.0:
+            raise SpecError(f"noisy_prob={self.noisy_prob} is outside its valid range [0, 1]")
         lo, hi = self.clearance_range
         if not 1.0 < lo <= hi:
             raise SpecError(f"clearance_range={self.clearance_range} must satisfy 1 < lo <= hi")
@@ -126,6 +144,8 @@ class TargetsConfig:
         """What must match to resume or extend a dataset (everything but its size)."""
         d = self.to_dict()
         d.pop("n_episodes")
+        if d["noisy_prob"] == 0.0:  # added later: datasets written before it resume unchanged
+            d.pop("noisy_prob")
         return d
 
 
@@ -147,25 +167,76 @@ GRID_TEACHER = TeacherConfig(
 
 def scale_config(**overrides: Any) -> TargetsConfig:
     """The labels-at-scale preset: `GRID_TEACHER`, 5 solves per scene, a 96-tick (1.2 s, more
-    than one 1.03 s cycle of the tuned nominal) raw window, κ over the campaign's range."""
+    than one 1.03 s cycle of the tuned nominal) raw window, κ over the campaign's range, the
+    four paper fixtures and randomised centreline passages (`CENTRELINE`) in equal shares, a
+    quarter of the episodes under the noisy sensor condition."""
     base: dict[str, Any] = dict(teacher_config=GRID_TEACHER, window_ticks=96, solves_per_episode=5, follow_prob=0.5,
-                                warmup_s=(1.5, 3.0), clearance_range=(1.05, 1.8))
+                                warmup_s=(1.5, 3.0), clearance_range=(1.05, 1.8),
+                                fixtures=FIXTURES + (CENTRELINE,), noisy_prob=0.25)
     base.update(overrides)
     return TargetsConfig(**base)
 
 
-def sample_episode_scene(cfg: TargetsConfig, episode: int, spec: SnakeSpec) -> tuple[SceneParams, float]:
+def centreline_passage(rng: np.random.Generator, clearance_range: tuple[float, float], **kw: Any) -> PassageParams:
+    """A randomised centreline passage (`CENTRELINE`), the labels' fifth scene kind.
+
+    Walls continuous, blocks or tray (equal shares); the width changes under the body: κ at
+    head progress 0.2, 0.6 and 1.0 m drawn uniformly in ``clearance_range``, linear between;
+    the centreline a 0.2–0.5 m straight, then on half the passages one gentle arc (10–30°,
+    either way, radius 0.8–1.5 m), then straight to 1.4 m of pieces. Kept away from the
+    held-out passages (`snakeop.experiments.campaign.HELDOUT_FIXTURES`): no arc turns more
+    than 30° (they turn 60°, 135° and an S-bend of 60°/135°), and a continuous-walled profile
+    that only narrows by 0.3 or more (the held-out narrowing's family) is drawn again.
+    ``kw``: the remaining `PassageParams` fields (friction, seed, payload)."""
+    lo, hi = clearance_range
+    while True:
+        wall = str(rng.choice(["continuous", "blocks", "tray"]))
+        kap = [round(float(rng.uniform(lo, hi)), 4) for _ in range(3)]
+        narrowing = kap[0] >= kap[1] >= kap[2] and kap[0] - kap[2] >= 0.3
+        if not (wall == "continuous" and narrowing):
+            break
+    lead = float(rng.uniform(0.2, 0.5))
+    pieces: list = [Straight(round(lead, 4))]
+    if rng.random() < 0.5:
+        arc = Arc(math.radians(float(rng.uniform(10.0, 30.0))) * float(rng.choice([-1.0, 1.0])),
+                  round(float(rng.uniform(0.8, 1.5)), 4))
+        pieces.append(arc)
+        lead += arc.length_m
+    pieces.append(Straight(round(max(1.4 - lead, 0.3), 4)))
+    return PassageParams(pieces=tuple(pieces), clearance=((0.2, kap[0]), (0.6, kap[1]), (1.0, kap[2])), wall=wall,
+                         name=CENTRELINE, **kw)
+
+
+def sensor_condition(cfg: TargetsConfig, episode: int) -> str:
+    """"nominal" or "noisy" for one episode (its own seeded draw, so adding the condition
+    leaves every other draw of an episode unchanged)."""
+    if cfg.noisy_prob <= 0.0:
+        return "nominal"
+    return "noisy" if np.random.default_rng([cfg.seed, episode, 2]).random() < cfg.noisy_prob else "nominal"
+
+
+def sensor_disturbances(condition: str) -> tuple:
+    """The rig's disturbances of a sensor condition, exactly as the campaigns define it
+    (`ScenarioSpace`'s defaults: "noisy" is sensor noise ×3 and 10 % pressure dropout)."""
+    return tuple(disturbance_from_dict(d) for d in ScenarioSpace().disturbance_dicts(condition, "none"))
+
+
+def sample_episode_scene(cfg: TargetsConfig, episode: int, spec: SnakeSpec) -> tuple[SceneParams | PassageParams, float]:
     """The randomised scene and initial phase of one episode (seeded by episode index)."""
     rng = np.random.default_rng([cfg.seed, episode])
     for _ in range(50):
         fixture = str(rng.choice(cfg.fixtures))
         kappa = float(rng.uniform(*cfg.clearance_range))
-        params = SceneParams(
-            fixture=fixture, clearance=round(kappa, 4), friction=float(rng.choice(cfg.frictions)),
-            bend_radius_m=float(rng.choice(cfg.bend_radii_m)), length_m=3.0,
-            payload_kg=float(rng.uniform(0.1, 0.4)) if rng.random() < cfg.payload_prob else 0.0,
-            payload_link=int(rng.integers(0, spec.n_links)), payload_offset_m=float(rng.uniform(-0.02, 0.02)),
-            seed=int(rng.integers(0, 2**31 - 1)))
+        common = dict(friction=float(rng.choice(cfg.frictions)))
+        bend_r = float(rng.choice(cfg.bend_radii_m))
+        common.update(payload_kg=float(rng.uniform(0.1, 0.4)) if rng.random() < cfg.payload_prob else 0.0,
+                      payload_link=int(rng.integers(0, spec.n_links)), payload_offset_m=float(rng.uniform(-0.02, 0.02)),
+                      seed=int(rng.integers(0, 2**31 - 1)))
+        if fixture == CENTRELINE:
+            params: SceneParams | PassageParams = centreline_passage(rng, cfg.clearance_range, **common)
+        else:
+            params = SceneParams(fixture=fixture, clearance=round(kappa, 4), bend_radius_m=bend_r, length_m=3.0,
+                                 **common)
         try:
             build_scene(params, spec)
         except SpecError:
@@ -224,12 +295,18 @@ def _scene_hash(xml: str) -> bytes:
     return sha256_text(xml).encode()
 
 
-def episode_context(params: SceneParams, scene, phase0: float, *, scene_hash: bytes | None = None) -> dict[str, Any]:
-    """The privileged context fields (``ctx_*``) of every sample of one episode."""
+def episode_context(params: SceneParams | PassageParams, scene, phase0: float, *,
+                    scene_hash: bytes | None = None) -> dict[str, Any]:
+    """The privileged context fields (``ctx_*``) of every sample of one episode. A centreline
+    passage's clearance is its narrowest κ, its bend radius its tightest arc's (NaN without)."""
+    if isinstance(params, PassageParams):
+        kappa, bend_r = params.clearance_min, params.bend_radius_m
+    else:
+        kappa, bend_r = params.clearance, params.bend_radius_m if params.fixture == "elbow" else float("nan")
     return {
-        "ctx_fixture": params.fixture.encode(), "ctx_clearance": params.clearance,
+        "ctx_fixture": params.fixture.encode(), "ctx_clearance": kappa,
         "ctx_width_m": scene.width_m, "ctx_friction": params.friction,
-        "ctx_bend_radius_m": params.bend_radius_m if params.fixture == "elbow" else float("nan"),
+        "ctx_bend_radius_m": bend_r,
         "ctx_payload_kg": params.payload_kg, "ctx_payload_link": params.payload_link if params.payload_kg else -1,
         "ctx_payload_offset_m": params.payload_offset_m, "ctx_scene_seed": params.seed,
         "ctx_initial_phase_rad": phase0, "ctx_scene_hash": scene_hash or _scene_hash(scene.xml),
@@ -246,7 +323,8 @@ def generate_episode(task: dict) -> dict:
     scene = build_scene(params, spec)
     rng = np.random.default_rng([cfg.seed, ep, 1])
     basis = FieldBasis(n_coef=cfg.teacher_config.n_coef)
-    rig = Rig(scene, seed=cfg.seed + ep)
+    condition = sensor_condition(cfg, ep)
+    rig = Rig(scene, seed=cfg.seed + ep, disturbances=sensor_disturbances(condition))
     if cfg.policy_checkpoint:
         # the deployed controller, exactly as the registry builds it; its policy slot is
         # shared with the teacher's labels (the student keeps streaming underneath)
@@ -341,7 +419,8 @@ def generate_episode(task: dict) -> dict:
         behaviour_coefs()
     progress = {"head_progress_m": float(rig.truth()["head_s"]) - s_start, "duration_s": rig.t - t_start,
                 "ticks_by_behaviour": {str(k): v for k, v in ticks.items()}}
-    return {"episode": ep, "samples": samples, "scene": params.to_dict(), "progress": progress}
+    return {"episode": ep, "samples": samples, "scene": params.to_dict(), "progress": progress,
+            "sensor_condition": condition}
 
 
 def generate_targets(out: str, cfg: TargetsConfig, *, spec: SnakeSpec | None = None, backend: str = "local",
@@ -361,7 +440,8 @@ def generate_targets(out: str, cfg: TargetsConfig, *, spec: SnakeSpec | None = N
             if not res["samples"]:
                 continue
             arrays = stack_samples(res["samples"], schema)
-            writer.write_chunk(res["episode"], arrays, meta={"scene": res["scene"], "progress": res["progress"]})
+            writer.write_chunk(res["episode"], arrays, meta={"scene": res["scene"], "progress": res["progress"],
+                                                             "sensor_condition": res["sensor_condition"]})
             n_new += len(res["samples"])
     finally:
         be.close()

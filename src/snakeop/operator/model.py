@@ -12,7 +12,8 @@ Data flow for a field window x of shape (B, C, S, T):
 2. P: pointwise lifting (a linear map per s point) to ``width`` channels.
 3. ``n_layers`` operator layers h ← σ(W h + K h): W a pointwise residual path, K the
    spectral integral kernel along s (`SpectralConv`).
-4. Q: pointwise projection (linear, σ, linear) to three channels, smoothly bounded as
+4. Q: pointwise projection (linear, σ, linear) to three channels (or, with ``regimes``
+   R > 1, R candidate fields and R regime logits, committed to one: `snakeop.operator.regimes`), smoothly bounded as
    ``bound · tanh(·)``: ΔA (rad), Δφ (rad), Δk (dimensionless impedance correction);
    a steering operator (``steer=True``) has a fourth, the curvature offset field b(s)
    (rad per joint) whose value at the head joint is the travelling offset b_0.
@@ -38,6 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from snakeop.operator.fields import N_CHANNELS
+from snakeop.operator.regimes import check_regimes, commit, split_regimes
 from snakeop.core.bounds import CorrectionBounds, OutputScaling
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int
@@ -88,6 +90,8 @@ class OperatorConfig(OutputScaling):
         max_delta_impedance: bound on Δk (dimensionless).
         steer: add the curvature-offset channel b(s) (a fourth output, `STEER_CHANNEL`).
         max_head_offset_rad: bound on b (rad per joint; used when ``steer``).
+        regimes: candidate fields R; above 1, a regime head that commits to the candidate
+            of the largest logit (`snakeop.operator.regimes`).
     """
 
     n_channels: int = N_CHANNELS
@@ -107,8 +111,10 @@ class OperatorConfig(OutputScaling):
     max_delta_impedance: float = CorrectionBounds().impedance
     steer: bool = False
     max_head_offset_rad: float = CorrectionBounds().head_offset_rad
+    regimes: int = 1
 
     def __post_init__(self) -> None:
+        check_regimes(self.regimes)
         check_int("n_channels", self.n_channels, 1, 1024)
         check_int("window", self.window, 1, 10_000)
         check_int("n_s", self.n_s, 4, 4096)
@@ -323,7 +329,8 @@ class GaitOperator(nn.Module):
         self.spectral = nn.ModuleList(SpectralConv(c.width, c.n_modes, c.n_s) for _ in range(c.n_layers))
         self.pointwise = nn.ModuleList(nn.Linear(c.width, c.width) for _ in range(c.n_layers))
         self.proj1 = nn.Linear(c.width, c.projection_width)
-        self.proj2 = nn.Linear(c.projection_width, c.n_outputs)
+        R = c.regimes
+        self.proj2 = nn.Linear(c.projection_width, c.n_outputs * R + (R if R > 1 else 0))
         # Exact zero output at initialisation (pure serpenoid): Q's hidden layer starts at
         # zero, σ(0) = 0 for SiLU and GELU, and the last bias is zero. The last weight
         # stays random, so each output channel receives its own gradient from the first
@@ -344,13 +351,29 @@ class GaitOperator(nn.Module):
             h = self.act(w(h) + k(h))
         return self.proj2(self.act(self.proj1(h)))
 
+    def _committed(self, z: torch.Tensor) -> torch.Tensor:
+        """Pre-bound outputs (B, S, ·) → the committed raw field (B, K, S)."""
+        if self.config.regimes == 1:
+            return z.transpose(1, 2)
+        return commit(*split_regimes(z, self.config.n_outputs, self.config.regimes))
+
     def head(self, feat: torch.Tensor) -> torch.Tensor:
         """Spatial part: per-point temporal features (B, S, F) → corrections (B, K, S)."""
-        return (torch.tanh(self._pre_bound(feat)) * self.bounds).transpose(1, 2)
+        return torch.tanh(self._committed(self._pre_bound(feat))) * self.bounds[None, :, None]
 
     def raw(self, x: torch.Tensor) -> torch.Tensor:
         """Pre-saturation outputs (B, K, S): u = bounds · tanh(raw), for saturation diagnostics."""
-        return self._pre_bound(self._features(x)).transpose(1, 2)
+        return self._committed(self._pre_bound(self._features(x)))
+
+    def regime_outputs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every candidate, bounded, and the regime logits: x (B, C, S, T) → ((B, R, K, S), (B, R))
+        (a one-regime model: its field as the one candidate, and zero logits)."""
+        z = self._pre_bound(self._features(x))
+        if self.config.regimes == 1:
+            u = torch.tanh(z.transpose(1, 2)) * self.bounds[None, :, None]
+            return u[:, None], torch.zeros(u.shape[0], 1, dtype=u.dtype, device=u.device)
+        fields, logits = split_regimes(z, self.config.n_outputs, self.config.regimes)
+        return torch.tanh(fields) * self.bounds[None, None, :, None], logits
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Args: x (B, C, S, T) field window, newest tick last. Returns (B, K, S)."""

@@ -202,6 +202,8 @@ gano_median = _gano_factory("gano_median", "gano_w48_median")
 gano_boundary = _gano_factory("gano_boundary", "gano_w48_boundary")
 # ... and after a fifth, driven by gano_boundary
 gano_boundary2 = _gano_factory("gano_boundary2", "gano_w48_boundary2")
+# gano_boundary2's data and budget, with a two-regime head that commits (snakeop.operator.regimes)
+gano_regimes = _gano_factory("gano_regimes", "gano_w48_regimes")
 # with the curvature channel b(s) (a fourth output), steering DAgger from gano_boundary
 gano_steer = _gano_factory("gano_steer", "gano_w48_steer")
 # the curvature channel alone over the nominal wave (ΔA/Δφ/Δk labelled 0), DAgger with
@@ -278,6 +280,7 @@ def _recurrent_factory(name: str, ckpt: str, data: str):
 
 recurrent_boundary = _recurrent_factory("recurrent_boundary", "recurrent_boundary", "gano_boundary")
 recurrent_boundary2 = _recurrent_factory("recurrent_boundary2", "recurrent_boundary2", "gano_boundary2")
+recurrent_regimes = _recurrent_factory("recurrent_regimes", "recurrent_regimes", "gano_regimes")
 recurrent_steer = _recurrent_factory("recurrent_steer", "recurrent_steer", "gano_steer")
 recurrent_steer_dart = _recurrent_factory("recurrent_steer_dart", "recurrent_steer_dart", "gano_steer_dart")
 recurrent_steer_bend = _recurrent_factory("recurrent_steer_bend", "recurrent_steer_bend", "gano_steer_bend")

@@ -21,6 +21,7 @@ from snakeop.core.bounds import CorrectionBounds, OutputScaling
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
 from snakeop.operator.fields import N_CHANNELS, body_grid, interpolation_matrix
+from snakeop.operator.regimes import check_regimes, commit
 
 __all__ = ["RecurrentConfig", "RecurrentPolicy", "grid_to_joints", "joint_body_s"]
 
@@ -44,6 +45,7 @@ class RecurrentConfig(OutputScaling):
         n_joints: joints (outputs are K × n_joints). hidden: GRU width. n_layers: GRU layers.
         max_delta_*: output bounds, as in `OperatorConfig`.
         steer, max_head_offset_rad: the curvature-offset output channel, as in `OperatorConfig`.
+        regimes: candidate fields and a committing regime head, as in `OperatorConfig`.
     """
 
     n_channels: int = N_CHANNELS
@@ -57,8 +59,10 @@ class RecurrentConfig(OutputScaling):
     max_delta_impedance: float = CorrectionBounds().impedance
     steer: bool = False
     max_head_offset_rad: float = CorrectionBounds().head_offset_rad
+    regimes: int = 1
 
     def __post_init__(self) -> None:
+        check_regimes(self.regimes)
         for name, lo, hi in (("n_channels", 1, 1024), ("n_s", 4, 4096), ("window", 1, 10_000),
                              ("n_joints", 1, 1024), ("hidden", 1, 4096), ("n_layers", 1, 16)):
             check_int(name, getattr(self, name), lo, hi)
@@ -86,24 +90,42 @@ class RecurrentPolicy(nn.Module):
         self.config = config
         c = config
         self.gru = nn.GRU(c.n_channels * c.n_s, c.hidden, num_layers=c.n_layers, batch_first=True)
-        self.head = nn.Linear(c.hidden, c.n_outputs * c.n_joints)
+        R = c.regimes
+        self.head = nn.Linear(c.hidden, c.n_outputs * c.n_joints * R + (R if R > 1 else 0))
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
         self.register_buffer("bounds", torch.tensor(c.bounds, dtype=torch.float32), persistent=False)
 
+    def _candidates(self, h_last: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw candidates (B, R, K, n_joints) and regime logits (B, R) (zeros for one regime)."""
+        c = self.config
+        z = self.head(h_last)
+        n = c.n_outputs * c.n_joints * c.regimes
+        fields = z[:, :n].reshape(-1, c.regimes, c.n_outputs, c.n_joints)
+        logits = z[:, n:] if c.regimes > 1 else torch.zeros(z.shape[0], 1, dtype=z.dtype, device=z.device)
+        return fields, logits
+
     def _out(self, h_last: torch.Tensor) -> torch.Tensor:
-        z = self.head(h_last).reshape(-1, self.config.n_outputs, self.config.n_joints)
+        fields, logits = self._candidates(h_last)
+        z = fields[:, 0] if self.config.regimes == 1 else commit(fields, logits)
         return torch.tanh(z) * self.bounds[None, :, None]
+
+    def regime_outputs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every candidate, bounded, and the regime logits: ((B, R, K, n_joints), (B, R))."""
+        fields, logits = self._candidates(self._last(x))
+        return torch.tanh(fields) * self.bounds[None, None, :, None], logits
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Args: x (B, C, S, T), run from a zero hidden state. Returns (B, K, n_joints)."""
         c = self.config
         if x.dim() != 4 or x.shape[1] != c.n_channels or x.shape[2] != c.n_s:
             raise ValueError(f"x must be (B, {c.n_channels}, {c.n_s}, T), got {tuple(x.shape)}")
+        return self._out(self._last(x))
+
+    def _last(self, x: torch.Tensor) -> torch.Tensor:
         b, _, _, t = x.shape
-        seq = x.permute(0, 3, 1, 2).reshape(b, t, -1)
-        y, _ = self.gru(seq)
-        return self._out(y[:, -1])
+        y, _ = self.gru(x.permute(0, 3, 1, 2).reshape(b, t, -1))
+        return y[:, -1]
 
     def init_state(self, batch: int = 1) -> torch.Tensor:
         p = next(self.parameters())

@@ -108,6 +108,7 @@ class FastOperator:
         self.q1_w, self.q1_b = lin(model.proj1)
         self.q2_w, self.q2_b = lin(model.proj2)
         self.bounds = np.asarray(cfg.bounds, f32)
+        self.regimes = cfg.regimes
         self._init_rings()
         self.reset()
 
@@ -230,6 +231,10 @@ class FastOperator:
         z += self.q1_b
         z = act(z) @ self.q2_w
         z += self.q2_b
+        if self.regimes > 1:  # commit to the candidate of the largest regime logit
+            k = len(self.bounds)
+            r = int(np.argmax(z[:, self.regimes * k:].mean(axis=0)))
+            z = np.ascontiguousarray(z[:, r * k:(r + 1) * k])
         np.tanh(z, out=z)
         z *= self.bounds
         return z.T

@@ -46,6 +46,7 @@ from snakeop.operator.fields import (
 )
 from snakeop.operator.model import GaitOperator, OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy, grid_to_joints
+from snakeop.operator.regimes import cross_entropy, fit_errors, winners
 
 __all__ = [
     "CONTEXT_KEYS",
@@ -62,6 +63,7 @@ __all__ = [
     "apply_sensor_dropout",
     "roughness",
     "composite_loss",
+    "regime_loss",
     "train_operator",
     "train_recurrent",
 ]
@@ -324,6 +326,9 @@ class TrainConfig:
             ``scene_id`` values (1: no check): a validation group of one scene measures
             that scene, not the geometry. Explicit ``val_groups`` below it are refused;
             drawn groups are drawn among the eligible ones only.
+        lambda_regime: a regime head's (``regimes`` > 1) cross-entropy weight, towards the
+            candidate that fits each label best (`snakeop.operator.regimes`).
+        regime_eps: the share of its own fit every candidate is trained on beside the winner's.
         patience: epochs without a validation improvement > ``min_delta`` before stopping.
         grad_clip: gradient-norm clip (0 = off). num_threads: torch CPU threads.
     """
@@ -345,6 +350,8 @@ class TrainConfig:
     val_groups: tuple = ()
     val_fraction: float = 0.2
     min_scenes_per_group: int = 1
+    lambda_regime: float = 0.01
+    regime_eps: float = 0.05
     patience: int = 10
     min_delta: float = 0.0
     grad_clip: float = 1.0
@@ -357,8 +364,9 @@ class TrainConfig:
         check_range("lr", self.lr, 0.0, 10.0)
         check_range("lr_min_ratio", self.lr_min_ratio, 0.0, 1.0)
         check_range("weight_decay", self.weight_decay, 0.0, 10.0)
-        for name in ("lambda_fit", "lambda_r", "lambda_p", "lambda_s", "lambda_e"):
+        for name in ("lambda_fit", "lambda_r", "lambda_p", "lambda_s", "lambda_e", "lambda_regime"):
             check_range(name, getattr(self, name), 0.0, 1e6)
+        check_range("regime_eps", self.regime_eps, 0.0, 1.0)
         if self.fit_loss not in FIT_LOSSES:
             raise ValueError(f"fit_loss must be one of {FIT_LOSSES}, got {self.fit_loss!r}")
         check_range("dropout_pressure_p", self.dropout_pressure_p, 0.0, 1.0)
@@ -486,6 +494,33 @@ def composite_loss(
         red = lambda v: (v * weights).sum() / wsum
     loss = red(total)
     return loss, {k: float(red(v).detach()) for k, v in per.items()} | {"loss": float(loss.detach())}
+
+
+def regime_loss(model: nn.Module, x: torch.Tensor, target: torch.Tensor, bounds: torch.Tensor, *, tc: TrainConfig,
+                weights: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+                **kw: Any) -> tuple[torch.Tensor, dict[str, float]]:
+    """The objective of a model with a regime head (`snakeop.operator.regimes`): the Eq. 4
+    objective (`composite_loss`, which gets ``kw``: ``ds``, ``aux``, ``surrogates``) of each
+    label's best-fitting candidate, plus ``regime_eps`` of every candidate's fit and
+    ``lambda_regime`` of the logits' cross-entropy towards the winner. Terms also report
+    ``regime_ce`` and ``regime_agree`` (share of samples whose largest logit is the winner:
+    what the committed output gets right)."""
+    u_all, logits = model.regime_outputs(x)
+    err = fit_errors(u_all, target, bounds, mask)
+    win = winners(err)
+    u_w = u_all[torch.arange(u_all.shape[0]), win]
+    loss, terms = composite_loss(u_w, target, bounds, tc=tc, weights=weights, mask=mask, **kw)
+    ce = cross_entropy(logits, win)
+    extra = tc.regime_eps * err.mean(dim=1) + tc.lambda_regime * ce
+    agree = (torch.argmax(logits, dim=1) == win).to(err.dtype)
+    if weights is None:
+        red = lambda v: v.mean()
+    else:
+        red = lambda v: (v * weights).sum() / weights.sum().clamp_min(1e-12)
+    loss = loss + red(extra)
+    terms = terms | {"regime_ce": float(red(ce).detach()), "regime_agree": float(red(agree).detach()),
+                     "loss": float(loss.detach())}
+    return loss, terms
 
 
 # ---------------------------------------------------------------------------------
@@ -675,6 +710,7 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
     tr_idx, va_idx, val_groups = split_by_fixture(dataset.context, tc, seed=seed)
     gen = torch.Generator().manual_seed(seed)
     k_out = int(model.bounds.numel())
+    regimes = int(getattr(model.config, "regimes", 1))
     dataset = dataset.with_outputs(k_out)
     x_all = torch.from_numpy(dataset.X)
     u_all = torch.from_numpy(dataset.U)
@@ -712,6 +748,11 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
                 u = model(x)
                 _, terms = composite_loss(u, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w, surrogates=surrogates,
                                           mask=m)
+                if regimes > 1:  # selected on its own objective; fit and mse stay the committed output's
+                    _, rt = regime_loss(model, x, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
+                                        surrogates=surrogates, mask=m)
+                    terms |= {"loss": rt["loss"], "winner_fit": rt["fit"], "regime_ce": rt["regime_ce"],
+                              "regime_agree": rt["regime_agree"]}
                 bw = float(len(ii) if w is None else w.sum())
                 for k, v in terms.items():
                     sums[k] = sums.get(k, 0.0) + v * bw
@@ -744,8 +785,12 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
             for start in range(0, len(perm), tc.batch_size):
                 x, u_t, aux, w, m = batch(perm[start:start + tc.batch_size])
                 x = apply_sensor_dropout(x, tc.dropout_pressure_p, tc.dropout_inertial_p, gen)
-                loss, terms = composite_loss(model(x), u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
-                                             surrogates=surrogates, mask=m)
+                if regimes > 1:
+                    loss, terms = regime_loss(model, x, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
+                                              surrogates=surrogates, mask=m)
+                else:
+                    loss, terms = composite_loss(model(x), u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
+                                                 surrogates=surrogates, mask=m)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if tc.grad_clip > 0:

@@ -37,7 +37,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         weight_decay: float | None = None, bounds: CorrectionBounds | None = None,
                         min_scenes_per_group: int = 2, ablation: str = "none",
                         init_checkpoint: str | Path | None = None, lr: float | None = None,
-                        operator: bool = True, fit_loss: str = "mse") -> dict:
+                        operator: bool = True, fit_loss: str = "mse", regimes: int = 1) -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -59,6 +59,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         operator: train the operator (False with ``recurrent``: the recurrent baseline alone).
         fit_loss: the imitation penalty, "mse" (conditional mean) or "l1" (conditional
             median; see `TrainConfig.fit_loss`); the summary's ``val_mse`` compares either.
+        regimes: candidate fields of both networks' regime heads (1: none;
+            `snakeop.operator.regimes`); the summary adds each one's ``val_regime_agree``.
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -94,6 +96,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                      val_fraction=0.25, patience=8, lambda_r=lambda_r, weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group,
                      fit_loss=fit_loss)
     data_info["fit_loss"] = fit_loss
+    if regimes != 1:
+        data_info["regimes"] = int(regimes)
     summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)),
                "datasets": [Path(d).name for d in data], "data": data_info}
     # the networks see the datasets' whole raw window; beyond the default 20 ticks the
@@ -103,7 +107,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     dil = dcfg.temporal_dilations if window <= dcfg.window else dilations_for_window(window, dcfg.temporal_kernel)
     summary["window_ticks"] = window
     if init_checkpoint is None:
-        ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, **scaling)
+        ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, regimes=regimes, **scaling)
     else:  # fine-tuning keeps the checkpoint's architecture
         ocfg = load_checkpoint(init_checkpoint, spec=spec, expect_kind="operator").config
         data_info["init_checkpoint"] = Path(init_checkpoint).name
@@ -118,8 +122,11 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                                "val_fit": res.history[res.best_epoch - 1]["val_fit"],
                                "val_mse": res.history[res.best_epoch - 1]["val_mse"],
                                "val_baselines": res.val_baselines}
+        if regimes > 1:
+            summary["operator"]["val_regime_agree"] = res.history[res.best_epoch - 1]["val_regime_agree"]
     if recurrent:
-        rr = train_recurrent(ds, RecurrentConfig(window=window, **scaling), seed=seed, out_dir=out, train=tc,
+        rr = train_recurrent(ds, RecurrentConfig(window=window, regimes=regimes, **scaling), seed=seed, out_dir=out,
+                             train=tc,
                              spec=spec, data_info=data_info,
                              progress=progress)
         shutil.copy(out / "calibration.json", rr.checkpoint_dir / "calibration.json")
@@ -127,6 +134,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                                 "best_val": rr.best_val, "val_fit": rr.history[rr.best_epoch - 1]["val_fit"],
                                 "val_mse": rr.history[rr.best_epoch - 1]["val_mse"],
                                 "val_baselines": rr.val_baselines}
+        if regimes > 1:
+            summary["recurrent"]["val_regime_agree"] = rr.history[rr.best_epoch - 1]["val_regime_agree"]
     (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 

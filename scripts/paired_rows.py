@@ -1,0 +1,83 @@
+"""One controller's campaign rows and its paired differences against others, as one JSON file.
+
+    PYTHONPATH=src python scripts/paired_rows.py --store STORE --controller gano_regimes \
+        --against gano_boundary2,recurrent_boundary2,fixed --out docs/analysis/regimes_paper.json
+
+For a controller evaluated into a copy of a shipped store (so that the shipped store keeps
+its bytes): its rows (the fields below), its success per clearance level, and, against each
+other controller on the same scenarios and seeds, the paired bootstrap 95 % CI of the success
+difference and of the speed difference where both succeed (`snakeop.analysis.stats`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+from snakeop.analysis.stats import paired_bootstrap
+from snakeop.analysis.store import ResultsStore, StoreError
+
+FIELDS = ("scenario_id", "fixture", "clearance", "friction", "bend_radius_m", "seed", "success", "completion_time_s",
+          "progress_frac", "speed_m_s", "supervisor_fraction", "phase_corr_mean_abs", "amp_corr_mean_abs",
+          "failure_mode", "code_version")
+
+
+def _ci(c) -> dict:
+    return {"point": c.point, "lo": c.lo, "hi": c.hi, "n_pairs": c.n_pairs}
+
+
+def summarise(rows: list[dict], controller: str, against: list[str]) -> dict:
+    mine = [r for r in rows if r["controller"] == controller]
+    if not mine:
+        raise SystemExit(f"error: no rows of controller {controller!r} in the store")
+    by_k: dict = defaultdict(lambda: [0, 0])
+    for r in mine:
+        by_k[f"{float(r['clearance']):g}"][0] += int(bool(r["success"]))
+        by_k[f"{float(r['clearance']):g}"][1] += 1
+    out: dict = {"controller": controller, "n_rows": len(mine),
+                 "success_by_clearance": {k: f"{s}/{n}" for k, (s, n) in sorted(by_k.items())},
+                 "rows": [{k: r.get(k) for k in FIELDS} for r in mine], "paired_success_vs": {},
+                 "paired_speed_m_s_both_succeeded_vs": {}}
+    for other in against:
+        if not any(r["controller"] == other for r in rows):
+            raise SystemExit(f"error: no rows of controller {other!r} in the store")
+        out["paired_success_vs"][other] = _ci(paired_bootstrap(rows, "success", controller, other))
+        cell: dict = defaultdict(dict)
+        for r in rows:
+            if r["controller"] in (controller, other):
+                cell[(r["scenario_id"], r["seed"])][r["controller"]] = r
+        both = [r for v in cell.values() if len(v) == 2 and all(x["success"] for x in v.values()) for r in v.values()]
+        out["paired_speed_m_s_both_succeeded_vs"][other] = _ci(paired_bootstrap(both, "speed_m_s", controller, other))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--campaign", default="paper_tuned")
+    ap.add_argument("--controller", required=True)
+    ap.add_argument("--against", required=True, help="comma-separated controllers")
+    ap.add_argument("--note", default="", help="what the rows are (stored in the file)")
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    out = Path(a.out)
+    if not out.parent.is_dir():
+        print(f"error: --out {out}: its folder does not exist", file=sys.stderr)
+        return 2
+    try:
+        rows = ResultsStore(a.store, readonly=True).rows(campaign=a.campaign)
+    except (StoreError, OSError) as exc:
+        print(f"error: --store {a.store}: {exc}", file=sys.stderr)
+        return 2
+    res = {"note": a.note, "campaign": a.campaign, **summarise(rows, a.controller, [x for x in a.against.split(",") if x])}
+    clean = json.loads(json.dumps(res, default=float), parse_constant=lambda c: None)  # NaN → null
+    out.write_text(json.dumps(clean, indent=1) + "\n")
+    print(json.dumps({k: clean[k] for k in ("success_by_clearance", "paired_success_vs")}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
