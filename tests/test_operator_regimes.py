@@ -90,7 +90,16 @@ def test_onnx_export_of_a_regime_head(tmp_path):
 
     cfg = OperatorConfig(width=16, n_layers=1, regimes=2)
     save_checkpoint(_generic(cfg, seed=2), tmp_path / "op", spec=SPEC)
-    export_onnx(load_checkpoint(tmp_path / "op"), tmp_path / "op.onnx")  # verify=True raises on a mismatch
+    ck = load_checkpoint(tmp_path / "op")
+    export_onnx(ck, tmp_path / "op.onnx")  # verify=True raises on a mismatch
+    export_onnx(ck, tmp_path / "op_step.onnx", streaming=True)
+    torch.manual_seed(3)
+    rec = RecurrentPolicy(RecurrentConfig(hidden=16, regimes=2))
+    with torch.no_grad():
+        rec.head.weight.normal_(0, 0.3)
+        rec.head.bias.normal_(0, 0.1)
+    save_checkpoint(rec.eval(), tmp_path / "rec", spec=SPEC)
+    export_onnx(load_checkpoint(tmp_path / "rec"), tmp_path / "rec.onnx")
 
 
 def test_regime_loss_trains_the_winner_and_the_logits_towards_it():
