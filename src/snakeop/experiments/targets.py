@@ -208,8 +208,8 @@ def centreline_passage(rng: np.random.Generator, clearance_range: tuple[float, f
 
 
 def sensor_condition(cfg: TargetsConfig, episode: int) -> str:
-    """"nominal" or "noisy" for one episode (its own seeded draw, so adding the condition
-    leaves every other draw of an episode unchanged)."""
+    """The sensor condition of one episode, "nominal" or "noisy" (its own seeded draw, so
+    adding the condition leaves every other draw of an episode unchanged)."""
     if cfg.noisy_prob <= 0.0:
         return "nominal"
     return "noisy" if np.random.default_rng([cfg.seed, episode, 2]).random() < cfg.noisy_prob else "nominal"
@@ -226,6 +226,8 @@ def sample_episode_scene(cfg: TargetsConfig, episode: int, spec: SnakeSpec) -> t
     rng = np.random.default_rng([cfg.seed, episode])
     for _ in range(50):
         fixture = str(rng.choice(cfg.fixtures))
+        # drawn for every kind, in the order they always were: the paper fixtures' scenes of
+        # a seed stay what they were before centreline passages existed
         kappa = float(rng.uniform(*cfg.clearance_range))
         common = dict(friction=float(rng.choice(cfg.frictions)))
         bend_r = float(rng.choice(cfg.bend_radii_m))
