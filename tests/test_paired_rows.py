@@ -1,0 +1,55 @@
+"""scripts/paired_rows.py: one controller's rows and its paired differences, on designed numbers."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from snakeop.analysis.store import ResultsStore, TrialRecord
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _store(path):
+    # 8 scenarios at two clearances; "new" succeeds in 6 of 8, "old" in 4 (both in 4: pairs 0-3),
+    # and where both succeed "new" is 1 cm/s faster in every pair
+    recs = []
+    for i in range(8):
+        k = 1.4 if i % 2 else 1.6
+        for c, ok, v in (("new", i < 6, 0.05), ("old", i < 4, 0.04)):
+            recs.append(TrialRecord(campaign="paper_tuned", controller=c, scenario_id=f"s{i}", seed=i,
+                                    scenario={"fixture": "straight", "clearance": k},
+                                    metrics={"success": float(ok), "speed_m_s": v}, code_version="t"))
+    with ResultsStore(path) as st:
+        st.insert_many(recs)
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "paired_rows.py"), *args], capture_output=True,
+                          text=True, env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""})
+
+
+def test_rows_and_paired_differences(tmp_path):
+    _store(tmp_path / "s.sqlite")
+    out = tmp_path / "o.json"
+    r = _run("--store", str(tmp_path / "s.sqlite"), "--controller", "new", "--against", "old", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["n_rows"] == 8 and len(d["rows"]) == 8
+    assert d["success_by_clearance"] == {"1.4": "3/4", "1.6": "3/4"}
+    s = d["paired_success_vs"]["old"]
+    assert s["point"] == pytest.approx(2 / 8) and s["n_pairs"] == 8 and s["lo"] <= 0.25 <= s["hi"]
+    v = d["paired_speed_m_s_both_succeeded_vs"]["old"]
+    assert v["n_pairs"] == 4 and v["point"] == pytest.approx(0.01) and v["lo"] == pytest.approx(0.01)
+
+
+def test_bad_input_is_one_line(tmp_path):
+    _store(tmp_path / "s.sqlite")
+    r = _run("--store", str(tmp_path / "s.sqlite"), "--controller", "nobody", "--against", "old",
+             "--out", str(tmp_path / "o.json"))
+    assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and "nobody" in r.stderr
+    r = _run("--store", str(tmp_path / "s.sqlite"), "--controller", "new", "--against", "old",
+             "--out", str(tmp_path / "missing" / "o.json"))
+    assert r.returncode == 2 and "does not exist" in r.stderr
