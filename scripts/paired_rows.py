@@ -14,10 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections import defaultdict
 from pathlib import Path
 
-from snakeop.analysis.stats import paired_bootstrap
+from snakeop.analysis.report import both_succeeded
+from snakeop.analysis.stats import group_rows, paired_bootstrap
 from snakeop.analysis.store import ResultsStore, StoreError
 
 FIELDS = ("scenario_id", "fixture", "clearance", "friction", "bend_radius_m", "seed", "success", "completion_time_s",
@@ -33,23 +33,16 @@ def summarise(rows: list[dict], controller: str, against: list[str]) -> dict:
     mine = [r for r in rows if r["controller"] == controller]
     if not mine:
         raise SystemExit(f"error: no rows of controller {controller!r} in the store")
-    by_k: dict = defaultdict(lambda: [0, 0])
-    for r in mine:
-        by_k[f"{float(r['clearance']):g}"][0] += int(bool(r["success"]))
-        by_k[f"{float(r['clearance']):g}"][1] += 1
-    out: dict = {"controller": controller, "n_rows": len(mine),
-                 "success_by_clearance": {k: f"{s}/{n}" for k, (s, n) in sorted(by_k.items())},
+    by_k = {f"{float(k):g}": f"{sum(int(bool(r['success'])) for r in grp)}/{len(grp)}"
+            for k, grp in group_rows(mine, "clearance").items()}
+    out: dict = {"controller": controller, "n_rows": len(mine), "success_by_clearance": by_k,
                  "rows": [{k: r.get(k) for k in FIELDS} for r in mine], "paired_success_vs": {},
                  "paired_speed_m_s_both_succeeded_vs": {}}
     for other in against:
         if not any(r["controller"] == other for r in rows):
             raise SystemExit(f"error: no rows of controller {other!r} in the store")
         out["paired_success_vs"][other] = _ci(paired_bootstrap(rows, "success", controller, other))
-        cell: dict = defaultdict(dict)
-        for r in rows:
-            if r["controller"] in (controller, other):
-                cell[(r["scenario_id"], r["seed"])][r["controller"]] = r
-        both = [r for v in cell.values() if len(v) == 2 and all(x["success"] for x in v.values()) for r in v.values()]
+        both = both_succeeded(rows, controller, other)
         out["paired_speed_m_s_both_succeeded_vs"][other] = _ci(paired_bootstrap(both, "speed_m_s", controller, other))
     return out
 

@@ -110,7 +110,7 @@ def test_regime_loss_trains_the_winner_and_the_logits_towards_it():
     u_all, logits = m.regime_outputs(x)
     target = u_all[:, 1].detach().clone()  # regime 1 fits every label exactly
     tc = TrainConfig(lambda_r=0.0, lambda_p=0.0, regime_eps=0.05, lambda_regime=0.01)
-    loss, terms = regime_loss(m, x, target, bounds, ds=1 / 15, tc=tc)
+    loss, terms = regime_loss(*m.regime_outputs(x), target, bounds, ds=1 / 15, tc=tc)
     err = fit_errors(u_all.detach(), target, bounds)
     ce = torch.nn.functional.cross_entropy(logits.detach(), torch.ones(6, dtype=torch.long))
     # the winner's fit is 0: the loss is eps of the mean candidate fit plus the weighed cross-entropy
@@ -172,7 +172,7 @@ def test_the_recurrent_baseline_gets_the_same_head(tmp_path):
         u_all, logits = res.model.regime_outputs(torch.from_numpy(ds.X[:4]))
     assert u_all.shape == (4, 2, 3, 15)
     assert np.mean(np.sign(u) == sign) > 0.95
-    assert isinstance(RecurrentPolicy(cfg), torch.nn.Module)
+    assert torch.count_nonzero(RecurrentPolicy(cfg)(torch.from_numpy(ds.X[:4]))) == 0  # untrained: the pure serpenoid
 
 
 def test_train_cli_refuses_a_bad_regime_count_in_one_line_before_any_work(tmp_path, capsys):

@@ -137,9 +137,11 @@ def test_scale_preset_draws_every_fixture_kind_and_builds_them():
     p = kinds[CENTRELINE]
     scene = build_scene(p, spec)
     ctx = episode_context(p, scene, 0.0)
-    # a passage's context: its narrowest κ and tightest arc, as the scene itself reports them
+    # a passage's context: its narrowest κ and tightest arc; the narrowest κ as the built
+    # scene's width along the whole passage gives it
     assert ctx["ctx_fixture"] == CENTRELINE.encode()
-    assert ctx["ctx_clearance"] == pytest.approx(scene.width_m / spec.diameter_m)
+    s = np.concatenate([np.linspace(0.0, p.length_m + 0.5, 400), [b for b, _ in p.profile]])  # the kinks too
+    assert ctx["ctx_clearance"] == pytest.approx(float(np.min(scene.width_at(s))) / spec.diameter_m, abs=1e-9)
     assert ctx["ctx_clearance"] == min(k for _, k in p.profile)
     assert (math.isnan(ctx["ctx_bend_radius_m"]) if not any(isinstance(x, Arc) for x in p.pieces)
             else ctx["ctx_bend_radius_m"] == min(x.radius_m for x in p.pieces if isinstance(x, Arc)))

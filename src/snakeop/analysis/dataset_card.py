@@ -76,17 +76,16 @@ def _one(path: str | Path) -> dict[str, Any]:
     margin_nom = p_label - base[:, 0]
     corr = acc & ~zero
     mid = u.shape[-1] // 2
+    fixtures = np.array([f.decode() if isinstance(f, bytes) else str(f) for f in lab["ctx_fixture"]])
     rows: Counter = Counter()
     rows_acc: Counter = Counter()
-    for f, k, mu, ok in zip(lab["ctx_fixture"], lab["ctx_clearance"], lab["ctx_friction"], acc):
-        key = (f.decode() if isinstance(f, bytes) else str(f), _band(float(k)), f"{float(mu):.2f}")
+    for f, k, mu, ok in zip(fixtures, lab["ctx_clearance"], lab["ctx_friction"], acc):
+        key = (str(f), _band(float(k)), f"{float(mu):.2f}")
         rows[key] += 1
         rows_acc[key] += int(ok)
     t = np.asarray(lab["solver_time_s"], float)
     strict = corr & (margin > _margin_of(rd.config))
-    fixtures = np.array([f.decode() if isinstance(f, bytes) else str(f) for f in lab["ctx_fixture"]])
-    scene_fixture = [str(np.asarray(arr["ctx_fixture"])[0].decode()) if len(arr["ctx_fixture"]) else "?"
-                     for _, arr in parts]
+    scene_fixture = [arr["ctx_fixture"][0].decode() if len(arr["ctx_fixture"]) else "?" for _, arr in parts]
     scene_sensor = [str(info.meta.get("sensor_condition", "not recorded")) for info, _ in parts]
 
     def groups(keys: np.ndarray, scene_keys: list[str]) -> list[dict[str, Any]]:

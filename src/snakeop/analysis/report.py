@@ -71,7 +71,7 @@ from snakeop.operator.dataset import DatasetReader
 from snakeop.operator.dataset.schema import ACCEPT_KEY
 
 __all__ = ["PAPER_TABLE1", "PAPER_CLAIMS", "TABLE1_METRICS", "ReportResult", "table1", "write_table1", "write_report",
-           "paired_table", "label_acceptance", "dataset_acceptance", "LABEL_KEY_FIELDS"]
+           "paired_table", "both_succeeded", "label_acceptance", "dataset_acceptance", "LABEL_KEY_FIELDS"]
 
 # The paper's Table 1: success %, speed cm/s, cost, slip events/m, latency ms.
 PAPER_TABLE1: dict[str, dict[str, float]] = {
@@ -264,7 +264,7 @@ def paired_table(rows, focus: str, others: Sequence[str], *, n_boot: int = 2000,
     """
     out: list[dict[str, Any]] = []
     for b in others:
-        both = _both_succeeded(rows, focus, b)
+        both = both_succeeded(rows, focus, b)
         for _, metric, which, kind in _PAIRED_COLS:
             src = rows if which == "all" else both
             ci = (paired_change(src, metric, focus, b, n_boot=n_boot, seed=seed) if kind == "change"
@@ -318,7 +318,8 @@ def _comparisons(rows, focus: str, others: Sequence[str], n_boot: int, seed: int
     return lines
 
 
-def _both_succeeded(rows, a: str, b: str) -> list[Mapping[str, Any]]:
+def both_succeeded(rows, a: str, b: str) -> list[Mapping[str, Any]]:
+    """The rows of a and b on the scenarios (and seeds) where both succeeded."""
     ok: dict[tuple, set[str]] = {}
     for r in rows:
         if r["controller"] in (a, b) and _is_success(r):

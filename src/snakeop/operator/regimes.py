@@ -57,7 +57,7 @@ def fit_errors(u_all: torch.Tensor, target: torch.Tensor, bounds: torch.Tensor,
                mask: torch.Tensor | None = None) -> torch.Tensor:
     """Per-candidate mean squared error in units of the bounds (the fit term): (B, R)."""
     b = bounds[None, None, :, None]
-    err = (u_all - target[:, None]) / b
+    err = u_all / b - target[:, None] / b  # the order of `composite_loss`'s terms, to the last bit
     if mask is None:
         return (err * err).mean(dim=(2, 3))
     m = mask[:, None, :, None]

@@ -46,7 +46,7 @@ from snakeop.operator.fields import (
 )
 from snakeop.operator.model import GaitOperator, OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy, grid_to_joints
-from snakeop.operator.regimes import cross_entropy, fit_errors, winners
+from snakeop.operator.regimes import commit, cross_entropy, fit_errors, winners
 
 __all__ = [
     "CONTEXT_KEYS",
@@ -470,14 +470,14 @@ def composite_loss(
     b = bounds[None, :, None]
     un, tn = u / b, target / b
     err = un - tn
-    if mask is None:
-        sq = (err * err).mean(dim=(1, 2))
-        fit = sq if tc.fit_loss == "mse" else err.abs().mean(dim=(1, 2))
+    sq = fit_errors(u[:, None], target, bounds, mask)[:, 0]  # one candidate: the field itself
+    if tc.fit_loss == "mse":
+        fit = sq
+    elif mask is None:
+        fit = err.abs().mean(dim=(1, 2))
     else:
-        m = mask[:, :, None]
         n_lab = (mask.sum(dim=1) * err.shape[2]).clamp_min(1.0)
-        sq = (err * err * m).sum(dim=(1, 2)) / n_lab
-        fit = sq if tc.fit_loss == "mse" else (err.abs() * m).sum(dim=(1, 2)) / n_lab
+        fit = (err.abs() * mask[:, :, None]).sum(dim=(1, 2)) / n_lab
     per = {"fit": fit, "mse": sq, "rough": roughness(un, ds)}
     total = tc.lambda_fit * per["fit"] + tc.lambda_r * per["rough"]
     for name, (lam, fn) in (default_surrogates(tc) if surrogates is None else surrogates).items():
@@ -496,16 +496,16 @@ def composite_loss(
     return loss, {k: float(red(v).detach()) for k, v in per.items()} | {"loss": float(loss.detach())}
 
 
-def regime_loss(model: nn.Module, x: torch.Tensor, target: torch.Tensor, bounds: torch.Tensor, *, tc: TrainConfig,
-                weights: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+def regime_loss(u_all: torch.Tensor, logits: torch.Tensor, target: torch.Tensor, bounds: torch.Tensor, *,
+                tc: TrainConfig, weights: torch.Tensor | None = None, mask: torch.Tensor | None = None,
                 **kw: Any) -> tuple[torch.Tensor, dict[str, float]]:
-    """The objective of a model with a regime head (`snakeop.operator.regimes`): the Eq. 4
-    objective (`composite_loss`, which gets ``kw``: ``ds``, ``aux``, ``surrogates``) of each
-    label's best-fitting candidate, plus ``regime_eps`` of every candidate's fit and
-    ``lambda_regime`` of the logits' cross-entropy towards the winner. Terms also report
-    ``regime_ce`` and ``regime_agree`` (share of samples whose largest logit is the winner:
-    what the committed output gets right)."""
-    u_all, logits = model.regime_outputs(x)
+    """The objective of a model with a regime head (`snakeop.operator.regimes`), from its
+    candidates and logits (``model.regime_outputs(x)``): the Eq. 4 objective
+    (`composite_loss`, which gets ``kw``: ``ds``, ``aux``, ``surrogates``) of each label's
+    best-fitting candidate, plus ``regime_eps`` of every candidate's fit and ``lambda_regime``
+    of the logits' cross-entropy towards the winner. Terms also report ``regime_ce`` and
+    ``regime_agree`` (share of samples whose largest logit is the winner: what the committed
+    output gets right)."""
     err = fit_errors(u_all, target, bounds, mask)
     win = winners(err)
     u_w = u_all[torch.arange(u_all.shape[0]), win]
@@ -745,11 +745,15 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
             for start in range(0, len(idx), 1024):
                 ii = torch.from_numpy(idx[start:start + 1024])
                 x, u_t, aux, w, m = batch(ii)
-                u = model(x)
+                if regimes > 1:  # one forward pass: the candidates, and the committed field from them
+                    u_all, logits = model.regime_outputs(x)
+                    u = commit(u_all, logits)
+                else:
+                    u = model(x)
                 _, terms = composite_loss(u, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w, surrogates=surrogates,
                                           mask=m)
                 if regimes > 1:  # selected on its own objective; fit and mse stay the committed output's
-                    _, rt = regime_loss(model, x, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
+                    _, rt = regime_loss(u_all, logits, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
                                         surrogates=surrogates, mask=m)
                     terms |= {"loss": rt["loss"], "winner_fit": rt["fit"], "regime_ce": rt["regime_ce"],
                               "regime_agree": rt["regime_agree"]}
@@ -786,8 +790,8 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
                 x, u_t, aux, w, m = batch(perm[start:start + tc.batch_size])
                 x = apply_sensor_dropout(x, tc.dropout_pressure_p, tc.dropout_inertial_p, gen)
                 if regimes > 1:
-                    loss, terms = regime_loss(model, x, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
-                                              surrogates=surrogates, mask=m)
+                    loss, terms = regime_loss(*model.regime_outputs(x), u_t, bounds, ds=ds, tc=tc, aux=aux,
+                                              weights=w, surrogates=surrogates, mask=m)
                 else:
                     loss, terms = composite_loss(model(x), u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
                                                  surrogates=surrogates, mask=m)

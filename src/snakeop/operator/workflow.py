@@ -126,9 +126,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
             summary["operator"]["val_regime_agree"] = res.history[res.best_epoch - 1]["val_regime_agree"]
     if recurrent:
         rr = train_recurrent(ds, RecurrentConfig(window=window, regimes=regimes, **scaling), seed=seed, out_dir=out,
-                             train=tc,
-                             spec=spec, data_info=data_info,
-                             progress=progress)
+                             train=tc, spec=spec, data_info=data_info, progress=progress)
         shutil.copy(out / "calibration.json", rr.checkpoint_dir / "calibration.json")
         summary["recurrent"] = {"checkpoint": _rel(rr.checkpoint_dir, out), "best_epoch": rr.best_epoch,
                                 "best_val": rr.best_val, "val_fit": rr.history[rr.best_epoch - 1]["val_fit"],
