@@ -66,12 +66,15 @@ def test_bad_checkpoints_are_clear_errors(ckpts, tmp_path):
 
 SHIPPED_OPERATORS = ("gano_w48", "gano_w24", "gano_w64", "gano_w48_rwr", "gano_w48_no_pressure",
                      "gano_w48_no_current", "gano_w48_no_inertial", "gano_w48_angles_only", "gano_w48_median",
-                     "gano_w48_boundary", "gano_w48_boundary2", "gano_w48_regimes")
-_NOT_ABLATIONS = ("gano_w48_rwr", "gano_w48_median", "gano_w48_boundary", "gano_w48_boundary2", "gano_w48_regimes")
+                     "gano_w48_boundary", "gano_w48_boundary2", "gano_w48_regimes", "gano_w48_scale",
+                     "gano_w48_envelope", "gano_w48_scale_dagger")
+_NOT_ABLATIONS = ("gano_w48_rwr", "gano_w48_median", "gano_w48_boundary", "gano_w48_boundary2", "gano_w48_regimes",
+                  "gano_w48_scale", "gano_w48_envelope", "gano_w48_scale_dagger")
 
 
 @pytest.mark.parametrize("name", [*SHIPPED_OPERATORS, "recurrent", "recurrent_boundary", "recurrent_boundary2",
-                                  "recurrent_regimes"])
+                                  "recurrent_regimes", "recurrent_scale", "recurrent_envelope",
+                                  "recurrent_scale_dagger"])
 def test_shipped_checkpoints_record_their_data_and_see_a_gait_cycle(name):
     import json
 
@@ -96,7 +99,105 @@ def test_shipped_checkpoints_record_their_data_and_see_a_gait_cycle(name):
     assert data.get("regimes", 1) == ck.config.regimes == (2 if regime_head else 1)
     if regime_head:
         assert len(data["datasets"]) == 5 and data["n_labels"] == 2705
+    if name.endswith(("_scale", "_envelope", "_scale_dagger")):  # the five rounds plus the labels at scale
+        assert data["datasets"][5] == "r9/scale" and 1700 < data["n_scenes"] <= 606 + 1220 + 80
+        # ... and a sixth DAgger round at κ 1.3-1.5 (80 scenes, 384 accepted labels)
+        dagger = name.endswith("_scale_dagger")
+        assert len(data["datasets"]) == (7 if dagger else 6)
+        assert data["n_labels"] == 2705 + 5042 + (384 if dagger else 0)
+    # the amplitude output's coordinates (absent: Eq. 3's joint ΔA), around the shipped nominal
+    envelope = name.endswith("_envelope")
+    assert data.get("amplitude", "joint") == ("envelope" if envelope else "joint")
+    if envelope:
+        nom = shipped_nominal()
+        assert data["nominal"] == {"amplitude_rad": nom.amplitude_rad, "phase_lag_rad": nom.phase_lag_rad}
     period_ticks = SPEC.control_hz * 2 * np.pi / shipped_nominal().omega_rad_s
     assert ck.config.window >= period_ticks  # the input spans a gait cycle
     if ck.kind == "operator":
         assert ck.config.receptive_field >= period_ticks
+
+
+def _constant_policy(tmp_path, amplitude, field):
+    """A recurrent FieldPolicy whose network is replaced by a constant output field (3, n_joints)."""
+    ck = save_checkpoint(RecurrentPolicy(RecurrentConfig()), tmp_path / f"rec_{amplitude}", spec=SPEC,
+                         extra={"data": {"amplitude": amplitude}})
+    pol = FieldPolicy(ck, kind="recurrent", spec=SPEC, backend="torch", name="recurrent")
+    pol.runtime.step = lambda col: field
+    return pol
+
+
+def test_envelope_amplitude_output_keeps_the_wave_width_at_the_corrected_lag(tmp_path):
+    import math
+
+    from snakeop.serpenoid import SerpenoidParams, envelope_width
+
+    n = SPEC.n_joints
+    a0, p0 = 0.30, -1.4  # the nominal the pipeline hands the policy (not the shipped one)
+    nominal = SerpenoidParams(a0, 6.0, p0)
+    dphi = np.linspace(-1.5, 1.5, n)  # beyond the ±1.2 rad bound at both ends
+    field = np.stack([np.full(n, 0.05), dphi, np.zeros(n)])
+    pol = _constant_policy(tmp_path, "envelope", field)
+    pol.reset(SceneInfo(spec=SPEC, nominal=nominal))
+    obs = Rig(build_scene(SceneParams(fixture="straight", clearance=4.0)), seed=0).reset(seed=0)
+    c = pol(obs)
+    lag = p0 + np.clip(dphi, -1.2, 1.2)
+    expect = np.array([(a0 + 0.05) * math.sin(x / 2) ** 2 / math.sin(p0 / 2) ** 2 - a0 for x in lag])
+    np.testing.assert_allclose(c.amp, expect, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(c.phase, dphi)  # the phase channel is Eq. 3's, untouched
+    # a constant correction: the commanded wave is as wide as A + ΔW at the nominal lag
+    field_c = np.stack([np.full(n, 0.05), np.full(n, 0.3), np.zeros(n)])
+    pol_c = _constant_policy(tmp_path, "envelope", field_c)
+    pol_c.reset(SceneInfo(spec=SPEC, nominal=nominal))
+    amp = a0 + pol_c(obs).amp[0]
+    w = envelope_width(SerpenoidParams(amp, 6.0, p0 + 0.3), SPEC)
+    assert w == pytest.approx(envelope_width(SerpenoidParams(a0 + 0.05, 6.0, p0), SPEC), rel=0.01)
+    # joint coordinates (every checkpoint without the key) pass ΔA through
+    pol_j = _constant_policy(tmp_path, "joint", field)
+    pol_j.reset(SceneInfo(spec=SPEC, nominal=nominal))
+    np.testing.assert_array_equal(pol_j(obs).amp, field[0])
+
+
+def test_envelope_labels_are_the_inverse_of_the_policy_read_out(tmp_path):
+    from snakeop.core.bounds import CorrectionBounds
+    from snakeop.operator.from_targets import envelope_labels
+
+    rng = np.random.default_rng(3)
+    b = CorrectionBounds()
+    n = SPEC.n_joints
+    U = np.stack([rng.uniform(-0.1, 0.1, (50, n)), rng.uniform(-0.5, 0.5, (50, n)), rng.uniform(-1, 1, (50, n))],
+                 axis=1).astype(np.float32)
+    a0, p0 = 0.28, -1.51
+    W, n_clipped = envelope_labels(U, b, amplitude_rad=a0, phase_lag_rad=p0)
+    assert n_clipped == 0 and W.dtype == U.dtype
+    np.testing.assert_array_equal(W[:, 1:], U[:, 1:])
+    # a longer wave (Δφ > 0) at the label's amplitude is wider: its ΔW is larger than its ΔA
+    longer = U[:, 1] > 0.05
+    assert np.all(W[:, 0][longer] > U[:, 0][longer])
+    from snakeop.serpenoid import SerpenoidParams
+
+    for i in range(3):  # the deployed read-out returns the labels' ΔA
+
+        pol = _constant_policy(tmp_path / str(i), "envelope", W[i].astype(np.float64))
+        pol.reset(SceneInfo(spec=SPEC, nominal=SerpenoidParams(a0, 6.0, p0)))
+        obs = Rig(build_scene(SceneParams(fixture="straight", clearance=4.0)), seed=0).reset(seed=0)
+        np.testing.assert_allclose(pol(obs).amp, U[i, 0], atol=2e-7)
+    # a label far outside the bound is clipped and counted
+    far = U[:1].copy()
+    far[0, 0], far[0, 1] = 0.4, 1.1
+    Wf, nf = envelope_labels(far, b, amplitude_rad=a0, phase_lag_rad=p0)
+    assert nf == n and np.all(Wf[0, 0] == np.float32(b.amp_rad))
+
+
+def test_a_checkpoint_with_unknown_amplitude_coordinates_is_refused(tmp_path):
+    ck = save_checkpoint(RecurrentPolicy(RecurrentConfig()), tmp_path / "bad", spec=SPEC,
+                         extra={"data": {"amplitude": "polar"}})
+    with pytest.raises(SpecError, match="amplitude coordinates 'polar'"):
+        FieldPolicy(ck, kind="recurrent", spec=SPEC, backend="torch")
+
+
+def test_training_refuses_unknown_amplitude_coordinates_before_any_work(tmp_path):
+    from snakeop.operator.workflow import train_from_datasets
+
+    with pytest.raises(SpecError, match="valid amplitude coordinates are joint, envelope"):
+        train_from_datasets([tmp_path / "missing"], tmp_path / "out", amplitude="polar")
+    assert not (tmp_path / "out").exists()

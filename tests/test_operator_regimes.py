@@ -183,3 +183,13 @@ def test_train_cli_refuses_a_bad_regime_count_in_one_line_before_any_work(tmp_pa
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "regimes=0" in err
     assert not out.exists()  # refused before the output folder or the calibration
+
+
+def test_train_cli_refuses_a_patience_below_one_epoch_in_one_line_before_any_work(tmp_path, capsys):
+    from snakeop.cli import main
+
+    out = tmp_path / "out"
+    assert main(["train", "--data", str(tmp_path / "missing"), "--out", str(out), "--patience", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--patience" in err and "got 0" in err
+    assert not out.exists()

@@ -526,3 +526,32 @@ def test_impedance_on_other_actuator():
     sp = SnakeSpec(actuator=ActuatorSpec(stiffness_nm_per_rad=5.0, stiffness_range_nm_per_rad=(4.0, 6.0)))
     k, _ = ImpedanceMap(sp).gains(np.array([-1.0, 0.0, 1.0]))
     assert np.allclose(k, [4.0, 5.0, 6.0])
+
+
+def test_envelope_keeping_amplitude_keeps_the_forward_kinematics_swing():
+    from snakeop.serpenoid import envelope_keeping_amplitude
+
+    d, l = SPEC.diameter_m, SPEC.link_length_m
+    # the small-amplitude lateral swing, peak to peak, l A / (2 sin^2(phi/2)), against the
+    # chain's forward kinematics (envelope_width, maximum over a period)
+    for phi in (-0.8, -1.0, -1.51, -2.0):
+        swing = envelope_width(SerpenoidParams(0.01, 6.0, phi), SPEC) - d
+        assert swing == pytest.approx(l * 0.01 / (2 * math.sin(phi / 2) ** 2), rel=5e-3)
+    # the tuned nominal: its swing kept within 1.5 % over +-0.5 rad of phase correction,
+    # where the amplitude left alone changes it by a factor 0.66 to 2.0
+    a0, p0 = 0.28, -1.51
+    w0 = envelope_width(SerpenoidParams(a0, 6.0, p0), SPEC) - d
+    kept, plain = [], []
+    for dp in np.linspace(-0.5, 0.5, 11):
+        a = envelope_keeping_amplitude(a0, p0 + dp, p0)
+        kept.append((envelope_width(SerpenoidParams(a, 6.0, p0 + dp), SPEC) - d) / w0)
+        plain.append((envelope_width(SerpenoidParams(a0, 6.0, p0 + dp), SPEC) - d) / w0)
+    assert np.max(np.abs(np.array(kept) - 1.0)) < 0.015
+    assert min(plain) < 0.7 and max(plain) > 1.9
+    # a longer wave at the same width has a smaller amplitude; the reference lag returns A
+    assert envelope_keeping_amplitude(a0, p0 + 0.1, p0) < a0
+    assert envelope_keeping_amplitude(a0, p0, p0) == pytest.approx(a0, rel=1e-15)
+    out = envelope_keeping_amplitude(np.array([0.1, 0.2]), np.array([-1.0, -1.2]), -1.1)
+    assert out.shape == (2,) and np.all(out > 0)
+    with pytest.raises(ValueError, match="non-zero phase lag"):
+        envelope_keeping_amplitude(0.2, -1.0, 0.0)

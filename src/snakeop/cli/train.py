@@ -1,6 +1,7 @@
 """``snakeop train``: the operator (and the recurrent baseline) from teacher datasets.
 
     snakeop train --data DATA [DATA ...] --out OUT [--width 48] [--epochs 60] [--recurrent] [--regimes R]
+                  [--patience 8] [--amplitude joint|envelope]
 
 Writes ``OUT/operator/`` (safetensors + config.json + calibration.json), optionally
 ``OUT/recurrent/``, the CSV training logs and ``OUT/train_summary.json``. Validation
@@ -16,10 +17,10 @@ from pathlib import Path
 
 from snakeop.cli._common import writable_dir
 from snakeop.operator.model import OperatorConfig
-from snakeop.operator.policies import ABLATIONS
+from snakeop.operator.policies import ABLATIONS, AMPLITUDE_COORDINATES
 from snakeop.operator.regimes import check_regimes
 from snakeop.operator.train import FIT_LOSSES, TrainConfig
-from snakeop.operator.workflow import train_from_datasets
+from snakeop.operator.workflow import PATIENCE, train_from_datasets
 
 __all__ = ["add_arguments", "run"]
 
@@ -41,11 +42,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="imitation penalty: mse (conditional mean of the labels) or l1 (conditional median)")
     p.add_argument("--regimes", type=int, default=1,
                    help="candidate fields of a regime head that commits to one (1: none; both networks)")
+    p.add_argument("--patience", type=int, default=PATIENCE,
+                   help="epochs without a validation improvement before stopping (≥ --epochs: the whole schedule)")
+    p.add_argument("--amplitude", default="joint", choices=list(AMPLITUDE_COORDINATES),
+                   help="the amplitude output: joint (Eq. 3's ΔA) or envelope (the amplitude that keeps the "
+                        "wave's width when the phase correction changes the lag)")
     p.add_argument("--quiet", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     check_regimes(args.regimes)  # before any calibration or loading
+    if args.patience < 1:
+        raise ValueError(f"--patience must be a whole number of epochs ≥ 1, got {args.patience}")
     for dd in args.data:
         if not Path(dd).is_dir():
             raise ValueError(f"--data {dd} is not a dataset directory")
@@ -54,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
                               recurrent=args.recurrent or args.recurrent_only, operator=not args.recurrent_only,
                               progress=None if args.quiet else "tqdm",
                               lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation,
-                              fit_loss=args.fit_loss, regimes=args.regimes)
+                              fit_loss=args.fit_loss, regimes=args.regimes, patience=args.patience,
+                              amplitude=args.amplitude)
     print(json.dumps(res, indent=2))
     return 0

@@ -20,9 +20,10 @@ from snakeop.core.contract import SceneInfo
 from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.serpenoid import envelope_keeping_amplitude
 from snakeop.operator.dataset import DatasetReader
 
-__all__ = ["calibration_routine", "load_training_set", "GEOMETRY_GROUP", "CLEARANCE_BANDS"]
+__all__ = ["calibration_routine", "load_training_set", "envelope_labels", "GEOMETRY_GROUP", "CLEARANCE_BANDS"]
 
 #: the context key that groups samples by passage geometry for the held-out split
 GEOMETRY_GROUP = "geometry_group"
@@ -78,3 +79,29 @@ def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration:
                                                  zip(ds.context["fixture_id"], ds.context["clearance"])])
         parts.append(ds)
     return parts[0] if len(parts) == 1 else merge_training_sets(*parts)
+
+
+def envelope_labels(U: np.ndarray, bounds, *, amplitude_rad: float, phase_lag_rad: float) -> tuple[np.ndarray, int]:
+    """Labels' joint-amplitude channel in the envelope coordinates of `snakeop.operator.policies.AMPLITUDE_COORDINATES`.
+
+    ΔW = (A + ΔA) sin²(φ/2) / sin²((φ + Δφ)/2) − A per body point, the amplitude at the
+    nominal lag φ of a wave as wide as the label's (A + ΔA at φ + Δφ, Δφ clipped to its
+    bound); the inverse of the policy's read-out, so a label whose ΔW lies inside the
+    amplitude bound is commanded exactly as labelled.
+
+    Args:
+        U: labels (N, K, S), channel 0 ΔA and channel 1 Δφ (rad); not modified.
+        bounds: the output bounds (`CorrectionBounds`): Δφ is clipped to ``phase_rad`` and
+            ΔW to ``amp_rad``.
+        amplitude_rad, phase_lag_rad: the nominal gait the labels correct.
+
+    Returns:
+        (a copy of U with channel 0 replaced, the number of label values ΔW clipped to the bound).
+    """
+    out = np.array(U, copy=True)
+    lag = phase_lag_rad + np.clip(out[:, 1], -bounds.phase_rad, bounds.phase_rad)
+    dw = envelope_keeping_amplitude(amplitude_rad + out[:, 0].astype(np.float64), phase_lag_rad, lag) - amplitude_rad
+    n_clipped = int(np.count_nonzero(np.abs(dw) > bounds.amp_rad))
+    out[:, 0] = np.clip(dw, -bounds.amp_rad, bounds.amp_rad)
+    return out, n_clipped
+

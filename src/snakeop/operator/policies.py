@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snakeop.control.nominal import shipped_nominal
 from snakeop.control.pipeline import GaitPipeline
 from snakeop.control.steering import STEERING_SLIP_FACTOR, SteeringPolicy
 from snakeop.core.bounds import CorrectionBounds
@@ -34,13 +35,21 @@ from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import CHANNELS, VALUE_CHANNELS, Calibration, FieldBuilder
 from snakeop.operator.runtime import OperatorRuntime
+from snakeop.serpenoid import envelope_keeping_amplitude
 
-__all__ = ["ABLATIONS", "ablation_channels", "FieldPolicy", "asset_checkpoint", "resolve_checkpoint", "gano", "recurrent",
+__all__ = ["ABLATIONS", "AMPLITUDE_COORDINATES", "ablation_channels", "FieldPolicy", "asset_checkpoint", "resolve_checkpoint", "gano", "recurrent",
            "student_policy"]
 
 ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
 
 ABLATIONS = ("none", "no_pressure", "no_current", "no_inertial", "angles_only")
+
+#: How a checkpoint's amplitude output reads (its ``extra.data.amplitude``; absent: joint):
+#: ``joint``, Eq. 3's ΔA_i; ``envelope``, the amplitude correction at the nominal phase lag
+#: whose wave keeps its lateral width when Δφ_i changes the lag: the joint amplitude is
+#: A_i = (A + ΔW_i) sin²((φ + Δφ_i)/2) / sin²(φ/2) (`snakeop.serpenoid.envelope_keeping_amplitude`),
+#: so ΔW = 0 lengthens or shortens the wave at the width the nominal fits into.
+AMPLITUDE_COORDINATES = ("joint", "envelope")
 
 
 def ablation_channels(ablation: str) -> tuple[int, ...]:
@@ -128,12 +137,22 @@ class FieldPolicy:
         self.fields = FieldBuilder(spec, cal, n_s=cfg.n_s, window=cfg.window)
         self._drop = np.array(_ablation_channels()[ablation], dtype=np.intp)
         self.last_field: np.ndarray | None = None
+        self.amplitude = str(ckpt.meta.get("extra", {}).get("data", {}).get("amplitude", "joint"))
+        if self.amplitude not in AMPLITUDE_COORDINATES:
+            raise SpecError(f"checkpoint {self.checkpoint}: amplitude coordinates {self.amplitude!r} are not one of "
+                            f"{', '.join(AMPLITUDE_COORDINATES)}")
+        self._a0 = self._phi0 = 0.0
 
     def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         if info.spec.to_json() != self.spec.to_json():
             raise SpecError(f"{self.name}: the checkpoint was loaded for another spec than the scene's")
         self.fields.reset()
         self.runtime.reset()
+        nom = info.nominal if info.nominal is not None else shipped_nominal()
+        self._a0, self._phi0 = float(nom.amplitude_rad), float(nom.phase_lag_rad)
+        if self.amplitude == "envelope" and abs(math.sin(0.5 * self._phi0)) < 1e-3:
+            raise SpecError(f"{self.name}: envelope amplitude coordinates need a travelling nominal wave; "
+                            f"phase_lag_rad={self._phi0:g} has none")
 
     def __call__(self, obs: Observation) -> Corrections:
         t0 = time.perf_counter()
@@ -151,7 +170,13 @@ class FieldPolicy:
         b0 = float(uj[3, 0]) if self.steers else None
         if self.deadband_rad and b0 is not None:  # soft threshold: small bends are no bend
             b0 = math.copysign(max(abs(b0) - self.deadband_rad, 0.0), b0)
-        return Corrections(uj[0].copy(), uj[1].copy(), uj[2].copy(), head_offset_rad=b0,
+        if self.amplitude == "envelope":  # the amplitude that keeps ΔW's width at the corrected lag
+            ph = self.bounds.phase_rad
+            lag = self._phi0 + np.minimum(np.maximum(uj[1], -ph), ph)
+            amp = envelope_keeping_amplitude(self._a0 + uj[0], lag, self._phi0) - self._a0
+        else:
+            amp = uj[0].copy()
+        return Corrections(amp, uj[1].copy(), uj[2].copy(), head_offset_rad=b0,
                            timing={"field": t1 - t0, "inference": t2 - t1})
 
     def get_state(self) -> dict:
@@ -204,6 +229,12 @@ gano_boundary = _gano_factory("gano_boundary", "gano_w48_boundary")
 gano_boundary2 = _gano_factory("gano_boundary2", "gano_w48_boundary2")
 # gano_boundary2's data and budget, with a two-regime head that commits (snakeop.operator.regimes)
 gano_regimes = _gano_factory("gano_regimes", "gano_w48_regimes")
+# gano_boundary2's five rounds plus the labels at scale (1 220 scenes of five kinds, noisy sensors)
+gano_scale = _gano_factory("gano_scale", "gano_w48_scale")
+# the same data and budget, the amplitude output in envelope coordinates (AMPLITUDE_COORDINATES)
+gano_envelope = _gano_factory("gano_envelope", "gano_w48_envelope")
+# gano_scale's data plus a sixth DAgger round at κ 1.3-1.5, gano_scale driving
+gano_scale_dagger = _gano_factory("gano_scale_dagger", "gano_w48_scale_dagger")
 # with the curvature channel b(s) (a fourth output), steering DAgger from gano_boundary
 gano_steer = _gano_factory("gano_steer", "gano_w48_steer")
 # the curvature channel alone over the nominal wave (ΔA/Δφ/Δk labelled 0), DAgger with
@@ -281,6 +312,9 @@ def _recurrent_factory(name: str, ckpt: str, data: str):
 recurrent_boundary = _recurrent_factory("recurrent_boundary", "recurrent_boundary", "gano_boundary")
 recurrent_boundary2 = _recurrent_factory("recurrent_boundary2", "recurrent_boundary2", "gano_boundary2")
 recurrent_regimes = _recurrent_factory("recurrent_regimes", "recurrent_regimes", "gano_regimes")
+recurrent_scale = _recurrent_factory("recurrent_scale", "recurrent_scale", "gano_scale")
+recurrent_envelope = _recurrent_factory("recurrent_envelope", "recurrent_envelope", "gano_envelope")
+recurrent_scale_dagger = _recurrent_factory("recurrent_scale_dagger", "recurrent_scale_dagger", "gano_scale_dagger")
 recurrent_steer = _recurrent_factory("recurrent_steer", "recurrent_steer", "gano_steer")
 recurrent_steer_dart = _recurrent_factory("recurrent_steer_dart", "recurrent_steer_dart", "gano_steer_dart")
 recurrent_steer_bend = _recurrent_factory("recurrent_steer_bend", "recurrent_steer_bend", "gano_steer_bend")

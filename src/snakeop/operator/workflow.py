@@ -21,14 +21,18 @@ from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
 from snakeop.operator.dataset import DatasetReader
-from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, load_training_set
+from snakeop.control.nominal import shipped_nominal
+from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, envelope_labels, load_training_set
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.model import OperatorConfig, dilations_for_window
-from snakeop.operator.policies import ABLATIONS, ablation_channels
+from snakeop.operator.policies import ABLATIONS, AMPLITUDE_COORDINATES, ablation_channels
 from snakeop.operator.recurrent import RecurrentConfig
 from snakeop.operator.train import TrainConfig, train_operator, train_recurrent
 
-__all__ = ["train_from_datasets"]
+__all__ = ["PATIENCE", "train_from_datasets"]
+
+# early stopping of `train_from_datasets`: epochs without a validation improvement
+PATIENCE = 8
 
 
 def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: SnakeSpec | None = None,
@@ -37,7 +41,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         weight_decay: float | None = None, bounds: CorrectionBounds | None = None,
                         min_scenes_per_group: int = 2, ablation: str = "none",
                         init_checkpoint: str | Path | None = None, lr: float | None = None,
-                        operator: bool = True, fit_loss: str = "mse", regimes: int = 1) -> dict:
+                        operator: bool = True, fit_loss: str = "mse", regimes: int = 1,
+                        patience: int | None = None, amplitude: str = "joint") -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -61,6 +66,14 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
             median; see `TrainConfig.fit_loss`); the summary's ``val_mse`` compares either.
         regimes: candidate fields of both networks' regime heads (1: none;
             `snakeop.operator.regimes`); the summary adds each one's ``val_regime_agree``.
+        patience: epochs without a validation improvement before stopping (default
+            `PATIENCE`; ≥ ``epochs`` runs the whole learning-rate schedule). The model kept is
+            the best validation epoch either way.
+        amplitude: how the networks' amplitude output reads (`AMPLITUDE_COORDINATES`):
+            ``joint`` (Eq. 3's ΔA) or ``envelope`` (the labels converted by `envelope_labels`
+            around the shipped nominal, the gait every dataset here was collected around;
+            the checkpoint records it and the deployed policy converts back around the
+            nominal it runs with). Validation fits are in the coordinates trained on.
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -68,6 +81,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     Returns:
         The summary also written to ``out/train_summary.json`` (paths relative to ``out``).
     """
+    if amplitude not in AMPLITUDE_COORDINATES:
+        raise SpecError(f"amplitude={amplitude!r}: valid amplitude coordinates are {', '.join(AMPLITUDE_COORDINATES)}")
     d = TrainConfig()
     width = OperatorConfig().width if width is None else width
     epochs = d.epochs if epochs is None else epochs
@@ -93,9 +108,14 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                    max_delta_impedance=b.impedance)
     groups = np.unique(ds.context[GEOMETRY_GROUP])
     tc = TrainConfig(epochs=epochs, batch_size=batch_size, lr=d.lr if lr is None else lr, split_by=(GEOMETRY_GROUP,),
-                     val_fraction=0.25, patience=8, lambda_r=lambda_r, weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group,
-                     fit_loss=fit_loss)
+                     val_fraction=0.25, patience=PATIENCE if patience is None else patience, lambda_r=lambda_r,
+                     weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group, fit_loss=fit_loss)
     data_info["fit_loss"] = fit_loss
+    if amplitude != "joint":
+        nom = shipped_nominal()
+        ds.U, n_clipped = envelope_labels(ds.U, b, amplitude_rad=nom.amplitude_rad, phase_lag_rad=nom.phase_lag_rad)
+        data_info |= {"amplitude": amplitude, "n_amplitude_clipped": n_clipped,
+                      "nominal": {"amplitude_rad": nom.amplitude_rad, "phase_lag_rad": nom.phase_lag_rad}}
     if regimes != 1:
         data_info["regimes"] = int(regimes)
     summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)),

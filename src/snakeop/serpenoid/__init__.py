@@ -3,8 +3,8 @@
 Public API (modules are split one concept each and re-exported here):
 
 * `gait`: `SerpenoidParams`, `joint_angles` (Eq. 1), `body_curve`, `envelope_width`,
-  `mean_axis_angle`, `waves_on_body`, `heading_amplitude`, `axial_projection_factor`,
-  `no_slip_speed`.
+  `mean_axis_angle`, `waves_on_body`, `heading_amplitude`, `envelope_keeping_amplitude`,
+  `axial_projection_factor`, `no_slip_speed`.
 * `corrected`: `CorrectedGait` (Eq. 3 with a phase accumulator), `SaturationLimits`,
   `sat`, `sat_derivative`, `sample_field`, `FieldSampler`, `OffsetAdapter(Config)`,
   `joint_imbalance`.
@@ -30,6 +30,7 @@ from snakeop.serpenoid.gait import (
     SerpenoidParams,
     axial_projection_factor,
     body_curve,
+    envelope_keeping_amplitude,
     envelope_width,
     heading_amplitude,
     joint_angles,
@@ -67,6 +68,7 @@ __all__ = [
     "WaveFamily",
     "axial_projection_factor",
     "body_curve",
+    "envelope_keeping_amplitude",
     "choose_nominal_gait",
     "envelope_width",
     "heading_amplitude",

@@ -39,6 +39,7 @@ __all__ = [
     "mean_axis_angle",
     "waves_on_body",
     "heading_amplitude",
+    "envelope_keeping_amplitude",
     "axial_projection_factor",
     "no_slip_speed",
     "BESSEL_J0_FIRST_ZERO",
@@ -248,6 +249,43 @@ def heading_amplitude(params: SerpenoidParams) -> float:
     if s < 1e-12:
         raise ValueError("phase_lag_rad must be non-zero for a travelling wave (valid: 0 < |phi| <= pi)")
     return params.amplitude_rad / (2.0 * s)
+
+
+def envelope_keeping_amplitude(amplitude_rad: float | np.ndarray, phase_lag_rad: float | np.ndarray,
+                               reference_phase_lag_rad: float | np.ndarray) -> float | np.ndarray:
+    """The joint amplitude at ``phase_lag_rad`` whose wave is as wide as ``amplitude_rad``'s at the reference lag.
+
+    Summing the heading wave once more gives the lateral displacement of the joints: for
+    a small heading amplitude (sin theta ~ theta) it is a travelling wave of amplitude
+
+        l * alpha / (2 |sin(phi/2)|) = l A / (4 sin^2(phi/2)),
+
+    so the body's lateral swing about its mean axis, what must fit inside a passage
+    beside the diameter (`envelope_width`), stays the same when A scales with
+    sin^2(phi/2):  A(phi) = A_ref sin^2(phi/2) / sin^2(phi_ref/2). A longer wave (|phi|
+    smaller) at the same amplitude is wider; at the same width it has a smaller amplitude.
+    The relation is exact in the small-amplitude limit; for the tuned nominal (A 0.28 rad,
+    phi -1.51 rad) `envelope_width` stays within 1.5 % of the nominal's swing over
+    |phi - phi_ref| <= 0.5 rad (tests/test_serpenoid.py), where A alone at the new lag
+    changes it by a factor 0.66 to 2.0.
+
+    Args:
+        amplitude_rad: the amplitude at the reference lag (rad), scalar or array.
+        phase_lag_rad: the new phase lag(s) (rad), broadcast with ``amplitude_rad``.
+        reference_phase_lag_rad: the reference lag(s) phi_ref (rad), non-zero; swapping
+            the two lags inverts the map.
+
+    Raises:
+        ValueError: a reference lag with |sin(phi_ref/2)| < 1e-3 (a standing wave has no
+            lateral travelling wave to keep).
+    """
+    s_ref = np.sin(0.5 * np.asarray(reference_phase_lag_rad, dtype=float))
+    if not np.all(np.abs(s_ref) >= 1e-3):  # False for NaN too
+        raise ValueError(f"reference_phase_lag_rad={reference_phase_lag_rad!r} must be a finite, non-zero phase lag "
+                         f"(|sin(phi/2)| >= 1e-3)")
+    ratio = np.sin(0.5 * np.asarray(phase_lag_rad, dtype=float)) ** 2 / (s_ref * s_ref)
+    out = np.asarray(amplitude_rad, dtype=float) * ratio
+    return float(out) if out.ndim == 0 else out
 
 
 def axial_projection_factor(heading_amplitude_rad: float | np.ndarray) -> float | np.ndarray:
