@@ -54,7 +54,8 @@ def run_cell(task: tuple[float, float, float | None, float, float]) -> dict:
     nom = shipped_nominal()
     keep = damp is None
     if keep:
-        damp = envelope_keeping_amplitude(nom.amplitude_rad, nom.phase_lag_rad + dphi, nom.phase_lag_rad) - nom.amplitude_rad
+        a_kept = envelope_keeping_amplitude(nom.amplitude_rad, nom.phase_lag_rad + dphi, nom.phase_lag_rad)
+        damp = a_kept - nom.amplitude_rad
     gait = dataclasses.replace(nom, phase_lag_rad=nom.phase_lag_rad + dphi, amplitude_rad=nom.amplitude_rad + damp)
     scene = build_scene(SceneParams(fixture="straight", clearance=kappa, friction=friction))
     tr = run_traversal(Rig(scene, seed=0), make_controller("fixed", nominal=gait),

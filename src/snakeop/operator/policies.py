@@ -37,8 +37,8 @@ from snakeop.operator.fields import CHANNELS, VALUE_CHANNELS, Calibration, Field
 from snakeop.operator.runtime import OperatorRuntime
 from snakeop.serpenoid import envelope_keeping_amplitude
 
-__all__ = ["ABLATIONS", "AMPLITUDE_COORDINATES", "ablation_channels", "FieldPolicy", "asset_checkpoint", "resolve_checkpoint", "gano", "recurrent",
-           "student_policy"]
+__all__ = ["ABLATIONS", "AMPLITUDE_COORDINATES", "ablation_channels", "FieldPolicy", "asset_checkpoint",
+           "resolve_checkpoint", "gano", "recurrent", "student_policy"]
 
 ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
 
