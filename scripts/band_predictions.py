@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.errors import SpecError
 from snakeop.core.provenance import code_version, write_json_atomic
 from snakeop.core.spec import SnakeSpec
@@ -84,8 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         target = U
         if data.get("amplitude", "joint") == "envelope":
             nom = data["nominal"]
-            target, _ = envelope_labels(U, CorrectionBounds(), amplitude_rad=nom["amplitude_rad"],
-                                        phase_lag_rad=nom["phase_lag_rad"])
+            target, _ = envelope_labels(U, ck.config.correction_bounds(), amplitude_rad=nom["amplitude_rad"],
+                                        phase_lag_rad=nom["phase_lag_rad"])  # as it was trained
         with torch.no_grad():
             P = np.concatenate([ck.model(X[i:i + 512]).numpy()[:, :3] for i in range(0, len(X), 512)])
         out["checkpoints"][Path(path).name] = {"amplitude": data.get("amplitude", "joint"),

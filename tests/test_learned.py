@@ -160,6 +160,7 @@ def test_envelope_amplitude_output_keeps_the_wave_width_at_the_corrected_lag(tmp
 def test_envelope_labels_are_the_inverse_of_the_policy_read_out(tmp_path):
     from snakeop.core.bounds import CorrectionBounds
     from snakeop.operator.from_targets import envelope_labels
+    from snakeop.serpenoid import SerpenoidParams
 
     rng = np.random.default_rng(3)
     b = CorrectionBounds()
@@ -173,10 +174,7 @@ def test_envelope_labels_are_the_inverse_of_the_policy_read_out(tmp_path):
     # a longer wave (Δφ > 0) at the label's amplitude is wider: its ΔW is larger than its ΔA
     longer = U[:, 1] > 0.05
     assert np.all(W[:, 0][longer] > U[:, 0][longer])
-    from snakeop.serpenoid import SerpenoidParams
-
     for i in range(3):  # the deployed read-out returns the labels' ΔA
-
         pol = _constant_policy(tmp_path / str(i), "envelope", W[i].astype(np.float64))
         pol.reset(SceneInfo(spec=SPEC, nominal=SerpenoidParams(a0, 6.0, p0)))
         obs = Rig(build_scene(SceneParams(fixture="straight", clearance=4.0)), seed=0).reset(seed=0)

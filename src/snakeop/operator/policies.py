@@ -35,7 +35,7 @@ from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import CHANNELS, VALUE_CHANNELS, Calibration, FieldBuilder
 from snakeop.operator.runtime import OperatorRuntime
-from snakeop.serpenoid import envelope_keeping_amplitude
+from snakeop.serpenoid import EnvelopeKeeper
 
 __all__ = ["ABLATIONS", "AMPLITUDE_COORDINATES", "ablation_channels", "FieldPolicy", "asset_checkpoint",
            "resolve_checkpoint", "gano", "recurrent", "student_policy"]
@@ -142,17 +142,21 @@ class FieldPolicy:
             raise SpecError(f"checkpoint {self.checkpoint}: amplitude coordinates {self.amplitude!r} are not one of "
                             f"{', '.join(AMPLITUDE_COORDINATES)}")
         self._a0 = self._phi0 = 0.0
+        self._keep: EnvelopeKeeper | None = None  # set at reset around the nominal (envelope coordinates)
 
     def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         if info.spec.to_json() != self.spec.to_json():
             raise SpecError(f"{self.name}: the checkpoint was loaded for another spec than the scene's")
         self.fields.reset()
         self.runtime.reset()
-        nom = info.nominal if info.nominal is not None else shipped_nominal()
-        self._a0, self._phi0 = float(nom.amplitude_rad), float(nom.phase_lag_rad)
-        if self.amplitude == "envelope" and abs(math.sin(0.5 * self._phi0)) < 1e-3:
-            raise SpecError(f"{self.name}: envelope amplitude coordinates need a travelling nominal wave; "
-                            f"phase_lag_rad={self._phi0:g} has none")
+        if self.amplitude == "envelope":
+            nom = info.nominal if info.nominal is not None else shipped_nominal()
+            self._a0, self._phi0 = float(nom.amplitude_rad), float(nom.phase_lag_rad)
+            try:
+                self._keep = EnvelopeKeeper(self._phi0)
+            except ValueError:
+                raise SpecError(f"{self.name}: envelope amplitude coordinates need a travelling nominal wave; "
+                                f"phase_lag_rad={self._phi0:g} has none") from None
 
     def __call__(self, obs: Observation) -> Corrections:
         t0 = time.perf_counter()
@@ -173,7 +177,7 @@ class FieldPolicy:
         if self.amplitude == "envelope":  # the amplitude that keeps ΔW's width at the corrected lag
             ph = self.bounds.phase_rad
             lag = self._phi0 + np.minimum(np.maximum(uj[1], -ph), ph)
-            amp = envelope_keeping_amplitude(self._a0 + uj[0], lag, self._phi0) - self._a0
+            amp = self._keep(self._a0 + uj[0], lag) - self._a0
         else:
             amp = uj[0].copy()
         return Corrections(amp, uj[1].copy(), uj[2].copy(), head_offset_rad=b0,

@@ -3,7 +3,8 @@
 Public API (modules are split one concept each and re-exported here):
 
 * `gait`: `SerpenoidParams`, `joint_angles` (Eq. 1), `body_curve`, `envelope_width`,
-  `mean_axis_angle`, `waves_on_body`, `heading_amplitude`, `envelope_keeping_amplitude`,
+  `mean_axis_angle`, `waves_on_body`, `heading_amplitude`, `envelope_keeping_amplitude`
+  (`EnvelopeKeeper` with the reference lag fixed),
   `axial_projection_factor`, `no_slip_speed`.
 * `corrected`: `CorrectedGait` (Eq. 3 with a phase accumulator), `SaturationLimits`,
   `sat`, `sat_derivative`, `sample_field`, `FieldSampler`, `OffsetAdapter(Config)`,
@@ -27,6 +28,7 @@ from snakeop.serpenoid.corrected import (
 )
 from snakeop.serpenoid.gait import (
     BESSEL_J0_FIRST_ZERO,
+    EnvelopeKeeper,
     SerpenoidParams,
     axial_projection_factor,
     body_curve,
@@ -51,6 +53,7 @@ from snakeop.serpenoid.task import DESIGN_HEADING_AMPLITUDE_RAD, TaskCommand, Wa
 __all__ = [
     "BESSEL_J0_FIRST_ZERO",
     "DESIGN_HEADING_AMPLITUDE_RAD",
+    "EnvelopeKeeper",
     "OPEN_GROUND_SLIP_FACTOR",
     "TravellingOffset",
     "bend_radius_m",

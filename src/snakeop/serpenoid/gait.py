@@ -40,6 +40,7 @@ __all__ = [
     "waves_on_body",
     "heading_amplitude",
     "envelope_keeping_amplitude",
+    "EnvelopeKeeper",
     "axial_projection_factor",
     "no_slip_speed",
     "BESSEL_J0_FIRST_ZERO",
@@ -279,13 +280,29 @@ def envelope_keeping_amplitude(amplitude_rad: float | np.ndarray, phase_lag_rad:
         ValueError: a reference lag with |sin(phi_ref/2)| < 1e-3 (a standing wave has no
             lateral travelling wave to keep).
     """
-    s_ref = np.sin(0.5 * np.asarray(reference_phase_lag_rad, dtype=float))
-    if not np.all(np.abs(s_ref) >= 1e-3):  # False for NaN too
-        raise ValueError(f"reference_phase_lag_rad={reference_phase_lag_rad!r} must be a finite, non-zero phase lag "
-                         f"(|sin(phi/2)| >= 1e-3)")
-    ratio = np.sin(0.5 * np.asarray(phase_lag_rad, dtype=float)) ** 2 / (s_ref * s_ref)
-    out = np.asarray(amplitude_rad, dtype=float) * ratio
+    out = EnvelopeKeeper(reference_phase_lag_rad)(amplitude_rad, phase_lag_rad)
     return float(out) if out.ndim == 0 else out
+
+
+class EnvelopeKeeper:
+    """`envelope_keeping_amplitude` with its reference lag fixed: checked and its sin²(φ_ref/2)
+    computed once (the operator's policy converts its amplitude output with one every tick).
+
+    Raises:
+        ValueError: a reference lag with |sin(phi_ref/2)| < 1e-3, as `envelope_keeping_amplitude`.
+    """
+
+    def __init__(self, reference_phase_lag_rad: float | np.ndarray) -> None:
+        s_ref = np.sin(0.5 * np.asarray(reference_phase_lag_rad, dtype=float))
+        if not np.all(np.abs(s_ref) >= 1e-3):  # False for NaN too
+            raise ValueError(f"reference_phase_lag_rad={reference_phase_lag_rad!r} must be a finite, non-zero "
+                             f"phase lag (|sin(phi/2)| >= 1e-3)")
+        self._inv_s2_ref = 1.0 / (s_ref * s_ref)
+
+    def __call__(self, amplitude_rad: float | np.ndarray, phase_lag_rad: float | np.ndarray) -> np.ndarray:
+        """The joint amplitude(s) at ``phase_lag_rad`` as wide as ``amplitude_rad`` at the reference lag."""
+        s = np.sin(0.5 * np.asarray(phase_lag_rad, dtype=float))
+        return np.asarray(amplitude_rad, dtype=float) * (s * s) * self._inv_s2_ref
 
 
 def axial_projection_factor(heading_amplitude_rad: float | np.ndarray) -> float | np.ndarray:
