@@ -1,12 +1,15 @@
 """One controller's campaign rows and its paired differences against others, as one JSON file.
 
     PYTHONPATH=src python scripts/paired_rows.py --store STORE --controller gano_regimes \
-        --against gano_boundary2,recurrent_boundary2,fixed --out docs/analysis/regimes_paper.json
+        --against gano_boundary2,recurrent_boundary2,fixed --out docs/analysis/regimes_paper.json \
+        [--against-rows docs/analysis/scale_paper_gano.json ...]
 
 For a controller evaluated into a copy of a shipped store (so that the shipped store keeps
 its bytes): its rows (the fields below), its success per clearance level, and, against each
 other controller on the same scenarios and seeds, the paired bootstrap 95 % CI of the success
 difference and of the speed difference where both succeed (`snakeop.analysis.stats`).
+``--against-rows`` pairs with controllers whose rows live in such files instead of the store
+(their ``controller`` and ``rows``; the same campaign's scenarios and seeds).
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ def main() -> int:
     ap.add_argument("--campaign", default="paper_tuned")
     ap.add_argument("--controller", required=True)
     ap.add_argument("--against", required=True, help="comma-separated controllers")
+    ap.add_argument("--against-rows", nargs="*", default=[],
+                    help="files written by this script: their controller's rows join the pairing")
     ap.add_argument("--note", default="", help="what the rows are (stored in the file)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
@@ -65,7 +70,20 @@ def main() -> int:
     except (StoreError, OSError) as exc:
         print(f"error: --store {a.store}: {exc}", file=sys.stderr)
         return 2
-    res = {"note": a.note, "campaign": a.campaign, **summarise(rows, a.controller, [x for x in a.against.split(",") if x])}
+    against = [x for x in a.against.split(",") if x]
+    for f in a.against_rows:
+        try:
+            doc = json.loads(Path(f).read_text())
+            other, extra = doc["controller"], doc["rows"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"error: --against-rows {f}: not a file of this script ({exc})", file=sys.stderr)
+            return 2
+        if doc.get("campaign") != a.campaign:
+            print(f"error: --against-rows {f}: campaign {doc.get('campaign')!r}, not {a.campaign!r}", file=sys.stderr)
+            return 2
+        rows = [r for r in rows if r["controller"] != other] + [{**r, "controller": other} for r in extra]
+        against.append(other)
+    res = {"note": a.note, "campaign": a.campaign, **summarise(rows, a.controller, against)}
     clean = json.loads(json.dumps(res, default=float), parse_constant=lambda c: None)  # NaN → null
     out.write_text(json.dumps(clean, indent=1) + "\n")
     print(json.dumps({k: clean[k] for k in ("success_by_clearance", "paired_success_vs")}, indent=1))

@@ -53,3 +53,35 @@ def test_bad_input_is_one_line(tmp_path):
     r = _run("--store", str(tmp_path / "s.sqlite"), "--controller", "new", "--against", "old",
              "--out", str(tmp_path / "missing" / "o.json"))
     assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+def test_pairs_with_rows_from_an_earlier_file(tmp_path):
+    """--against-rows: the other controller's rows come from a file this script wrote (here
+    "old" from one store, paired with "new" from another store that lacks it)."""
+    _store(tmp_path / "s.sqlite")
+    first = tmp_path / "old.json"
+    assert _run("--store", str(tmp_path / "s.sqlite"), "--controller", "old", "--against", "new",
+                "--out", str(first)).returncode == 0
+    only_new = tmp_path / "new.sqlite"
+    with ResultsStore(tmp_path / "s.sqlite", readonly=True) as src, ResultsStore(only_new) as dst:
+        dst.insert_many([TrialRecord(campaign=r["campaign"], controller=r["controller"], scenario_id=r["scenario_id"],
+                                     seed=r["seed"], scenario={"fixture": r["fixture"], "clearance": r["clearance"]},
+                                     metrics={"success": r["success"], "speed_m_s": r["speed_m_s"]}, code_version="t")
+                         for r in src.rows(campaign="paper_tuned") if r["controller"] == "new"])
+    out = tmp_path / "o.json"
+    r = _run("--store", str(only_new), "--controller", "new", "--against", "", "--against-rows", str(first),
+             "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["paired_success_vs"]["old"]["point"] == pytest.approx(2 / 8)
+    assert d["paired_speed_m_s_both_succeeded_vs"]["old"]["point"] == pytest.approx(0.01)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    r = _run("--store", str(only_new), "--controller", "new", "--against", "", "--against-rows", str(bad),
+             "--out", str(out))
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "not a file of this script" in r.stderr
+    other = json.loads(first.read_text()) | {"campaign": "quick"}
+    bad.write_text(json.dumps(other))
+    r = _run("--store", str(only_new), "--controller", "new", "--against", "", "--against-rows", str(bad),
+             "--out", str(out))
+    assert r.returncode == 2 and "campaign 'quick'" in r.stderr

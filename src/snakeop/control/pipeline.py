@@ -2,6 +2,7 @@
 
     policy(obs) -> Corrections (ΔA, Δφ, Δk per joint; b_0 at the head)
         -> safety supervisor (current saturation, pressure concentration, no progress)
+        -> width bound (ΔA capped so the wave fits ``Corrections.envelope_width_m``, `WidthFit`)
         -> travelling offset (b_0 carried down the body as it advances, `TravellingOffset`)
         -> Eq. 3 with a phase accumulator (`CorrectedGait`, smooth saturation)
         -> impedance map (Δk -> servo stiffness and damping)
@@ -20,6 +21,12 @@ Turning: the head offset b_0 (``Corrections.head_offset_rad``, bounded by
 proprioceptive forward-speed estimate `gait_speed_m_s` of the wave being applied
 (no-slip speed × the open-ground slip factor; ``speed_source="command"`` uses the task
 command ``SceneInfo.forward_speed_m_s`` instead). It adds to the nominal offsets b_i.
+
+Width: a policy that knows (or estimates) the passage width under the body sets
+``Corrections.envelope_width_m``; each joint's amplitude A0 + ΔA_i is then capped at
+`WidthFit`'s amplitude for that width at the joint's corrected lag φ0 + Δφ_i (Δφ clipped
+to its bound), so a correction can shorten the wave or change its amplitude but never make
+it wider than the passage. The cap only lowers ΔA; the bounds and the saturation act after it.
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.contract import Command, Controller, Corrections, Observation, Policy, SceneInfo
 from snakeop.core.errors import SpecError
-from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams
+from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams, WidthFit
 from snakeop.serpenoid.steering import OPEN_GROUND_SLIP_FACTOR, TravellingOffset, gait_speed_m_s
 from snakeop.serpenoid.gait_file import NominalGait
 
@@ -199,6 +206,7 @@ class GaitPipeline(Controller):
         self._ms_q = 0.0
         self._ms_cmd = 0.0
         self._ema = sp.control_period_s / (1.0 / nominal.frequency_hz)
+        self._fit: WidthFit | None = None  # built on the first width bound (an FK envelope of the nominal)
         self.info = dataclasses.replace(info, nominal=nominal)
         if hasattr(self.policy, "bind_gait"):  # planners read a copy of the gait they correct
             self.policy.bind_gait(lambda: copy.deepcopy(self.gait))
@@ -227,6 +235,10 @@ class GaitPipeline(Controller):
         obs = self.sanitise(obs)
         corr = self.policy(obs)
         da, dp, dk = corr.amp, corr.phase, corr.impedance
+        w_env = corr.envelope_width_m
+        width_capped = False
+        if w_env is not None and math.isfinite(w_env):
+            da, width_capped = self._width_cap(da, dp, float(w_env))
         for k in ("field", "inference"):
             self._timing[k] = float(corr.timing.get(k, 0.0))
         info: dict = {}
@@ -269,8 +281,23 @@ class GaitPipeline(Controller):
                     phase_corr=phase_corr,
                     stiff_corr=np.log(k / self.impedance.k0),
                     head_offset=self.travel.head_rad,
-                    sat_active=self.gait.saturating)
+                    sat_active=self.gait.saturating,
+                    width_capped=width_capped)
         return Command(q_target=q_cmd, stiffness=k, damping=c, info=info)
+
+    def _width_cap(self, da, dp, width_m: float) -> tuple[np.ndarray, bool]:
+        """ΔA capped so that each joint's wave fits ``width_m`` at its corrected lag; (ΔA, any capped)."""
+        if self._fit is None:
+            try:
+                self._fit = WidthFit(self.nominal, self.spec)
+            except ValueError as exc:
+                raise SpecError(f"{self.name}: a width bound needs a travelling nominal wave: {exc}") from None
+        b_ph = self.bounds.phase_rad
+        lag = self.nominal.phase_lag_rad + np.clip(np.nan_to_num(np.asarray(dp, dtype=float)), -b_ph, b_ph)
+        room = self._fit.amplitude(width_m, lag) - self.nominal.amplitude_rad
+        da0 = np.nan_to_num(np.asarray(da, dtype=float))
+        capped = da0 > room
+        return (np.where(capped, room, da0), bool(capped.any()))
 
     def timing(self) -> dict[str, float]:
         return dict(self._timing)

@@ -93,6 +93,9 @@ class Corrections:
         amp, phase, impedance: (n_joints,) arrays; NaN entries count as 0.
         width_estimate_m: a passage-width estimate for the projection's clearance rows
             (None: the policy does not know it, the usual case).
+        envelope_width_m: a passage width the wave must fit (m): the pipeline caps each
+            joint's amplitude at the largest whose wave is no wider at its corrected lag
+            (`snakeop.serpenoid.WidthFit`). None (or non-finite): no cap.
         head_offset_rad: b_0, the curvature offset (rad per joint) the policy sets at the
             head; the pipeline propagates it down the body as the body advances
             (`snakeop.serpenoid.steering.TravellingOffset`). None: no steering (straight).
@@ -103,6 +106,7 @@ class Corrections:
     phase: np.ndarray
     impedance: np.ndarray
     width_estimate_m: float | None = None
+    envelope_width_m: float | None = None
     head_offset_rad: float | None = None
     timing: dict[str, float] = field(default_factory=dict)
 

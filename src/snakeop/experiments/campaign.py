@@ -54,7 +54,7 @@ from snakeop.experiments.scenarios import (  # the design's public names are re-
     scenario_id, scene_params, stratified_subset,
 )
 from snakeop.core.provenance import write_json_atomic
-from snakeop.experiments.trial import _controller_kw, run_trial, trace_filename
+from snakeop.experiments.trial import _controller_kw, run_trial, trace_filename, trial_task
 from snakeop.serpenoid.gait import SerpenoidParams
 from snakeop.serpenoid.gait_file import gait_from_dict
 
@@ -304,21 +304,11 @@ def build_trials(config: CampaignConfig, design: Design, *, code_version: str = 
         order = [config.controllers[j] for j in rng.permutation(len(config.controllers))]
         for pos, ctrl in enumerate(order):
             key = make_trial_key(config.name, ctrl, sc["scenario_id"], sc["seed"])
-            tasks.append({
-                "task_id": key,
-                "campaign": config.name,
-                "controller": ctrl,
-                "controller_kwargs": dict(config.controller_kwargs.get(ctrl, {})),
-                "nominal": None if config.nominal is None else dict(config.nominal),
-                "scenario": sc,
-                "seed": sc["seed"],
-                "order": pos,
-                "loop": loop,
-                "code_version": code_version,
-                "trace_path": str(tdir / trace_filename(key)) if sc["index"] == trace_idx else None,
-                "trace_hz": config.trace_hz,
-                "design_seed": config.seed,
-            })
+            tasks.append(trial_task(
+                key, config.name, ctrl, sc, loop=loop, controller_kwargs=config.controller_kwargs.get(ctrl, {}),
+                nominal=config.nominal, order=pos, code_version=code_version,
+                trace_path=str(tdir / trace_filename(key)) if sc["index"] == trace_idx else None,
+                trace_hz=config.trace_hz, design_seed=config.seed))
     return tasks
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from snakeop.analysis.metrics import summarise
+from snakeop.experiments.parallel import make_backend
 from snakeop.analysis.store import SCENARIO_KEYS, code_version
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import controller_entry, make_controller
@@ -27,7 +28,7 @@ from snakeop.dynamics.scene import build_scene, mjcf_hash
 from snakeop.experiments.scenarios import scene_params
 from snakeop.serpenoid.gait_file import gait_from_dict
 
-__all__ = ["run_trial", "trace_filename"]
+__all__ = ["run_trial", "run_trials", "trace_filename", "trial_task"]
 
 _TRACE_KEYS = ("amp_corr", "phase_corr", "stiff_corr")
 
@@ -54,6 +55,17 @@ def _save_trace(path: str, log: Mapping[str, np.ndarray], hz: float, joint_s: Se
     tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp.npz")
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, p)  # atomic: a killed worker never leaves a half-written trace
+
+
+def trial_task(task_id: str, campaign: str, controller: str, scenario: Mapping[str, Any], *,
+               loop: Mapping[str, float], controller_kwargs: Mapping[str, Any] | None = None,
+               nominal: Mapping[str, Any] | None = None, order: int = 0, code_version: str = "",
+               trace_path: str | None = None, trace_hz: float = 10.0, design_seed: int = 0) -> dict[str, Any]:
+    """One `run_trial` task (plain data): the controller on the scenario with its own trial seed."""
+    return {"task_id": task_id, "campaign": campaign, "controller": controller,
+            "controller_kwargs": dict(controller_kwargs or {}), "nominal": None if nominal is None else dict(nominal),
+            "scenario": scenario, "seed": scenario["seed"], "order": order, "loop": dict(loop),
+            "code_version": code_version, "trace_path": trace_path, "trace_hz": trace_hz, "design_seed": design_seed}
 
 
 def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
@@ -110,3 +122,19 @@ def run_trial(task: Mapping[str, Any]) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which keeps the campaign going
         return {"ok": False, "trial_key": key, "error": f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"}
 
+
+
+def run_trials(tasks: list[dict[str, Any]], *, workers: int = 1):
+    """`run_trial` over ``tasks`` on the local pool, results in completion order.
+
+    Raises:
+        RuntimeError: a trial failed (its key and the first line of its error).
+    """
+    backend = make_backend("local", workers=workers)
+    try:
+        for r in backend.map_unordered(run_trial, tasks):
+            if not r["ok"]:
+                raise RuntimeError(f"trial {r['trial_key']} failed: {r['error'].splitlines()[0]}")
+            yield r
+    finally:
+        backend.close()

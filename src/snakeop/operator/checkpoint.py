@@ -3,7 +3,7 @@
 A checkpoint is a directory with two files:
 
 - ``weights.safetensors``: the model's state dict (float32 tensors);
-- ``config.json``: the model kind ("operator" or "recurrent"), its architecture
+- ``config.json``: the model kind ("operator", "recurrent" or "clearance"), its architecture
   config, the field channel list, the normalisation constants, the joint names, the
   spec hash, the code version, the tensor shapes and the weights' SHA-256.
 
@@ -24,6 +24,7 @@ from torch import nn
 
 from snakeop.core.provenance import code_version, sha256_file
 from snakeop.core.spec import SnakeSpec
+from snakeop.operator.clearance import ClearanceConfig, ClearanceNet
 from snakeop.operator.fields import CHANNELS, normalisation_constants
 from snakeop.operator.model import GaitOperator, OperatorConfig
 from snakeop.operator.recurrent import RecurrentConfig, RecurrentPolicy
@@ -35,7 +36,8 @@ FORMAT = "snakeop.operator.checkpoint"
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "weights.safetensors"
 CONFIG_FILE = "config.json"
-_KINDS = {"operator": (GaitOperator, OperatorConfig), "recurrent": (RecurrentPolicy, RecurrentConfig)}
+_KINDS = {"operator": (GaitOperator, OperatorConfig), "recurrent": (RecurrentPolicy, RecurrentConfig),
+          "clearance": (ClearanceNet, ClearanceConfig)}
 
 
 class CheckpointError(ValueError):
@@ -56,7 +58,8 @@ def _kind_of(model: nn.Module) -> str:
     for kind, (cls, _) in _KINDS.items():
         if isinstance(model, cls):
             return kind
-    raise CheckpointError(f"cannot checkpoint a {type(model).__name__}: expected GaitOperator or RecurrentPolicy")
+    raise CheckpointError(f"cannot checkpoint a {type(model).__name__}: expected GaitOperator, RecurrentPolicy or "
+                          f"ClearanceNet")
 
 
 @dataclass
@@ -65,7 +68,7 @@ class Checkpoint:
 
     Attributes:
         model: the rebuilt model (eval mode, float32, CPU).
-        kind: "operator" or "recurrent".
+        kind: "operator", "recurrent" or "clearance".
         config: its architecture config.
         channels: the field channel names the model was trained on.
         normalisation: the field normalisation constants (units in the keys).
@@ -95,7 +98,7 @@ def save_checkpoint(
     """Write ``model`` to the checkpoint directory ``path`` (created if needed).
 
     Args:
-        model: a `GaitOperator` or `RecurrentPolicy`.
+        model: a `GaitOperator`, `RecurrentPolicy` or `ClearanceNet`.
         path: checkpoint directory.
         spec: the robot (joint names, normalisation constants and hash are stored).
         channels: the field channel list of the model's input.
@@ -150,7 +153,7 @@ def load_checkpoint(
         path: checkpoint directory.
         spec: if given, the checkpoint's spec hash must match it.
         expect_config: if given, the stored architecture config must equal it.
-        expect_kind: if given, "operator" or "recurrent".
+        expect_kind: if given, "operator", "recurrent" or "clearance".
         channels: the field channel list the caller will feed (None: do not check).
 
     Returns:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snakeop.operator.checkpoint import Checkpoint, load_checkpoint
+from snakeop.operator.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from snakeop.operator.kernels import temporal_step
 from snakeop.operator.model import GaitOperator, spectral_basis
 from snakeop.operator.recurrent import grid_to_joints
@@ -261,6 +261,9 @@ class OperatorRuntime:
         self.ckpt = ckpt
         self.backend = backend
         self.kind = ckpt.kind
+        if self.kind not in ("operator", "recurrent"):
+            raise CheckpointError(f"{ckpt.meta.get('kind')!r} checkpoint: the runtime runs correction models "
+                                  f"(operator, recurrent); a clearance estimator runs as ClearanceEstimator")
         cfg = ckpt.config
         self.config = cfg
         torch.set_num_threads(n_threads)

@@ -4,7 +4,7 @@ Public API (modules are split one concept each and re-exported here):
 
 * `gait`: `SerpenoidParams`, `joint_angles` (Eq. 1), `body_curve`, `envelope_width`,
   `mean_axis_angle`, `waves_on_body`, `heading_amplitude`, `envelope_keeping_amplitude`
-  (`EnvelopeKeeper` with the reference lag fixed),
+  (`EnvelopeKeeper` with the reference lag fixed), `WidthFit` (the amplitude whose wave fits a width),
   `axial_projection_factor`, `no_slip_speed`.
 * `corrected`: `CorrectedGait` (Eq. 3 with a phase accumulator), `SaturationLimits`,
   `sat`, `sat_derivative`, `sample_field`, `FieldSampler`, `OffsetAdapter(Config)`,
@@ -29,6 +29,7 @@ from snakeop.serpenoid.corrected import (
 from snakeop.serpenoid.gait import (
     BESSEL_J0_FIRST_ZERO,
     EnvelopeKeeper,
+    WidthFit,
     SerpenoidParams,
     axial_projection_factor,
     body_curve,
@@ -54,6 +55,7 @@ __all__ = [
     "BESSEL_J0_FIRST_ZERO",
     "DESIGN_HEADING_AMPLITUDE_RAD",
     "EnvelopeKeeper",
+    "WidthFit",
     "OPEN_GROUND_SLIP_FACTOR",
     "TravellingOffset",
     "bend_radius_m",

@@ -41,6 +41,7 @@ __all__ = [
     "heading_amplitude",
     "envelope_keeping_amplitude",
     "EnvelopeKeeper",
+    "WidthFit",
     "axial_projection_factor",
     "no_slip_speed",
     "BESSEL_J0_FIRST_ZERO",
@@ -303,6 +304,44 @@ class EnvelopeKeeper:
         """The joint amplitude(s) at ``phase_lag_rad`` as wide as ``amplitude_rad`` at the reference lag."""
         s = np.sin(0.5 * np.asarray(phase_lag_rad, dtype=float))
         return np.asarray(amplitude_rad, dtype=float) * (s * s) * self._inv_s2_ref
+
+
+class WidthFit:
+    """The largest joint amplitude whose wave fits a passage: the gait-level clearance bound.
+
+    The wave's lateral swing about its mean axis is proportional to A / sin²(φ/2) for a
+    small heading amplitude (`envelope_keeping_amplitude`), and `envelope_width` adds the
+    diameter d. Calibrated exactly at the nominal gait (A0, φ0, its envelope E0 by the
+    chain's forward kinematics), the amplitude whose envelope at lag φ is w is
+
+        A_fit(w, φ) = A0 · max(w − d, 0) / (E0 − d) · sin²(φ/2) / sin²(φ0/2),
+
+    exact at the nominal (A_fit(E0, φ0) = A0) and within `envelope_keeping_amplitude`'s
+    accuracy around it (tests/test_serpenoid.py checks it against `envelope_width`).
+
+    Args:
+        nominal: the nominal gait the corrections are around (a travelling wave, with
+            |sin(φ0/2)| >= 1e-3 and A0 > 0).
+        spec: the robot (link length and diameter through `envelope_width`).
+
+    Raises:
+        ValueError: a standing or zero-amplitude nominal (no swing to scale).
+    """
+
+    def __init__(self, nominal: SerpenoidParams, spec: SnakeSpec) -> None:
+        if not nominal.amplitude_rad > 0.0:
+            raise ValueError(f"WidthFit needs a nominal with a positive amplitude, got {nominal.amplitude_rad!r}")
+        self._keep = EnvelopeKeeper(nominal.phase_lag_rad)
+        self.amplitude_rad = float(nominal.amplitude_rad)
+        self.phase_lag_rad = float(nominal.phase_lag_rad)
+        self.diameter_m = float(spec.diameter_m)
+        self.nominal_envelope_m = float(envelope_width(nominal, spec))
+        self._per_swing = self.amplitude_rad / (self.nominal_envelope_m - self.diameter_m)
+
+    def amplitude(self, width_m: float, phase_lag_rad: float | np.ndarray) -> np.ndarray:
+        """A_fit (rad) for a passage ``width_m`` wide at lag(s) ``phase_lag_rad``; 0 when w <= d."""
+        a_nom_lag = self._per_swing * max(float(width_m) - self.diameter_m, 0.0)
+        return self._keep(a_nom_lag, phase_lag_rad)
 
 
 def axial_projection_factor(heading_amplitude_rad: float | np.ndarray) -> float | np.ndarray:

@@ -1,0 +1,42 @@
+"""scripts/width_oracle.py and scripts/clearance_select.py: their one-line refusals, before any simulation."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(script, *args):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / script), *args], capture_output=True, text=True,
+                          env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""}, timeout=300)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--controllers", "gano_scale"], "not a width reference"),
+    (["--margins", "0.5"], "outside [-0.1, 0.1]"),
+    (["--margins", "x"], "comma-separated"),
+    (["--workers", "0"], "--workers"),
+])
+def test_width_oracle_refuses_in_one_line(args, needle, tmp_path):
+    r = _run("width_oracle.py", "--out", str(tmp_path / "o.json"), *args)
+    assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
+    assert not (tmp_path / "o.json").exists()
+
+
+def test_width_oracle_checks_the_output_path_first(tmp_path):
+    r = _run("width_oracle.py", "--out", str(tmp_path / "missing" / "o.json"))
+    assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and "--out" in r.stderr
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--estimators", "none", "--controllers", "fixed"], "--controllers must name"),
+    (["--estimators", "none", "--n", "0"], "must be >= 1"),
+    (["--estimators", "/nonexistent/est"], "no clearance checkpoint"),
+    (["--estimators", "none", "--out", "/nonexistent/dir/o.json"], "its folder does not exist"),
+])
+def test_clearance_select_refuses_in_one_line(args, needle):
+    r = _run("clearance_select.py", *args)
+    assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
