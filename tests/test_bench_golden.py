@@ -23,6 +23,13 @@ OSQP's warm start carries the difference forward); over the 2-3 s GANO traversal
 logs by at most 7.5e-5 N (contact forces) and 3.9e-6 rad/s (joint rates). The fixed and
 impedance traversals and the impedance, supervisor and motor components are unchanged
 bit for bit. The components case pins ``solver="osqp"``, the solver it was recorded with.
+
+The GANO cases also accept the hashes recorded on other CPU classes
+(``traversal_logs_alt.json``): the operator's matrix products go through the BLAS kernels
+OpenBLAS picks for the CPU, which sum in another order, and the contact-rich traversal
+carries the last-bit difference into every column. Round 11 found this on an AMD EPYC
+machine, where the round-10 commit itself gave other hashes; its hashes there are
+recorded from that commit and the round-11 one, which agree.
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ sys.path.insert(0, str(Path(__file__).parent / "golden"))
 import traversal_logs as golden  # noqa: E402
 
 WANT = json.loads(golden.GOLDEN.read_text())
+#: the GANO cases' hashes on other CPU classes (the BLAS kernels' summation order; see the file's note)
+ALT = json.loads((golden.GOLDEN.parent / "traversal_logs_alt.json").read_text())["cases"]
 
 
 @pytest.mark.parametrize("name", sorted(golden.cases()))
@@ -44,6 +53,8 @@ def test_traversal_log_is_bit_identical(name):
     got = golden.log_hashes(golden.cases()[name])
     want = WANT[name]
     assert sorted(got) == sorted(want)
+    if got != want and any(got == a["hashes"] for a in ALT.get(name, [])):
+        return  # the same code's hashes on another CPU class, recorded
     assert [k for k in want if got[k] != want[k]] == []
 
 

@@ -1,8 +1,8 @@
 """The one gait pipeline every gait-based controller, the Gym env, DAgger and the analysis use.
 
     policy(obs) -> Corrections (ΔA, Δφ, Δk per joint; b_0 at the head)
-        -> safety supervisor (current saturation, pressure concentration, no progress)
         -> width bound (ΔA capped so the wave fits ``Corrections.envelope_width_m``, `WidthFit`)
+        -> safety supervisor (current saturation, pressure concentration, no progress)
         -> travelling offset (b_0 carried down the body as it advances, `TravellingOffset`)
         -> Eq. 3 with a phase accumulator (`CorrectedGait`, smooth saturation)
         -> impedance map (Δk -> servo stiffness and damping)
