@@ -221,17 +221,29 @@ def test_body_clearance_is_the_smallest_under_the_body():
 
 
 def test_collection_resumes_and_records_the_scene(tmp_path):
-    cfg = ClearanceDataConfig(n_episodes=2, episode_s=3.0, drivers=("fixed",), capped_prob=0.5,
+    """Episodes 0-5 of seed 11 hold paper fixtures and a centreline passage: a fixture's κ is
+    its clearance, a passage's the profile's κ at or behind the head (never above the head's)."""
+    cfg = ClearanceDataConfig(n_episodes=6, episode_s=3.0, drivers=("fixed",), capped_prob=0.5,
                               features=ClearanceConfig(warmup_s=1.0))
-    assert collect_clearance_data(tmp_path, cfg)["collected"] == 2
-    assert collect_clearance_data(tmp_path, cfg) == {"n_episodes": 2, "collected": 0, "already_there": 2}
+    assert collect_clearance_data(tmp_path, cfg)["collected"] == 6
+    assert collect_clearance_data(tmp_path, cfg) == {"n_episodes": 6, "collected": 0, "already_there": 6}
     d = load_clearance_data([tmp_path])
     assert d["features"].shape[1:] == (24, 32) and len(d["kappa"]) == len(d["features"]) > 0
-    for m in d["metas"]:
-        assert m["driver"] == "fixed" and m["n_samples"] == (d["episode"] == d["metas"].index(m)).sum()
-        if "clearance" in m["scene"] and isinstance(m["scene"]["clearance"], float):
-            np.testing.assert_allclose(d["kappa"][d["episode"] == d["metas"].index(m)], m["scene"]["clearance"],
-                                       rtol=1e-6)
+    kinds = set()
+    for i, m in enumerate(d["metas"]):
+        k = d["kappa"][d["episode"] == i]
+        assert m["driver"] == "fixed" and m["n_samples"] == len(k) > 0
+        sc = m["scene"]
+        if isinstance(sc["clearance"], float):
+            kinds.add("fixture")
+            np.testing.assert_allclose(k, sc["clearance"], rtol=1e-6)
+        else:
+            kinds.add("passage")
+            head = np.load(tmp_path / f"ep_{m['episode']:05d}.npz")["head_s"]
+            prof = np.array(sc["clearance"], dtype=float)
+            at_head = np.interp(head, prof[:, 0], prof[:, 1])
+            assert np.all(k >= prof[:, 1].min() - 1e-6) and np.all(k <= at_head + 1e-6)
+    assert kinds == {"fixture", "passage"}
     (tmp_path / "ep_00000.npz").write_bytes(b"not a zip")
     with pytest.raises(SpecError, match="corrupt clearance episode"):
         load_clearance_data([tmp_path])
@@ -292,17 +304,32 @@ def test_estimate_policy_waits_for_warm_up_and_its_state_round_trips():
 
 
 def test_estimate_policy_floor_and_refusals():
+    """The floor: on the same observations the default bound is the estimate, or the nominal's
+    envelope where the estimate is narrower (in a κ 1.2 pipe it is, on most ticks)."""
     est = load_clearance_estimator(asset_checkpoint("clearance"), SPEC)
     with pytest.raises(SpecError, match="valid floors"):
         WithClearanceEstimate(ZeroPolicy(), est, SPEC, name="t", floor="zero")
     with pytest.raises(SpecError, match="margin_m"):
         WithClearanceEstimate(ZeroPolicy(), est, SPEC, name="t", margin_m=-0.01)
-    pol = WithClearanceEstimate(ZeroPolicy(), est, SPEC, name="t", floor="none")
-    pol.reset(SceneInfo(spec=SPEC, nominal=NOM))
-    feat_cols = np.zeros((est.config.n_channels, est.config.n_s))
-    for _ in range(int(est.config.warmup_s * SPEC.control_hz) + 1):
-        w = est.update(feat_cols)
-    assert w == pytest.approx(est.last_kappa * SPEC.diameter_m)
+    bare = WithClearanceEstimate(ZeroPolicy(), load_clearance_estimator(asset_checkpoint("clearance"), SPEC), SPEC,
+                                 name="bare", floor="none")
+    floored = WithClearanceEstimate(ZeroPolicy(), est, SPEC, name="floored")
+    pipe = GaitPipeline(floored)
+    rig = Rig(build_scene(SceneParams(fixture="straight", clearance=1.2)), seed=1)
+    pipe.reset(SceneInfo(spec=SPEC))
+    bare.reset(pipe.info)
+    obs = rig.observe()
+    pairs = []
+    for _ in range(int(4.0 * SPEC.control_hz)):
+        rig.apply(pipe.step(obs))
+        bare(pipe.sanitise(obs))
+        pairs.append((bare.last_width_m, floored.last_width_m))
+        obs = rig.observe()
+    floor = envelope_width(NOM, SPEC)
+    warm = [(a, b) for a, b in pairs if a is not None]
+    assert len(warm) > 100 and all(b is not None for a, b in warm)
+    assert all(b == max(a, floor) for a, b in warm)
+    assert sum(a < floor for a, _ in warm) > len(warm) // 2  # the floor binds
 
 
 def test_true_width_reference_needs_the_scene(tmp_path):

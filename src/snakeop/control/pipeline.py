@@ -235,10 +235,10 @@ class GaitPipeline(Controller):
         obs = self.sanitise(obs)
         corr = self.policy(obs)
         da, dp, dk = corr.amp, corr.phase, corr.impedance
+        phase_corr = self._clipped_phase(dp)
         w_env = corr.envelope_width_m
-        width_capped = False
         if w_env is not None and math.isfinite(w_env):
-            da, width_capped = self._width_cap(da, dp, float(w_env))
+            da = self._width_cap(da, phase_corr, float(w_env))
         for k in ("field", "inference"):
             self._timing[k] = float(corr.timing.get(k, 0.0))
         info: dict = {}
@@ -270,34 +270,31 @@ class GaitPipeline(Controller):
             q_cmd = q_star
         self._timing["projection"] = time.perf_counter() - t0
         self._q_prev = q_cmd
-        dpa = np.asarray(dp, dtype=float)
-        b_ph = self.bounds.phase_rad
-        if b_ph > 0.0 and np.logical_and.reduce(np.isfinite(dpa), axis=None):  # = .all(), no wrapper
-            # all finite: nan_to_num is a copy, and with non-zero bounds np.clip is minimum(maximum(.))
-            phase_corr = np.minimum(np.maximum(dpa, -b_ph), b_ph)
-        else:
-            phase_corr = np.clip(np.nan_to_num(dpa), -b_ph, b_ph)
         info.update(amp_corr=self.gait.amp - self.gait.params.amplitude_rad,
                     phase_corr=phase_corr,
                     stiff_corr=np.log(k / self.impedance.k0),
                     head_offset=self.travel.head_rad,
-                    sat_active=self.gait.saturating,
-                    width_capped=width_capped)
+                    sat_active=self.gait.saturating)
         return Command(q_target=q_cmd, stiffness=k, damping=c, info=info)
 
-    def _width_cap(self, da, dp, width_m: float) -> tuple[np.ndarray, bool]:
-        """ΔA capped so that each joint's wave fits ``width_m`` at its corrected lag; (ΔA, any capped)."""
+    def _clipped_phase(self, dp) -> np.ndarray:
+        """Δφ as Eq. 3 applies it: NaN read as 0, clipped to its bound (the width cap's lag and the log's)."""
+        dpa = np.asarray(dp, dtype=float)
+        b_ph = self.bounds.phase_rad
+        if b_ph > 0.0 and np.logical_and.reduce(np.isfinite(dpa), axis=None):  # = .all(), no wrapper
+            # all finite: nan_to_num is a copy, and with non-zero bounds np.clip is minimum(maximum(.))
+            return np.minimum(np.maximum(dpa, -b_ph), b_ph)
+        return np.clip(np.nan_to_num(dpa), -b_ph, b_ph)
+
+    def _width_cap(self, da, phase_corr: np.ndarray, width_m: float) -> np.ndarray:
+        """ΔA capped so that each joint's wave fits ``width_m`` at its corrected (clipped) lag."""
         if self._fit is None:
             try:
                 self._fit = WidthFit(self.nominal, self.spec)
             except ValueError as exc:
                 raise SpecError(f"{self.name}: a width bound needs a travelling nominal wave: {exc}") from None
-        b_ph = self.bounds.phase_rad
-        lag = self.nominal.phase_lag_rad + np.clip(np.nan_to_num(np.asarray(dp, dtype=float)), -b_ph, b_ph)
-        room = self._fit.amplitude(width_m, lag) - self.nominal.amplitude_rad
-        da0 = np.nan_to_num(np.asarray(da, dtype=float))
-        capped = da0 > room
-        return (np.where(capped, room, da0), bool(capped.any()))
+        room = self._fit.amplitude(width_m, self.nominal.phase_lag_rad + phase_corr) - self.nominal.amplitude_rad
+        return np.minimum(np.nan_to_num(np.asarray(da, dtype=float)), room)
 
     def timing(self) -> dict[str, float]:
         return dict(self._timing)

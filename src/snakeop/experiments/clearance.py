@@ -36,7 +36,7 @@ from snakeop.dynamics import Rig, build_scene
 from snakeop.dynamics.passage import PassageParams
 from snakeop.experiments.parallel import make_backend
 from snakeop.experiments.targets import scale_config, sample_episode_scene, sensor_condition, sensor_disturbances
-from snakeop.operator.clearance import ClearanceConfig, ClearanceFeatures
+from snakeop.operator.clearance import KAPPA_BANDS, ClearanceConfig, ClearanceFeatures, same_features
 from snakeop.operator.fields import Calibration, FieldBuilder
 from snakeop.operator.width import load_clearance_estimator
 
@@ -103,6 +103,12 @@ class ClearanceDataConfig:
         d["features"] = self.features.to_dict()
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ClearanceDataConfig":
+        """The inverse of `to_dict` (tuples from lists, the feature config from its dict)."""
+        return cls(**{**d, "features": ClearanceConfig.from_dict(d["features"]), "drivers": tuple(d["drivers"]),
+                      "margin_range_m": tuple(d["margin_range_m"]), "clearance_range": tuple(d["clearance_range"])})
+
 
 def episode_path(out: str | Path, episode: int) -> Path:
     return Path(out) / f"ep_{episode:05d}.npz"
@@ -124,7 +130,11 @@ def body_clearance(params, head_s: np.ndarray, body_length_m: float) -> np.ndarr
 
 
 class _Recorder:
-    """Wraps the driver's policy: records the estimator's features, and sets the width bound."""
+    """Wraps the driver's policy: records the estimator's features, and sets the width bound.
+
+    With an ``estimator`` bounding the wave, the recorded features are the estimator's own
+    (one update a tick, not two); its feature settings must then be the data's.
+    """
 
     privileged = False
 
@@ -134,7 +144,11 @@ class _Recorder:
         self.bounds = getattr(inner, "bounds", None)
         self.steers = bool(getattr(inner, "steers", False))
         self.fields = FieldBuilder(spec, Calibration.default(spec), n_s=features.n_s, window=1)
-        self.features = ClearanceFeatures(features)
+        if estimator is not None:
+            differ = same_features(estimator.config.to_dict(), features.to_dict())
+            if differ:
+                raise SpecError(f"the estimator's features differ from the data's in {', '.join(differ)}")
+        self.features = estimator.features if estimator is not None else ClearanceFeatures(features)
         self.stride, self.width_m, self.warmup_s = stride, width_m, features.warmup_s
         self.estimator, self.margin_m = estimator, margin_m
         self.rows: list[np.ndarray] = []
@@ -143,32 +157,32 @@ class _Recorder:
     def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         self.inner.reset(info, seed=seed)
         self.fields.reset()
-        self.features.reset()
         if self.estimator is not None:
-            self.estimator.reset()
+            self.estimator.reset()  # its features too
+        else:
+            self.features.reset()
         self.rows, self.times = [], []
 
     def __call__(self, obs: Observation) -> Corrections:
         c = self.inner(obs)
         self.fields.update(obs)
-        f = self.features.update(self.fields.latest)
-        if self.features.n % self.stride == 0 and self.features.elapsed_s >= self.warmup_s:
-            self.rows.append(f.astype(np.float32))
-            self.times.append(float(obs.t))
         if self.estimator is not None:
             w = self.estimator.update(self.fields.latest)
             c.envelope_width_m = None if w is None else w - self.margin_m
-        elif self.width_m is not None:
-            c.envelope_width_m = self.width_m
+            f = self.features.latest
+        else:
+            f = self.features.update(self.fields.latest)
+            if self.width_m is not None:
+                c.envelope_width_m = self.width_m
+        if self.features.n % self.stride == 0 and self.features.elapsed_s >= self.warmup_s:
+            self.rows.append(f.astype(np.float32))
+            self.times.append(float(obs.t))
         return c
 
 
 def collect_episode(task: dict) -> dict:
     """Worker: run one episode and write its file (plain data in, a summary out)."""
-    cfg = ClearanceDataConfig(**{**task["config"], "features": ClearanceConfig.from_dict(task["config"]["features"]),
-                                 "drivers": tuple(task["config"]["drivers"]),
-                                 "margin_range_m": tuple(task["config"]["margin_range_m"]),
-                                 "clearance_range": tuple(task["config"]["clearance_range"])})
+    cfg = ClearanceDataConfig.from_dict(task["config"])
     ep, out = int(task["episode"]), Path(task["out"])
     t0 = time.perf_counter()
     spec = SnakeSpec()
@@ -183,9 +197,7 @@ def collect_episode(task: dict) -> dict:
     scene = build_scene(params, spec)
     ctrl = make_controller(driver, spec)
     width = float(scene.width_m) - margin if capped else None
-    est = None
-    if by_estimate:
-        est = load_clearance_estimator(cfg.estimator, spec)
+    est = load_clearance_estimator(cfg.estimator, spec) if by_estimate else None
     rec = _Recorder(ctrl.policy, spec, cfg.features, cfg.stride_ticks, width, est, margin or 0.0)
     ctrl.policy = rec
     seed = int(np.random.default_rng([cfg.seed, ep, 8]).integers(2**31 - 1))
@@ -195,8 +207,7 @@ def collect_episode(task: dict) -> dict:
     head = np.interp(times, tr.log["t"], tr.log["head_s"]) if times.size else times
     kappa = body_clearance(params, head, spec.body_length_m)
     feats = np.stack(rec.rows) if rec.rows else np.zeros((0, cfg.features.n_features, cfg.features.n_s), np.float32)
-    meta = {"episode": ep, "fixture": scene.params.fixture if hasattr(scene.params, "fixture") else "passage",
-            "scene": params.to_dict() if hasattr(params, "to_dict") else repr(params), "sensor_condition": cond,
+    meta = {"episode": ep, "fixture": params.fixture, "scene": params.to_dict(), "sensor_condition": cond,
             "driver": driver, "capped": capped, "margin_m": margin,
             "bounded_by": "estimate" if by_estimate else ("true_width" if capped else None),
             "outcome": tr.meta["outcome"],
@@ -260,7 +271,7 @@ def clearance_card(data: dict[str, Any], *, command: str | None = None) -> str:
     """A Markdown card of loaded clearance data: samples per scene kind × κ band, drivers,
     capped share, sensor conditions and cost (what the estimator learned from)."""
     metas, kap, ep = data["metas"], data["kappa"], data["episode"]
-    bands = (1.0, 1.2, 1.35, 1.45, 1.6, 1.8, np.inf)
+    bands = KAPPA_BANDS + (np.inf,)
     kinds = sorted({m["fixture"] for m in metas})
     kind_of = np.array([m["fixture"] for m in metas])[ep]
     head = [f"{lo:g}–{hi:g}" for lo, hi in zip(bands[:-1], bands[1:])]

@@ -41,10 +41,14 @@ from snakeop.core.errors import check_int, check_range
 from snakeop.operator.fields import N_CHANNELS
 
 __all__ = ["ClearanceConfig", "ClearanceFeatures", "ClearanceNet", "ClearanceEstimator", "pinball_loss",
-           "N_FEATURES_PER_CHANNEL"]
+           "pinball_np", "N_FEATURES_PER_CHANNEL", "FEATURE_KEYS", "KAPPA_BANDS", "same_features"]
 
 #: features per field channel and body point: the running mean and standard deviation
 N_FEATURES_PER_CHANNEL = 2
+#: the `ClearanceConfig` fields that define the features (data and estimator must agree on them)
+FEATURE_KEYS = ("n_channels", "n_s", "tau_s", "control_hz")
+#: κ bands of the validation table and the data card (lower edges; the last band is open)
+KAPPA_BANDS: tuple[float, ...] = (1.0, 1.2, 1.35, 1.45, 1.6, 1.8)
 
 
 @dataclass(frozen=True)
@@ -95,6 +99,11 @@ class ClearanceConfig:
         return cls(**known_kwargs(cls, data))
 
 
+def same_features(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The `FEATURE_KEYS` on which two config dicts disagree (empty: the same features)."""
+    return [k for k in FEATURE_KEYS if a.get(k) != b.get(k)]
+
+
 class ClearanceFeatures:
     """Streaming per-point running mean and standard deviation of the field columns.
 
@@ -102,7 +111,7 @@ class ClearanceFeatures:
     running means, rows C..2C−1 the running standard deviations, both exponential with
     factor α = 1 / (tau_s · control_hz) per tick, started from the first column. A
     non-finite entry of the column counts as 0 (the field builder already encodes a
-    missing sample as value 0 with mask 0).
+    missing sample as value 0 with mask 0). ``latest`` holds the last features returned.
     """
 
     def __init__(self, config: ClearanceConfig) -> None:
@@ -114,6 +123,17 @@ class ClearanceFeatures:
         self.n = 0
         self._m: np.ndarray | None = None
         self._q: np.ndarray | None = None
+        self.latest: np.ndarray | None = None
+
+    def get_state(self) -> dict:
+        return {"n": self.n, "m": None if self._m is None else self._m.copy(),
+                "q": None if self._q is None else self._q.copy(),
+                "latest": None if self.latest is None else self.latest.copy()}
+
+    def set_state(self, state: dict) -> None:
+        self.n = int(state["n"])
+        self._m, self._q, self.latest = (None if state[k] is None else np.array(state[k], dtype=float)
+                                         for k in ("m", "q", "latest"))
 
     @property
     def elapsed_s(self) -> float:
@@ -133,7 +153,8 @@ class ClearanceFeatures:
             self._q += a * (x * x - self._q)
         self.n += 1
         sd = np.sqrt(np.maximum(self._q - self._m * self._m, 0.0))
-        return np.concatenate([self._m, sd], axis=0)
+        self.latest = np.concatenate([self._m, sd], axis=0)
+        return self.latest
 
 
 class ClearanceNet(nn.Module):
@@ -177,6 +198,11 @@ def pinball_loss(pred: torch.Tensor, target: torch.Tensor, quantile: float) -> t
     Minimised over a constant ŷ by the τ-quantile of y."""
     d = target - pred
     return torch.mean(torch.maximum(quantile * d, (quantile - 1.0) * d))
+
+
+def pinball_np(d: np.ndarray, quantile: float) -> float:
+    """`pinball_loss` in numpy, of the errors d = target − prediction (in their dtype)."""
+    return float(np.mean(np.maximum(quantile * d, (quantile - 1.0) * d)))
 
 
 def _silu(x: np.ndarray) -> np.ndarray:
@@ -228,13 +254,8 @@ class ClearanceEstimator:
         return self.last_kappa * self.diameter_m
 
     def get_state(self) -> dict:
-        f = self.features
-        return {"n": f.n, "m": None if f._m is None else f._m.copy(), "q": None if f._q is None else f._q.copy(),
-                "last_kappa": self.last_kappa}
+        return {"features": self.features.get_state(), "last_kappa": self.last_kappa}
 
     def set_state(self, state: dict) -> None:
-        f = self.features
-        f.n = int(state["n"])
-        f._m = None if state["m"] is None else np.array(state["m"], dtype=float)
-        f._q = None if state["q"] is None else np.array(state["q"], dtype=float)
+        self.features.set_state(state["features"])
         self.last_kappa = state["last_kappa"]

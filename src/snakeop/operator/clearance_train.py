@@ -21,12 +21,10 @@ import torch
 from snakeop.core.errors import SpecError, check_int, check_range
 from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import save_checkpoint
-from snakeop.operator.clearance import ClearanceConfig, ClearanceNet, pinball_loss
+from snakeop.operator.clearance import (KAPPA_BANDS, ClearanceConfig, ClearanceNet, pinball_loss, pinball_np,
+                                        same_features)
 
-__all__ = ["ClearanceTrainConfig", "train_clearance", "clearance_metrics", "KAPPA_BANDS"]
-
-#: κ bands of the validation table (lower edges; the last band is open)
-KAPPA_BANDS: tuple[float, ...] = (1.0, 1.2, 1.35, 1.45, 1.6, 1.8)
+__all__ = ["ClearanceTrainConfig", "train_clearance", "clearance_metrics"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +63,7 @@ def clearance_metrics(pred: np.ndarray, kappa: np.ndarray, config: ClearanceConf
         if not m.any():
             return {"n": 0}
         dm = d[m]
-        return {"n": int(m.sum()), "pinball": float(np.mean(np.maximum(tau * dm, (tau - 1) * dm))),
+        return {"n": int(m.sum()), "pinball": pinball_np(dm, tau),
                 "coverage": float(np.mean(dm >= 0)), "rmse": float(np.sqrt(np.mean(dm * dm))),
                 "overestimate_p90": float(np.quantile(np.maximum(-dm, 0.0), 0.9)),
                 "median_error": float(np.median(-dm))}
@@ -92,12 +90,12 @@ def train_clearance(data: dict[str, Any], out: str | Path, *, config: ClearanceC
     if feats.shape[1:] != (config.n_features, config.n_s):
         raise SpecError(f"features are {feats.shape[1:]}, the config needs ({config.n_features}, {config.n_s}): "
                         f"collected with other feature settings")
+    want = config.to_dict()
     for m in data["metas"]:
         got = m["config"]["features"]
-        for key in ("tau_s", "n_s", "control_hz", "n_channels"):
-            if got.get(key) != getattr(config, key):
-                raise SpecError(f"episode {m['episode']} was collected with {key}={got.get(key)!r}, the estimator "
-                                f"is configured with {getattr(config, key)!r}")
+        for key in same_features(got, want):
+            raise SpecError(f"episode {m['episode']} was collected with {key}={got.get(key)!r}, the estimator "
+                            f"is configured with {want[key]!r}")
     names = [f"{m['config']['seed']}/{m['episode']}" for m in data["metas"]]
     val_ep = np.array([_val_episode(n, train.val_frac) for n in names])
     is_val = val_ep[ep]
@@ -128,9 +126,7 @@ def train_clearance(data: dict[str, Any], out: str | Path, *, config: ClearanceC
             opt.step()
             tot += float(loss.detach()) * len(idx)
         sched.step()
-        pred = _predict(model, xva)
-        d = yva - pred
-        val = float(np.mean(np.maximum(config.quantile * d, (config.quantile - 1) * d)))
+        val = pinball_np(yva - _predict(model, xva), config.quantile)
         history.append({"epoch": epoch, "train_pinball": tot / n, "val_pinball": val})
         if log:
             log(f"epoch {epoch:3d}  train {tot / n:.5f}  val {val:.5f}")
