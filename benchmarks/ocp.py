@@ -6,8 +6,13 @@ Methods (`OCPConfig.method`), each with generated C code and the default objecti
 
 * ``transcription``: direct transcription, exact-Hessian IPOPT (the default);
 * ``single_shooting``: single shooting in the field's coefficients, L-BFGS-B, the same two
-  annealing stages;
-* ``single_shooting_1stage``: the same with only the sharp annealing stage.
+  annealing stages, the numeric rollout (`snakeop.mpc_baselines.shooting`: damped Newton
+  warm-started from the last rollout's roots, the adjoint gradient);
+* ``single_shooting_1stage``: the same with only the sharp annealing stage;
+* ``single_shooting_1stage_graph``: the same with the CasADi graph's rollout (rootfinders in
+  one graph, CasADi's derivatives), the round-8 implementation;
+* ``single_shooting_1stage_it100``: ``single_shooting_1stage`` with 100 L-BFGS-B iterations
+  a stage instead of 60.
 
 States: `benchmarks/targets.py`'s seeded set (straight κ 1.2/1.4/1.8, elbow 1.4, tray 1.4;
 the fixed gait run for 3 or 5 s); one teacher per scene and method, so a scene's second
@@ -40,7 +45,11 @@ METHODS = {
     "transcription": OCPConfig(),
     "single_shooting": OCPConfig(method="single_shooting"),
     "single_shooting_1stage": OCPConfig(method="single_shooting", anneal=((0.01, 5e-4),)),
+    "single_shooting_1stage_graph": OCPConfig(method="single_shooting", anneal=((0.01, 5e-4),), rollout="graph"),
+    "single_shooting_1stage_it100": OCPConfig(method="single_shooting", anneal=((0.01, 5e-4),), max_iter=100),
 }
+#: the common objective every label is scored on: the graph's rollout at the sharp stage
+JUDGE = OCPConfig(method="single_shooting", rollout="graph")
 
 
 def run(n: int, methods: list[str]) -> dict:
@@ -55,12 +64,12 @@ def run(n: int, methods: list[str]) -> dict:
             if first:
                 teachers[id(sc)] = OCPTeacher(sc, config=cfg, ocp=METHODS[name], **around(st))
             if id(sc) not in judges:
-                judges[id(sc)] = OCPTeacher(sc, config=cfg, ocp=METHODS["single_shooting"], **around(st))
+                judges[id(sc)] = OCPTeacher(sc, config=cfg, ocp=JUDGE, **around(st))
             T, J = teachers[id(sc)], judges[id(sc)]
             r = T.solve(st)
             eps, smooth = J.ocp.anneal[-1]
             P, _, _ = J.parameters(st, r.coefs, eps=eps, smooth=smooth)
-            f_common = float(J._shoot_fn(r.coefs.ravel(), P)[0])
+            f_common = float(J._shoot_eval(r.coefs.ravel(), P, grad=False)[0])
             row = {"state": label, "warm_start": not first, "status": r.status, "converged": r.converged,
                    "solve_s": r.extra["solve_only_s"], "iterations": r.iterations, "n_evals": r.n_evals,
                    "objective": f_common, "accepted": r.check.accepted, "margin_m": r.check.margin_m,

@@ -117,10 +117,11 @@ def test_shipped_checkpoints_record_their_data_and_see_a_gait_cycle(name):
         assert ck.config.receptive_field >= period_ticks
 
 
-def _constant_policy(tmp_path, amplitude, field):
+def _constant_policy(tmp_path, amplitude, field, phase=None):
     """A recurrent FieldPolicy whose network is replaced by a constant output field (3, n_joints)."""
-    ck = save_checkpoint(RecurrentPolicy(RecurrentConfig()), tmp_path / f"rec_{amplitude}", spec=SPEC,
-                         extra={"data": {"amplitude": amplitude}})
+    data = {"amplitude": amplitude} if phase is None else {"amplitude": amplitude, "phase": phase}
+    ck = save_checkpoint(RecurrentPolicy(RecurrentConfig()), tmp_path / f"rec_{amplitude}_{phase}", spec=SPEC,
+                         extra={"data": data})
     pol = FieldPolicy(ck, kind="recurrent", spec=SPEC, backend="torch", name="recurrent")
     pol.runtime.step = lambda col: field
     return pol
@@ -198,4 +199,102 @@ def test_training_refuses_unknown_amplitude_coordinates_before_any_work(tmp_path
 
     with pytest.raises(SpecError, match="valid amplitude coordinates are joint, envelope"):
         train_from_datasets([tmp_path / "missing"], tmp_path / "out", amplitude="polar")
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_local_lag_field_is_the_lag_between_neighbouring_joints_in_eq3():
+    """ψ_i = i (φ + Δφ_i) (Eq. 3) with Δφ = phase_from_lag(δφ): ψ_i − ψ_{i−1} = φ + δφ_i at
+    every joint, a constant field is Eq. 3's own, lag_from_phase inverts it, and a bounded
+    lag field reads out inside the same bound. Output noise: the neighbours' lag error is
+    the noise itself in lag coordinates; in Eq. 3's it is i ε_i − (i−1) ε_{i−1}, whose
+    spread grows as √(i² + (i−1)²) along the body."""
+    from snakeop.serpenoid import lag_from_phase, phase_from_lag
+
+    n, phi = SPEC.n_joints, -1.51
+    i = np.arange(n)
+    rng = np.random.default_rng(4)
+    lag = rng.uniform(-1.2, 1.2, (20, n))
+    dphi = phase_from_lag(lag)
+    psi = i * (phi + dphi)
+    np.testing.assert_allclose(np.diff(psi, axis=-1), phi + lag[:, 1:], atol=1e-12)
+    np.testing.assert_allclose(lag_from_phase(dphi), lag, atol=1e-12)
+    np.testing.assert_allclose(phase_from_lag(np.full(n, 0.3)), np.full(n, 0.3), atol=1e-15)
+    assert np.all(np.abs(dphi) <= 1.2 + 1e-12)
+    eps = rng.normal(0.0, 0.05, (20000, n))
+    lag_err = np.diff(i * phase_from_lag(eps), axis=-1)  # the neighbours' lag error, lag coordinates
+    joint_err = np.diff(i * eps, axis=-1)  # the same noise on Eq. 3's Δφ
+    np.testing.assert_allclose(lag_err, eps[:, 1:], atol=1e-12)
+    expect = 0.05 * np.sqrt(i[1:] ** 2 + (i[1:] - 1) ** 2)
+    np.testing.assert_allclose(joint_err.std(axis=0), expect, rtol=0.03)
+
+
+def test_lag_phase_output_reads_out_eq3s_correction_inside_the_bound(tmp_path):
+    from snakeop.serpenoid import SerpenoidParams, phase_from_lag
+
+    n = SPEC.n_joints
+    lag = np.linspace(-1.5, 1.5, n)  # beyond the ±1.2 rad bound at both ends
+    field = np.stack([np.full(n, 0.05), lag, np.full(n, 0.2)])
+    obs = Rig(build_scene(SceneParams(fixture="straight", clearance=4.0)), seed=0).reset(seed=0)
+    nominal = SerpenoidParams(0.30, 6.0, -1.4)
+    pol = _constant_policy(tmp_path, "joint", field, phase="lag")
+    pol.reset(SceneInfo(spec=SPEC, nominal=nominal))
+    c = pol(obs)
+    np.testing.assert_allclose(c.phase, phase_from_lag(np.clip(lag, -1.2, 1.2)), atol=1e-15)
+    assert np.all(np.abs(c.phase) <= 1.2)
+    np.testing.assert_array_equal(c.amp, field[0])
+    np.testing.assert_array_equal(c.impedance, field[2])
+    # envelope amplitude coordinates keep the width at the lag read out, not at the raw channel
+    pe = _constant_policy(tmp_path, "envelope", field, phase="lag")
+    pe.reset(SceneInfo(spec=SPEC, nominal=nominal))
+    ref = _constant_policy(tmp_path, "envelope", np.stack([field[0], c.phase, field[2]]))
+    ref.reset(SceneInfo(spec=SPEC, nominal=nominal))
+    np.testing.assert_allclose(pe(obs).amp, ref(obs).amp, atol=1e-15)
+
+
+def test_lag_labels_are_the_inverse_of_the_policy_read_out(tmp_path):
+    from snakeop.core.bounds import CorrectionBounds
+    from snakeop.operator.from_targets import lag_labels
+    from snakeop.operator.recurrent import grid_to_joints
+    from snakeop.serpenoid import lag_from_phase
+
+    b = CorrectionBounds()
+    n, S = SPEC.n_joints, 32
+    s = np.linspace(0.0, 1.0, S)
+    rng = np.random.default_rng(6)
+    # smooth labels on the body grid: a constant, a slope and a bump per label
+    U = np.stack([rng.uniform(-0.1, 0.1, (40, S)),
+                  rng.uniform(-0.3, 0.3, (40, 1)) + rng.uniform(-0.2, 0.2, (40, 1)) * s
+                  + rng.uniform(-0.1, 0.1, (40, 1)) * np.sin(np.pi * s),
+                  rng.uniform(-1, 1, (40, S))], axis=1).astype(np.float32)
+    L, n_clipped = lag_labels(U, b, n_joints=n)
+    assert n_clipped == 0 and L.dtype == U.dtype
+    np.testing.assert_array_equal(L[:, [0, 2]], U[:, [0, 2]])
+    J = grid_to_joints(S, n)
+    for k in range(3):  # the deployed read-out of the network's joint output returns the joint labels
+        pol = _constant_policy(tmp_path / str(k), "joint", L[k].astype(np.float64) @ J.T, phase="lag")
+        pol.reset(SceneInfo(spec=SPEC))
+        obs = Rig(build_scene(SceneParams(fixture="straight", clearance=4.0)), seed=0).reset(seed=0)
+        np.testing.assert_allclose(pol(obs).phase, J @ U[k, 1].astype(np.float64), atol=3e-7)
+    # a constant label is the same in both coordinates
+    c = np.zeros((1, 3, S), np.float32)
+    c[0, 1] = 0.4
+    np.testing.assert_allclose(lag_labels(c, b, n_joints=n)[0][0, 1], 0.4, atol=1e-6)
+    # a steep label's lags leave the bound: clipped and counted
+    steep = np.zeros((1, 3, S), np.float32)
+    steep[0, 1] = 1.0 * s
+    Ls, ns = lag_labels(steep, b, n_joints=n)
+    expect = int(np.count_nonzero(np.abs(lag_from_phase(J @ steep[0, 1].astype(np.float64))) > b.phase_rad))
+    assert ns == expect > 0
+    assert np.all(np.abs(J @ Ls[0, 1].astype(np.float64)) <= b.phase_rad + 1e-6)
+
+
+def test_unknown_phase_coordinates_are_refused(tmp_path):
+    from snakeop.operator.workflow import train_from_datasets
+
+    ck = save_checkpoint(RecurrentPolicy(RecurrentConfig()), tmp_path / "badp", spec=SPEC,
+                         extra={"data": {"phase": "spiral"}})
+    with pytest.raises(SpecError, match="phase coordinates 'spiral'"):
+        FieldPolicy(ck, kind="recurrent", spec=SPEC, backend="torch")
+    with pytest.raises(SpecError, match="valid phase coordinates are joint, lag"):
+        train_from_datasets([tmp_path / "missing"], tmp_path / "out", phase="spiral")
     assert not (tmp_path / "out").exists()

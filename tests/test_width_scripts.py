@@ -40,3 +40,23 @@ def test_width_oracle_checks_the_output_path_first(tmp_path):
 def test_clearance_select_refuses_in_one_line(args, needle):
     r = _run("clearance_select.py", *args)
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
+
+
+GANO_CK = str(ROOT / "src" / "snakeop" / "assets" / "checkpoints" / "gano_w48_scale")
+
+
+@pytest.mark.parametrize("args, needle", [
+    ([], "at least one --candidate"),
+    (["--candidate", "a=gano"], "NAME=FACTORY:CHECKPOINT"),
+    (["--candidate", f"a=nosuch:{GANO_CK}"], "not a registered controller"),
+    (["--candidate", "a=gano:/nonexistent/ck"], "no checkpoint at"),
+    (["--candidate", f"a=gano:{GANO_CK}", "--candidate", f"a=gano:{GANO_CK}"], "names must differ"),
+    (["--candidate", f"a=gano:{GANO_CK}", "--pair", "a:b"], "two different candidate names"),
+    (["--candidate", f"a=gano:{GANO_CK}", "--fixtures", "pipe,moon"], "the paper preset's fixtures"),
+    (["--candidate", f"a=gano:{GANO_CK}", "--clearances", "9.9"], "no paper-preset scenario"),
+    (["--candidate", f"a=gano:{GANO_CK}", "--workers", "0"], "--workers"),
+    (["--candidate", f"a=gano:{GANO_CK}", "--out", "/nonexistent/dir/o.json"], "its folder does not exist"),
+])
+def test_checkpoint_cells_refuses_in_one_line(args, needle):
+    r = _run("checkpoint_cells.py", *args)
+    assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr

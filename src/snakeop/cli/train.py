@@ -1,7 +1,7 @@
 """``snakeop train``: the operator (and the recurrent baseline) from teacher datasets.
 
     snakeop train --data DATA [DATA ...] --out OUT [--width 48] [--epochs 60] [--recurrent] [--regimes R]
-                  [--patience 8] [--amplitude joint|envelope]
+                  [--patience 8] [--amplitude joint|envelope] [--phase joint|lag]
 
 Writes ``OUT/operator/`` (safetensors + config.json + calibration.json), optionally
 ``OUT/recurrent/``, the CSV training logs and ``OUT/train_summary.json``. Validation
@@ -17,7 +17,7 @@ from pathlib import Path
 
 from snakeop.cli._common import writable_dir
 from snakeop.operator.model import OperatorConfig
-from snakeop.operator.policies import ABLATIONS, AMPLITUDE_COORDINATES
+from snakeop.operator.policies import ABLATIONS, AMPLITUDE_COORDINATES, PHASE_COORDINATES
 from snakeop.operator.regimes import check_regimes
 from snakeop.operator.train import FIT_LOSSES, TrainConfig
 from snakeop.operator.workflow import PATIENCE, train_from_datasets
@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--amplitude", default="joint", choices=list(AMPLITUDE_COORDINATES),
                    help="the amplitude output: joint (Eq. 3's ΔA) or envelope (the amplitude that keeps the "
                         "wave's width when the phase correction changes the lag)")
+    p.add_argument("--phase", default="joint", choices=list(PHASE_COORDINATES),
+                   help="the phase output: joint (Eq. 3's Δφ, multiplied by the joint index) or lag (the local "
+                        "lag between neighbouring joints, whose noise does not grow along the body)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -63,6 +66,6 @@ def run(args: argparse.Namespace) -> int:
                               progress=None if args.quiet else "tqdm",
                               lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation,
                               fit_loss=args.fit_loss, regimes=args.regimes, patience=args.patience,
-                              amplitude=args.amplitude)
+                              amplitude=args.amplitude, phase=args.phase)
     print(json.dumps(res, indent=2))
     return 0

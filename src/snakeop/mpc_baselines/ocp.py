@@ -94,6 +94,7 @@ from snakeop.mpc_baselines.field_basis import FieldBasis, FieldEvaluator, PlantS
 from snakeop.mpc_baselines.smooth_model import (
     OCPConfig, SmoothModel, _FAR_WALL, _TWO_PI, _V_REF_M_S, _compile_with_derivatives,
 )
+from snakeop.mpc_baselines.shooting import NumericShooter
 from snakeop.mpc_baselines.teacher import (TeacherConfig, TeacherResult, check_bend_label, check_label,
                                            roughness_matrix)
 from snakeop.serpenoid import CorrectedGait, SerpenoidParams
@@ -105,6 +106,8 @@ __all__ = ["OCPConfig", "OCPTeacher", "SmoothModel", "sample_plant_state", "stat
 _STEP_CONVERGED = 1e-8
 #: ... and a rolled-out trajectory (or a shooting solution) as usable below this one.
 _TRAJECTORY_OK = 1e-6
+#: The numeric shooting's Newton stops below this max |r| (the graph's rootfinder's abstol).
+_ROOT_TOL = 1e-10
 
 
 # ---------------------------------------------------------------------------------
@@ -232,6 +235,7 @@ class OCPTeacher:
         self._step_solve_ls = ca.rootfinder("fwd_ls", "kinsol", res, {"strategy": "linesearch", "abstol": 1e-10,
                                                                       "max_iter": 200, "error_on_fail": False,
                                                                       "print_level": 0})
+        self._shooter = None
         if o.method == "single_shooting":
             self._build_shooting()
         else:
@@ -292,7 +296,27 @@ class OCPTeacher:
         self.lbz, self.ubz = lbz, ubz
 
     def _build_shooting(self) -> None:
-        """Single shooting in c: the smooth model rolled out by Newton steps, the objective and
+        """Single shooting in c: `NumericShooter` (``rollout="numeric"``) or the CasADi graph
+        (``rollout="graph"``, `_shoot_graph`); both evaluate the transcription's objective on
+        the smooth model's own trajectory."""
+        m, o = self.model, self.ocp
+        self._shooter = None
+        if o.rollout == "graph":
+            self._shoot_graph()
+            return
+        c = ca.MX.sym("c", m.nc)
+        rough, reg = self._coef_terms(c)
+        jc = self.config.lambda_rough * rough / _V_REF_M_S + reg
+        self._shooter = NumericShooter(
+            m, t_end=self.t_end, h=self.h, w=self.w,
+            weights=[-1.0, o.w_slip, o.w_energy, o.w_torque, o.w_amp, o.w_clear],
+            coef_terms=ca.Function("coef_terms", [c], [jc, ca.gradient(jc, c), rough]),
+            codegen=o.codegen, key=m.key(), tol=_ROOT_TOL)
+
+    def _shoot_graph(self) -> tuple:
+        """The shooting graph, built on first use: (fast (f, grad) pair, robust f, robust grad).
+
+        The smooth model rolled out by Newton steps inside one CasADi graph, the objective and
         its gradient by automatic differentiation through the roots (implicit function theorem).
 
         The N implicit steps are unrolled into one CasADi graph, u_k = root of the dynamics
@@ -307,6 +331,8 @@ class OCPTeacher:
         where the fast graph left a residual (CasADi's short-circuit ``if_else``, which would
         run the second Newton only where needed, did not return with the generated residual:
         measured > 9 min for one evaluation)."""
+        if getattr(self, "_shoot_fn", None) is not None:
+            return self._shoot_fast, self._shoot_fn, self._shoot_grad
         m, o, N = self.model, self.ocp, self.ocp.n_knots
         c = ca.MX.sym("c", m.nc)
         P = ca.MX.sym("P", m.np + 2 * m.nq)
@@ -337,10 +363,16 @@ class OCPTeacher:
                                        ["f", "grad_f", "max_residual"]))
         self._shoot_fast = fns[False]
         self._shoot_fn, self._shoot_grad = fns[True]
+        return self._shoot_fast, self._shoot_fn, self._shoot_grad
 
     def _shoot_eval(self, c: np.ndarray, P: np.ndarray, *, grad: bool):
-        """The shooting objective (and gradient) at c: the fast graph, or the robust one where a
-        step of the fast graph did not converge (residual above `_STEP_CONVERGED`)."""
+        """The shooting objective at c: (f, ∇f, max residual) with ``grad``, else (f, max
+        residual, summed stage terms, roughness). `NumericShooter`, or the fast graph and the
+        robust one where a step of the fast graph did not converge (residual above
+        `_STEP_CONVERGED`)."""
+        if self._shooter is not None:
+            sh = self._shooter(c, P, grad=grad)
+            return (sh.f, sh.grad, sh.rmax) if grad else (sh.f, sh.rmax, sh.terms, sh.rough)
         fast = self._shoot_fast[1 if grad else 0](c, P)
         r = fast[2] if grad else fast[1]
         if float(r) <= _STEP_CONVERGED:

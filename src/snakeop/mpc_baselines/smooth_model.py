@@ -30,6 +30,7 @@ __all__ = ["METHODS", "OCPConfig", "SCHEMES", "SmoothModel"]
 _TWO_PI = 2.0 * math.pi
 SCHEMES = ("trapezoidal", "implicit_euler")
 METHODS = ("transcription", "single_shooting")
+ROLLOUTS = ("numeric", "graph")
 _FAR_WALL = (100.0, 100.0, 0.0, 0.01, 0.01)  # a dummy box far away (open ground)
 _V_REF_M_S = 0.05  # progress speed scale
 _SLIP_REF_M_S = 0.05
@@ -69,6 +70,11 @@ class OCPConfig:
             gradient by automatic differentiation through the roots, L-BFGS-B on the box of c;
             ``hessian`` and ``solver`` do not apply).
         shoot_ftol: "single_shooting": relative objective decrease below which L-BFGS-B stops.
+        rollout: "single_shooting": how J(c) and its gradient are evaluated: "numeric" (default;
+            `snakeop.mpc_baselines.shooting`: damped Newton per step warm-started from the last
+            rollout's roots, the adjoint of the implicit steps) or "graph" (the steps unrolled
+            in one CasADi graph, differentiated through its rootfinders; measured against each
+            other in `benchmarks/ocp.py`).
         bend: carry the curvature channel: one more decision, the bend gain g, scaling the
             privileged rule's bend u_i = -l c(sigma_i) into the gait's travelling offsets
             (`SmoothModel`; the solve then needs ``unit_offsets_rad``).
@@ -101,6 +107,7 @@ class OCPConfig:
     scheme: str = "trapezoidal"
     method: str = "transcription"
     shoot_ftol: float = 1e-6
+    rollout: str = "numeric"
     bend: bool = False
     gain_max: float = 2.0
     w_gain: float = 1e-3
@@ -137,6 +144,8 @@ class OCPConfig:
             raise ValueError(f"pen_tol_m={self.pen_tol_m} is outside its valid range [0, 0.02]")
         if self.method not in METHODS:
             raise ValueError(f"method={self.method!r} must be one of {METHODS}")
+        if self.rollout not in ROLLOUTS:
+            raise ValueError(f"rollout={self.rollout!r} must be one of {ROLLOUTS}")
         if not 0 < self.shoot_ftol < 1:
             raise ValueError(f"shoot_ftol={self.shoot_ftol} is outside its valid range (0, 1)")
         if not isinstance(self.bend, bool):

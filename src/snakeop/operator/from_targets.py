@@ -20,10 +20,11 @@ from snakeop.core.contract import SceneInfo
 from snakeop.control.fixed import OpenLoopSerpenoid
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
-from snakeop.serpenoid import envelope_keeping_amplitude
+from snakeop.operator.recurrent import grid_to_joints
+from snakeop.serpenoid import envelope_keeping_amplitude, lag_from_phase
 from snakeop.operator.dataset import DatasetReader
 
-__all__ = ["calibration_routine", "load_training_set", "envelope_labels", "GEOMETRY_GROUP", "CLEARANCE_BANDS"]
+__all__ = ["calibration_routine", "load_training_set", "envelope_labels", "lag_labels", "grid_lift", "GEOMETRY_GROUP", "CLEARANCE_BANDS"]
 
 #: the context key that groups samples by passage geometry for the held-out split
 GEOMETRY_GROUP = "geometry_group"
@@ -79,6 +80,44 @@ def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration:
                                                  zip(ds.context["fixture_id"], ds.context["clearance"])])
         parts.append(ds)
     return parts[0] if len(parts) == 1 else merge_training_sets(*parts)
+
+
+def lag_labels(U: np.ndarray, bounds, *, n_joints: int) -> tuple[np.ndarray, int]:
+    """Labels' phase channel in the local phase-lag coordinates of `snakeop.operator.policies.PHASE_COORDINATES`.
+
+    The lag field is a field over the joints (`snakeop.serpenoid.lag_from_phase` of the
+    label's Δφ at the joints, clipped to the phase bound); the labels live on the body grid
+    and both networks' outputs reach the joints by the same linear interpolation
+    (`grid_to_joints`), so the body-grid lag field is the smoothest one (least squares of its
+    first differences) whose interpolation at the joints is exactly the joint lag field. A
+    label whose lags lie inside the bound is then commanded exactly as labelled.
+
+    Args:
+        U: labels (N, K, S) on the body grid, channel 1 Δφ (rad); not modified.
+        bounds: the output bounds (`CorrectionBounds`): δφ is clipped to ``phase_rad``.
+        n_joints: the robot's joints.
+
+    Returns:
+        (a copy of U with channel 1 replaced, the number of joint lag values clipped to the bound).
+    """
+    out = np.array(U, copy=True)
+    S = out.shape[-1]
+    J = grid_to_joints(S, n_joints)  # (n_joints, S)
+    lag = lag_from_phase(np.einsum("js,ns->nj", J, out[:, 1].astype(np.float64)))
+    n_clipped = int(np.count_nonzero(np.abs(lag) > bounds.phase_rad))
+    lag = np.clip(lag, -bounds.phase_rad, bounds.phase_rad)
+    out[:, 1] = np.einsum("sj,nj->ns", grid_lift(J), lag)
+    return out, n_clipped
+
+
+def grid_lift(J: np.ndarray) -> np.ndarray:
+    """(S, n) map from joint values y to the body-grid field f with J f = y exactly and the
+    least Σ (f_{k+1} − f_k)² (the equality-constrained least squares, by its KKT system)."""
+    n, S = J.shape
+    D = np.diff(np.eye(S), axis=0)
+    K = np.block([[2.0 * D.T @ D, J.T], [J, np.zeros((n, n))]])
+    rhs = np.vstack([np.zeros((S, n)), np.eye(n)])
+    return np.linalg.solve(K, rhs)[:S]
 
 
 def envelope_labels(U: np.ndarray, bounds, *, amplitude_rad: float, phase_lag_rad: float) -> tuple[np.ndarray, int]:

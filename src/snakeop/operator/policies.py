@@ -35,9 +35,9 @@ from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import CHANNELS, VALUE_CHANNELS, Calibration, FieldBuilder
 from snakeop.operator.runtime import OperatorRuntime
-from snakeop.serpenoid import EnvelopeKeeper
+from snakeop.serpenoid import EnvelopeKeeper, phase_from_lag
 
-__all__ = ["ABLATIONS", "AMPLITUDE_COORDINATES", "ablation_channels", "FieldPolicy", "asset_checkpoint",
+__all__ = ["ABLATIONS", "AMPLITUDE_COORDINATES", "PHASE_COORDINATES", "ablation_channels", "FieldPolicy", "asset_checkpoint",
            "resolve_checkpoint", "gano", "recurrent", "student_policy"]
 
 ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
@@ -50,6 +50,13 @@ ABLATIONS = ("none", "no_pressure", "no_current", "no_inertial", "angles_only")
 #: A_i = (A + ΔW_i) sin²((φ + Δφ_i)/2) / sin²(φ/2) (`snakeop.serpenoid.envelope_keeping_amplitude`),
 #: so ΔW = 0 lengthens or shortens the wave at the width the nominal fits into.
 AMPLITUDE_COORDINATES = ("joint", "envelope")
+
+#: How a checkpoint's phase output reads (its ``extra.data.phase``; absent: joint): ``joint``,
+#: Eq. 3's Δφ_i (multiplied by the joint index in ψ_i = i (φ + Δφ_i)); ``lag``, the local
+#: phase-lag field δφ_i, the lag between joint i−1 and joint i less the nominal's
+#: (`snakeop.serpenoid.phase_from_lag`: Δφ_i = mean of δφ_1..δφ_i), clipped to the phase
+#: bound before the read-out, so the read-out stays inside it.
+PHASE_COORDINATES = ("joint", "lag")
 
 
 def ablation_channels(ablation: str) -> tuple[int, ...]:
@@ -141,6 +148,10 @@ class FieldPolicy:
         if self.amplitude not in AMPLITUDE_COORDINATES:
             raise SpecError(f"checkpoint {self.checkpoint}: amplitude coordinates {self.amplitude!r} are not one of "
                             f"{', '.join(AMPLITUDE_COORDINATES)}")
+        self.phase = str(ckpt.meta.get("extra", {}).get("data", {}).get("phase", "joint"))
+        if self.phase not in PHASE_COORDINATES:
+            raise SpecError(f"checkpoint {self.checkpoint}: phase coordinates {self.phase!r} are not one of "
+                            f"{', '.join(PHASE_COORDINATES)}")
         self._a0 = self._phi0 = 0.0
         self._keep: EnvelopeKeeper | None = None  # set at reset around the nominal (envelope coordinates)
 
@@ -174,13 +185,17 @@ class FieldPolicy:
         b0 = float(uj[3, 0]) if self.steers else None
         if self.deadband_rad and b0 is not None:  # soft threshold: small bends are no bend
             b0 = math.copysign(max(abs(b0) - self.deadband_rad, 0.0), b0)
+        bp = self.bounds.phase_rad
+        if self.phase == "lag":  # Eq. 3's Δφ_i: the mean of the local lags up to joint i
+            dphi = phase_from_lag(np.minimum(np.maximum(uj[1], -bp), bp))
+        else:
+            dphi = uj[1].copy()
         if self.amplitude == "envelope":  # the amplitude that keeps ΔW's width at the corrected lag
-            ph = self.bounds.phase_rad
-            lag = self._phi0 + np.minimum(np.maximum(uj[1], -ph), ph)
+            lag = self._phi0 + np.minimum(np.maximum(dphi, -bp), bp)
             amp = self._keep(self._a0 + uj[0], lag) - self._a0
         else:
             amp = uj[0].copy()
-        return Corrections(amp, uj[1].copy(), uj[2].copy(), head_offset_rad=b0,
+        return Corrections(amp, dphi, uj[2].copy(), head_offset_rad=b0,
                            timing={"field": t1 - t0, "inference": t2 - t1})
 
     def get_state(self) -> dict:

@@ -22,10 +22,11 @@ from snakeop.core.errors import SpecError
 from snakeop.core.spec import SnakeSpec
 from snakeop.operator.dataset import DatasetReader
 from snakeop.control.nominal import shipped_nominal
-from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, envelope_labels, load_training_set
+from snakeop.operator.from_targets import (GEOMETRY_GROUP, calibration_routine, envelope_labels, lag_labels,
+                                          load_training_set)
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.model import OperatorConfig, dilations_for_window
-from snakeop.operator.policies import ABLATIONS, AMPLITUDE_COORDINATES, ablation_channels
+from snakeop.operator.policies import ABLATIONS, AMPLITUDE_COORDINATES, PHASE_COORDINATES, ablation_channels
 from snakeop.operator.recurrent import RecurrentConfig
 from snakeop.operator.train import TrainConfig, train_operator, train_recurrent
 
@@ -42,7 +43,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         min_scenes_per_group: int = 2, ablation: str = "none",
                         init_checkpoint: str | Path | None = None, lr: float | None = None,
                         operator: bool = True, fit_loss: str = "mse", regimes: int = 1,
-                        patience: int | None = None, amplitude: str = "joint") -> dict:
+                        patience: int | None = None, amplitude: str = "joint", phase: str = "joint") -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -74,6 +75,10 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
             around the shipped nominal, the gait every dataset here was collected around;
             the checkpoint records it and the deployed policy converts back around the
             nominal it runs with). Validation fits are in the coordinates trained on.
+        phase: how the networks' phase output reads (`PHASE_COORDINATES`): ``joint`` (Eq.
+            3's Δφ) or ``lag`` (the local phase-lag field, the labels converted by
+            `lag_labels` after any amplitude conversion, which reads Eq. 3's Δφ; the
+            checkpoint records it and the deployed policy reads Δφ back).
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -83,6 +88,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     """
     if amplitude not in AMPLITUDE_COORDINATES:
         raise SpecError(f"amplitude={amplitude!r}: valid amplitude coordinates are {', '.join(AMPLITUDE_COORDINATES)}")
+    if phase not in PHASE_COORDINATES:
+        raise SpecError(f"phase={phase!r}: valid phase coordinates are {', '.join(PHASE_COORDINATES)}")
     d = TrainConfig()
     width = OperatorConfig().width if width is None else width
     epochs = d.epochs if epochs is None else epochs
@@ -116,6 +123,9 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         ds.U, n_clipped = envelope_labels(ds.U, b, amplitude_rad=nom.amplitude_rad, phase_lag_rad=nom.phase_lag_rad)
         data_info |= {"amplitude": amplitude, "n_amplitude_clipped": n_clipped,
                       "nominal": {"amplitude_rad": nom.amplitude_rad, "phase_lag_rad": nom.phase_lag_rad}}
+    if phase != "joint":
+        ds.U, n_clipped = lag_labels(ds.U, b, n_joints=spec.n_joints)
+        data_info |= {"phase": phase, "n_phase_clipped": n_clipped}
     if regimes != 1:
         data_info["regimes"] = int(regimes)
     summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)),

@@ -4,7 +4,8 @@ Public API (modules are split one concept each and re-exported here):
 
 * `gait`: `SerpenoidParams`, `joint_angles` (Eq. 1), `body_curve`, `envelope_width`,
   `mean_axis_angle`, `waves_on_body`, `heading_amplitude`, `envelope_keeping_amplitude`
-  (`EnvelopeKeeper` with the reference lag fixed), `WidthFit` (the amplitude whose wave fits a width),
+  (`EnvelopeKeeper` with the reference lag fixed), `phase_from_lag` / `lag_from_phase` (Eq. 3's
+  phase corrections from a local phase-lag field and back), `WidthFit` (the amplitude whose wave fits a width),
   `axial_projection_factor`, `no_slip_speed`.
 * `corrected`: `CorrectedGait` (Eq. 3 with a phase accumulator), `SaturationLimits`,
   `sat`, `sat_derivative`, `sample_field`, `FieldSampler`, `OffsetAdapter(Config)`,
@@ -34,6 +35,8 @@ from snakeop.serpenoid.gait import (
     axial_projection_factor,
     body_curve,
     envelope_keeping_amplitude,
+    lag_from_phase,
+    phase_from_lag,
     envelope_width,
     heading_amplitude,
     joint_angles,
@@ -74,6 +77,8 @@ __all__ = [
     "axial_projection_factor",
     "body_curve",
     "envelope_keeping_amplitude",
+    "lag_from_phase",
+    "phase_from_lag",
     "choose_nominal_gait",
     "envelope_width",
     "heading_amplitude",

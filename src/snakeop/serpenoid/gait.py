@@ -285,6 +285,43 @@ def envelope_keeping_amplitude(amplitude_rad: float | np.ndarray, phase_lag_rad:
     return float(out) if out.ndim == 0 else out
 
 
+def phase_from_lag(lag_rad: np.ndarray) -> np.ndarray:
+    """Eq. 3's per-joint phase corrections Δφ_i from a local phase-lag field δφ_i (last axis: joints 0..n-1).
+
+    Eq. 3 gives joint i the phase offset ψ_i = i (φ + Δφ_i): the whole correction is
+    multiplied by the joint's index, so noise in Δφ_i grows along the body and two
+    neighbours with independent errors disagree by ~ i × the error. The local lag field
+    states the lag between joint i−1 and joint i instead, ψ_i − ψ_{i−1} = φ + δφ_i, so
+    ψ_i = i φ + Σ_{j=1..i} δφ_j and
+
+        Δφ_i = (1/i) Σ_{j=1..i} δφ_j   (i ≥ 1),   Δφ_0 = δφ_0
+
+    (joint 0's offset is 0 whatever its correction; δφ_0 keeps the map invertible). A
+    constant field is the same in both (δφ ≡ c gives Δφ ≡ c, Eq. 3's i·c); the
+    neighbours' lag error is δφ_i's own, whatever i; and a Δφ_i is a mean of δφ values,
+    so bounding δφ bounds Δφ by the same bound.
+    """
+    lag = np.asarray(lag_rad, dtype=float)
+    n = lag.shape[-1]
+    out = np.empty_like(lag)
+    out[..., 0] = lag[..., 0]
+    if n > 1:
+        out[..., 1:] = np.cumsum(lag[..., 1:], axis=-1) / np.arange(1, n)
+    return out
+
+
+def lag_from_phase(phase_rad: np.ndarray) -> np.ndarray:
+    """The local phase-lag field δφ of Eq. 3's phase corrections Δφ (last axis: joints): the
+    inverse of `phase_from_lag`, δφ_0 = Δφ_0, δφ_i = i Δφ_i − (i−1) Δφ_{i−1}."""
+    ph = np.asarray(phase_rad, dtype=float)
+    i = np.arange(ph.shape[-1], dtype=float)
+    acc = i * ph  # the accumulated correction i Δφ_i
+    out = np.empty_like(ph)
+    out[..., 0] = ph[..., 0]
+    out[..., 1:] = np.diff(acc, axis=-1)
+    return out
+
+
 class EnvelopeKeeper:
     """`envelope_keeping_amplitude` with its reference lag fixed: checked and its sin²(φ_ref/2)
     computed once (the operator's policy converts its amplitude output with one every tick).

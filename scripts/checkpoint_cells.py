@@ -1,0 +1,145 @@
+"""Checkpoints that are not registry rows, on the paper preset's cells, paired.
+
+    PYTHONPATH=src python scripts/checkpoint_cells.py --out docs/analysis/phase_lag.json \
+        --candidate gano_joint=gano:runs/lag_ab/joint/operator \
+        --candidate gano_lag=gano:runs/lag_ab/lag/operator \
+        [--pair gano_lag:gano_joint] [--clearances 1.4,1.6,1.8] [--fixtures straight,rubble,tray] [--workers 2]
+
+Each candidate is NAME=FACTORY:CHECKPOINT: a registered controller factory that takes a
+``checkpoint`` (``gano``, ``recurrent``, ...) given another checkpoint directory, so that
+a training experiment can be measured in closed loop before (or without) shipping it. Every
+candidate runs the paper preset's scenarios of the chosen κ and fixtures with each
+scenario's own trial seed, exactly as the campaign runs them
+(`snakeop.experiments.trial.run_trial`, the deployed pipeline). Prints one JSON object
+(written with ``--out``): per candidate the successes per fixture × κ and the mean speed
+where it succeeds; per ``--pair A:B`` the paired bootstrap 95 % CI of the success
+difference (pp) and of the speed difference where both succeed; every row; the
+checkpoints' paths, the command, the code and package versions. Bad arguments get one line
+before any trial runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from snakeop.analysis.stats import paired_bootstrap
+from snakeop.control.registry import REGISTRY
+from snakeop.core.provenance import code_version, package_versions, write_json_atomic
+from snakeop.experiments.campaign import preset
+from snakeop.experiments.scenarios import sample_design
+from snakeop.experiments.trial import run_trials, trial_task
+
+
+def _list(text: str, flag: str, conv=str) -> list:
+    try:
+        vals = [conv(v.strip()) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"error: {flag} must be a comma-separated list, got {text!r}") from None
+    if not vals:
+        raise SystemExit(f"error: {flag} is empty")
+    return vals
+
+
+def _candidate(text: str) -> tuple[str, str, str]:
+    name, sep, rest = text.partition("=")
+    factory, sep2, ckpt = rest.partition(":")
+    if not (sep and sep2 and name and factory and ckpt):
+        raise SystemExit(f"error: --candidate {text!r} must read NAME=FACTORY:CHECKPOINT")
+    if factory not in REGISTRY:
+        raise SystemExit(f"error: --candidate {text!r}: {factory!r} is not a registered controller")
+    if not (Path(ckpt) / "config.json").is_file():
+        raise SystemExit(f"error: --candidate {text!r}: no checkpoint at {ckpt}")
+    return name, factory, ckpt
+
+
+def _ci(c) -> dict:
+    return {"point": c.point, "lo": c.lo, "hi": c.hi, "n_pairs": c.n_pairs}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--candidate", action="append", default=[], help="NAME=FACTORY:CHECKPOINT (repeat)")
+    ap.add_argument("--pair", action="append", default=[], help="A:B, two candidate names (repeat)")
+    ap.add_argument("--clearances", default="1.4,1.6,1.8")
+    ap.add_argument("--fixtures", default="straight,rubble,tray")
+    ap.add_argument("--workers", type=int, default=1)
+    args = ap.parse_args(argv)
+    if not args.candidate:
+        raise SystemExit("error: give at least one --candidate NAME=FACTORY:CHECKPOINT")
+    cands = [_candidate(c) for c in args.candidate]
+    names = [c[0] for c in cands]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"error: candidate names must differ, got {names}")
+    pairs = []
+    for p in args.pair:
+        a, sep, b = p.partition(":")
+        if not sep or a not in names or b not in names or a == b:
+            raise SystemExit(f"error: --pair {p!r} must read A:B with two different candidate names of {names}")
+        pairs.append((a, b))
+    kappas = _list(args.clearances, "--clearances", float)
+    fixtures = _list(args.fixtures, "--fixtures")
+    if args.workers < 1:
+        raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
+    if args.out and not (Path(args.out).parent.is_dir() and os.access(Path(args.out).parent, os.W_OK)):
+        raise SystemExit(f"error: --out {args.out}: its folder does not exist or is not writable")
+    cfg = preset("paper", controllers=tuple(f for _, f, _ in cands))
+    design = sample_design(cfg.space, cfg.n_scenarios, cfg.seed)
+    known = sorted({s["fixture"] for s in design})
+    if any(f not in known for f in fixtures):
+        raise SystemExit(f"error: --fixtures {args.fixtures!r}: the paper preset's fixtures are {', '.join(known)}")
+    scenarios = [s for s in design if s["fixture"] in fixtures and round(s["clearance"], 4) in kappas]
+    if not scenarios:
+        raise SystemExit(f"error: no paper-preset scenario at κ {kappas} in {fixtures}")
+    tasks = [trial_task(f"{name}/{sc['scenario_id']}", "checkpoint_cells", factory, sc, loop=cfg.loop_dict(),
+                        controller_kwargs={"checkpoint": ckpt}, code_version=code_version(), design_seed=cfg.seed)
+             for name, factory, ckpt in cands for sc in scenarios]
+    rows = []
+    try:
+        for r in run_trials(tasks, workers=args.workers):
+            mt = r["metrics"]
+            rows.append({"controller": r["trial_key"].split("/")[0], "scenario_id": r["scenario_id"],
+                         "seed": r["seed"], "fixture": r["scenario"]["fixture"],
+                         "clearance": r["scenario"]["clearance"], "success": float(bool(mt["success"])),
+                         "speed_m_s": mt.get("speed_m_s"), "completion_time_s": mt.get("completion_time_s"),
+                         "progress_frac": mt.get("progress_frac"),
+                         "supervisor_fraction": mt.get("supervisor_fraction")})
+    except RuntimeError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    rows.sort(key=lambda r: (r["controller"], r["scenario_id"]))
+    summary: dict = {}
+    for name in names:
+        mine = [r for r in rows if r["controller"] == name]
+        ok = [r for r in mine if r["success"]]
+        summary[name] = {"success": f"{len(ok)}/{len(mine)}",
+                         "by_cell": {f"{f}@{k:g}": f"{sum(r['success'] for r in mine if r['fixture'] == f and round(r['clearance'], 4) == k):.0f}/"
+                                                   f"{sum(1 for r in mine if r['fixture'] == f and round(r['clearance'], 4) == k)}"
+                                     for f in fixtures for k in kappas},
+                         "mean_speed_when_successful_m_s": (sum(r["speed_m_s"] for r in ok) / len(ok)) if ok else None,
+                         "mean_supervisor_fraction": sum(r["supervisor_fraction"] or 0.0 for r in mine) / len(mine)}
+    paired = {}
+    for a, b in pairs:
+        both = [r for r in rows if r["controller"] in (a, b)]
+        ok_keys = {}
+        for r in both:
+            ok_keys.setdefault((r["scenario_id"], r["seed"]), []).append(bool(r["success"]))
+        both_ok = [r for r in both if all(ok_keys[(r["scenario_id"], r["seed"])])
+                   and len(ok_keys[(r["scenario_id"], r["seed"])]) == 2]
+        paired[f"{a}-{b}"] = {"success": _ci(paired_bootstrap(both, "success", a, b)),
+                              "speed_m_s_both_succeeded": _ci(paired_bootstrap(both_ok, "speed_m_s", a, b))}
+    doc = {"candidates": {n: {"factory": f, "checkpoint": c} for n, f, c in cands}, "clearances": kappas,
+           "fixtures": fixtures, "summary": summary, "paired": paired, "rows": rows,
+           "command": "python scripts/checkpoint_cells.py " + " ".join(sys.argv[1:] if argv is None else argv),
+           "code_version": code_version(), "package_versions": package_versions()}
+    if args.out:
+        write_json_atomic(args.out, doc)
+    print(json.dumps({"summary": summary, "paired": paired}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
