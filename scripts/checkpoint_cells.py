@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
     if args.out and not (Path(args.out).parent.is_dir() and os.access(Path(args.out).parent, os.W_OK)):
         raise SystemExit(f"error: --out {args.out}: its folder does not exist or is not writable")
-    cfg = preset("paper", controllers=tuple(f for _, f, _ in cands))
+    cfg = preset("paper", controllers=tuple(dict.fromkeys(f for _, f, _ in cands)))
     design = sample_design(cfg.space, cfg.n_scenarios, cfg.seed)
     known = sorted({s["fixture"] for s in design})
     if any(f not in known for f in fixtures):

@@ -110,6 +110,11 @@ def test_a_shooting_solve_improves_the_objective_and_reports_its_status(setup):
     stages = [s for s in res.extra["stages"] if "stage" in s]
     assert [s["stage"] for s in stages][-len(shoot.ocp.anneal):] == list(range(len(shoot.ocp.anneal)))
     assert res.converged == stages[-1]["success"]
+    # the numeric rollout's Newton work is recorded per stage: every start evaluates r once
+    # before iterating, so there are more evaluations than iterations, one start per step at least
+    newton = stages[-1]["newton"]
+    n_knots = shoot.ocp.n_knots
+    assert newton["iters"] > 0 and newton["evals"] >= newton["iters"] + n_knots * stages[-1]["n_evals"]
     assert res.iterations == sum(s["iter"] for s in stages)
     assert 1 <= res.iterations <= SHOOT["max_iter"] * len(SHOOT["anneal"])  # L-BFGS-B honours max_iter
     # one iteration per stage cannot converge, and says so

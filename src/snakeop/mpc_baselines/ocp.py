@@ -402,14 +402,18 @@ class OCPTeacher:
                 return (f, np.asarray(g).ravel()) if math.isfinite(f) else (1e6, np.zeros_like(cc))
 
             last = si == len(o.anneal) - 1
+            newton0 = dict(self._shooter.totals) if self._shooter is not None else {}
             sol = minimize(fg, np.clip(x, self.lbc, self.ubc), jac=True, method="L-BFGS-B", bounds=bounds,
                            options={"maxiter": o.max_iter, "gtol": o.tol if last else o.tol_smooth,
                                     "ftol": o.shoot_ftol})
             x = sol.x
             f_end, r_end = self._shoot_eval(x, Pv, grad=False)[:2]
             ok = bool(sol.success) and float(r_end) < _TRAJECTORY_OK
-            stats_all.append({"stage": si, "status": str(sol.message), "iter": int(sol.nit), "success": ok,
-                              "n_evals": int(sol.nfev), "max_residual": worst[0]})
+            stage = {"stage": si, "status": str(sol.message), "iter": int(sol.nit), "success": ok,
+                     "n_evals": int(sol.nfev), "max_residual": worst[0]}
+            if self._shooter is not None:  # the numeric rollout's Newton work over the stage
+                stage["newton"] = {k: v - newton0[k] for k, v in self._shooter.totals.items()}
+            stats_all.append(stage)
             iters += int(sol.nit)
             n_evals += int(sol.nfev)
             obj = float(f_end)

@@ -131,6 +131,8 @@ class NumericShooter:
         self._warm: tuple[bytes, np.ndarray] | None = None
         self.step_limit = None if step_limit is None else float(step_limit)
         self.warm_roots = bool(warm_roots)
+        #: Newton work over every rollout so far: residual evaluations, iterations, restarts
+        self.totals = {"evals": 0, "iters": 0, "restarts": 0}
 
     # ---- one step ------------------------------------------------------------------
     def _damped_newton(self, u0, x, t, p, stats):
@@ -214,6 +216,8 @@ class NumericShooter:
             x = xn.ravel()
         if np.isfinite(rmax) and rmax < self.tol:
             self._warm = (key, U)
+        for k_, v in stats.items():
+            self.totals[k_] += v
         jc, gc, rough = self.coef_terms(c)
         f = float(self.weights @ tot) + float(jc)
         g = None
