@@ -56,10 +56,12 @@ by `check_bend_label`. `OCPTeacher.polish` is the MuJoCo stage after any solve: 
 search from the nominal (with the rule's bend) to the proposal, checked again.
 
 Single shooting (``OCPConfig(method="single_shooting")``): the decision is c alone; the
-smooth model is rolled out by the same implicit steps (Newton on the dynamics residual)
-inside one CasADi graph, whose objective (the same terms) and gradient (automatic
-differentiation through the roots) L-BFGS-B minimises over the box of c per annealing
-stage (`_build_shooting`). Measured against the transcription in `benchmarks/ocp.py`.
+smooth model is rolled out by the same implicit steps, and L-BFGS-B minimises the objective
+(the same terms) over the box of c per annealing stage (`_build_shooting`). The rollout and
+its gradient come from `snakeop.mpc_baselines.shooting.NumericShooter` (``rollout="numeric"``,
+the default: damped Newton per step, the adjoint gradient) or from one CasADi graph of
+rootfinders differentiated by CasADi (``rollout="graph"``, `_shoot_graph`). Both are
+measured against the transcription in `benchmarks/ocp.py`.
 
 Every solve keeps the solver's status: "solved" only when the last annealing stage
 reports success; otherwise "failed: <IPOPT status>" (the coefficients are still returned

@@ -37,6 +37,7 @@ it reports that residual, as the graph does, and its caller treats it the same w
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -46,19 +47,22 @@ from snakeop.dynamics import casadi_dynamics as cd
 __all__ = ["NumericShooter", "ShotResult"]
 
 
+@dataclass(frozen=True, slots=True)
 class ShotResult:
     """One rollout: objective ``f``, gradient ``grad`` (None without), worst residual ``rmax``,
     summed stage terms ``terms`` (6,), roughness ``rough``, Newton statistics ``stats``."""
 
-    __slots__ = ("f", "grad", "rmax", "terms", "rough", "stats")
-
-    def __init__(self, f, grad, rmax, terms, rough, stats):
-        self.f, self.grad, self.rmax, self.terms, self.rough, self.stats = f, grad, rmax, terms, rough, stats
+    f: float
+    grad: np.ndarray | None
+    rmax: float
+    terms: np.ndarray
+    rough: float
+    stats: dict
 
 
 class _Fast:
-    """A CasADi function called through its raw buffers (dense inputs and outputs): the
-    Python call costs a few µs instead of tens (measured in ``benchmarks/ocp.py``)."""
+    """A CasADi function called through its raw buffers (dense inputs and outputs), which
+    skips the per-call conversion of a regular call: the Newton loop's overhead."""
 
     def __init__(self, fn: ca.Function):
         self.fn = fn
@@ -120,14 +124,14 @@ class NumericShooter:
         sens = ca.Function("snake_stage_sens", s_in,
                            [xn, terms] + [ca.densify(ca.jacobian(e, v)) for e, v in
                                           ((xn, xs), (xn, us), (rd, xs), (terms, xs), (terms, us))])
+        stage = ca.Function("snake_stage_xt", s_in, [xn, terms])  # the step without derivatives
         if codegen:
             newton = cd.compile_function(newton, key=key + ":newton", flags=("-O1",))
             sens = cd.compile_function(sens, key=key + ":sens", flags=("-O1",))
+            stage = cd.compile_function(stage, key=key + ":stage_xt", flags=("-O1",))
         self._newton = _Fast(newton)
         self._sens = _Fast(sens)
-        self._stage = _Fast(ca.Function("snake_stage_xt", s_in, [xn, terms]) if not codegen else
-                            cd.compile_function(ca.Function("snake_stage_xt", s_in, [xn, terms]),
-                                                key=key + ":stage_xt", flags=("-O1",)))
+        self._stage = _Fast(stage)
         self._warm: tuple[bytes, np.ndarray] | None = None
         self.step_limit = None if step_limit is None else float(step_limit)
         self.warm_roots = bool(warm_roots)
