@@ -22,26 +22,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
+from snakeop.analysis.report import both_succeeded
 from snakeop.analysis.stats import paired_bootstrap
+from snakeop.cli._common import UserError, listed, writable_file
 from snakeop.control.registry import REGISTRY
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
 from snakeop.experiments.campaign import preset
 from snakeop.experiments.scenarios import sample_design
 from snakeop.experiments.trial import run_trials, trial_task
 
-
-def _list(text: str, flag: str, conv=str) -> list:
-    try:
-        vals = [conv(v.strip()) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise SystemExit(f"error: {flag} must be a comma-separated list, got {text!r}") from None
-    if not vals:
-        raise SystemExit(f"error: {flag} is empty")
-    return vals
 
 
 def _candidate(text: str) -> tuple[str, str, str]:
@@ -54,6 +46,12 @@ def _candidate(text: str) -> tuple[str, str, str]:
     if not (Path(ckpt) / "config.json").is_file():
         raise SystemExit(f"error: --candidate {text!r}: no checkpoint at {ckpt}")
     return name, factory, ckpt
+
+
+def _cell(rows: list[dict], fixture: str, kappa: float) -> str:
+    """Successes / trials of one fixture × κ cell."""
+    sel = [r for r in rows if r["fixture"] == fixture and round(r["clearance"], 4) == kappa]
+    return f"{sum(r['success'] for r in sel):.0f}/{len(sel)}"
 
 
 def _ci(c) -> dict:
@@ -81,12 +79,12 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or a not in names or b not in names or a == b:
             raise SystemExit(f"error: --pair {p!r} must read A:B with two different candidate names of {names}")
         pairs.append((a, b))
-    kappas = _list(args.clearances, "--clearances", float)
-    fixtures = _list(args.fixtures, "--fixtures")
+    kappas = listed(args.clearances, "--clearances", float)
+    fixtures = listed(args.fixtures, "--fixtures")
     if args.workers < 1:
         raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
-    if args.out and not (Path(args.out).parent.is_dir() and os.access(Path(args.out).parent, os.W_OK)):
-        raise SystemExit(f"error: --out {args.out}: its folder does not exist or is not writable")
+    if args.out:
+        writable_file(args.out, "--out", create=False)
     cfg = preset("paper", controllers=tuple(dict.fromkeys(f for _, f, _ in cands)))
     design = sample_design(cfg.space, cfg.n_scenarios, cfg.seed)
     known = sorted({s["fixture"] for s in design})
@@ -116,21 +114,14 @@ def main(argv: list[str] | None = None) -> int:
         mine = [r for r in rows if r["controller"] == name]
         ok = [r for r in mine if r["success"]]
         summary[name] = {"success": f"{len(ok)}/{len(mine)}",
-                         "by_cell": {f"{f}@{k:g}": f"{sum(r['success'] for r in mine if r['fixture'] == f and round(r['clearance'], 4) == k):.0f}/"
-                                                   f"{sum(1 for r in mine if r['fixture'] == f and round(r['clearance'], 4) == k)}"
-                                     for f in fixtures for k in kappas},
+                         "by_cell": {f"{f}@{k:g}": _cell(mine, f, k) for f in fixtures for k in kappas},
                          "mean_speed_when_successful_m_s": (sum(r["speed_m_s"] for r in ok) / len(ok)) if ok else None,
                          "mean_supervisor_fraction": sum(r["supervisor_fraction"] or 0.0 for r in mine) / len(mine)}
     paired = {}
     for a, b in pairs:
-        both = [r for r in rows if r["controller"] in (a, b)]
-        ok_keys = {}
-        for r in both:
-            ok_keys.setdefault((r["scenario_id"], r["seed"]), []).append(bool(r["success"]))
-        both_ok = [r for r in both if all(ok_keys[(r["scenario_id"], r["seed"])])
-                   and len(ok_keys[(r["scenario_id"], r["seed"])]) == 2]
-        paired[f"{a}-{b}"] = {"success": _ci(paired_bootstrap(both, "success", a, b)),
-                              "speed_m_s_both_succeeded": _ci(paired_bootstrap(both_ok, "speed_m_s", a, b))}
+        paired[f"{a}-{b}"] = {"success": _ci(paired_bootstrap(rows, "success", a, b)),
+                              "speed_m_s_both_succeeded": _ci(paired_bootstrap(both_succeeded(rows, a, b),
+                                                                               "speed_m_s", a, b))}
     doc = {"candidates": {n: {"factory": f, "checkpoint": c} for n, f, c in cands}, "clearances": kappas,
            "fixtures": fixtures, "summary": summary, "paired": paired, "rows": rows,
            "command": "python scripts/checkpoint_cells.py " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -142,4 +133,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except UserError as exc:  # a bad argument: one line, before any trial
+        sys.exit(f"error: {exc}")

@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections import defaultdict
 from pathlib import Path
 
+from snakeop.cli._common import UserError, writable_file
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
 from snakeop.experiments.campaign import preset
 from snakeop.experiments.scenarios import sample_design
@@ -49,8 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"error: --controllers must name some of {', '.join(UNBOUNDED)} and --estimators one or more")
     if args.n < 1 or args.workers < 1:
         raise SystemExit("error: --n and --workers must be >= 1")
-    if args.out and not (Path(args.out).parent.is_dir() and os.access(Path(args.out).parent, os.W_OK)):
-        raise SystemExit(f"error: --out {args.out}: its folder does not exist or is not writable")
+    if args.out:
+        writable_file(args.out, "--out", create=False)
     for e in ests:
         if e != "none" and not (Path(e) / "config.json").is_file():
             raise SystemExit(f"error: --estimators {e}: no clearance checkpoint there")
@@ -96,4 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except UserError as exc:  # a bad argument: one line, before any trial
+        sys.exit(f"error: {exc}")

@@ -18,26 +18,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections import defaultdict
-from pathlib import Path
 
+from snakeop.cli._common import UserError, listed, writable_file
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
 from snakeop.experiments.campaign import preset
 from snakeop.experiments.scenarios import sample_design
 from snakeop.experiments.trial import run_trials, trial_task
 from snakeop.operator.width import WithTrueWidth
 
-
-def _list(text: str, flag: str, conv=str) -> list:
-    try:
-        vals = [conv(v.strip()) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise SystemExit(f"error: {flag} must be a comma-separated list, got {text!r}") from None
-    if not vals:
-        raise SystemExit(f"error: {flag} is empty")
-    return vals
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,10 +40,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fixtures", default="straight,rubble,tray")
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args(argv)
-    controllers = _list(args.controllers, "--controllers")
-    margins = _list(args.margins, "--margins", float)
-    kappas = _list(args.clearances, "--clearances", float)
-    fixtures = _list(args.fixtures, "--fixtures")
+    controllers = listed(args.controllers, "--controllers")
+    margins = listed(args.margins, "--margins", float)
+    kappas = listed(args.clearances, "--clearances", float)
+    fixtures = listed(args.fixtures, "--fixtures")
     if args.workers < 1:
         raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
     for c in controllers:
@@ -62,8 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     for m in margins:
         if not -0.1 <= m <= 0.1:
             raise SystemExit(f"error: margin {m} m is outside [-0.1, 0.1]")
-    if args.out and not (Path(args.out).parent.is_dir() and os.access(Path(args.out).parent, os.W_OK)):
-        raise SystemExit(f"error: --out {args.out}: its folder does not exist or is not writable")
+    if args.out:
+        writable_file(args.out, "--out", create=False)
     cfg = preset("paper", controllers=tuple(controllers))
     design = sample_design(cfg.space, cfg.n_scenarios, cfg.seed)
     scenarios = [s for s in design if s["fixture"] in fixtures and round(s["clearance"], 4) in kappas]
@@ -102,4 +92,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except UserError as exc:  # a bad argument: one line, before any trial
+        sys.exit(f"error: {exc}")

@@ -9,10 +9,11 @@ import argparse
 import os
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["UserError", "scene_arguments", "scene_from", "backend_arguments", "csv", "floats",
+__all__ = ["UserError", "scene_arguments", "scene_from", "backend_arguments", "csv", "floats", "listed",
            "progress_kind", "meter", "progress", "writable_dir", "writable_file", "load_gait_arg",
            "traversal_arguments", "traversal_scenes"]
 
@@ -86,6 +87,21 @@ def floats(name: str, text: str | None) -> list[float] | None:
         raise UserError(f"--{name} must be comma-separated numbers, got {text!r}") from None
 
 
+def listed(text: str, flag: str, conv: Callable[[str], Any] = str) -> list:
+    """A non-empty comma-separated list of ``flag``'s values, each converted by ``conv``.
+
+    Raises:
+        UserError: a value does not convert, or no value is given.
+    """
+    try:
+        vals = [conv(v.strip()) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"{flag} must be a comma-separated list, got {text!r}") from None
+    if not vals:
+        raise UserError(f"{flag} is empty")
+    return vals
+
+
 def progress_kind(args: argparse.Namespace) -> str | None:
     """tqdm on a terminal, a text line with ETA otherwise, nothing with --no-progress."""
     if getattr(args, "no_progress", False):
@@ -132,12 +148,18 @@ def writable_dir(path: str | Path, flag: str) -> Path:
     return path
 
 
-def writable_file(path: str | Path, flag: str) -> Path:
-    """Check that the file ``path`` can be written (its folder is created; the file is not)."""
+def writable_file(path: str | Path, flag: str, *, create: bool = True) -> Path:
+    """Check that the file ``path`` can be written (the file is not created; its folder is,
+    unless ``create`` is False, when the folder must already exist and be writable)."""
     path = Path(path)
     if path.is_dir():
         raise UserError(f"{flag} {path} is a directory: give a file name")
-    writable_dir(path.parent if str(path.parent) else Path("."), flag)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not create:
+        if not (folder.is_dir() and os.access(folder, os.W_OK)):
+            raise UserError(f"{flag} {path}: its folder does not exist or is not writable")
+    else:
+        writable_dir(folder, flag)
     if path.exists() and not os.access(path, os.W_OK):
         raise UserError(f"{flag} {path} is not writable")
     return path

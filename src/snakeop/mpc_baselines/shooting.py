@@ -15,10 +15,11 @@ plant state. `OCPTeacher` can evaluate J and ∇J two ways (`OCPConfig.rollout`)
     steps (the residual swinging between two values for 30 iterations), which is why the
     graph needs a second, robust graph; damped without the cap it can walk through a wall
     to a second root of the step equation (the penalty force of a box turns round past
-    its middle), with objectives of 10⁴–10⁸. With the cap the rollout stays on the root
-    next to where the step started; on seeded random fields it agrees with the graph's
-    where the graph's root is the near one, and where the graph jumped (objectives 121
-    and 503 against 0.38 and 0.39) it does not (``tests/test_ocp_single_shooting.py``);
+    its middle). With the cap the rollout stays on the root next to where the step
+    started. Where both reach the same roots it agrees with the graph
+    (``tests/test_ocp_single_shooting.py``); where they disagree the graph has jumped to a
+    far root and this rollout has not (``benchmarks/ocp_roots.py``, on the generated
+    25-knot problem);
   - **warm roots**: step k's Newton starts from step k's root in the last rollout with the
     same parameters (an optimiser's consecutive c differ little, so the root moves little),
     then from step k−1's root, then from zero;
@@ -28,8 +29,8 @@ plant state. `OCPTeacher` can evaluate J and ∇J two ways (`OCPConfig.rollout`)
     gives ∇J = λ_0[c] + ∇J_c (c is carried in x as a constant state).
 
 Every derivative comes from one function per step, generated C with ``codegen``:
-(r, ∂r/∂u) for Newton (the residual's u-Jacobian alone, about half the cost of its full
-Jacobian), and (x_{k+1}, L, F_x, F_u, R_x, L_x, L_u) at the root for the adjoint. The
+(r, ∂r/∂u) for Newton (the residual's u-Jacobian alone: Newton has no use for ∂r/∂x), and
+(x_{k+1}, L, F_x, F_u, R_x, L_x, L_u) at the root for the adjoint. The
 root of a step is accepted below ``tol`` in max |r|; a rollout whose worst step stays above
 it reports that residual, as the graph does, and its caller treats it the same way.
 """

@@ -144,16 +144,19 @@ class FieldPolicy:
         self.fields = FieldBuilder(spec, cal, n_s=cfg.n_s, window=cfg.window)
         self._drop = np.array(_ablation_channels()[ablation], dtype=np.intp)
         self.last_field: np.ndarray | None = None
-        self.amplitude = str(ckpt.meta.get("extra", {}).get("data", {}).get("amplitude", "joint"))
-        if self.amplitude not in AMPLITUDE_COORDINATES:
-            raise SpecError(f"checkpoint {self.checkpoint}: amplitude coordinates {self.amplitude!r} are not one of "
-                            f"{', '.join(AMPLITUDE_COORDINATES)}")
-        self.phase = str(ckpt.meta.get("extra", {}).get("data", {}).get("phase", "joint"))
-        if self.phase not in PHASE_COORDINATES:
-            raise SpecError(f"checkpoint {self.checkpoint}: phase coordinates {self.phase!r} are not one of "
-                            f"{', '.join(PHASE_COORDINATES)}")
+        data = ckpt.meta.get("extra", {}).get("data", {})
+        self.amplitude = self._coordinates(data, "amplitude", AMPLITUDE_COORDINATES)
+        self.phase = self._coordinates(data, "phase", PHASE_COORDINATES)
         self._a0 = self._phi0 = 0.0
         self._keep: EnvelopeKeeper | None = None  # set at reset around the nominal (envelope coordinates)
+
+    def _coordinates(self, data: dict, channel: str, known: tuple[str, ...]) -> str:
+        """The checkpoint's coordinates of one output channel (absent: joint), checked."""
+        value = str(data.get(channel, "joint"))
+        if value not in known:
+            raise SpecError(f"checkpoint {self.checkpoint}: {channel} coordinates {value!r} are not one of "
+                            f"{', '.join(known)}")
+        return value
 
     def reset(self, info: SceneInfo, *, seed: int = 0) -> None:
         if info.spec.to_json() != self.spec.to_json():
