@@ -4,6 +4,9 @@
         --candidate gano_joint=gano:runs/lag_ab/joint/operator \
         --candidate gano_lag=gano:runs/lag_ab/lag/operator \
         [--pair gano_lag:gano_joint] [--clearances 1.4,1.6,1.8] [--fixtures straight,rubble,tray] [--workers 2]
+    # a new checkpoint paired with rows measured before (here round 12's gano_joint)
+    PYTHONPATH=src python scripts/checkpoint_cells.py --candidate gano_ocp=gano:runs/ocp_ab/joint/operator \
+        --against-rows docs/analysis/lag_ab_paper.json --pair gano_ocp:gano_joint ...
 
 Each candidate is NAME=FACTORY:CHECKPOINT: a registered controller factory that takes a
 ``checkpoint`` (``gano``, ``recurrent``, ...) given another checkpoint directory, so that
@@ -14,8 +17,10 @@ scenario's own trial seed, exactly as the campaign runs them
 (written with ``--out``): per candidate the successes per fixture × κ and the mean speed
 where it succeeds; per ``--pair A:B`` the paired bootstrap 95 % CI of the success
 difference (pp) and of the speed difference where both succeed; every row; the
-checkpoints' paths, the command, the code and package versions. Bad arguments get one line
-before any trial runs.
+checkpoints' paths, the command, the code and package versions. ``--against-rows`` pairs
+with the rows of an earlier output (same scenarios and trial seeds, checked), so that a new
+checkpoint is paired with one measured before without running it again. Bad arguments get
+one line before any trial runs.
 """
 
 from __future__ import annotations
@@ -48,6 +53,41 @@ def _candidate(text: str) -> tuple[str, str, str]:
     return name, factory, ckpt
 
 
+def _earlier_rows(paths: list[str], names: list[str]) -> list[dict]:
+    """The rows of earlier outputs of this script, checked before any trial runs."""
+    rows: list[dict] = []
+    for path in paths:
+        try:
+            doc = json.loads(Path(path).read_text())
+            got = [dict(r) for r in doc["rows"]]
+            if not all({"controller", "scenario_id", "seed", "success", "speed_m_s"} <= set(r) for r in got):
+                raise KeyError("a row lacks controller, scenario_id, seed, success or speed_m_s")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"error: --against-rows {path}: not an output of this script ({exc})") from None
+        clash = sorted({r["controller"] for r in got} & (set(names) | {r["controller"] for r in rows}))
+        if clash:
+            raise SystemExit(f"error: --against-rows {path}: controller names {clash} are taken")
+        rows += got
+    return rows
+
+
+def pair_rows(rows: list[dict], earlier: list[dict], pairs: list[tuple[str, str]]) -> dict:
+    """Paired CIs of ``pairs`` over this run's ``rows`` and the ``earlier`` rows of the same
+    (scenario, trial seed) keys; an earlier controller in a pair must cover every key here."""
+    here = {(r["scenario_id"], r["seed"]) for r in rows}
+    used = {n for pr in pairs for n in pr}
+    for name in sorted(used & {r["controller"] for r in earlier}):
+        theirs = {(r["scenario_id"], r["seed"]) for r in earlier if r["controller"] == name}
+        if not here <= theirs:
+            raise SystemExit(f"error: --against-rows: {name}'s rows miss {len(here - theirs)} of this run's "
+                             "scenarios (or ran them with other trial seeds)")
+    pool = rows + [r for r in earlier if (r["scenario_id"], r["seed"]) in here]
+    return {f"{a}-{b}": {"success": _ci(paired_bootstrap(pool, "success", a, b)),
+                         "speed_m_s_both_succeeded": _ci(paired_bootstrap(both_succeeded(pool, a, b),
+                                                                          "speed_m_s", a, b))}
+            for a, b in pairs}
+
+
 def _cell(rows: list[dict], fixture: str, kappa: float) -> str:
     """Successes / trials of one fixture × κ cell."""
     sel = [r for r in rows if r["fixture"] == fixture and round(r["clearance"], 4) == kappa]
@@ -66,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clearances", default="1.4,1.6,1.8")
     ap.add_argument("--fixtures", default="straight,rubble,tray")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--against-rows", action="append", default=[],
+                    help="an earlier output of this script (repeat): its candidates' rows join the pairs "
+                         "(they must cover the same scenarios with the same trial seeds)")
     args = ap.parse_args(argv)
     if not args.candidate:
         raise SystemExit("error: give at least one --candidate NAME=FACTORY:CHECKPOINT")
@@ -73,11 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     names = [c[0] for c in cands]
     if len(set(names)) != len(names):
         raise SystemExit(f"error: candidate names must differ, got {names}")
+    earlier = _earlier_rows(args.against_rows, names)
+    pair_names = names + sorted({r["controller"] for r in earlier})
     pairs = []
     for p in args.pair:
         a, sep, b = p.partition(":")
-        if not sep or a not in names or b not in names or a == b:
-            raise SystemExit(f"error: --pair {p!r} must read A:B with two different candidate names of {names}")
+        if not sep or a not in pair_names or b not in pair_names or a == b:
+            raise SystemExit(f"error: --pair {p!r} must read A:B with two different candidate names of {pair_names}")
         pairs.append((a, b))
     kappas = listed(args.clearances, "--clearances", float)
     fixtures = listed(args.fixtures, "--fixtures")
@@ -117,12 +162,9 @@ def main(argv: list[str] | None = None) -> int:
                          "by_cell": {f"{f}@{k:g}": _cell(mine, f, k) for f in fixtures for k in kappas},
                          "mean_speed_when_successful_m_s": (sum(r["speed_m_s"] for r in ok) / len(ok)) if ok else None,
                          "mean_supervisor_fraction": sum(r["supervisor_fraction"] or 0.0 for r in mine) / len(mine)}
-    paired = {}
-    for a, b in pairs:
-        paired[f"{a}-{b}"] = {"success": _ci(paired_bootstrap(rows, "success", a, b)),
-                              "speed_m_s_both_succeeded": _ci(paired_bootstrap(both_succeeded(rows, a, b),
-                                                                               "speed_m_s", a, b))}
-    doc = {"candidates": {n: {"factory": f, "checkpoint": c} for n, f, c in cands}, "clearances": kappas,
+    paired = pair_rows(rows, earlier, pairs)
+    doc = {"candidates": {n: {"factory": f, "checkpoint": c} for n, f, c in cands},
+           "against_rows": list(args.against_rows), "clearances": kappas,
            "fixtures": fixtures, "summary": summary, "paired": paired, "rows": rows,
            "command": "python scripts/checkpoint_cells.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "code_version": code_version(), "package_versions": package_versions()}

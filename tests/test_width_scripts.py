@@ -1,5 +1,6 @@
 """scripts/width_oracle.py and scripts/clearance_select.py: their one-line refusals, before any simulation."""
 
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -56,7 +57,33 @@ GANO_CK = str(ROOT / "src" / "snakeop" / "assets" / "checkpoints" / "gano_w48_sc
     (["--candidate", f"a=gano:{GANO_CK}", "--clearances", "9.9"], "no paper-preset scenario"),
     (["--candidate", f"a=gano:{GANO_CK}", "--workers", "0"], "--workers"),
     (["--candidate", f"a=gano:{GANO_CK}", "--out", "/nonexistent/dir/o.json"], "its folder does not exist"),
+    (["--candidate", f"a=gano:{GANO_CK}", "--against-rows", "/nonexistent/rows.json"], "not an output"),
+    (["--candidate", f"gano_joint=gano:{GANO_CK}", "--against-rows", str(ROOT / "docs/analysis/lag_ab_paper.json")],
+     "are taken"),
+    (["--candidate", f"a=gano:{GANO_CK}", "--against-rows", str(ROOT / "docs/analysis/lag_ab_paper.json"),
+      "--pair", "a:nobody"], "two different candidate names"),
 ])
 def test_checkpoint_cells_refuses_in_one_line(args, needle):
     r = _run("checkpoint_cells.py", *args)
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
+
+
+def _rows(name, outcomes, seed0=0):
+    return [{"controller": name, "scenario_id": f"s{i}", "seed": seed0 + i, "success": float(x),
+             "speed_m_s": 0.05 + 0.01 * x} for i, x in enumerate(outcomes)]
+
+
+def test_checkpoint_cells_pairs_with_earlier_rows_on_the_same_keys_only():
+    spec = importlib.util.spec_from_file_location("checkpoint_cells", ROOT / "scripts" / "checkpoint_cells.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    new = _rows("new", [1, 1, 1, 0])
+    # the earlier file holds one more scenario, which this run did not run: it is left out
+    old = _rows("old", [1, 0, 0, 0, 1])
+    p = mod.pair_rows(new, old, [("new", "old")])["new-old"]
+    assert p["success"]["point"] == 0.5 and p["success"]["n_pairs"] == 4  # (3 − 1) / 4
+    assert p["speed_m_s_both_succeeded"]["n_pairs"] == 1
+    with pytest.raises(SystemExit, match="miss 1 of this run"):
+        mod.pair_rows(new, _rows("old", [1, 0, 0]), [("new", "old")])
+    with pytest.raises(SystemExit, match="other trial seeds"):
+        mod.pair_rows(new, _rows("old", [1, 0, 0, 0], seed0=7), [("new", "old")])

@@ -14,7 +14,7 @@ from dataclasses import replace
 from snakeop.analysis.report import dataset_acceptance
 from snakeop.cli._common import backend_arguments, csv, writable_dir
 from snakeop.experiments.dagger import default_trainer, run_dagger
-from snakeop.experiments.targets import TargetsConfig, generate_targets, scale_config
+from snakeop.experiments.targets import TEACHERS, TargetsConfig, generate_targets, scale_config
 from snakeop.core.errors import SpecError
 from snakeop.operator.dataset import DatasetReader
 
@@ -28,7 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "5 solves a scene, 96-tick windows (~3 s a label; see GRID_TEACHER)")
     p.add_argument("--episodes", type=int, default=d.n_episodes)
     p.add_argument("--solves", type=int, default=None, help="teacher solves per episode (preset's default)")
-    p.add_argument("--teacher", default=d.teacher, choices=["shooting", "ocp"])
+    p.add_argument("--teacher", default=d.teacher, choices=list(TEACHERS),
+                   help="shooting: MuJoCo alone (the preset's CEM or grid); ocp: the CasADi OCP alone, checked in "
+                        "MuJoCo; grid+ocp: the OCP proposes, the MuJoCo grid chooses among its proposal and its "
+                        "own candidates and checks (docs/design.md, 'Teacher labels and DAgger')")
     p.add_argument("--horizon", type=float, default=None, help="teacher horizon (s) (preset's default)")
     p.add_argument("--population", type=int, default=None)
     p.add_argument("--iterations", type=int, default=None)

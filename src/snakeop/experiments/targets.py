@@ -46,13 +46,14 @@ from snakeop.dynamics.scene import FIXTURES, FRICTION_LEVELS, SceneParams, build
 from snakeop.experiments.parallel import make_backend
 from snakeop.experiments.scenarios import ScenarioSpace
 from snakeop.mpc_baselines.field_basis import FieldBasis, PlantState
-from snakeop.mpc_baselines.ocp import OCPTeacher
+from snakeop.mpc_baselines.ocp import OCPConfig, OCPTeacher
+from snakeop.mpc_baselines.proposed import PROPOSER_OCP, ProposedGridTeacher
 from snakeop.mpc_baselines.teacher import ShootingTeacher, TeacherConfig, bound_coefs
 from snakeop.operator.dataset import (
     DatasetSchema, DatasetWriter, FieldSpec, observation_window, stack_samples, target_field_schema,
 )
 
-__all__ = ["TargetsConfig", "GRID_TEACHER", "CENTRELINE", "scale_config", "sample_episode_scene", "centreline_passage",
+__all__ = ["TargetsConfig", "TEACHERS", "make_teacher", "GRID_TEACHER", "CENTRELINE", "scale_config", "sample_episode_scene", "centreline_passage",
            "sensor_condition", "sensor_disturbances", "episode_context", "generate_episode", "generate_targets", "targets_schema", "S_GRID",
            "BEHAVIOUR_RANDOM", "BEHAVIOUR_LABEL", "BEHAVIOUR_STUDENT"]
 
@@ -60,6 +61,9 @@ __all__ = ["TargetsConfig", "GRID_TEACHER", "CENTRELINE", "scale_config", "sampl
 BEHAVIOUR_RANDOM, BEHAVIOUR_LABEL, BEHAVIOUR_STUDENT = 0, 1, 2
 
 S_GRID = tuple(float(x) for x in np.linspace(0.0, 1.0, 32))
+
+#: The labelling teachers of `TargetsConfig.teacher` (`make_teacher`).
+TEACHERS = ("shooting", "ocp", "grid+ocp")
 
 #: The fixture kind of a randomised centreline passage (`centreline_passage`), beside `FIXTURES`.
 CENTRELINE = "centreline"
@@ -83,8 +87,12 @@ class TargetsConfig:
         window_stride_ticks: spacing of the (marked, never trained-on) windows recorded along
             an executing label's horizon.
         window_ticks: W, raw observation ticks kept per sample (0.25 s at 80 Hz).
-        teacher: "shooting" or "ocp".
-        teacher_config: the teacher's settings.
+        teacher: "shooting" (MuJoCo: the CEM, or the grid of `GRID_TEACHER`), "ocp" (the CasADi
+            OCP alone, checked in MuJoCo) or "grid+ocp" (`ProposedGridTeacher`: the OCP proposes,
+            the MuJoCo stage chooses among its proposal and its own candidates, and checks).
+        teacher_config: the teacher's settings (of the MuJoCo stage with "grid+ocp").
+        ocp: the OCP's settings for "ocp" and "grid+ocp" (None: `OCPConfig()` for "ocp",
+            `PROPOSER_OCP` for "grid+ocp").
         behaviour_sigma: std of the behaviour policy's random basis coefficients.
         dagger_round: DAgger round index stored with the samples.
         policy_checkpoint: operator checkpoint driving the behaviour (DAgger), or None.
@@ -118,6 +126,7 @@ class TargetsConfig:
     policy_checkpoint: str | None = None
     dagger_beta: float = 0.0
     noisy_prob: float = 0.0
+    ocp: OCPConfig | None = None
 
     def __post_init__(self) -> None:
         if self.n_episodes < 1 or self.solves_per_episode < 1:
@@ -130,8 +139,10 @@ class TargetsConfig:
         lo, hi = self.clearance_range
         if not 1.0 < lo <= hi:
             raise SpecError(f"clearance_range={self.clearance_range} must satisfy 1 < lo <= hi")
-        if self.teacher not in ("shooting", "ocp"):
-            raise SpecError(f"teacher={self.teacher!r} must be 'shooting' or 'ocp'")
+        if self.teacher not in TEACHERS:
+            raise SpecError(f"teacher={self.teacher!r} must be one of {', '.join(TEACHERS)}")
+        if self.ocp is not None and self.teacher == "shooting":
+            raise SpecError("an ocp config needs teacher='ocp' or 'grid+ocp'")
         if not 0.0 <= self.follow_prob <= 1.0:
             raise SpecError(f"follow_prob={self.follow_prob} is outside its valid range [0, 1]")
         if not 0.0 <= self.dagger_beta <= 1.0:
@@ -144,8 +155,9 @@ class TargetsConfig:
         """What must match to resume or extend a dataset (everything but its size)."""
         d = self.to_dict()
         d.pop("n_episodes")
-        if d["noisy_prob"] == 0.0:  # added later: datasets written before it resume unchanged
-            d.pop("noisy_prob")
+        for key, unset in (("noisy_prob", 0.0), ("ocp", None)):  # added later: datasets written
+            if d[key] == unset:                                     # before them resume unchanged
+                d.pop(key)
         return d
 
 
@@ -342,11 +354,7 @@ def generate_episode(task: dict) -> dict:
     obs = rig.reset(seed=cfg.seed + ep)
     pipe.reset(SceneInfo(spec=spec), seed=ep)
     pipe.gait.reset(phase0_rad=phase0, start_amplitude_rad=0.0)
-    if cfg.teacher == "ocp":
-        teacher = OCPTeacher(scene, config=cfg.teacher_config, basis=basis,
-                             nominal_stiffness_nm_per_rad=pipe.impedance.k0)
-    else:
-        teacher = ShootingTeacher(scene, config=cfg.teacher_config, basis=basis, bounds=pipe.bounds)
+    teacher = task.get("teacher_factory", make_teacher)(cfg, scene, basis, pipe)
     W = cfg.window_ticks
     hist: deque = deque(maxlen=W)
     modes: deque = deque(maxlen=W)
@@ -422,7 +430,20 @@ def generate_episode(task: dict) -> dict:
     progress = {"head_progress_m": float(rig.truth()["head_s"]) - s_start, "duration_s": rig.t - t_start,
                 "ticks_by_behaviour": {str(k): v for k, v in ticks.items()}}
     return {"episode": ep, "samples": samples, "scene": params.to_dict(), "progress": progress,
-            "sensor_condition": condition}
+            "sensor_condition": condition, "teacher_log": getattr(teacher, "log", None)}
+
+
+def make_teacher(cfg: TargetsConfig, scene, basis: FieldBasis, pipe: GaitPipeline):
+    """The labelling teacher of ``cfg.teacher`` for one episode's scene, around its pipeline's
+    bounds, gait and nominal stiffness."""
+    if cfg.teacher == "ocp":
+        return OCPTeacher(scene, config=cfg.teacher_config, basis=basis, ocp=cfg.ocp or OCPConfig(),
+                          gait_template=pipe.gait, nominal_stiffness_nm_per_rad=pipe.impedance.k0)
+    if cfg.teacher == "grid+ocp":
+        return ProposedGridTeacher(scene, config=cfg.teacher_config, basis=basis, bounds=pipe.bounds,
+                                   ocp=cfg.ocp or PROPOSER_OCP, gait_template=pipe.gait,
+                                   nominal_stiffness_nm_per_rad=pipe.impedance.k0)
+    return ShootingTeacher(scene, config=cfg.teacher_config, basis=basis, bounds=pipe.bounds)
 
 
 def generate_targets(out: str, cfg: TargetsConfig, *, spec: SnakeSpec | None = None, backend: str = "local",

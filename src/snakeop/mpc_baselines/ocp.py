@@ -102,7 +102,7 @@ from snakeop.mpc_baselines.teacher import (TeacherConfig, TeacherResult, check_b
 from snakeop.serpenoid import CorrectedGait, SerpenoidParams
 
 
-__all__ = ["OCPConfig", "OCPTeacher", "SmoothModel", "sample_plant_state", "state_from_plant"]
+__all__ = ["InfeasibleState", "OCPConfig", "OCPTeacher", "SmoothModel", "sample_plant_state", "state_from_plant"]
 
 #: A forward step's root counts as found below this dynamics residual (max |r|) ...
 _STEP_CONVERGED = 1e-8
@@ -110,6 +110,11 @@ _STEP_CONVERGED = 1e-8
 _TRAJECTORY_OK = 1e-6
 #: The numeric shooting's Newton stops below this max |r| (the graph's rootfinder's abstol).
 _ROOT_TOL = 1e-10
+
+
+class InfeasibleState(ValueError):
+    """The smooth model cannot hold this plant state: a body point lies more than 10 mm inside
+    one of its wall boxes (e.g. a link riding over a rubble block or a tray's rim in MuJoCo)."""
 
 
 # ---------------------------------------------------------------------------------
@@ -504,8 +509,8 @@ class OCPTeacher:
             raise ValueError("the plant state is not finite")
         Wn, D = self.walls_near(q0)
         if self.scene.walls.size and np.min(D) < -0.01:
-            raise ValueError(f"infeasible scene/state: a body point lies {-np.min(D) * 1e3:.1f} mm inside a wall "
-                             "(more than 10 mm): the passage does not contain the body")
+            raise InfeasibleState(f"infeasible scene/state: a body point lies {-np.min(D) * 1e3:.1f} mm inside a "
+                                  "wall (more than 10 mm): the passage does not contain the body")
         nj = self.spec.n_joints
         corr = self.evaluator.joint_corrections(coefs_guess)
         dp = np.clip(corr[1], -g.max_delta_phase, g.max_delta_phase)

@@ -305,11 +305,14 @@ class ShootingTeacher:
         self.R = roughness_matrix(self.basis)
 
     def _objective(self, state: PlantState, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Objective and speed (m/s) of candidates (B, 3, n_coef), in batches of the evaluator's size."""
         cfg = self.config
-        r = self.evaluator.evaluate(state, C, horizon_s=cfg.horizon_s, skip_s=cfg.skip_s)
-        J = r["speed_m_s"] - _penalties(C, self.basis, self.R, cfg, self.scene.snake.gait.amplitude_rad,
-                                        state.gait.limits.limit_rad, self.evaluator.joint_B)
-        return J, r["speed_m_s"]
+        n = len(self.evaluator.models)
+        v = np.concatenate([self.evaluator.evaluate(state, C[i:i + n], horizon_s=cfg.horizon_s,
+                                                    skip_s=cfg.skip_s)["speed_m_s"] for i in range(0, len(C), n)])
+        J = v - _penalties(C, self.basis, self.R, cfg, self.scene.snake.gait.amplitude_rad,
+                           state.gait.limits.limit_rad, self.evaluator.joint_B)
+        return J, v
 
     def _cem(self, state: PlantState, mu: np.ndarray, rng: np.random.Generator):
         """One CEM restart from mean ``mu``: every scored candidate, objective, speed; the best-so-far history."""
@@ -340,12 +343,25 @@ class ShootingTeacher:
         order = np.lexsort((-J[near], np.round(norms, 12)))
         return int(near[order[0]])
 
-    def solve(self, state: PlantState, *, warm: np.ndarray | None = None, check: bool = True) -> TeacherResult:
-        """The label for ``state``: a function of the scene, the state and the config (seed included)."""
+    def solve(self, state: PlantState, *, warm: np.ndarray | None = None, check: bool = True,
+              proposals: np.ndarray | None = None) -> TeacherResult:
+        """The label for ``state``: a function of the scene, the state and the config (seed included).
+
+        Args:
+            state: the plant state.
+            warm: (3, n_coef) start of the first CEM restart.
+            check: run `check_label`.
+            proposals: (K, 3, n_coef) candidates from another stage (e.g. the OCP's field,
+                `ProposedGridTeacher`), bounded like every candidate and scored in the same
+                pool, so the near-optimal, smallest-norm rule chooses among them too.
+
+        The result's ``extra["source"]`` says which stage the chosen candidate came from:
+        "grid", "cem", "proposal", or one of them + "+shrink" / "+polish".
+        """
         cfg, nb = self.config, self.basis.n_coef
         t0 = time.perf_counter()
         mu0 = np.zeros((3, nb)) if warm is None else np.asarray(warm, dtype=float).reshape(3, nb)
-        pools, histories = [], []
+        pools, histories, sources = [], [], []
         start = np.zeros((3, nb))
         if cfg.grid_amp and cfg.grid_phase:  # deterministic stage: constant (ΔA, Δφ) pairs
             G = np.zeros((len(cfg.grid_amp) * len(cfg.grid_phase), 3, nb))
@@ -355,12 +371,22 @@ class ShootingTeacher:
             G = bound_coefs(G, self.basis, self.bounds)
             Jg, Vg = self._objective(state, G)
             pools.append((G, Jg, Vg))
+            sources += ["grid"] * len(G)
             start = G[int(np.argmax(Jg))]
+        if proposals is not None:
+            P = np.asarray(proposals, dtype=float)
+            if P.ndim != 3 or P.shape[1:] != (3, nb) or not np.all(np.isfinite(P)):
+                raise ValueError(f"proposals must be finite (K, 3, {nb}) coefficients, got shape {P.shape}")
+            P = bound_coefs(P, self.basis, self.bounds)
+            Jp, Vp = self._objective(state, P)
+            pools.append((P, Jp, Vp))
+            sources += ["proposal"] * len(P)
         for r in range(cfg.n_restarts):
             # restart 0 starts from the warm start (if any), the others from the grid's best (or zero)
             C, J, V, hist = self._cem(state, mu0 if (r == 0 and warm is not None) else start,
                                       np.random.default_rng((cfg.seed, r)))
             pools.append((C, J, V))
+            sources += ["cem"] * len(C)
             histories.append(hist)
         C, J, V = (np.concatenate(x) for x in zip(*pools))
         n_evals = len(J)
@@ -369,6 +395,7 @@ class ShootingTeacher:
             Cs = bound_coefs(np.array([f * C[i] for f in cfg.shrink_fractions]), self.basis, self.bounds)
             Js, Vs = self._objective(state, Cs)
             C, J, V = np.concatenate([C, Cs]), np.concatenate([J, Js]), np.concatenate([V, Vs])
+            sources += [sources[i].split("+")[0] + "+shrink"] * len(Cs)
             n_evals += len(Js)
         i = self._pick(C, J)
         j_best = float(J.max())
@@ -388,6 +415,7 @@ class ShootingTeacher:
             Jt, Vt = self._objective(state, T)
             n_evals += len(Jt)
             C, J, V = np.concatenate([C, T]), np.concatenate([J, Jt]), np.concatenate([V, Vt])
+            sources += [sources[i].split("+")[0] + "+polish"] * len(T)
             if J.max() > j_best:  # a simplification raised the best: choose again over the whole pool
                 j_best = float(J.max())
                 if J[i] < j_best - cfg.near_opt_tol_m_s:
@@ -406,7 +434,8 @@ class ShootingTeacher:
         res = TeacherResult(coefs=C[i].copy(), objective=float(J[i]), status=status, solve_time_s=0.0,
                             n_evals=n_evals, iterations=cfg.iterations if cfg.n_restarts else 0, speed_m_s=float(V[i]), teacher=self.name,
                             extra={"history": histories[0] if histories else [], "histories": histories, "best_objective": float(J.max()),
-                                   "n_near_optimal": int(np.sum(J >= J.max() - cfg.near_opt_tol_m_s))})
+                                   "n_near_optimal": int(np.sum(J >= J.max() - cfg.near_opt_tol_m_s)),
+                                   "source": sources[i]})
         if check:
             res.check = check_label(self.evaluator, state, res.coefs, cfg)
         res.solve_time_s = time.perf_counter() - t0
