@@ -228,3 +228,25 @@ def test_targets_cli_labels_with_the_two_stage_teacher(tmp_path, capsys):
     assert rd.config["teacher"] == "grid+ocp"
     a = rd.arrays(["solver_time_s", "target_u"], accepted_only=False)
     assert len(a["target_u"]) >= 1 and np.all(a["solver_time_s"] > 0)
+
+
+@pytest.mark.parametrize("name", ["gano_w48_ocp", "recurrent_ocp"])
+def test_shipped_two_stage_students_record_their_data_and_beat_the_trivial_predictors(name):
+    import json
+
+    from snakeop.control.nominal import shipped_nominal
+    from snakeop.operator.checkpoint import load_checkpoint
+    from snakeop.operator.policies import asset_checkpoint
+
+    spec = SnakeSpec()
+    ck = load_checkpoint(asset_checkpoint(name), spec=spec)
+    data = json.loads((asset_checkpoint(name) / "config.json").read_text())["extra"]["data"]
+    # the card's counts (docs/analysis/ocp_ab_card.md): 200 scenes drawn, 833 accepted labels, 2 680 windows
+    assert data["datasets"] == ["ocp_ab/grid_ocp"] and data["n_labels"] == 833 and data["n_windows"] == 2680
+    assert data["ablation"] == "none" and data.get("phase", "joint") == "joint"
+    assert ck.config.window >= spec.control_hz * 2 * np.pi / shipped_nominal().omega_rad_s  # a gait cycle
+    val = json.loads((asset_checkpoint(name).parent / "validation.json").read_text())[name]
+    assert val["data"] == data and val["kind"] == ck.kind
+    b = val["val_baselines"]
+    assert val["val_fit"] < b["nearest_kappa"]["fit"] and val["val_fit"] < b["constant_mean"]["fit"] < b["zero"]["fit"]
+    assert b["nearest_kappa"]["rmse_dk"] > 0.1  # the two-stage labels carry Δk, which the grid never labels

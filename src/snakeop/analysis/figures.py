@@ -78,6 +78,8 @@ CONTROLLER_LABELS = {
     "recurrent_envelope": "Recurrent policy, width-keeping amplitude output",
     "gano_scale_dagger": "Proposed, labels at scale and a DAgger round",
     "recurrent_scale_dagger": "Recurrent policy, labels at scale and a DAgger round",
+    "gano_ocp": "Proposed, trained on OCP-proposed, MuJoCo-chosen labels",
+    "recurrent_ocp": "Recurrent policy, trained on OCP-proposed, MuJoCo-chosen labels",
     "gano_width": "Proposed, width bounded by the clearance estimate",
     "recurrent_width": "Recurrent policy, width bounded by the clearance estimate",
     "gano_steer_width": "Proposed with the curvature channel, width bounded by the clearance estimate",
