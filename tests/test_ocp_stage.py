@@ -1,18 +1,17 @@
 """The OCP stage in the labels-at-scale path: proposals in the MuJoCo pool, the two-stage
 teacher, its dataset option, and the stage-by-stage comparison on the default path's states."""
 
-import subprocess
-import sys
 from dataclasses import replace
-from pathlib import Path
+from functools import partial
 
 import numpy as np
 import pytest
 from _replay import replay_check, settled_state
+from _scripts import run_script
 
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.spec import SnakeSpec, SpecError
-from snakeop.experiments.ocp_stage import STAGES, field_spread, stage_teacher, summarise_stages
+from snakeop.experiments.ocp_stage import STAGES, StageComparison, field_spread, summarise_stages
 from snakeop.experiments.targets import GRID_TEACHER, TargetsConfig, generate_episode, scale_config
 from snakeop.mpc_baselines.field_basis import FieldBasis
 from snakeop.mpc_baselines.ocp import InfeasibleState
@@ -137,14 +136,15 @@ def test_stage_comparison_follows_the_default_paths_labels_draw_for_draw():
     spec = SnakeSpec()
     task = {"config": _tiny(), "episode": 0, "spec": spec.to_dict()}
     plain = generate_episode(task)
-    staged = generate_episode({**task, "teacher_factory": stage_teacher})
-    assert plain["teacher_log"] is None
+    log = []
+    staged = generate_episode({**task, "teacher_factory": partial(StageComparison, log=log)})
+    assert "teacher_log" not in plain and "teacher_log" not in staged  # the log is the factory's, not the path's
     # the same states and the same (grid) labels: the comparison visits the default path's states
     assert len(plain["samples"]) == len(staged["samples"])
     for a, b in zip(plain["samples"], staged["samples"]):
         np.testing.assert_array_equal(a["target_u"], b["target_u"])
         np.testing.assert_array_equal(a["obs_q"], b["obs_q"])
-    (row,) = staged["teacher_log"]
+    (row,) = log
     assert set(row) == set(STAGES)
     u = FieldBasis().field(np.asarray(row["grid"]["coefs"]), np.linspace(0, 1, 32)).astype(np.float32)
     np.testing.assert_array_equal(u, plain["samples"][0]["target_u"])
@@ -197,8 +197,6 @@ def test_summary_counts_by_the_stated_definitions():
     assert summarise_stages([])["n_labels"] == 0
 
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.mark.parametrize("args, needle", [
     (["--episodes", "0"], "--episodes"),
@@ -211,8 +209,7 @@ def test_ocp_stage_script_refuses_in_one_line_before_any_work(args, needle, tmp_
     args = [str(tmp_path) if a == "SUMMARY_IS_DIR" else str(tmp_path / "f") if a == "OUT_IS_FILE" else a
             for a in args]
     out = [] if "--out" in args else ["--out", str(tmp_path / "o")]
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "ocp_stage.py"), *out, *args], capture_output=True,
-                       text=True, env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""}, timeout=300)
+    r = run_script("ocp_stage.py", *out, *args)
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
     assert not list(tmp_path.glob("o/ep_*.json"))
 

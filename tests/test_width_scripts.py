@@ -1,18 +1,9 @@
 """scripts/width_oracle.py and scripts/clearance_select.py: their one-line refusals, before any simulation."""
 
 import importlib.util
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _run(script, *args):
-    return subprocess.run([sys.executable, str(ROOT / "scripts" / script), *args], capture_output=True, text=True,
-                          env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""}, timeout=300)
+from _scripts import ROOT, run_script
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -22,13 +13,13 @@ def _run(script, *args):
     (["--workers", "0"], "--workers"),
 ])
 def test_width_oracle_refuses_in_one_line(args, needle, tmp_path):
-    r = _run("width_oracle.py", "--out", str(tmp_path / "o.json"), *args)
+    r = run_script("width_oracle.py", "--out", str(tmp_path / "o.json"), *args)
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
     assert not (tmp_path / "o.json").exists()
 
 
 def test_width_oracle_checks_the_output_path_first(tmp_path):
-    r = _run("width_oracle.py", "--out", str(tmp_path / "missing" / "o.json"))
+    r = run_script("width_oracle.py", "--out", str(tmp_path / "missing" / "o.json"))
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and "--out" in r.stderr
 
 
@@ -39,7 +30,7 @@ def test_width_oracle_checks_the_output_path_first(tmp_path):
     (["--estimators", "none", "--out", "/nonexistent/dir/o.json"], "its folder does not exist"),
 ])
 def test_clearance_select_refuses_in_one_line(args, needle):
-    r = _run("clearance_select.py", *args)
+    r = run_script("clearance_select.py", *args)
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
 
 
@@ -64,7 +55,7 @@ GANO_CK = str(ROOT / "src" / "snakeop" / "assets" / "checkpoints" / "gano_w48_sc
       "--pair", "a:nobody"], "two different candidate names"),
 ])
 def test_checkpoint_cells_refuses_in_one_line(args, needle):
-    r = _run("checkpoint_cells.py", *args)
+    r = run_script("checkpoint_cells.py", *args)
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
 
 

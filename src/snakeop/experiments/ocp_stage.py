@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +42,7 @@ from snakeop.mpc_baselines.field_basis import FieldBasis, PlantState
 from snakeop.mpc_baselines.proposed import PROPOSAL_STEPS, PROPOSER_OCP, ProposedGridTeacher
 from snakeop.mpc_baselines.teacher import LabelCheck, TeacherResult, check_label
 
-__all__ = ["STAGES", "MARGIN_M", "StageComparison", "stage_teacher", "run_ocp_stage", "summarise_stages",
+__all__ = ["STAGES", "MARGIN_M", "StageComparison", "run_ocp_stage", "summarise_stages",
            "field_spread"]
 
 #: The label stages compared per state (module docstring).
@@ -60,19 +61,19 @@ class StageComparison:
     """A labelling teacher for `generate_episode` that runs every stage of `STAGES` per state.
 
     It returns the grid's label (so the episode follows the default path's labels) and
-    appends one row per state to ``log``.
+    appends one row per state to ``log`` (a list of the caller's, or a new one).
     """
 
     name = "stages"
 
-    def __init__(self, cfg: TargetsConfig, scene, basis: FieldBasis, pipe) -> None:
+    def __init__(self, cfg: TargetsConfig, scene, basis: FieldBasis, pipe, *,
+                 log: list[dict[str, Any]] | None = None) -> None:
         self.config = cfg.teacher_config
         self.basis = basis
         self.two = ProposedGridTeacher(scene, config=cfg.teacher_config, basis=basis, bounds=pipe.bounds,
                                        ocp=cfg.ocp or PROPOSER_OCP, gait_template=pipe.gait,
                                        nominal_stiffness_nm_per_rad=pipe.impedance.k0)
-        self.build_s = self.two.proposer.build_time_s
-        self.log: list[dict[str, Any]] = []
+        self.log = [] if log is None else log
 
     def _row(self, r: TeacherResult, check: LabelCheck, solve_s: float) -> dict[str, Any]:
         return {"coefs": np.asarray(r.coefs).tolist(), "spread": field_spread(self.basis, r.coefs),
@@ -109,18 +110,14 @@ class StageComparison:
                           "best_const_m": ref.progress_best_const}}
 
 
-def stage_teacher(cfg: TargetsConfig, scene, basis: FieldBasis, pipe) -> StageComparison:
-    """The `generate_episode` teacher factory of the stage comparison."""
-    return StageComparison(cfg, scene, basis, pipe)
-
-
 def _episode(task: dict[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
-    res = generate_episode({**task, "teacher_factory": stage_teacher})
+    rows: list[dict[str, Any]] = []
+    res = generate_episode({**task, "teacher_factory": partial(StageComparison, log=rows)})
     out = {"episode": res["episode"], "scene": res["scene"], "sensor_condition": res["sensor_condition"],
            "kappa": float(res["samples"][0]["ctx_clearance"]) if res["samples"] else None,
            "fixture_kind": res["samples"][0]["ctx_fixture"].decode() if res["samples"] else None,
-           "labels": res["teacher_log"], "wall_s": time.perf_counter() - t0}
+           "labels": rows, "wall_s": time.perf_counter() - t0}
     write_json_atomic(Path(task["out"]) / f"ep_{res['episode']:05d}.json", out)
     return out
 

@@ -328,7 +328,11 @@ def episode_context(params: SceneParams | PassageParams, scene, phase0: float, *
 
 
 def generate_episode(task: dict) -> dict:
-    """One episode (worker function: plain data in, arrays out)."""
+    """One episode (worker function: plain data in, arrays out).
+
+    ``task["teacher_factory"]`` (optional, in-process callers only): called as
+    ``factory(cfg, scene, basis, pipe)`` instead of `make_teacher` to build the labelling
+    teacher (`snakeop.experiments.ocp_stage` labels the same states by several teachers)."""
 
     cfg: TargetsConfig = task["config"]
     ep = int(task["episode"])
@@ -430,7 +434,7 @@ def generate_episode(task: dict) -> dict:
     progress = {"head_progress_m": float(rig.truth()["head_s"]) - s_start, "duration_s": rig.t - t_start,
                 "ticks_by_behaviour": {str(k): v for k, v in ticks.items()}}
     return {"episode": ep, "samples": samples, "scene": params.to_dict(), "progress": progress,
-            "sensor_condition": condition, "teacher_log": getattr(teacher, "log", None)}
+            "sensor_condition": condition}
 
 
 def make_teacher(cfg: TargetsConfig, scene, basis: FieldBasis, pipe: GaitPipeline):

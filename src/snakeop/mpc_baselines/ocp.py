@@ -114,7 +114,8 @@ _ROOT_TOL = 1e-10
 
 class InfeasibleState(ValueError):
     """The smooth model cannot hold this plant state: a body point lies more than 10 mm inside
-    one of its wall boxes (e.g. a link riding over a rubble block or a tray's rim in MuJoCo)."""
+    one of its wall boxes (e.g. a link riding over a rubble block in MuJoCo, whose blocks the
+    smooth model's walls, which have no height, cannot represent)."""
 
 
 # ---------------------------------------------------------------------------------
