@@ -368,3 +368,53 @@ def test_shipped_steering_checkpoints_record_their_data_and_read_fields_as_recor
     assert (path / "calibration.json").read_bytes() == (base / "calibration.json").read_bytes()
     pol = FieldPolicy(path, kind=kind, spec=SPEC, backend="fast" if kind == "operator" else "torch")
     assert pol.steers and pol.bounds.head_offset_rad == ck.config.max_head_offset_rad
+
+
+@pytest.fixture(scope="module")
+def straight_observations():
+    """Observations of a real traversal (fixed gait, κ 1.6 straight, noisy sensors, 4 s)."""
+    from snakeop.control.fixed import fixed_serpenoid
+    from snakeop.control.loop import LoopConfig, run_traversal
+
+    rig = Rig(build_scene(SceneParams(clearance=1.6, length_m=1.5), SPEC), seed=4)
+    log = run_traversal(rig, fixed_serpenoid(), config=LoopConfig(time_limit_s=4.0), seed=4).log
+    return [Observation(log["t"][k], log["obs_q"][k], log["obs_qd"][k], log["obs_current"][k], log["obs_accel"][k],
+                        log["obs_pressure"][k], np.ones(SPEC.n_links, bool)) for k in range(len(log["t"]))]
+
+
+@pytest.mark.parametrize("name,base,kind", [("gano_w48_ocp_steer", "gano_w48_ocp", "operator"),
+                                            ("recurrent_ocp_steer", "recurrent_ocp", "recurrent")])
+def test_the_two_stage_steering_students_keep_their_base_corrections(name, base, kind, straight_observations):
+    """`gano_ocp_steer` / `recurrent_ocp_steer`: steering DAgger rounds 0-1 from the two-stage students,
+    their ΔA/Δφ/Δk labelled by the base's own output. On the same real windows (a straight, where the
+    expert's label is b = 0) the student's corrections follow its base's: much closer to them than the
+    nominal wave (zero) is, and its head offset stays small against the channel's bound."""
+    from snakeop.operator.policies import asset_checkpoint
+
+    path = asset_checkpoint(name)
+    ck, ck_base = load_checkpoint(path, spec=SPEC), load_checkpoint(asset_checkpoint(base), spec=SPEC)
+    assert ck.kind == ck_base.kind == kind and ck.config.steers and not ck_base.config.steers
+    assert ck.config.window == ck_base.config.window  # the student starts from its base, window and all
+    data = json.loads((path / "config.json").read_text())["extra"]["data"]
+    # the two collected rounds (docs/analysis/ocp_steer_card.md): 250 scenes, 16 047 windows, one label each
+    assert data["base_checkpoint"] == base and data["rounds"] == ["round0", "round1"]
+    assert data["n_labels"] == data["n_windows"] == 16047 and data["n_scenes"] == 250
+    assert "distillation" in data["label_source"]
+    assert (path / "calibration.json").read_bytes() == (asset_checkpoint(base) / "calibration.json").read_bytes()
+    backend = "fast" if kind == "operator" else "torch"
+    pol = FieldPolicy(path, kind=kind, spec=SPEC, backend=backend)
+    ref = FieldPolicy(asset_checkpoint(base), kind=kind, spec=SPEC, backend=backend)
+    pol.reset(SceneInfo(SPEC), seed=4), ref.reset(SceneInfo(SPEC), seed=4)
+    got, want, b0 = [], [], []
+    for k, o in enumerate(straight_observations):
+        c, r = pol(o), ref(o)
+        if k >= ck.config.window:  # full windows only
+            got.append(np.concatenate([c.amp, c.phase, c.impedance]))
+            want.append(np.concatenate([r.amp, r.phase, r.impedance]))
+            b0.append(c.head_offset_rad)
+    got, want = np.array(got), np.array(want)
+    assert len(got) > 60
+    rms_base = float(np.sqrt(np.mean(want ** 2)))
+    assert rms_base > 0.02  # the base corrects: there is something to keep
+    assert float(np.sqrt(np.mean((got - want) ** 2))) < 0.5 * rms_base
+    assert float(np.max(np.abs(b0))) < 0.5 * pol.bounds.head_offset_rad

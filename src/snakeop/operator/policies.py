@@ -259,6 +259,9 @@ gano_envelope = _gano_factory("gano_envelope", "gano_w48_envelope")
 gano_scale_dagger = _gano_factory("gano_scale_dagger", "gano_w48_scale_dagger")
 # 200 scenes of the two-stage teacher's labels (the CasADi OCP proposes, the MuJoCo grid chooses)
 gano_ocp = _gano_factory("gano_ocp", "gano_w48_ocp")
+# gano_ocp's corrections (distilled) with the curvature channel b(s): steering DAgger from
+# gano_ocp with driver noise on the expert's round (DART), the scenes of gano_steer_dart
+gano_ocp_steer = _gano_factory("gano_ocp_steer", "gano_w48_ocp_steer")
 # with the curvature channel b(s) (a fourth output), steering DAgger from gano_boundary
 gano_steer = _gano_factory("gano_steer", "gano_w48_steer")
 # the curvature channel alone over the nominal wave (ΔA/Δφ/Δk labelled 0), DAgger with
@@ -340,6 +343,7 @@ recurrent_scale = _recurrent_factory("recurrent_scale", "recurrent_scale", "gano
 recurrent_envelope = _recurrent_factory("recurrent_envelope", "recurrent_envelope", "gano_envelope")
 recurrent_scale_dagger = _recurrent_factory("recurrent_scale_dagger", "recurrent_scale_dagger", "gano_scale_dagger")
 recurrent_ocp = _recurrent_factory("recurrent_ocp", "recurrent_ocp", "gano_ocp")
+recurrent_ocp_steer = _recurrent_factory("recurrent_ocp_steer", "recurrent_ocp_steer", "gano_ocp_steer")
 recurrent_steer = _recurrent_factory("recurrent_steer", "recurrent_steer", "gano_steer")
 recurrent_steer_dart = _recurrent_factory("recurrent_steer_dart", "recurrent_steer_dart", "gano_steer_dart")
 recurrent_steer_bend = _recurrent_factory("recurrent_steer_bend", "recurrent_steer_bend", "gano_steer_bend")
