@@ -10,6 +10,12 @@ other controller on the same scenarios and seeds, the paired bootstrap 95 % CI o
 difference and of the speed difference where both succeed (`snakeop.analysis.stats`).
 ``--against-rows`` pairs with controllers whose rows live in such files instead of the store
 (their ``controller`` and ``rows``; the same campaign's scenarios and seeds).
+
+Where both record the supervisor's share of ticks, the file also holds its paired
+difference over all pairs, within each outcome stratum (both succeeded, both failed, only
+one) and over the passable and impassable cells of the shipped ceiling table
+(`snakeop.analysis.report.supervisor_share_strata`): a jam spends the rest of its time
+limit against the wall, so the mean over all pairs also counts where each one failed.
 """
 
 from __future__ import annotations
@@ -19,7 +25,8 @@ import json
 import sys
 from pathlib import Path
 
-from snakeop.analysis.report import both_succeeded
+from snakeop.analysis.ceiling import load_ceiling
+from snakeop.analysis.report import both_succeeded, passable_flags, supervisor_share_strata
 from snakeop.analysis.stats import group_rows, paired_bootstrap
 from snakeop.analysis.store import ResultsStore, StoreError
 
@@ -32,7 +39,7 @@ def _ci(c) -> dict:
     return {"point": c.point, "lo": c.lo, "hi": c.hi, "n_pairs": c.n_pairs}
 
 
-def summarise(rows: list[dict], controller: str, against: list[str]) -> dict:
+def summarise(rows: list[dict], controller: str, against: list[str], passable: dict | None = None) -> dict:
     mine = [r for r in rows if r["controller"] == controller]
     if not mine:
         raise SystemExit(f"error: no rows of controller {controller!r} in the store")
@@ -47,6 +54,7 @@ def summarise(rows: list[dict], controller: str, against: list[str]) -> dict:
         out["paired_success_vs"][other] = _ci(paired_bootstrap(rows, "success", controller, other))
         both = both_succeeded(rows, controller, other)
         out["paired_speed_m_s_both_succeeded_vs"][other] = _ci(paired_bootstrap(both, "speed_m_s", controller, other))
+    out["supervisor_share_by_outcome_vs"] = supervisor_share_strata(rows, controller, against, passable=passable)
     return out
 
 
@@ -71,6 +79,8 @@ def main() -> int:
         print(f"error: --store {a.store}: {exc}", file=sys.stderr)
         return 2
     against = [x for x in a.against.split(",") if x]
+    # each scenario's cell judged from the store's rows (they carry their time limit)
+    passable = passable_flags(rows, load_ceiling(None)) or None
     for f in a.against_rows:
         try:
             doc = json.loads(Path(f).read_text())
@@ -83,7 +93,7 @@ def main() -> int:
             return 2
         rows = [r for r in rows if r["controller"] != other] + [{**r, "controller": other} for r in extra]
         against.append(other)
-    res = {"note": a.note, "campaign": a.campaign, **summarise(rows, a.controller, against)}
+    res = {"note": a.note, "campaign": a.campaign, **summarise(rows, a.controller, against, passable)}
     clean = json.loads(json.dumps(res, default=float), parse_constant=lambda c: None)  # NaN → null
     out.write_text(json.dumps(clean, indent=1) + "\n")
     print(json.dumps({k: clean[k] for k in ("success_by_clearance", "paired_success_vs")}, indent=1))

@@ -85,3 +85,26 @@ def test_pairs_with_rows_from_an_earlier_file(tmp_path):
     r = _run("--store", str(only_new), "--controller", "new", "--against", "", "--against-rows", str(bad),
              "--out", str(out))
     assert r.returncode == 2 and "campaign 'quick'" in r.stderr
+
+
+def test_supervisor_share_by_outcome(tmp_path):
+    # "new" passes s0-s5 with share 0.1 and jams s6-s7 at 0.8; "old" passes s0-s3 at 0.2 and
+    # jams s4-s7 at 0.4: over all pairs new engages more, within both strata less / more
+    recs = []
+    for i in range(8):
+        for c, ok, share in (("new", i < 6, 0.1 if i < 6 else 0.8), ("old", i < 4, 0.2 if i < 4 else 0.4)):
+            recs.append(TrialRecord(campaign="paper_tuned", controller=c, scenario_id=f"s{i}", seed=i,
+                                    scenario={"fixture": "straight", "clearance": 1.4},
+                                    metrics={"success": float(ok), "speed_m_s": 0.04, "supervisor_fraction": share},
+                                    code_version="t"))
+    with ResultsStore(tmp_path / "s.sqlite") as st:
+        st.insert_many(recs)
+    out = tmp_path / "o.json"
+    r = _run("--store", str(tmp_path / "s.sqlite"), "--controller", "new", "--against", "old", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())["supervisor_share_by_outcome_vs"]["old"]
+    assert d["all"]["diff"] == pytest.approx((6 * 0.1 + 2 * 0.8) / 8 - (4 * 0.2 + 4 * 0.4) / 8)
+    assert d["both_succeeded"]["n"] == 4 and d["both_succeeded"]["diff"] == pytest.approx(-0.1)
+    assert d["both_failed"]["n"] == 2 and d["both_failed"]["diff"] == pytest.approx(0.4)
+    assert d["only_a_succeeded"]["n"] == 2 and d["only_a_succeeded"]["diff"] == pytest.approx(-0.3)
+    assert "only_b_succeeded" not in d and "group=True" not in d  # no such pairs; no judged cell

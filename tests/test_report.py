@@ -390,3 +390,32 @@ def test_report_adds_dataset_acceptance_per_label_and_per_window(tmp_path):
     sec = md.split("## Teacher labels")[1].split("\n## ")[0]
     assert "| labels (solves) | 2 | 3 | 66.7 |" in sec
     assert "| windows | 5 | 6 | 83.3 |" in sec
+
+
+def test_report_compares_the_supervisor_share_within_outcome_strata(tmp_path):
+    # gano jams in s0-s1 pushing (share 0.9) where the GRU jams lightly (0.3); both pass s2-s5,
+    # gano with 0.05 against 0.15: over all pairs gano engages more, where both pass less
+    recs = []
+    for i in range(6):
+        jam = i < 2
+        for c, share in (("gano", 0.9 if jam else 0.05), ("recurrent", 0.3 if jam else 0.15)):
+            recs.append(TrialRecord(campaign="m", controller=c, scenario_id=f"s{i}", seed=0,
+                                    scenario={"fixture": "straight"},
+                                    metrics={"success": float(not jam), "speed_m_s": 0.04, "supervisor_fraction": share},
+                                    code_version="t"))
+        recs.append(TrialRecord(campaign="m", controller="fixed", scenario_id=f"s{i}", seed=0,
+                                scenario={"fixture": "straight"}, metrics={"success": 1.0, "speed_m_s": 0.04},
+                                code_version="t"))
+    with ResultsStore(tmp_path / "s.sqlite") as st:
+        st.insert_many(recs)
+    md = write_report(tmp_path / "s.sqlite", tmp_path / "o", n_boot=100).report_md.read_text()
+    sec = md.split("## Supervisor share")[1].split("\n## ")[0]
+    head = [ln for ln in sec.splitlines() if ln.startswith("| vs |")][0]
+    assert head == "| vs | all pairs | both succeeded | both failed |"
+    row = [ln for ln in sec.splitlines() if ln.startswith("| Recurrent")]
+    assert len(row) == 1 and not [ln for ln in sec.splitlines() if ln.startswith("| Fixed")]  # records no share
+    cells = [c.strip() for c in row[0].split("|")[2:-1]]
+    # all: (2·0.9 + 4·0.05)/6 − (2·0.3 + 4·0.15)/6 = 0.333 − 0.2
+    assert cells[0].startswith("0.333 vs 0.200: +0.133") and cells[0].endswith("(n=6)")
+    assert cells[1] == "0.050 vs 0.150: -0.100 [-0.100, -0.100] (n=4)"
+    assert cells[2] == "0.900 vs 0.300: +0.600 [+0.600, +0.600] (n=2)"

@@ -183,3 +183,54 @@ def test_sign_flip_p_exact_small_cases_and_monte_carlo_against_enumeration():
     assert S.paired_sign_flip_p(d) == pytest.approx(exact, abs=1e-12)
     mc = S.paired_sign_flip_p(d, n_perm=20_000, seed=1, exact_max_n=0)  # forced Monte Carlo
     assert abs(mc - exact) < 4 * math.sqrt(exact * (1 - exact) / 20_000) + 1e-4
+
+
+def _outcome_rows():
+    """A Simpson's-paradox pair: a engages more over all pairs, less wherever outcomes agree."""
+    spec = [  # (scenario, a success, a share, b success, b share, passable)
+        ("p1", 1, 0.02, 1, 0.10, True), ("p2", 1, 0.04, 1, 0.12, True),  # both succeed: a − b = −0.08
+        ("p3", 1, 0.10, 0, 0.30, True),                                     # only a: −0.20
+        ("x1", 0, 0.90, 0, 0.95, False), ("x2", 0, 0.80, 0, 0.85, False),  # both fail (a pushes less): −0.05
+        ("x3", 0, 0.85, 1, 0.05, False),                                    # only b: +0.80
+    ]
+    rows, groups = [], {}
+    for sid, sa, fa, sb, fb, ok in spec:
+        rows.append(dict(controller="a", scenario_id=sid, seed=0, success=float(sa), supervisor_fraction=fa))
+        rows.append(dict(controller="b", scenario_id=sid, seed=0, success=float(sb), supervisor_fraction=fb))
+        groups[(sid, 0)] = ok
+    rows.append(dict(controller="a", scenario_id="lone", seed=0, success=1.0, supervisor_fraction=0.0))  # unpaired
+    return rows, groups
+
+
+def test_outcome_pairs_split_the_pairs_by_both_outcomes():
+    rows, groups = _outcome_rows()
+    got = S.outcome_pairs(rows, "a", "b", groups=groups)
+    assert got["all"] == {(s, 0) for s in ("p1", "p2", "p3", "x1", "x2", "x3")}
+    assert got["both_succeeded"] == {("p1", 0), ("p2", 0)}
+    assert got["both_failed"] == {("x1", 0), ("x2", 0)}
+    assert got["only_a_succeeded"] == {("p3", 0)} and got["only_b_succeeded"] == {("x3", 0)}
+    assert got["group=True"] == {("p1", 0), ("p2", 0), ("p3", 0)}
+    assert got["group=False"] == {("x1", 0), ("x2", 0), ("x3", 0)}
+    # swapping the controllers swaps the one-sided strata
+    sw = S.outcome_pairs(rows, "b", "a")
+    assert sw["only_a_succeeded"] == {("x3", 0)} and "group=True" not in sw
+
+
+def test_supervisor_share_strata_reverse_the_all_pairs_sign_by_hand():
+    from snakeop.analysis.report import supervisor_share_strata
+
+    rows, groups = _outcome_rows()
+    rows += [dict(controller="f", scenario_id="p1", seed=0, success=1.0, supervisor_fraction=math.nan)]
+    got = supervisor_share_strata(rows, "a", ["b", "f"], passable=groups, n_boot=300)
+    assert set(got) == {"b"}  # f records no share: not compared
+    d = got["b"]
+    fa, fb = [0.02, 0.04, 0.10, 0.90, 0.80, 0.85], [0.10, 0.12, 0.30, 0.95, 0.85, 0.05]
+    assert d["all"]["diff"] == pytest.approx(np.mean(fa) - np.mean(fb)) and d["all"]["diff"] > 0
+    assert d["all"]["focus"] == pytest.approx(np.mean(fa)) and d["all"]["n"] == 6
+    for name, diff in (("both_succeeded", -0.08), ("both_failed", -0.05), ("only_a_succeeded", -0.20),
+                       ("only_b_succeeded", 0.80)):
+        assert d[name]["diff"] == pytest.approx(diff)
+    # a constant within-stratum shift has a degenerate interval at the shift
+    assert d["both_succeeded"]["lo"] == pytest.approx(-0.08) and d["both_succeeded"]["hi"] == pytest.approx(-0.08)
+    assert d["group=True"]["diff"] == pytest.approx((-0.08 - 0.08 - 0.20) / 3)
+    assert d["group=False"]["baseline"] == pytest.approx((0.95 + 0.85 + 0.05) / 3)

@@ -26,6 +26,11 @@ speed is positive; cost and slip over the pairs where both succeeded. The paired
 table's tests (sign-flip test of a zero mean difference) are one family, Holm-adjusted.
 The input store is opened read-only and never written.
 
+The supervisor's share of ticks is compared the same way, over all pairs and within each
+outcome stratum (both succeeded, both failed, only one; `supervisor_share_strata`), and
+over passable and impassable cells: a jammed run spends the rest of its time limit
+against the wall, so the mean over all pairs also counts where each controller failed.
+
 ``dataset_acceptance(path)`` (and ``write_report(..., dataset=path)``) reports the
 teacher's MuJoCo acceptance per label (distinct teacher solves) and per window
 separately: one solve labels several windows when the student follows it.
@@ -62,6 +67,7 @@ from snakeop.analysis.stats import (
     group_rows,
     holm,
     pair_values,
+    outcome_pairs,
     paired_bootstrap,
     paired_change,
     paired_sign_flip_p,
@@ -645,6 +651,65 @@ def _ceiling_lines(rows: Sequence[Mapping[str, Any]], table: CeilingTable, n_boo
     return lines + [""]
 
 
+_STRATUM_HEAD = {"all": "all pairs", "both_succeeded": "both succeeded", "both_failed": "both failed",
+                 "only_a_succeeded": "only the focus succeeded", "only_b_succeeded": "only the baseline succeeded",
+                 "group=True": "passable cells", "group=False": "impassable cells"}
+
+
+def supervisor_share_strata(rows, focus: str, others: Sequence[str], *, passable: Mapping[tuple, bool] | None = None,
+                            n_boot: int = 2000, seed: int = 0) -> dict[str, dict[str, Any]]:
+    """The supervisor's share of ticks, focus minus each baseline, by outcome stratum.
+
+    Only baselines whose rows record ``supervisor_fraction`` are compared. Per baseline and
+    stratum (`snakeop.analysis.stats.outcome_pairs`; plus passable / impassable cells when
+    ``passable`` maps (scenario_id, seed) to the cell's verdict): the number of pairs, the
+    focus's and the baseline's mean share over those pairs, and the paired bootstrap 95 %
+    CI of the difference (absolute, in share units). Strata without pairs are left out.
+
+    Returns:
+        ``{baseline: {stratum: {"n", "focus", "baseline", "diff", "lo", "hi"}}}``.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for b in others:
+        if not any(r["controller"] == b and math.isfinite(as_float(r.get("supervisor_fraction"))) for r in rows):
+            continue
+        mine = [r for r in rows if r["controller"] in (focus, b)]
+        per: dict[str, Any] = {}
+        for name, keys in outcome_pairs(mine, focus, b, groups=passable).items():
+            sub = [r for r in mine if (r.get("scenario_id"), r.get("seed")) in keys]
+            xa, xb, _ = pair_values(sub, "supervisor_fraction", focus, b)
+            if not xa.size:
+                continue
+            c = paired_bootstrap(sub, "supervisor_fraction", focus, b, n_boot=n_boot, seed=seed)
+            per[name] = {"n": c.n_pairs, "focus": float(xa.mean()), "baseline": float(xb.mean()),
+                         "diff": c.point, "lo": c.lo, "hi": c.hi}
+        out[b] = per
+    return out
+
+
+def _supervisor_lines(rows, focus: str, others: Sequence[str], passable: Mapping[tuple, bool] | None,
+                      n_boot: int, seed: int) -> list[str]:
+    strata = supervisor_share_strata(rows, focus, others, passable=passable or None, n_boot=n_boot, seed=seed)
+    if not strata:
+        return []
+    name = CONTROLLER_LABELS.get(canonical_controller(focus), focus)
+    cols = [k for k in _STRATUM_HEAD if any(k in per for per in strata.values())]
+    lines = [f"## Supervisor share: {name} vs baselines, by outcome", "",
+             "Share of control ticks on which the safety supervisor scaled amplitude or stiffness: the focus's "
+             "and the baseline's mean over the same pairs, and the paired difference (focus minus baseline, "
+             "bootstrap 95% CI). A jammed run spends the rest of its time limit against the wall, so the mean "
+             "over all pairs also counts where each one failed; the strata compare like with like.", "",
+             "| vs | " + " | ".join(_STRATUM_HEAD[k] for k in cols) + " |", "|---|" + "---|" * len(cols)]
+    for b, per in strata.items():
+        cells = []
+        for k in cols:
+            d = per.get(k)
+            cells.append("–" if d is None else f"{_fmt(d['focus'], 3)} vs {_fmt(d['baseline'], 3)}: "
+                         f"{d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}] (n={d['n']})")
+        lines.append(f"| {CONTROLLER_LABELS.get(canonical_controller(b), b)} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference: bool = True,
                  campaign: str | None = None, focus: str | None = None, n_boot: int = 2000,
                  seed: int = 0, dataset: str | Path | None = None,
@@ -726,6 +791,8 @@ def write_report(store_path: str | Path, out_dir: str | Path, *, paper_reference
                   "No operator controller (canonical name `gano`) in the store, or no baseline: comparisons skipped.", ""]
     if len(table):
         lines += _ceiling_lines(rows, table, n_boot, seed)
+    if focus is not None and others:
+        lines += _supervisor_lines(rows, focus, others, flags, n_boot, seed)
     if paper_reference:
         lines += _paper_lines(rows)
     if dataset is not None:

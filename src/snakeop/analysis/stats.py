@@ -50,6 +50,8 @@ __all__ = [
     "group_rows",
     "breakdown",
     "paired_breakdown",
+    "OUTCOME_STRATA",
+    "outcome_pairs",
     "fit_slope",
     "holm",
     "paired_sign_flip_p",
@@ -343,6 +345,40 @@ def paired_breakdown(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: 
     """`paired_bootstrap` of a vs b within each level of a scenario factor."""
     return {level: paired_bootstrap(grp, metric, a, b, n_boot=n_boot, seed=seed, ci=ci, relative=relative)
             for level, grp in group_rows(rows, by).items()}
+
+
+OUTCOME_STRATA = ("both_succeeded", "both_failed", "only_a_succeeded", "only_b_succeeded")
+
+
+def outcome_pairs(rows: Sequence[Mapping[str, Any]], a: str, b: str, *,
+                  groups: Mapping[tuple, Any] | None = None) -> dict[str, set[tuple]]:
+    """The pair keys (scenario_id, seed) of a and b, over all pairs and per outcome stratum.
+
+    ``success`` is averaged per pair key (success when > 0.5); pairs where either is
+    missing or NaN are left out. Strata (`OUTCOME_STRATA`): both succeeded, both failed,
+    only a, only b. With ``groups`` ((scenario_id, seed) -> label), ``"group=<label>"``
+    entries hold the pairs of each label.
+
+    A metric recorded over a whole traversal (the supervisor's share of ticks, energy)
+    depends on how the traversal ended: a run that jams spends the rest of its time limit
+    pressed against the wall. When two controllers fail on different scenarios, the
+    difference of their means over all pairs mixes the difference of outcomes with the
+    difference of behaviour, and can have either sign whatever each does where their
+    outcomes agree (Simpson's paradox); compare within the strata.
+
+    Returns:
+        ``{"all": keys, <stratum>: keys, ["group=<label>": keys, ...]}``.
+    """
+    sa, sb = _per_key(rows, a, "success"), _per_key(rows, b, "success")
+    keys = {k for k in sa.keys() & sb.keys() if math.isfinite(sa[k]) and math.isfinite(sb[k])}
+    out: dict[str, set[tuple]] = {"all": keys, **{s: set() for s in OUTCOME_STRATA}}
+    for k in keys:
+        ok_a, ok_b = sa[k] > 0.5, sb[k] > 0.5
+        out[OUTCOME_STRATA[0 if ok_a and ok_b else 1 if not (ok_a or ok_b) else 2 if ok_a else 3]].add(k)
+    if groups is not None:
+        for label in sorted({str(v) for v in groups.values()}):
+            out[f"group={label}"] = {k for k in keys if k in groups and str(groups[k]) == label}
+    return out
 
 
 def fit_slope(x: Iterable[float], y: Iterable[float]) -> tuple[float, float, int]:

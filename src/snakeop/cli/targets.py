@@ -38,7 +38,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--follow-prob", type=float, default=None)
     p.add_argument("--stride", type=int, default=d.window_stride_ticks,
                    help="ticks between labelled windows on a followed horizon")
-    p.add_argument("--dagger-round", type=int, default=d.dagger_round)
+    p.add_argument("--dagger-round", type=int, default=d.dagger_round,
+                   help="the round number stored with every sample; the scenes and sensor seeds are those of --seed, "
+                        "so a round run this way replays round 0's scenes with --policy driving (give another --seed "
+                        "for new scenes; --rounds offsets each round's seeds itself)")
     p.add_argument("--policy", default=d.policy_checkpoint, help="operator checkpoint driving the behaviour (DAgger)")
     p.add_argument("--dagger-beta", type=float, default=d.dagger_beta,
                    help="with --policy: probability that the teacher's label drives after a solve")

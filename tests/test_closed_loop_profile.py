@@ -1,0 +1,50 @@
+"""scripts/closed_loop_profile.py: the campaign's own traversal, profiled; bad input in one line."""
+
+import json
+
+import pytest
+
+from _scripts import run_script
+from snakeop.experiments.campaign import preset
+from snakeop.experiments.scenarios import sample_design
+from snakeop.experiments.trial import run_trial, trial_task
+
+SCENARIO = "6d65a805d522"  # a held-out S-bend at κ 1.7
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--controllers", "nobody"], "nobody not registered"),
+    (["--controllers", "fixed", "--preset", "huge"], "known presets"),
+    (["--controllers", "fixed", "--clearances", "1.4,x"], "--clearances"),
+    (["--controllers", "fixed", "--fixtures", "passage:s_bend"], "no paper-preset scenario matches"),
+    (["--controllers", "fixed", "--time-limit", "nan"], "--time-limit"),
+])
+def test_refuses_in_one_line(args, needle, tmp_path):
+    r = run_script("closed_loop_profile.py", *args, "--out", str(tmp_path / "o.json"))
+    assert r.returncode == 2 and needle in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
+    assert not (tmp_path / "o.json").exists()
+
+
+def test_checks_the_output_folder_before_running(tmp_path):
+    r = run_script("closed_loop_profile.py", "--controllers", "fixed", "--out", str(tmp_path / "no" / "o.json"))
+    assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+def test_profiles_the_traversal_the_campaign_runs(tmp_path):
+    out = tmp_path / "p.json"
+    r = run_script("closed_loop_profile.py", "--preset", "heldout", "--controllers", "fixed", "--scenarios", SCENARIO,
+                   "--time-limit", "3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    (row,) = d["rows"]
+    # the fixed gait corrects nothing and never turns: Δφ, Δk and b_0 are exactly 0 everywhere
+    assert row["phase_corr"] == 0.0 and row["stiff_corr"] == 0.0 and row["b0_abs_max"] == 0.0
+    assert set(row["b0_by_head_s"].values()) == {0.0} and len(row["phase_corr_first_per_joint"]) == 15
+    # the same scenario, seed, disturbances and loop as the campaign's own worker
+    cfg = preset("heldout")
+    sc = next(s for s in sample_design(cfg.space, cfg.n_scenarios, cfg.seed) if s["scenario_id"] == SCENARIO)
+    ref = run_trial(trial_task("t", "c", "fixed", sc, loop={**cfg.loop_dict(), "time_limit_s": 3.0}))
+    assert ref["ok"], ref.get("error")
+    assert row["outcome"] == ref["config"]["outcome"] == "timeout"
+    assert row["seed"] == ref["seed"] and row["head_s_end_m"] == pytest.approx(ref["metrics"]["distance_m"], abs=1e-9)
+    assert d["summary"]["fixed"]["n"] == 1 and d["summary"]["fixed"]["success"] == 0
