@@ -18,8 +18,9 @@ scenario's own trial seed, exactly as the campaign runs them
 where it succeeds; per ``--pair A:B`` the paired bootstrap 95 % CI of the success
 difference (pp) and of the speed difference where both succeed; every row; the
 checkpoints' paths, the command, the code and package versions. ``--against-rows`` pairs
-with the rows of an earlier output (same scenarios and trial seeds, checked), so that a new
-checkpoint is paired with one measured before without running it again. Bad arguments get
+with the rows of an earlier output, or of a `scripts/paired_rows.py` file (same scenarios
+and trial seeds, checked), so that a new checkpoint is paired with one measured before
+without running it again. Bad arguments get
 one line before any trial runs.
 """
 
@@ -32,8 +33,7 @@ from pathlib import Path
 
 from snakeop.analysis.report import both_succeeded
 from snakeop.analysis.stats import paired_bootstrap
-from snakeop.cli._common import UserError, listed, writable_file
-from snakeop.control.registry import REGISTRY
+from snakeop.cli._common import UserError, checkpoint_candidate, listed, writable_file
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
 from snakeop.experiments.campaign import preset
 from snakeop.experiments.scenarios import sample_design
@@ -42,24 +42,20 @@ from snakeop.experiments.trial import run_trials, trial_task
 
 
 def _candidate(text: str) -> tuple[str, str, str]:
-    name, sep, rest = text.partition("=")
-    factory, sep2, ckpt = rest.partition(":")
-    if not (sep and sep2 and name and factory and ckpt):
-        raise SystemExit(f"error: --candidate {text!r} must read NAME=FACTORY:CHECKPOINT")
-    if factory not in REGISTRY:
-        raise SystemExit(f"error: --candidate {text!r}: {factory!r} is not a registered controller")
-    if not (Path(ckpt) / "config.json").is_file():
-        raise SystemExit(f"error: --candidate {text!r}: no checkpoint at {ckpt}")
-    return name, factory, ckpt
+    try:
+        return checkpoint_candidate(text)
+    except UserError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 def _earlier_rows(paths: list[str], names: list[str]) -> list[dict]:
-    """The rows of earlier outputs of this script, checked before any trial runs."""
+    """The rows of earlier outputs of this script (or of scripts/paired_rows.py, whose rows are
+    its one ``controller``'s), checked before any trial runs."""
     rows: list[dict] = []
     for path in paths:
         try:
             doc = json.loads(Path(path).read_text())
-            got = [dict(r) for r in doc["rows"]]
+            got = [{"controller": doc.get("controller"), **r} for r in doc["rows"]]
             if not all({"controller", "scenario_id", "seed", "success", "speed_m_s"} <= set(r) for r in got):
                 raise KeyError("a row lacks controller, scenario_id, seed, success or speed_m_s")
         except (OSError, ValueError, KeyError, TypeError) as exc:

@@ -5,11 +5,15 @@
         --out docs/analysis/k14_profile.json [--workers 2]
     PYTHONPATH=src python scripts/closed_loop_profile.py --preset heldout --fixtures passage:s_bend,passage:bend_135 \
         --controllers gano_ocp_steer,steering_privileged --out docs/analysis/heldout_b0.json
+    # a checkpoint that is not a registry row, under its own name
+    PYTHONPATH=src python scripts/closed_loop_profile.py --preset heldout \
+        --controllers gano_ocp_steer,gano_ocp_steer_mirror=gano:runs/r15_steer_mirror/train1/operator --out FILE
 
 The success counts of a campaign say where a controller fails; this says what it did
 there. Each chosen scenario of the preset (its own trial seed, disturbances and time
 limit, through the deployed pipeline, as `snakeop evaluate` runs it) is run once per
-controller, and per traversal the file records:
+controller (a registered name, or NAME=FACTORY:CHECKPOINT: a registered factory given
+another checkpoint), and per traversal the file records:
 
 * the outcome, the head's final centreline progress (m) and the time;
 * the signed mean of ΔA, Δφ (as Eq. 3 applies it, clipped) and Δk (log stiffness ratio)
@@ -31,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from snakeop.cli._common import UserError, listed, writable_file
+from snakeop.cli._common import UserError, checkpoint_candidate, listed, writable_file
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import REGISTRY, make_controller
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
@@ -72,7 +76,7 @@ def profile(task: dict[str, Any]) -> dict[str, Any]:
     sc, name = task["scenario"], task["controller"]
     scene = build_scene(scene_params(sc))
     rig = Rig(scene, seed=int(sc["seed"]), disturbances=[disturbance_from_dict(d) for d in sc["disturbances"]])
-    ctrl = _Recorder(make_controller(name, scene.snake))
+    ctrl = _Recorder(make_controller(task["factory"], scene.snake, **task["kwargs"]))
     tr = run_traversal(rig, ctrl, config=LoopConfig(**task["loop"]), seed=int(sc["seed"]))
     log, t = tr.log, tr.log["t"]
     first = t < FIRST_S
@@ -111,10 +115,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.preset not in PRESETS:
             raise UserError(f"--preset {a.preset!r}: known presets are {', '.join(PRESETS)}")
-        ctrls = listed(a.controllers, "--controllers")
-        bad = [c for c in ctrls if c not in REGISTRY]
-        if bad:
-            raise UserError(f"--controllers: {', '.join(bad)} not registered")
+        ctrls, runs = [], {}
+        for c in listed(a.controllers, "--controllers"):
+            if "=" in c:
+                name, factory, ckpt = checkpoint_candidate(c, "--controllers")
+                runs[name] = (factory, {"checkpoint": ckpt})
+            elif c in REGISTRY:
+                name, runs[c] = c, (c, {})
+            else:
+                raise UserError(f"--controllers: {c} not registered (or give NAME=FACTORY:CHECKPOINT)")
+            ctrls.append(name)
+        if len(set(ctrls)) != len(ctrls):
+            raise UserError(f"--controllers: names must differ, got {', '.join(ctrls)}")
         if a.workers < 1:
             raise UserError(f"--workers must be >= 1, got {a.workers}")
         if a.time_limit is not None and not (np.isfinite(a.time_limit) and a.time_limit > 0):
@@ -135,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     loop = cfg.loop_dict()
     if a.time_limit is not None:
         loop["time_limit_s"] = float(a.time_limit)
-    tasks = [{"scenario": sc, "controller": c, "loop": loop} for sc in chosen for c in ctrls]
+    tasks = [{"scenario": sc, "controller": c, "factory": runs[c][0], "kwargs": runs[c][1], "loop": loop}
+             for sc in chosen for c in ctrls]
     backend = make_backend("local", workers=a.workers)
     try:
         rows = list(backend.map_unordered(profile, tasks, progress=TextProgress(desc="profile", min_interval_s=10.0)))
@@ -149,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
                       **{k: float(np.mean([r[k] for r in mine if r[k] is not None]))
                          for k in ("amp_corr_first", "phase_corr_first", "stiff_corr_first", "amp_corr", "phase_corr",
                                    "stiff_corr", "wall_force_first_n", "wall_force_n", "supervisor")}}
-    doc = {"preset": a.preset, "controllers": ctrls, "n_scenarios": len(chosen), "summary": summary, "rows": rows,
+    doc = {"preset": a.preset, "controllers": ctrls,
+           "checkpoints": {c: runs[c][1]["checkpoint"] for c in ctrls if runs[c][1]}, "n_scenarios": len(chosen), "summary": summary, "rows": rows,
            "command": "python scripts/closed_loop_profile.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "code_version": code_version(), "package_versions": package_versions()}
     write_json_atomic(a.out, doc)

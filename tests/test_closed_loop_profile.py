@@ -14,6 +14,8 @@ SCENARIO = "6d65a805d522"  # a held-out S-bend at κ 1.7
 
 @pytest.mark.parametrize("args, needle", [
     (["--controllers", "nobody"], "nobody not registered"),
+    (["--controllers", "a=gano:/nonexistent/ck"], "no checkpoint at"),
+    (["--controllers", "fixed,fixed"], "names must differ"),
     (["--controllers", "fixed", "--preset", "huge"], "known presets"),
     (["--controllers", "fixed", "--clearances", "1.4,x"], "--clearances"),
     (["--controllers", "fixed", "--fixtures", "passage:s_bend"], "no paper-preset scenario matches"),

@@ -309,3 +309,35 @@ def test_any_pattern_of_nan_inf_and_dead_modules_gives_finite_fields(seed, frac,
         assert np.all((masks >= 0) & (masks <= 1 + 1e-6))
         # where a mask is 0 its value is 0 (nothing leaks from missing samples)
         assert np.all(w[:len(VALUE_CHANNELS)][masks == 0] == 0)
+
+
+def _mirrored(o):
+    """The same state seen in a scene mirrored left to right: angles, rates and torques
+    negated, the lateral accelerometer axis negated, the left and right strips swapped."""
+    side = np.array(SPEC.strip_sides)
+    p = np.asarray(o.pressure, float).copy()
+    left, right = np.flatnonzero(side == "left"), np.flatnonzero(side == "right")
+    p[left], p[right] = o.pressure[right], o.pressure[left]
+    acc = np.asarray(o.accel, float).copy()
+    acc[:, 1] *= -1
+    return Observation(t=o.t, q=-np.asarray(o.q), qd=-np.asarray(o.qd), current=-np.asarray(o.current), accel=acc,
+                       pressure=p, module_ok=o.module_ok)
+
+
+def test_the_field_of_a_mirrored_state_is_the_mirrored_field():
+    from snakeop.operator.fields import MIRROR_ODD_CHANNELS, mirror_window
+
+    rng = np.random.default_rng(5)
+    a, b = FieldBuilder(SPEC, window=24), FieldBuilder(SPEC, window=24)
+    for k in range(30):  # the accelerometer filter's state is mirrored along with its input
+        o = random_obs(rng, 0.0125 * k)
+        wa, wb = a.update(o), b.update(_mirrored(o))
+    np.testing.assert_allclose(wb, mirror_window(wa), rtol=0, atol=1e-6)
+    assert {VALUE_CHANNELS[i] for i in MIRROR_ODD_CHANNELS} == {"curvature", "curvature_rate", "current",
+                                                                "pressure_imbalance"}
+    # the odd channels are not all zero here, so the check above is not vacuous
+    assert all(np.abs(wa[i]).max() > 0.01 for i in MIRROR_ODD_CHANNELS)
+    batch = np.stack([wa, wb])
+    np.testing.assert_array_equal(mirror_window(mirror_window(batch)), batch)
+    with pytest.raises(ValueError, match="mirror_window needs"):
+        mirror_window(np.zeros((3, 32, 20)))

@@ -266,6 +266,7 @@ def test_a_straight_episode_is_labelled_no_bend_and_distils_the_base(tmp_path):
     card, md = steer_card(run)
     r0 = card["rounds"][0]
     assert r0["n_labels"] == r0["n_windows"] == len(X) and r0["bending_share"] == 0.0
+    assert r0["left_share"] == r0["right_share"] == 0.0
     assert r0["cells"] == {"straight · κ 1.50-1.70 · μ 0.40-0.55": len(X)}
     assert r0["outcomes"] == {"straight": {s["outcome"]: 1}}
     assert f"| 0 | expert | 1 | {len(X)} | 0 % |" in md
@@ -345,6 +346,17 @@ def test_two_tiny_rounds_train_students_that_read_fields_as_they_were_recorded(t
     assert run_steer_dagger(tmp_path, **kw)["rounds"] == rep["rounds"]
     assert (tmp_path / "train1" / "operator" / "weights.safetensors").stat().st_mtime_ns == stamp
     assert "| 1 | operator | 2 |" in (tmp_path / "DATA_CARD.md").read_text()
+    # round 1 retrained (here with mirror images): its self-read gain is measured again, not reused
+    import shutil
+
+    from snakeop.experiments.steer_dagger import self_read_gain
+
+    shutil.rmtree(tmp_path / "train1")
+    again = run_steer_dagger(tmp_path, **kw, mirror=True)["rounds"][1]
+    assert again["n_windows"] == 2 * rep["rounds"][1]["n_windows"]
+    assert again["self_read"]["gain"] == pytest.approx(self_read_gain(tmp_path / "train1" / "operator")["gain"])
+    assert again["self_read"]["gain"] != rep["rounds"][1]["self_read"]["gain"]
+    assert "mirror image" in (tmp_path / "DATA_CARD.md").read_text()
 
 
 @pytest.mark.parametrize("name,kind,source", [("gano_w48_steer", "operator", "distillation"),
@@ -418,3 +430,38 @@ def test_the_two_stage_steering_students_keep_their_base_corrections(name, base,
     assert rms_base > 0.02  # the base corrects: there is something to keep
     assert float(np.sqrt(np.mean((got - want) ** 2))) < 0.5 * rms_base
     assert float(np.max(np.abs(b0))) < 0.5 * pol.bounds.head_offset_rad
+
+
+def test_mirrored_training_windows_turn_the_other_way_and_keep_their_scene(tmp_path):
+    from snakeop.operator.fields import mirror_window
+    from snakeop.operator.policies import asset_checkpoint
+
+    rng = np.random.default_rng(3)
+    rd = tmp_path / "round0"
+    rd.mkdir()
+    for i, n in enumerate((3, 2)):  # two scenes, 5 windows, every one bending left (b < 0)
+        summary = {"fixture": "elbow", "scene": {"clearance": 1.6, "friction": 0.4}, "outcome": "jam", "t_s": 1.0,
+                   "wall_s": 1.0}
+        np.savez(rd / f"scene_{i:05d}.npz", X=rng.normal(0, 0.3, (n, 12, 32, 96)).astype(np.float32),
+                 B=-(0.1 + 0.05 * rng.uniform(size=(n, 32))).astype(np.float32), summary=json.dumps(summary))
+    base = asset_checkpoint("gano_w48_boundary")
+    plain, info0 = distilled_training_set([rd], base)
+    ds, info = distilled_training_set([rd], base, mirror=True)
+    assert (info0["n_windows"], info["n_windows"], info["n_labels"], info["mirror"]) == (5, 10, 5, True)
+    np.testing.assert_array_equal(ds.X[:5], plain.X)
+    np.testing.assert_array_equal(ds.X[5:], mirror_window(plain.X))
+    np.testing.assert_array_equal(ds.U[5:, 3], -plain.U[:, 3])  # b(s) negated: the right turns
+    assert (ds.U[5:, 3] > 0).all()
+    # ΔA, Δφ, Δk: the base student's own output on the mirrored window
+    model = load_checkpoint(base).model.eval()
+    with torch.no_grad():
+        np.testing.assert_allclose(ds.U[5:, :3], model(torch.from_numpy(mirror_window(plain.X))).numpy(), atol=1e-6)
+    # a mirror window stays in its scene's validation group
+    np.testing.assert_array_equal(ds.context["scene_id"][5:], plain.context["scene_id"])
+    # the data card counts the recorded labels by side: every one turns left
+    (tmp_path / "steer_dagger.json").write_text(json.dumps({"config": {"base_operator": "gano_w48_boundary"},
+                                                            "code_version": "x", "rounds": [{"round": 0, "driver": "expert"}]}))
+    card, md = steer_card(tmp_path)
+    r0 = card["rounds"][0]
+    assert (r0["left_share"], r0["right_share"], r0["bending_share"], r0["n_reversing_scenes"]) == (1.0, 0.0, 1.0, 0)
+    assert "| 0 | expert | 2 | 5 | 100 % | 100 % / 0 % | 0 |" in md

@@ -1,6 +1,7 @@
 """scripts/width_oracle.py and scripts/clearance_select.py: their one-line refusals, before any simulation."""
 
 import importlib.util
+import json
 
 import pytest
 from _scripts import ROOT, run_script
@@ -78,3 +79,18 @@ def test_checkpoint_cells_pairs_with_earlier_rows_on_the_same_keys_only():
         mod.pair_rows(new, _rows("old", [1, 0, 0]), [("new", "old")])
     with pytest.raises(SystemExit, match="other trial seeds"):
         mod.pair_rows(new, _rows("old", [1, 0, 0, 0], seed0=7), [("new", "old")])
+
+
+def test_checkpoint_cells_reads_the_rows_of_a_paired_rows_file(tmp_path):
+    spec = importlib.util.spec_from_file_location("checkpoint_cells", ROOT / "scripts" / "checkpoint_cells.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    # scripts/paired_rows.py writes one controller's rows without a controller field
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps({"controller": "old", "campaign": "paper_tuned",
+                             "rows": [{k: v for k, v in r.items() if k != "controller"}
+                                      for r in _rows("old", [1, 0, 0, 0])]}))
+    got = mod._earlier_rows([str(f)], ["new"])
+    assert [r["controller"] for r in got] == ["old"] * 4
+    p = mod.pair_rows(_rows("new", [1, 1, 1, 0]), got, [("new", "old")])["new-old"]
+    assert p["success"]["point"] == 0.5

@@ -148,6 +148,30 @@ def writable_dir(path: str | Path, flag: str) -> Path:
     return path
 
 
+def checkpoint_candidate(text: str, flag: str = "--candidate") -> tuple[str, str, str]:
+    """``NAME=FACTORY:CHECKPOINT`` → (name, factory, checkpoint directory), checked.
+
+    A registered controller factory that takes a ``checkpoint`` (``gano``, ``recurrent``,
+    ...) given another checkpoint directory, run under its own name: a training
+    experiment measured in closed loop before (or without) shipping it.
+
+    Raises:
+        UserError: the text is not of that form, the factory is not registered, or the
+            directory holds no checkpoint.
+    """
+    from snakeop.control.registry import REGISTRY  # lazy: _common loads for --help
+
+    name, sep, rest = text.partition("=")
+    factory, sep2, ckpt = rest.partition(":")
+    if not (sep and sep2 and name and factory and ckpt):
+        raise UserError(f"{flag} {text!r} must read NAME=FACTORY:CHECKPOINT")
+    if factory not in REGISTRY:
+        raise UserError(f"{flag} {text!r}: {factory!r} is not a registered controller")
+    if not (Path(ckpt) / "config.json").is_file():
+        raise UserError(f"{flag} {text!r}: no checkpoint at {ckpt}")
+    return name, factory, ckpt
+
+
 def writable_file(path: str | Path, flag: str, *, create: bool = True) -> Path:
     """Check that the file ``path`` can be written (the file is not created; its folder is,
     unless ``create`` is False, when the folder must already exist and be writable)."""

@@ -46,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mix", default=None,
                    help="scene shares, e.g. 'elbow=0.35,arc=0.25,s_bend=0.1' (the rest straight; "
                         "default: elbow=0.45,arc=0.35,s_bend=0)")
+    p.add_argument("--mirror", action="store_true",
+                   help="train on every window and its left-right mirror image (b negated): both turns from "
+                        "elbows that all turn one way")
     p.add_argument("--seed", type=int, default=20261216)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
@@ -109,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
                            scenes_per_round=scenes, seed=args.seed, expert=expert, every=args.every,
                            time_limit_s=args.time_limit, epochs=args.epochs, refine_epochs=args.refine_epochs,
                            workers=args.workers, corrections=args.corrections, noise=noise,
-                           noise_rounds=args.noise_rounds, mix=mix,
+                           noise_rounds=args.noise_rounds, mix=mix, mirror=args.mirror,
                            progress=progress(args, "steer"))
     print(json.dumps(rep["rounds"], indent=1))
     return 0

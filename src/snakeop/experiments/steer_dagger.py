@@ -73,7 +73,7 @@ from snakeop.experiments.ceiling import centreline_curvature
 from snakeop.experiments.parallel import make_backend
 from snakeop.experiments.scenarios import elbow_length_m
 from snakeop.operator.checkpoint import load_checkpoint
-from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix
+from snakeop.operator.fields import Calibration, FieldBuilder, body_grid, interpolation_matrix, mirror_window
 from snakeop.operator.policies import FieldPolicy, resolve_checkpoint
 from snakeop.operator.model import STEER_CHANNEL, OperatorConfig, output_channels
 from snakeop.operator.recurrent import RecurrentConfig, grid_to_joints, joint_body_s
@@ -529,12 +529,18 @@ def load_rounds(round_dirs: Sequence[str | Path]) -> _Windows:
 
 
 def distilled_training_set(round_dirs: Sequence[str | Path] | _Windows, base_checkpoint: str | Path, *,
-                           batch: int = 512, corrections: str = "distil") -> tuple[OperatorDataset, dict]:
+                           batch: int = 512, corrections: str = "distil",
+                           mirror: bool = False) -> tuple[OperatorDataset, dict]:
     """All rounds' windows with U = (base student's ΔA, Δφ, Δk on the window, expert b(s)).
 
     ``round_dirs``: the rounds' directories, or their windows already loaded (`load_rounds`).
     ``corrections`` "zero": ΔA = Δφ = Δk = 0 instead (a student of the curvature channel
     alone, on the nominal wave).
+    ``mirror``: add every window's mirror image (`snakeop.operator.fields.mirror_window`)
+    with the expert's b(s) negated and the base's ΔA, Δφ, Δk on the mirrored window, so that
+    a set whose elbows all turn one way teaches both turns. The mirror windows keep their
+    scene's context (the validation split holds a scene out with its mirror); ``n_labels``
+    counts the recorded states, ``n_windows`` both.
 
     ``base_checkpoint`` is an operator or recurrent checkpoint without the curvature
     channel; the recurrent one's joint outputs are mapped to the grid by least squares
@@ -545,7 +551,12 @@ def distilled_training_set(round_dirs: Sequence[str | Path] | _Windows, base_che
     if base.config.steers:
         raise SpecError(f"{base_checkpoint} already has the curvature channel: distil from a plain checkpoint")
     w = round_dirs if isinstance(round_dirs, _Windows) else load_rounds(round_dirs)
-    X, B = w.X, w.B
+    X, B, context = w.X, w.B, w.context
+    n_states = len(X)
+    if mirror:
+        X = np.concatenate([X, mirror_window(X)])
+        B = np.concatenate([B, -B])
+        context = {k: np.concatenate([v, v]) for k, v in context.items()}
     model = base.model.eval().float()
     outs = []
     with torch.inference_mode():
@@ -556,11 +567,11 @@ def distilled_training_set(round_dirs: Sequence[str | Path] | _Windows, base_che
         jm = grid_to_joints(X.shape[2], u3.shape[2])
         u3 = u3 @ np.linalg.pinv(jm).T
     U = np.concatenate([u3.astype(np.float32), B[:, None, :]], axis=1)
-    info = {"n_windows": int(len(X)), "n_labels": int(len(X)), "n_scenes": w.n_scenes,
+    info = {"n_windows": int(len(X)), "n_labels": int(n_states), "n_scenes": w.n_scenes, "mirror": bool(mirror),
             "label_source": "privileged centreline expert (b), "
                             + ("base student distillation (ΔA, Δφ, Δk)" if corrections == "distil" else "zero (ΔA, Δφ, Δk)"),
             "base_checkpoint": Path(base_checkpoint).name, "rounds": list(w.rounds)}
-    return OperatorDataset(X, U, w.context), info
+    return OperatorDataset(X, U, context), info
 
 
 def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurrent: str | Path | None = None,
@@ -568,7 +579,8 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                      expert: SteerExpertConfig = SteerExpertConfig(), every: int = 16, time_limit_s: float = 45.0,
                      epochs: int = 20, refine_epochs: int | None = None, workers: int = 2,
                      corrections: str = "distil", noise: DriverNoise = DriverNoise(), noise_rounds: int = 1,
-                     mix: SceneMix = SceneMix(), self_read: bool = True, progress: Any = None) -> dict:
+                     mix: SceneMix = SceneMix(), self_read: bool = True, mirror: bool = False,
+                     progress: Any = None) -> dict:
     """The whole loop (module docstring), resumable: finished scene files and trained rounds are kept.
 
     Writes ``out/round<r>/`` (scene files), ``out/train<r>/operator`` (and ``recurrent``),
@@ -581,7 +593,8 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
     ``noise``: `DriverNoise` on the driver of the first ``noise_rounds`` rounds (default: the
     expert's round 0 only, so that every later round's outcomes measure the previous
     student as it is deployed); ``mix``: the rounds' `SceneMix`;
-    ``self_read``: record each trained operator's `self_read_gain` in the report.
+    ``self_read``: record each trained operator's `self_read_gain` in the report;
+    ``mirror``: train on every window and its mirror image (`distilled_training_set`).
     """
     _check_corrections(corrections)
     out = Path(out)
@@ -598,7 +611,7 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                                          "expert": expert.to_dict(), "every": every, "time_limit_s": time_limit_s,
                                          "epochs": epochs, "refine_epochs": refine, "corrections": corrections,
                                          "noise": noise.to_dict(), "noise_rounds": int(noise_rounds),
-                                         "mix": mix.to_dict(),
+                                         "mix": mix.to_dict(), "mirror": bool(mirror),
                                          "base_operator": Path(base_operator).name,
                                          "base_recurrent": None if base_recurrent is None else Path(base_recurrent).name},
                               "code_version": code_version(), "rounds": []}
@@ -621,7 +634,7 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                 if not (t_dir / k / "config.json").exists()]
         windows = load_rounds(dirs) if todo else None  # read once for both students
         if "operator" in todo:
-            ds, info = distilled_training_set(windows, base_operator, corrections=corrections)
+            ds, info = distilled_training_set(windows, base_operator, corrections=corrections, mirror=mirror)
             train_operator(ds, op_cfg, seed=seed + r, out_dir=t_dir, train=tc, spec=spec, data_info=info,
                            init_from=base_operator if r == 0 else prev / "operator")
         else:  # trained before (a resumed run): what it was trained on is in its metadata
@@ -631,11 +644,13 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                "outcomes": _outcome_counts(sums), "n_windows": info["n_windows"],
                "n_scenes_round": len(sums), "operator": str((t_dir / "operator").relative_to(out))}
         if self_read:
-            prev_row = next((x for x in earlier if x.get("round") == r and "self_read" in x), None)
+            # a gain measured before is this checkpoint's only if this call did not (re)train it
+            prev_row = None if "operator" in todo else next(
+                (x for x in earlier if x.get("round") == r and "self_read" in x), None)
             row["self_read"] = prev_row["self_read"] if prev_row else self_read_gain(t_dir / "operator")
         if base_recurrent is not None:
             if "recurrent" in todo:
-                ds_r, info_r = distilled_training_set(windows, base_recurrent, corrections=corrections)
+                ds_r, info_r = distilled_training_set(windows, base_recurrent, corrections=corrections, mirror=mirror)
                 rc = RecurrentConfig.from_dict(load_checkpoint(base_recurrent, spec=spec).config.to_dict() | {"steer": True})
                 train_recurrent(ds_r, rc, seed=seed + r, out_dir=t_dir, train=tc, spec=spec, data_info=info_r,
                                 init_from=base_recurrent if r == 0 else prev / "recurrent")
@@ -746,7 +761,9 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
 
     Per round: the driver, scenes and outcomes per fixture, windows (= labels: one expert
     label per window), windows per fixture × κ band × friction band, the share of windows
-    whose label bends (|b at joint 0| > 0.01 rad), and simulated and wall time.
+    whose label bends (|b at joint 0| > 0.01 rad) and of those that turn left (b < −0.01 rad)
+    and right (b > 0.01 rad), the scenes whose labels turn both ways (an S-bend's reversal
+    reached), and simulated and wall time.
     """
     out = Path(out)
     rep = json.loads((out / "steer_dagger.json").read_text())
@@ -759,7 +776,7 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
         d = out / f"round{row['round']}"
         cells: dict[str, int] = {}
         sums = []
-        n_win = n_bend = 0
+        n_win = n_bend = n_left = n_right = n_reversing = 0
         sim_s = wall_s = 0.0
         for f in sorted(d.glob("scene_*.npz")):
             if f.name.endswith(".tmp.npz"):
@@ -774,12 +791,18 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
             key = f"{fx} · κ {kb[ki]:.2f}-{kb[ki + 1]:.2f} · μ {mb[mi]:.2f}-{mb[mi + 1]:.2f}"
             cells[key] = cells.get(key, 0) + len(b)
             n_win += len(b)
-            n_bend += int(np.sum(np.abs(b @ grid_to_joints(b.shape[1], n_joints)[0]) > 0.01)) if len(b) else 0
+            b_head = b @ grid_to_joints(b.shape[1], n_joints)[0] if len(b) else np.zeros(0)
+            n_bend += int(np.sum(np.abs(b_head) > 0.01))
+            n_left += int(np.sum(b_head < -0.01))
+            n_right += int(np.sum(b_head > 0.01))
+            n_reversing += bool(np.any(b_head < -0.01) and np.any(b_head > 0.01))
             sim_s += s["t_s"]
             wall_s += s["wall_s"]
         rounds.append({"round": row["round"], "driver": row["driver"], "n_scenes": len(sums),
                        "self_read_gain": row.get("self_read", {}).get("gain"),
                        "outcomes": _outcome_counts(sums), "n_windows": n_win, "n_labels": n_win, "bending_share": n_bend / max(n_win, 1),
+                       "left_share": n_left / max(n_win, 1), "right_share": n_right / max(n_win, 1),
+                       "n_reversing_scenes": n_reversing,
                        "sim_s": sim_s, "wall_s": wall_s, "cells": dict(sorted(cells.items()))})
     card = {"config": rep["config"], "code_version": rep["code_version"], "rounds": rounds,
             "total": {"n_scenes": sum(r["n_scenes"] for r in rounds), "n_labels": sum(r["n_labels"] for r in rounds)}}
@@ -791,18 +814,22 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
     noise_txt = (f" The driver's b_0 carried an Ornstein-Uhlenbeck offset (std {noise['std_rad']:g} rad, "
                  f"τ {noise['tau_s']:g} s) in the first {rep['config'].get('noise_rounds', 1)} round(s); "
                  "the labels are the expert's." if noise.get("std_rad", 0) > 0 else "")
+    if rep["config"].get("mirror"):
+        noise_txt += (" Training added every window's left-right mirror image (b negated; `--mirror`), "
+                      "which the counts below leave out.")
     lines = ["# Steering DAgger data card", "",
              "One label per recorded window: the privileged centreline expert's offset field b(s) "
              f"(`snakeop.experiments.steer_dagger`); the ΔA/Δφ/Δk channels of each window {corr}.{noise_txt}", "",
              f"Total: {card['total']['n_scenes']} scenes, {card['total']['n_labels']} labels.", "",
-             "| round | driver | scenes | labels | bending labels | outcomes (success / jam / timeout) | sim h | wall h |"
-             + (" self-read gain of its student |" if has_sr else ""),
-             "|---|---|---|---|---|---|---|---|" + ("---|" if has_sr else "")]
+             "| round | driver | scenes | labels | bending labels | left / right | scenes turning both ways "
+             "| outcomes (success / jam / timeout) | sim h | wall h |" + (" self-read gain of its student |" if has_sr else ""),
+             "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if has_sr else "")]
     for r in rounds:
         oc = "; ".join(f"{fx} {v.get('success', 0)}/{v.get('jam', 0)}/{v.get('timeout', 0) + v.get('abort', 0)}"
                        for fx, v in sorted(r["outcomes"].items()))
         lines.append(f"| {r['round']} | {r['driver']} | {r['n_scenes']} | {r['n_labels']} | "
-                     f"{100 * r['bending_share']:.0f} % | {oc} | {r['sim_s'] / 3600:.2f} | {r['wall_s'] / 3600:.2f} |"
+                     f"{100 * r['bending_share']:.0f} % | {100 * r['left_share']:.0f} % / "
+                     f"{100 * r['right_share']:.0f} % | {r['n_reversing_scenes']} | {oc} | {r['sim_s'] / 3600:.2f} | {r['wall_s'] / 3600:.2f} |"
                      + ((" – |" if r["self_read_gain"] is None else f" {r['self_read_gain']:.2f} |") if has_sr else ""))
     lines += ["", "Labels per fixture × κ band × friction band (all rounds):", "", "| cell | labels |", "|---|---|"]
     tot: dict[str, int] = {}

@@ -48,6 +48,8 @@ __all__ = [
     "N_CHANNELS",
     "PRESSURE_CHANNELS",
     "INERTIAL_CHANNELS",
+    "MIRROR_ODD_CHANNELS",
+    "mirror_window",
     "Calibration",
     "Biquad",
     "butterworth_lowpass",
@@ -79,6 +81,32 @@ _NV = len(VALUE_CHANNELS)
 #: Channel indices (value and mask) dropped together by pressure / inertial sensor dropout.
 PRESSURE_CHANNELS: tuple[int, ...] = (4, 5, 4 + _NV, 5 + _NV)
 INERTIAL_CHANNELS: tuple[int, ...] = (3, 3 + _NV)
+#: Value channels that change sign when the scene is mirrored left to right: joint angle,
+#: joint rate, motor current (torque) and the left-right pressure imbalance. The dynamic
+#: acceleration magnitude, the total strip load and every mask are unchanged.
+MIRROR_ODD_CHANNELS: tuple[int, ...] = (0, 1, 2, 5)
+
+
+def mirror_window(x: np.ndarray) -> np.ndarray:
+    """The field of the mirror image of the same state: a copy with `MIRROR_ODD_CHANNELS` negated.
+
+    The robot is left-right symmetric, so a scene mirrored about the body's vertical plane
+    (every joint angle, rate and torque negated, the left and right strips swapped) is
+    another physically valid scene, and its field is this one's with the odd channels
+    negated. That is exact for a symmetric calibration (no encoder offset, equal strip
+    preloads left and right, no lateral static acceleration); a real calibration's
+    asymmetries are what the mirror image does not carry. The corrections ΔA, Δφ, Δk of
+    the mirror state are the same; its bend b(s) is negated.
+
+    Args:
+        x: one field window (C, S, T) or a batch (..., C, S, T), channels as `CHANNELS`.
+    """
+    x = np.asarray(x)
+    if x.ndim < 3 or x.shape[-3] != N_CHANNELS:
+        raise ValueError(f"mirror_window needs (..., {N_CHANNELS}, S, T) fields, got shape {x.shape}")
+    out = x.copy()
+    out[..., MIRROR_ODD_CHANNELS, :, :] *= -1
+    return out
 
 
 def body_grid(n_s: int) -> np.ndarray:
