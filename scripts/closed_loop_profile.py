@@ -104,7 +104,8 @@ def profile(task: dict[str, Any]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", default="paper", help=f"a campaign preset ({', '.join(PRESETS)})")
-    ap.add_argument("--controllers", required=True, help="comma-separated registered controllers")
+    ap.add_argument("--controllers", required=True,
+                    help="comma-separated registered controllers or NAME=FACTORY:CHECKPOINT candidates")
     ap.add_argument("--clearances", default="", help="comma-separated κ values (default: all)")
     ap.add_argument("--fixtures", default="", help="comma-separated fixtures (default: all)")
     ap.add_argument("--scenarios", default="", help="comma-separated scenario ids (default: all chosen)")
