@@ -41,13 +41,6 @@ from snakeop.experiments.trial import run_trials, trial_task
 
 
 
-def _candidate(text: str) -> tuple[str, str, str]:
-    try:
-        return checkpoint_candidate(text)
-    except UserError as exc:
-        raise SystemExit(f"error: {exc}") from None
-
-
 def _earlier_rows(paths: list[str], names: list[str]) -> list[dict]:
     """The rows of earlier outputs of this script (or of scripts/paired_rows.py, whose rows are
     its one ``controller``'s), checked before any trial runs."""
@@ -108,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.candidate:
         raise SystemExit("error: give at least one --candidate NAME=FACTORY:CHECKPOINT")
-    cands = [_candidate(c) for c in args.candidate]
+    cands = [checkpoint_candidate(c) for c in args.candidate]  # a bad one: UserError, one line
     names = [c[0] for c in cands]
     if len(set(names)) != len(names):
         raise SystemExit(f"error: candidate names must differ, got {names}")

@@ -50,23 +50,6 @@ BIN_M = 0.05
 FIRST_S = 5.0
 
 
-class _Recorder:
-    """The controller, with the head offset of every command kept (the loop's log has no b_0)."""
-
-    def __init__(self, controller) -> None:
-        self._c = controller
-        self.b0: list[float] = []
-
-    def __getattr__(self, name: str):
-        return getattr(self._c, name)
-
-    def step(self, obs):
-        cmd = self._c.step(obs)
-        info = cmd.info or {}
-        self.b0.append(float(info.get("head_offset", 0.0)))
-        return cmd
-
-
 def _mean(a: np.ndarray) -> float | None:
     return float(np.mean(a)) if a.size else None
 
@@ -76,25 +59,25 @@ def profile(task: dict[str, Any]) -> dict[str, Any]:
     sc, name = task["scenario"], task["controller"]
     scene = build_scene(scene_params(sc))
     rig = Rig(scene, seed=int(sc["seed"]), disturbances=[disturbance_from_dict(d) for d in sc["disturbances"]])
-    ctrl = _Recorder(make_controller(task["factory"], scene.snake, **task["kwargs"]))
+    ctrl = make_controller(task["factory"], scene.snake, **task["kwargs"])
     tr = run_traversal(rig, ctrl, config=LoopConfig(**task["loop"]), seed=int(sc["seed"]))
     log, t = tr.log, tr.log["t"]
     first = t < FIRST_S
     wall = np.asarray(log["wall_force"], dtype=float)
     wall = wall.sum(axis=tuple(range(1, wall.ndim))) if wall.ndim > 1 else wall
+    sup = np.asarray(log["supervisor_active"], dtype=float)
     rec: dict[str, Any] = {"scenario_id": sc["scenario_id"], "fixture": sc["fixture"], "clearance": sc["clearance"],
                            "seed": int(sc["seed"]), "controller": name, "outcome": tr.meta["outcome"],
                            "head_s_end_m": float(log["head_s"][-1]), "t_end_s": float(t[-1]),
                            "wall_force_first_n": _mean(wall[first]), "wall_force_n": _mean(wall),
-                           "supervisor_first": _mean(np.asarray(log["supervisor_active"], float)[first]),
-                           "supervisor": _mean(np.asarray(log["supervisor_active"], float))}
+                           "supervisor_first": _mean(sup[first]), "supervisor": _mean(sup)}
     for key in ("amp_corr", "phase_corr", "stiff_corr"):
         a = np.asarray(log[key], dtype=float)
         rec[f"{key}_first"] = _mean(a[first])
         rec[key] = _mean(a)
         rec[f"{key}_first_per_joint"] = np.mean(a[first], axis=0).round(4).tolist() if first.any() else []
-    b0 = np.asarray(ctrl.b0[:len(t)], dtype=float)
-    s = np.asarray(log["head_s"], dtype=float)[:b0.size]
+    b0 = np.asarray(log["head_offset"], dtype=float)
+    s = np.asarray(log["head_s"], dtype=float)
     k = np.floor(np.maximum(s, 0.0) / BIN_M).astype(int)
     rec["b0_by_head_s"] = {f"{BIN_M * i:.2f}": round(float(b0[k == i].mean()), 4) for i in np.unique(k)}
     rec["b0_abs_max"] = float(np.max(np.abs(b0))) if b0.size else 0.0

@@ -223,6 +223,7 @@ def test_supervisor_share_strata_reverse_the_all_pairs_sign_by_hand():
     rows += [dict(controller="f", scenario_id="p1", seed=0, success=1.0, supervisor_fraction=math.nan)]
     got = supervisor_share_strata(rows, "a", ["b", "f"], passable=groups, n_boot=300)
     assert set(got) == {"b"}  # f records no share: not compared
+    assert supervisor_share_strata(rows, "f", ["a", "b"], n_boot=50) == {}  # nor as the focus
     d = got["b"]
     fa, fb = [0.02, 0.04, 0.10, 0.90, 0.80, 0.85], [0.10, 0.12, 0.30, 0.95, 0.85, 0.05]
     assert d["all"]["diff"] == pytest.approx(np.mean(fa) - np.mean(fb)) and d["all"]["diff"] > 0

@@ -234,6 +234,18 @@ def test_pipeline_carries_b0_to_joint_i_at_the_commanded_speed():
     assert np.all(np.abs(trav) <= lim.knee * lim.limit_rad - SPEC.gait.amplitude_rad + 1e-12)
 
 
+def test_the_traversal_log_records_the_head_offset_the_gait_applied():
+    # a step request of 0.2 rad reaches b_0 at the pipeline's rate bound, one tick's step at a time
+    tr = _open_ground(0.2, t_s=1.0)
+    b = tr.log["head_offset"]
+    rate = CorrectionBounds().head_offset_rate_rad_s
+    k = np.arange(1, b.size + 1)
+    np.testing.assert_allclose(b, np.minimum(0.2, rate * DT * k), atol=1e-12)
+    assert b[-1] == pytest.approx(0.2)
+    # a controller that does not steer logs none
+    assert not _open_ground(0.0, t_s=0.5).log["head_offset"].any()
+
+
 def test_steering_state_round_trip_includes_the_travelling_offset():
     scene = build_scene(SceneParams(fixture="elbow", clearance=1.6, bend_radius_m=0.5, length_m=1.2, seed=3))
     rig = Rig(scene, seed=3)

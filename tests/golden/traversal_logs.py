@@ -9,6 +9,8 @@ benchmark's ticks (OSQP and the active-set method) and the per-tick components o
 random inputs that reach their rare branches (`component_hashes`). The hashes were
 recorded from the code of commit 76e012e, before the round-2 speed changes, so
 ``tests/test_bench_golden.py`` proves the logs are bit-identical after them.
+The ``head_offset`` column (b_0, added to the loop's log later) is all zeros in these
+cases, none of which steers; its hashes were added beside the others, which did not change.
 Regenerate only when behaviour is meant to change (a new MuJoCo version, a new default):
 
     PYTHONPATH=src python tests/golden/traversal_logs.py --write

@@ -27,6 +27,8 @@ key                shape        meaning (SI units)
 ``amp_corr``       (T, nj)      applied amplitude correction (zeros for the fixed gait)
 ``phase_corr``     (T, nj)      applied phase correction, rad
 ``stiff_corr``     (T, nj)      applied stiffness correction
+``head_offset``    (T,)         the travelling bend's head offset b_0 the gait applied, rad
+                                (0 for a controller that does not steer)
 ``sat_active``     (T, nj)      bool, smooth saturation active
 ``proj_active``    (T,)         bool, the OSQP projection changed the command
 ``current_limit``  (T,)         bool, supervisor current-limit trigger active

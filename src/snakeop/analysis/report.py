@@ -660,7 +660,8 @@ def supervisor_share_strata(rows, focus: str, others: Sequence[str], *, passable
                             n_boot: int = 2000, seed: int = 0) -> dict[str, dict[str, Any]]:
     """The supervisor's share of ticks, focus minus each baseline, by outcome stratum.
 
-    Only baselines whose rows record ``supervisor_fraction`` are compared. Per baseline and
+    Only baselines whose rows record ``supervisor_fraction`` are compared (none when the
+    focus's do not). Per baseline and
     stratum (`snakeop.analysis.stats.outcome_pairs`; plus passable / impassable cells when
     ``passable`` maps (scenario_id, seed) to the cell's verdict): the number of pairs, the
     focus's and the baseline's mean share over those pairs, and the paired bootstrap 95 %
@@ -669,9 +670,14 @@ def supervisor_share_strata(rows, focus: str, others: Sequence[str], *, passable
     Returns:
         ``{baseline: {stratum: {"n", "focus", "baseline", "diff", "lo", "hi"}}}``.
     """
+    def records(c: str) -> bool:
+        return any(r["controller"] == c and math.isfinite(as_float(r.get("supervisor_fraction"))) for r in rows)
+
     out: dict[str, dict[str, Any]] = {}
+    if not records(focus):
+        return out
     for b in others:
-        if not any(r["controller"] == b and math.isfinite(as_float(r.get("supervisor_fraction"))) for r in rows):
+        if not records(b):
             continue
         mine = [r for r in rows if r["controller"] in (focus, b)]
         per: dict[str, Any] = {}

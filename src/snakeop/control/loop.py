@@ -150,7 +150,7 @@ def _alloc(n: int, nj: int, nl: int, ns: int, sensors: bool) -> dict[str, np.nda
         "elec_power": f(), "slip_speed": f(nl), "long_slip": f(nl), "wall_force": f(nl),
         "floor_force": f(nl), "pressure": f(ns), "temp_c": f(nj),
         "link_pose": f(nl, 3),
-        "amp_corr": f(nj), "phase_corr": f(nj), "stiff_corr": f(nj),
+        "amp_corr": f(nj), "phase_corr": f(nj), "stiff_corr": f(nj), "head_offset": f(),
         "sat_active": np.zeros((n, nj), dtype=bool), "proj_active": np.zeros(n, dtype=bool),
         "current_limit": np.zeros(n, dtype=bool), "supervisor_active": np.zeros(n, dtype=bool), "step_time": f(),
         "time_field": f(), "time_inference": f(), "time_projection": f(),
@@ -174,7 +174,7 @@ def _recorder(log: dict[str, np.ndarray], sensors: bool) -> Callable[..., None]:
                                                                            "current", "elec_power"))
     slip, long_slip, wall, floor, pressure, temp_c, link_pose = (log[k] for k in (
         "slip_speed", "long_slip", "wall_force", "floor_force", "pressure", "temp_c", "link_pose"))
-    corr = tuple((k, log[k]) for k in ("amp_corr", "phase_corr", "stiff_corr", "sat_active"))
+    corr = tuple((k, log[k]) for k in ("amp_corr", "phase_corr", "stiff_corr", "head_offset", "sat_active"))
     proj_active, current_limit, step_time = log["proj_active"], log["current_limit"], log["step_time"]
     supervisor_active = log["supervisor_active"]
     t_field, t_inference, t_projection = log["time_field"], log["time_inference"], log["time_projection"]

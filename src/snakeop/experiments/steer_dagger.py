@@ -776,7 +776,7 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
         d = out / f"round{row['round']}"
         cells: dict[str, int] = {}
         sums = []
-        n_win = n_bend = n_left = n_right = n_reversing = 0
+        n_win = n_left = n_right = n_reversing = 0
         sim_s = wall_s = 0.0
         for f in sorted(d.glob("scene_*.npz")):
             if f.name.endswith(".tmp.npz"):
@@ -792,7 +792,6 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
             cells[key] = cells.get(key, 0) + len(b)
             n_win += len(b)
             b_head = b @ grid_to_joints(b.shape[1], n_joints)[0] if len(b) else np.zeros(0)
-            n_bend += int(np.sum(np.abs(b_head) > 0.01))
             n_left += int(np.sum(b_head < -0.01))
             n_right += int(np.sum(b_head > 0.01))
             n_reversing += bool(np.any(b_head < -0.01) and np.any(b_head > 0.01))
@@ -800,7 +799,7 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
             wall_s += s["wall_s"]
         rounds.append({"round": row["round"], "driver": row["driver"], "n_scenes": len(sums),
                        "self_read_gain": row.get("self_read", {}).get("gain"),
-                       "outcomes": _outcome_counts(sums), "n_windows": n_win, "n_labels": n_win, "bending_share": n_bend / max(n_win, 1),
+                       "outcomes": _outcome_counts(sums), "n_windows": n_win, "n_labels": n_win, "bending_share": (n_left + n_right) / max(n_win, 1),
                        "left_share": n_left / max(n_win, 1), "right_share": n_right / max(n_win, 1),
                        "n_reversing_scenes": n_reversing,
                        "sim_s": sim_s, "wall_s": wall_s, "cells": dict(sorted(cells.items()))})
