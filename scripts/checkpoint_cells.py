@@ -16,7 +16,9 @@ scenario's own trial seed, exactly as the campaign runs them
 (`snakeop.experiments.trial.run_trial`, the deployed pipeline). Prints one JSON object
 (written with ``--out``): per candidate the successes per fixture × κ and the mean speed
 where it succeeds; per ``--pair A:B`` the paired bootstrap 95 % CI of the success
-difference (pp) and of the speed difference where both succeed; every row; the
+difference (pp) and of the speed difference where both succeed; per controller (candidates
+and earlier rows) the success over the scenarios in passable cells of the shipped ceiling
+table (as `snakeop report`'s ceiling section counts them); every row; the
 checkpoints' paths, the command, the code and package versions. ``--against-rows`` pairs
 with the rows of an earlier output, or of a `scripts/paired_rows.py` file (same scenarios
 and trial seeds, checked), so that a new checkpoint is paired with one measured before
@@ -31,7 +33,8 @@ import json
 import sys
 from pathlib import Path
 
-from snakeop.analysis.report import both_succeeded
+from snakeop.analysis.ceiling import load_ceiling
+from snakeop.analysis.report import both_succeeded, judged_rows
 from snakeop.analysis.stats import paired_bootstrap
 from snakeop.cli._common import UserError, checkpoint_candidate, listed, writable_file
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
@@ -81,6 +84,20 @@ def _cell(rows: list[dict], fixture: str, kappa: float) -> str:
     """Successes / trials of one fixture × κ cell."""
     sel = [r for r in rows if r["fixture"] == fixture and round(r["clearance"], 4) == kappa]
     return f"{sum(r['success'] for r in sel):.0f}/{len(sel)}"
+
+
+def over_passable(rows: list[dict], design: list[dict], time_limit_s: float) -> dict:
+    """Per controller, success over the rows whose scenario lies in a cell the shipped ceiling
+    table passes (judged under ``time_limit_s``, the preset's; the cells of
+    `snakeop.analysis.report.ceiling_summary`): {name: {"n", "successes", "success_pct"}}."""
+    cells = [{**s, "config": {"loop": {"time_limit_s": time_limit_s}}} for s in design]
+    passable = {s["scenario_id"] for s, c in judged_rows(cells, load_ceiling()) if c.passable}
+    out: dict = {}
+    for name in sorted({r["controller"] for r in rows}):
+        mine = [r for r in rows if r["controller"] == name and r["scenario_id"] in passable]
+        k = sum(bool(r["success"]) for r in mine)
+        out[name] = {"n": len(mine), "successes": k, "success_pct": 100.0 * k / len(mine) if mine else None}
+    return out
 
 
 def _ci(c) -> dict:
@@ -152,14 +169,17 @@ def main(argv: list[str] | None = None) -> int:
                          "mean_speed_when_successful_m_s": (sum(r["speed_m_s"] for r in ok) / len(ok)) if ok else None,
                          "mean_supervisor_fraction": sum(r["supervisor_fraction"] or 0.0 for r in mine) / len(mine)}
     paired = pair_rows(rows, earlier, pairs)
+    here = {(r["scenario_id"], r["seed"]) for r in rows}
+    passable = over_passable(rows + [r for r in earlier if (r["scenario_id"], r["seed"]) in here], scenarios,
+                             cfg.time_limit_s)
     doc = {"candidates": {n: {"factory": f, "checkpoint": c} for n, f, c in cands},
            "against_rows": list(args.against_rows), "clearances": kappas,
-           "fixtures": fixtures, "summary": summary, "paired": paired, "rows": rows,
+           "fixtures": fixtures, "summary": summary, "paired": paired, "over_passable_cells": passable, "rows": rows,
            "command": "python scripts/checkpoint_cells.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "code_version": code_version(), "package_versions": package_versions()}
     if args.out:
         write_json_atomic(args.out, doc)
-    print(json.dumps({"summary": summary, "paired": paired}, indent=1))
+    print(json.dumps({"summary": summary, "paired": paired, "over_passable_cells": passable}, indent=1))
     return 0
 
 

@@ -1,14 +1,20 @@
 """Closed-loop check of steering students on scenes no campaign uses (no disturbance): which round to ship.
 
     PYTHONPATH=src python scripts/steer_round_check.py --checkpoints data/steer/train0/operator \
-        data/steer/train1/operator data/steer/train2/operator --out docs/analysis/steer_rounds.json
+        data/steer/train1/operator data/steer/train2/operator --out docs/analysis/steer_rounds.json \
+        [--low-kappa] [--turns] [--references steering_privileged]
 
-Two sets, 60 s each:
+Up to three sets, 60 s each:
 
 * elbows: the paper design's passable elbow cells (κ 1.6, 1.8 × μ 0.32, 0.68 × radius
   0.4, 0.5, 0.7 m, length as in the campaign), one scene each with seeds 900-911;
 * low-κ straights (``--low-kappa``): straight, rubble and tray at κ 1.4 × μ 0.32, 0.68,
-  two scenes each with seeds 920-931 (where a bend that fires without a bend costs most).
+  two scenes each with seeds 920-931 (where a bend that fires without a bend costs most);
+* turns both ways (``--turns``): a 90° right-hand arc (radius 0.5, 0.7 m) and an S-bend
+  (50° then 100° the other way, radii 0.5 and 0.6 m, starting left and starting right),
+  each at κ 1.6 and 1.8, μ 0.45, continuous walls, seeds 940-947. The campaign's elbows all
+  turn left; these measure the right turn and the reversal without the held-out passages'
+  shapes (60°, 135°, or an S-bend of 60° then 135°).
 
 Each checkpoint's `self_read_gain` (how much of its own executed bend it reads back as a
 bend) is recorded beside its counts.
@@ -22,11 +28,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 from pathlib import Path
 
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import make_controller
 from snakeop.core.provenance import code_version, write_json_atomic
+from snakeop.dynamics.passage import Arc, PassageParams, Straight
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
 from snakeop.experiments.scenarios import elbow_length_m
@@ -34,32 +43,49 @@ from snakeop.experiments.steer_dagger import self_read_gain
 
 CELLS = [(k, mu, r) for k in (1.6, 1.8) for mu in (0.32, 0.68) for r in (0.4, 0.5, 0.7)]
 LOW_KAPPA = [(fx, 1.4, mu) for fx in ("straight", "rubble", "tray") for mu in (0.32, 0.68) for _ in range(2)]
+#: (name, κ, arcs as (degrees, radius m); + turns left) of ``--turns``.
+TURNS = [(name, k, arcs) for k in (1.6, 1.8) for name, arcs in
+         (("right_90_r05", ((-90.0, 0.5),)), ("right_90_r07", ((-90.0, 0.7),)),
+          ("s_left_right", ((50.0, 0.5), (-100.0, 0.6))), ("s_right_left", ((-50.0, 0.5), (100.0, 0.6))))]
 
 
-def scenes(low_kappa: bool) -> list[SceneParams]:
-    out = [SceneParams(fixture="elbow", clearance=k, friction=mu, bend_radius_m=r,
-                       length_m=elbow_length_m(1.0, r, 0.15), seed=900 + i) for i, (k, mu, r) in enumerate(CELLS)]
+def turn_scenes() -> list[PassageParams]:
+    return [PassageParams(pieces=(Straight(0.2), *(Arc(math.radians(a), r) for a, r in arcs), Straight(0.3)),
+                          clearance=k, friction=0.45, wall="continuous", name=name, seed=940 + i)
+            for i, (name, k, arcs) in enumerate(TURNS)]
+
+
+def scenes(low_kappa: bool, turns: bool = False) -> list[SceneParams | PassageParams]:
+    out: list[SceneParams | PassageParams] = [
+        SceneParams(fixture="elbow", clearance=k, friction=mu, bend_radius_m=r, length_m=elbow_length_m(1.0, r, 0.15),
+                    seed=900 + i) for i, (k, mu, r) in enumerate(CELLS)]
     if low_kappa:
         out += [SceneParams(fixture=fx, clearance=k, friction=mu, length_m=1.0, seed=920 + i)
                 for i, (fx, k, mu) in enumerate(LOW_KAPPA)]
-    return out
+    return out + (turn_scenes() if turns else [])
 
 
-def check(controller_factory, low_kappa: bool = False) -> dict:
+def check(controller_factory, low_kappa: bool = False, turns: bool = False) -> dict:
     rows = []
-    for p in scenes(low_kappa):
+    for p in scenes(low_kappa, turns):
+        passage = isinstance(p, PassageParams)
         tr = run_traversal(Rig(build_scene(p), seed=p.seed), controller_factory(),
                            config=LoopConfig(time_limit_s=60.0, log_sensors=False), seed=p.seed)
-        rows.append({"fixture": p.fixture, "clearance": p.clearance, "friction": p.friction,
-                     "bend_radius_m": p.bend_radius_m if p.fixture == "elbow" else None, "seed": p.seed,
-                     "outcome": tr.meta["outcome"], "max_progress_m": float(tr.log["head_s"].max()),
+        rows.append({"fixture": "turn:" + p.name if passage else p.fixture, "clearance": p.clearance,
+                     "friction": p.friction, "bend_radius_m": p.bend_radius_m if getattr(p, "fixture", "") == "elbow" else None,
+                     "seed": p.seed, "outcome": tr.meta["outcome"], "max_progress_m": float(tr.log["head_s"].max()),
                      "t_s": float(tr.log["t"][-1])})
     elbows = [r for r in rows if r["fixture"] == "elbow"]
     res = {"successes": sum(r["outcome"] == "success" for r in elbows), "n": len(elbows), "trials": rows}
     if low_kappa:
-        low = [r for r in rows if r["fixture"] != "elbow"]
+        low = [r for r in rows if r["fixture"] in ("straight", "rubble", "tray")]
         res["low_kappa_successes"] = sum(r["outcome"] == "success" for r in low)
         res["low_kappa_n"] = len(low)
+    if turns:
+        tu = [r for r in rows if r["fixture"].startswith("turn:")]
+        res["turn_successes"] = sum(r["outcome"] == "success" for r in tu)
+        res["turn_n"] = len(tu)
+        res["turn_progress_m"] = sum(r["max_progress_m"] for r in tu)
     return res
 
 
@@ -67,27 +93,36 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoints", nargs="+", required=True, help="steering operator checkpoints")
     ap.add_argument("--low-kappa", action="store_true", help="also the 12 low-κ straight scenes")
+    ap.add_argument("--turns", action="store_true", help="also the 8 right turns and S-bends")
     ap.add_argument("--references", default="", help="comma-separated registry rows run beside the expert")
     ap.add_argument("--deadband", type=float, default=0.0, help="the students' b_0 soft threshold (rad)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
-    lk = args.low_kappa
-    res = {"code_version": code_version(), "cells": CELLS, "time_limit_s": 60.0, "deadband_rad": args.deadband,
-           "low_kappa_cells": LOW_KAPPA if lk else [],
-           "expert": check(lambda: make_controller("gano_steering_privileged"), lk)}
+    for ck in args.checkpoints:
+        if not (Path(ck) / "config.json").is_file():
+            raise SystemExit(f"steer_round_check.py: error: --checkpoints: no checkpoint at {ck}")
+    if not Path(args.out).resolve().parent.is_dir():
+        raise SystemExit(f"steer_round_check.py: error: --out: folder {Path(args.out).parent} does not exist")
+    lk, tu = args.low_kappa, args.turns
+    res = {"command": "python scripts/steer_round_check.py " + " ".join(sys.argv[1:]),
+           "code_version": code_version(), "cells": CELLS, "time_limit_s": 60.0, "deadband_rad": args.deadband,
+           "low_kappa_cells": LOW_KAPPA if lk else [], "turn_cells": TURNS if tu else [],
+           "expert": check(lambda: make_controller("gano_steering_privileged"), lk, tu)}
     for name in filter(None, args.references.split(",")):
-        res[name] = check(lambda name=name: make_controller(name), lk)
-        print(name, res[name]["successes"], res[name].get("low_kappa_successes"), flush=True)
+        res[name] = check(lambda name=name: make_controller(name), lk, tu)
+        print(name, res[name]["successes"], res[name].get("low_kappa_successes"), res[name].get("turn_successes"),
+              flush=True)
     for ck in args.checkpoints:
         key = "/".join(Path(ck).parts[-3:-1])  # e.g. steer/train1 for data/steer/train1/operator
         if args.deadband:
             key += f"@deadband{args.deadband:g}"
-        res[key] = check(lambda ck=ck: make_controller("gano_steer", checkpoint=ck, deadband_rad=args.deadband), lk)
+        res[key] = check(lambda ck=ck: make_controller("gano_steer", checkpoint=ck, deadband_rad=args.deadband), lk, tu)
         res[key]["self_read_gain"] = self_read_gain(ck)["gain"]
-        print(key, res[key]["successes"], res[key].get("low_kappa_successes"), flush=True)
+        print(key, res[key]["successes"], res[key].get("low_kappa_successes"), res[key].get("turn_successes"),
+              flush=True)
     write_json_atomic(Path(args.out), res)
-    print(json.dumps({k: [v["successes"], v.get("low_kappa_successes")] for k, v in res.items()
-                      if isinstance(v, dict)}))
+    print(json.dumps({k: [v["successes"], v.get("low_kappa_successes"), v.get("turn_successes")]
+                      for k, v in res.items() if isinstance(v, dict)}))
     return 0
 
 

@@ -1,21 +1,16 @@
 """scripts/band_predictions.py: per-κ-band means of labels and predictions, on designed numbers."""
 
-import importlib.util
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from _scripts import ROOT, load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("band_predictions", ROOT / "scripts" / "band_predictions.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("band_predictions.py")
 
 
 def test_band_rows_on_designed_numbers():

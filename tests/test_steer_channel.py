@@ -173,6 +173,21 @@ def test_the_policy_hands_b_at_joint_0_to_the_pipeline_as_the_head_offset(tmp_pa
     assert pipe.bounds.head_offset_rad == CorrectionBounds().head_offset_rad
 
 
+@pytest.mark.parametrize("factory,row,ckpt", [("gano", "gano_ocp_turns", "gano_w48_ocp_turns"),
+                                              ("recurrent", "recurrent_ocp_turns", "recurrent_ocp_turns")])
+def test_a_steering_checkpoint_given_to_the_generic_factory_runs_as_its_registry_row(factory, row, ckpt):
+    """NAME=FACTORY:CHECKPOINT (scripts/checkpoint_cells.py, closed_loop_profile.py) measures a
+    checkpoint before it is shipped: ``gano`` / ``recurrent`` given a steering checkpoint must
+    build the pipeline its registry row builds, the bend travelling at the steering slip factor
+    (the generic ``recurrent`` factory once left it at the open-ground default)."""
+    from snakeop.control.registry import make_controller
+    from snakeop.operator.policies import asset_checkpoint
+
+    generic, shipped = make_controller(factory, checkpoint=asset_checkpoint(ckpt)), make_controller(row)
+    assert generic.slip_factor == shipped.slip_factor == STEERING_SLIP_FACTOR
+    assert generic.bounds == shipped.bounds
+
+
 def test_the_pipeline_takes_b_0s_bound_from_a_steering_model_and_refuses_another(tmp_path):
     from snakeop.control.pipeline import GaitPipeline
     from snakeop.operator.policies import asset_checkpoint
@@ -269,7 +284,7 @@ def test_a_straight_episode_is_labelled_no_bend_and_distils_the_base(tmp_path):
     assert r0["left_share"] == r0["right_share"] == 0.0
     assert r0["cells"] == {"straight · κ 1.50-1.70 · μ 0.40-0.55": len(X)}
     assert r0["outcomes"] == {"straight": {s["outcome"]: 1}}
-    assert f"| 0 | expert | 1 | {len(X)} | 0 % |" in md
+    assert f"| 0 | expert | – | 1 | {len(X)} | 0 % |" in md  # no mix recorded: none shown
 
 
 @pytest.mark.parametrize("extra,needle", [
@@ -329,6 +344,9 @@ def test_the_rule_ablation_is_the_learned_corrections_with_the_rules_bend():
 def test_two_tiny_rounds_train_students_that_read_fields_as_they_were_recorded(tmp_path):
     """The whole loop, resumable: round 1 is driven by round 0's student, every student carries
     the base checkpoint's calibration (its windows were recorded with it), and a rerun redoes nothing."""
+    import shutil
+
+    from snakeop.core.errors import SpecError
     from snakeop.experiments.steer_dagger import run_steer_dagger
     from snakeop.operator.policies import asset_checkpoint
 
@@ -345,10 +363,29 @@ def test_two_tiny_rounds_train_students_that_read_fields_as_they_were_recorded(t
     stamp = (tmp_path / "train1" / "operator" / "weights.safetensors").stat().st_mtime_ns
     assert run_steer_dagger(tmp_path, **kw)["rounds"] == rep["rounds"]
     assert (tmp_path / "train1" / "operator" / "weights.safetensors").stat().st_mtime_ns == stamp
-    assert "| 1 | operator | 2 |" in (tmp_path / "DATA_CARD.md").read_text()
-    # round 1 retrained (here with mirror images): its self-read gain is measured again, not reused
-    import shutil
+    assert "| 1 | operator | 1.35-1.9; 0.45 / 0.35 / 0; 2.5 s | 2 |" in (tmp_path / "DATA_CARD.md").read_text()
+    # a resumed run may draw the rounds it has not started from another mix; the earlier keep theirs
+    from snakeop.experiments.steer_dagger import SceneMix, scene_kind, steering_scenes
 
+    s_mix = SceneMix(clearance=(1.5, 1.8), elbow=0.0, arc=0.0, s_bend=1.0)
+    more = run_steer_dagger(tmp_path, **(kw | dict(rounds=3, scenes_per_round=(2, 2, 2))), mix=s_mix)["rounds"]
+    assert more[:2] == rep["rounds"] and SceneMix.from_dict(more[2]["mix"]) == s_mix
+    assert [SceneMix.from_dict(r["mix"]) for r in more[:2]] == [SceneMix()] * 2
+    drawn = [json.loads(str(np.load(f)["summary"]))["scene"] for f in sorted((tmp_path / "round2").glob("scene_*"))]
+    assert drawn == [p.to_dict() for p in steering_scenes(2, 5 + 2, s_mix)]
+    assert all(scene_kind(p) == "s_bend" for p in steering_scenes(2, 5 + 2, s_mix))
+    assert "| 2 | operator | 1.5-1.8; 0 / 0 / 1; 2.5 s | 2 |" in (tmp_path / "DATA_CARD.md").read_text()
+    # a round started with one mix is not finished with another
+    (tmp_path / "round2" / "scene_00001.npz").unlink()
+    shutil.rmtree(tmp_path / "train2")
+    report = (tmp_path / "steer_dagger.json").read_bytes()
+    with pytest.raises(SpecError, match="round 2 was started with mix"):
+        run_steer_dagger(tmp_path, **(kw | dict(rounds=3, scenes_per_round=(2, 2, 2))))
+    assert (tmp_path / "steer_dagger.json").read_bytes() == report  # refused before any work
+    with pytest.raises(SpecError, match="round 2 was started with time_limit_s 2.5"):
+        run_steer_dagger(tmp_path, **(kw | dict(rounds=3, scenes_per_round=(2, 2, 2), time_limit_s=3.0)), mix=s_mix)
+    assert more[2]["time_limit_s"] == 2.5 and len(list((tmp_path / "round2").glob("scene_*"))) == 1
+    # round 1 retrained (here with mirror images): its self-read gain is measured again, not reused
     from snakeop.experiments.steer_dagger import self_read_gain
 
     shutil.rmtree(tmp_path / "train1")
@@ -394,13 +431,22 @@ def straight_observations():
                         log["obs_pressure"][k], np.ones(SPEC.n_links, bool)) for k in range(len(log["t"]))]
 
 
-@pytest.mark.parametrize("name,base,kind", [("gano_w48_ocp_steer", "gano_w48_ocp", "operator"),
-                                            ("recurrent_ocp_steer", "recurrent_ocp", "recurrent")])
-def test_the_two_stage_steering_students_keep_their_base_corrections(name, base, kind, straight_observations):
-    """`gano_ocp_steer` / `recurrent_ocp_steer`: steering DAgger rounds 0-1 from the two-stage students,
-    their ΔA/Δφ/Δk labelled by the base's own output. On the same real windows (a straight, where the
-    expert's label is b = 0) the student's corrections follow its base's: much closer to them than the
-    nominal wave (zero) is, and its head offset stays small against the channel's bound."""
+# (checkpoint, base, kind, rounds trained on, labels = windows, scenes): docs/analysis/ocp_steer_card.md
+# (rounds 0-1: 250 scenes, 16 047 windows) and ocp_turns_card.md (rounds 0-3: 490 scenes, 33 307 windows)
+TWO_STAGE_STEERING = [("gano_w48_ocp_steer", "gano_w48_ocp", "operator", 2, 16047, 250),
+                      ("recurrent_ocp_steer", "recurrent_ocp", "recurrent", 2, 16047, 250),
+                      ("gano_w48_ocp_turns", "gano_w48_ocp", "operator", 4, 33307, 490),
+                      ("recurrent_ocp_turns", "recurrent_ocp", "recurrent", 4, 33307, 490)]
+
+
+@pytest.mark.parametrize("name,base,kind,n_rounds,n_labels,n_scenes", TWO_STAGE_STEERING)
+def test_the_two_stage_steering_students_keep_their_base_corrections(name, base, kind, n_rounds, n_labels, n_scenes,
+                                                                     straight_observations):
+    """`gano_ocp_steer` / `recurrent_ocp_steer` (steering DAgger rounds 0-1 from the two-stage students)
+    and `gano_ocp_turns` / `recurrent_ocp_turns` (the same run's rounds 0-3), their ΔA/Δφ/Δk labelled by
+    the base's own output. On the same real windows (a straight, where the expert's label is b = 0)
+    the student's corrections follow its base's: much closer to them than the nominal wave (zero)
+    is, and its head offset stays small against the channel's bound."""
     from snakeop.operator.policies import asset_checkpoint
 
     path = asset_checkpoint(name)
@@ -408,9 +454,9 @@ def test_the_two_stage_steering_students_keep_their_base_corrections(name, base,
     assert ck.kind == ck_base.kind == kind and ck.config.steers and not ck_base.config.steers
     assert ck.config.window == ck_base.config.window  # the student starts from its base, window and all
     data = json.loads((path / "config.json").read_text())["extra"]["data"]
-    # the two collected rounds (docs/analysis/ocp_steer_card.md): 250 scenes, 16 047 windows, one label each
-    assert data["base_checkpoint"] == base and data["rounds"] == ["round0", "round1"]
-    assert data["n_labels"] == data["n_windows"] == 16047 and data["n_scenes"] == 250
+    # the collected rounds it learned from, one label per window
+    assert data["base_checkpoint"] == base and data["rounds"] == [f"round{r}" for r in range(n_rounds)]
+    assert data["n_labels"] == data["n_windows"] == n_labels and data["n_scenes"] == n_scenes
     assert "distillation" in data["label_source"]
     assert (path / "calibration.json").read_bytes() == (asset_checkpoint(base) / "calibration.json").read_bytes()
     backend = "fast" if kind == "operator" else "torch"
@@ -464,4 +510,4 @@ def test_mirrored_training_windows_turn_the_other_way_and_keep_their_scene(tmp_p
     card, md = steer_card(tmp_path)
     r0 = card["rounds"][0]
     assert (r0["left_share"], r0["right_share"], r0["bending_share"], r0["n_reversing_scenes"]) == (1.0, 0.0, 1.0, 0)
-    assert "| 0 | expert | 2 | 5 | 100 % | 100 % / 0 % | 0 |" in md
+    assert "| 0 | expert | – | 2 | 5 | 100 % | 100 % / 0 % | 0 |" in md

@@ -1,10 +1,9 @@
 """scripts/width_oracle.py and scripts/clearance_select.py: their one-line refusals, before any simulation."""
 
-import importlib.util
 import json
 
 import pytest
-from _scripts import ROOT, run_script
+from _scripts import ROOT, load_script, run_script
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -66,9 +65,7 @@ def _rows(name, outcomes, seed0=0):
 
 
 def test_checkpoint_cells_pairs_with_earlier_rows_on_the_same_keys_only():
-    spec = importlib.util.spec_from_file_location("checkpoint_cells", ROOT / "scripts" / "checkpoint_cells.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("checkpoint_cells.py")
     new = _rows("new", [1, 1, 1, 0])
     # the earlier file holds one more scenario, which this run did not run: it is left out
     old = _rows("old", [1, 0, 0, 0, 1])
@@ -82,9 +79,7 @@ def test_checkpoint_cells_pairs_with_earlier_rows_on_the_same_keys_only():
 
 
 def test_checkpoint_cells_reads_the_rows_of_a_paired_rows_file(tmp_path):
-    spec = importlib.util.spec_from_file_location("checkpoint_cells", ROOT / "scripts" / "checkpoint_cells.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("checkpoint_cells.py")
     # scripts/paired_rows.py writes one controller's rows without a controller field
     f = tmp_path / "p.json"
     f.write_text(json.dumps({"controller": "old", "campaign": "paper_tuned",
@@ -94,3 +89,31 @@ def test_checkpoint_cells_reads_the_rows_of_a_paired_rows_file(tmp_path):
     assert [r["controller"] for r in got] == ["old"] * 4
     p = mod.pair_rows(_rows("new", [1, 1, 1, 0]), got, [("new", "old")])["new-old"]
     assert p["success"]["point"] == 0.5
+
+
+def test_checkpoint_cells_success_over_passable_cells_matches_the_reports_ceiling_summary():
+    """The committed paired rows of gano_ocp_steer and the fixed gait, joined to the paper design by
+    scenario id, give the success over passable cells that results §20 measured from the store
+    with `ceiling_summary` (119 and 106 of 154), and the same as ceiling_summary on those rows."""
+    from snakeop.analysis.ceiling import load_ceiling
+    from snakeop.analysis.report import ceiling_summary
+    from snakeop.experiments.campaign import preset
+    from snakeop.experiments.scenarios import sample_design
+
+    mod = load_script("checkpoint_cells.py")
+    cfg = preset("paper")
+    design = sample_design(cfg.space, cfg.n_scenarios, cfg.seed)
+    rows = []
+    for f in ("ocp_steer_paper.json", "fixed_supervisor_paper.json"):
+        doc = json.loads((ROOT / "docs" / "analysis" / f).read_text())
+        rows += [{"controller": doc["controller"], **r} for r in doc["rows"]]
+    got = mod.over_passable(rows, design, cfg.time_limit_s)
+    assert (got["gano_ocp_steer"]["successes"], got["gano_ocp_steer"]["n"]) == (119, 154)
+    assert (got["fixed"]["successes"], got["fixed"]["n"]) == (106, 154)
+    by_id = {s["scenario_id"]: s for s in design}
+    full = [{**by_id[r["scenario_id"]], **r, "config": {"loop": {"time_limit_s": cfg.time_limit_s}}} for r in rows]
+    ref = ceiling_summary(full, load_ceiling(), n_boot=10)["controllers"]
+    for name in ("gano_ocp_steer", "fixed"):
+        assert got[name]["success_pct"] == pytest.approx(ref[name]["success_pct"])
+    # a time limit the table did not judge the cells under: no cell counts
+    assert mod.over_passable(rows, design, 30.0)["fixed"]["n"] == 0

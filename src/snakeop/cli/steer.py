@@ -32,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--scenes", default="150,100", help="scenes per round, comma-separated")
     p.add_argument("--every", type=int, default=40, help="record a window every this many control ticks")
-    p.add_argument("--time-limit", type=float, default=45.0, help="seconds per scene")
+    p.add_argument("--time-limit", type=float, default=45.0,
+                   help="seconds per scene (a resumed run may change it for the rounds it has not started)")
     p.add_argument("--gain", type=float, default=None, help="the expert's gain g (default: SteerExpertConfig's)")
     p.add_argument("--epochs", type=int, default=20, help="round 0's epochs (from the base checkpoints)")
     p.add_argument("--refine-epochs", type=int, default=None,
@@ -45,7 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clearance-range", default=None, help="κ range of the scenes, 'low,high' (default: 1.35,1.9)")
     p.add_argument("--mix", default=None,
                    help="scene shares, e.g. 'elbow=0.35,arc=0.25,s_bend=0.1' (the rest straight; "
-                        "default: elbow=0.45,arc=0.35,s_bend=0)")
+                        "default: elbow=0.45,arc=0.35,s_bend=0). A resumed run may change it and "
+                        "--clearance-range for the rounds it has not started; each round records its own")
     p.add_argument("--mirror", action="store_true",
                    help="train on every window and its left-right mirror image (b negated): both turns from "
                         "elbows that all turn one way")

@@ -584,15 +584,17 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
     """The whole loop (module docstring), resumable: finished scene files and trained rounds are kept.
 
     Writes ``out/round<r>/`` (scene files), ``out/train<r>/operator`` (and ``recurrent``),
-    ``out/steer_dagger.json`` (config, per-round outcome counts) and the data card
-    (`steer_card`: ``DATA_CARD.md`` and ``.json``).
+    ``out/steer_dagger.json`` (config, per-round outcome counts, and each round's own mix and
+    time limit) and the data card (`steer_card`: ``DATA_CARD.md`` and ``.json``).
 
     ``corrections`` "zero": the curvature channel alone (round 0's expert drives the nominal
     wave, ΔA/Δφ/Δk labelled 0; `distilled_training_set`). Round 0 trains ``epochs`` from the base checkpoints; each later round refines the
     previous round's students on all rounds' data for ``refine_epochs`` (None: epochs // 2).
     ``noise``: `DriverNoise` on the driver of the first ``noise_rounds`` rounds (default: the
     expert's round 0 only, so that every later round's outcomes measure the previous
-    student as it is deployed); ``mix``: the rounds' `SceneMix`;
+    student as it is deployed); ``mix`` and ``time_limit_s``: the `SceneMix` and the seconds
+    per scene of the rounds this call starts (a round collected before keeps its own, and a
+    round started with others is refused before any work; `_round_drawn`);
     ``self_read``: record each trained operator's `self_read_gain` in the report;
     ``mirror``: train on every window and its mirror image (`distilled_training_set`).
     """
@@ -617,13 +619,19 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                               "code_version": code_version(), "rounds": []}
     driver_kind, driver_ckpt = ("expert" if corrections == "distil" else "expert_nominal"), str(base_operator)
     earlier = _previous_report(out)  # a resumed run keeps the self-read gains it measured
+    earlier_cfg = _previous_config(out)
+    # every round's settings, checked before any work (a refused resume rewrites nothing)
+    current = {"mix": _mix_json(mix), "time_limit_s": float(time_limit_s)}
+    settings = [_round_drawn(out / f"round{r}", r, int(scenes_per_round[r]), current, earlier, earlier_cfg)
+                for r in range(rounds)]
     dirs = []
     for r in range(rounds):
-        scenes = steering_scenes(int(scenes_per_round[r]), seed + r, mix)
         d = out / f"round{r}"
+        drawn = settings[r]
+        scenes = steering_scenes(int(scenes_per_round[r]), seed + r, SceneMix.from_dict(drawn["mix"]))
         sums = collect_round(d, scenes, driver_kind=driver_kind, driver_checkpoint=driver_ckpt,
                              field_checkpoint=base_operator, expert=expert, every=every,
-                             time_limit_s=time_limit_s, workers=workers, progress=progress,
+                             time_limit_s=drawn["time_limit_s"], workers=workers, progress=progress,
                              noise=noise if r < noise_rounds else DriverNoise())
         dirs.append(d)
         t_dir = out / f"train{r}"
@@ -641,7 +649,7 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
             info = load_checkpoint(t_dir / "operator", spec=spec).meta["extra"]["data"]
         _copy_calibration(base_operator, t_dir / "operator")
         row = {"round": r, "driver": driver_kind + (" + noise" if r < noise_rounds and noise.std_rad > 0 else ""),
-               "outcomes": _outcome_counts(sums), "n_windows": info["n_windows"],
+               **drawn, "outcomes": _outcome_counts(sums), "n_windows": info["n_windows"],
                "n_scenes_round": len(sums), "operator": str((t_dir / "operator").relative_to(out))}
         if self_read:
             # a gain measured before is this checkpoint's only if this call did not (re)train it
@@ -664,6 +672,47 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
         (out / "DATA_CARD.md").write_text(md)
         driver_kind, driver_ckpt = "operator", str(t_dir / "operator")
     return report
+
+
+def _previous_config(out: Path) -> dict:
+    """The config of an earlier (resumed) run's report, if any."""
+    try:
+        f = out / "steer_dagger.json"
+        return dict(json.loads(f.read_text()).get("config", {})) if f.exists() else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _mix_json(m: SceneMix) -> dict:
+    """``m`` as the report stores it (clearance a list), so that rows compare equal after a reload."""
+    return m.to_dict() | {"clearance": list(m.clearance)}
+
+
+def _round_drawn(d: Path, r: int, n_scenes: int, current: dict[str, Any], earlier: list[dict],
+                 earlier_cfg: dict) -> dict[str, Any]:
+    """What round ``r``'s scenes were drawn and run with: its `SceneMix` (as a dict) and time limit.
+
+    A round collected completely before this call keeps the settings recorded for it (its
+    row's, else the earlier run's config); a round this call collects or finishes uses
+    ``current``, and one started with other settings is refused, so that no round mixes two.
+    So a resumed run may change ``--mix``, ``--clearance-range`` and ``--time-limit`` for the
+    rounds it has not started.
+    """
+    row = next((x for x in earlier if x.get("round") == r), {})
+    before = {k: row.get(k, earlier_cfg.get(k)) for k in current}
+    if any(v is None for v in before.values()):
+        before = None  # nothing recorded (no earlier report): this call's settings
+    else:
+        before["mix"] = _mix_json(SceneMix.from_dict(before["mix"]))
+        before["time_limit_s"] = float(before["time_limit_s"])
+    n_done = sum(1 for f in d.glob("scene_*.npz") if not f.name.endswith(".tmp.npz")) if d.is_dir() else 0
+    if n_done >= n_scenes and before is not None:
+        return before
+    if 0 < n_done and before is not None and before != current:
+        changed = ", ".join(f"{k} {before[k]}" for k in current if before[k] != current[k])
+        raise SpecError(f"round {r} was started with {changed} ({n_done} of {n_scenes} scenes); "
+                        "resume it with the same --mix, --clearance-range and --time-limit")
+    return dict(current)
 
 
 def _previous_report(out: Path) -> list[dict]:
@@ -767,12 +816,14 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
     """
     out = Path(out)
     rep = json.loads((out / "steer_dagger.json").read_text())
-    k_lo, k_hi = rep["config"].get("mix", {}).get("clearance", SceneMix().clearance)
-    kb = (min(float(k_lo), 1.35), 1.5, 1.7, max(float(k_hi), 1.9) + 0.01)
+    mixes = [row.get("mix") or rep["config"].get("mix") for row in rep["rounds"]]  # None: not recorded
+    k_lo = min((float(m["clearance"][0]) for m in mixes if m), default=SceneMix().clearance[0])
+    k_hi = max((float(m["clearance"][1]) for m in mixes if m), default=SceneMix().clearance[1])
+    kb = (min(k_lo, 1.35), 1.5, 1.7, max(k_hi, 1.9) + 0.01)
     mb = (0.2, 0.4, 0.55, 0.71)
     n_joints = SnakeSpec().n_joints
     rounds = []
-    for row in rep["rounds"]:
+    for row, mix in zip(rep["rounds"], mixes):
         d = out / f"round{row['round']}"
         cells: dict[str, int] = {}
         sums = []
@@ -797,7 +848,8 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
             n_reversing += bool(np.any(b_head < -0.01) and np.any(b_head > 0.01))
             sim_s += s["t_s"]
             wall_s += s["wall_s"]
-        rounds.append({"round": row["round"], "driver": row["driver"], "n_scenes": len(sums),
+        rounds.append({"round": row["round"], "driver": row["driver"], "mix": mix,
+                       "time_limit_s": row.get("time_limit_s", rep["config"].get("time_limit_s")), "n_scenes": len(sums),
                        "self_read_gain": row.get("self_read", {}).get("gain"),
                        "outcomes": _outcome_counts(sums), "n_windows": n_win, "n_labels": n_win, "bending_share": (n_left + n_right) / max(n_win, 1),
                        "left_share": n_left / max(n_win, 1), "right_share": n_right / max(n_win, 1),
@@ -820,13 +872,17 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
              "One label per recorded window: the privileged centreline expert's offset field b(s) "
              f"(`snakeop.experiments.steer_dagger`); the ΔA/Δφ/Δk channels of each window {corr}.{noise_txt}", "",
              f"Total: {card['total']['n_scenes']} scenes, {card['total']['n_labels']} labels.", "",
-             "| round | driver | scenes | labels | bending labels | left / right | scenes turning both ways "
+             "| round | driver | scenes drawn (κ; elbow / arc / S-bend shares; time limit) | scenes | labels | bending labels "
+             "| left / right | scenes turning both ways "
              "| outcomes (success / jam / timeout) | sim h | wall h |" + (" self-read gain of its student |" if has_sr else ""),
-             "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if has_sr else "")]
+             "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if has_sr else "")]
     for r in rounds:
         oc = "; ".join(f"{fx} {v.get('success', 0)}/{v.get('jam', 0)}/{v.get('timeout', 0) + v.get('abort', 0)}"
                        for fx, v in sorted(r["outcomes"].items()))
-        lines.append(f"| {r['round']} | {r['driver']} | {r['n_scenes']} | {r['n_labels']} | "
+        m = r["mix"]
+        drawn = (f"{m['clearance'][0]:g}-{m['clearance'][1]:g}; {m['elbow']:g} / {m['arc']:g} / {m['s_bend']:g}"
+                 if m else "–") + ("" if r["time_limit_s"] is None else f"; {r['time_limit_s']:g} s")
+        lines.append(f"| {r['round']} | {r['driver']} | {drawn} | {r['n_scenes']} | {r['n_labels']} | "
                      f"{100 * r['bending_share']:.0f} % | {100 * r['left_share']:.0f} % / "
                      f"{100 * r['right_share']:.0f} % | {r['n_reversing_scenes']} | {oc} | {r['sim_s'] / 3600:.2f} | {r['wall_s'] / 3600:.2f} |"
                      + ((" – |" if r["self_read_gain"] is None else f" {r['self_read_gain']:.2f} |") if has_sr else ""))

@@ -262,6 +262,9 @@ gano_ocp = _gano_factory("gano_ocp", "gano_w48_ocp")
 # gano_ocp's corrections (distilled) with the curvature channel b(s): steering DAgger from
 # gano_ocp with driver noise on the expert's round (DART), the scenes of gano_steer_dart
 gano_ocp_steer = _gano_factory("gano_ocp_steer", "gano_w48_ocp_steer")
+# gano_ocp_steer's run continued by two rounds rich in right turns and S-bends (κ 1.4-1.9);
+# round 3's student, the first whose curvature channel reverses for an S-bend's second arc
+gano_ocp_turns = _gano_factory("gano_ocp_turns", "gano_w48_ocp_turns")
 # with the curvature channel b(s) (a fourth output), steering DAgger from gano_boundary
 gano_steer = _gano_factory("gano_steer", "gano_w48_steer")
 # the curvature channel alone over the nominal wave (ΔA/Δφ/Δk labelled 0), DAgger with
@@ -322,7 +325,7 @@ def recurrent(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend:
     """The recurrent-policy baseline behind the shared pipeline."""
     pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent"), kind="recurrent", spec=spec, backend=backend,
                       name="recurrent")
-    return GaitPipeline(pol, name="recurrent", **kw)
+    return GaitPipeline(pol, name="recurrent", **_pipeline_kw(pol, kw))
 
 
 def _recurrent_factory(name: str, ckpt: str, data: str):
@@ -344,6 +347,7 @@ recurrent_envelope = _recurrent_factory("recurrent_envelope", "recurrent_envelop
 recurrent_scale_dagger = _recurrent_factory("recurrent_scale_dagger", "recurrent_scale_dagger", "gano_scale_dagger")
 recurrent_ocp = _recurrent_factory("recurrent_ocp", "recurrent_ocp", "gano_ocp")
 recurrent_ocp_steer = _recurrent_factory("recurrent_ocp_steer", "recurrent_ocp_steer", "gano_ocp_steer")
+recurrent_ocp_turns = _recurrent_factory("recurrent_ocp_turns", "recurrent_ocp_turns", "gano_ocp_turns")
 recurrent_steer = _recurrent_factory("recurrent_steer", "recurrent_steer", "gano_steer")
 recurrent_steer_dart = _recurrent_factory("recurrent_steer_dart", "recurrent_steer_dart", "gano_steer_dart")
 recurrent_steer_bend = _recurrent_factory("recurrent_steer_bend", "recurrent_steer_bend", "gano_steer_bend")

@@ -1,0 +1,47 @@
+"""scripts/steer_round_check.py: the round-selection scenes stay off the held-out shapes; bad input in one line."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from _scripts import ROOT, load_script, run_script
+from snakeop.dynamics.passage import Arc, PassageParams, load_passage
+from snakeop.dynamics.scene import build_scene
+
+def test_the_turn_scenes_turn_right_and_reverse_without_the_held_out_shapes():
+    mod = load_script("steer_round_check.py")
+    turns = mod.turn_scenes()
+    every = mod.scenes(low_kappa=True, turns=True)
+    assert len(turns) == 8 and len(every) == 12 + 12 + 8
+    assert len({p.seed for p in every}) == len(every)  # one seed per scene, none shared
+    held_out = [math.degrees(a.angle_rad) for f in ("s_bend", "bend_60", "bend_135")
+                for a in load_passage(ROOT / "src/snakeop/assets/passages" / f"{f}.toml").pieces
+                if isinstance(a, Arc)]
+    assert sorted(held_out) == pytest.approx([-135.0, -135.0, 60.0, 60.0])
+    for p in turns:
+        assert isinstance(p, PassageParams)
+        arcs = [math.degrees(a.angle_rad) for a in p.pieces if isinstance(a, Arc)]
+        assert all(min(abs(a - h) for h in held_out) >= 10.0 - 1e-9 for a in arcs)
+        if len(arcs) == 1:
+            assert arcs[0] < 0  # a right-hand turn: the campaign's elbows turn left
+        else:
+            assert arcs[0] * arcs[1] < 0  # an S-bend reverses
+        build_scene(p)  # every scene builds
+    assert sum(len([a for a in p.pieces if isinstance(a, Arc)]) == 2 and p.pieces[1].angle_rad > 0
+               for p in turns) == 2  # S-bends starting left and starting right, at both κ
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--checkpoints", "/nonexistent/ck", "--out", "OUT"], "no checkpoint at /nonexistent/ck"),
+    (["--checkpoints", "CK", "--out", "/nonexistent/dir/o.json"], "folder /nonexistent/dir does not exist"),
+])
+def test_refuses_in_one_line_before_running(args, needle, tmp_path):
+    from snakeop.operator.policies import asset_checkpoint
+
+    args = [str(asset_checkpoint("gano_w48_ocp_steer")) if a == "CK" else str(tmp_path / "o.json") if a == "OUT" else a
+            for a in args]
+    r = run_script("steer_round_check.py", *args)
+    assert r.returncode == 1 and needle in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
+    assert not (tmp_path / "o.json").exists()
