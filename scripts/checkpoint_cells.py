@@ -34,7 +34,7 @@ import sys
 from pathlib import Path
 
 from snakeop.analysis.ceiling import load_ceiling
-from snakeop.analysis.report import both_succeeded, judged_rows
+from snakeop.analysis.report import both_succeeded, passable_flags
 from snakeop.analysis.stats import paired_bootstrap
 from snakeop.cli._common import UserError, checkpoint_candidate, listed, writable_file
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
@@ -87,14 +87,16 @@ def _cell(rows: list[dict], fixture: str, kappa: float) -> str:
 
 
 def over_passable(rows: list[dict], design: list[dict], time_limit_s: float) -> dict:
-    """Per controller, success over the rows whose scenario lies in a cell the shipped ceiling
-    table passes (judged under ``time_limit_s``, the preset's; the cells of
-    `snakeop.analysis.report.ceiling_summary`): {name: {"n", "successes", "success_pct"}}."""
-    cells = [{**s, "config": {"loop": {"time_limit_s": time_limit_s}}} for s in design]
-    passable = {s["scenario_id"] for s, c in judged_rows(cells, load_ceiling()) if c.passable}
+    """Per controller, success over the rows whose (scenario, trial seed) is one of ``design``'s
+    in a cell the shipped ceiling table passes (`snakeop.analysis.report.passable_flags`,
+    judged under ``time_limit_s``, the preset's: the cells of ``ceiling_summary``):
+    {name: {"n", "successes", "success_pct"}}."""
+    flags = passable_flags([{**s, "config": {"loop": {"time_limit_s": time_limit_s}}} for s in design],
+                           load_ceiling())
+    passable = {key for key, ok in flags.items() if ok}
     out: dict = {}
     for name in sorted({r["controller"] for r in rows}):
-        mine = [r for r in rows if r["controller"] == name and r["scenario_id"] in passable]
+        mine = [r for r in rows if r["controller"] == name and (r["scenario_id"], r["seed"]) in passable]
         k = sum(bool(r["success"]) for r in mine)
         out[name] = {"n": len(mine), "successes": k, "success_pct": 100.0 * k / len(mine) if mine else None}
     return out
@@ -169,9 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                          "mean_speed_when_successful_m_s": (sum(r["speed_m_s"] for r in ok) / len(ok)) if ok else None,
                          "mean_supervisor_fraction": sum(r["supervisor_fraction"] or 0.0 for r in mine) / len(mine)}
     paired = pair_rows(rows, earlier, pairs)
-    here = {(r["scenario_id"], r["seed"]) for r in rows}
-    passable = over_passable(rows + [r for r in earlier if (r["scenario_id"], r["seed"]) in here], scenarios,
-                             cfg.time_limit_s)
+    passable = over_passable(rows + earlier, scenarios, cfg.time_limit_s)  # this run's scenarios only
     doc = {"candidates": {n: {"factory": f, "checkpoint": c} for n, f, c in cands},
            "against_rows": list(args.against_rows), "clearances": kappas,
            "fixtures": fixtures, "summary": summary, "paired": paired, "over_passable_cells": passable, "rows": rows,

@@ -32,6 +32,7 @@ import math
 import sys
 from pathlib import Path
 
+from snakeop.cli._common import UserError, writable_file
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import make_controller
 from snakeop.core.provenance import code_version, write_json_atomic
@@ -71,8 +72,9 @@ def check(controller_factory, low_kappa: bool = False, turns: bool = False) -> d
         passage = isinstance(p, PassageParams)
         tr = run_traversal(Rig(build_scene(p), seed=p.seed), controller_factory(),
                            config=LoopConfig(time_limit_s=60.0, log_sensors=False), seed=p.seed)
+        elbow = not passage and p.fixture == "elbow"
         rows.append({"fixture": "turn:" + p.name if passage else p.fixture, "clearance": p.clearance,
-                     "friction": p.friction, "bend_radius_m": p.bend_radius_m if getattr(p, "fixture", "") == "elbow" else None,
+                     "friction": p.friction, "bend_radius_m": p.bend_radius_m if elbow else None,
                      "seed": p.seed, "outcome": tr.meta["outcome"], "max_progress_m": float(tr.log["head_s"].max()),
                      "t_s": float(tr.log["t"][-1])})
     elbows = [r for r in rows if r["fixture"] == "elbow"]
@@ -85,7 +87,6 @@ def check(controller_factory, low_kappa: bool = False, turns: bool = False) -> d
         tu = [r for r in rows if r["fixture"].startswith("turn:")]
         res["turn_successes"] = sum(r["outcome"] == "success" for r in tu)
         res["turn_n"] = len(tu)
-        res["turn_progress_m"] = sum(r["max_progress_m"] for r in tu)
     return res
 
 
@@ -101,8 +102,10 @@ def main() -> int:
     for ck in args.checkpoints:
         if not (Path(ck) / "config.json").is_file():
             raise SystemExit(f"steer_round_check.py: error: --checkpoints: no checkpoint at {ck}")
-    if not Path(args.out).resolve().parent.is_dir():
-        raise SystemExit(f"steer_round_check.py: error: --out: folder {Path(args.out).parent} does not exist")
+    try:
+        writable_file(args.out, "--out", create=False)
+    except UserError as exc:
+        raise SystemExit(f"steer_round_check.py: error: {exc}") from None
     lk, tu = args.low_kappa, args.turns
     res = {"command": "python scripts/steer_round_check.py " + " ".join(sys.argv[1:]),
            "code_version": code_version(), "cells": CELLS, "time_limit_s": 60.0, "deadband_rad": args.deadband,

@@ -199,6 +199,12 @@ def test_the_pipeline_takes_b_0s_bound_from_a_steering_model_and_refuses_another
         GaitPipeline(pol, bounds=CorrectionBounds())  # ΔA/Δφ/Δk agree, b_0's bound (0.4) does not
     plain = FieldPolicy(asset_checkpoint("gano_w48_boundary"), kind="operator", spec=SPEC)
     assert GaitPipeline(plain, bounds=CorrectionBounds(head_offset_rad=0.3)).bounds.head_offset_rad == 0.3
+    # the bend of a policy that steers travels at the steering slip factor unless told otherwise
+    from snakeop.serpenoid.steering import OPEN_GROUND_SLIP_FACTOR
+
+    assert GaitPipeline(pol).slip_factor == STEERING_SLIP_FACTOR != OPEN_GROUND_SLIP_FACTOR
+    assert GaitPipeline(plain).slip_factor == OPEN_GROUND_SLIP_FACTOR
+    assert GaitPipeline(pol, slip_factor=0.3).slip_factor == 0.3
     pol.reset(SceneInfo(spec=SPEC))
     nj, nl = SPEC.n_joints, SPEC.n_links
     obs = Observation(0.0, np.zeros(nj), np.zeros(nj), np.zeros(nj), np.zeros((nl, 3)),

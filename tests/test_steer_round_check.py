@@ -35,7 +35,7 @@ def test_the_turn_scenes_turn_right_and_reverse_without_the_held_out_shapes():
 
 @pytest.mark.parametrize("args, needle", [
     (["--checkpoints", "/nonexistent/ck", "--out", "OUT"], "no checkpoint at /nonexistent/ck"),
-    (["--checkpoints", "CK", "--out", "/nonexistent/dir/o.json"], "folder /nonexistent/dir does not exist"),
+    (["--checkpoints", "CK", "--out", "/nonexistent/dir/o.json"], "/nonexistent/dir/o.json: its folder does not exist"),
 ])
 def test_refuses_in_one_line_before_running(args, needle, tmp_path):
     from snakeop.operator.policies import asset_checkpoint

@@ -47,7 +47,8 @@ from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.contract import Command, Controller, Corrections, Observation, Policy, SceneInfo
 from snakeop.core.errors import SpecError
 from snakeop.serpenoid import CorrectedGait, ImpedanceMap, SerpenoidParams, WidthFit
-from snakeop.serpenoid.steering import OPEN_GROUND_SLIP_FACTOR, TravellingOffset, gait_speed_m_s
+from snakeop.serpenoid.steering import (OPEN_GROUND_SLIP_FACTOR, STEERING_SLIP_FACTOR, TravellingOffset,
+                                        gait_speed_m_s)
 from snakeop.serpenoid.gait_file import NominalGait
 
 __all__ = ["GaitPipeline", "ZeroPolicy", "sanitise_observation"]
@@ -130,15 +131,19 @@ class GaitPipeline(Controller):
         speed_source: forward speed at which the head offset travels: ``"gait"`` (the
             applied wave's no-slip speed × ``slip_factor``) or ``"command"`` (the task
             command).
-        slip_factor: measured ÷ no-slip speed for ``"gait"`` (default: open ground).
+        slip_factor: measured ÷ no-slip speed for ``"gait"`` (None: `STEERING_SLIP_FACTOR`
+            for a policy that ``steers``, a learned curvature channel trained with the
+            steering expert's bend speed, else the open-ground `OPEN_GROUND_SLIP_FACTOR`).
     """
 
     def __init__(self, policy: Policy, *, nominal: SerpenoidParams | None = None,
                  bounds: CorrectionBounds | None = None, supervisor: bool | SupervisorConfig = True,
                  projection: bool | ProjectionConfig = True, name: str | None = None,
-                 speed_source: str = "gait", slip_factor: float = OPEN_GROUND_SLIP_FACTOR) -> None:
+                 speed_source: str = "gait", slip_factor: float | None = None) -> None:
         if speed_source not in ("gait", "command"):
             raise SpecError(f"speed_source={speed_source!r}: valid sources are 'gait', 'command'")
+        if slip_factor is None:
+            slip_factor = STEERING_SLIP_FACTOR if getattr(policy, "steers", False) else OPEN_GROUND_SLIP_FACTOR
         if not (isinstance(slip_factor, (int, float)) and 0.0 <= slip_factor <= 2.0):
             raise SpecError(f"slip_factor={slip_factor!r} is outside its valid range [0, 2]")
         self.speed_source = speed_source

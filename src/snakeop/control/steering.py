@@ -41,6 +41,7 @@ from snakeop.core.contract import Corrections, Observation, SceneInfo
 from snakeop.core.errors import SpecError, check_nonnegative, check_positive
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.serpenoid.steering import STEERING_SLIP_FACTOR  # noqa: F401 - re-exported: the baseline's tuned value
 
 __all__ = ["SteeringGains", "SteeringPolicy", "steering", "TRAINING_ELBOWS", "EVAL_ELBOWS",
            "tune_steering", "compare_with_fixed", "STEERING_SLIP_FACTOR"]
@@ -116,14 +117,6 @@ class SteeringPolicy:
         self.imbalance = float(state["imbalance"])
 
 
-#: The slip factor the steering baseline's bend travels with (``GaitPipeline(slip_factor=)``):
-#: tuned with the gain (`tune_steering` around the shipped tuned nominal, three refining grids:
-#: gains {0.3, 0.6, 0.9} × slip {0.2, 0.07, 0.03}, {1.2, 1.8} × {0.05, 0.1}, {1.8, 2.7} × {0.1, 0.15};
-#: 16 distinct pairs, 51 traversals of ≤ 40 s on the 3 training elbows; best: gain 2.7, slip 0.1,
-#: 2 of 3 elbows passed, mean progress 0.98 m against 0.29 m for the fixed gait). In these passages the body advances at 1–2 cm/s,
-#: ~0.05–0.1 of the wave's no-slip speed, far below the open-ground 0.74: with 0.74 the bend
-#: runs down the body ahead of the body's own progress.
-STEERING_SLIP_FACTOR = 0.1
 
 
 def steering(spec=None, *, gains: SteeringGains | dict = SteeringGains(), **kw) -> GaitPipeline:

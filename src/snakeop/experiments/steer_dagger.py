@@ -618,8 +618,8 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
                                          "base_recurrent": None if base_recurrent is None else Path(base_recurrent).name},
                               "code_version": code_version(), "rounds": []}
     driver_kind, driver_ckpt = ("expert" if corrections == "distil" else "expert_nominal"), str(base_operator)
-    earlier = _previous_report(out)  # a resumed run keeps the self-read gains it measured
-    earlier_cfg = _previous_config(out)
+    # a resumed run keeps the self-read gains it measured and each round's drawn settings
+    earlier_cfg, earlier = _previous_report(out)
     # every round's settings, checked before any work (a refused resume rewrites nothing)
     current = {"mix": _mix_json(mix), "time_limit_s": float(time_limit_s)}
     settings = [_round_drawn(out / f"round{r}", r, int(scenes_per_round[r]), current, earlier, earlier_cfg)
@@ -674,15 +674,6 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
     return report
 
 
-def _previous_config(out: Path) -> dict:
-    """The config of an earlier (resumed) run's report, if any."""
-    try:
-        f = out / "steer_dagger.json"
-        return dict(json.loads(f.read_text()).get("config", {})) if f.exists() else {}
-    except (OSError, ValueError):
-        return {}
-
-
 def _mix_json(m: SceneMix) -> dict:
     """``m`` as the report stores it (clearance a list), so that rows compare equal after a reload."""
     return m.to_dict() | {"clearance": list(m.clearance)}
@@ -715,13 +706,14 @@ def _round_drawn(d: Path, r: int, n_scenes: int, current: dict[str, Any], earlie
     return dict(current)
 
 
-def _previous_report(out: Path) -> list[dict]:
-    """The rounds of an earlier (resumed) run's report, if any."""
+def _previous_report(out: Path) -> tuple[dict, list[dict]]:
+    """The config and the rounds of an earlier (resumed) run's report, if any ({}, [] if not)."""
     f = out / "steer_dagger.json"
     try:
-        return list(json.loads(f.read_text()).get("rounds", [])) if f.exists() else []
-    except (OSError, ValueError):
-        return []
+        rep = json.loads(f.read_text()) if f.exists() else {}
+        return dict(rep.get("config", {})), list(rep.get("rounds", []))
+    except (OSError, ValueError, AttributeError, TypeError):
+        return {}, []
 
 
 #: The imposed head offsets (rad) and the straight passage of `self_read_gain`.

@@ -219,20 +219,12 @@ def student_policy(checkpoint: str | Path, spec: SnakeSpec) -> FieldPolicy:
     return FieldPolicy(checkpoint, kind="operator", spec=spec, name="student")
 
 
-def _pipeline_kw(pol: FieldPolicy, kw: dict) -> dict:
-    """A steering checkpoint's bend travels with the steering baseline's slip factor (the
-    speed estimate it was trained with), unless the caller sets one."""
-    if pol.steers:
-        kw = {"slip_factor": STEERING_SLIP_FACTOR} | kw
-    return kw
-
-
 def _gano_factory(name: str, ckpt: str, ablation: str = "none"):
     def make(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend: str = "fast",
              deadband_rad: float = 0.0, **kw) -> GaitPipeline:
         pol = FieldPolicy(checkpoint or asset_checkpoint(ckpt), kind="operator", spec=spec, backend=backend,
                           ablation=ablation, name=name, deadband_rad=deadband_rad)
-        return GaitPipeline(pol, name=name, **_pipeline_kw(pol, kw))
+        return GaitPipeline(pol, name=name, **kw)
 
     make.__doc__ = f"{name}: the operator from {ckpt} behind the shared pipeline (ablation {ablation!r})."
     return make
@@ -325,7 +317,7 @@ def recurrent(spec: SnakeSpec, *, checkpoint: str | Path | None = None, backend:
     """The recurrent-policy baseline behind the shared pipeline."""
     pol = FieldPolicy(checkpoint or asset_checkpoint("recurrent"), kind="recurrent", spec=spec, backend=backend,
                       name="recurrent")
-    return GaitPipeline(pol, name="recurrent", **_pipeline_kw(pol, kw))
+    return GaitPipeline(pol, name="recurrent", **kw)
 
 
 def _recurrent_factory(name: str, ckpt: str, data: str):
@@ -333,7 +325,7 @@ def _recurrent_factory(name: str, ckpt: str, data: str):
              **kw) -> GaitPipeline:
         pol = FieldPolicy(checkpoint or asset_checkpoint(ckpt), kind="recurrent", spec=spec, backend=backend,
                           name=name)
-        return GaitPipeline(pol, name=name, **_pipeline_kw(pol, kw))
+        return GaitPipeline(pol, name=name, **kw)
 
     make.__doc__ = f"{name}: the recurrent baseline from {ckpt}, trained on the same data as {data}."
     return make

@@ -29,7 +29,7 @@ from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import CheckpointError, load_checkpoint
 from snakeop.operator.clearance import ClearanceEstimator
 from snakeop.operator.fields import Calibration, FieldBuilder
-from snakeop.operator.policies import FieldPolicy, _pipeline_kw, asset_checkpoint
+from snakeop.operator.policies import FieldPolicy, asset_checkpoint
 from snakeop.serpenoid import envelope_width
 
 __all__ = ["CLEARANCE_CHECKPOINT", "load_clearance_estimator", "WithClearanceEstimate", "WithTrueWidth",
@@ -191,7 +191,7 @@ def _width_factory(name: str, ckpt: str, kind: str, *, oracle: bool = False):
                                 f"the envelope")
             est = load_clearance_estimator(clearance or asset_checkpoint(CLEARANCE_CHECKPOINT), spec)
             wrapped = WithClearanceEstimate(pol, est, spec, name=name, margin_m=margin_m, floor=floor)
-        return GaitPipeline(wrapped, name=name, **_pipeline_kw(pol, kw))
+        return GaitPipeline(wrapped, name=name, **kw)
 
     src = "the scene's true narrowest width (privileged)" if oracle else "the shipped clearance estimator"
     make.__doc__ = f"{name}: the {kind} from {ckpt}, its wave's width bounded by {src}."

@@ -54,6 +54,17 @@ __all__ = ["OPEN_GROUND_SLIP_FACTOR", "TravellingOffset", "bend_radius_m", "gait
 #: it and checks this constant against the rig.
 OPEN_GROUND_SLIP_FACTOR = 0.74
 
+#: The slip factor the steering baseline's bend travels with, and every steering policy's by
+#: default (`snakeop.control.pipeline.GaitPipeline` picks it for a policy that ``steers``):
+#: tuned with the gain (`snakeop.control.steering.tune_steering` around the shipped tuned
+#: nominal, three refining grids: gains {0.3, 0.6, 0.9} × slip {0.2, 0.07, 0.03}, {1.2, 1.8} ×
+#: {0.05, 0.1}, {1.8, 2.7} × {0.1, 0.15}; 16 distinct pairs, 51 traversals of ≤ 40 s on the 3
+#: training elbows; best: gain 2.7, slip 0.1, 2 of 3 elbows passed, mean progress 0.98 m against
+#: 0.29 m for the fixed gait). In these passages the body advances at 1–2 cm/s, ~0.05–0.1 of the
+#: wave's no-slip speed, far below the open-ground 0.74: with 0.74 the bend runs down the body
+#: ahead of the body's own progress.
+STEERING_SLIP_FACTOR = 0.1
+
 _TWO_PI = 2.0 * math.pi
 
 
