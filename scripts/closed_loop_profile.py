@@ -15,7 +15,9 @@ limit, through the deployed pipeline, as `snakeop evaluate` runs it) is run once
 controller (a registered name, or NAME=FACTORY:CHECKPOINT: a registered factory given
 another checkpoint), and per traversal the file records:
 
-* the outcome, the head's final centreline progress (m) and the time;
+* the outcome, the head's final centreline progress (m), the time and the time limit
+  (``--time-per-m`` gives each scenario a limit in proportion to its exit distance:
+  `snakeop.experiments.campaign.CampaignConfig.time_per_m_s`);
 * the signed mean of ΔA, Δφ (as Eq. 3 applies it, clipped) and Δk (log stiffness ratio)
   over the first 5 s and over the run, and their means per joint over the first 5 s;
 * the total wall normal force (N), mean over the first 5 s and over the run;
@@ -69,6 +71,7 @@ def profile(task: dict[str, Any]) -> dict[str, Any]:
     rec: dict[str, Any] = {"scenario_id": sc["scenario_id"], "fixture": sc["fixture"], "clearance": sc["clearance"],
                            "seed": int(sc["seed"]), "controller": name, "outcome": tr.meta["outcome"],
                            "head_s_end_m": float(log["head_s"][-1]), "t_end_s": float(t[-1]),
+                           "time_limit_s": float(task["loop"]["time_limit_s"]),
                            "wall_force_first_n": _mean(wall[first]), "wall_force_n": _mean(wall),
                            "supervisor_first": _mean(sup[first]), "supervisor": _mean(sup)}
     for key in ("amp_corr", "phase_corr", "stiff_corr"):
@@ -93,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fixtures", default="", help="comma-separated fixtures (default: all)")
     ap.add_argument("--scenarios", default="", help="comma-separated scenario ids (default: all chosen)")
     ap.add_argument("--time-limit", type=float, default=None, help="override the preset's time limit (s)")
+    ap.add_argument("--time-per-m", type=float, default=None,
+                    help="each scenario's time limit is this many seconds per metre of its exit distance "
+                         "(the paper preset's 60 s for 1 m is 60)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
@@ -115,11 +121,15 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"--workers must be >= 1, got {a.workers}")
         if a.time_limit is not None and not (np.isfinite(a.time_limit) and a.time_limit > 0):
             raise UserError(f"--time-limit must be a finite number of seconds > 0, got {a.time_limit!r}")
+        if a.time_per_m is not None and not (np.isfinite(a.time_per_m) and 0 < a.time_per_m <= 600):
+            raise UserError(f"--time-per-m must be a finite number of seconds in (0, 600], got {a.time_per_m!r}")
+        if a.time_limit is not None and a.time_per_m is not None:
+            raise UserError("give --time-limit or --time-per-m, not both")
         kappas = {round(x, 4) for x in listed(a.clearances, "--clearances", float)} if a.clearances else None
         fixtures = set(listed(a.fixtures, "--fixtures")) if a.fixtures else None
         ids = set(listed(a.scenarios, "--scenarios")) if a.scenarios else None
         writable_file(a.out, "--out", create=False)
-        cfg = preset(a.preset)
+        cfg = preset(a.preset) if a.time_per_m is None else preset(a.preset, time_per_m_s=float(a.time_per_m))
         design = sample_design(cfg.space, cfg.n_scenarios, cfg.seed)
         chosen = [s for s in design if (kappas is None or round(s["clearance"], 4) in kappas)
                   and (fixtures is None or s["fixture"] in fixtures) and (ids is None or s["scenario_id"] in ids)]
@@ -128,10 +138,13 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    loop = cfg.loop_dict()
-    if a.time_limit is not None:
-        loop["time_limit_s"] = float(a.time_limit)
-    tasks = [{"scenario": sc, "controller": c, "factory": runs[c][0], "kwargs": runs[c][1], "loop": loop}
+    def loop(sc: dict[str, Any]) -> dict[str, float]:
+        lp = cfg.loop_for(sc)
+        if a.time_limit is not None:
+            lp["time_limit_s"] = float(a.time_limit)
+        return lp
+
+    tasks = [{"scenario": sc, "controller": c, "factory": runs[c][0], "kwargs": runs[c][1], "loop": loop(sc)}
              for sc in chosen for c in ctrls]
     backend = make_backend("local", workers=a.workers)
     try:
@@ -146,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                       **{k: float(np.mean([r[k] for r in mine if r[k] is not None]))
                          for k in ("amp_corr_first", "phase_corr_first", "stiff_corr_first", "amp_corr", "phase_corr",
                                    "stiff_corr", "wall_force_first_n", "wall_force_n", "supervisor")}}
-    doc = {"preset": a.preset, "controllers": ctrls,
+    doc = {"preset": a.preset, "controllers": ctrls, "time_per_m_s": a.time_per_m,
            "checkpoints": {c: runs[c][1]["checkpoint"] for c in ctrls if runs[c][1]}, "n_scenarios": len(chosen), "summary": summary, "rows": rows,
            "command": "python scripts/closed_loop_profile.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "code_version": code_version(), "package_versions": package_versions()}

@@ -20,6 +20,8 @@ SCENARIO = "6d65a805d522"  # a held-out S-bend at κ 1.7
     (["--controllers", "fixed", "--clearances", "1.4,x"], "--clearances"),
     (["--controllers", "fixed", "--fixtures", "passage:s_bend"], "no paper-preset scenario matches"),
     (["--controllers", "fixed", "--time-limit", "nan"], "--time-limit"),
+    (["--controllers", "fixed", "--time-per-m", "-1"], "--time-per-m"),
+    (["--controllers", "fixed", "--time-limit", "3", "--time-per-m", "2"], "not both"),
 ])
 def test_refuses_in_one_line(args, needle, tmp_path):
     r = run_script("closed_loop_profile.py", *args, "--out", str(tmp_path / "o.json"))
@@ -50,3 +52,15 @@ def test_profiles_the_traversal_the_campaign_runs(tmp_path):
     assert row["outcome"] == ref["config"]["outcome"] == "timeout"
     assert row["seed"] == ref["seed"] and row["head_s_end_m"] == pytest.approx(ref["metrics"]["distance_m"], abs=1e-9)
     assert d["summary"]["fixed"]["n"] == 1 and d["summary"]["fixed"]["success"] == 0
+
+
+def test_time_per_metre_sets_the_scenario_limit(tmp_path):
+    out = tmp_path / "p.json"
+    r = run_script("closed_loop_profile.py", "--preset", "heldout", "--controllers", "fixed", "--scenarios", SCENARIO,
+                   "--time-per-m", "1.5", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    (row,) = d["rows"]
+    # the S-bend's exit is 1.966 m of centreline: 1.5 s per metre is a 2.949 s limit
+    assert d["time_per_m_s"] == 1.5 and row["time_limit_s"] == pytest.approx(2.949, abs=1e-3)
+    assert row["outcome"] == "timeout" and row["t_end_s"] == pytest.approx(2.949, abs=0.02)

@@ -24,6 +24,7 @@ from snakeop.experiments.campaign import (
     HELDOUT_FIXTURES,
     HELDOUT_SEED,
     PRESETS,
+    build_trials,
     ScenarioSpace,
     preset,
     sample_design,
@@ -192,3 +193,45 @@ def test_heldout_refuses_a_length(capsys):
         preset("heldout", length_m=1.0)
     assert main(["evaluate", "--preset", "heldout", "--length", "1.0", "--controllers", "fixed"]) == 2
     assert "each passage has its own exit" in capsys.readouterr().err
+
+
+def test_time_per_metre_gives_each_scenario_a_limit_in_proportion_to_its_exit(design):
+    _, d = design
+    cfg = preset("heldout", time_per_m_s=60.0)
+    for sc in d:
+        name = sc["fixture"].split(":", 1)[1]
+        # the rig's own exit distance, and the hand-summed one, agree with the campaign's
+        rig = Rig(build_scene(scene_params(sc)), seed=int(sc["seed"]))
+        assert scenarios.exit_distance_m(sc) == pytest.approx(rig.exit_distance_m, abs=1e-9)
+        assert cfg.loop_for(sc)["time_limit_s"] == pytest.approx(60.0 * EXIT_M[name], abs=1e-3)
+        assert preset("heldout").loop_for(sc)["time_limit_s"] == 60.0
+    # the S-bend and the 135° bend get about twice the paper preset's 60 s for its 1 m exits
+    assert {round(cfg.loop_for(s)["time_limit_s"]) for s in d if s["fixture"] == "passage:s_bend"} == {118}
+    tasks = build_trials(cfg.with_(controllers=("fixed",)), d)
+    assert sorted({t["loop"]["time_limit_s"] for t in tasks}) == sorted({round(60.0 * v, 3) for v in EXIT_M.values()})
+    # the campaign's identity changes with it, and without it stays what earlier stores hold
+    assert cfg.identity()["loop"]["time_per_m_s"] == 60.0
+    assert "time_per_m_s" not in preset("heldout").identity()["loop"]
+    with pytest.raises(ValueError, match="time_per_m_s"):
+        preset("heldout", time_per_m_s=0.0)
+
+
+def test_cli_time_per_metre_runs_each_trial_to_its_own_limit(tmp_path, capsys):
+    out = tmp_path / "ho"
+    assert main(["evaluate", "--preset", "heldout", "--scenarios", "2", "--controllers", "fixed", "--time-per-m", "2",
+                 "--workers", "1", "--out", str(out), "--no-progress"]) == 0
+    assert "2 s per metre of each exit" in capsys.readouterr().err
+    with ResultsStore(out / "results.sqlite") as st:
+        rows = st.rows(campaign="heldout")
+    assert len(rows) == 2
+    for r in rows:
+        limit = 2.0 * EXIT_M[r["fixture"].split(":", 1)[1]]
+        assert r["success"] == 0 and r["config"]["loop"]["time_limit_s"] == pytest.approx(limit, abs=1e-3)
+        assert r["sim_duration_s"] == pytest.approx(limit, abs=0.02)
+    # resuming the same store under a flat limit is refused before any traversal
+    assert main(["evaluate", "--preset", "heldout", "--scenarios", "2", "--controllers", "fixed", "--time-limit", "3",
+                 "--workers", "1", "--out", str(out), "--no-progress"]) == 2
+    assert "another design" in capsys.readouterr().err
+    assert main(["evaluate", "--preset", "heldout", "--controllers", "fixed", "--time-limit", "3",
+                 "--time-per-m", "2", "--out", str(tmp_path / "x")]) == 2
+    assert "not both" in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="design seed (default: the preset's)")
     p.add_argument("--name", default=None, help="campaign name (default: the preset's name)")
     p.add_argument("--time-limit", type=float, default=None, help="trial time limit (s; default: the preset's)")
+    p.add_argument("--time-per-m", type=float, default=None,
+                   help="each scenario's time limit in seconds per metre of its exit distance, instead of "
+                        "--time-limit (the paper preset's 60 s for its 1 m exits: 60)")
     p.add_argument("--length", type=float, default=None, help="centreline distance to the exit (m)")
     p.add_argument("--gait", default=None,
                    help="gait TOML (amplitude_rad, omega_rad_s or frequency_hz, phase_lag_rad[, offsets_rad]): "
@@ -46,6 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def config_from(args: argparse.Namespace):
     """The `CampaignConfig` of the parsed arguments (the preset's values unless given)."""
     out = Path(args.out) if args.out else Path("runs") / (args.name or args.preset)
+    if args.time_limit is not None and args.time_per_m is not None:
+        raise UserError("give --time-limit or --time-per-m, not both")
     kw: dict[str, Any] = dict(out_dir=str(out), store_path=str(args.store or out / "results.sqlite"),
                               backend=args.backend, address=args.address)
     if args.workers is not None:
@@ -53,7 +58,7 @@ def config_from(args: argparse.Namespace):
     if args.controllers is not None:
         kw["controllers"] = tuple(csv(args.controllers) or ())
     for opt, key in (("scenarios", "n_scenarios"), ("seed", "seed"), ("name", "name"),
-                     ("time_limit", "time_limit_s"), ("length", "length_m")):
+                     ("time_limit", "time_limit_s"), ("time_per_m", "time_per_m_s"), ("length", "length_m")):
         if getattr(args, opt) is not None:
             kw[key] = getattr(args, opt)
     if args.controller_kwargs:
@@ -74,8 +79,10 @@ def config_from(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
 
     cfg = config_from(args)
+    limit = (f"{cfg.time_limit_s:g} s" if cfg.time_per_m_s is None
+             else f"{cfg.time_per_m_s:g} s per metre of each exit")
     print(f"campaign {cfg.name!r}: {cfg.n_scenarios} scenarios × {len(cfg.controllers)} controllers "
-          f"({', '.join(cfg.controllers)}), time limit {cfg.time_limit_s:g} s, store {cfg.store_path}",
+          f"({', '.join(cfg.controllers)}), time limit {limit}, store {cfg.store_path}",
           file=sys.stderr)
     res = run_campaign(cfg, progress=progress(args, cfg.name))
     print(json.dumps(res.to_dict(), indent=1))

@@ -50,7 +50,7 @@ from snakeop.experiments.limit_search import LimitConfig, run_physical_limit
 from snakeop.experiments.parallel import BACKENDS, ProgressArg, make_backend
 from snakeop.experiments.scenarios import (  # the design's public names are re-exported here
     _MAX_SCENARIOS, _SEED_MAX, DISTURBANCE_KINDS, PRESETS, SENSOR_CONDITIONS, Design, Payload, ScenarioSpace,
-    _chk_int, _chk_num, _from_dict, _replace, _tuple, elbow_length_m, passage_fixtures, sample_design,
+    _chk_int, _chk_num, _from_dict, _replace, _tuple, elbow_length_m, exit_distance_m, passage_fixtures, sample_design,
     scenario_id, scene_params, stratified_subset,
 )
 from snakeop.core.provenance import write_json_atomic
@@ -58,7 +58,7 @@ from snakeop.experiments.trial import _controller_kw, run_trial, trace_filename,
 from snakeop.serpenoid.gait import SerpenoidParams
 from snakeop.serpenoid.gait_file import gait_from_dict
 
-__all__ = ["CampaignConfig", "CampaignResult", "preset", "HELDOUT_FIXTURES", "HELDOUT_SEED", "HELDOUT_SPACE", "check_controllers", "build_trials", "run_campaign", "SENSOR_CONDITIONS", "DISTURBANCE_KINDS", "PRESETS", "Payload", "ScenarioSpace", "Design", "sample_design", "scenario_id", "scene_params", "elbow_length_m", "stratified_subset", "passage_fixtures", "run_trial", "trace_filename", "LimitConfig", "run_physical_limit"]
+__all__ = ["CampaignConfig", "CampaignResult", "preset", "HELDOUT_FIXTURES", "HELDOUT_SEED", "HELDOUT_SPACE", "check_controllers", "build_trials", "run_campaign", "SENSOR_CONDITIONS", "DISTURBANCE_KINDS", "PRESETS", "Payload", "ScenarioSpace", "Design", "sample_design", "scenario_id", "scene_params", "elbow_length_m", "exit_distance_m", "stratified_subset", "passage_fixtures", "run_trial", "trace_filename", "LimitConfig", "run_physical_limit"]
 
 
 # --------------------------------------------------------------------------------------
@@ -80,6 +80,10 @@ class CampaignConfig:
         n_scenarios: scenarios in the design (each runs once per controller).
         seed: design seed (also seeds the per-scenario controller order).
         time_limit_s: trial time limit (s).
+        time_per_m_s: None, or seconds per metre of the scenario's exit distance
+            (`exit_distance_m`): each trial's time limit is then this × its exit distance
+            instead of ``time_limit_s``, so a long passage asks the same mean speed as a
+            short one (the paper preset's 60 s for its 1 m exits is 60 s per metre).
         jam_window_s: jam window (s).
         jam_eps_m: jam progress threshold (m).
         backend: ``"local"`` or ``"ray"``.
@@ -108,6 +112,7 @@ class CampaignConfig:
     n_scenarios: int = 8
     seed: int = 0
     time_limit_s: float = 60.0
+    time_per_m_s: float | None = None
     jam_window_s: float = 10.0
     jam_eps_m: float = 0.02
     backend: str = "local"
@@ -140,6 +145,8 @@ class CampaignConfig:
         _chk_int("n_scenarios", self.n_scenarios, 1, _MAX_SCENARIOS)
         _chk_int("seed", self.seed, 0, _SEED_MAX)
         _chk_num("time_limit_s", self.time_limit_s, 0.0, 3600.0, lo_open=True)
+        if self.time_per_m_s is not None:
+            _chk_num("time_per_m_s", self.time_per_m_s, 0.0, 600.0, lo_open=True)
         _chk_num("jam_window_s", self.jam_window_s, 0.0, 3600.0, lo_open=True)
         _chk_num("jam_eps_m", self.jam_eps_m, 0.0, 10.0, lo_open=True)
         if self.backend not in BACKENDS:
@@ -184,9 +191,18 @@ class CampaignConfig:
         return _replace(self, kw)
 
     def loop_dict(self) -> dict[str, float]:
-        """The `LoopConfig` fields this campaign sets."""
+        """The `LoopConfig` fields this campaign sets (with ``time_per_m_s``, the time limit is
+        per scenario: `loop_for`)."""
         return {"time_limit_s": float(self.time_limit_s), "jam_window_s": float(self.jam_window_s),
                 "jam_eps_m": float(self.jam_eps_m)}
+
+    def loop_for(self, scenario: Mapping[str, Any]) -> dict[str, float]:
+        """The `LoopConfig` fields of one scenario's trials: `loop_dict`, with the time limit
+        ``time_per_m_s`` × the scenario's exit distance when ``time_per_m_s`` is set."""
+        loop = self.loop_dict()
+        if self.time_per_m_s is not None:
+            loop["time_limit_s"] = round(float(self.time_per_m_s) * exit_distance_m(scenario), 3)
+        return loop
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -198,8 +214,11 @@ class CampaignConfig:
 
     def identity(self) -> dict[str, Any]:
         """What a campaign name stands for in a store: the design, the loop settings and the gait."""
+        loop = self.loop_dict()
+        if self.time_per_m_s is not None:  # absent when unset, so earlier stores keep their identity
+            loop["time_per_m_s"] = float(self.time_per_m_s)
         return {"n_scenarios": self.n_scenarios, "seed": self.seed, "space": self.space.to_dict(),
-                "loop": self.loop_dict(), "nominal": None if self.nominal is None else dict(self.nominal)}
+                "loop": loop, "nominal": None if self.nominal is None else dict(self.nominal)}
 
     def controller_kw(self, controller: str) -> dict[str, Any]:
         """`make_controller` keyword arguments of one controller (its JSON kwargs plus the nominal gait)."""
@@ -297,7 +316,6 @@ def build_trials(config: CampaignConfig, design: Design, *, code_version: str = 
     rng = np.random.default_rng([config.seed, 0x5EED])
     trace_idx = next((s["index"] for s in design if s["fixture"] == "elbow"), None) if config.traces else None
     tdir = Path(config.out_dir) / "traces"
-    loop = config.loop_dict()
     tasks = []
     scenarios = list(design) if config.subset is None else stratified_subset(design, config.subset)
     for sc in scenarios:
@@ -305,7 +323,7 @@ def build_trials(config: CampaignConfig, design: Design, *, code_version: str = 
         for pos, ctrl in enumerate(order):
             key = make_trial_key(config.name, ctrl, sc["scenario_id"], sc["seed"])
             tasks.append(trial_task(
-                key, config.name, ctrl, sc, loop=loop, controller_kwargs=config.controller_kwargs.get(ctrl, {}),
+                key, config.name, ctrl, sc, loop=config.loop_for(sc), controller_kwargs=config.controller_kwargs.get(ctrl, {}),
                 nominal=config.nominal, order=pos, code_version=code_version,
                 trace_path=str(tdir / trace_filename(key)) if sc["index"] == trace_idx else None,
                 trace_hz=config.trace_hz, design_seed=config.seed))
@@ -359,15 +377,18 @@ class CampaignResult:
         return d
 
 
-def _check_compatible(store, config: CampaignConfig, keys: set[str]) -> None:
-    """Refuse to resume into rows of the same trial keys made with other loop or controller settings."""
-    done = keys & store.done_keys(config.name)
+def _check_compatible(store, config: CampaignConfig, loops: Mapping[str, Mapping[str, float]]) -> None:
+    """Refuse to resume into rows of the same trial keys made with other loop or controller settings.
+
+    ``loops``: each trial key's loop settings (`CampaignConfig.loop_for` its scenario).
+    """
+    done = set(loops) & store.done_keys(config.name)
     if not done:
         return
-    loop = config.loop_dict()
     for row in store.rows(campaign=config.name):
         if row["trial_key"] not in done:
             continue
+        loop = dict(loops[row["trial_key"]])
         cfg = row.get("config") or {}
         old_loop = cfg.get("loop")
         old_kw = cfg.get("controller_kwargs", {})
@@ -447,7 +468,7 @@ def run_campaign(config: CampaignConfig, *, progress: ProgressArg = None, backen
     with ResultsStore(config.store_path) as store:
         store.pin_campaign(config.name, config.identity())
         keys = [t["task_id"] for t in tasks]
-        _check_compatible(store, config, set(keys))
+        _check_compatible(store, config, {t["task_id"]: t["loop"] for t in tasks})
         write_json_atomic(Path(config.out_dir) / f"{config.name}.campaign.json", {
             "config": config.to_dict(), "n_rejected": design.n_rejected, "rejected": list(design.rejected),
             "scenarios": list(design.scenarios),

@@ -36,7 +36,7 @@ from snakeop.dynamics.passage import PassageParams, load_passage
 from snakeop.dynamics.scene import CLEARANCE_LEVELS, FIXTURES, FRICTION_LEVELS, SceneParams, build_scene
 
 
-__all__ = ["SENSOR_CONDITIONS", "DISTURBANCE_KINDS", "PRESETS", "Payload", "ScenarioSpace", "Design", "sample_design", "scenario_id", "scene_params", "elbow_length_m", "stratified_subset",
+__all__ = ["SENSOR_CONDITIONS", "DISTURBANCE_KINDS", "PRESETS", "Payload", "ScenarioSpace", "Design", "sample_design", "scenario_id", "scene_params", "elbow_length_m", "exit_distance_m", "stratified_subset",
            "PASSAGE_DIR", "PASSAGE_PREFIX", "passage_fixtures", "fixture_passage"]
 
 
@@ -274,6 +274,13 @@ def _replace(obj, kw: Mapping[str, Any]):
 def elbow_length_m(length_m: float, bend_radius_m: float, margin_m: float) -> float:
     """Centreline length of an elbow scene: at least the bend plus ``margin_m`` (m), rounded to mm."""
     return round(max(float(length_m), 0.5 * math.pi * float(bend_radius_m) + float(margin_m)), 3)
+
+
+def exit_distance_m(scenario: Mapping[str, Any]) -> float:
+    """The head's centreline progress from its start to the scenario's exit (m): a paper
+    fixture's ``length_m`` (an elbow's `elbow_length_m`), a shipped passage's own exit."""
+    sp = scene_params(scenario)
+    return float(sp.exit_distance_m if isinstance(sp, PassageParams) else sp.length_m)
 
 
 _ID_EXCLUDE = ("scenario_id", "seed", "index")
