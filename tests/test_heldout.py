@@ -214,6 +214,15 @@ def test_time_per_metre_gives_each_scenario_a_limit_in_proportion_to_its_exit(de
     assert "time_per_m_s" not in preset("heldout").identity()["loop"]
     with pytest.raises(ValueError, match="time_per_m_s"):
         preset("heldout", time_per_m_s=0.0)
+    # the paper fixtures' exits too: 1 m, and an elbow's own length (1.25 m for the widest bends)
+    paper = preset("paper", time_per_m_s=60.0)
+    pd = sample_design(paper.space, paper.n_scenarios, paper.seed)
+    picks = [next(s for s in pd if s["fixture"] == f) for f in ("straight", "rubble", "tray")]
+    picks += [next(s for s in pd if s["fixture"] == "elbow" and scenarios.exit_distance_m(s) == e) for e in (1.0, 1.25)]
+    for sc in picks:
+        rig = Rig(build_scene(scene_params(sc)), seed=int(sc["seed"]))
+        assert scenarios.exit_distance_m(sc) == pytest.approx(rig.exit_distance_m, abs=1e-9)
+        assert paper.loop_for(sc)["time_limit_s"] == pytest.approx(60.0 * rig.exit_distance_m, abs=1e-3)
 
 
 def test_cli_time_per_metre_runs_each_trial_to_its_own_limit(tmp_path, capsys):

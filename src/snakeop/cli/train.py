@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--phase", default="joint", choices=list(PHASE_COORDINATES),
                    help="the phase output: joint (Eq. 3's Δφ, multiplied by the joint index) or lag (the local "
                         "lag between neighbouring joints, whose noise does not grow along the body)")
+    p.add_argument("--clearance-head", action="store_true",
+                   help="give the operator a clearance head (κ̂ from the body field, read by the correction head), "
+                        "trained on the scene clearance of every stored window")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -66,6 +69,6 @@ def run(args: argparse.Namespace) -> int:
                               progress=None if args.quiet else "tqdm",
                               lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation,
                               fit_loss=args.fit_loss, regimes=args.regimes, patience=args.patience,
-                              amplitude=args.amplitude, phase=args.phase)
+                              amplitude=args.amplitude, phase=args.phase, clearance_head=args.clearance_head)
     print(json.dumps(res, indent=2))
     return 0

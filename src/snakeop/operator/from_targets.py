@@ -55,11 +55,17 @@ def calibration_routine(spec: SnakeSpec, *, seed: int = 0, duration_s: float = 4
 
 
 def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration: Calibration, *,
-                      n_s: int = 32, accepted_only: bool = True) -> OperatorDataset:
+                      n_s: int = 32, accepted_only: bool = True, every_window: bool = False) -> OperatorDataset:
     """Concatenate teacher datasets (e.g. DAgger rounds) into an `OperatorDataset`.
 
     Only fresh states are training pairs: windows recorded while their label was
     executing (``executing_label``) are dropped (a dataset without that field is used whole).
+
+    ``every_window``: keep every stored window instead, for the free supervision of an
+    operator's clearance head (`snakeop.operator.model`): the windows that are not training
+    pairs (executing a label, or, with ``accepted_only``, not accepted) stay with sample
+    weight 0 and every channel unlabelled (mask 0, target 0), so that the imitation terms
+    and the validation fits see exactly the pairs of ``every_window=False``.
     """
     keys = ["obs_t", "obs_q", "obs_qd", "obs_current", "obs_accel", "obs_pressure", "obs_module_ok", "target_u",
             "ctx_fixture", "ctx_clearance", "ctx_friction", "ctx_bend_radius_m", "ctx_payload_offset_m",
@@ -67,13 +73,23 @@ def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration:
     parts = []
     for p in paths:
         rd = DatasetReader(str(p))
-        a = rd.arrays(keys + (["executing_label"] if rd.schema.get("executing_label") else []),
-                      accepted_only=accepted_only)
+        extra = [k for k in ("executing_label", "accepted") if rd.schema.get(k)]
+        a = rd.arrays(keys + extra, accepted_only=accepted_only and not every_window)
+        pair = np.ones(len(a["obs_q"]), dtype=bool)
         if "executing_label" in a:
-            fresh = ~np.asarray(a.pop("executing_label"), dtype=bool)
-            a = {k: v[fresh] for k, v in a.items()}
+            pair &= ~np.asarray(a.pop("executing_label"), dtype=bool)
+        acc = a.pop("accepted", None)
+        if every_window and accepted_only and acc is not None:
+            pair &= np.asarray(acc, dtype=bool)
+        if not every_window:
+            a = {k: v[pair] for k, v in a.items()}
+        else:
+            a["target_u"] = np.where(pair[:, None, None], np.nan_to_num(a["target_u"]), 0.0)
         ds = training_set_from_arrays(a, spec, s_grid=np.asarray(rd.constant("s_grid"), dtype=float),
                                       calibration=calibration, n_s=n_s, window=int(a["obs_q"].shape[1]))
+        if every_window:
+            ds.weights = pair.astype(np.float32)
+            ds.channel_mask = np.repeat(pair.astype(np.float32)[:, None], ds.U.shape[1], axis=1)
         ds.context["bend_radius_m"] = np.nan_to_num(ds.context["bend_radius_m"], nan=0.0)
         # held out by passage geometry, not at random: clearance bands x fixture
         ds.context["geometry_group"] = np.array([f"{f}:{int(np.digitize(k, CLEARANCE_BANDS))}" for f, k in

@@ -19,6 +19,14 @@ Data flow for a field window x of shape (B, C, S, T):
    (rad per joint) whose value at the head joint is the travelling offset b_0.
    Q starts with a zero hidden layer, so an untrained operator outputs exactly zero:
    the pure serpenoid.
+5. optionally (``clearance_head=True``) a clearance head: the last operator layer's
+   field h(s) is integrated over the body (its mean and its maximum over s), then a
+   small MLP gives the clearance estimate κ̂ = 1 + softplus(z) > 1; Q reads κ̂ as one more
+   input channel at every s (standardised, ``(κ̂ − KAPPA_CENTRE) / KAPPA_SCALE``, with
+   the gradient stopped, so κ̂ is trained by its own loss alone:
+   `snakeop.operator.train.TrainConfig.clearance_weight`). The head is trained on free
+   supervision (the scene's κ, on every window, labelled or not), so the correction head
+   is handed the clearance it would otherwise have to infer from the imitation labels.
 
 The spectral kernel is built for a non-periodic body: the field on s ∈ [0, 1] is
 evenly extended to a period-2 signal (continuous at head and tail, so no Gibbs jump),
@@ -55,7 +63,14 @@ __all__ = [
     "GaitOperator",
     "activation",
     "dilations_for_window",
+    "KAPPA_CENTRE",
+    "KAPPA_SCALE",
 ]
+
+#: Standardisation of the clearance estimate where the correction head reads it:
+#: (κ̂ − KAPPA_CENTRE) / KAPPA_SCALE is about −1 at κ 1.0 and +1 at κ 1.8.
+KAPPA_CENTRE = 1.4
+KAPPA_SCALE = 0.4
 
 OUTPUT_CHANNELS: tuple[str, ...] = ("delta_amplitude_rad", "delta_phase_rad", "delta_impedance")
 #: The fourth output channel of a steering model (``steer=True``): the curvature offset field
@@ -92,6 +107,10 @@ class OperatorConfig(OutputScaling):
         max_head_offset_rad: bound on b (rad per joint; used when ``steer``).
         regimes: candidate fields R; above 1, a regime head that commits to the candidate
             of the largest logit (`snakeop.operator.regimes`).
+        clearance_head: add the clearance head (module docstring, step 5), whose estimate
+            κ̂ the correction head Q reads.
+        kappa_cap: the clearance head's training target is min(κ, kappa_cap) (> 1): beyond
+            it the gait's body shape does not touch the walls, so κ is not observable.
     """
 
     n_channels: int = N_CHANNELS
@@ -112,9 +131,18 @@ class OperatorConfig(OutputScaling):
     steer: bool = False
     max_head_offset_rad: float = CorrectionBounds().head_offset_rad
     regimes: int = 1
+    clearance_head: bool = False
+    kappa_cap: float = 1.8
 
     def __post_init__(self) -> None:
         check_regimes(self.regimes)
+        if not isinstance(self.clearance_head, bool):
+            raise ValueError(f"clearance_head={self.clearance_head!r} must be true or false")
+        if self.clearance_head and self.regimes > 1:
+            raise ValueError("clearance_head and regimes > 1 are not supported together")
+        if (not isinstance(self.kappa_cap, (int, float)) or isinstance(self.kappa_cap, bool)
+                or not math.isfinite(self.kappa_cap) or not 1.0 < self.kappa_cap <= 5.0):
+            raise ValueError(f"kappa_cap={self.kappa_cap!r} must be a number in (1, 5]")
         check_int("n_channels", self.n_channels, 1, 1024)
         check_int("window", self.window, 1, 10_000)
         check_int("n_s", self.n_s, 4, 4096)
@@ -328,7 +356,11 @@ class GaitOperator(nn.Module):
         self.lift = nn.Linear(c.temporal_width, c.width)
         self.spectral = nn.ModuleList(SpectralConv(c.width, c.n_modes, c.n_s) for _ in range(c.n_layers))
         self.pointwise = nn.ModuleList(nn.Linear(c.width, c.width) for _ in range(c.n_layers))
-        self.proj1 = nn.Linear(c.width, c.projection_width)
+        # with the clearance head, Q reads one more channel: the standardised estimate κ̂
+        self.proj1 = nn.Linear(c.width + (1 if c.clearance_head else 0), c.projection_width)
+        if c.clearance_head:
+            self.kappa1 = nn.Linear(2 * c.width, c.projection_width)
+            self.kappa2 = nn.Linear(c.projection_width, 1)
         R = c.regimes
         self.proj2 = nn.Linear(c.projection_width, c.n_outputs * R + (R if R > 1 else 0))
         # Exact zero output at initialisation (pure serpenoid): Q's hidden layer starts at
@@ -345,11 +377,32 @@ class GaitOperator(nn.Module):
         b, c, s, t = x.shape
         return self.temporal(x.permute(0, 2, 1, 3).reshape(b * s, c, t)).reshape(b, s, -1)
 
-    def _pre_bound(self, feat: torch.Tensor) -> torch.Tensor:
+    def _trunk(self, feat: torch.Tensor) -> torch.Tensor:
+        """P and the operator layers: per-point features (B, S, F) → h (B, S, W)."""
         h = self.lift(feat)
         for k, w in zip(self.spectral, self.pointwise):
             h = self.act(w(h) + k(h))
+        return h
+
+    def _kappa(self, h: torch.Tensor) -> torch.Tensor:
+        """The clearance head: h (B, S, W) → κ̂ (B,) > 1 (body mean and maximum, then the MLP)."""
+        pooled = torch.cat([h.mean(dim=1), h.amax(dim=1)], dim=1)
+        return 1.0 + F.softplus(self.kappa2(self.act(self.kappa1(pooled))))[:, 0]
+
+    def _project(self, h: torch.Tensor, kappa: torch.Tensor | None) -> torch.Tensor:
+        """Q's pre-bound output (B, S, ·); with the clearance head it also reads κ̂ (gradient stopped)."""
+        if kappa is not None:
+            k = ((kappa.detach() - KAPPA_CENTRE) / KAPPA_SCALE)[:, None, None].expand(-1, h.shape[1], 1)
+            h = torch.cat([h, k.to(h.dtype)], dim=2)
         return self.proj2(self.act(self.proj1(h)))
+
+    def _pre_bound_and_kappa(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        h = self._trunk(feat)
+        kappa = self._kappa(h) if self.config.clearance_head else None
+        return self._project(h, kappa), kappa
+
+    def _pre_bound(self, feat: torch.Tensor) -> torch.Tensor:
+        return self._pre_bound_and_kappa(feat)[0]
 
     def _committed(self, z: torch.Tensor) -> torch.Tensor:
         """Pre-bound outputs (B, S, ·) → the committed raw field (B, K, S)."""
@@ -375,11 +428,26 @@ class GaitOperator(nn.Module):
         fields, logits = split_regimes(z, self.config.n_outputs, self.config.regimes)
         return torch.tanh(fields) * self.bounds[None, None, :, None], logits
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Args: x (B, C, S, T) field window, newest tick last. Returns (B, K, S)."""
+    def _check_input(self, x: torch.Tensor) -> None:
         if x.dim() != 4 or x.shape[1] != self.config.n_channels:
             raise ValueError(f"x must be (B, {self.config.n_channels}, S, T), got {tuple(x.shape)}")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Args: x (B, C, S, T) field window, newest tick last. Returns (B, K, S)."""
+        self._check_input(x)
         return self.head(self._features(x))
+
+    def outputs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Corrections (B, K, S) and the clearance estimate κ̂ (B,) of a model with the clearance head."""
+        if not self.config.clearance_head:
+            raise ValueError("this operator has no clearance head (OperatorConfig.clearance_head)")
+        self._check_input(x)
+        z, kappa = self._pre_bound_and_kappa(self._features(x))
+        return torch.tanh(self._committed(z)) * self.bounds[None, :, None], kappa
+
+    def clearance(self, x: torch.Tensor) -> torch.Tensor:
+        """The clearance estimate κ̂ (B,) of a model with the clearance head."""
+        return self.outputs(x)[1]
 
     def init_state(self, batch: int = 1, n_s: int | None = None) -> list[torch.Tensor]:
         """Streaming state (zero history) for `step`."""

@@ -17,6 +17,7 @@ newest column (C, S) and carries state, and equals `infer` on the last T columns
 
 from __future__ import annotations
 
+import math
 import tempfile
 from pathlib import Path
 
@@ -25,7 +26,7 @@ import torch
 
 from snakeop.operator.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from snakeop.operator.kernels import temporal_step
-from snakeop.operator.model import GaitOperator, spectral_basis
+from snakeop.operator.model import KAPPA_CENTRE, KAPPA_SCALE, GaitOperator, spectral_basis
 from snakeop.operator.recurrent import grid_to_joints
 
 __all__ = ["OperatorRuntime", "FastOperator", "BACKENDS"]
@@ -106,6 +107,14 @@ class FastOperator:
             self.first = (fm, g_int, np.ascontiguousarray(a1.astype(f32)),
                           np.ascontiguousarray((wl @ pw_w.astype(f64)).astype(f32)), c1.astype(f32))
         self.q1_w, self.q1_b = lin(model.proj1)
+        self.clearance_head = bool(cfg.clearance_head)
+        #: the clearance head's last estimate κ̂ (None before the first tick, or without the head)
+        self.last_clearance: float | None = None
+        if self.clearance_head:
+            self.k1_w, self.k1_b = lin(model.kappa1)
+            self.k2_w, self.k2_b = lin(model.kappa2)
+            self.q1_kappa = np.ascontiguousarray(self.q1_w[-1])  # Q's weights on the κ̂ channel
+            self.q1_w = np.ascontiguousarray(self.q1_w[:-1])
         self.q2_w, self.q2_b = lin(model.proj2)
         self.bounds = np.asarray(cfg.bounds, f32)
         self.regimes = cfg.regimes
@@ -156,6 +165,7 @@ class FastOperator:
         for r, rest in zip(self.rings, self.rest):
             r[...] = rest
         self.ptr = 0
+        self.last_clearance = None
 
     def step(self, column: np.ndarray) -> np.ndarray:
         """Streaming tick: newest field column (C, S) → correction field (K, S) float32."""
@@ -229,6 +239,12 @@ class FastOperator:
             h = act(z)
         z = h @ self.q1_w
         z += self.q1_b
+        if self.clearance_head:  # GaitOperator._kappa, then Q's κ̂ channel
+            pooled = np.concatenate([h.mean(axis=0), h.max(axis=0)])
+            zk = float((act(pooled @ self.k1_w + self.k1_b) @ self.k2_w + self.k2_b)[0])
+            kappa = 1.0 + (zk if zk > 20.0 else math.log1p(math.exp(zk)))  # torch softplus
+            self.last_clearance = kappa
+            z += np.float32((kappa - KAPPA_CENTRE) / KAPPA_SCALE) * self.q1_kappa
         z = act(z) @ self.q2_w
         z += self.q2_b
         if self.regimes > 1:  # commit to the candidate of the largest regime logit

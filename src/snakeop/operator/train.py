@@ -41,6 +41,7 @@ from snakeop.core.contract import Observation
 from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
 from snakeop.operator.checkpoint import load_checkpoint, save_checkpoint
+from snakeop.operator.clearance import pinball_loss, pinball_np
 from snakeop.operator.fields import (
     INERTIAL_CHANNELS, PRESSURE_CHANNELS, Calibration, FieldBuilder, body_grid, interpolation_matrix,
 )
@@ -331,6 +332,12 @@ class TrainConfig:
         regime_eps: the share of its own fit every candidate is trained on beside the winner's.
         patience: epochs without a validation improvement > ``min_delta`` before stopping.
         grad_clip: gradient-norm clip (0 = off). num_threads: torch CPU threads.
+        clearance_weight: weight of an operator's clearance-head term (``clearance_head``):
+            the pinball loss of κ̂ against min(κ, ``kappa_cap``) of the window's scene,
+            averaged over every window of the batch, labelled or not (sample weights and
+            channel masks weigh the imitation terms only).
+        clearance_quantile: τ of that pinball loss (0.5: the median, what the correction
+            head is best served by; the standalone width estimator's low quantile is a bound).
     """
 
     epochs: int = 60
@@ -356,6 +363,8 @@ class TrainConfig:
     min_delta: float = 0.0
     grad_clip: float = 1.0
     num_threads: int = 1
+    clearance_weight: float = 1.0
+    clearance_quantile: float = 0.5
 
     def __post_init__(self) -> None:
         for name, lo, hi in (("epochs", 1, 100_000), ("batch_size", 1, 1 << 20), ("patience", 1, 100_000),
@@ -374,6 +383,8 @@ class TrainConfig:
         check_range("val_fraction", self.val_fraction, 0.0, 1.0, lo_open=True)
         check_range("min_delta", self.min_delta, 0.0, 1e6)
         check_range("grad_clip", self.grad_clip, 0.0, 1e6)
+        check_range("clearance_weight", self.clearance_weight, 0.0, 1e6)
+        check_range("clearance_quantile", self.clearance_quantile, 0.0, 1.0, lo_open=True, hi_open=True)
         sb = (self.split_by,) if isinstance(self.split_by, str) else tuple(self.split_by)
         if not sb or not all(isinstance(k, str) for k in sb):
             raise ValueError(f"split_by={self.split_by!r} must be a context key or a tuple of keys")
@@ -723,12 +734,27 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
         u_all = u_all @ jm.T
         aux_all = {k: (v @ jm.T if v.dim() == 3 and v.shape[-1] == jm.shape[1] else v) for k, v in aux_all.items()}
     bounds = model.bounds
+    kappa_head = bool(getattr(model.config, "clearance_head", False))
+    kappa_all = None
+    if kappa_head:
+        if "clearance" not in dataset.context:
+            raise ValueError("an operator with the clearance head trains on the windows' scene clearance: "
+                             "the dataset's context has no 'clearance'")
+        cap = float(model.config.kappa_cap)
+        kappa_all = torch.from_numpy(np.minimum(np.asarray(dataset.context["clearance"], np.float64), cap)
+                                     .astype(np.float32))
     val_baselines = reference_predictors(
         u_all.numpy()[tr_idx], u_all.numpy()[va_idx], bounds.detach().numpy(),
         ctx_train={k: v[tr_idx] for k, v in dataset.context.items()},
         ctx_val={k: v[va_idx] for k, v in dataset.context.items()},
         w_val=None if dataset.weights is None else dataset.weights[va_idx],
         mask_train=m_np[tr_idx], mask_val=m_np[va_idx])
+    if kappa_head:  # the best constant under the pinball loss: the training targets' τ-quantile
+        kt, kv = kappa_all.numpy()[tr_idx].astype(np.float64), kappa_all.numpy()[va_idx].astype(np.float64)
+        const = float(np.quantile(kt, tc.clearance_quantile))
+        val_baselines["clearance_constant"] = {
+            "value": const, "pinball": pinball_np(kv - const, tc.clearance_quantile),
+            "mae": float(np.mean(np.abs(kv - const))) if kv.size else float("nan")}
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=tc.epochs, eta_min=tc.lr * tc.lr_min_ratio)
 
@@ -748,10 +774,17 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
                 if regimes > 1:  # one forward pass: the candidates, and the committed field from them
                     u_all, logits = model.regime_outputs(x)
                     u = commit(u_all, logits)
+                elif kappa_head:
+                    u, kh = model.outputs(x)
                 else:
                     u = model(x)
                 _, terms = composite_loss(u, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w, surrogates=surrogates,
                                           mask=m)
+                if kappa_head:  # per window; the window count weighs it below
+                    kt = kappa_all[ii]
+                    sums["_kpin"] = sums.get("_kpin", 0.0) + float(pinball_loss(kh, kt, tc.clearance_quantile)) * len(ii)
+                    sums["_kabs"] = sums.get("_kabs", 0.0) + float((kh - kt).abs().sum())
+                    sums["_kn"] = sums.get("_kn", 0.0) + len(ii)
                 if regimes > 1:  # selected on its own objective; fit and mse stay the committed output's
                     _, rt = regime_loss(u_all, logits, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
                                         surrogates=surrogates, mask=m)
@@ -769,6 +802,11 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
         out = {k: v / max(wtot, 1e-12) for k, v in sums.items() if not k.startswith("_")}
         for nm in RMSE_NAMES[:k_out]:
             out[nm] = math.sqrt(sums["_" + nm] / max(sums["_n" + nm], 1.0))
+        if kappa_head:  # the selection objective is the training one: imitation + weighted clearance
+            n = max(sums.get("_kn", 0.0), 1.0)
+            out["clearance_pinball"] = sums.get("_kpin", 0.0) / n
+            out["clearance_mae"] = sums.get("_kabs", 0.0) / n
+            out["loss"] = out["loss"] + tc.clearance_weight * out["clearance_pinball"]
         return out
 
     log_path = out_dir / f"train_log_{kind}.csv"
@@ -792,6 +830,14 @@ def _fit(model: nn.Module, kind: str, dataset: OperatorDataset, tc: TrainConfig,
                 if regimes > 1:
                     loss, terms = regime_loss(*model.regime_outputs(x), u_t, bounds, ds=ds, tc=tc, aux=aux,
                                               weights=w, surrogates=surrogates, mask=m)
+                elif kappa_head:
+                    ii = perm[start:start + tc.batch_size]
+                    u, kh = model.outputs(x)
+                    loss, terms = composite_loss(u, u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
+                                                 surrogates=surrogates, mask=m)
+                    kpin = pinball_loss(kh, kappa_all[ii], tc.clearance_quantile)
+                    loss = loss + tc.clearance_weight * kpin
+                    terms |= {"clearance_pinball": float(kpin.detach()), "loss": float(loss.detach())}
                 else:
                     loss, terms = composite_loss(model(x), u_t, bounds, ds=ds, tc=tc, aux=aux, weights=w,
                                                  surrogates=surrogates, mask=m)
@@ -895,22 +941,34 @@ def train_operator(
 
 def _initial_state(model: nn.Module, init_from: str | Path, *, spec: SnakeSpec | None) -> dict:
     """The weights to fine-tune ``model`` from: the checkpoint's, whose architecture must equal
-    the model's; a steering model may start from the same architecture without the curvature
-    channel (its ΔA/Δφ/Δk rows of the last layer are copied, the new row keeps its initialisation)."""
+    the model's, except that the model may add the curvature channel (its ΔA/Δφ/Δk rows of the
+    last layer are copied, the new row keeps its initialisation) and, an operator, the
+    clearance head (Q's weights on the new κ̂ input start at zero and the head keeps its
+    initialisation, so the corrections start exactly as the checkpoint's)."""
     cfg = model.config
-    plain = type(cfg).from_dict(cfg.to_dict() | {"steer": False})
     start = load_checkpoint(init_from, spec=spec)
-    if start.config != cfg and not (cfg.steers and start.config == plain):
+    additions = [{}]
+    if cfg.steers:
+        additions.append({"steer": False})
+    if getattr(cfg, "clearance_head", False):
+        additions += [a | {"clearance_head": False} for a in list(additions)]
+    if not any(start.config == type(cfg).from_dict(cfg.to_dict() | a) for a in additions):
         raise ValueError(f"checkpoint {init_from} has another architecture than the config "
-                         f"(a steering model may start from the same one without the curvature channel)")
+                         f"(a model may add the curvature channel or the clearance head to it)")
     state = start.model.state_dict()
     if start.config == cfg:
         return state
     own = model.state_dict()
     for key, value in own.items():
-        if key in state and state[key].shape != value.shape:  # the last layer: one more output row
+        if key not in state:  # the clearance head: its initialisation
+            state[key] = value.clone()
+        elif state[key].shape != value.shape:
             merged = value.clone()
-            merged[: state[key].shape[0]] = state[key]
+            if key == "proj1.weight" and value.shape[1] == state[key].shape[1] + 1:  # Q's new κ̂ input
+                merged[:, :-1] = state[key]
+                merged[:, -1] = 0.0
+            else:  # the last layer: one more output row
+                merged[: state[key].shape[0]] = state[key]
             state[key] = merged
     return state
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -43,7 +43,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         min_scenes_per_group: int = 2, ablation: str = "none",
                         init_checkpoint: str | Path | None = None, lr: float | None = None,
                         operator: bool = True, fit_loss: str = "mse", regimes: int = 1,
-                        patience: int | None = None, amplitude: str = "joint", phase: str = "joint") -> dict:
+                        patience: int | None = None, amplitude: str = "joint", phase: str = "joint",
+                        clearance_head: bool = False, val_groups: Sequence[Any] = ()) -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -79,6 +80,12 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
             3's Δφ) or ``lag`` (the local phase-lag field, the labels converted by
             `lag_labels` after any amplitude conversion, which reads Eq. 3's Δφ; the
             checkpoint records it and the deployed policy reads Δφ back).
+        clearance_head: give the operator the clearance head (`snakeop.operator.model`),
+            trained on the scene clearance of every stored window (`load_training_set`'s
+            ``every_window``: the windows that are not training pairs carry no imitation
+            weight); the recurrent baseline trains on the training pairs alone, as without it.
+        val_groups: the held-out geometry groups (empty: drawn with the seed), e.g. another
+            checkpoint's, for a comparison on the same validation windows.
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -104,11 +111,12 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     cal.save(out / "calibration.json")
     if ablation not in ABLATIONS:
         raise SpecError(f"unknown ablation {ablation!r}: valid ablations are {', '.join(ABLATIONS)}")
-    ds = load_training_set([str(d) for d in data], spec, cal)
+    ds = load_training_set([str(d) for d in data], spec, cal, every_window=clearance_head)
     drop = ablation_channels(ablation)
     if drop:
         ds.X[:, list(drop)] = 0.0
-    data_info = {"datasets": [f"{Path(d).parent.name}/{Path(d).name}" for d in data], "n_labels": int(len(ds.U)),
+    pairs = np.ones(len(ds), dtype=bool) if ds.weights is None else ds.weights > 0
+    data_info = {"datasets": [f"{Path(d).parent.name}/{Path(d).name}" for d in data], "n_labels": int(pairs.sum()),
                  "n_scenes": int(len(np.unique(ds.context["scene_id"]))), "n_windows": _n_windows(data),
                  "ablation": ablation}
     scaling = dict(max_delta_amplitude_rad=b.amp_rad, max_delta_phase_rad=b.phase_rad,
@@ -116,8 +124,11 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     groups = np.unique(ds.context[GEOMETRY_GROUP])
     tc = TrainConfig(epochs=epochs, batch_size=batch_size, lr=d.lr if lr is None else lr, split_by=(GEOMETRY_GROUP,),
                      val_fraction=0.25, patience=PATIENCE if patience is None else patience, lambda_r=lambda_r,
-                     weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group, fit_loss=fit_loss)
+                     weight_decay=weight_decay, min_scenes_per_group=min_scenes_per_group, fit_loss=fit_loss,
+                     val_groups=tuple(val_groups))
     data_info["fit_loss"] = fit_loss
+    if clearance_head:
+        data_info["clearance_head"] = {"n_windows": int(len(ds)), "n_training_pairs": int(pairs.sum())}
     if amplitude != "joint":
         nom = shipped_nominal()
         ds.U, n_clipped = envelope_labels(ds.U, b, amplitude_rad=nom.amplitude_rad, phase_lag_rad=nom.phase_lag_rad)
@@ -128,7 +139,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         data_info |= {"phase": phase, "n_phase_clipped": n_clipped}
     if regimes != 1:
         data_info["regimes"] = int(regimes)
-    summary = {"n_samples": int(len(ds.U)), "n_geometry_groups": int(len(groups)),
+    summary = {"n_samples": int(pairs.sum()), "n_geometry_groups": int(len(groups)),
                "datasets": [Path(d).name for d in data], "data": data_info}
     # the networks see the datasets' whole raw window; beyond the default 20 ticks the
     # temporal encoder's dilations grow so that its receptive field spans the window
@@ -137,9 +148,12 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     dil = dcfg.temporal_dilations if window <= dcfg.window else dilations_for_window(window, dcfg.temporal_kernel)
     summary["window_ticks"] = window
     if init_checkpoint is None:
-        ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, regimes=regimes, **scaling)
-    else:  # fine-tuning keeps the checkpoint's architecture
+        ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, regimes=regimes,
+                              clearance_head=clearance_head, **scaling)
+    else:  # fine-tuning keeps the checkpoint's architecture (adding the clearance head if asked)
         ocfg = load_checkpoint(init_checkpoint, spec=spec, expect_kind="operator").config
+        if clearance_head and not ocfg.clearance_head:
+            ocfg = OperatorConfig.from_dict(ocfg.to_dict() | {"clearance_head": True})
         data_info["init_checkpoint"] = Path(init_checkpoint).name
     if not (operator or recurrent):
         raise SpecError("nothing to train: operator=False needs recurrent=True")
@@ -154,7 +168,14 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                                "val_baselines": res.val_baselines}
         if regimes > 1:
             summary["operator"]["val_regime_agree"] = res.history[res.best_epoch - 1]["val_regime_agree"]
+        if ocfg.clearance_head:
+            best = res.history[res.best_epoch - 1]
+            summary["operator"]["val_clearance_pinball"] = best["val_clearance_pinball"]
+            summary["operator"]["val_clearance_mae"] = best["val_clearance_mae"]
     if recurrent:
+        if not pairs.all():  # the baseline trains on the training pairs, as without the clearance head
+            ds = ds.subset(np.flatnonzero(pairs))
+            ds.weights, ds.channel_mask = None, None
         rr = train_recurrent(ds, RecurrentConfig(window=window, regimes=regimes, **scaling), seed=seed, out_dir=out,
                              train=tc, spec=spec, data_info=data_info, progress=progress)
         shutil.copy(out / "calibration.json", rr.checkpoint_dir / "calibration.json")
