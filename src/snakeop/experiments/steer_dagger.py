@@ -81,7 +81,7 @@ from snakeop.operator.train import OperatorDataset, TrainConfig, train_operator,
 
 __all__ = ["SteerExpertConfig", "DriverNoise", "HeadOffsetNoise", "SceneMix", "scene_kind", "self_read_gain", "CentrelineSteering", "steering_privileged", "gano_steering_privileged", "steering_scenes",
            "collect_episode", "collect_round", "extend_scene_context", "load_round", "load_rounds", "distilled_training_set",
-           "run_steer_dagger",
+           "run_steer_dagger", "refine_steering",
            "steer_card"]
 
 
@@ -672,6 +672,49 @@ def run_steer_dagger(out: str | Path, *, base_operator: str | Path, base_recurre
         (out / "DATA_CARD.md").write_text(md)
         driver_kind, driver_ckpt = "operator", str(t_dir / "operator")
     return report
+
+
+def refine_steering(round_dirs: Sequence[str | Path], out_dir: str | Path, *, base_operator: str | Path,
+                    init_operator: str | Path, epochs: int = 8, seed: int = 20261219,
+                    clearance_head: bool = False, mirror: bool = False) -> dict[str, Any]:
+    """One more training pass over a steering run's rounds: a steering student's ΔA/Δφ/Δk
+    distilled from another base checkpoint (`distilled_training_set`), its curvature
+    channel continued from ``init_operator``, optionally with the clearance head added
+    (trained on every window's scene clearance; `snakeop.operator.model`).
+
+    ``init_operator`` is a steering checkpoint of the run (its fields were recorded with
+    its calibration, which the new student keeps); the new student starts from it exactly
+    (a clearance head added starts with Q's weight on κ̂ at zero). ``epochs`` is the extra
+    training budget, reported in the checkpoint's metadata with the rounds and the base.
+
+    Returns:
+        {"checkpoint", "best_epoch", "best_val", "data", "val_baselines"}; the same is written
+        to ``out_dir/refine_summary.json``.
+    """
+    check_positive("epochs", epochs)
+    out = Path(out_dir)
+    spec = SnakeSpec()
+    init = load_checkpoint(init_operator, spec=spec, expect_kind="operator")
+    if not init.config.steers:
+        raise SpecError(f"{init_operator} has no curvature channel: give a steering checkpoint to continue from")
+    cfg = init.config
+    if clearance_head and not cfg.clearance_head:
+        cfg = OperatorConfig.from_dict(cfg.to_dict() | {"clearance_head": True})
+    ds, info = distilled_training_set(round_dirs, base_operator, mirror=mirror)
+    info |= {"init_operator": Path(init_operator).name, "refine_epochs": int(epochs),
+             "clearance_head": bool(cfg.clearance_head)}
+    res = train_operator(ds, cfg, seed=seed, out_dir=out, train=TrainConfig(epochs=int(epochs)), spec=spec,
+                         data_info=info, init_from=init_operator)
+    _copy_calibration(init_operator, res.checkpoint_dir)
+    best = res.history[res.best_epoch - 1]
+    summary = {"checkpoint": str(res.checkpoint_dir), "best_epoch": res.best_epoch, "best_val": res.best_val,
+               "val_fit": best["val_fit"], "data": info, "val_baselines": res.val_baselines,
+               "code_version": code_version()}
+    if cfg.clearance_head:
+        summary |= {"val_clearance_mae": best["val_clearance_mae"],
+                    "val_clearance_pinball": best["val_clearance_pinball"]}
+    write_json_atomic(out / "refine_summary.json", summary)
+    return summary
 
 
 def _mix_json(m: SceneMix) -> dict:
