@@ -117,7 +117,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         ds.X[:, list(drop)] = 0.0
     pairs = np.ones(len(ds), dtype=bool) if ds.weights is None else ds.weights > 0
     data_info = {"datasets": [f"{Path(d).parent.name}/{Path(d).name}" for d in data], "n_labels": int(pairs.sum()),
-                 "n_scenes": int(len(np.unique(ds.context["scene_id"]))), "n_windows": _n_windows(data),
+                 "n_scenes": int(len(np.unique(ds.context["scene_id"][pairs]))), "n_windows": _n_windows(data),
                  "ablation": ablation}
     scaling = dict(max_delta_amplitude_rad=b.amp_rad, max_delta_phase_rad=b.phase_rad,
                    max_delta_impedance=b.impedance)
@@ -128,7 +128,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                      val_groups=tuple(val_groups))
     data_info["fit_loss"] = fit_loss
     if clearance_head:
-        data_info["clearance_head"] = {"n_windows": int(len(ds)), "n_training_pairs": int(pairs.sum())}
+        data_info["clearance_head"] = {"n_windows": int(len(ds)), "n_training_pairs": int(pairs.sum()),
+                                       "n_scenes": int(len(np.unique(ds.context["scene_id"])))}
     if amplitude != "joint":
         nom = shipped_nominal()
         ds.U, n_clipped = envelope_labels(ds.U, b, amplitude_rad=nom.amplitude_rad, phase_lag_rad=nom.phase_lag_rad)
