@@ -189,3 +189,29 @@ def test_every_window_keeps_exactly_the_training_pairs_and_weighs_the_rest_zero(
         np.testing.assert_array_equal(every.context[k][keep], v, err_msg=k)
     assert np.all(every.channel_mask[keep] == 1) and np.all(every.channel_mask[~keep] == 0)
     assert np.all(every.U[~keep] == 0)
+
+
+def test_the_shipped_clearance_head_checkpoint_and_its_rows():
+    import json
+
+    from snakeop.control.registry import make_controller
+    from snakeop.operator.policies import asset_checkpoint
+
+    path = asset_checkpoint("gano_w48_ocp_kappa")
+    ck, plain = load_checkpoint(path), load_checkpoint(asset_checkpoint("gano_w48_ocp"))
+    # gano_w48_ocp's architecture, data, split and seed, plus the head
+    assert ck.config.clearance_head and ck.config.to_dict() | {"clearance_head": False} == plain.config.to_dict()
+    data = ck.meta["extra"]["data"]
+    assert data["clearance_head"] == {"n_windows": 2680, "n_training_pairs": 833, "n_scenes": 200}
+    assert data["n_labels"] == plain.meta["extra"]["data"]["n_labels"] == 833
+    assert ck.meta["extra"]["val_groups"] == plain.meta["extra"]["val_groups"]
+    val = json.loads((path.parent / "validation.json").read_text())["gano_w48_ocp_kappa"]
+    assert val["data"] == data and val["val_baselines"] == ck.meta["extra"]["val_baselines"]
+    # the estimate beats the best constant clearance on the held-out geometry groups
+    assert val["val_clearance_mae"] < 0.8 * val["val_baselines"]["clearance_constant"]["mae"]
+    assert (path / "calibration.json").read_bytes() == (asset_checkpoint("gano_w48_ocp") / "calibration.json").read_bytes()
+    from snakeop.operator.width import WithClearanceEstimate
+
+    assert isinstance(make_controller("gano_ocp_kappa_width").policy, WithClearanceEstimate)
+    pol = make_controller("gano_ocp_kappa").policy
+    assert not isinstance(pol, WithClearanceEstimate) and pol.runtime.config.clearance_head

@@ -227,7 +227,7 @@ def test_targets_cli_labels_with_the_two_stage_teacher(tmp_path, capsys):
     assert len(a["target_u"]) >= 1 and np.all(a["solver_time_s"] > 0)
 
 
-@pytest.mark.parametrize("name", ["gano_w48_ocp", "recurrent_ocp"])
+@pytest.mark.parametrize("name", ["gano_w48_ocp", "recurrent_ocp", "gano_w48_ocp_kappa"])
 def test_shipped_two_stage_students_record_their_data_and_beat_the_trivial_predictors(name):
     import json
 

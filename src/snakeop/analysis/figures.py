@@ -80,6 +80,8 @@ CONTROLLER_LABELS = {
     "recurrent_scale_dagger": "Recurrent policy, labels at scale and a DAgger round",
     "gano_ocp": "Proposed, trained on OCP-proposed, MuJoCo-chosen labels",
     "recurrent_ocp": "Recurrent policy, trained on OCP-proposed, MuJoCo-chosen labels",
+    "gano_ocp_kappa": "Proposed, OCP-proposed labels, with the clearance head",
+    "gano_ocp_kappa_width": "Proposed, OCP-proposed labels, clearance head, width bounded",
     "gano_ocp_steer": "Proposed, OCP-proposed labels, with the curvature channel",
     "recurrent_ocp_steer": "Recurrent policy, OCP-proposed labels, with the curvature channel",
     "gano_ocp_turns": "Proposed, OCP-proposed labels, curvature channel with right turns and S-bends",

@@ -83,6 +83,11 @@ _ROWS = (
                     "the operator (w48) on 200 scenes of two-stage labels: the CasADi OCP proposes, MuJoCo chooses"),
     ControllerEntry("recurrent_ocp", "snakeop.operator.policies:recurrent_ocp", False,
                     "the recurrent baseline on gano_ocp's data, same split, seed and budget"),
+    ControllerEntry("gano_ocp_kappa", "snakeop.operator.policies:gano_ocp_kappa", False,
+                    "gano_ocp's data and budget with the clearance head: κ̂ from the body field, read by the "
+                    "correction head, trained on every window's scene clearance"),
+    ControllerEntry("gano_ocp_kappa_width", "snakeop.operator.width:gano_ocp_kappa_width", False,
+                    "gano_ocp_kappa with its wave's width bounded by the learned clearance estimator"),
     ControllerEntry("gano_ocp_steer", "snakeop.operator.policies:gano_ocp_steer", False,
                     "gano_ocp's corrections with the learned curvature channel b(s): steering DAgger from gano_ocp "
                     "with driver noise on the expert's round (DART)"),

@@ -251,6 +251,9 @@ gano_envelope = _gano_factory("gano_envelope", "gano_w48_envelope")
 gano_scale_dagger = _gano_factory("gano_scale_dagger", "gano_w48_scale_dagger")
 # 200 scenes of the two-stage teacher's labels (the CasADi OCP proposes, the MuJoCo grid chooses)
 gano_ocp = _gano_factory("gano_ocp", "gano_w48_ocp")
+# gano_ocp's data, split, seed and budget with the clearance head (κ̂ read by the correction
+# head, trained on the scene clearance of all 2 680 stored windows)
+gano_ocp_kappa = _gano_factory("gano_ocp_kappa", "gano_w48_ocp_kappa")
 # gano_ocp's corrections (distilled) with the curvature channel b(s): steering DAgger from
 # gano_ocp with driver noise on the expert's round (DART), the scenes of gano_steer_dart
 gano_ocp_steer = _gano_factory("gano_ocp_steer", "gano_w48_ocp_steer")
