@@ -86,6 +86,7 @@ CONTROLLER_LABELS = {
     "recurrent_ocp_steer": "Recurrent policy, OCP-proposed labels, with the curvature channel",
     "gano_ocp_turns": "Proposed, OCP-proposed labels, curvature channel with right turns and S-bends",
     "recurrent_ocp_turns": "Recurrent policy, OCP-proposed labels, curvature channel with right turns and S-bends",
+    "gano_ocp_turns_kappa_width": "Proposed, curvature channel with right turns and S-bends, clearance head, width bounded",
     "gano_ocp_steer_width": "Proposed, OCP-proposed labels, curvature channel, width bounded",
     "recurrent_ocp_steer_width": "Recurrent policy, OCP-proposed labels, curvature channel, width bounded",
     "gano_width": "Proposed, width bounded by the clearance estimate",

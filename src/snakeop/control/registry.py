@@ -97,6 +97,9 @@ _ROWS = (
                     "gano_ocp_steer's steering DAgger continued by a round of right turns and S-bends (round 3)"),
     ControllerEntry("recurrent_ocp_turns", "snakeop.operator.policies:recurrent_ocp_turns", False,
                     "the recurrent baseline of the same run, rounds and budget (round 3)"),
+    ControllerEntry("gano_ocp_turns_kappa_width", "snakeop.operator.width:gano_ocp_turns_kappa_width", False,
+                    "gano_ocp_turns continued on the same rounds with gano_ocp_kappa's corrections and the clearance "
+                    "head, its wave's width bounded by the learned clearance estimator"),
     ControllerEntry("gano_ocp_steer_width", "snakeop.operator.width:gano_ocp_steer_width", False,
                     "gano_ocp_steer with its wave's width bounded by the learned clearance estimator"),
     ControllerEntry("recurrent_ocp_steer_width", "snakeop.operator.width:recurrent_ocp_steer_width", False,

@@ -34,7 +34,7 @@ from snakeop.serpenoid import envelope_width
 
 __all__ = ["CLEARANCE_CHECKPOINT", "load_clearance_estimator", "WithClearanceEstimate", "WithTrueWidth",
            "gano_width", "recurrent_width", "gano_steer_width", "recurrent_steer_width", "gano_ocp_kappa_width",
-           "gano_width_oracle",
+           "gano_ocp_turns_kappa_width", "gano_width_oracle",
            "recurrent_width_oracle"]
 
 #: the shipped clearance estimator (`snakeop clearance` regenerates it)
@@ -205,6 +205,7 @@ gano_steer_width = _width_factory("gano_steer_width", "gano_w48_steer_dart", "op
 recurrent_steer_width = _width_factory("recurrent_steer_width", "recurrent_steer_dart", "recurrent")
 gano_ocp_steer_width = _width_factory("gano_ocp_steer_width", "gano_w48_ocp_steer", "operator")
 gano_ocp_kappa_width = _width_factory("gano_ocp_kappa_width", "gano_w48_ocp_kappa", "operator")
+gano_ocp_turns_kappa_width = _width_factory("gano_ocp_turns_kappa_width", "gano_w48_ocp_turns_kappa", "operator")
 recurrent_ocp_steer_width = _width_factory("recurrent_ocp_steer_width", "recurrent_ocp_steer", "recurrent")
 gano_width_oracle = _width_factory("gano_width_oracle", "gano_w48_scale", "operator", oracle=True)
 recurrent_width_oracle = _width_factory("recurrent_width_oracle", "recurrent_scale", "recurrent", oracle=True)
