@@ -29,6 +29,7 @@ from snakeop.analysis.ceiling import load_ceiling
 from snakeop.analysis.report import both_succeeded, passable_flags, supervisor_share_strata
 from snakeop.analysis.stats import group_rows, paired_bootstrap
 from snakeop.analysis.store import ResultsStore, StoreError
+from snakeop.core.provenance import code_version
 
 FIELDS = ("scenario_id", "fixture", "clearance", "friction", "bend_radius_m", "seed", "success", "completion_time_s",
           "progress_frac", "speed_m_s", "supervisor_fraction", "phase_corr_mean_abs", "amp_corr_mean_abs",
@@ -93,7 +94,8 @@ def main() -> int:
             return 2
         rows = [r for r in rows if r["controller"] != other] + [{**r, "controller": other} for r in extra]
         against.append(other)
-    res = {"note": a.note, "campaign": a.campaign, **summarise(rows, a.controller, against, passable)}
+    res = {"note": a.note, "campaign": a.campaign, **summarise(rows, a.controller, against, passable),
+           "command": "python scripts/paired_rows.py " + " ".join(sys.argv[1:]), "code_version": code_version()}
     clean = json.loads(json.dumps(res, default=float), parse_constant=lambda c: None)  # NaN → null
     out.write_text(json.dumps(clean, indent=1) + "\n")
     print(json.dumps({k: clean[k] for k in ("success_by_clearance", "paired_success_vs")}, indent=1))

@@ -438,11 +438,13 @@ def straight_observations():
 
 
 # (checkpoint, base, kind, rounds trained on, labels = windows, scenes): docs/analysis/ocp_steer_card.md
-# (rounds 0-1: 250 scenes, 16 047 windows) and ocp_turns_card.md (rounds 0-3: 490 scenes, 33 307 windows)
+# (rounds 0-1: 250 scenes, 16 047 windows) and ocp_turns_card.md (rounds 0-3: 490 scenes, 33 307 windows; the
+# clearance-head student trained on the same rounds once more, its ΔA/Δφ/Δk from gano_w48_ocp_kappa)
 TWO_STAGE_STEERING = [("gano_w48_ocp_steer", "gano_w48_ocp", "operator", 2, 16047, 250),
                       ("recurrent_ocp_steer", "recurrent_ocp", "recurrent", 2, 16047, 250),
                       ("gano_w48_ocp_turns", "gano_w48_ocp", "operator", 4, 33307, 490),
-                      ("recurrent_ocp_turns", "recurrent_ocp", "recurrent", 4, 33307, 490)]
+                      ("recurrent_ocp_turns", "recurrent_ocp", "recurrent", 4, 33307, 490),
+                      ("gano_w48_ocp_turns_kappa", "gano_w48_ocp_kappa", "operator", 4, 33307, 490)]
 
 
 @pytest.mark.parametrize("name,base,kind,n_rounds,n_labels,n_scenes", TWO_STAGE_STEERING)
