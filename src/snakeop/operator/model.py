@@ -23,10 +23,11 @@ Data flow for a field window x of shape (B, C, S, T):
    field h(s) is integrated over the body (its mean and its maximum over s), then a
    small MLP gives the clearance estimate κ̂ = 1 + softplus(z) > 1; Q reads κ̂ as one more
    input channel at every s (standardised, ``(κ̂ − KAPPA_CENTRE) / KAPPA_SCALE``, with
-   the gradient stopped, so κ̂ is trained by its own loss alone:
-   `snakeop.operator.train.TrainConfig.clearance_weight`). The head is trained on free
-   supervision (the scene's κ, on every window, labelled or not), so the correction head
-   is handed the clearance it would otherwise have to infer from the imitation labels.
+   the gradient stopped, so the head's weights learn from its own loss alone while the
+   shared layers below it learn from both; `snakeop.operator.train.TrainConfig.clearance_weight`).
+   The head is trained on free supervision (the scene's κ, on every window, labelled or
+   not), so the correction head is handed the clearance it would otherwise have to infer
+   from the imitation labels.
 
 The spectral kernel is built for a non-periodic body: the field on s ∈ [0, 1] is
 evenly extended to a period-2 signal (continuous at head and tail, so no Gibbs jump),
