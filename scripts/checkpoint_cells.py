@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     scenarios = [s for s in design if s["fixture"] in fixtures and round(s["clearance"], 4) in kappas]
     if not scenarios:
         raise SystemExit(f"error: no paper-preset scenario at κ {kappas} in {fixtures}")
-    tasks = [trial_task(f"{name}/{sc['scenario_id']}", "checkpoint_cells", factory, sc, loop=cfg.loop_dict(),
+    tasks = [trial_task(f"{name}/{sc['scenario_id']}", "checkpoint_cells", factory, sc, loop=cfg.loop_for(sc),
                         controller_kwargs={"checkpoint": ckpt}, code_version=code_version(), design_seed=cfg.seed)
              for name, factory, ckpt in cands for sc in scenarios]
     rows = []

@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             kw = {} if e == "none" else {"clearance": e, "floor": args.floor}
             for sc in scenes:
                 tasks.append(trial_task(f"{c}|{e}|{sc['scenario_id']}", "clearance_select", name, sc,
-                                        loop=cfg.loop_dict(), controller_kwargs=kw, code_version=code_version(),
+                                        loop=cfg.loop_for(sc), controller_kwargs=kw, code_version=code_version(),
                                         design_seed=TRAINING_DESIGN_SEEDS["verify"]))
     rows = []
     try:

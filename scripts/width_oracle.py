@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     for m in margins:
         for c in controllers:
             for sc in scenarios:
-                tasks.append(trial_task(f"{c}/{m}/{sc['scenario_id']}", "width_oracle", c, sc, loop=cfg.loop_dict(),
+                tasks.append(trial_task(f"{c}/{m}/{sc['scenario_id']}", "width_oracle", c, sc, loop=cfg.loop_for(sc),
                                         controller_kwargs={"margin_m": m, "bound": args.bound},
                                         code_version=code_version(), design_seed=cfg.seed))
     rows = []

@@ -68,10 +68,11 @@ def test_correction_gradients_stop_at_the_estimate():
     assert float(m.kappa1.weight.grad.abs().sum()) > 0 and m.proj2.weight.grad is None
 
 
-def test_streaming_fast_and_torch_runtimes_equal_the_window_forward():
-    m = _randomised(HEAD, seed=3)
-    cols = torch.randn(12, HEAD.n_channels, 16)
-    window = cols[-HEAD.window:].permute(1, 2, 0)[None]  # (1, C, S, T)
+@pytest.mark.parametrize("act", ["silu", "gelu"])  # the compiled head (SiLU) and the numpy one
+def test_streaming_fast_and_torch_runtimes_equal_the_window_forward(act):
+    m = _randomised(OperatorConfig(**SMALL, clearance_head=True, activation=act), seed=3)
+    cols = torch.randn(12, m.config.n_channels, 16)
+    window = cols[-m.config.window:].permute(1, 2, 0)[None]  # (1, C, S, T)
     ref_u, ref_k = m.outputs(window)
     state = m.init_state(1)
     fast = FastOperator(m)

@@ -34,13 +34,19 @@ def test_checks_the_output_folder_before_running(tmp_path):
     assert r.returncode == 2 and "does not exist" in r.stderr
 
 
-def test_profiles_the_traversal_the_campaign_runs(tmp_path):
+def _profile_fixed(tmp_path, *limit):
+    """The fixed gait on the held-out S-bend SCENARIO with the given limit flags: (file, its one row)."""
     out = tmp_path / "p.json"
     r = run_script("closed_loop_profile.py", "--preset", "heldout", "--controllers", "fixed", "--scenarios", SCENARIO,
-                   "--time-limit", "3", "--out", str(out))
+                   *limit, "--out", str(out))
     assert r.returncode == 0, r.stderr
     d = json.loads(out.read_text())
     (row,) = d["rows"]
+    return d, row
+
+
+def test_profiles_the_traversal_the_campaign_runs(tmp_path):
+    d, row = _profile_fixed(tmp_path, "--time-limit", "3")
     # the fixed gait corrects nothing and never turns: Δφ, Δk and b_0 are exactly 0 everywhere
     assert row["phase_corr"] == 0.0 and row["stiff_corr"] == 0.0 and row["b0_abs_max"] == 0.0
     assert set(row["b0_by_head_s"].values()) == {0.0} and len(row["phase_corr_first_per_joint"]) == 15
@@ -55,12 +61,7 @@ def test_profiles_the_traversal_the_campaign_runs(tmp_path):
 
 
 def test_time_per_metre_sets_the_scenario_limit(tmp_path):
-    out = tmp_path / "p.json"
-    r = run_script("closed_loop_profile.py", "--preset", "heldout", "--controllers", "fixed", "--scenarios", SCENARIO,
-                   "--time-per-m", "1.5", "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    d = json.loads(out.read_text())
-    (row,) = d["rows"]
+    d, row = _profile_fixed(tmp_path, "--time-per-m", "1.5")
     # the S-bend's exit is 1.966 m of centreline: 1.5 s per metre is a 2.949 s limit
     assert d["time_per_m_s"] == 1.5 and row["time_limit_s"] == pytest.approx(2.949, abs=1e-3)
     assert row["outcome"] == "timeout" and row["t_end_s"] == pytest.approx(2.949, abs=0.02)

@@ -345,3 +345,27 @@ def test_the_supervisors_signals_match_peak_strip_load_and_the_joint_rule():
     for n in (3, 8, 16, 29, 128):  # numpy's pairwise float sum, bit for bit
         x = rng.exponential(1.0, n)
         assert _pairwise_sum(x) == np.add.reduce(x)
+
+
+def test_clearance_head_kernel_matches_a_float64_reference():
+    from snakeop.operator.kernels import clearance_head
+
+    rng = np.random.default_rng(7)
+    s, w, p, q = 32, 48, 32, 32
+    h = rng.normal(0, 1.0, (s, w)).astype(np.float32)
+    w1, b1 = rng.normal(0, 0.3, (2 * w, p)).astype(np.float32), rng.normal(0, 0.3, p).astype(np.float32)
+    w2, b2 = rng.normal(0, 0.3, p).astype(np.float32), 0.2
+    q1k = rng.normal(0, 1.0, q).astype(np.float32)
+    z = rng.normal(0, 1.0, (s, q)).astype(np.float32)
+    z0 = z.copy()
+    kappa = clearance_head(h, w1, b1, w2, b2, q1k, 1.4, 0.4, np.zeros(p), z)
+    # the same arithmetic written out in float64
+    pooled = np.concatenate([h.mean(axis=0), h.max(axis=0)]).astype(np.float64)
+    a = pooled @ w1.astype(np.float64) + b1
+    zk = float((a / (1.0 + np.exp(-a))) @ w2.astype(np.float64) + b2)
+    want = 1.0 + np.log1p(np.exp(zk))
+    assert kappa == pytest.approx(want, rel=1e-6)
+    np.testing.assert_allclose(z, z0 + ((want - 1.4) / 0.4) * q1k[None, :], rtol=1e-5, atol=1e-5)
+    # past softplus's threshold the estimate is 1 + z itself, as torch's softplus
+    big = clearance_head(h, w1, b1, w2, 50.0, q1k, 1.4, 0.4, np.zeros(p), z0.copy())
+    assert big == pytest.approx(1.0 + zk - 0.2 + 50.0, rel=1e-6)

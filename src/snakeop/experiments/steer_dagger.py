@@ -697,9 +697,7 @@ def refine_steering(round_dirs: Sequence[str | Path], out_dir: str | Path, *, ba
     init = load_checkpoint(init_operator, spec=spec, expect_kind="operator")
     if not init.config.steers:
         raise SpecError(f"{init_operator} has no curvature channel: give a steering checkpoint to continue from")
-    cfg = init.config
-    if clearance_head and not cfg.clearance_head:
-        cfg = OperatorConfig.from_dict(cfg.to_dict() | {"clearance_head": True})
+    cfg = dataclasses.replace(init.config, clearance_head=True) if clearance_head else init.config
     ds, info = distilled_training_set(round_dirs, base_operator, mirror=mirror)
     info |= {"init_operator": Path(init_operator).name, "refine_epochs": int(epochs),
              "clearance_head": bool(cfg.clearance_head)}

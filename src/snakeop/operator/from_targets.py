@@ -73,18 +73,19 @@ def load_training_set(paths: Sequence[str | Path], spec: SnakeSpec, calibration:
     parts = []
     for p in paths:
         rd = DatasetReader(str(p))
-        extra = [k for k in ("executing_label", "accepted") if rd.schema.get(k)]
+        # every window read whole when it is kept; its acceptance is then a flag, not a filter
+        flag_accepted = every_window and accepted_only
+        extra = [k for k in ("executing_label",) + (("accepted",) if flag_accepted else ()) if rd.schema.get(k)]
         a = rd.arrays(keys + extra, accepted_only=accepted_only and not every_window)
         pair = np.ones(len(a["obs_q"]), dtype=bool)
         if "executing_label" in a:
             pair &= ~np.asarray(a.pop("executing_label"), dtype=bool)
-        acc = a.pop("accepted", None)
-        if every_window and accepted_only and acc is not None:
-            pair &= np.asarray(acc, dtype=bool)
-        if not every_window:
-            a = {k: v[pair] for k, v in a.items()}
-        else:
+        if "accepted" in a:
+            pair &= np.asarray(a.pop("accepted"), dtype=bool)
+        if every_window:
             a["target_u"] = np.where(pair[:, None, None], np.nan_to_num(a["target_u"]), 0.0)
+        else:
+            a = {k: v[pair] for k, v in a.items()}
         ds = training_set_from_arrays(a, spec, s_grid=np.asarray(rd.constant("s_grid"), dtype=float),
                                       calibration=calibration, n_s=n_s, window=int(a["obs_q"].shape[1]))
         if every_window:

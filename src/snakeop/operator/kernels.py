@@ -2,7 +2,10 @@
 
 - `field_column`: `FieldBuilder.update`'s column;
 - `temporal_step`: `FastOperator.step`'s streaming temporal encoder (every dilated
-  causal convolution layer, one tap of work each, on its ring buffer).
+  causal convolution layer, one tap of work each, on its ring buffer);
+- `clearance_head`: `FastOperator`'s clearance head (body mean and maximum, the MLP,
+  softplus) and its κ̂ term in the correction head's first layer, one call instead of
+  about ten numpy calls on arrays of 32-96 entries.
 
 The field column is ~50 numpy calls on arrays of 16-32 entries, i.e. numpy's per-call
 overhead; here it is one compiled function with the same steps in the same order
@@ -22,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["field_column", "temporal_step"]
+__all__ = ["field_column", "temporal_step", "clearance_head"]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -183,3 +186,37 @@ def temporal_step(column, rings, ring_off, ring_len, c_in, weights, w_off, bias,
     for s in range(n_s):
         for j in range(c_out):
             feat[s, j] = h[s, j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def clearance_head(h, w1, b1, w2, b2, q1_kappa, centre, scale, hidden, z):
+    """The clearance estimate κ̂ of `snakeop.operator.model.GaitOperator._kappa` (SiLU) from the
+    last operator layer h (S, W), and Q's κ̂ input added in place: z (S, P) += t · q1_kappa with
+    t = (κ̂ − centre) / scale. ``w1`` (2W, P) acts on [mean_s h, max_s h], ``w2`` (P,);
+    ``hidden`` (P,) is scratch. Sums in float64; returns κ̂ = 1 + softplus(·) (torch's
+    threshold 20)."""
+    s_n, w = h.shape
+    p = w1.shape[1]
+    for j in range(p):
+        hidden[j] = b1[j]
+    for c in range(w):
+        m = 0.0
+        mx = h[0, c]
+        for s in range(s_n):
+            v = h[s, c]
+            m += v
+            if v > mx:
+                mx = v
+        m /= s_n
+        for j in range(p):
+            hidden[j] += m * w1[c, j] + mx * w1[w + c, j]
+    zk = b2
+    for j in range(p):
+        x = hidden[j]
+        zk += x / (1.0 + math.exp(-x)) * w2[j]
+    kappa = 1.0 + (zk if zk > 20.0 else math.log1p(math.exp(zk)))
+    t = (kappa - centre) / scale
+    for s in range(s_n):
+        for j in range(q1_kappa.shape[0]):
+            z[s, j] += t * q1_kappa[j]
+    return kappa

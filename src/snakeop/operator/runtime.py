@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from snakeop.operator.checkpoint import Checkpoint, CheckpointError, load_checkpoint
-from snakeop.operator.kernels import temporal_step
+from snakeop.operator.kernels import clearance_head, temporal_step
 from snakeop.operator.model import KAPPA_CENTRE, KAPPA_SCALE, GaitOperator, spectral_basis
 from snakeop.operator.recurrent import grid_to_joints
 
@@ -115,6 +115,9 @@ class FastOperator:
             self.k2_w, self.k2_b = lin(model.kappa2)
             self.q1_kappa = np.ascontiguousarray(self.q1_w[-1])  # Q's weights on the κ̂ channel
             self.q1_w = np.ascontiguousarray(self.q1_w[:-1])
+            self.k2_vec, self.k2_scalar = np.ascontiguousarray(self.k2_w[:, 0]), float(self.k2_b[0])
+            self._k_hidden = np.zeros(self.k1_b.shape, np.float64)
+            self._k_compiled = cfg.activation == "silu"  # the compiled head is SiLU's
         self.q2_w, self.q2_b = lin(model.proj2)
         self.bounds = np.asarray(cfg.bounds, f32)
         self.regimes = cfg.regimes
@@ -240,11 +243,15 @@ class FastOperator:
         z = h @ self.q1_w
         z += self.q1_b
         if self.clearance_head:  # GaitOperator._kappa, then Q's κ̂ channel
-            pooled = np.concatenate([h.mean(axis=0), h.max(axis=0)])
-            zk = float((act(pooled @ self.k1_w + self.k1_b) @ self.k2_w + self.k2_b)[0])
-            kappa = 1.0 + (zk if zk > 20.0 else math.log1p(math.exp(zk)))  # torch softplus
-            self.last_clearance = kappa
-            z += np.float32((kappa - KAPPA_CENTRE) / KAPPA_SCALE) * self.q1_kappa
+            if self._k_compiled:
+                self.last_clearance = clearance_head(h, self.k1_w, self.k1_b, self.k2_vec, self.k2_scalar,
+                                                     self.q1_kappa, KAPPA_CENTRE, KAPPA_SCALE, self._k_hidden, z)
+            else:
+                pooled = np.concatenate([h.mean(axis=0), h.max(axis=0)])
+                zk = float(act(pooled @ self.k1_w + self.k1_b) @ self.k2_vec) + self.k2_scalar
+                kappa = 1.0 + (zk if zk > 20.0 else math.log1p(math.exp(zk)))  # torch softplus
+                self.last_clearance = kappa
+                z += np.float32((kappa - KAPPA_CENTRE) / KAPPA_SCALE) * self.q1_kappa
         z = act(z) @ self.q2_w
         z += self.q2_b
         if self.regimes > 1:  # commit to the candidate of the largest regime logit

@@ -10,6 +10,7 @@ The output scaling of both networks is the one `CorrectionBounds`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -153,8 +154,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                               clearance_head=clearance_head, **scaling)
     else:  # fine-tuning keeps the checkpoint's architecture (adding the clearance head if asked)
         ocfg = load_checkpoint(init_checkpoint, spec=spec, expect_kind="operator").config
-        if clearance_head and not ocfg.clearance_head:
-            ocfg = OperatorConfig.from_dict(ocfg.to_dict() | {"clearance_head": True})
+        if clearance_head:
+            ocfg = dataclasses.replace(ocfg, clearance_head=True)
         data_info["init_checkpoint"] = Path(init_checkpoint).name
     if not (operator or recurrent):
         raise SpecError("nothing to train: operator=False needs recurrent=True")
