@@ -3,6 +3,7 @@ S-bends and a κ range, and the self-read diagnostic (does a student copy its ow
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -191,3 +192,23 @@ def test_the_shipped_dart_student_reproduces_its_recorded_self_read_gain():
     r = self_read_gain(asset_checkpoint("gano_w48_steer_dart"))
     assert r["gain"] == pytest.approx(0.3997, abs=2e-3)
     assert abs(r["predicted_rad"][1]) < 0.01  # no imposed bend: no predicted bend
+
+
+def test_the_blocks_share_walls_bends_and_changes_nothing_at_zero():
+    """blocks=0 draws exactly the scenes drawn before the share existed; blocks>0 walls that
+    share of the arcs and S-bends with blocks (and no straight passage or elbow)."""
+    base = SceneMix(clearance=(1.4, 1.9), elbow=0.15, arc=0.35, s_bend=0.35)
+    a = steering_scenes(60, 20261220, base)
+    b = steering_scenes(60, 20261220, dataclasses.replace(base, blocks=0.0))
+    assert [p.to_dict() for p in a] == [p.to_dict() for p in b]
+    assert all(getattr(p, "wall", "continuous") == "continuous" for p in a if isinstance(p, PassageParams))
+    c = steering_scenes(400, 20261220, dataclasses.replace(base, blocks=0.5))
+    bends = [p for p in c if isinstance(p, PassageParams)]
+    walled = [p for p in bends if p.wall == "blocks"]
+    assert 0.4 < len(walled) / len(bends) < 0.6
+    assert all(0.0 <= p.loose_fraction <= 0.3 for p in walled)
+    assert {scene_kind(p) for p in walled} == {"arc_blocks", "s_bend_blocks"}
+    assert all(p.wall == "continuous" for p in bends if p not in walled)
+    build_scene(walled[0])
+    with pytest.raises(SpecError):
+        SceneMix(blocks=1.5)

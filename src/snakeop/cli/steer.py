@@ -46,7 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clearance-range", default=None, help="κ range of the scenes, 'low,high' (default: 1.35,1.9)")
     p.add_argument("--mix", default=None,
                    help="scene shares, e.g. 'elbow=0.35,arc=0.25,s_bend=0.1' (the rest straight; "
-                        "default: elbow=0.45,arc=0.35,s_bend=0). A resumed run may change it and "
+                        "default: elbow=0.45,arc=0.35,s_bend=0), and blocks=SHARE, the share of the arcs "
+                        "and S-bends walled with blocks (default 0). A resumed run may change it and "
                         "--clearance-range for the rounds it has not started; each round records its own")
     p.add_argument("--mirror", action="store_true",
                    help="train on every window and its left-right mirror image (b negated): both turns from "
@@ -77,8 +78,8 @@ def _mix(args: argparse.Namespace):
         kw["clearance"] = (lo, hi)
     for item in csv(args.mix) or []:
         key, _, val = item.partition("=")
-        if key.strip() not in ("elbow", "arc", "s_bend"):
-            raise UserError(f"--mix: unknown scene kind {key.strip()!r} (valid: elbow, arc, s_bend)")
+        if key.strip() not in ("elbow", "arc", "s_bend", "blocks"):
+            raise UserError(f"--mix: unknown scene kind {key.strip()!r} (valid: elbow, arc, s_bend, blocks)")
         try:
             kw[key.strip()] = float(val)
         except ValueError:

@@ -412,7 +412,8 @@ def summarise(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     groups: dict[str, list[dict]] = {}
     for r in results:
         for lab in r["labels"]:
-            key = r["fixture"] if r["fixture"] in ("elbow", "arc", "s_bend") else "straight_like"
+            key = r["fixture"].removesuffix("_blocks")
+            key = key if key in ("elbow", "arc", "s_bend") else "straight_like"
             for k in (key, "all"):
                 groups.setdefault(k, []).append(lab)
     out: dict[str, Any] = {"groups": {}}

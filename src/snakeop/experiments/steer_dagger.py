@@ -41,7 +41,9 @@ uses: elbows of the paper's fixture, centreline passages with one arc (45-120°,
 direction, radius 0.4-0.8 m; the held-out passages' 60° and 135° bends stay out),
 optionally S-bends of two such arcs in opposite directions (never the held-out S-bend's
 60° / 135° pair), and straight passages (label b = 0), κ 1.35-1.9 by default, friction
-0.2-0.7.
+0.2-0.7. The arcs and S-bends have continuous walls unless ``SceneMix.blocks`` lines a
+share of them with the rubble slot's blocks (a loose fraction of 0-30 %), so that the
+curvature channel also learns bends whose walls have gaps and give way.
 """
 
 from __future__ import annotations
@@ -180,18 +182,23 @@ class SceneMix(ConfigMixin):
         clearance: (low, high) of the uniform κ draw.
         elbow, arc, s_bend: shares of paper-fixture elbows, one-arc passages and S-bends;
             the rest are straight passages (continuous, blocks or tray walls, label b = 0).
+        blocks: the share of the one-arc passages and S-bends whose walls are blocks
+            (``wall="blocks"``, a loose fraction drawn uniform in 0-0.3) instead of
+            continuous walls. At 0 (the default) nothing more is drawn, so the scenes are
+            those drawn before this share existed.
     """
 
     clearance: tuple[float, float] = (1.35, 1.9)
     elbow: float = 0.45
     arc: float = 0.35
     s_bend: float = 0.0
+    blocks: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "clearance", tuple(float(v) for v in self.clearance))
         if len(self.clearance) != 2 or not 1.0 < self.clearance[0] <= self.clearance[1] <= 3.0:
             raise SpecError(f"clearance must be a (low, high) range inside (1, 3], got {self.clearance}")
-        for name in ("elbow", "arc", "s_bend"):
+        for name in ("elbow", "arc", "s_bend", "blocks"):
             check_range(name, getattr(self, name), 0.0, 1.0)
         if self.elbow + self.arc + self.s_bend > 1.0 + 1e-9:
             raise SpecError(f"elbow + arc + s_bend shares must not exceed 1, got {self.elbow + self.arc + self.s_bend:g}")
@@ -293,9 +300,19 @@ def _bend_angle(rng: np.random.Generator) -> float:
     return math.radians(deg) * float(rng.choice([-1.0, 1.0]))
 
 
+def _walls(rng: np.random.Generator, blocks: float) -> dict[str, Any]:
+    """A bend passage's wall settings: blocks with probability ``blocks`` (nothing drawn at 0)."""
+    if blocks <= 0.0:
+        return {"wall": "continuous"}
+    if float(rng.uniform()) < blocks:
+        return {"wall": "blocks", "loose_fraction": float(rng.uniform(0.0, 0.3))}
+    return {"wall": "continuous"}
+
+
 def steering_scenes(n: int, seed: int, mix: SceneMix = SceneMix()) -> list[SceneParams | PassageParams]:
     """``n`` scenes for the curvature channel (module docstring), drawn as ``mix`` says
-    (default: 45 % elbows, 35 % one-arc passages, 20 % straight passages, κ 1.35-1.9)."""
+    (default: 45 % elbows, 35 % one-arc passages, 20 % straight passages, κ 1.35-1.9,
+    continuous walls on every bend passage)."""
     check_positive("n", n)
     rng = np.random.default_rng(seed)
     k_lo, k_hi = mix.clearance
@@ -315,15 +332,15 @@ def steering_scenes(n: int, seed: int, mix: SceneMix = SceneMix()) -> list[Scene
             r = float(rng.uniform(0.4, 0.8))
             lead = float(rng.uniform(0.15, 0.4))
             out.append(PassageParams(pieces=(Straight(lead), Arc(ang, r), Straight(0.3)), clearance=kappa,
-                                     friction=mu, wall="continuous", name=f"steer_arc_{i}", seed=sid))
+                                     friction=mu, name=f"steer_arc_{i}", seed=sid, **_walls(rng, mix.blocks)))
         elif u < sb:
             a1 = _bend_angle(rng)
             a2 = -math.copysign(abs(_bend_angle(rng)), a1)
             r1, r2 = (float(v) for v in rng.uniform(0.45, 0.8, size=2))
             lead = float(rng.uniform(0.15, 0.3))
             out.append(PassageParams(pieces=(Straight(lead), Arc(a1, r1), Arc(a2, r2), Straight(0.3)),
-                                     clearance=kappa, friction=mu, wall="continuous", name=f"steer_sbend_{i}",
-                                     seed=sid))
+                                     clearance=kappa, friction=mu, name=f"steer_sbend_{i}", seed=sid,
+                                     **_walls(rng, mix.blocks)))
         else:
             fx = str(rng.choice(["straight", "rubble", "tray"]))
             out.append(SceneParams(fixture=fx, clearance=kappa, friction=mu, length_m=1.0, seed=sid))
@@ -331,10 +348,12 @@ def steering_scenes(n: int, seed: int, mix: SceneMix = SceneMix()) -> list[Scene
 
 
 def scene_kind(p: SceneParams | PassageParams) -> str:
-    """A steering scene's kind: its fixture, "arc" (one-arc passage) or "s_bend" (two arcs)."""
+    """A steering scene's kind: its fixture, "arc" (one-arc passage) or "s_bend" (two arcs),
+    with "_blocks" appended where a passage's walls are blocks."""
     if isinstance(p, SceneParams):
         return p.fixture
-    return "s_bend" if sum(isinstance(x, Arc) for x in p.pieces) > 1 else "arc"
+    kind = "s_bend" if sum(isinstance(x, Arc) for x in p.pieces) > 1 else "arc"
+    return kind + ("_blocks" if p.wall == "blocks" else "")
 
 
 # ---- collection -------------------------------------------------------------------
