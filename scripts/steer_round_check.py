@@ -2,9 +2,9 @@
 
     PYTHONPATH=src python scripts/steer_round_check.py --checkpoints data/steer/train0/operator \
         data/steer/train1/operator data/steer/train2/operator --out docs/analysis/steer_rounds.json \
-        [--low-kappa] [--turns] [--references steering_privileged]
+        [--low-kappa] [--turns] [--block-turns] [--references steering_privileged] [--workers 2]
 
-Up to three sets, 60 s each:
+Up to four sets, 60 s each:
 
 * elbows: the paper design's passable elbow cells (κ 1.6, 1.8 × μ 0.32, 0.68 × radius
   0.4, 0.5, 0.7 m, length as in the campaign), one scene each with seeds 900-911;
@@ -14,7 +14,10 @@ Up to three sets, 60 s each:
   (50° then 100° the other way, radii 0.5 and 0.6 m, starting left and starting right),
   each at κ 1.6 and 1.8, μ 0.45, continuous walls, seeds 940-947. The campaign's elbows all
   turn left; these measure the right turn and the reversal without the held-out passages'
-  shapes (60°, 135°, or an S-bend of 60° then 135°).
+  shapes (60°, 135°, or an S-bend of 60° then 135°);
+* the same turns walled with blocks (``--block-turns``): the rubble slot's blocks, 30 %
+  loose, seeds 950-957. The held-out 135° bend is the only held-out passage with such
+  walls; these measure a bend whose walls have gaps and give way, without its shape.
 
 Each checkpoint's `self_read_gain` (how much of its own executed bend it reads back as a
 bend) is recorded beside its counts.
@@ -27,6 +30,7 @@ gano_boundary (`gano_steering_privileged`) runs the same scenes as the reference
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -39,6 +43,7 @@ from snakeop.core.provenance import code_version, write_json_atomic
 from snakeop.dynamics.passage import Arc, PassageParams, Straight
 from snakeop.dynamics.rig import Rig
 from snakeop.dynamics.scene import SceneParams, build_scene
+from snakeop.experiments.parallel import make_backend
 from snakeop.experiments.scenarios import elbow_length_m
 from snakeop.experiments.steer_dagger import self_read_gain
 
@@ -56,27 +61,40 @@ def turn_scenes() -> list[PassageParams]:
             for i, (name, k, arcs) in enumerate(TURNS)]
 
 
-def scenes(low_kappa: bool, turns: bool = False) -> list[SceneParams | PassageParams]:
+def block_turn_scenes() -> list[PassageParams]:
+    """`turn_scenes`' shapes walled with blocks (30 % loose), seeds 950-957."""
+    return [dataclasses.replace(p, wall="blocks", loose_fraction=0.3, name="blocks_" + p.name, seed=950 + i)
+            for i, p in enumerate(turn_scenes())]
+
+
+def scenes(low_kappa: bool, turns: bool = False, block_turns: bool = False) -> list[SceneParams | PassageParams]:
     out: list[SceneParams | PassageParams] = [
         SceneParams(fixture="elbow", clearance=k, friction=mu, bend_radius_m=r, length_m=elbow_length_m(1.0, r, 0.15),
                     seed=900 + i) for i, (k, mu, r) in enumerate(CELLS)]
     if low_kappa:
         out += [SceneParams(fixture=fx, clearance=k, friction=mu, length_m=1.0, seed=920 + i)
                 for i, (fx, k, mu) in enumerate(LOW_KAPPA)]
-    return out + (turn_scenes() if turns else [])
+    return out + (turn_scenes() if turns else []) + (block_turn_scenes() if block_turns else [])
 
 
-def check(controller_factory, low_kappa: bool = False, turns: bool = False) -> dict:
-    rows = []
-    for p in scenes(low_kappa, turns):
-        passage = isinstance(p, PassageParams)
-        tr = run_traversal(Rig(build_scene(p), seed=p.seed), controller_factory(),
-                           config=LoopConfig(time_limit_s=60.0, log_sensors=False), seed=p.seed)
-        elbow = not passage and p.fixture == "elbow"
-        rows.append({"fixture": "turn:" + p.name if passage else p.fixture, "clearance": p.clearance,
-                     "friction": p.friction, "bend_radius_m": p.bend_radius_m if elbow else None,
-                     "seed": p.seed, "outcome": tr.meta["outcome"], "max_progress_m": float(tr.log["head_s"].max()),
-                     "t_s": float(tr.log["t"][-1])})
+def trial(task: dict) -> dict:
+    """Worker: one registry controller (``factory``, ``kwargs``) on one check scene → its row."""
+    p = task["scene"]
+    passage = isinstance(p, PassageParams)
+    tr = run_traversal(Rig(build_scene(p), seed=p.seed), make_controller(task["factory"], **task["kwargs"]),
+                       config=LoopConfig(time_limit_s=60.0, log_sensors=False), seed=p.seed)
+    elbow = not passage and p.fixture == "elbow"
+    return {"fixture": "turn:" + p.name if passage else p.fixture, "clearance": p.clearance,
+            "friction": p.friction, "bend_radius_m": p.bend_radius_m if elbow else None,
+            "seed": p.seed, "outcome": tr.meta["outcome"], "max_progress_m": float(tr.log["head_s"].max()),
+            "t_s": float(tr.log["t"][-1])}
+
+
+def check(backend, factory: str, kwargs: dict | None = None, low_kappa: bool = False, turns: bool = False,
+          block_turns: bool = False) -> dict:
+    tasks = [{"scene": p, "factory": factory, "kwargs": dict(kwargs or {})}
+             for p in scenes(low_kappa, turns, block_turns)]
+    rows = sorted(backend.map_unordered(trial, tasks), key=lambda r: r["seed"])
     elbows = [r for r in rows if r["fixture"] == "elbow"]
     res = {"successes": sum(r["outcome"] == "success" for r in elbows), "n": len(elbows), "trials": rows}
     if low_kappa:
@@ -84,10 +102,18 @@ def check(controller_factory, low_kappa: bool = False, turns: bool = False) -> d
         res["low_kappa_successes"] = sum(r["outcome"] == "success" for r in low)
         res["low_kappa_n"] = len(low)
     if turns:
-        tu = [r for r in rows if r["fixture"].startswith("turn:")]
+        tu = [r for r in rows if r["fixture"].startswith("turn:") and not r["fixture"].startswith("turn:blocks_")]
         res["turn_successes"] = sum(r["outcome"] == "success" for r in tu)
         res["turn_n"] = len(tu)
+    if block_turns:
+        bt = [r for r in rows if r["fixture"].startswith("turn:blocks_")]
+        res["block_turn_successes"] = sum(r["outcome"] == "success" for r in bt)
+        res["block_turn_n"] = len(bt)
     return res
+
+
+def _counts(r: dict) -> list:
+    return [r["successes"], r.get("low_kappa_successes"), r.get("turn_successes"), r.get("block_turn_successes")]
 
 
 def main() -> int:
@@ -95,10 +121,15 @@ def main() -> int:
     ap.add_argument("--checkpoints", nargs="+", required=True, help="steering operator checkpoints")
     ap.add_argument("--low-kappa", action="store_true", help="also the 12 low-κ straight scenes")
     ap.add_argument("--turns", action="store_true", help="also the 8 right turns and S-bends")
+    ap.add_argument("--block-turns", action="store_true", help="also the 8 turns walled with blocks")
+    ap.add_argument("--no-expert", action="store_true", help="skip the gano_steering_privileged reference")
+    ap.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     ap.add_argument("--references", default="", help="comma-separated registry rows run beside the expert")
     ap.add_argument("--deadband", type=float, default=0.0, help="the students' b_0 soft threshold (rad)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.workers < 1:
+        raise SystemExit(f"steer_round_check.py: error: --workers must be >= 1, got {args.workers}")
     for ck in args.checkpoints:
         if not (Path(ck) / "config.json").is_file():
             raise SystemExit(f"steer_round_check.py: error: --checkpoints: no checkpoint at {ck}")
@@ -106,26 +137,29 @@ def main() -> int:
         writable_file(args.out, "--out", create=False)
     except UserError as exc:
         raise SystemExit(f"steer_round_check.py: error: {exc}") from None
-    lk, tu = args.low_kappa, args.turns
+    sets = {"low_kappa": args.low_kappa, "turns": args.turns, "block_turns": args.block_turns}
     res = {"command": "python scripts/steer_round_check.py " + " ".join(sys.argv[1:]),
            "code_version": code_version(), "cells": CELLS, "time_limit_s": 60.0, "deadband_rad": args.deadband,
-           "low_kappa_cells": LOW_KAPPA if lk else [], "turn_cells": TURNS if tu else [],
-           "expert": check(lambda: make_controller("gano_steering_privileged"), lk, tu)}
-    for name in filter(None, args.references.split(",")):
-        res[name] = check(lambda name=name: make_controller(name), lk, tu)
-        print(name, res[name]["successes"], res[name].get("low_kappa_successes"), res[name].get("turn_successes"),
-              flush=True)
-    for ck in args.checkpoints:
-        key = "/".join(Path(ck).parts[-3:-1])  # e.g. steer/train1 for data/steer/train1/operator
-        if args.deadband:
-            key += f"@deadband{args.deadband:g}"
-        res[key] = check(lambda ck=ck: make_controller("gano_steer", checkpoint=ck, deadband_rad=args.deadband), lk, tu)
-        res[key]["self_read_gain"] = self_read_gain(ck)["gain"]
-        print(key, res[key]["successes"], res[key].get("low_kappa_successes"), res[key].get("turn_successes"),
-              flush=True)
+           "low_kappa_cells": LOW_KAPPA if args.low_kappa else [], "turn_cells": TURNS if args.turns else [],
+           "block_turn_cells": TURNS if args.block_turns else []}
+    backend = make_backend("local", workers=args.workers)
+    try:
+        if not args.no_expert:
+            res["expert"] = check(backend, "gano_steering_privileged", **sets)
+        for name in filter(None, args.references.split(",")):
+            res[name] = check(backend, name, **sets)
+            print(name, *_counts(res[name]), flush=True)
+        for ck in args.checkpoints:
+            key = "/".join(Path(ck).parts[-3:-1])  # e.g. steer/train1 for data/steer/train1/operator
+            if args.deadband:
+                key += f"@deadband{args.deadband:g}"
+            res[key] = check(backend, "gano_steer", {"checkpoint": str(ck), "deadband_rad": args.deadband}, **sets)
+            res[key]["self_read_gain"] = self_read_gain(ck)["gain"]
+            print(key, *_counts(res[key]), flush=True)
+    finally:
+        backend.close()
     write_json_atomic(Path(args.out), res)
-    print(json.dumps({k: [v["successes"], v.get("low_kappa_successes"), v.get("turn_successes")]
-                      for k, v in res.items() if isinstance(v, dict)}))
+    print(json.dumps({k: _counts(v) for k, v in res.items() if isinstance(v, dict)}))
     return 0
 
 

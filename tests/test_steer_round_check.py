@@ -33,9 +33,22 @@ def test_the_turn_scenes_turn_right_and_reverse_without_the_held_out_shapes():
                for p in turns) == 2  # S-bends starting left and starting right, at both κ
 
 
+def test_the_block_turns_are_the_turns_walled_with_blocks_on_their_own_seeds():
+    mod = load_script("steer_round_check.py")
+    turns, blocks = mod.turn_scenes(), mod.block_turn_scenes()
+    every = mod.scenes(low_kappa=True, turns=True, block_turns=True)
+    assert len(blocks) == 8 and len(every) == 12 + 12 + 8 + 8
+    assert len({p.seed for p in every}) == len(every)
+    for t, b in zip(turns, blocks):
+        assert b.pieces == t.pieces and b.clearance == t.clearance and b.friction == t.friction
+        assert (t.wall, b.wall, b.loose_fraction) == ("continuous", "blocks", 0.3)
+    build_scene(blocks[0])
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--checkpoints", "/nonexistent/ck", "--out", "OUT"], "no checkpoint at /nonexistent/ck"),
     (["--checkpoints", "CK", "--out", "/nonexistent/dir/o.json"], "/nonexistent/dir/o.json: its folder does not exist"),
+    (["--checkpoints", "CK", "--out", "OUT", "--workers", "0"], "--workers must be >= 1, got 0"),
 ])
 def test_refuses_in_one_line_before_running(args, needle, tmp_path):
     from snakeop.operator.policies import asset_checkpoint
