@@ -419,3 +419,25 @@ def test_report_compares_the_supervisor_share_within_outcome_strata(tmp_path):
     assert cells[0].startswith("0.333 vs 0.200: +0.133") and cells[0].endswith("(n=6)")
     assert cells[1] == "0.050 vs 0.150: -0.100 [-0.100, -0.100] (n=4)"
     assert cells[2] == "0.900 vs 0.300: +0.600 [+0.600, +0.600] (n=2)"
+
+
+def test_a_figure_whose_labels_outgrow_its_margins_is_saved_whole_without_a_warning(tmp_path):
+    """tight_layout cannot fit labels wider than the figure: the canvas grows instead."""
+    import warnings
+
+    import matplotlib.image as mpimg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(2.0, 2.0))
+    ax = fig.add_subplot()
+    ax.barh(range(3), [1, 2, 3])
+    ax.set_yticks(range(3), ["a controller name far wider than the two-inch figure holds " * 2] * 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = F._save(fig, tmp_path / "wide.png", "wide")
+    h, w = mpimg.imread(res.path).shape[:2]
+    assert w > 2.0 * F._DPI * 1.5  # grown to hold the labels
+    fig2 = Figure(figsize=(2.0, 2.0))
+    fig2.add_subplot().plot([0, 1])
+    h2, w2 = mpimg.imread(F._save(fig2, tmp_path / "plain.png", "plain").path).shape[:2]
+    assert (h2, w2) == (round(2.0 * F._DPI), round(2.0 * F._DPI))  # a figure that fits keeps its size

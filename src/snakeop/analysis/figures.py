@@ -15,6 +15,7 @@ order, then any others (e.g. the privileged MPC reference) alphabetically.
 from __future__ import annotations
 
 import math
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -190,8 +191,12 @@ def _skip(name: str, why: str) -> FigureResult:
 def _save(fig: Figure, path: str | Path, name: str, note: str = "") -> FigureResult:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=_DPI)
+    # many controllers' labels can outgrow the margins tight_layout may set: the saved
+    # canvas then grows to hold every label instead (nothing clipped, no warning)
+    with warnings.catch_warnings(record=True) as failed:
+        warnings.simplefilter("always", UserWarning)
+        fig.tight_layout()
+    fig.savefig(path, dpi=_DPI, bbox_inches="tight" if failed else None)
     return FigureResult(name, path, note)
 
 
