@@ -519,3 +519,19 @@ def test_mirrored_training_windows_turn_the_other_way_and_keep_their_scene(tmp_p
     r0 = card["rounds"][0]
     assert (r0["left_share"], r0["right_share"], r0["bending_share"], r0["n_reversing_scenes"]) == (1.0, 0.0, 1.0, 0)
     assert "| 0 | expert | – | 2 | 5 | 100 % | 100 % / 0 % | 0 |" in md
+
+
+def test_the_data_card_names_the_blocks_share_and_counts_block_walled_bends_apart(tmp_path):
+    rd = tmp_path / "round0"
+    rd.mkdir()
+    summary = {"fixture": "arc_blocks", "scene": {"clearance": 1.6, "friction": 0.45}, "outcome": "success",
+               "t_s": 2.0, "wall_s": 1.0}
+    np.savez(rd / "scene_00000.npz", X=np.zeros((3, 12, 32, 96), np.float32),
+             B=np.full((3, 32), 0.1, np.float32), summary=json.dumps(summary))
+    mix = {"clearance": [1.4, 1.9], "elbow": 0.15, "arc": 0.35, "s_bend": 0.35, "blocks": 0.5}
+    (tmp_path / "steer_dagger.json").write_text(json.dumps({
+        "config": {"base_operator": "gano_w48_ocp"}, "code_version": "x",
+        "rounds": [{"round": 0, "driver": "operator", "mix": mix, "time_limit_s": 45.0}]}))
+    card, md = steer_card(tmp_path)
+    assert "| 0 | operator | 1.4-1.9; 0.15 / 0.35 / 0.35, 0.5 of the bends walled with blocks; 45 s | 1 | 3 |" in md
+    assert "| arc_blocks · κ 1.50-1.70 · μ 0.40-0.55 | 3 |" in md

@@ -933,6 +933,7 @@ def steer_card(out: str | Path) -> tuple[dict, str]:
                        for fx, v in sorted(r["outcomes"].items()))
         m = r["mix"]
         drawn = (f"{m['clearance'][0]:g}-{m['clearance'][1]:g}; {m['elbow']:g} / {m['arc']:g} / {m['s_bend']:g}"
+                 + (f", {m['blocks']:g} of the bends walled with blocks" if m.get("blocks") else "")
                  if m else "–") + ("" if r["time_limit_s"] is None else f"; {r['time_limit_s']:g} s")
         lines.append(f"| {r['round']} | {r['driver']} | {drawn} | {r['n_scenes']} | {r['n_labels']} | "
                      f"{100 * r['bending_share']:.0f} % | {100 * r['left_share']:.0f} % / "
