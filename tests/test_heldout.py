@@ -73,6 +73,8 @@ def test_heldout_preset_configuration(design):
     assert collections.Counter(s["fixture"] for s in d) == {f: 4 for f in HELDOUT_FIXTURES}
     assert collections.Counter(s["clearance"] for s in d) == {1.5: 10, 1.7: 10}
     assert collections.Counter(s["friction"] for s in d) == {0.38: 10, 0.5: 10}
+    # marginally stratified, not one per cell: the 135° bend's four are three at κ 1.7, one at 1.5
+    assert collections.Counter(s["clearance"] for s in d if s["fixture"] == "passage:bend_135") == {1.7: 3, 1.5: 1}
     assert {(s["sensor_condition"], s["disturbance"], s["payload_kg"]) for s in d} == {("nominal", "none", 0.0)}
     assert all(s["disturbances"] == [] and s["bend_radius_m"] is None for s in d)
     assert len(set(d.ids())) == 20

@@ -249,10 +249,12 @@ def preset(name: str, /, **overrides: Any) -> CampaignConfig:
     * ``quick``: 8 scenarios × every registered controller, time limit 25 s, exit at
       0.6 m (elbows longer, see the module docstring), all CPUs: a few minutes on 2 cores.
     * ``paper``: 280 scenarios (280 traversals per controller), time limit 60 s, exit at 1 m.
-    * ``heldout``: 20 scenarios over the shipped passages (`HELDOUT_FIXTURES`: s_bend,
-      bend_60, bend_135, narrowing, straight_085) × κ (1.5, 1.7) × friction (0.38, 0.5),
-      all off the paper's grids; no payload, nominal sensors, no disturbances, time
-      limit 60 s, each passage's own exit; design seed `HELDOUT_SEED`.
+    * ``heldout``: 20 scenarios drawn (`sample_design`, stratified, design seed
+      `HELDOUT_SEED`) from the shipped passages (`HELDOUT_FIXTURES`: s_bend, bend_60,
+      bend_135, narrowing, straight_085), κ (1.5, 1.7) and friction (0.38, 0.5), all
+      off the paper's grids: 4 per passage and 10 per κ, but not one per passage × κ ×
+      friction cell (the 135° bend has three κ 1.7 scenarios and one κ 1.5); no payload,
+      nominal sensors, no disturbances, time limit 60 s, each passage's own exit.
 
     Args:
         name: one of `PRESETS`.
