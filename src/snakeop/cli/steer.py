@@ -79,7 +79,7 @@ def _mix(args: argparse.Namespace):
     for item in csv(args.mix) or []:
         key, _, val = item.partition("=")
         if key.strip() not in ("elbow", "arc", "s_bend", "blocks"):
-            raise UserError(f"--mix: unknown scene kind {key.strip()!r} (valid: elbow, arc, s_bend, blocks)")
+            raise UserError(f"--mix: unknown share {key.strip()!r} (valid: elbow, arc, s_bend, blocks)")
         try:
             kw[key.strip()] = float(val)
         except ValueError:
