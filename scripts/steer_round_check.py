@@ -77,6 +77,18 @@ def scenes(low_kappa: bool, turns: bool = False, block_turns: bool = False) -> l
     return out + (turn_scenes() if turns else []) + (block_turn_scenes() if block_turns else [])
 
 
+#: each check set's result keys: (successes, scenes)
+SET_KEYS = {"elbows": ("successes", "n"), "low_kappa": ("low_kappa_successes", "low_kappa_n"),
+            "turns": ("turn_successes", "turn_n"), "block_turns": ("block_turn_successes", "block_turn_n")}
+
+
+def check_set(p: SceneParams | PassageParams) -> str:
+    """The check set a scene of `scenes` belongs to (a `SET_KEYS` key)."""
+    if isinstance(p, PassageParams):
+        return "block_turns" if p.wall == "blocks" else "turns"
+    return "elbows" if p.fixture == "elbow" else "low_kappa"
+
+
 def trial(task: dict) -> dict:
     """Worker: one registry controller (``factory``, ``kwargs``) on one check scene → its row."""
     p = task["scene"]
@@ -84,7 +96,7 @@ def trial(task: dict) -> dict:
     tr = run_traversal(Rig(build_scene(p), seed=p.seed), make_controller(task["factory"], **task["kwargs"]),
                        config=LoopConfig(time_limit_s=60.0, log_sensors=False), seed=p.seed)
     elbow = not passage and p.fixture == "elbow"
-    return {"fixture": "turn:" + p.name if passage else p.fixture, "clearance": p.clearance,
+    return {"fixture": "turn:" + p.name if passage else p.fixture, "set": check_set(p), "clearance": p.clearance,
             "friction": p.friction, "bend_radius_m": p.bend_radius_m if elbow else None,
             "seed": p.seed, "outcome": tr.meta["outcome"], "max_progress_m": float(tr.log["head_s"].max()),
             "t_s": float(tr.log["t"][-1])}
@@ -95,20 +107,12 @@ def check(backend, factory: str, kwargs: dict | None = None, low_kappa: bool = F
     tasks = [{"scene": p, "factory": factory, "kwargs": dict(kwargs or {})}
              for p in scenes(low_kappa, turns, block_turns)]
     rows = sorted(backend.map_unordered(trial, tasks), key=lambda r: r["seed"])
-    elbows = [r for r in rows if r["fixture"] == "elbow"]
-    res = {"successes": sum(r["outcome"] == "success" for r in elbows), "n": len(elbows), "trials": rows}
-    if low_kappa:
-        low = [r for r in rows if r["fixture"] in ("straight", "rubble", "tray")]
-        res["low_kappa_successes"] = sum(r["outcome"] == "success" for r in low)
-        res["low_kappa_n"] = len(low)
-    if turns:
-        tu = [r for r in rows if r["fixture"].startswith("turn:") and not r["fixture"].startswith("turn:blocks_")]
-        res["turn_successes"] = sum(r["outcome"] == "success" for r in tu)
-        res["turn_n"] = len(tu)
-    if block_turns:
-        bt = [r for r in rows if r["fixture"].startswith("turn:blocks_")]
-        res["block_turn_successes"] = sum(r["outcome"] == "success" for r in bt)
-        res["block_turn_n"] = len(bt)
+    res: dict = {"trials": rows}
+    for name, (k_success, k_n) in SET_KEYS.items():
+        mine = [r for r in rows if r["set"] == name]
+        if mine or name == "elbows":  # the elbows always run; another set only when asked for
+            res[k_success] = sum(r["outcome"] == "success" for r in mine)
+            res[k_n] = len(mine)
     return res
 
 

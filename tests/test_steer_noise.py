@@ -199,8 +199,9 @@ def test_the_blocks_share_walls_bends_and_changes_nothing_at_zero():
     share of the arcs and S-bends with blocks (and no straight passage or elbow)."""
     base = SceneMix(clearance=(1.4, 1.9), elbow=0.15, arc=0.35, s_bend=0.35)
     a = steering_scenes(60, 20261220, base)
-    b = steering_scenes(60, 20261220, dataclasses.replace(base, blocks=0.0))
-    assert [p.to_dict() for p in a] == [p.to_dict() for p in b]
+    # the digest of these 60 scenes as the code before the share (6121a53) drew them
+    digest = hashlib.sha256(json.dumps([p.to_dict() for p in a], sort_keys=True, default=str).encode()).hexdigest()
+    assert digest[:16] == "c1d80c86632b5b47"
     assert all(getattr(p, "wall", "continuous") == "continuous" for p in a if isinstance(p, PassageParams))
     c = steering_scenes(400, 20261220, dataclasses.replace(base, blocks=0.5))
     bends = [p for p in c if isinstance(p, PassageParams)]

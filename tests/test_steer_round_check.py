@@ -43,6 +43,9 @@ def test_the_block_turns_are_the_turns_walled_with_blocks_on_their_own_seeds():
         assert b.pieces == t.pieces and b.clearance == t.clearance and b.friction == t.friction
         assert (t.wall, b.wall, b.loose_fraction) == ("continuous", "blocks", 0.3)
     build_scene(blocks[0])
+    sets = [mod.check_set(p) for p in every]
+    assert [sets.count(k) for k in mod.SET_KEYS] == [12, 12, 8, 8]
+    assert {mod.check_set(p) for p in blocks} == {"block_turns"} and {mod.check_set(p) for p in turns} == {"turns"}
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -58,3 +61,23 @@ def test_refuses_in_one_line_before_running(args, needle, tmp_path):
     r = run_script("steer_round_check.py", *args)
     assert r.returncode == 1 and needle in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
     assert not (tmp_path / "o.json").exists()
+
+
+def test_check_counts_each_asked_set_from_its_scenes_own_rows():
+    """`check` on a stand-in pool: each set's count is that set's successes, and a set not
+    asked for has no key (the elbows always run)."""
+    mod = load_script("steer_round_check.py")
+
+    class Pool:
+        def map_unordered(self, fn, tasks):  # noqa: ARG002 - the stand-in runs no traversal
+            for t in reversed(tasks):  # out of order, as a pool returns them
+                p = t["scene"]
+                yield {"set": mod.check_set(p), "seed": p.seed, "outcome": "success" if p.seed % 3 else "jam"}
+
+    res = mod.check(Pool(), "fixed", low_kappa=False, turns=True, block_turns=True)
+    seeds = {"elbows": range(900, 912), "turns": range(940, 948), "block_turns": range(950, 958)}
+    for name, rng in seeds.items():
+        k_success, k_n = mod.SET_KEYS[name]
+        assert (res[k_success], res[k_n]) == (sum(1 for s in rng if s % 3), len(rng))
+    assert "low_kappa_n" not in res and "low_kappa_successes" not in res
+    assert [r["seed"] for r in res["trials"]] == sorted(r["seed"] for r in res["trials"])

@@ -302,9 +302,7 @@ def _bend_angle(rng: np.random.Generator) -> float:
 
 def _walls(rng: np.random.Generator, blocks: float) -> dict[str, Any]:
     """A bend passage's wall settings: blocks with probability ``blocks`` (nothing drawn at 0)."""
-    if blocks <= 0.0:
-        return {"wall": "continuous"}
-    if float(rng.uniform()) < blocks:
+    if blocks > 0.0 and float(rng.uniform()) < blocks:
         return {"wall": "blocks", "loose_fraction": float(rng.uniform(0.0, 0.3))}
     return {"wall": "continuous"}
 

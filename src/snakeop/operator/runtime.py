@@ -112,10 +112,10 @@ class FastOperator:
         self.last_clearance: float | None = None
         if self.clearance_head:
             self.k1_w, self.k1_b = lin(model.kappa1)
-            self.k2_w, self.k2_b = lin(model.kappa2)
+            k2_w, k2_b = lin(model.kappa2)  # one output: a weight vector and a scalar bias
+            self.k2_vec, self.k2_scalar = np.ascontiguousarray(k2_w[:, 0]), float(k2_b[0])
             self.q1_kappa = np.ascontiguousarray(self.q1_w[-1])  # Q's weights on the κ̂ channel
             self.q1_w = np.ascontiguousarray(self.q1_w[:-1])
-            self.k2_vec, self.k2_scalar = np.ascontiguousarray(self.k2_w[:, 0]), float(self.k2_b[0])
             self._k_hidden = np.zeros(self.k1_b.shape, np.float64)
             self._k_compiled = cfg.activation == "silu"  # the compiled head is SiLU's
         self.q2_w, self.q2_b = lin(model.proj2)
