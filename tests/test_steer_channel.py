@@ -299,7 +299,7 @@ def test_a_straight_episode_is_labelled_no_bend_and_distils_the_base(tmp_path):
     (["--base-operator", "no_such_checkpoint"], "--base-operator"),
     (["--every", "0"], "--every"),
     (["--mix", "bogus=1"], "unknown share 'bogus'"),
-    (["--mix", "blocks=1.5"], "blocks"),
+    (["--mix", "blocks=1.5"], "blocks=1.5 is outside its valid range"),
     (["--mix", "elbow=0.9,arc=0.3"], "must not exceed 1"),
     (["--mix", "elbow=x"], "kind=share"),
     (["--clearance-range", "1.5"], "'low,high'"),
