@@ -46,6 +46,7 @@ __all__ = [
     "paired_change",
     "relative_change",
     "bootstrap_mean_ci",
+    "cluster_bootstrap",
     "compare_controllers",
     "group_rows",
     "breakdown",
@@ -219,6 +220,57 @@ def bootstrap_mean_ci(values: Iterable[float], *, n_boot: int = 2000, ci: float 
     boot = _boot_means(x, _indices(rng, x.size, n_boot))
     lo, hi = np.percentile(boot, [50 * (1 - ci), 50 * (1 + ci)])
     return float(x.mean()), float(lo), float(hi), int(x.size)
+
+
+def cluster_bootstrap(a: Iterable[float], b: Iterable[float], clusters: Sequence[Any], *,
+                      weights: Iterable[float] | None = None, n_boot: int = 2000, ci: float = 0.95,
+                      seed: int = 0) -> dict[str, float]:
+    """Paired weighted means of ``a`` and ``b`` with a bootstrap over clusters of samples.
+
+    Samples that share a cluster (a scene, a geometry group) are not independent, so the
+    bootstrap resamples whole clusters with replacement: each resample's statistic is
+    Σ w·a / Σ w (and the same of b) over the samples of the drawn clusters. Reported:
+    the means of a and b, their difference a − b and the ratio mean(a) / mean(b), each
+    with its percentile interval (the ratio's only when every resample's mean(b) > 0).
+
+    Args:
+        a, b: per-sample values (finite, same length).
+        clusters: each sample's cluster label.
+        weights: per-sample weights ≥ 0 (default 1).
+
+    Returns:
+        {"a", "b", "diff", "diff_lo", "diff_hi", "ratio", "ratio_lo", "ratio_hi",
+        "n_samples", "n_clusters"}.
+    """
+    _check_boot(n_boot, ci)
+    x, y = np.asarray(list(a), dtype=float), np.asarray(list(b), dtype=float)
+    w = np.ones_like(x) if weights is None else np.asarray(list(weights), dtype=float)
+    labels = np.asarray(list(clusters))
+    if not (x.shape == y.shape == w.shape == labels.shape) or x.ndim != 1:
+        raise ValueError(f"a, b, weights and clusters need one value per sample, got shapes "
+                         f"{x.shape}, {y.shape}, {w.shape}, {labels.shape}")
+    if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(w).all()) or (w < 0).any():
+        raise ValueError("cluster_bootstrap needs finite values and non-negative weights")
+    if x.size == 0 or w.sum() <= 0:
+        raise ValueError("cluster_bootstrap needs at least one sample of positive weight")
+    _, inv = np.unique(labels, return_inverse=True)
+    n_c = int(inv.max()) + 1
+    sa, sb, sw = (np.bincount(inv, weights=v, minlength=n_c) for v in (w * x, w * y, w))
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n_c, size=(n_boot, n_c))
+    ba, bb, bw = sa[idx].sum(axis=1), sb[idx].sum(axis=1), sw[idx].sum(axis=1)
+    ok = bw > 0
+    ma, mb = ba[ok] / bw[ok], bb[ok] / bw[ok]
+    q = [50 * (1 - ci), 50 * (1 + ci)]
+    mean_a, mean_b = float(sa.sum() / sw.sum()), float(sb.sum() / sw.sum())
+    d_lo, d_hi = np.percentile(ma - mb, q)
+    out = {"a": mean_a, "b": mean_b, "diff": mean_a - mean_b, "diff_lo": float(d_lo), "diff_hi": float(d_hi),
+           "ratio": mean_a / mean_b if mean_b > 0 else math.nan, "ratio_lo": math.nan, "ratio_hi": math.nan,
+           "n_samples": int(x.size), "n_clusters": n_c}
+    if mean_b > 0 and (mb > 0).all():
+        r_lo, r_hi = np.percentile(ma / mb, q)
+        out["ratio_lo"], out["ratio_hi"] = float(r_lo), float(r_hi)
+    return out
 
 
 def paired_change(rows: Sequence[Mapping[str, Any]], metric: str, a: str, b: str, *, n_boot: int = 2000,

@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "targets": ("snakeop.cli.targets", "generate (or resume) a teacher-labelled target-field dataset"),
     "card": ("snakeop.cli.card", "write the dataset card (labels per fixture × κ band × friction, acceptance, cost)"),
     "train": ("snakeop.cli.train", "train the operator (and the recurrent baseline) on teacher datasets"),
+    "crossval": ("snakeop.cli.crossval", "cross-validate the students over geometry groups against the trivial "
+                                         "predictors"),
     "clearance": ("snakeop.cli.clearance", "the clearance estimator from free supervision: rollouts with the true "
                                            "width, then training (no teacher)"),
     "steer": ("snakeop.cli.steer", "DAgger for the curvature channel: privileged expert labels, the student driving"),

@@ -60,6 +60,8 @@ __all__ = [
     "linear_sensitivity",
     "default_surrogates",
     "split_by_fixture",
+    "per_sample_fit",
+    "reference_predictions",
     "reference_predictors",
     "apply_sensor_dropout",
     "roughness",
@@ -590,6 +592,57 @@ def split_by_fixture(context: Mapping[str, np.ndarray], tc: TrainConfig, *, seed
 RMSE_NAMES = ("rmse_dA", "rmse_dphi", "rmse_dk", "rmse_b")
 
 
+def per_sample_fit(u: np.ndarray, target: np.ndarray, bounds, mask: np.ndarray | None = None) -> np.ndarray:
+    """Each sample's fit term, mean(((u − u*) / b)²) over its labelled channels and body points: (N,).
+
+    The numpy form of the training loop's ``fit`` (`composite_loss` with ``fit_loss="mse"``):
+    ``u``, ``target`` (N, K, S'), ``bounds`` (K,), ``mask`` (N, K) 0/1 labelled channels
+    (None: all); a sample with no labelled channel scores 0.
+    """
+    u, t = np.asarray(u, np.float64), np.asarray(target, np.float64)
+    b = np.asarray(bounds, np.float64).reshape(1, t.shape[1], 1)
+    m = np.ones(t.shape[:2]) if mask is None else np.asarray(mask, np.float64)
+    n_lab = np.maximum(m.sum(axis=1) * t.shape[2], 1.0)
+    return ((((u - t) / b) ** 2) * m[:, :, None]).sum(axis=(1, 2)) / n_lab
+
+
+def reference_predictions(U_train: np.ndarray, n_val: int, *, ctx_train: Mapping[str, np.ndarray],
+                          ctx_val: Mapping[str, np.ndarray], mask_train: np.ndarray | None = None
+                          ) -> tuple[dict[str, np.ndarray], int | None]:
+    """What the trivial predictors of `reference_predictors` predict for ``n_val`` windows.
+
+    Returns:
+        ({name: (n_val, K, S') prediction}, the number of nearest-κ fallbacks or None when
+        the contexts lack ``scene_id``, ``fixture_id`` or ``clearance``, and there is no
+        nearest-κ predictor).
+    """
+    Ut = np.asarray(U_train, np.float64)
+    shape = (int(n_val),) + Ut.shape[1:]
+    mt = np.ones(Ut.shape[:2]) if mask_train is None else np.asarray(mask_train, np.float64)
+    mean = (Ut * mt[:, :, None]).sum(axis=0) / np.maximum(mt.sum(axis=0), 1.0)[:, None]
+    preds = {"zero": np.zeros(shape), "constant_mean": np.broadcast_to(mean, shape)}
+    if not all(k in ctx_train and k in ctx_val for k in ("scene_id", "fixture_id", "clearance")):
+        return preds, None
+    st, ft, kt = (np.asarray(ctx_train[k]) for k in ("scene_id", "fixture_id", "clearance"))
+    scenes = {}
+    for sc in sorted(set(st.tolist()), key=repr):
+        sel = st == sc
+        ms = mt[sel]
+        um = (Ut[sel] * ms[:, :, None]).sum(axis=0) / np.maximum(ms.sum(axis=0), 1.0)[:, None]
+        scenes[sc] = (ft[sel][0], float(kt[sel][0]), np.where(ms.sum(axis=0)[:, None] > 0, um, mean))
+    nk = np.empty(shape)
+    n_fallback = 0
+    for i, (f, k) in enumerate(zip(np.asarray(ctx_val["fixture_id"]), np.asarray(ctx_val["clearance"], float))):
+        cand = [(abs(kk - k), kk, repr(sc), u) for sc, (ff, kk, u) in scenes.items() if ff == f]
+        if cand:
+            nk[i] = min(cand, key=lambda c: c[:3])[3]
+        else:
+            nk[i] = mean
+            n_fallback += 1
+    preds["nearest_kappa"] = nk
+    return preds, n_fallback
+
+
 def reference_predictors(U_train: np.ndarray, U_val: np.ndarray, bounds, *, ctx_train: Mapping[str, np.ndarray],
                          ctx_val: Mapping[str, np.ndarray], w_val: np.ndarray | None = None,
                          mask_train: np.ndarray | None = None, mask_val: np.ndarray | None = None) -> dict[str, dict]:
@@ -607,37 +660,15 @@ def reference_predictors(U_train: np.ndarray, U_val: np.ndarray, bounds, *, ctx_
     (and ``rmse_b`` with the curvature channel). With channel masks (N, K) the means run
     over the labelled channels only (a training mean per channel over its labelled samples).
     """
-    Ut, Uv = np.asarray(U_train, np.float64), np.asarray(U_val, np.float64)
+    Uv = np.asarray(U_val, np.float64)
     k_out = Uv.shape[1]
-    b = np.asarray(bounds, np.float64).reshape(1, k_out, 1)
     w = np.ones(len(Uv)) if w_val is None else np.asarray(w_val, np.float64)
-    mt = np.ones(Ut.shape[:2]) if mask_train is None else np.asarray(mask_train, np.float64)
     mv = np.ones(Uv.shape[:2]) if mask_val is None else np.asarray(mask_val, np.float64)
-    mean = (Ut * mt[:, :, None]).sum(axis=0) / np.maximum(mt.sum(axis=0), 1.0)[:, None]
-    preds = {"zero": np.zeros_like(Uv), "constant_mean": np.broadcast_to(mean, Uv.shape)}
-    n_fallback = None
-    if all(k in ctx_train and k in ctx_val for k in ("scene_id", "fixture_id", "clearance")):
-        st, ft, kt = (np.asarray(ctx_train[k]) for k in ("scene_id", "fixture_id", "clearance"))
-        scenes = {}
-        for sc in sorted(set(st.tolist()), key=repr):
-            sel = st == sc
-            ms = mt[sel]
-            um = (Ut[sel] * ms[:, :, None]).sum(axis=0) / np.maximum(ms.sum(axis=0), 1.0)[:, None]
-            scenes[sc] = (ft[sel][0], float(kt[sel][0]), np.where(ms.sum(axis=0)[:, None] > 0, um, mean))
-        nk = np.empty_like(Uv)
-        n_fallback = 0
-        for i, (f, k) in enumerate(zip(np.asarray(ctx_val["fixture_id"]), np.asarray(ctx_val["clearance"], float))):
-            cand = [(abs(kk - k), kk, repr(sc), u) for sc, (ff, kk, u) in scenes.items() if ff == f]
-            if cand:
-                nk[i] = min(cand, key=lambda c: c[:3])[3]
-            else:
-                nk[i] = mean
-                n_fallback += 1
-        preds["nearest_kappa"] = nk
+    preds, n_fallback = reference_predictions(U_train, len(Uv), ctx_train=ctx_train, ctx_val=ctx_val,
+                                              mask_train=mask_train)
     out = {}
-    n_lab = np.maximum(mv.sum(axis=1) * Uv.shape[2], 1.0)
     for name, u in preds.items():
-        per = ((((u - Uv) / b) ** 2) * mv[:, :, None]).sum(axis=(1, 2)) / n_lab
+        per = per_sample_fit(u, Uv, bounds, mv)
         rm = ((u - Uv) ** 2).mean(axis=2)
         out[name] = {"fit": float((per * w).sum() / max(w.sum(), 1e-12))} | {
             nm: float(np.sqrt((rm[:, c] * mv[:, c]).sum() / max(mv[:, c].sum(), 1.0)))

@@ -45,7 +45,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         init_checkpoint: str | Path | None = None, lr: float | None = None,
                         operator: bool = True, fit_loss: str = "mse", regimes: int = 1,
                         patience: int | None = None, amplitude: str = "joint", phase: str = "joint",
-                        clearance_head: bool = False, val_groups: Sequence[Any] = ()) -> dict:
+                        clearance_head: bool = False, val_groups: Sequence[Any] = (),
+                        exclude_groups: Sequence[str] = ()) -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -87,6 +88,10 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
             weight); the recurrent baseline trains on the training pairs alone, as without it.
         val_groups: the held-out geometry groups (empty: drawn with the seed), e.g. another
             checkpoint's, for a comparison on the same validation windows.
+        exclude_groups: geometry groups left out of the data altogether: neither trained on
+            nor used for the validation split or the trivial predictors (a cross-validation
+            fold's test groups, `snakeop.experiments.crossval`); the summary and the
+            checkpoint record them, and the counts are of what is left.
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
@@ -113,6 +118,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     if ablation not in ABLATIONS:
         raise SpecError(f"unknown ablation {ablation!r}: valid ablations are {', '.join(ABLATIONS)}")
     ds = load_training_set([str(d) for d in data], spec, cal, every_window=clearance_head)
+    if exclude_groups:
+        ds = _without_groups(ds, exclude_groups)
     drop = ablation_channels(ablation)
     if drop:
         ds.X[:, list(drop)] = 0.0
@@ -120,6 +127,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     data_info = {"datasets": [f"{Path(d).parent.name}/{Path(d).name}" for d in data], "n_labels": int(pairs.sum()),
                  "n_scenes": int(len(np.unique(ds.context["scene_id"][pairs]))), "n_windows": _n_windows(data),
                  "ablation": ablation}
+    if exclude_groups:
+        data_info["excluded_groups"] = sorted(str(g) for g in exclude_groups)
     scaling = dict(max_delta_amplitude_rad=b.amp_rad, max_delta_phase_rad=b.phase_rad,
                    max_delta_impedance=b.impedance)
     groups = np.unique(ds.context[GEOMETRY_GROUP])
@@ -189,6 +198,18 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
             summary["recurrent"]["val_regime_agree"] = rr.history[rr.best_epoch - 1]["val_regime_agree"]
     (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _without_groups(ds, exclude: Sequence[str]):
+    """``ds`` without the samples of the geometry groups ``exclude`` (each must occur)."""
+    have = ds.context[GEOMETRY_GROUP]
+    unknown = sorted(set(map(str, exclude)) - set(have.tolist()))
+    if unknown:
+        raise SpecError(f"exclude_groups {unknown} do not occur in the data (groups: {sorted(set(have.tolist()))})")
+    keep = ~np.isin(have, [str(g) for g in exclude])
+    if not keep.any():
+        raise SpecError("exclude_groups leave no sample to train on")
+    return ds.subset(np.flatnonzero(keep))
 
 
 def _n_windows(data: Sequence[str | Path]) -> int:

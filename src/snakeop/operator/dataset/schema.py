@@ -30,8 +30,10 @@ _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _GZIP_LEVEL = 4  # a balance of file size and write time for float32 sensor windows
 
 
-class DatasetError(Exception):
-    """A dataset on disk is missing, corrupt, or inconsistent with what was asked."""
+class DatasetError(ValueError):
+    """A dataset on disk is missing, corrupt, or inconsistent with what was asked.
+
+    A `ValueError`: it is bad input, which the CLI reports on one line."""
 
 class SchemaMismatchError(DatasetError, ValueError):
     """Samples or an existing dataset do not match the schema (names, shapes, dtypes)."""
