@@ -91,7 +91,7 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
         exclude_groups: geometry groups left out of the data altogether: neither trained on
             nor used for the validation split or the trivial predictors (a cross-validation
             fold's test groups, `snakeop.experiments.crossval`); the summary and the
-            checkpoint record them, and the counts are of what is left.
+            checkpoint record them, and ``n_labels`` and ``n_scenes`` count what is left.
 
     The summary holds, beside each model's validation fit, the trivial predictors (zero,
     constant training mean, nearest-κ training scene) on the same validation windows.
