@@ -194,3 +194,21 @@ def test_train_from_datasets_refuses_an_excluded_group_the_data_lacks(tiny_data,
     with pytest.raises(SpecError, match="leave no sample"):
         train_from_datasets([tiny_data], tmp_path / "o", epochs=1,
                             exclude_groups=["straight:1", "straight:2", "elbow:1", "elbow:2"])
+
+
+def test_crossval_chooses_each_students_learning_rate_on_its_inner_validation_alone(tiny_data, tmp_path):
+    out = tmp_path / "run"
+    s = cross_validate([tiny_data], out, folds=2, seed=1, width=24, epochs=2, patience=2, workers=1, n_boot=50,
+                       lrs=[2e-3, 1e-7])
+    for i, run in enumerate(s["fold_runs"]):
+        sc = np.load(out / f"fold_{i}" / "scores.npz")
+        for kind in ("operator", "recurrent"):
+            inner = [json.loads((out / f"fold_{i}" / f"lr_{j}" / "train_summary.json").read_text())[kind]["best_val"]
+                     for j in range(2)]
+            j = int(np.argmin(inner))
+            assert run["chosen_lr"][kind] == [2e-3, 1e-7][j] and run["inner_val"][kind] == pytest.approx(inner)
+            assert np.array_equal(sc[f"{kind}/{kind}"], sc[f"{kind}/lr_{j}"])
+    assert set(s["operator"]["fit_per_lr"]) == {"lr_0", "lr_1"}
+    assert json.loads((out / "folds.json").read_text())["lrs"] == [2e-3, 1e-7]
+    with pytest.raises(SpecError, match="learning rates must be in"):
+        cross_validate([tiny_data], tmp_path / "o", folds=2, lrs=[0.0])

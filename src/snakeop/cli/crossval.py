@@ -1,7 +1,7 @@
 """``snakeop crossval``: the students cross-validated over geometry groups, against the trivial predictors.
 
     snakeop crossval --data DATA [DATA ...] --out OUT [--folds 5] [--width 48] [--epochs 30]
-                     [--patience 30] [--no-recurrent] [--workers 2]
+                     [--patience 30] [--lr 2e-3[,5e-4,...]] [--no-recurrent] [--workers 2]
 
 Every geometry group (fixture × clearance band) is a test group once; each fold trains on
 the other folds' groups alone, early stopping on an inner split of them, and scores its
@@ -34,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--patience", type=int, default=30, help="epochs without an inner-validation gain (default: "
                                                             "the whole schedule, as the shipped students)")
     p.add_argument("--seed", type=int, default=2, help="the fold deal and every fold's training seed")
+    p.add_argument("--lr", default=None, help="Adam learning rate, or several comma-separated: each fold trains "
+                                              "each and keeps, per student, the best on its inner validation")
     p.add_argument("--weight-decay", type=float, default=TrainConfig().weight_decay)
     p.add_argument("--clearance-head", action="store_true", help="the operator with the clearance head")
     p.add_argument("--no-recurrent", action="store_true", help="cross-validate the operator alone")
@@ -53,6 +55,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed must be ≥ 0, got {args.seed}")
     if not 0.0 <= args.weight_decay <= 10.0:
         raise ValueError(f"--weight-decay must be in [0, 10], got {args.weight_decay}")
+    lrs = None
+    if args.lr is not None:
+        try:
+            lrs = [float(x) for x in args.lr.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(f"--lr {args.lr!r} must be a number or comma-separated numbers") from None
+        if not lrs or any(not 0.0 < x <= 10.0 for x in lrs):
+            raise ValueError(f"--lr {args.lr!r}: learning rates must lie in (0, 10]")
     for d in args.data:
         if not Path(d).is_dir():
             raise ValueError(f"--data {d} is not a dataset directory")
@@ -62,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     summary = cross_validate(args.data, args.out, folds=args.folds, seed=args.seed, width=args.width,
                              epochs=args.epochs, patience=args.patience, operator=not args.recurrent_only,
                              recurrent=not args.no_recurrent, weight_decay=args.weight_decay,
-                             clearance_head=args.clearance_head, workers=args.workers, n_boot=args.n_boot,
+                             clearance_head=args.clearance_head, lrs=lrs, workers=args.workers, n_boot=args.n_boot,
                              command=shlex.join(["snakeop", "crossval"] + sys.argv[2:]))
     brief = {k: v for k, v in summary.items() if k in ("n_labels", "n_scenes", "n_test_windows", "n_test_groups")}
     for kind in ("operator", "recurrent"):

@@ -41,7 +41,7 @@ from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import Calibration
 from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, load_training_set
 from snakeop.operator.recurrent import grid_to_joints
-from snakeop.operator.train import per_sample_fit, reference_predictions
+from snakeop.operator.train import TrainConfig, per_sample_fit, reference_predictions
 from snakeop.operator.workflow import train_from_datasets
 
 __all__ = ["PREDICTORS", "assign_folds", "cross_validate", "summarise_scores"]
@@ -94,12 +94,22 @@ def _run_fold(task: Mapping[str, Any]) -> dict:
     t0 = time.perf_counter()
     out = Path(task["out"])
     test = list(task["test_groups"])
-    train_from_datasets(task["data"], out, width=task["width"], epochs=task["epochs"], seed=task["seed"],
-                        recurrent=task["recurrent"], operator=task["operator"], patience=task["patience"],
-                        weight_decay=task["weight_decay"], clearance_head=task["clearance_head"],
-                        exclude_groups=test)
+    lrs = list(task["lrs"])
+    kinds = [k for k, on in (("operator", task["operator"]), ("recurrent", task["recurrent"])) if on]
+    # one learning rate trains into the fold's folder; several each into their own, and each
+    # student keeps the one whose inner validation (never the test groups) was best
+    dirs = [out] if len(lrs) == 1 else [out / f"lr_{j}" for j in range(len(lrs))]
+    inner: dict[str, list[float]] = {k: [] for k in kinds}
+    for lr, d in zip(lrs, dirs):
+        summary = train_from_datasets(task["data"], d, width=task["width"], epochs=task["epochs"],
+                                      seed=task["seed"], recurrent=task["recurrent"], operator=task["operator"],
+                                      patience=task["patience"], weight_decay=task["weight_decay"],
+                                      clearance_head=task["clearance_head"], exclude_groups=test, lr=lr)
+        for k in kinds:
+            inner[k].append(float(summary[k]["best_val"]))
+    chosen = {k: int(np.argmin(v)) for k, v in inner.items()}
     spec = SnakeSpec()
-    ds = load_training_set(task["data"], spec, Calibration.load(out / "calibration.json"))
+    ds = load_training_set(task["data"], spec, Calibration.load(dirs[0] / "calibration.json"))
     groups = np.asarray(ds.context[GEOMETRY_GROUP]).astype(str)
     is_test = np.isin(groups, test)
     te, rest = np.flatnonzero(is_test), np.flatnonzero(~is_test)
@@ -110,20 +120,24 @@ def _run_fold(task: Mapping[str, Any]) -> dict:
         "group": groups[te], "scene": np.asarray(ds.context["scene_id"])[te].astype(str), "weight": w[te],
         "fixture": np.asarray(ds.context["fixture_id"])[te].astype(str),
         "clearance": np.asarray(ds.context["clearance"], np.float64)[te]}
-    kinds = [k for k, on in (("operator", task["operator"]), ("recurrent", task["recurrent"])) if on]
     for kind in kinds:
-        ck = load_checkpoint(out / kind, spec=spec, expect_kind=kind)
         U = np.asarray(ds.U, np.float64)
         if kind == "recurrent":  # trained and scored at the joints
             U = np.einsum("js,nks->nkj", grid_to_joints(U.shape[2], spec.n_joints), U)
-        bounds = ck.model.bounds.detach().numpy()
-        k_out = len(bounds)
-        U = U[:, :k_out]
-        preds, _ = reference_predictions(U[rest], len(te), ctx_train=ctx_rest, ctx_val=ctx_test)
-        preds[kind] = _predict(ck.model, ds.X[te])
-        for name, u in preds.items():
-            arrays[f"{kind}/{name}"] = per_sample_fit(u, U[te], bounds)
+        for j, d in enumerate(dirs):
+            ck = load_checkpoint(d / kind, spec=spec, expect_kind=kind)
+            bounds = ck.model.bounds.detach().numpy()
+            Uk = U[:, :len(bounds)]
+            fit = per_sample_fit(_predict(ck.model, ds.X[te]), Uk[te], bounds)
+            if len(dirs) > 1:  # every candidate's test fit, for the record: none was chosen on it
+                arrays[f"{kind}/lr_{j}"] = fit
+            if j == chosen[kind]:
+                arrays[f"{kind}/{kind}"] = fit
+                preds, _ = reference_predictions(Uk[rest], len(te), ctx_train=ctx_rest, ctx_val=ctx_test)
+                for name, u in preds.items():
+                    arrays[f"{kind}/{name}"] = per_sample_fit(u, Uk[te], bounds)
     info = {"fold": task["fold"], "test_groups": test, "n_test": int(len(te)), "n_rest": int(len(rest)),
+            "lrs": lrs, "inner_val": inner, "chosen_lr": {k: lrs[j] for k, j in chosen.items()},
             "time_s": time.perf_counter() - t0}
     write_json_atomic(out / "fold.json", info)
     np.savez(out / "scores.tmp.npz", **arrays)
@@ -164,12 +178,16 @@ def summarise_scores(scores: Sequence[Mapping[str, np.ndarray]], *, n_boot: int 
                                       n_boot=n_boot, seed=seed)
                 for by, col in (("geometry_groups", "group"), ("scenes", "scene"))}
         out[kind] = {"fit": fits, "per_fold": per_fold, "paired": paired}
+        cands = sorted(k.split("/")[1] for k in cat if k.startswith(f"{kind}/lr_"))
+        if cands:  # each candidate's pooled test fit: a record, not a selection
+            out[kind]["fit_per_lr"] = {c: float((cat[f"{kind}/{c}"] * w).sum() / w.sum()) for c in cands}
     return out
 
 
 def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 5, seed: int = 2, width: int = 48,
                    epochs: int = 30, patience: int = 30, operator: bool = True, recurrent: bool = True,
-                   weight_decay: float = 0.0, clearance_head: bool = False, workers: int = 1,
+                   weight_decay: float = 0.0, clearance_head: bool = False, lrs: Sequence[float] | None = None,
+                   workers: int = 1,
                    n_boot: int = 2000, command: str | None = None) -> dict:
     """Cross-validate the students over geometry groups; see the module docstring.
 
@@ -182,6 +200,10 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
             batching); width, epochs, patience, weight_decay, clearance_head: the training
             settings of `train_from_datasets`, the same in every fold.
         operator, recurrent: which students to cross-validate.
+        lrs: Adam learning rates (default: `TrainConfig`'s one). With several, every fold
+            trains each, and each student keeps the one whose inner validation fit is best:
+            the choice is made inside the fold, so the pooled test fit is that of the whole
+            procedure (nested selection); every candidate's test fit is recorded beside it.
         workers: folds trained at once (a local process pool; 1 runs inline).
         n_boot: bootstrap resamples of the summary's intervals.
         command: the command line to record in the summary.
@@ -193,6 +215,10 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
         raise SpecError("nothing to cross-validate: operator and recurrent are both off")
     check_int("workers", workers, 1, 1024)
     check_int("n_boot", n_boot, 1, 10**6)
+    lrs = [float(TrainConfig().lr)] if not lrs else [float(x) for x in lrs]
+    for x in lrs:
+        if not 0.0 < x <= 10.0:
+            raise SpecError(f"learning rates must be in (0, 10], got {x:g}")
     data = [str(d) for d in data]
     for d in data:
         if not Path(d).is_dir():
@@ -205,7 +231,7 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
     counts = {g: int(n) for g, n in zip(*np.unique(groups, return_counts=True))}
     plan = {"data": data, "folds": assign_folds(counts, folds, seed=seed), "seed": seed, "width": width,
             "epochs": epochs, "patience": patience, "operator": operator, "recurrent": recurrent,
-            "weight_decay": weight_decay, "clearance_head": clearance_head, "group_labels": counts}
+            "weight_decay": weight_decay, "clearance_head": clearance_head, "lrs": lrs, "group_labels": counts}
     plan_path = out / "folds.json"
     if plan_path.exists():
         try:
@@ -219,7 +245,7 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
         write_json_atomic(plan_path, plan)
     tasks = [{"task_id": f"fold_{i}", "fold": i, "out": str(out / f"fold_{i}"), "test_groups": test, "data": data,
               "seed": seed, "width": width, "epochs": epochs, "patience": patience, "operator": operator,
-              "recurrent": recurrent, "weight_decay": weight_decay, "clearance_head": clearance_head}
+              "recurrent": recurrent, "weight_decay": weight_decay, "clearance_head": clearance_head, "lrs": lrs}
              for i, test in enumerate(plan["folds"]) if not (out / f"fold_{i}" / "scores.npz").exists()]
     if tasks:
         with make_backend("local", workers=min(workers, len(tasks))) as backend:
