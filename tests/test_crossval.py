@@ -212,3 +212,24 @@ def test_crossval_chooses_each_students_learning_rate_on_its_inner_validation_al
     assert json.loads((out / "folds.json").read_text())["lrs"] == [2e-3, 1e-7]
     with pytest.raises(SpecError, match="learning rates must be in"):
         cross_validate([tiny_data], tmp_path / "o", folds=2, lrs=[0.0])
+
+
+def test_crossval_trains_the_encoder_it_is_asked_for_and_records_it(tiny_data, tmp_path):
+    out = tmp_path / "run"
+    cross_validate([tiny_data], out, folds=2, seed=1, width=24, epochs=1, patience=1, workers=1, n_boot=50,
+                   recurrent=False, temporal_width=8, temporal_kernel=5)
+    cfg = load_checkpoint(out / "fold_0" / "operator", spec=SPEC).config
+    assert (cfg.temporal_width, cfg.temporal_kernel) == (8, 5)
+    assert cfg.temporal_dilations == (1, 2, 4, 8, 8) and cfg.receptive_field == 93  # spans the 96-tick window
+    assert json.loads((out / "folds.json").read_text())["temporal"] == {"width": 8, "kernel": 5}
+    assert not (out / "fold_0" / "recurrent").exists()
+
+
+@pytest.mark.parametrize("cmd", ["train", "crossval"])
+def test_a_bad_temporal_encoder_is_one_line_before_any_work(cmd, tmp_path, capsys):
+    (tmp_path / "d").mkdir()
+    assert main([cmd, "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--temporal-kernel", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--temporal-kernel must be a whole number in [2, 64], got 1" in err
+    assert main([cmd, "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--temporal-width", "0"]) == 2
+    assert "--temporal-width must be" in capsys.readouterr().err and not (tmp_path / "o").exists()

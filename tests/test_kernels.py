@@ -283,6 +283,35 @@ def test_compiled_temporal_step_matches_the_numpy_and_torch_paths():
         np.testing.assert_allclose(a, c, rtol=0, atol=1e-5)
 
 
+def test_a_wider_encoder_with_a_larger_kernel_streams_as_the_torch_forward(tmp_path):
+    """`--temporal-width 32 --temporal-kernel 5`: the fast runtime (compiled and not) and the
+    torch streaming path equal the torch forward of the window, once the window is full."""
+    import torch
+
+    from snakeop.operator.checkpoint import save_checkpoint
+    from snakeop.operator.model import GaitOperator, OperatorConfig, dilations_for_window
+
+    cfg = OperatorConfig(width=8, window=40, temporal_width=32, temporal_kernel=5,
+                         temporal_dilations=dilations_for_window(40, 5))
+    torch.manual_seed(0)
+    model = GaitOperator(cfg)
+    with torch.no_grad():  # leave the zero start: a random Q, so the output is not identically 0
+        for prm in model.parameters():
+            prm.copy_(torch.randn_like(prm) * 0.2)
+    ck = save_checkpoint(model, tmp_path / "op", spec=SnakeSpec())
+    compiled, plain, ref = (OperatorRuntime(ck, backend=b) for b in ("fast", "fast", "torch"))
+    plain.fast._compiled = False
+    rng = np.random.default_rng(4)
+    cols = rng.normal(size=(60, cfg.n_channels, cfg.n_s)).astype(np.float32)
+    for col in cols:
+        a, b, c = compiled.step(col).copy(), plain.step(col).copy(), ref.step(col).copy()
+    window = torch.from_numpy(np.ascontiguousarray(cols[-40:].transpose(1, 2, 0)))[None]
+    full = model(window)[0].detach().numpy()
+    for got in (a, b, c):  # float32 arithmetic in three orders
+        np.testing.assert_allclose(got, full, rtol=0, atol=2e-5)
+    assert np.abs(full).max() > 1e-3
+
+
 def test_compiled_temporal_step_refuses_a_wrong_column_shape():
     rt = OperatorRuntime(asset_checkpoint("gano_w48"), backend="fast")
     with pytest.raises(ValueError, match="column must have shape"):

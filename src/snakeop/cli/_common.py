@@ -124,6 +124,14 @@ def progress(args: argparse.Namespace, desc: str) -> Any:
     return meter(progress_kind(args), desc)
 
 
+def check_temporal(args: argparse.Namespace) -> None:
+    """``--temporal-width`` (≥ 1) and ``--temporal-kernel`` (≥ 2), before any work."""
+    if not 1 <= args.temporal_width <= 1024:
+        raise UserError(f"--temporal-width must be a whole number in [1, 1024], got {args.temporal_width}")
+    if not 2 <= args.temporal_kernel <= 64:
+        raise UserError(f"--temporal-kernel must be a whole number in [2, 64], got {args.temporal_kernel}")
+
+
 def writable_dir(path: str | Path, flag: str) -> Path:
     """Create ``path`` as a directory (with parents) and prove a file can be written in it.
 

@@ -18,7 +18,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from snakeop.cli._common import writable_dir
+from snakeop.cli._common import check_temporal, writable_dir
 from snakeop.operator.model import OperatorConfig
 from snakeop.operator.train import TrainConfig
 
@@ -30,6 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="run directory (resumed if it holds the same plan)")
     p.add_argument("--folds", type=int, default=5, help="folds over the geometry groups (default 5)")
     p.add_argument("--width", type=int, default=OperatorConfig().width, choices=[24, 48, 64])
+    p.add_argument("--temporal-width", type=int, default=OperatorConfig().temporal_width,
+                   help="the operator's temporal encoder: features per body point (default %(default)s)")
+    p.add_argument("--temporal-kernel", type=int, default=OperatorConfig().temporal_kernel,
+                   help="its causal kernel size; the dilations double until the window is spanned (default %(default)s)")
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--patience", type=int, default=30, help="epochs without an inner-validation gain (default: "
                                                             "the whole schedule, as the shipped students)")
@@ -55,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed must be ≥ 0, got {args.seed}")
     if not 0.0 <= args.weight_decay <= 10.0:
         raise ValueError(f"--weight-decay must be in [0, 10], got {args.weight_decay}")
+    check_temporal(args)
     lrs = None
     if args.lr is not None:
         try:
@@ -72,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
     summary = cross_validate(args.data, args.out, folds=args.folds, seed=args.seed, width=args.width,
                              epochs=args.epochs, patience=args.patience, operator=not args.recurrent_only,
                              recurrent=not args.no_recurrent, weight_decay=args.weight_decay,
-                             clearance_head=args.clearance_head, lrs=lrs, workers=args.workers, n_boot=args.n_boot,
+                             clearance_head=args.clearance_head, lrs=lrs, temporal_width=args.temporal_width,
+                             temporal_kernel=args.temporal_kernel, workers=args.workers, n_boot=args.n_boot,
                              command=shlex.join(["snakeop", "crossval"] + sys.argv[2:]))
     brief = {k: v for k, v in summary.items() if k in ("n_labels", "n_scenes", "n_test_windows", "n_test_groups")}
     for kind in ("operator", "recurrent"):

@@ -15,7 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
-from snakeop.cli._common import writable_dir
+from snakeop.cli._common import check_temporal, writable_dir
 from snakeop.operator.model import OperatorConfig
 from snakeop.operator.policies import ABLATIONS, AMPLITUDE_COORDINATES, PHASE_COORDINATES
 from snakeop.operator.regimes import check_regimes
@@ -30,6 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", nargs="+", required=True, help="dataset directories from `snakeop targets`")
     p.add_argument("--out", required=True)
     p.add_argument("--width", type=int, default=OperatorConfig().width, choices=[24, 48, 64])
+    p.add_argument("--temporal-width", type=int, default=OperatorConfig().temporal_width,
+                   help="the operator's temporal encoder: features per body point (default %(default)s)")
+    p.add_argument("--temporal-kernel", type=int, default=OperatorConfig().temporal_kernel,
+                   help="its causal kernel size; the dilations double until the window is spanned (default %(default)s)")
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--recurrent", action="store_true", help="also train the recurrent baseline (same budget)")
@@ -60,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     check_regimes(args.regimes)  # before any calibration or loading
     if args.patience < 1:
         raise ValueError(f"--patience must be a whole number of epochs ≥ 1, got {args.patience}")
+    check_temporal(args)
     for dd in args.data:
         if not Path(dd).is_dir():
             raise ValueError(f"--data {dd} is not a dataset directory")
@@ -69,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
                               progress=None if args.quiet else "tqdm",
                               lambda_r=args.lambda_r, weight_decay=args.weight_decay, ablation=args.ablation,
                               fit_loss=args.fit_loss, regimes=args.regimes, patience=args.patience,
-                              amplitude=args.amplitude, phase=args.phase, clearance_head=args.clearance_head)
+                              amplitude=args.amplitude, phase=args.phase, clearance_head=args.clearance_head,
+                              temporal_width=args.temporal_width, temporal_kernel=args.temporal_kernel)
     print(json.dumps(res, indent=2))
     return 0

@@ -40,6 +40,7 @@ from snakeop.experiments.parallel import make_backend
 from snakeop.operator.checkpoint import load_checkpoint
 from snakeop.operator.fields import Calibration
 from snakeop.operator.from_targets import GEOMETRY_GROUP, calibration_routine, load_training_set
+from snakeop.operator.model import OperatorConfig
 from snakeop.operator.recurrent import grid_to_joints
 from snakeop.operator.train import TrainConfig, per_sample_fit, reference_predictions
 from snakeop.operator.workflow import train_from_datasets
@@ -104,7 +105,8 @@ def _run_fold(task: Mapping[str, Any]) -> dict:
         summary = train_from_datasets(task["data"], d, width=task["width"], epochs=task["epochs"],
                                       seed=task["seed"], recurrent=task["recurrent"], operator=task["operator"],
                                       patience=task["patience"], weight_decay=task["weight_decay"],
-                                      clearance_head=task["clearance_head"], exclude_groups=test, lr=lr)
+                                      clearance_head=task["clearance_head"], exclude_groups=test, lr=lr,
+                                      temporal_width=task["temporal_width"], temporal_kernel=task["temporal_kernel"])
         for k in kinds:
             inner[k].append(float(summary[k]["best_val"]))
     chosen = {k: int(np.argmin(v)) for k, v in inner.items()}
@@ -187,6 +189,7 @@ def summarise_scores(scores: Sequence[Mapping[str, np.ndarray]], *, n_boot: int 
 def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 5, seed: int = 2, width: int = 48,
                    epochs: int = 30, patience: int = 30, operator: bool = True, recurrent: bool = True,
                    weight_decay: float = 0.0, clearance_head: bool = False, lrs: Sequence[float] | None = None,
+                   temporal_width: int | None = None, temporal_kernel: int | None = None,
                    workers: int = 1,
                    n_boot: int = 2000, command: str | None = None) -> dict:
     """Cross-validate the students over geometry groups; see the module docstring.
@@ -198,7 +201,8 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
         folds: number of folds (each geometry group is a test group once).
         seed: the fold deal and every fold's training seed (its inner split, initialisation,
             batching); width, epochs, patience, weight_decay, clearance_head: the training
-            settings of `train_from_datasets`, the same in every fold.
+            settings of `train_from_datasets`, the same in every fold; temporal_width and
+            temporal_kernel: the operator's temporal encoder (None: `OperatorConfig`'s).
         operator, recurrent: which students to cross-validate.
         lrs: Adam learning rates (default: `TrainConfig`'s one). With several, every fold
             trains each, and each student keeps the one whose inner validation fit is best:
@@ -232,6 +236,11 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
     plan = {"data": data, "folds": assign_folds(counts, folds, seed=seed), "seed": seed, "width": width,
             "epochs": epochs, "patience": patience, "operator": operator, "recurrent": recurrent,
             "weight_decay": weight_decay, "clearance_head": clearance_head, "lrs": lrs, "group_labels": counts}
+    d = OperatorConfig()
+    temporal_width = d.temporal_width if temporal_width is None else int(temporal_width)
+    temporal_kernel = d.temporal_kernel if temporal_kernel is None else int(temporal_kernel)
+    if (temporal_width, temporal_kernel) != (d.temporal_width, d.temporal_kernel):  # the default's plan has no key
+        plan["temporal"] = {"width": temporal_width, "kernel": temporal_kernel}
     plan_path = out / "folds.json"
     if plan_path.exists():
         try:
@@ -245,7 +254,8 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
         write_json_atomic(plan_path, plan)
     tasks = [{"task_id": f"fold_{i}", "fold": i, "out": str(out / f"fold_{i}"), "test_groups": test, "data": data,
               "seed": seed, "width": width, "epochs": epochs, "patience": patience, "operator": operator,
-              "recurrent": recurrent, "weight_decay": weight_decay, "clearance_head": clearance_head, "lrs": lrs}
+              "recurrent": recurrent, "weight_decay": weight_decay, "clearance_head": clearance_head, "lrs": lrs,
+              "temporal_width": temporal_width, "temporal_kernel": temporal_kernel}
              for i, test in enumerate(plan["folds"]) if not (out / f"fold_{i}" / "scores.npz").exists()]
     if tasks:
         with make_backend("local", workers=min(workers, len(tasks))) as backend:

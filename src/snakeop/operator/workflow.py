@@ -46,7 +46,8 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
                         operator: bool = True, fit_loss: str = "mse", regimes: int = 1,
                         patience: int | None = None, amplitude: str = "joint", phase: str = "joint",
                         clearance_head: bool = False, val_groups: Sequence[Any] = (),
-                        exclude_groups: Sequence[str] = ()) -> dict:
+                        exclude_groups: Sequence[str] = (), temporal_width: int | None = None,
+                        temporal_kernel: int | None = None) -> dict:
     """Calibrate, load the datasets, train the operator (and optionally the GRU), save checkpoints.
 
     Args:
@@ -88,6 +89,9 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
             weight); the recurrent baseline trains on the training pairs alone, as without it.
         val_groups: the held-out geometry groups (empty: drawn with the seed), e.g. another
             checkpoint's, for a comparison on the same validation windows.
+        temporal_width, temporal_kernel: the operator's temporal encoder (features per body
+            point, causal kernel size; None: `OperatorConfig`'s). The dilations double until
+            the receptive field spans the window, so a larger kernel needs fewer layers.
         exclude_groups: geometry groups left out of the data altogether: neither trained on
             nor used for the validation split or the trivial predictors (a cross-validation
             fold's test groups, `snakeop.experiments.crossval`); the summary and the
@@ -156,10 +160,16 @@ def train_from_datasets(data: Sequence[str | Path], out: str | Path, *, spec: Sn
     # temporal encoder's dilations grow so that its receptive field spans the window
     window = int(ds.X.shape[-1])
     dcfg = OperatorConfig()
-    dil = dcfg.temporal_dilations if window <= dcfg.window else dilations_for_window(window, dcfg.temporal_kernel)
+    tw = dcfg.temporal_width if temporal_width is None else temporal_width
+    tk = dcfg.temporal_kernel if temporal_kernel is None else temporal_kernel
+    if tk == dcfg.temporal_kernel and window <= dcfg.window:
+        dil = dcfg.temporal_dilations
+    else:
+        dil = dilations_for_window(window, tk)
     summary["window_ticks"] = window
     if init_checkpoint is None:
-        ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, regimes=regimes,
+        ocfg = OperatorConfig(width=width, window=window, temporal_dilations=dil, temporal_width=tw,
+                              temporal_kernel=tk, regimes=regimes,
                               clearance_head=clearance_head, **scaling)
     else:  # fine-tuning keeps the checkpoint's architecture (adding the clearance head if asked)
         ocfg = load_checkpoint(init_checkpoint, spec=spec, expect_kind="operator").config
