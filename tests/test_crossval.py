@@ -158,6 +158,14 @@ def test_crossval_never_trains_on_a_test_group_and_scores_the_trivial_predictors
     assert s["operator"]["fit"]["constant_mean"] == pytest.approx(pooled)
     assert s["operator"]["paired"]["nearest_kappa"]["geometry_groups"]["n_clusters"] == 4
     assert s["operator"]["paired"]["nearest_kappa"]["scenes"]["n_clusters"] == 12
+    # each fold's training fit, read back from its own log
+    for i, ft in enumerate(s["fold_training"]):
+        with open(out / f"fold_{i}" / "train_log_recurrent.csv") as fh:
+            last = fh.read().strip().splitlines()[-1].split(",")
+        assert ft["recurrent"]["epochs"] == 1 and ft["recurrent"]["best_epoch"] == 1
+        assert ft["recurrent"]["train_fit_last"] == pytest.approx(float(last[2]))
+    assert s["operator"]["train_fit_last_mean"] == pytest.approx(
+        np.mean([ft["operator"]["train_fit_last"] for ft in s["fold_training"]]))
 
     # resume: the finished folds are not trained again, the summary is the same
     ck_file = out / "fold_0" / "operator" / "weights.safetensors"

@@ -25,6 +25,7 @@ with the folds that had not finished; the plan (``folds.json``) must match to re
 
 from __future__ import annotations
 
+import csv
 import json
 import time
 from pathlib import Path
@@ -155,6 +156,24 @@ def _load_scores(path: Path) -> dict[str, np.ndarray]:
         raise SpecError(f"{path}: not a readable fold score file ({exc}); delete it to run the fold again") from None
 
 
+def _fold_training(fold_dir: Path, run: Mapping[str, Any] | None, lrs: Sequence[float]) -> dict:
+    """Each student's training in a fold, from its log: the last epoch's training fit and the
+    epoch its inner split kept (the trained-on data's fit tells under- from over-fitting)."""
+    out: dict[str, Any] = {}
+    for kind in ("operator", "recurrent"):
+        chosen = (run or {}).get("chosen_lr", {}).get(kind)
+        d = fold_dir if len(lrs) == 1 else fold_dir / f"lr_{list(lrs).index(chosen) if chosen in lrs else 0}"
+        try:
+            with open(d / f"train_log_{kind}.csv", newline="") as fh:
+                rows = list(csv.DictReader(fh))
+            best = min(rows, key=lambda r: float(r["val_loss"]))
+        except (OSError, ValueError, KeyError):
+            continue
+        out[kind] = {"train_fit_last": float(rows[-1]["train_fit"]), "epochs": len(rows),
+                     "best_epoch": int(best["epoch"]), "inner_val_fit": float(best["val_fit"])}
+    return out
+
+
 def _read_json(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())
@@ -245,7 +264,8 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
     if plan_path.exists():
         try:
             old = json.loads(plan_path.read_text())
-        except (OSError, ValueError):
+            old.setdefault("lrs", [float(TrainConfig().lr)])  # a plan written before the option: one default rate
+        except (OSError, ValueError, AttributeError):
             raise SpecError(f"{plan_path} is not readable JSON: delete the run directory to start again") from None
         if old != json.loads(json.dumps(plan)):
             raise SpecError(f"{out} holds a cross-validation with another plan (folds.json differs): "
@@ -265,6 +285,11 @@ def cross_validate(data: Sequence[str | Path], out: str | Path, *, folds: int = 
     summary = {"command": command, "code_version": code_version(), "packages": package_versions(),
                "plan": plan, "n_labels": int(len(ds)), "n_scenes": int(len(np.unique(ds.context["scene_id"])))}
     summary["fold_runs"] = [_read_json(out / f"fold_{i}" / "fold.json") for i in range(folds)]
+    summary["fold_training"] = [_fold_training(out / f"fold_{i}", summary["fold_runs"][i], lrs) for i in range(folds)]
     summary |= summarise_scores(scores, n_boot=n_boot, seed=seed)
+    for kind in ("operator", "recurrent"):
+        last = [f[kind]["train_fit_last"] for f in summary["fold_training"] if kind in f]
+        if kind in summary and last:
+            summary[kind]["train_fit_last_mean"] = float(np.mean(last))
     write_json_atomic(out / "crossval.json", summary)
     return summary
