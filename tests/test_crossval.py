@@ -158,6 +158,7 @@ def test_crossval_never_trains_on_a_test_group_and_scores_the_trivial_predictors
     assert s["operator"]["fit"]["constant_mean"] == pytest.approx(pooled)
     assert s["operator"]["paired"]["nearest_kappa"]["geometry_groups"]["n_clusters"] == 4
     assert s["operator"]["paired"]["nearest_kappa"]["scenes"]["n_clusters"] == 12
+    assert all(r["code_version"] == s["code_version"] for r in s["fold_runs"])  # each fold records its code
     # each fold's training fit, read back from its own log
     for i, ft in enumerate(s["fold_training"]):
         with open(out / f"fold_{i}" / "train_log_recurrent.csv") as fh:

@@ -19,8 +19,11 @@ geometry group (fixture × clearance band, `GEOMETRY_GROUP`) is a test group exa
 The summary pools the test windows of every fold: each predictor's fit, and each
 student's paired difference from and ratio to the nearest-κ and constant-mean predictors
 with bootstrap intervals over geometry groups (the unit that is held out) and over scenes
-(`cluster_bootstrap`). A fold writes ``fold_<i>/scores.npz`` last, so a killed run resumes
-with the folds that had not finished; the plan (``folds.json``) must match to resume.
+(`cluster_bootstrap`), and each fold's training (the last epoch's training fit beside the
+epoch its inner split kept: a student that underfits its own data shows there). A fold
+writes ``fold_<i>/fold.json`` (its test groups, each learning rate's inner fit and the
+choice, its time and code version) and then ``fold_<i>/scores.npz``, last, so a killed run
+resumes with the folds that had not finished; the plan (``folds.json``) must match to resume.
 """
 
 from __future__ import annotations
@@ -141,7 +144,7 @@ def _run_fold(task: Mapping[str, Any]) -> dict:
                     arrays[f"{kind}/{name}"] = per_sample_fit(u, Uk[te], bounds)
     info = {"fold": task["fold"], "test_groups": test, "n_test": int(len(te)), "n_rest": int(len(rest)),
             "lrs": lrs, "inner_val": inner, "chosen_lr": {k: lrs[j] for k, j in chosen.items()},
-            "time_s": time.perf_counter() - t0}
+            "time_s": time.perf_counter() - t0, "code_version": code_version()}
     write_json_atomic(out / "fold.json", info)
     np.savez(out / "scores.tmp.npz", **arrays)
     (out / "scores.tmp.npz").replace(out / "scores.npz")  # last: its presence marks the fold done
