@@ -136,8 +136,7 @@ def test_crossval_never_trains_on_a_test_group_and_scores_the_trivial_predictors
     assert s["n_labels"] == 36 and s["n_test_windows"] == 36 and s["n_test_groups"] == 4
     for fold, test in enumerate(plan["folds"]):
         for kind in ("operator", "recurrent"):
-            meta = load_checkpoint(out / f"fold_{fold}" / kind, spec=SPEC).meta
-            extra = meta.get("extra", meta)
+            extra = load_checkpoint(out / f"fold_{fold}" / kind, spec=SPEC).meta["extra"]
             assert extra["data"]["excluded_groups"] == sorted(test)
             assert extra["data"]["n_labels"] == 36 - 9 * len(test)
             assert not set(extra["val_groups"]) & set(test)
@@ -226,9 +225,14 @@ def test_crossval_chooses_each_students_learning_rate_on_its_inner_validation_al
 def test_crossval_trains_the_encoder_it_is_asked_for_and_records_it(tiny_data, tmp_path):
     out = tmp_path / "run"
     cross_validate([tiny_data], out, folds=2, seed=1, width=24, epochs=1, patience=1, workers=1, n_boot=50,
-                   recurrent=False, temporal_width=8, temporal_kernel=5)
+                   recurrent=False, temporal_width=8, temporal_kernel=5, clearance_head=True)
+    plan = json.loads((out / "folds.json").read_text())
+    for fold, test in enumerate(plan["folds"]):  # the head's every-window load is filtered too
+        extra = load_checkpoint(out / f"fold_{fold}" / "operator", spec=SPEC).meta["extra"]
+        assert extra["data"]["clearance_head"]["n_windows"] == 36 - 9 * len(test)
+        assert extra["data"]["excluded_groups"] == sorted(test)
     cfg = load_checkpoint(out / "fold_0" / "operator", spec=SPEC).config
-    assert (cfg.temporal_width, cfg.temporal_kernel) == (8, 5)
+    assert (cfg.temporal_width, cfg.temporal_kernel) == (8, 5) and cfg.clearance_head
     assert cfg.temporal_dilations == (1, 2, 4, 8, 8) and cfg.receptive_field == 93  # spans the 96-tick window
     assert json.loads((out / "folds.json").read_text())["temporal"] == {"width": 8, "kernel": 5}
     assert not (out / "fold_0" / "recurrent").exists()
