@@ -153,6 +153,10 @@ def test_crossval_never_trains_on_a_test_group_and_scores_the_trivial_predictors
                            rtol=1e-5)
         assert np.allclose(sc[i]["operator/zero"], ((labels[te] / b) ** 2).mean(axis=(1, 2)), rtol=1e-5)
         assert list(sc[i]["group"]) == list(groups[te])
+    for g, row in s["operator"]["per_group"].items():  # each group's fit, by hand from its windows
+        fold = next(i for i, t in enumerate(plan["folds"]) if g in t)
+        mine = sc[fold]["group"] == g
+        assert row["weight"] == 9 and row["zero"] == pytest.approx(sc[fold]["operator/zero"][mine].mean())
     pooled = np.concatenate([x["operator/constant_mean"] for x in sc]).mean()
     assert s["operator"]["fit"]["constant_mean"] == pytest.approx(pooled)
     assert s["operator"]["paired"]["nearest_kappa"]["geometry_groups"]["n_clusters"] == 4
@@ -192,6 +196,9 @@ def test_crossval_cli_bad_input_is_one_line_before_any_work(tmp_path, capsys):
     assert "--out" in capsys.readouterr().err
     assert main(["crossval", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o2")]) == 2
     assert "not a snakeop dataset" in capsys.readouterr().err
+    for lr, needle in (("x", "--lr must be a comma-separated list"), ("2e-3,0", "learning rates must lie in (0, 10]")):
+        assert main(["crossval", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o3"), "--lr", lr]) == 2
+        assert needle in capsys.readouterr().err and not (tmp_path / "o3").exists()
 
 
 def test_train_from_datasets_refuses_an_excluded_group_the_data_lacks(tiny_data, tmp_path):
@@ -222,10 +229,15 @@ def test_crossval_chooses_each_students_learning_rate_on_its_inner_validation_al
         cross_validate([tiny_data], tmp_path / "o", folds=2, lrs=[0.0])
 
 
-def test_crossval_trains_the_encoder_it_is_asked_for_and_records_it(tiny_data, tmp_path):
+def test_crossval_trains_the_encoder_it_is_asked_for_and_records_it(tiny_data, tmp_path, capsys):
     out = tmp_path / "run"
-    cross_validate([tiny_data], out, folds=2, seed=1, width=24, epochs=1, patience=1, workers=1, n_boot=50,
-                   recurrent=False, temporal_width=8, temporal_kernel=5, clearance_head=True)
+    argv = ["crossval", "--data", str(tiny_data), "--out", str(out), "--folds", "2", "--seed", "1", "--width", "24",
+            "--epochs", "1", "--patience", "1", "--n-boot", "50", "--no-recurrent", "--temporal-width", "8",
+            "--temporal-kernel", "5", "--clearance-head"]
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["n_test_windows"] == 36
+    # the command recorded is the one run, whatever the process's own argv (here pytest's)
+    assert json.loads((out / "crossval.json").read_text())["command"] == "snakeop " + " ".join(argv)
     plan = json.loads((out / "folds.json").read_text())
     for fold, test in enumerate(plan["folds"]):  # the head's every-window load is filtered too
         extra = load_checkpoint(out / f"fold_{fold}" / "operator", spec=SPEC).meta["extra"]

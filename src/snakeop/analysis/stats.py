@@ -256,9 +256,8 @@ def cluster_bootstrap(a: Iterable[float], b: Iterable[float], clusters: Sequence
     _, inv = np.unique(labels, return_inverse=True)
     n_c = int(inv.max()) + 1
     sa, sb, sw = (np.bincount(inv, weights=v, minlength=n_c) for v in (w * x, w * y, w))
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, n_c, size=(n_boot, n_c))
-    ba, bb, bw = sa[idx].sum(axis=1), sb[idx].sum(axis=1), sw[idx].sum(axis=1)
+    chunks = _indices(np.random.default_rng(seed), n_c, n_boot)  # resampled clusters, chunked for memory
+    ba, bb, bw = (np.concatenate([v[i].sum(axis=1) for i in chunks]) for v in (sa, sb, sw))
     ok = bw > 0
     ma, mb = ba[ok] / bw[ok], bb[ok] / bw[ok]
     q = [50 * (1 - ci), 50 * (1 + ci)]

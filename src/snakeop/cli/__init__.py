@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
 import signal
 import sqlite3
 import sys
@@ -72,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         args = ap.parse_args(argv)
     except SystemExit as exc:  # argparse's usage errors (status 2) and --help (0): a return value for callers
         return exc.code if isinstance(exc.code, int) else 2
+    args.command_line = "snakeop " + shlex.join(argv)  # what a command records beside its results
     if mod is None:  # pragma: no cover - argparse exits on an unknown command
         return 2
     prev = signal.signal(signal.SIGTERM, _on_sigterm) if _main_thread() else None

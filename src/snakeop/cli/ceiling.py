@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import shlex
-import sys
 
 from snakeop.cli._common import backend_arguments, csv, floats, progress, writable_file
 from snakeop.experiments.ceiling import CeilingConfig, run_ceiling
@@ -42,9 +40,8 @@ def run(args: argparse.Namespace) -> int:
             kw[key] = tuple(floats(flag.replace("_", "-"), text) or ())
     cfg = CeilingConfig(**kw)
     writable_file(args.out, "--out")
-    command = "snakeop " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["ceiling"] else ""
     res = run_ceiling(cfg, csv_path=args.out, backend=args.backend, workers=args.workers, address=args.address,
-                      progress=progress(args, "ceiling"), command=command)
+                      progress=progress(args, "ceiling"), command=args.command_line)
     for r in res.rows:
         if r.status != "ok":
             print(f"{r.cell_id}: {r.status}: {r.note}")

@@ -14,11 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
-import sys
 from pathlib import Path
 
-from snakeop.cli._common import check_temporal, writable_dir
+from snakeop.cli._common import check_temporal, listed, writable_dir
 from snakeop.operator.model import OperatorConfig
 from snakeop.operator.train import TrainConfig
 
@@ -60,14 +58,9 @@ def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.weight_decay <= 10.0:
         raise ValueError(f"--weight-decay must be in [0, 10], got {args.weight_decay}")
     check_temporal(args)
-    lrs = None
-    if args.lr is not None:
-        try:
-            lrs = [float(x) for x in args.lr.split(",") if x.strip()]
-        except ValueError:
-            raise ValueError(f"--lr {args.lr!r} must be a number or comma-separated numbers") from None
-        if not lrs or any(not 0.0 < x <= 10.0 for x in lrs):
-            raise ValueError(f"--lr {args.lr!r}: learning rates must lie in (0, 10]")
+    lrs = None if args.lr is None else listed(args.lr, "--lr", float)
+    if lrs and any(not 0.0 < x <= 10.0 for x in lrs):
+        raise ValueError(f"--lr {args.lr!r}: learning rates must lie in (0, 10]")
     for d in args.data:
         if not Path(d).is_dir():
             raise ValueError(f"--data {d} is not a dataset directory")
@@ -79,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
                              recurrent=not args.no_recurrent, weight_decay=args.weight_decay,
                              clearance_head=args.clearance_head, lrs=lrs, temporal_width=args.temporal_width,
                              temporal_kernel=args.temporal_kernel, workers=args.workers, n_boot=args.n_boot,
-                             command=shlex.join(["snakeop", "crossval"] + sys.argv[2:]))
+                             command=args.command_line)
     brief = {k: v for k, v in summary.items() if k in ("n_labels", "n_scenes", "n_test_windows", "n_test_groups")}
     for kind in ("operator", "recurrent"):
         if kind in summary:

@@ -165,7 +165,9 @@ def _fold_training(fold_dir: Path, run: Mapping[str, Any] | None, lrs: Sequence[
     out: dict[str, Any] = {}
     for kind in ("operator", "recurrent"):
         chosen = (run or {}).get("chosen_lr", {}).get(kind)
-        d = fold_dir if len(lrs) == 1 else fold_dir / f"lr_{list(lrs).index(chosen) if chosen in lrs else 0}"
+        if len(lrs) > 1 and chosen not in lrs:  # no record of the kept rate: no training to report
+            continue
+        d = fold_dir if len(lrs) == 1 else fold_dir / f"lr_{list(lrs).index(chosen)}"
         try:
             with open(d / f"train_log_{kind}.csv", newline="") as fh:
                 rows = list(csv.DictReader(fh))
@@ -191,20 +193,27 @@ def summarise_scores(scores: Sequence[Mapping[str, np.ndarray]], *, n_boot: int 
     out: dict[str, Any] = {"n_test_windows": int(len(w)), "n_test_groups": int(len(set(cat["group"].tolist()))),
                            "n_test_scenes": int(len(set(cat["scene"].tolist())))}
     kinds = sorted({k.split("/")[0] for k in cat if "/" in k})
+    def mean(sc: Mapping[str, np.ndarray], key: str) -> float:  # the windows' weighted mean
+        return float((np.asarray(sc[key]) * sc["weight"]).sum() / np.sum(sc["weight"]))
+
     for kind in kinds:
-        fits = {name: float((cat[f"{kind}/{name}"] * w).sum() / w.sum()) for name in (kind,) + PREDICTORS}
-        per_fold = [{name: float((np.asarray(s[f"{kind}/{name}"]) * s["weight"]).sum() / s["weight"].sum())
-                     for name in (kind,) + PREDICTORS} for s in scores]
+        fits = {name: mean(cat, f"{kind}/{name}") for name in (kind,) + PREDICTORS}
+        per_fold = [{name: mean(s, f"{kind}/{name}") for name in (kind,) + PREDICTORS} for s in scores]
         paired = {}
         for against in AGAINST:
             paired[against] = {
                 by: cluster_bootstrap(cat[f"{kind}/{kind}"], cat[f"{kind}/{against}"], cat[col], weights=w,
                                       n_boot=n_boot, seed=seed)
                 for by, col in (("geometry_groups", "group"), ("scenes", "scene"))}
-        out[kind] = {"fit": fits, "per_fold": per_fold, "paired": paired}
+        by_group = {}
+        for g in sorted(set(cat["group"].tolist())):  # a group's windows, for any subset of groups to be re-pooled
+            sel = {k: v[cat["group"] == g] for k, v in cat.items()}
+            by_group[g] = {name: mean(sel, f"{kind}/{name}") for name in (kind,) + PREDICTORS}
+            by_group[g]["weight"] = float(np.sum(sel["weight"]))
+        out[kind] = {"fit": fits, "per_fold": per_fold, "per_group": by_group, "paired": paired}
         cands = sorted(k.split("/")[1] for k in cat if k.startswith(f"{kind}/lr_"))
         if cands:  # each candidate's pooled test fit: a record, not a selection
-            out[kind]["fit_per_lr"] = {c: float((cat[f"{kind}/{c}"] * w).sum() / w.sum()) for c in cands}
+            out[kind]["fit_per_lr"] = {c: mean(cat, f"{kind}/{c}") for c in cands}
     return out
 
 
