@@ -246,7 +246,7 @@ def test_when_no_screened_gait_passes_the_seed_gaits_are_verified_too(monkeypatc
     """The ceiling never falls below a gait the search was handed: seeds run in full last."""
     seen = []
 
-    def failing(scene, params, *, time_limit_s):
+    def failing(scene, params, *, time_limit_s, supervisor=None):
         seen.append(dict(params))
         return {"outcome": "jam", "success": False, "time_to_exit_s": math.nan, "progress_m": 0.01 * len(seen),
                 "jam_head_s": 0.01 * len(seen), "sim_s": 1.0}

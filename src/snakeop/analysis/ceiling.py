@@ -14,6 +14,7 @@ both sides share.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -21,9 +22,12 @@ from typing import Any, Iterable, Mapping
 
 from snakeop.core.errors import SpecError
 
-__all__ = ["COLUMNS", "PARAM_KEYS", "CeilingRow", "CeilingTable", "cell_id", "load_ceiling", "read_rows", "DEFAULT_PATH"]
+__all__ = ["COLUMNS", "PARAM_KEYS", "CeilingRow", "CeilingTable", "cell_id", "load_ceiling", "read_rows",
+           "table_supervised", "DEFAULT_PATH", "SUPERVISED_PATH"]
 
 DEFAULT_PATH = Path(__file__).resolve().parents[1] / "assets" / "ceiling.csv"
+#: The same cells verified under the safety supervisor (`snakeop ceiling --supervised`).
+SUPERVISED_PATH = DEFAULT_PATH.with_name("ceiling_supervised.csv")
 
 #: The searched gait parameters, in the order the search vector holds them.
 PARAM_KEYS = ("amplitude_rad", "phase_lag_rad", "frequency_hz", "modulation", "log_stiffness", "steer_gain")
@@ -129,9 +133,14 @@ def _format(v: Any) -> str:
 
 
 class CeilingTable:
-    """The rows of a ceiling CSV, keyed by `cell_id`."""
+    """The rows of a ceiling CSV, keyed by `cell_id`.
 
-    def __init__(self, rows: Iterable[CeilingRow]) -> None:
+    ``supervised``: whether the cells were verified under the safety supervisor (True),
+    open loop (False) or unknown (None: no run record beside the CSV).
+    """
+
+    def __init__(self, rows: Iterable[CeilingRow], *, supervised: bool | None = None) -> None:
+        self.supervised = supervised
         self.rows: dict[str, CeilingRow] = {}
         for r in rows:
             self.rows[r.cell_id] = r  # a later row of a cell (a rerun) supersedes an earlier one
@@ -173,6 +182,28 @@ def read_rows(path: str | Path) -> list[CeilingRow]:
         return [CeilingRow.from_record(rec) for rec in rd]
 
 
+def table_supervised(csv_path: str | Path) -> bool | None:
+    """Whether the table's cells were verified under the safety supervisor, from the run record
+    beside it (``<table>.json``, one entry per `snakeop ceiling` call; a run recorded before the
+    option existed verified open loop). None when there is no record.
+
+    Raises:
+        SpecError: the record is not readable, or its runs verified both ways.
+    """
+    meta_path = Path(csv_path).with_suffix(".json")
+    if not meta_path.exists():
+        return None
+    try:
+        runs = json.loads(meta_path.read_text(encoding="utf-8"))["runs"]
+        flags = {bool(r["config"].get("supervised", False)) for r in runs}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise SpecError(f"{meta_path.name}: not a ceiling run record ({exc})") from None
+    if len(flags) > 1:
+        raise SpecError(f"{meta_path.name}: its runs verified both with and without the supervisor")
+    return flags.pop() if flags else None
+
+
 def load_ceiling(path: str | Path | None = None) -> CeilingTable:
     """The ceiling table at ``path`` (default: the shipped ``snakeop/assets/ceiling.csv``)."""
-    return CeilingTable(read_rows(DEFAULT_PATH if path is None else path))
+    path = DEFAULT_PATH if path is None else Path(path)
+    return CeilingTable(read_rows(path), supervised=table_supervised(path))

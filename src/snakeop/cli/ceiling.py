@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-
 from snakeop.cli._common import backend_arguments, csv, floats, progress, writable_file
 from snakeop.experiments.ceiling import CeilingConfig, run_ceiling
 
@@ -24,6 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", type=float, default=d.horizon_s, help="screen: horizon per candidate (s)")
     p.add_argument("--verify-top", type=int, default=d.verify_top, help="full-length runs of the best candidates")
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--supervised", action="store_true",
+                   help="verify each candidate under the safety supervisor every controller runs with (a cell is "
+                        "then passable only inside the robot's current and skin-load limits); the table must be "
+                        "verified one way throughout")
     p.add_argument("--out", default="runs/ceiling/ceiling.csv",
                    help="the table (appended; cells already in it are skipped); its JSON goes beside it")
     backend_arguments(p, workers_default=1)
@@ -31,7 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     kw = dict(length_m=args.length, time_limit_s=args.time_limit, population=args.population,
-              iterations=args.iterations, horizon_s=args.horizon, verify_top=args.verify_top, seed=args.seed)
+              iterations=args.iterations, horizon_s=args.horizon, verify_top=args.verify_top, seed=args.seed,
+              supervised=args.supervised)
     if args.fixtures:
         kw["fixtures"] = tuple(csv(args.fixtures) or ())
     for flag, key in (("clearances", "clearances"), ("frictions", "frictions"), ("bend_radii", "bend_radii_m")):
@@ -50,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
             f"{r.outcome} at head_s {r.progress_m:.3f} m")
         bends = not math.isnan(r.bend_radius_m) or r.fixture.startswith("passage:")
         steer = f" g={r.steer_gain:.2f}" if bends else ""
+        if args.supervised:
+            verdict += " under the supervisor"
         print(f"{r.cell_id}: {verdict} (screen {100 * r.screen_speed_m_s:+.2f} cm/s; A={r.amplitude_rad:.2f} "
               f"φ={r.phase_lag_rad:.2f} f={r.frequency_hz:.2f} m={r.modulation:+.2f} "
               f"k={math.exp(r.log_stiffness):.1f}{steer})")

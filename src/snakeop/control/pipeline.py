@@ -39,10 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from snakeop.control.kernels import progress_mean_squares
 from snakeop.control.nominal import shipped_nominal
 from snakeop.control.projection import CommandProjector, ProjectionConfig
-from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig
+from snakeop.control.supervisor import ProgressProxy, SafetySupervisor, SupervisorConfig
 from snakeop.core.bounds import CorrectionBounds
 from snakeop.core.contract import Command, Controller, Corrections, Observation, Policy, SceneInfo
 from snakeop.core.errors import SpecError
@@ -208,9 +207,7 @@ class GaitPipeline(Controller):
         self._i_peak = sp.actuator.peak_current_a
         self._p_max = sp.sensors.max_safe_skin_load_n
         # running mean squares of measured and commanded joint motion (~1 gait cycle)
-        self._ms_q = 0.0
-        self._ms_cmd = 0.0
-        self._ema = sp.control_period_s / (1.0 / nominal.frequency_hz)
+        self._progress = ProgressProxy(sp.control_period_s, nominal.frequency_hz)
         self._fit: WidthFit | None = None  # built on the first width bound (an FK envelope of the nominal)
         self.info = dataclasses.replace(info, nominal=nominal)
         if hasattr(self.policy, "bind_gait"):  # planners read a copy of the gait they correct
@@ -218,16 +215,8 @@ class GaitPipeline(Controller):
         self.policy.reset(self.info, seed=seed)
 
     def _progress_proxy(self, q: np.ndarray) -> float | None:
-        """Measured ÷ commanded wave amplitude (1 = the wave runs freely, ~0 = pinned)."""
-        n_ok, mq, mc = progress_mean_squares(np.asarray(q, dtype=float), self._q_prev)
-        if n_ok == 0:
-            return None
-        a = self._ema
-        self._ms_q += a * (mq - self._ms_q)
-        self._ms_cmd += a * (mc - self._ms_cmd)
-        if self._ms_cmd < 1e-4:
-            return None  # wave not yet ramped in
-        return math.sqrt(self._ms_q / self._ms_cmd)
+        """Measured ÷ commanded wave amplitude (1 = the wave runs freely, ~0 = pinned): `ProgressProxy`."""
+        return self._progress(q, self._q_prev)
 
     def sanitise(self, obs: Observation) -> Observation:
         """The observation as every policy sees it (see `sanitise_observation`)."""
@@ -316,7 +305,7 @@ class GaitPipeline(Controller):
             "projector": self.projector.get_state() if self.projector is not None else None,
             "travel": self.travel.get_state(),
             "policy": pol,
-            "pipeline": {"q_prev": self._q_prev.copy(), "ms_q": self._ms_q, "ms_cmd": self._ms_cmd,
+            "pipeline": {"q_prev": self._q_prev.copy(), "ms_q": self._progress.ms_q, "ms_cmd": self._progress.ms_cmd,
                          "n_malformed": self.n_malformed, "speed_m_s": self.speed_m_s},
         }
 
@@ -331,5 +320,5 @@ class GaitPipeline(Controller):
         self.policy.set_state(state["policy"])
         p = state["pipeline"]
         self._q_prev = p["q_prev"].copy()
-        self._ms_q, self._ms_cmd, self.n_malformed = p["ms_q"], p["ms_cmd"], p["n_malformed"]
+        self._progress.ms_q, self._progress.ms_cmd, self.n_malformed = p["ms_q"], p["ms_cmd"], p["n_malformed"]
         self.speed_m_s = p["speed_m_s"]

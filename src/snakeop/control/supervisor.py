@@ -32,13 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from snakeop.control.kernels import current_signal, pressure_signal
+from snakeop.control.kernels import current_signal, pressure_signal, progress_mean_squares
 from snakeop.core.config import known_kwargs
 from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
 from snakeop.core.state import Snapshot
 
-__all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "peak_strip_load", "CAUSES"]
+__all__ = ["SupervisorConfig", "SupervisorAction", "SafetySupervisor", "ProgressProxy", "peak_strip_load", "CAUSES"]
 
 CAUSES = ("current", "pressure", "progress")
 
@@ -147,6 +147,40 @@ def peak_strip_load(pressure_norm: np.ndarray) -> tuple[float, float, int]:
     k = int(np.argmax(p))
     tot = float(p.sum())
     return float(p[k]), (float(p[k]) / tot if tot > 0.0 else 0.0), k
+
+
+class ProgressProxy:
+    """The supervisor's ``progress`` input from proprioception: measured ÷ commanded wave amplitude.
+
+    Exponential running means (time constant one gait period) of the mean square of the
+    measured joint angles and of the previous tick's commanded angles; the square root of
+    their ratio is ~1 when the wave runs freely and ~0 when the body is pinned. None while
+    the commanded wave has not ramped in (mean square below 1e-4 rad²) or when no measured
+    joint angle is finite. `snakeop.control.pipeline.GaitPipeline` feeds it to the
+    supervisor every tick; so does a gait verified under the supervisor
+    (`snakeop.experiments.ceiling.CeilingGait`).
+
+    Args:
+        control_period_s: the control tick (s).
+        gait_frequency_hz: the gait's temporal frequency (1 / the averaging time).
+    """
+
+    def __init__(self, control_period_s: float, gait_frequency_hz: float) -> None:
+        self._ema = control_period_s / (1.0 / gait_frequency_hz)
+        self.ms_q = 0.0
+        self.ms_cmd = 0.0
+
+    def __call__(self, q: np.ndarray, q_prev: np.ndarray) -> float | None:
+        """One tick: ``q`` the measured joint angles, ``q_prev`` the previous tick's command."""
+        n_ok, mq, mc = progress_mean_squares(np.asarray(q, dtype=float), q_prev)
+        if n_ok == 0:
+            return None
+        a = self._ema
+        self.ms_q += a * (mq - self.ms_q)
+        self.ms_cmd += a * (mc - self.ms_cmd)
+        if self.ms_cmd < 1e-4:
+            return None  # wave not yet ramped in
+        return math.sqrt(self.ms_q / self.ms_cmd)
 
 
 class SafetySupervisor(Snapshot):

@@ -44,9 +44,10 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from snakeop.analysis.ceiling import COLUMNS, PARAM_KEYS, CeilingRow, cell_id, read_rows
+from snakeop.analysis.ceiling import COLUMNS, PARAM_KEYS, CeilingRow, cell_id, read_rows, table_supervised
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.nominal import shipped_nominal
+from snakeop.control.supervisor import ProgressProxy, SafetySupervisor, SupervisorConfig
 from snakeop.core.contract import Command, Controller, Observation, SceneInfo
 from snakeop.core.errors import SpecError
 from snakeop.core.provenance import code_version, package_versions
@@ -88,16 +89,28 @@ class CeilingGait(Controller):
 
     Args:
         params: `PARAM_KEYS` values (``steer_gain`` 0 needs no rig).
+        supervisor: run the deployed safety supervisor on the gait (None: open loop, as the
+            search's screen). Every tick it reads what `GaitPipeline` gives it (currents ÷
+            the peak current, strip loads ÷ the max safe skin load, `ProgressProxy` of the
+            measured joints) and acts as it acts there: its amplitude scale multiplies each
+            joint's wave (not the steering offset), its stiffness scale each joint's
+            stiffness, the damping following the stiffness by the gait's own law. The
+            pipeline's command projection is not run (the family's commands are clipped to
+            the joint limits). Each command's ``info`` carries ``supervisor_active``.
     """
 
     name = "ceiling_gait"
     privileged = True
 
-    def __init__(self, params: Mapping[str, float]) -> None:
+    def __init__(self, params: Mapping[str, float], *, supervisor: SupervisorConfig | None = None) -> None:
         missing = [k for k in PARAM_KEYS if k not in params]
         if missing:
             raise SpecError(f"gait parameters missing: {', '.join(missing)}")
+        if supervisor is not None and not isinstance(supervisor, SupervisorConfig):
+            raise SpecError(f"supervisor must be a SupervisorConfig or None, got {type(supervisor).__name__}")
         self.params = {k: float(params[k]) for k in PARAM_KEYS}
+        self.supervisor_config = supervisor
+        self.supervisor: SafetySupervisor | None = None
         self._rig: Rig | None = None
 
     def attach(self, rig: Rig) -> None:
@@ -113,10 +126,10 @@ class CeilingGait(Controller):
         self._w = 2 * math.pi * p["frequency_hz"]
         k = math.exp(p["log_stiffness"])
         act = sp.actuator
-        c = float(np.clip(act.damping_nms_per_rad * math.sqrt(k / act.stiffness_nm_per_rad),
-                          *act.damping_range_nms_per_rad))
+        self._k_range = act.stiffness_range_nm_per_rad
+        self._c_law = (act.damping_nms_per_rad, act.stiffness_nm_per_rad, act.damping_range_nms_per_rad)
         self._k = np.full(sp.n_joints, k)
-        self._c = np.full(sp.n_joints, c)
+        self._c = self._damping(self._k)
         self._steer = p["steer_gain"] * sp.link_length_m
         self._n = 0
         if self._steer != 0.0:
@@ -125,6 +138,17 @@ class CeilingGait(Controller):
                 raise SpecError("a steering gait (steer_gain != 0) needs the scene and the rig (privileged)")
             self._centre = scene.centreline
             self._s_tab, self._c_tab = centreline_curvature(scene.centreline)
+        if self.supervisor_config is not None:
+            self.supervisor = SafetySupervisor(sp, self.supervisor_config)
+            self._progress = ProgressProxy(sp.control_period_s, p["frequency_hz"])
+            self._q_prev = np.zeros(sp.n_joints)
+            self._i_peak = act.peak_current_a
+            self._p_max = sp.sensors.max_safe_skin_load_n
+
+    def _damping(self, k: np.ndarray) -> np.ndarray:
+        """The servo damping that goes with stiffness ``k``: the spec's ratio kept (∝ √k), clipped."""
+        c0, k0, c_range = self._c_law
+        return np.clip(c0 * np.sqrt(k / k0), *c_range)
 
     def offsets(self) -> np.ndarray:
         """b_i = -g l c(sigma_i): the steering offset of every joint from the true joint positions."""
@@ -132,13 +156,26 @@ class CeilingGait(Controller):
         s, _, _ = self._centre.project(xy)
         return -self._steer * np.interp(s, self._s_tab, self._c_tab)
 
-    def step(self, obs: Observation) -> Command:  # noqa: ARG002 - open loop but for the steering
+    def step(self, obs: Observation) -> Command:
         t = self._n * self._dt
         self._n += 1
-        q = min(1.0, t / _RAMP_S) * self._shape * np.sin(self._w * t + self._phase)
+        wave = min(1.0, t / _RAMP_S) * self._shape
+        k, c, info = self._k, self._c, {}
+        if self.supervisor is not None:
+            a = self.supervisor.step(obs.t, current_norm=np.abs(obs.current) / self._i_peak,
+                                     pressure_norm=obs.pressure / self._p_max,
+                                     progress=self._progress(obs.q, self._q_prev))
+            wave = wave * a.amp_scale
+            k = np.clip(k * a.stiffness_scale, *self._k_range)
+            c = self._damping(k)
+            info = {"supervisor_active": bool(a.active), "current_limit": bool(self.supervisor.current_limit_active)}
+        q = wave * np.sin(self._w * t + self._phase)
         if self._steer != 0.0:
             q = q + self.offsets()
-        return Command(np.clip(q, -self._lim, self._lim), self._k.copy(), self._c.copy())
+        q = np.clip(q, -self._lim, self._lim)
+        if self.supervisor is not None:
+            self._q_prev = q
+        return Command(q, k.copy(), c.copy(), info=info)
 
 
 def _x_to_params(x: np.ndarray) -> dict[str, float]:
@@ -170,16 +207,20 @@ def rig_progress(scene: Scene, xs: np.ndarray, *, horizon_s: float, skip_s: floa
     return out
 
 
-def verify_gait(scene: Scene, params: Mapping[str, float], *, time_limit_s: float) -> dict[str, Any]:
-    """A full traversal of one gait under the campaign's referee; returns the evidence."""
+def verify_gait(scene: Scene, params: Mapping[str, float], *, time_limit_s: float,
+                supervisor: SupervisorConfig | None = None) -> dict[str, Any]:
+    """A full traversal of one gait under the campaign's referee (with ``supervisor``: under the
+    safety supervisor, `CeilingGait`); returns the evidence, with the share of ticks the
+    supervisor was engaged (0 without one)."""
     rig = Rig(scene, sensor_noise=False)
-    tr = run_traversal(rig, CeilingGait(params), config=LoopConfig(time_limit_s=time_limit_s, log_sensors=False))
+    tr = run_traversal(rig, CeilingGait(params, supervisor=supervisor),
+                       config=LoopConfig(time_limit_s=time_limit_s, log_sensors=False))
     hs = tr.log["head_s"]
     outcome = tr.meta["outcome"]
     return {"outcome": outcome, "success": outcome == "success",
             "time_to_exit_s": float(tr.log["t"][-1]) if outcome == "success" else math.nan,
             "progress_m": float(np.max(hs)), "jam_head_s": float(np.max(hs)) if outcome == "jam" else math.nan,
-            "sim_s": float(tr.log["t"][-1])}
+            "sim_s": float(tr.log["t"][-1]), "supervisor_share": float(np.mean(tr.log["supervisor_active"]))}
 
 
 # --------------------------------------------------------------------------------------
@@ -208,6 +249,11 @@ class CeilingConfig:
             must not fall below a gait the search was handed.
         steer_gain: search range of the steering gain g (elbows).
         seed: CEM seed.
+        supervised: verify under the deployed safety supervisor (`SupervisorConfig()`, as every
+            controller's pipeline runs it; `CeilingGait`): a cell is then passable only by a
+            gait that passes while the supervisor holds the robot inside its current and skin
+            load limits. The screen stays open loop. A table is verified one way: a run that
+            would extend a table verified the other way is refused.
     """
 
     fixtures: tuple[str, ...] = FIXTURES
@@ -224,6 +270,7 @@ class CeilingConfig:
     verify_seeds: bool = True
     steer_gain: tuple[float, float] = (0.0, 2.0)
     seed: int = 0
+    supervised: bool = False
 
     def __post_init__(self) -> None:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass normalisation
@@ -246,14 +293,15 @@ class CeilingConfig:
             raise SpecError(f"horizon_s must exceed {_SKIP_S + 0.5} s (the screen skips the first {_SKIP_S} s)")
         if not self.time_limit_s > 0:
             raise SpecError(f"time_limit_s must be positive, got {self.time_limit_s}")
+        if not isinstance(self.supervised, bool):
+            raise SpecError(f"supervised must be a bool, got {self.supervised!r}")
 
     def cells(self) -> list[dict[str, Any]]:
         """One task per cell (plain data), in fixture, κ, μ, radius order."""
         out = []
         budget = dict(population=self.population, iterations=self.iterations, horizon_s=self.horizon_s,
                       verify_top=self.verify_top, verify_seeds=self.verify_seeds, steer_gain=list(self.steer_gain),
-                      seed=self.seed,
-                      time_limit_s=self.time_limit_s)
+                      seed=self.seed, time_limit_s=self.time_limit_s, supervised=self.supervised)
         for f in self.fixtures:
             # a shipped passage exits at its own distance (its file read once per fixture)
             passage_exit = round(fixture_passage(f).exit_distance_m, 3) if f.startswith(PASSAGE_PREFIX) else None
@@ -360,7 +408,8 @@ def search_cell(task: Mapping[str, Any], *, family: GaitFamily = GaitFamily()) -
     best: tuple[dict, dict, float] | None = None
     for j in order:
         p = _x_to_params(X[j])
-        ev = verify_gait(scene, p, time_limit_s=float(task["time_limit_s"]))
+        ev = verify_gait(scene, p, time_limit_s=float(task["time_limit_s"]),
+                         supervisor=SupervisorConfig() if task.get("supervised", False) else None)
         row["n_verify"] += 1
         row["verify_sim_s"] += ev["sim_s"]
         better = (best is None or (ev["success"], -ev["time_to_exit_s"] if ev["success"] else ev["progress_m"])
@@ -443,6 +492,11 @@ def run_ceiling(config: CeilingConfig, *, csv_path: str | Path, backend: str = "
     t0 = time.perf_counter()
     csv_path = Path(csv_path)
     done = read_rows(csv_path)
+    was = table_supervised(csv_path)
+    if done and was is not None and was != config.supervised:
+        how = lambda b: "under the safety supervisor" if b else "without the supervisor"  # noqa: E731
+        raise SpecError(f"{csv_path.name} was verified {how(was)}: a run {how(config.supervised)} "
+                        f"needs a table of its own ({'drop' if was else 'add'} --supervised, or another --out)")
     have = {r.cell_id for r in done}
     cells = config.cells()
     todo = [dict(c, warm=_warm_starts(done, c)) for c in cells if c["cell_id"] not in have]
