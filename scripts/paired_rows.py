@@ -13,8 +13,8 @@ difference and of the speed difference where both succeed (`snakeop.analysis.sta
 
 Where both record the supervisor's share of ticks, the file also holds its paired
 difference over all pairs, within each outcome stratum (both succeeded, both failed, only
-one) and over the passable and impassable cells of the shipped ceiling table
-(`snakeop.analysis.report.supervisor_share_strata`): a jam spends the rest of its time
+one) and over the passable and impassable cells of a ceiling table (``--ceiling``: the
+shipped open-loop one by default; `snakeop.analysis.report.supervisor_share_strata`): a jam spends the rest of its time
 limit against the wall, so the mean over all pairs also counts where each one failed.
 """
 
@@ -68,6 +68,8 @@ def main() -> int:
     ap.add_argument("--against-rows", nargs="*", default=[],
                     help="files written by this script: their controller's rows join the pairing")
     ap.add_argument("--note", default="", help="what the rows are (stored in the file)")
+    ap.add_argument("--ceiling", default=None,
+                    help="ceiling table deciding the passable cells (default: the shipped open-loop table)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     out = Path(a.out)
@@ -81,7 +83,10 @@ def main() -> int:
         return 2
     against = [x for x in a.against.split(",") if x]
     # each scenario's cell judged from the store's rows (they carry their time limit)
-    passable = passable_flags(rows, load_ceiling(None)) or None
+    if a.ceiling is not None and not Path(a.ceiling).is_file():
+        print(f"error: --ceiling {a.ceiling}: no such file", file=sys.stderr)
+        return 2
+    passable = passable_flags(rows, load_ceiling(a.ceiling)) or None
     for f in a.against_rows:
         try:
             doc = json.loads(Path(f).read_text())

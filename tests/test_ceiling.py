@@ -14,10 +14,12 @@ import math
 import numpy as np
 import pytest
 
-from snakeop.analysis.ceiling import COLUMNS, CeilingRow, CeilingTable, DEFAULT_PATH, cell_id, load_ceiling
+from snakeop.analysis.ceiling import (COLUMNS, DEFAULT_PATH, CeilingRow, CeilingTable, cell_id, load_ceiling,
+                                      table_supervised)
 from snakeop.cli import main
 from snakeop.control.nominal import shipped_nominal
 from snakeop.control.referee import RefereeConfig, judge
+from snakeop.control.supervisor import SafetySupervisor, SupervisorConfig
 from snakeop.core.contract import Command
 from snakeop.core.errors import SpecError
 from snakeop.dynamics.rig import Rig
@@ -270,3 +272,125 @@ def test_when_no_screened_gait_passes_the_seed_gaits_are_verified_too(monkeypatc
                and p["frequency_hz"] == pytest.approx(tuned.omega_rad_s / (2 * math.pi))
                and math.exp(p["log_stiffness"]) == pytest.approx(tuned.stiffness_nm_per_rad) for p in seen)
     assert row["progress_m"] == pytest.approx(0.01 * len(seen))  # the best evidence is kept, whichever ran it
+
+
+# --------------------------------------------------------------------------------------
+# verification under the safety supervisor (`snakeop ceiling --supervised`)
+
+
+def _direct_supervised(params: SceneParams, p: dict, time_limit_s: float) -> tuple[str, float, float]:
+    """(verdict, share of ticks engaged, best head_s): this file's own loop of the gait with a
+    `SafetySupervisor` of its own acting as `GaitPipeline` lets it act: its amplitude scale
+    multiplies the wave, its stiffness scale the stiffness, the damping follows √k; its
+    progress input measured ÷ commanded amplitude (one-period running mean squares)."""
+    scene = build_scene(params)
+    rig = Rig(scene, sensor_noise=False)
+    sp = scene.snake
+    dt, act = sp.control_period_s, sp.actuator
+    sup = SafetySupervisor(sp, SupervisorConfig())
+    s, i = np.asarray(sp.joint_s), np.arange(sp.n_joints)
+    K = np.full(sp.n_joints, math.exp(p["log_stiffness"]))
+    ms_q = ms_c = 0.0
+    a = dt * p["frequency_hz"]
+    q_prev = np.zeros(sp.n_joints)
+    obs = rig.reset()
+    head, engaged = [], []
+    for n in range(int(round(time_limit_s / dt))):
+        t = n * dt
+        ms_q += a * (np.mean(np.clip(obs.q, -math.pi, math.pi) ** 2) - ms_q)
+        ms_c += a * (np.mean(q_prev ** 2) - ms_c)
+        prog = None if ms_c < 1e-4 else math.sqrt(ms_q / ms_c)
+        out = sup.step(obs.t, current_norm=np.abs(obs.current) / act.peak_current_a,
+                       pressure_norm=obs.pressure / sp.sensors.max_safe_skin_load_n, progress=prog)
+        q = min(1.0, t) * out.amp_scale * p["amplitude_rad"] * (1 + p["modulation"] * (s - 0.5)) * np.sin(
+            2 * math.pi * p["frequency_hz"] * t + i * p["phase_lag_rad"])
+        q = np.clip(q, -sp.joint_limit_rad, sp.joint_limit_rad)
+        k = np.clip(K * out.stiffness_scale, *act.stiffness_range_nm_per_rad)
+        c = np.clip(act.damping_nms_per_rad * np.sqrt(k / act.stiffness_nm_per_rad), *act.damping_range_nms_per_rad)
+        rig.apply(Command(q, k, c))
+        obs = rig.observe()
+        q_prev = q
+        head.append(rig.truth()["head_s"])
+        engaged.append(out.active)
+        if head[-1] >= rig.exit_distance_m:
+            break
+    verdict, tick = judge(np.array(head), exit_s=rig.exit_distance_m, dt=dt, config=RefereeConfig(time_limit_s))
+    return verdict, float(np.mean(engaged[: tick + 1])), float(np.max(head[: tick + 1]))
+
+
+def test_a_gait_that_passes_only_by_overloading_the_skin_is_not_passable_under_the_supervisor():
+    # the shipped open-loop table passes the κ 1.2 tray with a large, short wave (A ≈ 0.87 rad) that
+    # presses a skin strip past the supervisor's enter level from its first second on
+    row = load_ceiling().lookup("tray", 1.2, 0.24)
+    if row is None or not row.passable:
+        pytest.skip("the shipped table no longer passes this cell open loop")
+    scene = build_scene(_params_of(row))
+    free = ce.verify_gait(scene, row.params, time_limit_s=row.time_limit_s)
+    assert free["success"] and free["time_to_exit_s"] == pytest.approx(row.time_to_exit_s, abs=1e-9)
+    assert free["supervisor_share"] == 0.0
+    held = ce.verify_gait(scene, row.params, time_limit_s=row.time_limit_s, supervisor=SupervisorConfig())
+    assert not held["success"] and held["supervisor_share"] > 0.5
+    verdict, share, best = _direct_supervised(_params_of(row), row.params, row.time_limit_s)
+    assert verdict == held["outcome"]
+    assert share == pytest.approx(held["supervisor_share"], abs=1e-9)
+    assert best == pytest.approx(held["progress_m"], abs=1e-5)
+
+
+def test_where_the_supervisor_never_engages_the_supervised_gait_is_the_open_loop_gait(tiny):
+    row = load_ceiling(tiny).lookup("straight", 1.8, 0.68)
+    scene = build_scene(_params_of(row))
+    held = ce.verify_gait(scene, row.params, time_limit_s=row.time_limit_s, supervisor=SupervisorConfig())
+    assert held["supervisor_share"] == 0.0
+    assert held["success"] and held["time_to_exit_s"] == row.time_to_exit_s  # the same commands, bit for bit
+
+
+def test_a_supervised_table_is_its_own_and_says_so(tiny, tmp_path, capsys):
+    assert load_ceiling(tiny).supervised is False
+    before = tiny.read_bytes()
+    # extending the open-loop table with supervised rows is refused, on one line, before any work
+    assert main([*_TINY, "--clearances", "1.05,1.4,1.8", "--supervised", "--out", str(tiny)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "verified without the supervisor" in err and "\n" not in err
+    assert tiny.read_bytes() == before
+    sup = tmp_path / "sup.csv"
+    assert main([*_TINY, "--supervised", "--out", str(sup)]) == 0
+    tab = load_ceiling(sup)
+    assert tab.supervised is True
+    assert json.loads(sup.with_suffix(".json").read_text())["runs"][0]["config"]["supervised"] is True
+    assert tab.lookup("straight", 1.8, 0.68).passable and not tab.lookup("straight", 1.05, 0.68).passable
+    with pytest.raises(SpecError, match="verified under the safety supervisor"):
+        ce.run_ceiling(ce.CeilingConfig(fixtures=("straight",), clearances=(1.4,), frictions=(0.68,)), csv_path=sup)
+
+
+def test_the_run_record_decides_how_a_table_was_verified(tmp_path):
+    csv_path = tmp_path / "t.csv"
+    assert table_supervised(csv_path) is None  # no record
+    rec = csv_path.with_suffix(".json")
+    rec.write_text(json.dumps({"runs": [{"config": {"population": 8}}]}))  # recorded before the option
+    assert table_supervised(csv_path) is False
+    rec.write_text(json.dumps({"runs": [{"config": {"supervised": True}}, {"config": {"supervised": False}}]}))
+    with pytest.raises(SpecError, match="both with and without"):
+        table_supervised(csv_path)
+    rec.write_text("{not json")
+    with pytest.raises(SpecError, match="not a ceiling run record"):
+        table_supervised(csv_path)
+    with pytest.raises(SpecError):
+        ce.CeilingConfig(supervised="yes")
+
+
+def test_the_overload_script_replays_the_tables_runs_with_the_supervisor_watching(tiny, tmp_path):
+    from _scripts import run_script
+
+    out = tmp_path / "ov.json"
+    r = run_script("ceiling_overload.py", "--ceiling", str(tiny), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    row = load_ceiling(tiny).lookup("straight", 1.8, 0.68)
+    (cell,) = d["cells"]  # the one passable cell
+    assert cell["cell_id"] == row.cell_id and cell["outcome"] == "success"
+    assert cell["time_to_exit_s"] == cell["table_time_to_exit_s"] == row.time_to_exit_s  # the same commands
+    assert cell["supervisor_share"] == 0.0 and cell["over_safe_load_share"] == 0.0  # a wide pipe: nothing to watch
+    for args, said in ((["--ceiling", str(tmp_path / "none.csv")], "no such file"),
+                       (["--ceiling", str(tiny), "--fixtures", "tray"], "no passable cell")):
+        r = run_script("ceiling_overload.py", *args, "--out", str(tmp_path / "x.json"))
+        assert r.returncode == 2 and said in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr

@@ -155,6 +155,13 @@ def test_report_and_evaluate_refuse_bad_stores_without_touching_them(tmp_path, c
         assert str(bad) in line
         assert bad.read_bytes() == before and not Path(f"{bad}-wal").exists()  # readers never write their input
     assert empty.stat().st_size == 0
+    # a ceiling table that is not there, or not a ceiling table: one line, nothing written
+    notes = tmp_path / "notes.csv"
+    notes.write_text("a,b\n1,2\n")
+    for bad, said in ((tmp_path / "none.csv", "no such file"), (notes, "not the ceiling table's")):
+        assert main(["report", "--store", str(real), "--out", str(tmp_path / "rep2"), "--ceiling", str(bad)]) == 2
+        assert said in _err_line(capsys, "report")
+        assert not (tmp_path / "rep2").exists()
     for bad in (text, trunc):
         assert main(["evaluate", "--store", str(bad), "--out", str(tmp_path / "ev"), "--controllers", "fixed",
                      "--scenarios", "1", "--workers", "1", "--no-progress"]) == 2

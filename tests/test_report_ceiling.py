@@ -55,3 +55,15 @@ def test_passable_flags_and_the_ceiling_share_drawn_on_the_figures(tmp_path):
     assert _passable_share(rows, flags, lambda r: True) == pytest.approx(100.0 / 3)
     res = fig_success_vs_clearance(rows, tmp_path / "s.png", passable=flags)
     assert res.path is not None and res.path.exists()
+
+
+def test_the_report_says_how_the_ceiling_was_verified():
+    from snakeop.analysis.report import _ceiling_lines
+
+    rows = [_row("a", "straight", 1.4, 0.45, 1, 0.04, sid="p1")]
+    cells = [_cell("straight", 1.4, 0.45, True, 20.0)]
+    said = {flag: "\n".join(_ceiling_lines(rows, CeilingTable(cells, supervised=flag), 200, 0))
+            for flag in (True, False, None)}
+    assert "each verified under the safety supervisor" in said[True]
+    assert "verified open loop (no supervisor)" in said[False]
+    assert "supervisor" not in said[None]

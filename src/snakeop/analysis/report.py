@@ -637,8 +637,10 @@ def _ceiling_lines(rows: Sequence[Mapping[str, Any]], table: CeilingTable, n_boo
         return lines + ["No traversal matches a cell of the ceiling table under the table's time limit "
                         "(the shipped table is for the paper preset: 60 s, 1 m exit).", ""]
     scen = {(r["scenario_id"], r["seed"]) for r, c in zip(rows, passable_cells(rows, table)) if c is not None}
+    how = {True: ", each verified under the safety supervisor", False: ", verified open loop (no supervisor)",
+           None: ""}[table.supervised]
     lines += [f"{summ['n_passable']} of {summ['n_matched']} traversals ({100 * summ['n_passable'] / summ['n_matched']:.1f}%) "
-              f"are in cells a privileged search passes (`snakeop ceiling`, {len(table)} cells; {len(scen)} scenarios "
+              f"are in cells a privileged search passes (`snakeop ceiling`, {len(table)} cells{how}; {len(scen)} scenarios "
               "looked up). Success over those cells, and speed as a fraction of each cell's ceiling speed "
               "(exit distance ÷ the best gait's time to the exit); a controller's failure elsewhere is physics.", "",
               "| Controller | n | Success over passable cells (%) | Speed ÷ ceiling speed (n) |", "|---|---|---|---|"]

@@ -58,8 +58,8 @@ from snakeop.experiments.parallel import ProgressArg, make_backend
 from snakeop.experiments.physical_limit import GaitFamily, rollout_progress
 from snakeop.experiments.scenarios import PASSAGE_PREFIX, fixture_passage, passage_fixtures
 
-__all__ = ["CeilingConfig", "CeilingGait", "CeilingRun", "centreline_curvature", "run_ceiling", "search_cell",
-           "append_rows", "verify_gait"]
+__all__ = ["CeilingConfig", "CeilingGait", "CeilingRun", "cell_scene", "centreline_curvature", "run_ceiling",
+           "search_cell", "append_rows", "verify_gait"]
 
 _RAMP_S = 1.0  # amplitude ramp of every gait (as `physical_limit`)
 _SKIP_S = 2.0  # the screen's progress rate ignores the first seconds (start-up transient)
@@ -97,12 +97,15 @@ class CeilingGait(Controller):
             stiffness, the damping following the stiffness by the gait's own law. The
             pipeline's command projection is not run (the family's commands are clipped to
             the joint limits). Each command's ``info`` carries ``supervisor_active``.
+        supervisor_acts: False: the supervisor only watches (the command is the open-loop
+            gait's, ``supervisor_active`` says when it would have stepped in).
     """
 
     name = "ceiling_gait"
     privileged = True
 
-    def __init__(self, params: Mapping[str, float], *, supervisor: SupervisorConfig | None = None) -> None:
+    def __init__(self, params: Mapping[str, float], *, supervisor: SupervisorConfig | None = None,
+                 supervisor_acts: bool = True) -> None:
         missing = [k for k in PARAM_KEYS if k not in params]
         if missing:
             raise SpecError(f"gait parameters missing: {', '.join(missing)}")
@@ -110,6 +113,7 @@ class CeilingGait(Controller):
             raise SpecError(f"supervisor must be a SupervisorConfig or None, got {type(supervisor).__name__}")
         self.params = {k: float(params[k]) for k in PARAM_KEYS}
         self.supervisor_config = supervisor
+        self.supervisor_acts = bool(supervisor_acts)
         self.supervisor: SafetySupervisor | None = None
         self._rig: Rig | None = None
 
@@ -165,9 +169,10 @@ class CeilingGait(Controller):
             a = self.supervisor.step(obs.t, current_norm=np.abs(obs.current) / self._i_peak,
                                      pressure_norm=obs.pressure / self._p_max,
                                      progress=self._progress(obs.q, self._q_prev))
-            wave = wave * a.amp_scale
-            k = np.clip(k * a.stiffness_scale, *self._k_range)
-            c = self._damping(k)
+            if self.supervisor_acts:
+                wave = wave * a.amp_scale
+                k = np.clip(k * a.stiffness_scale, *self._k_range)
+                c = self._damping(k)
             info = {"supervisor_active": bool(a.active), "current_limit": bool(self.supervisor.current_limit_active)}
         q = wave * np.sin(self._w * t + self._phase)
         if self._steer != 0.0:
@@ -208,19 +213,23 @@ def rig_progress(scene: Scene, xs: np.ndarray, *, horizon_s: float, skip_s: floa
 
 
 def verify_gait(scene: Scene, params: Mapping[str, float], *, time_limit_s: float,
-                supervisor: SupervisorConfig | None = None) -> dict[str, Any]:
+                supervisor: SupervisorConfig | None = None, supervisor_acts: bool = True) -> dict[str, Any]:
     """A full traversal of one gait under the campaign's referee (with ``supervisor``: under the
-    safety supervisor, `CeilingGait`); returns the evidence, with the share of ticks the
-    supervisor was engaged (0 without one)."""
+    safety supervisor, or watched by it with ``supervisor_acts=False``; `CeilingGait`); returns
+    the evidence, with the share of ticks the supervisor was (or would have been) engaged
+    (0 without one) and the share on which a skin strip carried more than the max safe skin
+    load (the true load)."""
     rig = Rig(scene, sensor_noise=False)
-    tr = run_traversal(rig, CeilingGait(params, supervisor=supervisor),
+    tr = run_traversal(rig, CeilingGait(params, supervisor=supervisor, supervisor_acts=supervisor_acts),
                        config=LoopConfig(time_limit_s=time_limit_s, log_sensors=False))
     hs = tr.log["head_s"]
     outcome = tr.meta["outcome"]
     return {"outcome": outcome, "success": outcome == "success",
             "time_to_exit_s": float(tr.log["t"][-1]) if outcome == "success" else math.nan,
             "progress_m": float(np.max(hs)), "jam_head_s": float(np.max(hs)) if outcome == "jam" else math.nan,
-            "sim_s": float(tr.log["t"][-1]), "supervisor_share": float(np.mean(tr.log["supervisor_active"]))}
+            "sim_s": float(tr.log["t"][-1]), "supervisor_share": float(np.mean(tr.log["supervisor_active"])),
+            "over_safe_load_share": float(np.mean(np.max(tr.log["pressure"], axis=1)
+                                                  > scene.snake.sensors.max_safe_skin_load_n))}
 
 
 # --------------------------------------------------------------------------------------
@@ -361,6 +370,23 @@ def _seeds(scene: Scene, steer: bool, warm: Sequence[Mapping[str, float]]) -> np
     return out
 
 
+def cell_scene(fixture: str, clearance: float, friction: float, length_m: float,
+               bend_radius_m: float | None = None) -> tuple[Scene, bool]:
+    """The scene of one cell (payload 0, scene seed 0) and whether its gaits steer (an elbow,
+    or a shipped passage whose centreline bends; a passage exits at its own distance).
+
+    Raises:
+        SpecError: the cell cannot be built (e.g. an elbow too tight for its κ).
+    """
+    if fixture.startswith(PASSAGE_PREFIX):
+        scene = build_scene(fixture_passage(fixture, clearance).with_(friction=friction))
+        return scene, bool(np.max(np.abs(centreline_curvature(scene.centreline)[1])) > 1e-6)
+    kw = dict(fixture=fixture, clearance=clearance, friction=friction, length_m=length_m)
+    if bend_radius_m is not None:
+        kw["bend_radius_m"] = bend_radius_m
+    return build_scene(SceneParams(**kw)), bend_radius_m is not None
+
+
 def search_cell(task: Mapping[str, Any], *, family: GaitFamily = GaitFamily()) -> dict[str, Any]:
     """Screen and verify one cell; returns its CSV record values (`COLUMNS`)."""
     t0 = time.perf_counter()
@@ -373,18 +399,9 @@ def search_cell(task: Mapping[str, Any], *, family: GaitFamily = GaitFamily()) -
                outcome="", population=int(task["population"]), iterations=int(task["iterations"]),
                horizon_s=float(task["horizon_s"]), n_screen=0, screen_sim_s=0.0, n_verify=0, verify_sim_s=0.0,
                seed=int(task["seed"]), code_version=code_version(), note="")
-    kw = dict(fixture=fixture, clearance=float(task["clearance"]), friction=float(task["friction"]),
-              length_m=float(task["length_m"]))
-    if r is not None:
-        kw["bend_radius_m"] = float(r)
     try:
-        if fixture.startswith(PASSAGE_PREFIX):
-            params = fixture_passage(fixture, kw["clearance"]).with_(friction=kw["friction"])
-            scene = build_scene(params)
-            steer = bool(np.max(np.abs(centreline_curvature(scene.centreline)[1])) > 1e-6)
-        else:
-            scene = build_scene(SceneParams(**kw))
-            steer = r is not None
+        scene, steer = cell_scene(fixture, float(task["clearance"]), float(task["friction"]), float(task["length_m"]),
+                                  None if r is None else float(r))
     except SpecError as exc:
         row.update(status="unbuildable", note=str(exc).split("\n")[0], wall_s=time.perf_counter() - t0)
         return row
