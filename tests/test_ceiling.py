@@ -278,8 +278,8 @@ def test_when_no_screened_gait_passes_the_seed_gaits_are_verified_too(monkeypatc
 # verification under the safety supervisor (`snakeop ceiling --supervised`)
 
 
-def _direct_supervised(params: SceneParams, p: dict, time_limit_s: float) -> tuple[str, float, float]:
-    """(verdict, share of ticks engaged, best head_s): this file's own loop of the gait with a
+def _direct_supervised(params: SceneParams, p: dict, time_limit_s: float) -> tuple[str, float, float, float]:
+    """(verdict, share of ticks engaged, best head_s, time of the verdict): this file's own loop of the gait with a
     `SafetySupervisor` of its own acting as `GaitPipeline` lets it act: its amplitude scale
     multiplies the wave, its stiffness scale the stiffness, the damping follows √k; its
     progress input measured ÷ commanded amplitude (one-period running mean squares)."""
@@ -315,7 +315,7 @@ def _direct_supervised(params: SceneParams, p: dict, time_limit_s: float) -> tup
         if head[-1] >= rig.exit_distance_m:
             break
     verdict, tick = judge(np.array(head), exit_s=rig.exit_distance_m, dt=dt, config=RefereeConfig(time_limit_s))
-    return verdict, float(np.mean(engaged[: tick + 1])), float(np.max(head[: tick + 1]))
+    return verdict, float(np.mean(engaged[: tick + 1])), float(np.max(head[: tick + 1])), (tick + 1) * dt
 
 
 def test_a_gait_that_passes_only_by_overloading_the_skin_is_not_passable_under_the_supervisor():
@@ -330,7 +330,7 @@ def test_a_gait_that_passes_only_by_overloading_the_skin_is_not_passable_under_t
     assert free["supervisor_share"] == 0.0
     held = ce.verify_gait(scene, row.params, time_limit_s=row.time_limit_s, supervisor=SupervisorConfig())
     assert not held["success"] and held["supervisor_share"] > 0.5
-    verdict, share, best = _direct_supervised(_params_of(row), row.params, row.time_limit_s)
+    verdict, share, best, _ = _direct_supervised(_params_of(row), row.params, row.time_limit_s)
     assert verdict == held["outcome"]
     assert share == pytest.approx(held["supervisor_share"], abs=1e-9)
     assert best == pytest.approx(held["progress_m"], abs=1e-5)
@@ -394,3 +394,27 @@ def test_the_overload_script_replays_the_tables_runs_with_the_supervisor_watchin
                        (["--ceiling", str(tiny), "--fixtures", "tray"], "no passable cell")):
         r = run_script("ceiling_overload.py", *args, "--out", str(tmp_path / "x.json"))
         assert r.returncode == 2 and said in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
+
+
+def test_shipped_supervised_table_is_the_same_cells_and_its_verdicts_replay():
+    from snakeop.analysis.ceiling import SUPERVISED_PATH
+
+    if not SUPERVISED_PATH.exists():
+        pytest.skip("no shipped supervised ceiling table")
+    held, free = load_ceiling(SUPERVISED_PATH), load_ceiling()
+    assert held.supervised is True and free.supervised is False
+    assert set(held.rows) == set(free.rows)
+    for r in held.rows.values():
+        assert r.status == "ok" and r.passable == (r.outcome == "success")
+    # its quickest passable open-space cell, and a jam in a cell the open-loop table passes,
+    # replayed by this file's own supervised loop
+    open_space = [r for r in held.rows.values() if r.fixture in ("straight", "rubble", "tray")]
+    quick = min((r for r in open_space if r.passable), key=lambda r: r.time_to_exit_s)
+    lost = next(r for r in open_space if r.outcome == "jam" and free.rows[r.cell_id].passable)
+    for row in (quick, lost):
+        verdict, share, best, t = _direct_supervised(_params_of(row), row.params, row.time_limit_s)
+        assert verdict == row.outcome, row.cell_id
+        if row.passable:
+            assert t == pytest.approx(row.time_to_exit_s, abs=1e-9)
+        else:
+            assert best == pytest.approx(row.jam_head_s, abs=1e-5) and share > 0.5

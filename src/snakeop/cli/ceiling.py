@@ -27,6 +27,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="verify each candidate under the safety supervisor every controller runs with (a cell is "
                         "then passable only inside the robot's current and skin-load limits); the table must be "
                         "verified one way throughout")
+    p.add_argument("--seed-table", default=None,
+                   help="another ceiling table: where it passed a cell, its gait is that cell's first warm start "
+                        "(e.g. the open-loop table for a --supervised search, so the gait that passed open loop is "
+                        "verified under the supervisor too)")
     p.add_argument("--out", default="runs/ceiling/ceiling.csv",
                    help="the table (appended; cells already in it are skipped); its JSON goes beside it")
     backend_arguments(p, workers_default=1)
@@ -35,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     kw = dict(length_m=args.length, time_limit_s=args.time_limit, population=args.population,
               iterations=args.iterations, horizon_s=args.horizon, verify_top=args.verify_top, seed=args.seed,
-              supervised=args.supervised)
+              supervised=args.supervised, seed_table=args.seed_table)
     if args.fixtures:
         kw["fixtures"] = tuple(csv(args.fixtures) or ())
     for flag, key in (("clearances", "clearances"), ("frictions", "frictions"), ("bend_radii", "bend_radii_m")):

@@ -44,7 +44,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from snakeop.analysis.ceiling import COLUMNS, PARAM_KEYS, CeilingRow, cell_id, read_rows, table_supervised
+from snakeop.analysis.ceiling import (COLUMNS, PARAM_KEYS, CeilingRow, CeilingTable, cell_id, read_rows,
+                                      table_supervised)
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.nominal import shipped_nominal
 from snakeop.control.supervisor import ProgressProxy, SafetySupervisor, SupervisorConfig
@@ -263,6 +264,11 @@ class CeilingConfig:
             gait that passes while the supervisor holds the robot inside its current and skin
             load limits. The screen stays open loop. A table is verified one way: a run that
             would extend a table verified the other way is refused.
+        seed_table: another ceiling table (CSV path); where it passed a cell, its gait for the
+            cell is the cell's first warm start (screened in the first population and, with
+            ``verify_seeds``, verified when no top screened gait passes). A supervised search
+            seeded with the open-loop table thus re-verifies, under the supervisor, the
+            gait that passed the cell open loop, so it cannot lose that gait to search noise.
     """
 
     fixtures: tuple[str, ...] = FIXTURES
@@ -280,6 +286,7 @@ class CeilingConfig:
     steer_gain: tuple[float, float] = (0.0, 2.0)
     seed: int = 0
     supervised: bool = False
+    seed_table: str | None = None
 
     def __post_init__(self) -> None:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass normalisation
@@ -304,6 +311,10 @@ class CeilingConfig:
             raise SpecError(f"time_limit_s must be positive, got {self.time_limit_s}")
         if not isinstance(self.supervised, bool):
             raise SpecError(f"supervised must be a bool, got {self.supervised!r}")
+        if self.seed_table is not None:
+            put("seed_table", str(self.seed_table))
+            if not Path(self.seed_table).is_file():
+                raise SpecError(f"seed_table {self.seed_table}: no such file")
 
     def cells(self) -> list[dict[str, Any]]:
         """One task per cell (plain data), in fixture, κ, μ, radius order."""
@@ -491,6 +502,12 @@ class CeilingRun:
         return len(self.rows)
 
 
+def _seed_gait(table: CeilingTable, task: Mapping[str, Any]) -> list[dict[str, float]]:
+    """The seed table's gait for the task's cell, where that table passed it (`CeilingConfig.seed_table`)."""
+    row = table.rows.get(task["cell_id"])
+    return [row.params] if row is not None and row.status == "ok" and row.passable else []
+
+
 def _warm_starts(done: Sequence[CeilingRow], task: Mapping[str, Any], k: int = 2) -> list[dict[str, float]]:
     """The best gaits of finished passable cells of the same fixture (and radius), nearest in (κ, μ) first."""
     same = [r for r in done if r.status == "ok" and r.passable and r.fixture == task["fixture"]
@@ -516,7 +533,8 @@ def run_ceiling(config: CeilingConfig, *, csv_path: str | Path, backend: str = "
                         f"needs a table of its own ({'drop' if was else 'add'} --supervised, or another --out)")
     have = {r.cell_id for r in done}
     cells = config.cells()
-    todo = [dict(c, warm=_warm_starts(done, c)) for c in cells if c["cell_id"] not in have]
+    seeded = CeilingTable(read_rows(config.seed_table)) if config.seed_table else CeilingTable(())
+    todo = [dict(c, warm=_seed_gait(seeded, c) + _warm_starts(done, c)) for c in cells if c["cell_id"] not in have]
     added: list[CeilingRow] = []
     if todo:
         if backend == "local":
