@@ -21,7 +21,11 @@ another checkpoint), and per traversal the file records:
 * the signed mean of ΔA, Δφ (as Eq. 3 applies it, clipped) and Δk (log stiffness ratio)
   over the first 5 s and over the run, and their means per joint over the first 5 s;
 * the total wall normal force (N), mean over the first 5 s and over the run;
-* the supervisor's share of ticks over the first 5 s and over the run;
+* the supervisor's share of ticks over the first 5 s and over the run, and its
+  interventions by cause;
+* the most loaded skin strip's true load (N): its 90th percentile over the ticks, and the
+  share of ticks on which it is above the supervisor's pressure enter level (0.9 × the
+  max safe skin load: what engages the ``pressure`` cause);
 * the head offset b_0 the pipeline applied (rad), mean per 5 cm bin of head progress
   (the curvature channel's decision where the passage turns).
 
@@ -40,6 +44,7 @@ import numpy as np
 from snakeop.cli._common import UserError, checkpoint_candidate, listed, writable_file
 from snakeop.control.loop import LoopConfig, run_traversal
 from snakeop.control.registry import REGISTRY, make_controller
+from snakeop.control.supervisor import SupervisorConfig
 from snakeop.core.provenance import code_version, package_versions, write_json_atomic
 from snakeop.dynamics.disturbances import disturbance_from_dict
 from snakeop.dynamics.rig import Rig
@@ -68,12 +73,22 @@ def profile(task: dict[str, Any]) -> dict[str, Any]:
     wall = np.asarray(log["wall_force"], dtype=float)
     wall = wall.sum(axis=tuple(range(1, wall.ndim))) if wall.ndim > 1 else wall
     sup = np.asarray(log["supervisor_active"], dtype=float)
+    top = np.max(np.asarray(log["pressure"], dtype=float), axis=1)
+    sup_cfg = getattr(getattr(ctrl, "supervisor", None), "config", None) or SupervisorConfig()  # the one that ran
+    enter_n = sup_cfg.pressure_enter * scene.snake.sensors.max_safe_skin_load_n
+    causes: dict[str, int] = {}
+    for e in tr.events:
+        if e.get("action") == "intervene":
+            causes[e["cause"]] = causes.get(e["cause"], 0) + 1
     rec: dict[str, Any] = {"scenario_id": sc["scenario_id"], "fixture": sc["fixture"], "clearance": sc["clearance"],
                            "seed": int(sc["seed"]), "controller": name, "outcome": tr.meta["outcome"],
                            "head_s_end_m": float(log["head_s"][-1]), "t_end_s": float(t[-1]),
                            "time_limit_s": float(task["loop"]["time_limit_s"]),
                            "wall_force_first_n": _mean(wall[first]), "wall_force_n": _mean(wall),
-                           "supervisor_first": _mean(sup[first]), "supervisor": _mean(sup)}
+                           "supervisor_first": _mean(sup[first]), "supervisor": _mean(sup),
+                           "supervisor_interventions": causes,
+                           "strip_load_p90_n": float(np.percentile(top, 90)) if top.size else None,
+                           "strip_over_enter_share": _mean((top > enter_n).astype(float))}
     for key in ("amp_corr", "phase_corr", "stiff_corr"):
         a = np.asarray(log[key], dtype=float)
         rec[f"{key}_first"] = _mean(a[first])
@@ -158,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
         summary[c] = {"n": len(mine), "success": sum(r["outcome"] == "success" for r in mine),
                       **{k: float(np.mean([r[k] for r in mine if r[k] is not None]))
                          for k in ("amp_corr_first", "phase_corr_first", "stiff_corr_first", "amp_corr", "phase_corr",
-                                   "stiff_corr", "wall_force_first_n", "wall_force_n", "supervisor")}}
+                                   "stiff_corr", "wall_force_first_n", "wall_force_n", "supervisor",
+                                   "strip_load_p90_n", "strip_over_enter_share")}}
     doc = {"preset": a.preset, "controllers": ctrls, "time_per_m_s": a.time_per_m,
            "checkpoints": {c: runs[c][1]["checkpoint"] for c in ctrls if runs[c][1]}, "n_scenarios": len(chosen), "summary": summary, "rows": rows,
            "command": "python scripts/closed_loop_profile.py " + " ".join(sys.argv[1:] if argv is None else argv),

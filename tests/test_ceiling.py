@@ -418,3 +418,25 @@ def test_shipped_supervised_table_is_the_same_cells_and_its_verdicts_replay():
             assert t == pytest.approx(row.time_to_exit_s, abs=1e-9)
         else:
             assert best == pytest.approx(row.jam_head_s, abs=1e-5) and share > 0.5
+
+
+def test_a_seed_tables_passing_gait_is_the_cells_first_warm_start(tiny, tmp_path, monkeypatch):
+    seen = {}
+    real = ce.search_cell
+
+    def spy(task, **kw):
+        seen[task["cell_id"]] = task["warm"]
+        return real(task, **kw)
+
+    monkeypatch.setattr(ce, "search_cell", spy)
+    cfg = ce.CeilingConfig(fixtures=("straight",), clearances=(1.05, 1.8), frictions=(0.68,), length_m=0.25,
+                           time_limit_s=30.0, population=4, iterations=1, horizon_s=4.0, verify_top=1,
+                           supervised=True, seed_table=str(tiny))
+    ce.run_ceiling(cfg, csv_path=tmp_path / "s.csv", workers=1)
+    free = load_ceiling(tiny)
+    assert seen[cell_id("straight", 1.8, 0.68)][0] == free.lookup("straight", 1.8, 0.68).params
+    assert seen[cell_id("straight", 1.05, 0.68)] == []  # the seed table did not pass it: nothing handed on
+    meta = json.loads((tmp_path / "s.json").read_text())
+    assert meta["runs"][0]["config"]["seed_table"] == str(tiny)
+    with pytest.raises(SpecError, match="no such file"):
+        ce.CeilingConfig(seed_table=str(tmp_path / "none.csv"))

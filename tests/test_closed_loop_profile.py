@@ -65,3 +65,17 @@ def test_time_per_metre_sets_the_scenario_limit(tmp_path):
     # the S-bend's exit is 1.966 m of centreline: 1.5 s per metre is a 2.949 s limit
     assert d["time_per_m_s"] == 1.5 and row["time_limit_s"] == pytest.approx(2.949, abs=1e-3)
     assert row["outcome"] == "timeout" and row["t_end_s"] == pytest.approx(2.949, abs=0.02)
+
+
+def test_records_the_skin_load_that_engages_the_supervisor(tmp_path):
+    # the tuned gait in a κ 1.05 pipe: the wave presses the walls within its first seconds
+    out = tmp_path / "p.json"
+    r = run_script("closed_loop_profile.py", "--preset", "paper", "--controllers", "fixed", "--scenarios",
+                   "12cbd723040e", "--time-limit", "3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    (tight,) = json.loads(out.read_text())["rows"]
+    assert tight["clearance"] == 1.05 and tight["supervisor"] > 0.5
+    assert tight["supervisor_interventions"].get("pressure", 0) >= 1
+    assert tight["strip_load_p90_n"] > 0.9 * 25.0 and 0.0 < tight["strip_over_enter_share"] < 1.0
+    _, wide = _profile_fixed(tmp_path)  # the κ 1.7 S-bend, its whole limit: a wide passage
+    assert wide["strip_over_enter_share"] < tight["strip_over_enter_share"]
