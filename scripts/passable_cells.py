@@ -79,7 +79,9 @@ def compare(rows: list[dict], tables: dict[str, Any], *, reference: str | None, 
     for name, table in tables.items():
         judged = judged_rows(rows, table)
         summ = ceiling_summary(rows, table, n_boot=n_boot, seed=seed)
-        per = {c: {"n": d["n"], "n_success": int(round(d["success_pct"] * d["n"] / 100.0)), "success_pct": d["success_pct"],
+        wins = {c: sum(int(bool(r["success"])) for r, cell in judged if cell.passable and r["controller"] == c)
+                for c in ctrls}
+        per = {c: {"n": d["n"], "n_success": wins[c], "success_pct": d["success_pct"],
                    "success_pct_lo": d["success_pct_lo"], "success_pct_hi": d["success_pct_hi"]}
                for c, d in summ["controllers"].items()}
         if reference is not None and reference in per and per[reference]["n_success"]:

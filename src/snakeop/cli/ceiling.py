@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+
 from snakeop.cli._common import backend_arguments, csv, floats, progress, writable_file
 from snakeop.experiments.ceiling import CeilingConfig, run_ceiling
 

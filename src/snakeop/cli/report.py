@@ -8,8 +8,8 @@ from pathlib import Path
 
 from snakeop.analysis.ceiling import load_ceiling
 from snakeop.analysis.report import write_report
-from snakeop.cli._common import writable_dir
 from snakeop.analysis.store import ResultsStore
+from snakeop.cli._common import writable_dir
 
 
 def _defaults() -> dict:
