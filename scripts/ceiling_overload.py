@@ -35,15 +35,14 @@ from snakeop.experiments.parallel import TextProgress, make_backend
 
 def watch(task: dict[str, Any]) -> dict[str, Any]:
     """Worker: one cell's gait, open loop, watched by the supervisor."""
-    r = task["row"]
-    rb = r["bend_radius_m"]
-    scene, _ = cell_scene(r["fixture"], r["clearance"], r["friction"], r["length_m"],
-                          None if rb is None or math.isnan(rb) else rb)
-    ev = verify_gait(scene, task["params"], time_limit_s=r["time_limit_s"], supervisor=SupervisorConfig(),
+    r = task["row"]  # a CeilingRow
+    scene, _ = cell_scene(r.fixture, r.clearance, r.friction, r.length_m,
+                          None if math.isnan(r.bend_radius_m) else r.bend_radius_m)
+    ev = verify_gait(scene, r.params, time_limit_s=r.time_limit_s, supervisor=SupervisorConfig(),
                      supervisor_acts=False)
-    return {"cell_id": r["cell_id"], "fixture": r["fixture"], "clearance": r["clearance"], "friction": r["friction"],
+    return {"cell_id": r.cell_id, "fixture": r.fixture, "clearance": r.clearance, "friction": r.friction,
             "outcome": ev["outcome"], "time_to_exit_s": ev["time_to_exit_s"],
-            "table_time_to_exit_s": r["time_to_exit_s"], "supervisor_share": ev["supervisor_share"],
+            "table_time_to_exit_s": r.time_to_exit_s, "supervisor_share": ev["supervisor_share"],
             "over_safe_load_share": ev["over_safe_load_share"], "supervised_passable": task["against"]}
 
 
@@ -85,12 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     except SpecError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    tasks = []
-    for r in rows:
-        o = other.rows.get(r.cell_id) if other is not None else None
-        tasks.append({"row": {k: getattr(r, k) for k in ("cell_id", "fixture", "clearance", "friction", "length_m",
-                                                         "bend_radius_m", "time_limit_s", "time_to_exit_s")},
-                      "params": r.params, "against": None if o is None else bool(o.passable)})
+    verdict = lambda r: None if other is None or r.cell_id not in other else other.rows[r.cell_id].passable  # noqa: E731
+    tasks = [{"row": r, "against": verdict(r)} for r in rows]
     backend = make_backend("local", workers=min(a.workers, len(tasks)))
     try:
         recs = list(backend.map_unordered(watch, tasks, progress=TextProgress(desc="watch", min_interval_s=10.0)))

@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections import Counter
 from typing import Any
 
 import numpy as np
@@ -76,17 +77,14 @@ def profile(task: dict[str, Any]) -> dict[str, Any]:
     top = np.max(np.asarray(log["pressure"], dtype=float), axis=1)
     sup_cfg = getattr(getattr(ctrl, "supervisor", None), "config", None) or SupervisorConfig()  # the one that ran
     enter_n = sup_cfg.pressure_enter * scene.snake.sensors.max_safe_skin_load_n
-    causes: dict[str, int] = {}
-    for e in tr.events:
-        if e.get("action") == "intervene":
-            causes[e["cause"]] = causes.get(e["cause"], 0) + 1
+    causes = Counter(e["cause"] for e in tr.events if e.get("action") == "intervene")
     rec: dict[str, Any] = {"scenario_id": sc["scenario_id"], "fixture": sc["fixture"], "clearance": sc["clearance"],
                            "seed": int(sc["seed"]), "controller": name, "outcome": tr.meta["outcome"],
                            "head_s_end_m": float(log["head_s"][-1]), "t_end_s": float(t[-1]),
                            "time_limit_s": float(task["loop"]["time_limit_s"]),
                            "wall_force_first_n": _mean(wall[first]), "wall_force_n": _mean(wall),
                            "supervisor_first": _mean(sup[first]), "supervisor": _mean(sup),
-                           "supervisor_interventions": causes,
+                           "supervisor_interventions": dict(causes),
                            "strip_load_p90_n": float(np.percentile(top, 90)) if top.size else None,
                            "strip_over_enter_share": _mean((top > enter_n).astype(float))}
     for key in ("amp_corr", "phase_corr", "stiff_corr"):

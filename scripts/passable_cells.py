@@ -65,19 +65,16 @@ def _load_rows(files: list[str], preset_name: str) -> list[dict[str, Any]]:
     return rows
 
 
-def _per_cell(rows, table) -> dict[str, list[dict]]:
-    out: dict[str, list[dict]] = {}
-    for r, c in judged_rows(rows, table):
-        out.setdefault(c.cell_id, []).append(r)
-    return out
-
-
 def compare(rows: list[dict], tables: dict[str, Any], *, reference: str | None, n_boot: int, seed: int,
             focus: str | None = None) -> dict:
     ctrls = sorted({r["controller"] for r in rows})
     out: dict[str, Any] = {"controllers": ctrls, "tables": {}, "changed_cells": {}}
+    cells0: dict[str, list[dict]] = {}  # the first table's judged rows, by cell
     for name, table in tables.items():
         judged = judged_rows(rows, table)
+        if not cells0:
+            for r, c in judged:
+                cells0.setdefault(c.cell_id, []).append(r)
         summ = ceiling_summary(rows, table, n_boot=n_boot, seed=seed)
         wins = {c: sum(int(bool(r["success"])) for r, cell in judged if cell.passable and r["controller"] == c)
                 for c in ctrls}
@@ -100,7 +97,6 @@ def compare(rows: list[dict], tables: dict[str, Any], *, reference: str | None, 
                 n_boot=n_boot, seed=seed)
     names = list(tables)
     first = tables[names[0]]
-    cells0 = _per_cell(rows, first)
     for name in names[1:]:
         other = tables[name]
         changed = []

@@ -38,10 +38,11 @@ def _table(path, verdicts: dict, supervised: bool | None):
         path.with_suffix(".json").write_text(json.dumps({"runs": [{"config": {"supervised": supervised}}]}))
 
 
-def _rows_file(path, controller, scenarios, successes):
+def _rows_file(path, controller, scenarios, successes, shares=None):
+    shares = shares or [0.1] * len(scenarios)
     rows = [{"scenario_id": s["scenario_id"], "seed": s["seed"], "fixture": s["fixture"], "clearance": s["clearance"],
              "friction": s["friction"], "bend_radius_m": s.get("bend_radius_m"), "success": float(ok),
-             "speed_m_s": 0.02, "supervisor_fraction": 0.1} for s, ok in zip(scenarios, successes)]
+             "speed_m_s": 0.02, "supervisor_fraction": sh} for s, ok, sh in zip(scenarios, successes, shares)]
     path.write_text(json.dumps({"controller": controller, "campaign": "paper_tuned", "rows": rows}))
 
 
@@ -56,7 +57,8 @@ def test_success_over_each_tables_passable_cells_by_hand(tmp_path):
     scen = cells[x][:2] + cells[y][:2] + cells[z][:1]
     _table(tmp_path / "open.csv", {x: True, y: True, z: False}, supervised=False)
     _table(tmp_path / "held.csv", {x: True, y: False, z: False}, supervised=True)
-    _rows_file(tmp_path / "a.json", "a", scen, [1, 1, 1, 0, 1])  # passes z's scenario too
+    # passes z's scenario too; its supervisor share is 0.1 above ref's in x, 0.4 above elsewhere
+    _rows_file(tmp_path / "a.json", "a", scen, [1, 1, 1, 0, 1], shares=[0.2, 0.2, 0.5, 0.5, 0.5])
     _rows_file(tmp_path / "ref.json", "ref", scen, [1, 1, 1, 1, 0])
     out = tmp_path / "o.json"
     r = run_script("passable_cells.py", "--rows", str(tmp_path / "a.json"), str(tmp_path / "ref.json"),
@@ -77,7 +79,12 @@ def test_success_over_each_tables_passable_cells_by_hand(tmp_path):
     (changed,) = d["changed_cells"]["held"]
     assert changed["cell_id"] == y and changed["n_scenarios"] == 2
     assert changed["successes"] == {"a": 1, "ref": 2}
-    assert h["supervisor_share_vs"]["ref"]["all"]["diff"] == pytest.approx(0.0)
+    # a − ref by the supervised table's cells: x passable (2 pairs), y and z not (3 pairs)
+    strata = h["supervisor_share_vs"]["ref"]
+    assert (strata["group=True"]["n"], strata["group=False"]["n"]) == (2, 3)
+    assert strata["group=True"]["diff"] == pytest.approx(0.1) and strata["group=False"]["diff"] == pytest.approx(0.4)
+    assert strata["all"]["diff"] == pytest.approx((2 * 0.1 + 3 * 0.4) / 5)
+    assert o["supervisor_share_vs"]["ref"]["group=True"]["n"] == 4  # the open-loop table passes y too
     assert "passable_cells.py" in d["command"] and d["code_version"]
 
 

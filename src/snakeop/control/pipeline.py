@@ -204,8 +204,6 @@ class GaitPipeline(Controller):
         n = sp.n_joints
         self.n_malformed = 0
         self._q_prev = np.zeros(n)
-        self._i_peak = sp.actuator.peak_current_a
-        self._p_max = sp.sensors.max_safe_skin_load_n
         # running mean squares of measured and commanded joint motion (~1 gait cycle)
         self._progress = ProgressProxy(sp.control_period_s, nominal.frequency_hz)
         self._fit: WidthFit | None = None  # built on the first width bound (an FK envelope of the nominal)
@@ -238,10 +236,7 @@ class GaitPipeline(Controller):
         info: dict = {}
         amp_scale = stiff_scale = None
         if self.supervisor is not None:
-            cur = np.abs(obs.current) / self._i_peak
-            pres = obs.pressure / self._p_max
-            act = self.supervisor.step(obs.t, current_norm=cur, pressure_norm=pres,
-                                       progress=self._progress_proxy(obs.q))
+            act = self.supervisor.step_observation(obs, progress=self._progress_proxy(obs.q))
             amp_scale, stiff_scale = act.amp_scale, act.stiffness_scale
             info["current_limit"] = bool(self.supervisor.current_limit_active)
             info["supervisor_active"] = bool(act.active)

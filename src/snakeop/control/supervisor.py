@@ -34,6 +34,7 @@ import numpy as np
 
 from snakeop.control.kernels import current_signal, pressure_signal, progress_mean_squares
 from snakeop.core.config import known_kwargs
+from snakeop.core.contract import Observation
 from snakeop.core.errors import check_int, check_range
 from snakeop.core.spec import SnakeSpec
 from snakeop.core.state import Snapshot
@@ -288,6 +289,14 @@ class SafetySupervisor(Snapshot):
         self._enter_s[cause] = 0.0
         self._exit_s[cause] = 0.0
         self._joints[cause][:] = False
+
+    def step_observation(self, obs: Observation, *, progress: float | None = None) -> SupervisorAction:
+        """`step` on an observation: its time, its currents ÷ the spec's peak current, its strip
+        loads ÷ the max safe skin load (what every caller reads: `GaitPipeline`, and a gait
+        verified under the supervisor, `snakeop.experiments.ceiling.CeilingGait`)."""
+        sp = self.spec
+        return self.step(obs.t, current_norm=np.abs(obs.current) / sp.actuator.peak_current_a,
+                         pressure_norm=obs.pressure / sp.sensors.max_safe_skin_load_n, progress=progress)
 
     def step(self, t: float, *, current_norm: np.ndarray | None = None, pressure_norm: np.ndarray | None = None,
              progress: float | None = None) -> SupervisorAction:

@@ -91,10 +91,10 @@ class CeilingGait(Controller):
     Args:
         params: `PARAM_KEYS` values (``steer_gain`` 0 needs no rig).
         supervisor: run the deployed safety supervisor on the gait (None: open loop, as the
-            search's screen). Every tick it reads what `GaitPipeline` gives it (currents ÷
-            the peak current, strip loads ÷ the max safe skin load, `ProgressProxy` of the
-            measured joints) and acts as it acts there: its amplitude scale multiplies each
-            joint's wave (not the steering offset), its stiffness scale each joint's
+            search's screen). Every tick it reads what `GaitPipeline` gives it (the
+            observation through `SafetySupervisor.step_observation`, the `ProgressProxy` of
+            the measured joints) and acts as it acts there: its amplitude scale multiplies
+            each joint's wave (not the steering offset), its stiffness scale each joint's
             stiffness, the damping following the stiffness by the gait's own law. The
             pipeline's command projection is not run (the family's commands are clipped to
             the joint limits). Each command's ``info`` carries ``supervisor_active``.
@@ -147,8 +147,6 @@ class CeilingGait(Controller):
             self.supervisor = SafetySupervisor(sp, self.supervisor_config)
             self._progress = ProgressProxy(sp.control_period_s, p["frequency_hz"])
             self._q_prev = np.zeros(sp.n_joints)
-            self._i_peak = act.peak_current_a
-            self._p_max = sp.sensors.max_safe_skin_load_n
 
     def _damping(self, k: np.ndarray) -> np.ndarray:
         """The servo damping that goes with stiffness ``k``: the spec's ratio kept (∝ √k), clipped."""
@@ -167,9 +165,7 @@ class CeilingGait(Controller):
         wave = min(1.0, t / _RAMP_S) * self._shape
         k, c, info = self._k, self._c, {}
         if self.supervisor is not None:
-            a = self.supervisor.step(obs.t, current_norm=np.abs(obs.current) / self._i_peak,
-                                     pressure_norm=obs.pressure / self._p_max,
-                                     progress=self._progress(obs.q, self._q_prev))
+            a = self.supervisor.step_observation(obs, progress=self._progress(obs.q, self._q_prev))
             if self.supervisor_acts:
                 wave = wave * a.amp_scale
                 k = np.clip(k * a.stiffness_scale, *self._k_range)
